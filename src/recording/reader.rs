@@ -1,0 +1,465 @@
+//! Reads MCAP recordings back into episodes: our own files (episode metadata
+//! in metadata records, one message per stream per step) and ROS 2 bags
+//! recorded elsewhere with the same standard types under other topic names.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use mcap::read::Options;
+
+use super::episode::*;
+use super::msgs::*;
+use super::{ReadConfig, RecordingError, META_EPISODE};
+
+/// One topic of a recording: its schema and how many messages it holds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TopicSummary {
+    pub topic: String,
+    pub schema: String,
+    pub messages: usize,
+}
+
+/// What a file holds: its episodes and topics.
+#[derive(Debug, Clone)]
+pub struct Recording {
+    pub path: PathBuf,
+    pub episodes: Vec<Episode>,
+    pub topics: Vec<TopicSummary>,
+    /// True when the file carries kubm episode metadata (written by kubm).
+    pub native: bool,
+}
+
+/// Reads a recording from disk.
+pub fn read_recording(path: &Path, cfg: &ReadConfig) -> Result<Recording, RecordingError> {
+    let bytes = std::fs::read(path).map_err(|source| RecordingError::Io { path: path.to_path_buf(), source })?;
+    read_recording_bytes(&bytes, path, cfg)
+}
+
+/// Messages of one role, sorted by stamp.
+struct Stream<T> {
+    topic: String,
+    items: Vec<(u64, T)>,
+}
+
+impl<T> Stream<T> {
+    fn new(topic: &str) -> Self {
+        Self { topic: topic.to_string(), items: Vec::new() }
+    }
+    fn enabled(&self) -> bool {
+        !self.topic.is_empty()
+    }
+    fn range(&self, lo: u64, hi: u64) -> &[(u64, T)] {
+        let a = self.items.partition_point(|(t, _)| *t < lo);
+        let b = self.items.partition_point(|(t, _)| *t <= hi);
+        &self.items[a..b]
+    }
+    fn sort(&mut self) {
+        self.items.sort_by_key(|(t, _)| *t);
+    }
+}
+
+fn nearest<T>(items: &[(u64, T)], t: u64) -> Option<&T> {
+    let i = items.partition_point(|(s, _)| *s < t);
+    let after = items.get(i);
+    let before = i.checked_sub(1).and_then(|j| items.get(j));
+    match (before, after) {
+        (Some(b), Some(a)) => Some(if t - b.0 <= a.0 - t { &b.1 } else { &a.1 }),
+        (Some(b), None) => Some(&b.1),
+        (None, Some(a)) => Some(&a.1),
+        (None, None) => None,
+    }
+}
+
+fn short_schema(name: &str) -> String {
+    name.replace("/msg/", "/")
+}
+
+fn check_schema(path: &Path, ch: &mcap::Channel<'_>, expected: &str) -> Result<(), RecordingError> {
+    let found = ch.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
+    let enc = ch.schema.as_ref().map(|s| s.encoding.as_str()).unwrap_or("");
+    if short_schema(found) != short_schema(expected) || enc != "ros2msg" || ch.message_encoding != "cdr" {
+        return Err(RecordingError::Schema {
+            path: path.to_path_buf(),
+            topic: ch.topic.clone(),
+            found: format!("{found} ({enc}, messages {})", ch.message_encoding),
+            expected: format!("{expected} (ros2msg, messages cdr)"),
+        });
+    }
+    Ok(())
+}
+
+fn stamp_or(header_ns: u64, log_time: u64) -> u64 {
+    if header_ns == 0 { log_time } else { header_ns }
+}
+
+/// Reads a recording already in memory; `path` names it in errors.
+pub fn read_recording_bytes(bytes: &[u8], path: &Path, cfg: &ReadConfig) -> Result<Recording, RecordingError> {
+    let mcap_err = |source| RecordingError::Mcap { path: path.to_path_buf(), source };
+    let topics = &cfg.topics;
+
+    // Pass 1: metadata records (outside chunks; chunks are skipped whole).
+    let mut episode_records = Vec::new();
+    for rec in mcap::read::LinearReader::new(bytes).map_err(mcap_err)? {
+        if let mcap::records::Record::Metadata(m) = rec.map_err(mcap_err)?
+            && m.name == META_EPISODE
+        {
+            episode_records.push(m.metadata);
+        }
+    }
+
+    // Pass 2: messages, checked against their schemas and decoded.
+    let mut q_stream = Stream::<JointState>::new(&topics.joint_states);
+    let mut a_stream = Stream::<JointState>::new(&topics.joint_commands);
+    let mut img_stream = Stream::<CompressedImage>::new(&topics.image);
+    let mut info_stream = Stream::<CameraInfo>::new(&topics.camera_info);
+    let mut trk_stream = Stream::<TrackedPoints>::new(&topics.tracks);
+    let mut feat_stream = Stream::<FeatureVector>::new(&topics.features);
+    let mut summary: BTreeMap<String, TopicSummary> = BTreeMap::new();
+    let mut checked: BTreeMap<u16, ()> = BTreeMap::new();
+
+    let stream = mcap::MessageStream::new_with_options(bytes, Options::ValidateChunkCrcs.into()).map_err(mcap_err)?;
+    for msg in stream {
+        let msg = msg.map_err(mcap_err)?;
+        let ch = &msg.channel;
+        let entry = summary.entry(ch.topic.clone()).or_insert_with(|| TopicSummary {
+            topic: ch.topic.clone(),
+            schema: ch.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+            messages: 0,
+        });
+        entry.messages += 1;
+        let topic = ch.topic.as_str();
+        let bad = |reason: String| RecordingError::Message {
+            path: path.to_path_buf(),
+            topic: topic.to_string(),
+            sequence: msg.sequence,
+            log_time_ns: msg.log_time,
+            reason,
+        };
+        macro_rules! take {
+            ($stream:ident, $ty:ty) => {{
+                if checked.insert(ch.id, ()).is_none() {
+                    check_schema(path, ch, <$ty>::NAME)?;
+                }
+                let m = <$ty>::decode(&msg.data).map_err(|e| bad(e.to_string()))?;
+                $stream.items.push((stamp_or(m.header.stamp_ns, msg.log_time), m));
+            }};
+        }
+        if topic == q_stream.topic && q_stream.enabled() {
+            take!(q_stream, JointState)
+        } else if topic == a_stream.topic && a_stream.enabled() {
+            take!(a_stream, JointState)
+        } else if topic == img_stream.topic && img_stream.enabled() {
+            take!(img_stream, CompressedImage)
+        } else if topic == info_stream.topic && info_stream.enabled() {
+            take!(info_stream, CameraInfo)
+        } else if topic == trk_stream.topic && trk_stream.enabled() {
+            take!(trk_stream, TrackedPoints)
+        } else if topic == feat_stream.topic && feat_stream.enabled() {
+            take!(feat_stream, FeatureVector)
+        }
+    }
+    q_stream.sort();
+    a_stream.sort();
+    img_stream.sort();
+    info_stream.sort();
+    trk_stream.sort();
+    feat_stream.sort();
+
+    for (s, role) in [(&q_stream, "measured joint states"), (&a_stream, "commanded joint targets")] {
+        if s.items.is_empty() {
+            return Err(RecordingError::MissingTopic { path: path.to_path_buf(), topic: s.topic.clone(), role });
+        }
+    }
+
+    let streams = Streams {
+        path,
+        q: &q_stream,
+        a: &a_stream,
+        img: &img_stream,
+        info: &info_stream,
+        trk: &trk_stream,
+        feat: &feat_stream,
+    };
+    let native = !episode_records.is_empty();
+    let mut episodes = Vec::new();
+    if native {
+        for (i, rec) in episode_records.iter().enumerate() {
+            episodes.push(streams.native_episode(i, rec)?);
+        }
+    } else {
+        episodes.push(streams.foreign_episode(cfg)?);
+    }
+    Ok(Recording { path: path.to_path_buf(), episodes, topics: summary.into_values().collect(), native })
+}
+
+struct Streams<'a> {
+    path: &'a Path,
+    q: &'a Stream<JointState>,
+    a: &'a Stream<JointState>,
+    img: &'a Stream<CompressedImage>,
+    info: &'a Stream<CameraInfo>,
+    trk: &'a Stream<TrackedPoints>,
+    feat: &'a Stream<FeatureVector>,
+}
+
+fn meta_field<'m>(
+    path: &Path,
+    rec: &'m BTreeMap<String, String>,
+    key: &str,
+) -> Result<&'m str, RecordingError> {
+    rec.get(key).map(String::as_str).ok_or_else(|| RecordingError::Metadata {
+        path: path.to_path_buf(),
+        record: META_EPISODE.into(),
+        reason: format!("missing key `{key}`"),
+    })
+}
+
+fn meta_u64(path: &Path, rec: &BTreeMap<String, String>, key: &str) -> Result<u64, RecordingError> {
+    let v = meta_field(path, rec, key)?;
+    v.parse().map_err(|_| RecordingError::Metadata {
+        path: path.to_path_buf(),
+        record: META_EPISODE.into(),
+        reason: format!("key `{key}`: expected an unsigned integer, found `{v}`"),
+    })
+}
+
+impl Streams<'_> {
+    fn mismatch(&self, episode: usize, topic: &str, found: usize, expected: String) -> RecordingError {
+        RecordingError::Mismatch { path: self.path.to_path_buf(), episode, topic: topic.to_string(), found, expected }
+    }
+
+    fn msg_err(&self, topic: &str, stamp_ns: u64, reason: String) -> RecordingError {
+        RecordingError::Message { path: self.path.to_path_buf(), topic: topic.into(), sequence: 0, log_time_ns: stamp_ns, reason }
+    }
+
+    /// Puts a joint message's positions in the order of `names`.
+    fn joint_row(&self, topic: &str, stamp: u64, m: &JointState, names: &[String], out: &mut Series) -> Result<(), RecordingError> {
+        if m.name.len() != m.position.len() && !m.name.is_empty() {
+            return Err(self.msg_err(
+                topic,
+                stamp,
+                format!("{} joint names but {} positions", m.name.len(), m.position.len()),
+            ));
+        }
+        if m.name == names || (m.name.is_empty() && m.position.len() == names.len()) {
+            out.push(&m.position);
+            return Ok(());
+        }
+        let mut row = Vec::with_capacity(names.len());
+        for n in names {
+            match m.name.iter().position(|x| x == n) {
+                Some(i) => row.push(m.position[i]),
+                None => {
+                    return Err(self.msg_err(topic, stamp, format!("joint `{n}` missing (message has {:?})", m.name)));
+                }
+            }
+        }
+        out.push(&row);
+        Ok(())
+    }
+
+    fn frame(&self, stamp: u64, m: &CompressedImage) -> Result<Frame, RecordingError> {
+        let format = ImageFormat::from_ros(&m.format).or_else(|| ImageFormat::sniff(&m.data)).ok_or_else(|| {
+            self.msg_err(&self.img.topic, stamp, format!("image format `{}`: expected png or jpeg", m.format))
+        })?;
+        Ok(Frame { format, data: m.data.clone() })
+    }
+
+    fn tracks(&self, episode: usize, msgs: &[(u64, &TrackedPoints)]) -> Result<Option<Tracks>, RecordingError> {
+        let Some((_, first)) = msgs.first() else { return Ok(None) };
+        let n = first.x_px.len();
+        let mut tr = Tracks { n_points: n, points_px: Vec::with_capacity(n * msgs.len()), visible: Vec::new() };
+        for (t, (stamp, m)) in msgs.iter().enumerate() {
+            if m.x_px.len() != n || m.y_px.len() != n || m.visible.len() != n {
+                return Err(self.msg_err(
+                    &self.trk.topic,
+                    *stamp,
+                    format!(
+                        "episode {episode} step {t}: x_px, y_px and visible must all have {n} entries, found {}, {}, {}",
+                        m.x_px.len(),
+                        m.y_px.len(),
+                        m.visible.len()
+                    ),
+                ));
+            }
+            tr.points_px.extend(m.x_px.iter().zip(&m.y_px).map(|(&x, &y)| [x, y]));
+            tr.visible.extend_from_slice(&m.visible);
+        }
+        Ok(Some(tr))
+    }
+
+    fn features(&self, episode: usize, msgs: &[(u64, &FeatureVector)]) -> Result<Option<Series>, RecordingError> {
+        let Some((_, first)) = msgs.first() else { return Ok(None) };
+        let mut s = Series::new(first.data.len());
+        for (t, (stamp, m)) in msgs.iter().enumerate() {
+            if m.data.len() != s.dim {
+                return Err(self.msg_err(
+                    &self.feat.topic,
+                    *stamp,
+                    format!("episode {episode} step {t}: expected {} values, found {}", s.dim, m.data.len()),
+                ));
+            }
+            s.push(&m.data);
+        }
+        Ok(Some(s))
+    }
+
+    /// An episode we wrote: every stream has exactly one message per step.
+    fn native_episode(&self, index: usize, rec: &BTreeMap<String, String>) -> Result<Episode, RecordingError> {
+        let path = self.path;
+        let meta_json = meta_field(path, rec, "meta_json")?;
+        let meta: EpisodeMeta = serde_json::from_str(meta_json).map_err(|e| RecordingError::Metadata {
+            path: path.to_path_buf(),
+            record: META_EPISODE.into(),
+            reason: format!("episode {index}: key `meta_json`: {e}"),
+        })?;
+        let start = meta_u64(path, rec, "start_ns")?;
+        let end = meta_u64(path, rec, "end_ns")?;
+        let steps = meta_u64(path, rec, "steps")? as usize;
+        let names: Vec<String> = meta.joints.iter().map(|j| j.name.clone()).collect();
+
+        let qs = self.q.range(start, end);
+        if qs.len() != steps {
+            return Err(self.mismatch(index, &self.q.topic, qs.len(), format!("{steps} (one per step)")));
+        }
+        let stamps: Vec<u64> = qs.iter().map(|(t, _)| *t).collect();
+        let aligned = |topic: &str, got: &[u64], optional: bool| -> Result<bool, RecordingError> {
+            if optional && got.is_empty() {
+                return Ok(false);
+            }
+            if got.len() != steps {
+                return Err(self.mismatch(index, topic, got.len(), format!("{steps} (one per step)")));
+            }
+            if let Some(i) = got.iter().zip(&stamps).position(|(a, b)| a != b) {
+                return Err(self.msg_err(topic, got[i], format!("episode {index} step {i}: stamp differs from the joint state's {}", stamps[i])));
+            }
+            Ok(true)
+        };
+        let as_ = self.a.range(start, end);
+        aligned(&self.a.topic, &as_.iter().map(|x| x.0).collect::<Vec<_>>(), false)?;
+        let mut q = Series::new(names.len());
+        let mut a = Series::new(names.len());
+        for ((t, m), (ta, ma)) in qs.iter().zip(as_) {
+            self.joint_row(&self.q.topic, *t, m, &names, &mut q)?;
+            self.joint_row(&self.a.topic, *ta, ma, &names, &mut a)?;
+        }
+        let imgs = self.img.range(start, end);
+        let mut frames = Vec::new();
+        if aligned(&self.img.topic, &imgs.iter().map(|x| x.0).collect::<Vec<_>>(), true)? {
+            for (t, m) in imgs {
+                frames.push(self.frame(*t, m)?);
+            }
+        }
+        let trk: Vec<(u64, &TrackedPoints)> = self.trk.range(start, end).iter().map(|(t, m)| (*t, m)).collect();
+        aligned(&self.trk.topic, &trk.iter().map(|x| x.0).collect::<Vec<_>>(), true)?;
+        let feat: Vec<(u64, &FeatureVector)> = self.feat.range(start, end).iter().map(|(t, m)| (*t, m)).collect();
+        aligned(&self.feat.topic, &feat.iter().map(|x| x.0).collect::<Vec<_>>(), true)?;
+        let ep = Episode {
+            meta,
+            stamps_ns: stamps,
+            q,
+            a,
+            frames,
+            tracks: self.tracks(index, &trk)?,
+            features: self.features(index, &feat)?,
+        };
+        ep.validate().map_err(|source| RecordingError::Invalid { path: path.to_path_buf(), episode: index, source })?;
+        Ok(ep)
+    }
+
+    /// A bag recorded elsewhere: one episode; steps follow the camera (or the
+    /// measured joints when there is no camera), other streams are sampled at
+    /// the nearest stamp; tracks and features must have one message per step.
+    fn foreign_episode(&self, cfg: &ReadConfig) -> Result<Episode, RecordingError> {
+        let path = self.path;
+        let clock: Vec<u64> = if self.img.items.is_empty() {
+            self.q.items.iter().map(|x| x.0).collect()
+        } else {
+            self.img.items.iter().map(|x| x.0).collect()
+        };
+        let names: Vec<String> = if cfg.episode.joints.is_empty() {
+            self.q.items[0].1.name.clone()
+        } else {
+            cfg.episode.joints.clone()
+        };
+        if names.is_empty() {
+            return Err(self.msg_err(
+                &self.q.topic,
+                self.q.items[0].0,
+                "the first joint state names no joints; list them under [episode] joints in the topic map".into(),
+            ));
+        }
+        let mut q = Series::new(names.len());
+        let mut a = Series::new(names.len());
+        for &t in &clock {
+            if let Some(m) = nearest(&self.q.items, t) {
+                self.joint_row(&self.q.topic, t, m, &names, &mut q)?;
+            }
+            if let Some(m) = nearest(&self.a.items, t) {
+                self.joint_row(&self.a.topic, t, m, &names, &mut a)?;
+            }
+        }
+        let mut diffs: Vec<u64> = clock.windows(2).map(|w| w[1].saturating_sub(w[0])).collect();
+        diffs.sort_unstable();
+        let dt_secs = diffs.get(diffs.len() / 2).map(|&d| d as f64 * 1e-9).unwrap_or(0.0);
+        let camera = match self.info.items.first() {
+            Some((_, ci)) => Some(CameraSpec {
+                width_px: ci.width,
+                height_px: ci.height,
+                fx_px: ci.k[0],
+                fy_px: ci.k[4],
+                cx_px: ci.k[2],
+                cy_px: ci.k[5],
+            }),
+            None if !self.img.items.is_empty() => {
+                return Err(RecordingError::MissingTopic {
+                    path: path.to_path_buf(),
+                    topic: self.info.topic.clone(),
+                    role: "camera intrinsics for the image topic",
+                });
+            }
+            None => None,
+        };
+        let mut frames = Vec::with_capacity(self.img.items.len());
+        for (t, m) in &self.img.items {
+            frames.push(self.frame(*t, m)?);
+        }
+        let steps = clock.len();
+        let trk: Vec<(u64, &TrackedPoints)> = self.trk.items.iter().map(|(t, m)| (*t, m)).collect();
+        if !trk.is_empty() && trk.len() != steps {
+            return Err(self.mismatch(0, &self.trk.topic, trk.len(), format!("{steps} (one per step)")));
+        }
+        let feat: Vec<(u64, &FeatureVector)> = self.feat.items.iter().map(|(t, m)| (*t, m)).collect();
+        if !feat.is_empty() && feat.len() != steps {
+            return Err(self.mismatch(0, &self.feat.topic, feat.len(), format!("{steps} (one per step)")));
+        }
+        let task = if cfg.episode.task.is_empty() {
+            path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "unknown".into())
+        } else {
+            cfg.episode.task.clone()
+        };
+        let robot = if cfg.episode.robot.is_empty() { "unknown".to_string() } else { cfg.episode.robot.clone() };
+        let ep = Episode {
+            meta: EpisodeMeta {
+                task,
+                robot,
+                joints: names.into_iter().map(|name| JointSpec { name, lower: None, upper: None }).collect(),
+                dt_secs,
+                camera,
+                goal: None,
+                split: cfg.episode.split,
+                seed: 0,
+                success: false,
+                events: Vec::new(),
+            },
+            stamps_ns: clock,
+            q,
+            a,
+            frames,
+            tracks: self.tracks(0, &trk)?,
+            features: self.features(0, &feat)?,
+        };
+        ep.validate().map_err(|source| RecordingError::Invalid { path: path.to_path_buf(), episode: 0, source })?;
+        Ok(ep)
+    }
+}

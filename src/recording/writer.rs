@@ -1,0 +1,240 @@
+//! Writes episodes to MCAP: profile `ros2`, `cdr` messages with `ros2msg`
+//! schemas, zstd chunks, indexes and statistics, episode metadata in metadata
+//! records. Files are written to a temporary file and renamed into place, so a
+//! failed write never leaves a half-written recording behind.
+
+use std::collections::BTreeMap;
+use std::io::{Seek, Write};
+use std::path::Path;
+
+use mcap::records::{MessageHeader, Metadata};
+
+use super::episode::{Episode, ImageFormat};
+use super::msgs::*;
+use super::{RecordingError, TopicMap, FORMAT_VERSION, META_EPISODE, META_RECORDING};
+
+/// Frame id of the camera optical frame in the messages we write.
+pub const CAMERA_FRAME: &str = "camera";
+/// Frame id of the robot base in joint messages.
+pub const BASE_FRAME: &str = "base";
+
+/// Colour of visible tracked points in the annotation overlay (green).
+pub const TRACK_VISIBLE_COLOR: Color = Color { r: 0.1, g: 0.9, b: 0.2, a: 1.0 };
+/// Colour of hidden tracked points (grey, half transparent).
+pub const TRACK_HIDDEN_COLOR: Color = Color { r: 0.6, g: 0.6, b: 0.6, a: 0.5 };
+
+struct Channels {
+    joint_states: u16,
+    joint_commands: u16,
+    image: u16,
+    camera_info: u16,
+    tracks: u16,
+    annotations: u16,
+    features: u16,
+    events: u16,
+}
+
+fn add<W: Write + Seek>(
+    w: &mut mcap::Writer<W>,
+    topic: &str,
+    schema_name: &str,
+    schema_text: String,
+) -> Result<u16, mcap::McapError> {
+    let schema = w.add_schema(schema_name, "ros2msg", schema_text.as_bytes())?;
+    w.add_channel(schema, topic, "cdr", &BTreeMap::new())
+}
+
+/// Encodes episodes as an MCAP file in memory.
+pub fn encode_recording(episodes: &[Episode], topics: &TopicMap) -> Result<Vec<u8>, RecordingError> {
+    let mut cursor = std::io::Cursor::new(Vec::new());
+    write_to(&mut cursor, episodes, topics, Path::new("<memory>"))?;
+    Ok(cursor.into_inner())
+}
+
+/// Writes episodes to `path` atomically (temporary file in the same folder, then rename).
+pub fn write_recording(path: &Path, episodes: &[Episode], topics: &TopicMap) -> Result<(), RecordingError> {
+    let io_err = |source| RecordingError::Io { path: path.to_path_buf(), source };
+    let dir = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    let mut tmp = tempfile::Builder::new().prefix(".kubm-").suffix(".mcap.tmp").tempfile_in(dir).map_err(io_err)?;
+    {
+        let mut buffered = std::io::BufWriter::with_capacity(1 << 20, tmp.as_file_mut());
+        write_to(&mut buffered, episodes, topics, path)?;
+        buffered.flush().map_err(io_err)?;
+    }
+    tmp.as_file().sync_all().map_err(io_err)?;
+    tmp.persist(path).map_err(|e| io_err(e.error))?;
+    Ok(())
+}
+
+fn write_to<W: Write + Seek>(
+    out: W,
+    episodes: &[Episode],
+    topics: &TopicMap,
+    path: &Path,
+) -> Result<(), RecordingError> {
+    for (i, ep) in episodes.iter().enumerate() {
+        ep.validate().map_err(|e| RecordingError::Invalid { path: path.to_path_buf(), episode: i, source: e })?;
+        if i > 0 && episodes[i - 1].stamps_ns.last() >= ep.stamps_ns.first() {
+            return Err(RecordingError::Invalid {
+                path: path.to_path_buf(),
+                episode: i,
+                source: super::episode::InvalidEpisode {
+                    field: "stamps[0]".into(),
+                    expected: "a time after the previous episode's last step (episodes must not overlap)".into(),
+                },
+            });
+        }
+    }
+    let mcap_err = |source| RecordingError::Mcap { path: path.to_path_buf(), source };
+    let opts = mcap::WriteOptions::new()
+        .profile("ros2")
+        .library(concat!("kubm ", env!("CARGO_PKG_VERSION")))
+        .compression(Some(mcap::Compression::Zstd))
+        .compression_level(3)
+        .chunk_size(Some(4 << 20));
+    let mut w = opts.create(out).map_err(mcap_err)?;
+    let ch = Channels {
+        joint_states: add(&mut w, &topics.joint_states, JointState::NAME, JointState::schema_text()).map_err(mcap_err)?,
+        joint_commands: add(&mut w, &topics.joint_commands, JointState::NAME, JointState::schema_text())
+            .map_err(mcap_err)?,
+        image: add(&mut w, &topics.image, CompressedImage::NAME, CompressedImage::schema_text()).map_err(mcap_err)?,
+        camera_info: add(&mut w, &topics.camera_info, CameraInfo::NAME, CameraInfo::schema_text()).map_err(mcap_err)?,
+        tracks: add(&mut w, &topics.tracks, TrackedPoints::NAME, TrackedPoints::schema_text()).map_err(mcap_err)?,
+        annotations: add(&mut w, &topics.annotations, ImageAnnotations::NAME, ImageAnnotations::schema_text())
+            .map_err(mcap_err)?,
+        features: add(&mut w, &topics.features, FeatureVector::NAME, FeatureVector::schema_text()).map_err(mcap_err)?,
+        events: add(&mut w, &topics.events, EpisodeEventMsg::NAME, EpisodeEventMsg::schema_text())
+            .map_err(mcap_err)?,
+    };
+
+    let mut rec = BTreeMap::new();
+    rec.insert("format_version".to_string(), FORMAT_VERSION.to_string());
+    rec.insert("episodes".to_string(), episodes.len().to_string());
+    rec.insert("writer".to_string(), concat!("kubm ", env!("CARGO_PKG_VERSION")).to_string());
+    w.write_metadata(&Metadata { name: META_RECORDING.into(), metadata: rec }).map_err(mcap_err)?;
+
+    let mut seq = BTreeMap::<u16, u32>::new();
+    let mut put = |w: &mut mcap::Writer<W>, channel_id: u16, stamp_ns: u64, data: &[u8]| {
+        let s = seq.entry(channel_id).or_insert(0);
+        *s += 1;
+        let header = MessageHeader { channel_id, sequence: *s, log_time: stamp_ns, publish_time: stamp_ns };
+        w.write_to_known_channel(&header, data)
+    };
+
+    for (index, ep) in episodes.iter().enumerate() {
+        let meta_json = serde_json::to_string(&ep.meta).map_err(|e| RecordingError::Encode {
+            path: path.to_path_buf(),
+            what: "episode metadata".into(),
+            reason: e.to_string(),
+        })?;
+        let mut m = BTreeMap::new();
+        m.insert("index".to_string(), index.to_string());
+        m.insert("start_ns".to_string(), ep.stamps_ns[0].to_string());
+        m.insert("end_ns".to_string(), ep.stamps_ns[ep.len() - 1].to_string());
+        m.insert("steps".to_string(), ep.len().to_string());
+        m.insert("task".to_string(), ep.meta.task.clone());
+        m.insert("split".to_string(), ep.meta.split.to_string());
+        m.insert("success".to_string(), ep.meta.success.to_string());
+        m.insert("meta_json".to_string(), meta_json);
+        w.write_metadata(&Metadata { name: META_EPISODE.into(), metadata: m }).map_err(mcap_err)?;
+
+        let names: Vec<String> = ep.meta.joints.iter().map(|j| j.name.clone()).collect();
+        let camera_info = ep.meta.camera.as_ref().map(|c| CameraInfo {
+            header: Header::new(0, CAMERA_FRAME),
+            height: c.height_px,
+            width: c.width_px,
+            distortion_model: "plumb_bob".into(),
+            d: vec![0.0; 5],
+            k: [c.fx_px, 0.0, c.cx_px, 0.0, c.fy_px, c.cy_px, 0.0, 0.0, 1.0],
+            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            p: [c.fx_px, 0.0, c.cx_px, 0.0, 0.0, c.fy_px, c.cy_px, 0.0, 0.0, 0.0, 1.0, 0.0],
+            ..Default::default()
+        });
+        for t in 0..ep.len() {
+            let stamp = ep.stamps_ns[t];
+            if let Some(ci) = &camera_info
+                && !ep.frames.is_empty()
+            {
+                let mut ci = ci.clone();
+                ci.header.stamp_ns = stamp;
+                put(&mut w, ch.camera_info, stamp, &ci.encode()).map_err(mcap_err)?;
+            }
+            if let Some(f) = ep.frames.get(t) {
+                let msg = CompressedImage {
+                    header: Header::new(stamp, CAMERA_FRAME),
+                    format: f.format.as_str().into(),
+                    data: f.data.clone(),
+                };
+                put(&mut w, ch.image, stamp, &msg.encode()).map_err(mcap_err)?;
+            }
+            let js = |pos: &[f64]| JointState {
+                header: Header::new(stamp, BASE_FRAME),
+                name: names.clone(),
+                position: pos.to_vec(),
+                velocity: vec![],
+                effort: vec![],
+            };
+            put(&mut w, ch.joint_states, stamp, &js(ep.q.row(t)).encode()).map_err(mcap_err)?;
+            put(&mut w, ch.joint_commands, stamp, &js(ep.a.row(t)).encode()).map_err(mcap_err)?;
+            if let Some(tr) = &ep.tracks {
+                let pts = tr.points_at(t);
+                let vis = tr.visible_at(t);
+                let msg = TrackedPoints {
+                    header: Header::new(stamp, CAMERA_FRAME),
+                    x_px: pts.iter().map(|p| p[0]).collect(),
+                    y_px: pts.iter().map(|p| p[1]).collect(),
+                    visible: vis.to_vec(),
+                };
+                put(&mut w, ch.tracks, stamp, &msg.encode()).map_err(mcap_err)?;
+                let ann = ImageAnnotations {
+                    points: vec![PointsAnnotation {
+                        stamp_ns: stamp,
+                        points_px: pts.iter().map(|p| [f64::from(p[0]), f64::from(p[1])]).collect(),
+                        outline_color: TRACK_VISIBLE_COLOR,
+                        outline_colors: vis
+                            .iter()
+                            .map(|&v| if v { TRACK_VISIBLE_COLOR } else { TRACK_HIDDEN_COLOR })
+                            .collect(),
+                        fill_color: TRACK_VISIBLE_COLOR,
+                        thickness: 2.0,
+                    }],
+                };
+                put(&mut w, ch.annotations, stamp, &ann.encode()).map_err(mcap_err)?;
+            }
+            if let Some(f) = &ep.features {
+                let msg = FeatureVector {
+                    header: Header::new(stamp, CAMERA_FRAME),
+                    data: f.row(t).to_vec(),
+                };
+                put(&mut w, ch.features, stamp, &msg.encode()).map_err(mcap_err)?;
+            }
+            for e in ep.meta.events.iter().filter(|e| e.step == t) {
+                let msg = EpisodeEventMsg {
+                    header: Header::new(stamp, BASE_FRAME),
+                    step: t as u32,
+                    kind: e.kind.name().into(),
+                    detail_json: serde_json::to_string(&e.kind).unwrap_or_default(),
+                };
+                put(&mut w, ch.events, stamp, &msg.encode()).map_err(mcap_err)?;
+            }
+        }
+    }
+    w.finish().map_err(mcap_err)?;
+    Ok(())
+}
+
+impl ImageFormat {
+    /// The format of encoded bytes, from their magic number.
+    pub fn sniff(data: &[u8]) -> Option<Self> {
+        if data.starts_with(b"\x89PNG") {
+            Some(ImageFormat::Png)
+        } else if data.starts_with(&[0xFF, 0xD8]) {
+            Some(ImageFormat::Jpeg)
+        } else {
+            None
+        }
+    }
+}

@@ -1,0 +1,3 @@
+//! Built-in planar dexterous tasks.
+pub mod rng; pub mod world;
+pub mod tasks;
