@@ -9,7 +9,7 @@ use mcap::read::Options;
 
 use super::episode::*;
 use super::msgs::*;
-use super::{ReadConfig, RecordingError, META_EPISODE};
+use super::{ReadConfig, RecordingError, META_EPISODE, META_RECORDING};
 
 /// One topic of a recording: its schema and how many messages it holds.
 #[derive(Debug, Clone, PartialEq)]
@@ -27,6 +27,8 @@ pub struct Recording {
     pub topics: Vec<TopicSummary>,
     /// True when the file carries kubm episode metadata (written by kubm).
     pub native: bool,
+    /// The `kubm.recording` metadata record (writer, format version, generator config).
+    pub info: BTreeMap<String, String>,
 }
 
 /// Reads a recording from disk.
@@ -99,11 +101,14 @@ pub fn read_recording_bytes(bytes: &[u8], path: &Path, cfg: &ReadConfig) -> Resu
 
     // Pass 1: metadata records (outside chunks; chunks are skipped whole).
     let mut episode_records = Vec::new();
+    let mut info = BTreeMap::new();
     for rec in mcap::read::LinearReader::new(bytes).map_err(mcap_err)? {
-        if let mcap::records::Record::Metadata(m) = rec.map_err(mcap_err)?
-            && m.name == META_EPISODE
-        {
-            episode_records.push(m.metadata);
+        if let mcap::records::Record::Metadata(m) = rec.map_err(mcap_err)? {
+            if m.name == META_EPISODE {
+                episode_records.push(m.metadata);
+            } else if m.name == META_RECORDING {
+                info = m.metadata;
+            }
         }
     }
 
@@ -189,7 +194,7 @@ pub fn read_recording_bytes(bytes: &[u8], path: &Path, cfg: &ReadConfig) -> Resu
     } else {
         episodes.push(streams.foreign_episode(cfg)?);
     }
-    Ok(Recording { path: path.to_path_buf(), episodes, topics: summary.into_values().collect(), native })
+    Ok(Recording { path: path.to_path_buf(), episodes, topics: summary.into_values().collect(), native, info })
 }
 
 struct Streams<'a> {

@@ -45,14 +45,24 @@ fn add<W: Write + Seek>(
 }
 
 /// Encodes episodes as an MCAP file in memory.
-pub fn encode_recording(episodes: &[Episode], topics: &TopicMap) -> Result<Vec<u8>, RecordingError> {
+pub fn encode_recording(
+    episodes: &[Episode],
+    topics: &TopicMap,
+    info: &BTreeMap<String, String>,
+) -> Result<Vec<u8>, RecordingError> {
     let mut cursor = std::io::Cursor::new(Vec::new());
-    write_to(&mut cursor, episodes, topics, Path::new("<memory>"))?;
+    write_to(&mut cursor, episodes, topics, info, Path::new("<memory>"))?;
     Ok(cursor.into_inner())
 }
 
 /// Writes episodes to `path` atomically (temporary file in the same folder, then rename).
-pub fn write_recording(path: &Path, episodes: &[Episode], topics: &TopicMap) -> Result<(), RecordingError> {
+/// `info` goes into the `kubm.recording` metadata record (e.g. the generator's config).
+pub fn write_recording(
+    path: &Path,
+    episodes: &[Episode],
+    topics: &TopicMap,
+    info: &BTreeMap<String, String>,
+) -> Result<(), RecordingError> {
     let io_err = |source| RecordingError::Io { path: path.to_path_buf(), source };
     let dir = match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => p,
@@ -61,7 +71,7 @@ pub fn write_recording(path: &Path, episodes: &[Episode], topics: &TopicMap) -> 
     let mut tmp = tempfile::Builder::new().prefix(".kubm-").suffix(".mcap.tmp").tempfile_in(dir).map_err(io_err)?;
     {
         let mut buffered = std::io::BufWriter::with_capacity(1 << 20, tmp.as_file_mut());
-        write_to(&mut buffered, episodes, topics, path)?;
+        write_to(&mut buffered, episodes, topics, info, path)?;
         buffered.flush().map_err(io_err)?;
     }
     tmp.as_file().sync_all().map_err(io_err)?;
@@ -73,6 +83,7 @@ fn write_to<W: Write + Seek>(
     out: W,
     episodes: &[Episode],
     topics: &TopicMap,
+    info: &BTreeMap<String, String>,
     path: &Path,
 ) -> Result<(), RecordingError> {
     for (i, ep) in episodes.iter().enumerate() {
@@ -110,7 +121,7 @@ fn write_to<W: Write + Seek>(
             .map_err(mcap_err)?,
     };
 
-    let mut rec = BTreeMap::new();
+    let mut rec = info.clone();
     rec.insert("format_version".to_string(), FORMAT_VERSION.to_string());
     rec.insert("episodes".to_string(), episodes.len().to_string());
     rec.insert("writer".to_string(), concat!("kubm ", env!("CARGO_PKG_VERSION")).to_string());

@@ -1,3 +1,289 @@
-//! Built-in planar dexterous tasks.
-pub mod rng; pub mod world;
+//! Built-in planar dexterous tasks that produce real demonstrations: a rapier2d
+//! physics scene, scripted experts, a rendered top-down camera and a simulated
+//! point tracker. Deterministic for a given seed.
+
+pub mod camera;
+pub mod rng;
 pub mod tasks;
+pub mod tracker;
+pub mod world;
+
+use crate::recording::{
+    CameraSpec, Episode, EpisodeEvent, EpisodeMeta, EventKind, Frame, ImageFormat, JointSpec, Series, Split, Tracks,
+};
+use rng::Rng;
+use tasks::{success_now, Expert, TaskInstance, TaskKind, HOME, SUCCESS_STEPS};
+use world::{World, D_Q, JOINT_LIMITS, JOINT_NAMES};
+
+/// Name recorded as the robot of simulated episodes.
+pub const ROBOT_NAME: &str = "kubm_planar_hand_2f3j";
+/// Control period of the built-in tasks, seconds (20 Hz).
+pub const DT_SECS: f64 = 0.05;
+/// Start time of the first simulated episode: 2026-01-01T00:00:00Z, in ns.
+pub const EPOCH_NS: u64 = 1_767_225_600_000_000_000;
+/// Gap between consecutive episodes in a file.
+const EPISODE_GAP_NS: u64 = 1_000_000_000;
+
+/// A perturbation to apply during every generated episode.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Perturbation {
+    /// Move the object (a door: with its hinge) by a random offset at `step`.
+    Object { step: usize },
+    /// Move the goal at `step` (goal-conditioned tasks only).
+    Goal { step: usize },
+    /// Black frames and no tracks from `step` until `until` (exclusive) or the end.
+    Blackout { step: usize, until: Option<usize> },
+}
+
+impl Perturbation {
+    /// Parses `object@STEP`, `goal@STEP`, `blackout@STEP` or `blackout@STEP..END`.
+    pub fn parse(s: &str) -> Result<Self, SimError> {
+        let bad = || SimError::Config(format!("perturbation `{s}`: expected object@STEP, goal@STEP or blackout@STEP[..END]"));
+        let (kind, at) = s.split_once('@').ok_or_else(bad)?;
+        let (from, to) = match at.split_once("..") {
+            Some((a, b)) => (a, Some(b)),
+            None => (at, None),
+        };
+        let step: usize = from.parse().map_err(|_| bad())?;
+        let until = to.map(|t| t.parse::<usize>().map_err(|_| bad())).transpose()?;
+        match (kind, until) {
+            ("object", None) => Ok(Perturbation::Object { step }),
+            ("goal", None) => Ok(Perturbation::Goal { step }),
+            ("blackout", u) => {
+                if u.is_some_and(|u| u <= step) {
+                    return Err(bad());
+                }
+                Ok(Perturbation::Blackout { step, until: u })
+            }
+            _ => Err(bad()),
+        }
+    }
+
+    fn step(&self) -> usize {
+        match *self {
+            Perturbation::Object { step } | Perturbation::Goal { step } | Perturbation::Blackout { step, .. } => step,
+        }
+    }
+}
+
+/// What to generate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimConfig {
+    pub task: TaskKind,
+    pub episodes: usize,
+    pub seed: u64,
+    /// Control steps per episode.
+    pub steps: usize,
+    /// Square image size in pixels.
+    pub image_px: u32,
+    /// Share of episodes (the last ones) marked as test.
+    pub test_fraction: f64,
+    pub perturbations: Vec<Perturbation>,
+    /// Render camera frames (off: no frames, much faster).
+    pub render: bool,
+    /// Tracked points per frame.
+    pub n_points: usize,
+    /// Tracker noise, pixels (standard deviation).
+    pub noise_px: f64,
+}
+
+impl SimConfig {
+    pub fn new(task: TaskKind) -> Self {
+        Self {
+            task,
+            episodes: 50,
+            seed: 0,
+            steps: 100,
+            image_px: 160,
+            test_fraction: 0.0,
+            perturbations: Vec::new(),
+            render: true,
+            n_points: 256,
+            noise_px: 0.3,
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), SimError> {
+        let bad = |m: String| Err(SimError::Config(m));
+        if self.steps < 2 {
+            return bad(format!("steps: expected at least 2, found {}", self.steps));
+        }
+        if !(64..=1024).contains(&self.image_px) {
+            return bad(format!("image size: expected 64 to 1024 pixels, found {}", self.image_px));
+        }
+        if !(0.0..=1.0).contains(&self.test_fraction) {
+            return bad(format!("test fraction: expected 0 to 1, found {}", self.test_fraction));
+        }
+        if self.n_points == 0 {
+            return bad("points: expected at least 1".into());
+        }
+        if !(self.noise_px.is_finite() && self.noise_px >= 0.0) {
+            return bad(format!("tracker noise: expected a non-negative number, found {}", self.noise_px));
+        }
+        for p in &self.perturbations {
+            if p.step() >= self.steps {
+                return bad(format!("perturbation at step {}: episodes have {} steps", p.step(), self.steps));
+            }
+            if matches!(p, Perturbation::Goal { .. }) && !self.task.goal_conditioned() {
+                return bad(format!("goal perturbation: task `{}` has no goal", self.task.name()));
+            }
+        }
+        Ok(())
+    }
+
+    /// How many of the episodes are test episodes.
+    pub fn test_episodes(&self) -> usize {
+        (self.episodes as f64 * self.test_fraction).round() as usize
+    }
+
+    /// Start time of episode `index`.
+    pub fn episode_start_ns(&self, index: usize) -> u64 {
+        let dt_ns = (DT_SECS * 1e9).round() as u64;
+        EPOCH_NS + index as u64 * (self.steps as u64 * dt_ns + EPISODE_GAP_NS)
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error("simulator config: {0}")]
+    Config(String),
+    #[error("episode {episode}: cannot encode frame {step}: {reason}")]
+    Encode { episode: usize, step: usize, reason: String },
+}
+
+/// The joint list of the simulated hand.
+pub fn joint_specs() -> Vec<JointSpec> {
+    JOINT_NAMES
+        .iter()
+        .zip(JOINT_LIMITS.iter())
+        .map(|(n, &(lo, hi))| JointSpec { name: (*n).to_string(), lower: Some(lo), upper: Some(hi) })
+        .collect()
+}
+
+/// Random offset of an object perturbation, per task.
+fn object_offset(task: TaskKind, rng: &mut Rng) -> (f64, f64, f64) {
+    match task {
+        TaskKind::Relocate => (rng.sign() * rng.uniform(0.03, 0.06), rng.uniform(-0.03, 0.03), 0.0),
+        TaskKind::Reorient => (rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), rng.sign() * rng.uniform(0.3, 0.6)),
+        TaskKind::Open => (rng.sign() * rng.uniform(0.02, 0.04), rng.uniform(-0.01, 0.02), 0.0),
+    }
+}
+
+/// A new goal for a goal perturbation, per task.
+fn moved_goal(task: TaskKind, world: &World, rng: &mut Rng) -> Option<Vec<f64>> {
+    let p = world.object_pose();
+    match task {
+        TaskKind::Relocate => {
+            let dist = rng.uniform(0.06, 0.12);
+            let bearing = rng.uniform(-40f64.to_radians(), 40f64.to_radians());
+            Some(vec![p.x_m - dist * bearing.sin(), p.y_m + dist * bearing.cos()])
+        }
+        TaskKind::Reorient => {
+            let delta = rng.sign() * rng.uniform(30f64.to_radians(), 65f64.to_radians());
+            Some(vec![tasks::wrap_half_turn(p.theta_rad + delta)])
+        }
+        TaskKind::Open => None,
+    }
+}
+
+/// Runs one episode and records it.
+pub fn generate_episode(cfg: &SimConfig, index: usize) -> Result<Episode, SimError> {
+    let mut rng = Rng::derive(cfg.seed, index as u64);
+    let inst = TaskInstance::sample(cfg.task, &mut rng);
+    let mut perturb_rng = Rng::derive(cfg.seed ^ 0x5045_5254, index as u64);
+    let cam: CameraSpec = camera::default_camera(cfg.image_px);
+    let mut world = World::new(inst.shape, inst.object, &HOME);
+    let mut expert = Expert::new(cfg.task);
+    let mut tracker = tracker::Tracker::new(inst.shape, cfg.n_points, cfg.noise_px, Rng::derive(cfg.seed ^ 0x7472_6B, index as u64));
+    let mut goal = inst.goal.clone();
+
+    let start = cfg.episode_start_ns(index);
+    let dt_ns = (DT_SECS * 1e9).round() as u64;
+    let mut stamps = Vec::with_capacity(cfg.steps);
+    let mut q = Series::new(D_Q);
+    let mut a = Series::new(D_Q);
+    let mut frames = Vec::with_capacity(if cfg.render { cfg.steps } else { 0 });
+    let mut tracks = Tracks { n_points: cfg.n_points, points_px: Vec::new(), visible: Vec::new() };
+    let mut events = Vec::new();
+    let mut success_steps = 0;
+
+    for t in 0..cfg.steps {
+        for p in cfg.perturbations.iter().filter(|p| p.step() == t) {
+            match *p {
+                Perturbation::Object { .. } => {
+                    let (dx, dy, dth) = object_offset(cfg.task, &mut perturb_rng);
+                    world.move_object(dx, dy, dth);
+                    expert.regrasp();
+                    events.push(EpisodeEvent { step: t, kind: EventKind::ObjectMoved { dx_m: dx, dy_m: dy, dtheta_rad: dth } });
+                }
+                Perturbation::Goal { .. } => {
+                    if let Some(g) = moved_goal(cfg.task, &world, &mut perturb_rng) {
+                        goal = Some(g.clone());
+                        if cfg.task == TaskKind::Relocate {
+                            expert.regrasp();
+                        }
+                        events.push(EpisodeEvent { step: t, kind: EventKind::GoalMoved { goal: g } });
+                    }
+                }
+                Perturbation::Blackout { until, .. } => {
+                    events.push(EpisodeEvent { step: t, kind: EventKind::Blackout { until_step: until } });
+                }
+            }
+        }
+        let blackout = cfg.perturbations.iter().any(|p| match *p {
+            Perturbation::Blackout { step, until } => t >= step && until.is_none_or(|u| t < u),
+            _ => false,
+        });
+        stamps.push(start + t as u64 * dt_ns);
+        q.push(&world.q());
+        let (pts, vis) = tracker.observe(&world, &cam, blackout);
+        tracks.points_px.extend_from_slice(&pts);
+        tracks.visible.extend_from_slice(&vis);
+        if cfg.render {
+            let rgb = camera::render(&cam, &world, &inst, goal.as_deref(), blackout);
+            let png = camera::encode_png(&rgb, cam.width_px, cam.height_px)
+                .map_err(|e| SimError::Encode { episode: index, step: t, reason: e.to_string() })?;
+            frames.push(Frame { format: ImageFormat::Png, data: png });
+        }
+        let cmd = expert.act(&world, goal.as_deref());
+        a.push(&cmd);
+        world.set_targets(&cmd);
+        world.step();
+        if success_now(cfg.task, &world, goal.as_deref()) {
+            success_steps += 1;
+        }
+    }
+
+    let split = if index >= cfg.episodes - cfg.test_episodes().min(cfg.episodes) { Split::Test } else { Split::Train };
+    Ok(Episode {
+        meta: EpisodeMeta {
+            task: cfg.task.name().into(),
+            robot: ROBOT_NAME.into(),
+            joints: joint_specs(),
+            dt_secs: DT_SECS,
+            camera: Some(cam),
+            goal: inst.goal,
+            split,
+            seed: cfg.seed,
+            success: success_steps >= SUCCESS_STEPS,
+            events,
+        },
+        stamps_ns: stamps,
+        q,
+        a,
+        frames,
+        tracks: Some(tracks),
+        features: None,
+    })
+}
+
+/// Generates every episode of `cfg`, calling `progress` after each one.
+pub fn generate(cfg: &SimConfig, mut progress: impl FnMut(usize)) -> Result<Vec<Episode>, SimError> {
+    cfg.validate()?;
+    let mut out = Vec::with_capacity(cfg.episodes);
+    for i in 0..cfg.episodes {
+        out.push(generate_episode(cfg, i)?);
+        progress(i + 1);
+    }
+    Ok(out)
+}

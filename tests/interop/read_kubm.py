@@ -1,0 +1,61 @@
+"""Reads a kubm recording with the official Python MCAP stack and decodes every message.
+
+Usage: python3 read_kubm.py FILE.mcap
+Prints one JSON object: message counts per topic, schema names, the first joint
+state, the first tracked points, the metadata record names and the profile.
+Exits non-zero if any message fails to decode.
+"""
+
+import json
+import sys
+
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+
+def main(path):
+    counts = {}
+    schemas = {}
+    first = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        header = reader.get_header()
+        metadata = [m.name for m in reader.iter_metadata()]
+        stats = reader.get_summary().statistics
+        for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=True):
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            schemas[channel.topic] = schema.name
+            if message.log_time == 0:
+                raise SystemExit(f"{channel.topic}: message with log_time 0")
+            stamp = decoded.header.stamp if hasattr(decoded, "header") else None
+            if stamp is not None and stamp.sec * 1_000_000_000 + stamp.nanosec != message.log_time:
+                raise SystemExit(f"{channel.topic}: log_time differs from header stamp")
+            if channel.topic not in first:
+                if schema.name == "sensor_msgs/msg/JointState":
+                    first[channel.topic] = {"name": list(decoded.name), "position": list(decoded.position)}
+                elif schema.name == "kubm_msgs/msg/TrackedPoints":
+                    first[channel.topic] = {
+                        "x_px": list(decoded.x_px[:4]),
+                        "y_px": list(decoded.y_px[:4]),
+                        "visible": [bool(v) for v in decoded.visible[:4]],
+                        "n": len(decoded.x_px),
+                    }
+                elif schema.name == "sensor_msgs/msg/CompressedImage":
+                    first[channel.topic] = {"format": decoded.format, "bytes": len(decoded.data),
+                                            "png": bytes(decoded.data[:4]) == b"\x89PNG"}
+                elif schema.name == "sensor_msgs/msg/CameraInfo":
+                    first[channel.topic] = {"width": decoded.width, "height": decoded.height, "k": list(decoded.k)}
+                elif schema.name == "foxglove_msgs/msg/ImageAnnotations":
+                    first[channel.topic] = {"points": len(decoded.points[0].points), "type": decoded.points[0].type}
+    print(json.dumps({
+        "profile": header.profile,
+        "counts": counts,
+        "schemas": schemas,
+        "first": first,
+        "metadata": metadata,
+        "message_count": stats.message_count if stats else None,
+    }))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
