@@ -5,12 +5,12 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use kubm::recording::{self, ReadConfig, Recording};
-use kubm::sim::{self, tasks::TaskKind, Perturbation, SimConfig};
+use kubm::sim::{self, Perturbation, SimConfig, tasks::TaskKind};
 
 #[derive(Parser)]
 #[command(name = "kubm", version, about = "Koopman Unified Behavioral Models for dexterous manipulation", long_about = None)]
@@ -28,7 +28,9 @@ enum Command {
     #[command(subcommand)]
     Sim(SimCommand),
     /// Summarise recordings: episodes, duration, topics, joints, success rates.
-    #[command(after_help = "Examples:\n  kubm info recordings/relocate_sample.mcap\n  kubm info bag.mcap --topic-map topics.toml")]
+    #[command(
+        after_help = "Examples:\n  kubm info recordings/relocate_sample.mcap\n  kubm info bag.mcap --topic-map topics.toml"
+    )]
     Info(InfoArgs),
     /// Attach point tracks (CoTracker-style .npz/.npy) to an episode of a recording.
     #[command(
@@ -42,12 +44,23 @@ enum Command {
 #[derive(Subcommand)]
 enum SimCommand {
     /// Run the scripted expert and record episodes (frames, joints, targets, tracks) to MCAP.
-    #[command(after_help = "Examples:\n  kubm sim generate --task relocate --episodes 50 --seed 0 --out relocate.mcap\n  \
+    #[command(
+        after_help = "Examples:\n  kubm sim generate --task relocate --episodes 50 --seed 0 --out relocate.mcap\n  \
                             kubm sim generate --task open --episodes 40 --test-fraction 0.2 --out open.mcap\n  \
-                            kubm sim generate --task relocate --episodes 10 --perturb object@40 --perturb blackout@60..70 --out perturbed.mcap")]
+                            kubm sim generate --task relocate --episodes 10 --perturb object@40 --perturb blackout@60..70 --out perturbed.mcap"
+    )]
     Generate(GenerateArgs),
     /// List the built-in tasks with their randomisation ranges and success rules.
     Tasks,
+    /// Measure the scripted experts' success rate over many seeds (no frames are rendered).
+    #[command(after_help = "Example:\n  kubm sim expert-stats --episodes 100")]
+    ExpertStats {
+        /// Seeds (episodes) per task.
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
 }
 
 #[derive(Args)]
@@ -131,6 +144,9 @@ fn main() -> ExitCode {
             }
             Ok(())
         }
+        Command::Sim(SimCommand::ExpertStats { episodes, seed }) => {
+            expert_stats(episodes, seed, quiet)
+        }
         Command::Info(a) => info(a),
         Command::ImportTracks(a) => import_tracks(a, quiet),
     };
@@ -148,7 +164,9 @@ fn progress(len: u64, quiet: bool, what: &str) -> ProgressBar {
         return ProgressBar::hidden();
     }
     let pb = ProgressBar::new(len);
-    if let Ok(style) = ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}") {
+    if let Ok(style) =
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}")
+    {
         pb.set_style(style.progress_chars("=> "));
     }
     pb.set_message(what.to_string());
@@ -157,7 +175,10 @@ fn progress(len: u64, quiet: bool, what: &str) -> ProgressBar {
 
 fn generate(a: GenerateArgs, quiet: bool) -> Result<()> {
     let Some(task) = TaskKind::from_name(&a.task) else {
-        bail!("--task: unknown task `{}`; expected one of relocate, reorient, open", a.task);
+        bail!(
+            "--task: unknown task `{}`; expected one of relocate, reorient, open",
+            a.task
+        );
     };
     let mut cfg = SimConfig::new(task);
     cfg.episodes = a.episodes;
@@ -168,7 +189,11 @@ fn generate(a: GenerateArgs, quiet: bool) -> Result<()> {
     cfg.render = !a.no_frames;
     cfg.n_points = a.points;
     cfg.noise_px = a.noise_px;
-    cfg.perturbations = a.perturb.iter().map(|p| Perturbation::parse(p)).collect::<Result<_, _>>()?;
+    cfg.perturbations = a
+        .perturb
+        .iter()
+        .map(|p| Perturbation::parse(p))
+        .collect::<Result<_, _>>()?;
     cfg.validate()?;
     let pb = progress(cfg.episodes as u64, quiet, &format!("sim {}", task.name()));
     let episodes = sim::generate(&cfg, |i| pb.set_position(i as u64))?;
@@ -207,6 +232,31 @@ fn generate(a: GenerateArgs, quiet: bool) -> Result<()> {
     Ok(())
 }
 
+fn expert_stats(episodes: usize, seed: u64, quiet: bool) -> Result<()> {
+    println!(
+        "{:<9} {:>8} {:>9} {:>8}",
+        "task", "episodes", "succeeded", "rate"
+    );
+    for task in TaskKind::ALL {
+        let mut cfg = SimConfig::new(task);
+        cfg.episodes = episodes;
+        cfg.seed = seed;
+        cfg.render = false;
+        let pb = progress(episodes as u64, quiet, task.name());
+        let eps = sim::generate(&cfg, |i| pb.set_position(i as u64))?;
+        pb.finish_and_clear();
+        let ok = eps.iter().filter(|e| e.meta.success).count();
+        println!(
+            "{:<9} {:>8} {:>9} {:>7.1}%",
+            task.name(),
+            episodes,
+            ok,
+            100.0 * ok as f64 / episodes.max(1) as f64
+        );
+    }
+    Ok(())
+}
+
 fn load_config(topic_map: Option<&Path>) -> Result<ReadConfig> {
     Ok(match topic_map {
         Some(p) => ReadConfig::load(p)?,
@@ -225,14 +275,28 @@ fn info(a: InfoArgs) -> Result<()> {
 
 fn print_info(rec: &Recording, per_episode: bool) {
     let size = std::fs::metadata(&rec.path).map(|m| m.len()).unwrap_or(0);
-    println!("{} ({:.2} MB, {})", rec.path.display(), size as f64 / 1e6, if rec.native { "kubm recording" } else { "ROS 2 bag" });
+    println!(
+        "{} ({:.2} MB, {})",
+        rec.path.display(),
+        size as f64 / 1e6,
+        if rec.native {
+            "kubm recording"
+        } else {
+            "ROS 2 bag"
+        }
+    );
     if let Some(g) = rec.info.get("generator") {
         println!("  made by: {g}");
     }
     let eps = &rec.episodes;
     let steps: usize = eps.iter().map(|e| e.len()).sum();
     let duration: f64 = eps.iter().map(|e| e.duration_secs()).sum();
-    println!("  episodes: {}   steps: {}   duration: {:.1} s", eps.len(), steps, duration);
+    println!(
+        "  episodes: {}   steps: {}   duration: {:.1} s",
+        eps.len(),
+        steps,
+        duration
+    );
     let mut by_task: BTreeMap<&str, (usize, usize, usize, usize)> = BTreeMap::new();
     for e in eps {
         let entry = by_task.entry(&e.meta.task).or_default();
@@ -250,7 +314,12 @@ fn print_info(rec: &Recording, per_episode: bool) {
         );
     }
     if let Some(e) = eps.first() {
-        println!("  robot: {}   dt: {:.3} s   joints ({}):", e.meta.robot, e.meta.dt_secs, e.d_q());
+        println!(
+            "  robot: {}   dt: {:.3} s   joints ({}):",
+            e.meta.robot,
+            e.meta.dt_secs,
+            e.d_q()
+        );
         for j in &e.meta.joints {
             let lim = match (j.lower, j.upper) {
                 (Some(lo), Some(hi)) => format!("[{lo:.3}, {hi:.3}]"),
@@ -267,12 +336,23 @@ fn print_info(rec: &Recording, per_episode: bool) {
     }
     println!("  topics:");
     for t in &rec.topics {
-        println!("    {:<32} {:<36} {:>7} msgs", t.topic, t.schema, t.messages);
+        println!(
+            "    {:<32} {:<36} {:>7} msgs",
+            t.topic, t.schema, t.messages
+        );
     }
     if per_episode {
-        println!("  {:>4} {:<9} {:<5} {:>5} {:>7} {:>7} {:>6} {:>6}  events", "idx", "task", "split", "steps", "secs", "success", "frames", "points");
+        println!(
+            "  {:>4} {:<9} {:<5} {:>5} {:>7} {:>7} {:>6} {:>6}  events",
+            "idx", "task", "split", "steps", "secs", "success", "frames", "points"
+        );
         for (i, e) in eps.iter().enumerate() {
-            let events: Vec<String> = e.meta.events.iter().map(|ev| format!("{}@{}", ev.kind.name(), ev.step)).collect();
+            let events: Vec<String> = e
+                .meta
+                .events
+                .iter()
+                .map(|ev| format!("{}@{}", ev.kind.name(), ev.step))
+                .collect();
             println!(
                 "  {:>4} {:<9} {:<5} {:>5} {:>7.2} {:>7} {:>6} {:>6}  {}",
                 i,
@@ -294,17 +374,34 @@ fn import_tracks(a: ImportArgs, quiet: bool) -> Result<()> {
     let mut rec = recording::read_recording(&a.recording, &cfg)?;
     let n = rec.episodes.len();
     let Some(ep) = rec.episodes.get_mut(a.episode) else {
-        bail!("--episode {}: {} has {n} episodes (0 to {})", a.episode, a.recording.display(), n.saturating_sub(1));
+        bail!(
+            "--episode {}: {} has {n} episodes (0 to {})",
+            a.episode,
+            a.recording.display(),
+            n.saturating_sub(1)
+        );
     };
     let tracks = recording::tracks::load_point_tracks(&a.tracks, a.visibility.as_deref())?;
     let (steps, points) = (tracks.steps(), tracks.n_points);
     recording::tracks::attach_tracks(ep, tracks, &a.tracks)?;
     let mut info = rec.info.clone();
-    info.insert("imported_tracks".into(), format!("episode {} from {}", a.episode, a.tracks.display()));
-    recording::write_recording(&a.out, &rec.episodes, &recording::TopicMap::default(), &info)
-        .with_context(|| format!("writing {}", a.out.display()))?;
+    info.insert(
+        "imported_tracks".into(),
+        format!("episode {} from {}", a.episode, a.tracks.display()),
+    );
+    recording::write_recording(
+        &a.out,
+        &rec.episodes,
+        &recording::TopicMap::default(),
+        &info,
+    )
+    .with_context(|| format!("writing {}", a.out.display()))?;
     if !quiet {
-        println!("attached {points} points x {steps} steps to episode {} and wrote {}", a.episode, a.out.display());
+        println!(
+            "attached {points} points x {steps} steps to episode {} and wrote {}",
+            a.episode,
+            a.out.display()
+        );
     }
     Ok(())
 }

@@ -144,11 +144,19 @@ impl<'a> CdrReader<'a> {
             h => {
                 return Err(CdrError {
                     field: "encapsulation header".into(),
-                    expected: format!("CDR_LE (00 01) or CDR_BE (00 00), found {:02x} {:02x}", h[0], h[1]),
+                    expected: format!(
+                        "CDR_LE (00 01) or CDR_BE (00 00), found {:02x} {:02x}",
+                        h[0], h[1]
+                    ),
                 });
             }
         };
-        Ok(Self { body: &data[4..], pos: 0, little_endian, field: "" })
+        Ok(Self {
+            body: &data[4..],
+            pos: 0,
+            little_endian,
+            field: "",
+        })
     }
 
     /// Names the field the following reads belong to, for error messages.
@@ -158,18 +166,24 @@ impl<'a> CdrReader<'a> {
     }
 
     fn err(&self, expected: String) -> CdrError {
-        CdrError { field: self.field.to_string(), expected }
+        CdrError {
+            field: self.field.to_string(),
+            expected,
+        }
     }
 
     fn take(&mut self, n: usize, align: usize) -> Result<&'a [u8], CdrError> {
         let pad = (align - self.pos % align) % align;
         let start = self.pos + pad;
-        let end = start.checked_add(n).filter(|&e| e <= self.body.len()).ok_or_else(|| {
-            self.err(format!(
-                "{n} more bytes at offset {start}, message body has {}",
-                self.body.len()
-            ))
-        })?;
+        let end = start
+            .checked_add(n)
+            .filter(|&e| e <= self.body.len())
+            .ok_or_else(|| {
+                self.err(format!(
+                    "{n} more bytes at offset {start}, message body has {}",
+                    self.body.len()
+                ))
+            })?;
         self.pos = end;
         Ok(&self.body[start..end])
     }

@@ -46,7 +46,11 @@ impl std::fmt::Display for Split {
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum EventKind {
     /// The object was moved by hand (world frame, metres and radians).
-    ObjectMoved { dx_m: f64, dy_m: f64, dtheta_rad: f64 },
+    ObjectMoved {
+        dx_m: f64,
+        dy_m: f64,
+        dtheta_rad: f64,
+    },
     /// The goal changed; `goal` is the new goal vector.
     GoalMoved { goal: Vec<f64> },
     /// From this step on the camera is black and the tracker reports nothing.
@@ -164,7 +168,10 @@ pub struct Series {
 
 impl Series {
     pub fn new(dim: usize) -> Self {
-        Self { dim, data: Vec::new() }
+        Self {
+            dim,
+            data: Vec::new(),
+        }
     }
     pub fn push(&mut self, row: &[f64]) {
         debug_assert_eq!(row.len(), self.dim);
@@ -207,7 +214,10 @@ pub struct InvalidEpisode {
 }
 
 fn invalid(field: impl Into<String>, expected: impl Into<String>) -> InvalidEpisode {
-    InvalidEpisode { field: field.into(), expected: expected.into() }
+    InvalidEpisode {
+        field: field.into(),
+        expected: expected.into(),
+    }
 }
 
 fn check_finite(field: &str, data: &[f64], dim: usize) -> Result<(), InvalidEpisode> {
@@ -248,20 +258,32 @@ impl Episode {
             return Err(invalid("meta.joints", "at least one joint"));
         }
         if !(self.meta.dt_secs.is_finite() && self.meta.dt_secs > 0.0) {
-            return Err(invalid("meta.dt_secs", format!("a positive period, found {}", self.meta.dt_secs)));
+            return Err(invalid(
+                "meta.dt_secs",
+                format!("a positive period, found {}", self.meta.dt_secs),
+            ));
         }
         if self.stamps_ns[0] == 0 {
             return Err(invalid("stamps[0]", "a non-zero time"));
         }
         if let Some(i) = self.stamps_ns.windows(2).position(|w| w[1] <= w[0]) {
-            return Err(invalid(format!("stamps[{}]", i + 1), "strictly increasing times"));
+            return Err(invalid(
+                format!("stamps[{}]", i + 1),
+                "strictly increasing times",
+            ));
         }
         for (name, s) in [("q", &self.q), ("a", &self.a)] {
             if s.dim != d {
-                return Err(invalid(name, format!("{d} values per step (one per joint), found {}", s.dim)));
+                return Err(invalid(
+                    name,
+                    format!("{d} values per step (one per joint), found {}", s.dim),
+                ));
             }
             if s.data.len() != t * d {
-                return Err(invalid(name, format!("{t} steps of {d} values, found {} values", s.data.len())));
+                return Err(invalid(
+                    name,
+                    format!("{t} steps of {d} values, found {} values", s.data.len()),
+                ));
             }
             check_finite(name, &s.data, d)?;
         }
@@ -269,14 +291,23 @@ impl Episode {
             if let (Some(lo), Some(hi)) = (j.lower, j.upper)
                 && !(lo.is_finite() && hi.is_finite() && lo <= hi)
             {
-                return Err(invalid(format!("meta.joints[{i}] ({})", j.name), "finite limits with lower <= upper"));
+                return Err(invalid(
+                    format!("meta.joints[{i}] ({})", j.name),
+                    "finite limits with lower <= upper",
+                ));
             }
         }
         if !self.frames.is_empty() && self.frames.len() != t {
-            return Err(invalid("frames", format!("{t} frames (one per step), found {}", self.frames.len())));
+            return Err(invalid(
+                "frames",
+                format!("{t} frames (one per step), found {}", self.frames.len()),
+            ));
         }
         if !self.frames.is_empty() && self.meta.camera.is_none() {
-            return Err(invalid("meta.camera", "camera intrinsics for an episode with frames"));
+            return Err(invalid(
+                "meta.camera",
+                "camera intrinsics for an episode with frames",
+            ));
         }
         if let Some(tr) = &self.tracks {
             if tr.n_points == 0 {
@@ -293,22 +324,36 @@ impl Episode {
                     ),
                 ));
             }
-            if let Some(i) = tr.points_px.iter().position(|p| !(p[0].is_finite() && p[1].is_finite())) {
+            if let Some(i) = tr
+                .points_px
+                .iter()
+                .position(|p| !(p[0].is_finite() && p[1].is_finite()))
+            {
                 return Err(invalid(
-                    format!("tracks[step {}][point {}]", i / tr.n_points, i % tr.n_points),
+                    format!(
+                        "tracks[step {}][point {}]",
+                        i / tr.n_points,
+                        i % tr.n_points
+                    ),
                     "finite pixel coordinates",
                 ));
             }
         }
         if let Some(f) = &self.features {
             if f.dim == 0 || f.data.len() != t * f.dim {
-                return Err(invalid("features", format!("{t} steps of {} values, found {}", f.dim, f.data.len())));
+                return Err(invalid(
+                    "features",
+                    format!("{t} steps of {} values, found {}", f.dim, f.data.len()),
+                ));
             }
             check_finite("features", &f.data, f.dim)?;
         }
         for (i, e) in self.meta.events.iter().enumerate() {
             if e.step >= t {
-                return Err(invalid(format!("meta.events[{i}].step"), format!("a step below {t}, found {}", e.step)));
+                return Err(invalid(
+                    format!("meta.events[{i}].step"),
+                    format!("a step below {t}, found {}", e.step),
+                ));
             }
         }
         if let Some(g) = &self.meta.goal

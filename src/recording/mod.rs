@@ -14,13 +14,14 @@ use std::path::PathBuf;
 
 pub use cdr::CdrError;
 pub use episode::{
-    CameraSpec, Episode, EpisodeEvent, EpisodeMeta, EventKind, Frame, ImageFormat, InvalidEpisode, JointSpec, Series,
-    Split, Tracks,
+    CameraSpec, Episode, EpisodeEvent, EpisodeMeta, EventKind, Frame, ImageFormat, InvalidEpisode,
+    JointSpec, Series, Split, Tracks,
 };
-pub use reader::{read_recording, read_recording_bytes, Recording, TopicSummary};
+pub use reader::{Recording, TopicSummary, read_recording, read_recording_bytes};
 pub use topics::{ForeignEpisode, ReadConfig, TopicMap};
 pub use writer::{
-    encode_recording, write_recording, BASE_FRAME, CAMERA_FRAME, TRACK_HIDDEN_COLOR, TRACK_VISIBLE_COLOR,
+    BASE_FRAME, CAMERA_FRAME, TRACK_HIDDEN_COLOR, TRACK_VISIBLE_COLOR, encode_recording,
+    write_recording,
 };
 
 /// Version of the episode layout inside our MCAP files.
@@ -34,25 +35,64 @@ pub const META_EPISODE: &str = "kubm.episode";
 #[derive(Debug, thiserror::Error)]
 pub enum RecordingError {
     #[error("{}: {source}", path.display())]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{}: not a readable MCAP file: {source}", path.display())]
-    Mcap { path: PathBuf, source: mcap::McapError },
+    Mcap {
+        path: PathBuf,
+        source: mcap::McapError,
+    },
     #[error("{}: bad topic map: {reason}", path.display())]
     Config { path: PathBuf, reason: String },
     #[error("{}: topic `{topic}`: schema is `{found}`, expected {expected}", path.display())]
-    Schema { path: PathBuf, topic: String, found: String, expected: String },
+    Schema {
+        path: PathBuf,
+        topic: String,
+        found: String,
+        expected: String,
+    },
     #[error("{}: topic `{topic}`: message {sequence} (log time {log_time_ns} ns): {reason}", path.display())]
-    Message { path: PathBuf, topic: String, sequence: u32, log_time_ns: u64, reason: String },
+    Message {
+        path: PathBuf,
+        topic: String,
+        sequence: u32,
+        log_time_ns: u64,
+        reason: String,
+    },
     #[error("{}: missing topic `{topic}` ({role}); set it in a topic map (--topic-map FILE)", path.display())]
-    MissingTopic { path: PathBuf, topic: String, role: &'static str },
+    MissingTopic {
+        path: PathBuf,
+        topic: String,
+        role: &'static str,
+    },
     #[error("{}: metadata record `{record}`: {reason}", path.display())]
-    Metadata { path: PathBuf, record: String, reason: String },
+    Metadata {
+        path: PathBuf,
+        record: String,
+        reason: String,
+    },
     #[error("{}: episode {episode}: topic `{topic}`: {found} messages, expected {expected}", path.display())]
-    Mismatch { path: PathBuf, episode: usize, topic: String, found: usize, expected: String },
+    Mismatch {
+        path: PathBuf,
+        episode: usize,
+        topic: String,
+        found: usize,
+        expected: String,
+    },
     #[error("{}: episode {episode}: {source}", path.display())]
-    Invalid { path: PathBuf, episode: usize, source: InvalidEpisode },
+    Invalid {
+        path: PathBuf,
+        episode: usize,
+        source: InvalidEpisode,
+    },
     #[error("{}: cannot encode {what}: {reason}", path.display())]
-    Encode { path: PathBuf, what: String, reason: String },
+    Encode {
+        path: PathBuf,
+        what: String,
+        reason: String,
+    },
     #[error("{}: {reason}", path.display())]
     Tracks { path: PathBuf, reason: String },
 }

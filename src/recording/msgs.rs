@@ -26,7 +26,10 @@ fn with_deps(main: &str, deps: &[(&str, &str)]) -> String {
 }
 
 fn header_deps() -> [(&'static str, &'static str); 2] {
-    [("std_msgs/Header", HEADER_MSG), ("builtin_interfaces/Time", TIME_MSG)]
+    [
+        ("std_msgs/Header", HEADER_MSG),
+        ("builtin_interfaces/Time", TIME_MSG),
+    ]
 }
 
 /// A ROS 2 message type we know: its name and how to build its schema text.
@@ -46,7 +49,10 @@ pub struct Header {
 
 impl Header {
     pub fn new(stamp_ns: u64, frame_id: &str) -> Self {
-        Self { stamp_ns, frame_id: frame_id.to_string() }
+        Self {
+            stamp_ns,
+            frame_id: frame_id.to_string(),
+        }
     }
 
     fn write(&self, w: &mut CdrWriter) {
@@ -129,7 +135,10 @@ pub struct CompressedImage {
 impl RosMessage for CompressedImage {
     const NAME: &'static str = "sensor_msgs/msg/CompressedImage";
     fn schema_text() -> String {
-        with_deps("std_msgs/Header header\nstring format\nuint8[] data\n", &header_deps())
+        with_deps(
+            "std_msgs/Header header\nstring format\nuint8[] data\n",
+            &header_deps(),
+        )
     }
     fn encode(&self) -> Vec<u8> {
         let mut w = CdrWriter::with_capacity(64 + self.data.len());
@@ -178,13 +187,17 @@ uint32 binning_x
 uint32 binning_y
 sensor_msgs/RegionOfInterest roi
 ";
-const ROI_MSG: &str = "uint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify\n";
+const ROI_MSG: &str =
+    "uint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify\n";
 
 impl RosMessage for CameraInfo {
     const NAME: &'static str = "sensor_msgs/msg/CameraInfo";
     fn schema_text() -> String {
         let [h, t] = header_deps();
-        with_deps(CAMERA_INFO_MSG, &[h, t, ("sensor_msgs/RegionOfInterest", ROI_MSG)])
+        with_deps(
+            CAMERA_INFO_MSG,
+            &[h, t, ("sensor_msgs/RegionOfInterest", ROI_MSG)],
+        )
     }
     fn encode(&self) -> Vec<u8> {
         let mut w = CdrWriter::with_capacity(400);
@@ -254,7 +267,8 @@ pub struct TrackedPoints {
     pub visible: Vec<bool>,
 }
 
-const TRACKED_POINTS_MSG: &str = "# Object points tracked in the camera image (e.g. segmentation + a point tracker).
+const TRACKED_POINTS_MSG: &str =
+    "# Object points tracked in the camera image (e.g. segmentation + a point tracker).
 # Pixel coordinates: origin at the top-left corner of the top-left pixel, x right, y down.
 std_msgs/Header header
 float32[] x_px
@@ -312,7 +326,10 @@ impl RosMessage for FeatureVector {
     }
     fn decode(data: &[u8]) -> Result<Self, CdrError> {
         let mut r = CdrReader::new(data)?;
-        Ok(Self { header: Header::read(&mut r)?, data: r.field("data").f64_seq()? })
+        Ok(Self {
+            header: Header::read(&mut r)?,
+            data: r.field("data").f64_seq()?,
+        })
     }
 }
 
@@ -325,7 +342,8 @@ pub struct EpisodeEventMsg {
     pub detail_json: String,
 }
 
-const EPISODE_EVENT_MSG: &str = "# Something that happened to an episode at a step: object_moved, goal_moved, blackout.
+const EPISODE_EVENT_MSG: &str =
+    "# Something that happened to an episode at a step: object_moved, goal_moved, blackout.
 std_msgs/Header header
 uint32 step
 string kind

@@ -22,7 +22,10 @@ pub struct NpyError {
 }
 
 fn err(what: &str, reason: impl Into<String>) -> NpyError {
-    NpyError { what: what.into(), reason: reason.into() }
+    NpyError {
+        what: what.into(),
+        reason: reason.into(),
+    }
 }
 
 /// Largest archive member we decompress (1 GiB).
@@ -32,9 +35,10 @@ const MAX_MEMBER_BYTES: u64 = 1 << 30;
 fn dict_value<'a>(header: &'a str, key: &str) -> Option<&'a str> {
     let pat_single = format!("'{key}'");
     let pat_double = format!("\"{key}\"");
-    let start = header.find(&pat_single).map(|i| i + pat_single.len()).or_else(|| {
-        header.find(&pat_double).map(|i| i + pat_double.len())
-    })?;
+    let start = header
+        .find(&pat_single)
+        .map(|i| i + pat_single.len())
+        .or_else(|| header.find(&pat_double).map(|i| i + pat_double.len()))?;
     let rest = header[start..].trim_start().strip_prefix(':')?.trim_start();
     let end = if rest.starts_with('(') {
         rest.find(')')? + 1
@@ -47,7 +51,10 @@ fn dict_value<'a>(header: &'a str, key: &str) -> Option<&'a str> {
 /// Parses one `.npy` file's bytes.
 pub fn parse_npy(bytes: &[u8]) -> Result<NpyArray, NpyError> {
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
-        return Err(err("magic", "expected a NumPy .npy file (starts with \\x93NUMPY)"));
+        return Err(err(
+            "magic",
+            "expected a NumPy .npy file (starts with \\x93NUMPY)",
+        ));
     }
     let major = bytes[6];
     let (header_len, offset): (usize, usize) = match major {
@@ -56,47 +63,89 @@ pub fn parse_npy(bytes: &[u8]) -> Result<NpyArray, NpyError> {
             if bytes.len() < 12 {
                 return Err(err("header length", "file ends inside the header"));
             }
-            (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12)
+            (
+                u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+                12,
+            )
         }
-        v => return Err(err("version", format!("expected format version 1, 2 or 3, found {v}"))),
+        v => {
+            return Err(err(
+                "version",
+                format!("expected format version 1, 2 or 3, found {v}"),
+            ));
+        }
     };
-    let header_end = offset.checked_add(header_len).filter(|&e| e <= bytes.len()).ok_or_else(|| {
-        err("header", format!("header of {header_len} bytes runs past the end of the file ({} bytes)", bytes.len()))
-    })?;
-    let header = std::str::from_utf8(&bytes[offset..header_end]).map_err(|_| err("header", "expected ASCII text"))?;
+    let header_end = offset
+        .checked_add(header_len)
+        .filter(|&e| e <= bytes.len())
+        .ok_or_else(|| {
+            err(
+                "header",
+                format!(
+                    "header of {header_len} bytes runs past the end of the file ({} bytes)",
+                    bytes.len()
+                ),
+            )
+        })?;
+    let header = std::str::from_utf8(&bytes[offset..header_end])
+        .map_err(|_| err("header", "expected ASCII text"))?;
     let descr = dict_value(header, "descr")
         .map(|s| s.trim_matches(|c| c == '\'' || c == '"').to_string())
         .ok_or_else(|| err("header", "missing 'descr'"))?;
-    let fortran = dict_value(header, "fortran_order").ok_or_else(|| err("header", "missing 'fortran_order'"))?;
+    let fortran = dict_value(header, "fortran_order")
+        .ok_or_else(|| err("header", "missing 'fortran_order'"))?;
     if fortran != "False" {
-        return Err(err("fortran_order", "expected C order (False); save with np.ascontiguousarray"));
+        return Err(err(
+            "fortran_order",
+            "expected C order (False); save with np.ascontiguousarray",
+        ));
     }
     let shape_text = dict_value(header, "shape").ok_or_else(|| err("header", "missing 'shape'"))?;
     let inner = shape_text.trim_start_matches('(').trim_end_matches(')');
     let mut shape = Vec::new();
     for part in inner.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-        shape.push(part.parse::<usize>().map_err(|_| err("shape", format!("expected integers, found `{shape_text}`")))?);
+        shape.push(
+            part.parse::<usize>()
+                .map_err(|_| err("shape", format!("expected integers, found `{shape_text}`")))?,
+        );
     }
     let (size, read): (usize, fn(&[u8]) -> f64) = match descr.as_str() {
-        "<f4" => (4, |b| f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]]))),
-        "<f8" => (8, |b| f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]])),
+        "<f4" => (4, |b| {
+            f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        }),
+        "<f8" => (8, |b| {
+            f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]])
+        }),
         "|b1" | "|u1" => (1, |b| f64::from(b[0])),
         "|i1" => (1, |b| f64::from(b[0] as i8)),
-        "<i4" => (4, |b| f64::from(i32::from_le_bytes([b[0], b[1], b[2], b[3]]))),
-        "<i8" => (8, |b| i64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f64),
+        "<i4" => (4, |b| {
+            f64::from(i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        }),
+        "<i8" => (8, |b| {
+            i64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f64
+        }),
         other => {
             return Err(err(
                 "descr",
-                format!("dtype `{other}` not supported; expected <f4, <f8, |b1, |u1, |i1, <i4 or <i8"),
+                format!(
+                    "dtype `{other}` not supported; expected <f4, <f8, |b1, |u1, |i1, <i4 or <i8"
+                ),
             ));
         }
     };
-    let count = shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d)).ok_or_else(|| err("shape", "too large"))?;
+    let count = shape
+        .iter()
+        .try_fold(1usize, |acc, &d| acc.checked_mul(d))
+        .ok_or_else(|| err("shape", "too large"))?;
     let body = &bytes[header_end..];
     if count.checked_mul(size) != Some(body.len()) {
         return Err(err(
             "data",
-            format!("shape {shape:?} of {descr} needs {} bytes, file has {}", count.saturating_mul(size), body.len()),
+            format!(
+                "shape {shape:?} of {descr} needs {} bytes, file has {}",
+                count.saturating_mul(size),
+                body.len()
+            ),
         ));
     }
     let data = body.chunks_exact(size).map(read).collect();
@@ -108,24 +157,46 @@ pub fn npz_member(bytes: &[u8], name: &str) -> Result<Option<NpyArray>, NpyError
     let mut zip = zip::ZipArchive::new(std::io::Cursor::new(bytes))
         .map_err(|e| err("archive", format!("expected a .npz (zip) archive: {e}")))?;
     let file_name = format!("{name}.npy");
-    let found = zip.file_names().filter_map(Result::ok).map(|n| n.into_owned()).find(|n| *n == file_name || n == name);
+    let found = zip
+        .file_names()
+        .filter_map(Result::ok)
+        .map(|n| n.into_owned())
+        .find(|n| *n == file_name || n == name);
     let Some(found) = found else { return Ok(None) };
-    let mut member = zip.by_name(&found).map_err(|e| err(&found, e.to_string()))?;
+    let mut member = zip
+        .by_name(&found)
+        .map_err(|e| err(&found, e.to_string()))?;
     if member.size() > MAX_MEMBER_BYTES {
-        return Err(err(&found, format!("{} bytes uncompressed, more than the {MAX_MEMBER_BYTES} allowed", member.size())));
+        return Err(err(
+            &found,
+            format!(
+                "{} bytes uncompressed, more than the {MAX_MEMBER_BYTES} allowed",
+                member.size()
+            ),
+        ));
     }
     let mut buf = Vec::with_capacity(member.size() as usize);
-    (&mut member).take(MAX_MEMBER_BYTES + 1).read_to_end(&mut buf).map_err(|e| err(&found, e.to_string()))?;
+    (&mut member)
+        .take(MAX_MEMBER_BYTES + 1)
+        .read_to_end(&mut buf)
+        .map_err(|e| err(&found, e.to_string()))?;
     if buf.len() as u64 > MAX_MEMBER_BYTES {
         return Err(err(&found, "too large"));
     }
-    parse_npy(&buf).map(Some).map_err(|e| err(&format!("{found}: {}", e.what), e.reason))
+    parse_npy(&buf)
+        .map(Some)
+        .map_err(|e| err(&format!("{found}: {}", e.what), e.reason))
 }
 
 /// Lists the members of a `.npz` archive (for error messages).
 pub fn npz_members(bytes: &[u8]) -> Vec<String> {
     zip::ZipArchive::new(std::io::Cursor::new(bytes))
-        .map(|z| z.file_names().filter_map(Result::ok).map(|n| n.into_owned()).collect())
+        .map(|z| {
+            z.file_names()
+                .filter_map(Result::ok)
+                .map(|n| n.into_owned())
+                .collect()
+        })
         .unwrap_or_default()
 }
 
@@ -136,9 +207,17 @@ mod tests {
     pub(crate) fn npy_bytes(descr: &str, shape: &[usize], body: &[u8]) -> Vec<u8> {
         let shape_s = match shape.len() {
             1 => format!("({},)", shape[0]),
-            _ => format!("({})", shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")),
+            _ => format!(
+                "({})",
+                shape
+                    .iter()
+                    .map(|d| d.to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
         };
-        let mut header = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_s}, }}");
+        let mut header =
+            format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_s}, }}");
         while (10 + header.len() + 1) % 64 != 0 {
             header.push(' ');
         }
@@ -152,7 +231,10 @@ mod tests {
 
     #[test]
     fn parses_f4_array() {
-        let body: Vec<u8> = [1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0].iter().flat_map(|x| x.to_le_bytes()).collect();
+        let body: Vec<u8> = [1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0]
+            .iter()
+            .flat_map(|x| x.to_le_bytes())
+            .collect();
         let a = parse_npy(&npy_bytes("<f4", &[1, 3, 2], &body)).unwrap();
         assert_eq!(a.shape, vec![1, 3, 2]);
         assert_eq!(a.data, vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);

@@ -9,7 +9,7 @@ use mcap::read::Options;
 
 use super::episode::*;
 use super::msgs::*;
-use super::{ReadConfig, RecordingError, META_EPISODE, META_RECORDING};
+use super::{META_EPISODE, META_RECORDING, ReadConfig, RecordingError};
 
 /// One topic of a recording: its schema and how many messages it holds.
 #[derive(Debug, Clone, PartialEq)]
@@ -33,7 +33,10 @@ pub struct Recording {
 
 /// Reads a recording from disk.
 pub fn read_recording(path: &Path, cfg: &ReadConfig) -> Result<Recording, RecordingError> {
-    let bytes = std::fs::read(path).map_err(|source| RecordingError::Io { path: path.to_path_buf(), source })?;
+    let bytes = std::fs::read(path).map_err(|source| RecordingError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
     read_recording_bytes(&bytes, path, cfg)
 }
 
@@ -45,7 +48,10 @@ struct Stream<T> {
 
 impl<T> Stream<T> {
     fn new(topic: &str) -> Self {
-        Self { topic: topic.to_string(), items: Vec::new() }
+        Self {
+            topic: topic.to_string(),
+            items: Vec::new(),
+        }
     }
     fn enabled(&self) -> bool {
         !self.topic.is_empty()
@@ -78,8 +84,15 @@ fn short_schema(name: &str) -> String {
 
 fn check_schema(path: &Path, ch: &mcap::Channel<'_>, expected: &str) -> Result<(), RecordingError> {
     let found = ch.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
-    let enc = ch.schema.as_ref().map(|s| s.encoding.as_str()).unwrap_or("");
-    if short_schema(found) != short_schema(expected) || enc != "ros2msg" || ch.message_encoding != "cdr" {
+    let enc = ch
+        .schema
+        .as_ref()
+        .map(|s| s.encoding.as_str())
+        .unwrap_or("");
+    if short_schema(found) != short_schema(expected)
+        || enc != "ros2msg"
+        || ch.message_encoding != "cdr"
+    {
         return Err(RecordingError::Schema {
             path: path.to_path_buf(),
             topic: ch.topic.clone(),
@@ -95,8 +108,15 @@ fn stamp_or(header_ns: u64, log_time: u64) -> u64 {
 }
 
 /// Reads a recording already in memory; `path` names it in errors.
-pub fn read_recording_bytes(bytes: &[u8], path: &Path, cfg: &ReadConfig) -> Result<Recording, RecordingError> {
-    let mcap_err = |source| RecordingError::Mcap { path: path.to_path_buf(), source };
+pub fn read_recording_bytes(
+    bytes: &[u8],
+    path: &Path,
+    cfg: &ReadConfig,
+) -> Result<Recording, RecordingError> {
+    let mcap_err = |source| RecordingError::Mcap {
+        path: path.to_path_buf(),
+        source,
+    };
     let topics = &cfg.topics;
 
     // Pass 1: metadata records (outside chunks; chunks are skipped whole).
@@ -122,15 +142,22 @@ pub fn read_recording_bytes(bytes: &[u8], path: &Path, cfg: &ReadConfig) -> Resu
     let mut summary: BTreeMap<String, TopicSummary> = BTreeMap::new();
     let mut checked: BTreeMap<u16, ()> = BTreeMap::new();
 
-    let stream = mcap::MessageStream::new_with_options(bytes, Options::ValidateChunkCrcs.into()).map_err(mcap_err)?;
+    let stream = mcap::MessageStream::new_with_options(bytes, Options::ValidateChunkCrcs.into())
+        .map_err(mcap_err)?;
     for msg in stream {
         let msg = msg.map_err(mcap_err)?;
         let ch = &msg.channel;
-        let entry = summary.entry(ch.topic.clone()).or_insert_with(|| TopicSummary {
-            topic: ch.topic.clone(),
-            schema: ch.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
-            messages: 0,
-        });
+        let entry = summary
+            .entry(ch.topic.clone())
+            .or_insert_with(|| TopicSummary {
+                topic: ch.topic.clone(),
+                schema: ch
+                    .schema
+                    .as_ref()
+                    .map(|s| s.name.clone())
+                    .unwrap_or_default(),
+                messages: 0,
+            });
         entry.messages += 1;
         let topic = ch.topic.as_str();
         let bad = |reason: String| RecordingError::Message {
@@ -146,7 +173,9 @@ pub fn read_recording_bytes(bytes: &[u8], path: &Path, cfg: &ReadConfig) -> Resu
                     check_schema(path, ch, <$ty>::NAME)?;
                 }
                 let m = <$ty>::decode(&msg.data).map_err(|e| bad(e.to_string()))?;
-                $stream.items.push((stamp_or(m.header.stamp_ns, msg.log_time), m));
+                $stream
+                    .items
+                    .push((stamp_or(m.header.stamp_ns, msg.log_time), m));
             }};
         }
         if topic == q_stream.topic && q_stream.enabled() {
@@ -170,9 +199,16 @@ pub fn read_recording_bytes(bytes: &[u8], path: &Path, cfg: &ReadConfig) -> Resu
     trk_stream.sort();
     feat_stream.sort();
 
-    for (s, role) in [(&q_stream, "measured joint states"), (&a_stream, "commanded joint targets")] {
+    for (s, role) in [
+        (&q_stream, "measured joint states"),
+        (&a_stream, "commanded joint targets"),
+    ] {
         if s.items.is_empty() {
-            return Err(RecordingError::MissingTopic { path: path.to_path_buf(), topic: s.topic.clone(), role });
+            return Err(RecordingError::MissingTopic {
+                path: path.to_path_buf(),
+                topic: s.topic.clone(),
+                role,
+            });
         }
     }
 
@@ -194,7 +230,13 @@ pub fn read_recording_bytes(bytes: &[u8], path: &Path, cfg: &ReadConfig) -> Resu
     } else {
         episodes.push(streams.foreign_episode(cfg)?);
     }
-    Ok(Recording { path: path.to_path_buf(), episodes, topics: summary.into_values().collect(), native, info })
+    Ok(Recording {
+        path: path.to_path_buf(),
+        episodes,
+        topics: summary.into_values().collect(),
+        native,
+        info,
+    })
 }
 
 struct Streams<'a> {
@@ -212,11 +254,13 @@ fn meta_field<'m>(
     rec: &'m BTreeMap<String, String>,
     key: &str,
 ) -> Result<&'m str, RecordingError> {
-    rec.get(key).map(String::as_str).ok_or_else(|| RecordingError::Metadata {
-        path: path.to_path_buf(),
-        record: META_EPISODE.into(),
-        reason: format!("missing key `{key}`"),
-    })
+    rec.get(key)
+        .map(String::as_str)
+        .ok_or_else(|| RecordingError::Metadata {
+            path: path.to_path_buf(),
+            record: META_EPISODE.into(),
+            reason: format!("missing key `{key}`"),
+        })
 }
 
 fn meta_u64(path: &Path, rec: &BTreeMap<String, String>, key: &str) -> Result<u64, RecordingError> {
@@ -229,21 +273,50 @@ fn meta_u64(path: &Path, rec: &BTreeMap<String, String>, key: &str) -> Result<u6
 }
 
 impl Streams<'_> {
-    fn mismatch(&self, episode: usize, topic: &str, found: usize, expected: String) -> RecordingError {
-        RecordingError::Mismatch { path: self.path.to_path_buf(), episode, topic: topic.to_string(), found, expected }
+    fn mismatch(
+        &self,
+        episode: usize,
+        topic: &str,
+        found: usize,
+        expected: String,
+    ) -> RecordingError {
+        RecordingError::Mismatch {
+            path: self.path.to_path_buf(),
+            episode,
+            topic: topic.to_string(),
+            found,
+            expected,
+        }
     }
 
     fn msg_err(&self, topic: &str, stamp_ns: u64, reason: String) -> RecordingError {
-        RecordingError::Message { path: self.path.to_path_buf(), topic: topic.into(), sequence: 0, log_time_ns: stamp_ns, reason }
+        RecordingError::Message {
+            path: self.path.to_path_buf(),
+            topic: topic.into(),
+            sequence: 0,
+            log_time_ns: stamp_ns,
+            reason,
+        }
     }
 
     /// Puts a joint message's positions in the order of `names`.
-    fn joint_row(&self, topic: &str, stamp: u64, m: &JointState, names: &[String], out: &mut Series) -> Result<(), RecordingError> {
+    fn joint_row(
+        &self,
+        topic: &str,
+        stamp: u64,
+        m: &JointState,
+        names: &[String],
+        out: &mut Series,
+    ) -> Result<(), RecordingError> {
         if m.name.len() != m.position.len() && !m.name.is_empty() {
             return Err(self.msg_err(
                 topic,
                 stamp,
-                format!("{} joint names but {} positions", m.name.len(), m.position.len()),
+                format!(
+                    "{} joint names but {} positions",
+                    m.name.len(),
+                    m.position.len()
+                ),
             ));
         }
         if m.name == names || (m.name.is_empty() && m.position.len() == names.len()) {
@@ -255,7 +328,11 @@ impl Streams<'_> {
             match m.name.iter().position(|x| x == n) {
                 Some(i) => row.push(m.position[i]),
                 None => {
-                    return Err(self.msg_err(topic, stamp, format!("joint `{n}` missing (message has {:?})", m.name)));
+                    return Err(self.msg_err(
+                        topic,
+                        stamp,
+                        format!("joint `{n}` missing (message has {:?})", m.name),
+                    ));
                 }
             }
         }
@@ -264,16 +341,35 @@ impl Streams<'_> {
     }
 
     fn frame(&self, stamp: u64, m: &CompressedImage) -> Result<Frame, RecordingError> {
-        let format = ImageFormat::from_ros(&m.format).or_else(|| ImageFormat::sniff(&m.data)).ok_or_else(|| {
-            self.msg_err(&self.img.topic, stamp, format!("image format `{}`: expected png or jpeg", m.format))
-        })?;
-        Ok(Frame { format, data: m.data.clone() })
+        let format = ImageFormat::from_ros(&m.format)
+            .or_else(|| ImageFormat::sniff(&m.data))
+            .ok_or_else(|| {
+                self.msg_err(
+                    &self.img.topic,
+                    stamp,
+                    format!("image format `{}`: expected png or jpeg", m.format),
+                )
+            })?;
+        Ok(Frame {
+            format,
+            data: m.data.clone(),
+        })
     }
 
-    fn tracks(&self, episode: usize, msgs: &[(u64, &TrackedPoints)]) -> Result<Option<Tracks>, RecordingError> {
-        let Some((_, first)) = msgs.first() else { return Ok(None) };
+    fn tracks(
+        &self,
+        episode: usize,
+        msgs: &[(u64, &TrackedPoints)],
+    ) -> Result<Option<Tracks>, RecordingError> {
+        let Some((_, first)) = msgs.first() else {
+            return Ok(None);
+        };
         let n = first.x_px.len();
-        let mut tr = Tracks { n_points: n, points_px: Vec::with_capacity(n * msgs.len()), visible: Vec::new() };
+        let mut tr = Tracks {
+            n_points: n,
+            points_px: Vec::with_capacity(n * msgs.len()),
+            visible: Vec::new(),
+        };
         for (t, (stamp, m)) in msgs.iter().enumerate() {
             if m.x_px.len() != n || m.y_px.len() != n || m.visible.len() != n {
                 return Err(self.msg_err(
@@ -287,21 +383,32 @@ impl Streams<'_> {
                     ),
                 ));
             }
-            tr.points_px.extend(m.x_px.iter().zip(&m.y_px).map(|(&x, &y)| [x, y]));
+            tr.points_px
+                .extend(m.x_px.iter().zip(&m.y_px).map(|(&x, &y)| [x, y]));
             tr.visible.extend_from_slice(&m.visible);
         }
         Ok(Some(tr))
     }
 
-    fn features(&self, episode: usize, msgs: &[(u64, &FeatureVector)]) -> Result<Option<Series>, RecordingError> {
-        let Some((_, first)) = msgs.first() else { return Ok(None) };
+    fn features(
+        &self,
+        episode: usize,
+        msgs: &[(u64, &FeatureVector)],
+    ) -> Result<Option<Series>, RecordingError> {
+        let Some((_, first)) = msgs.first() else {
+            return Ok(None);
+        };
         let mut s = Series::new(first.data.len());
         for (t, (stamp, m)) in msgs.iter().enumerate() {
             if m.data.len() != s.dim {
                 return Err(self.msg_err(
                     &self.feat.topic,
                     *stamp,
-                    format!("episode {episode} step {t}: expected {} values, found {}", s.dim, m.data.len()),
+                    format!(
+                        "episode {episode} step {t}: expected {} values, found {}",
+                        s.dim,
+                        m.data.len()
+                    ),
                 ));
             }
             s.push(&m.data);
@@ -310,14 +417,19 @@ impl Streams<'_> {
     }
 
     /// An episode we wrote: every stream has exactly one message per step.
-    fn native_episode(&self, index: usize, rec: &BTreeMap<String, String>) -> Result<Episode, RecordingError> {
+    fn native_episode(
+        &self,
+        index: usize,
+        rec: &BTreeMap<String, String>,
+    ) -> Result<Episode, RecordingError> {
         let path = self.path;
         let meta_json = meta_field(path, rec, "meta_json")?;
-        let meta: EpisodeMeta = serde_json::from_str(meta_json).map_err(|e| RecordingError::Metadata {
-            path: path.to_path_buf(),
-            record: META_EPISODE.into(),
-            reason: format!("episode {index}: key `meta_json`: {e}"),
-        })?;
+        let meta: EpisodeMeta =
+            serde_json::from_str(meta_json).map_err(|e| RecordingError::Metadata {
+                path: path.to_path_buf(),
+                record: META_EPISODE.into(),
+                reason: format!("episode {index}: key `meta_json`: {e}"),
+            })?;
         let start = meta_u64(path, rec, "start_ns")?;
         let end = meta_u64(path, rec, "end_ns")?;
         let steps = meta_u64(path, rec, "steps")? as usize;
@@ -325,7 +437,12 @@ impl Streams<'_> {
 
         let qs = self.q.range(start, end);
         if qs.len() != steps {
-            return Err(self.mismatch(index, &self.q.topic, qs.len(), format!("{steps} (one per step)")));
+            return Err(self.mismatch(
+                index,
+                &self.q.topic,
+                qs.len(),
+                format!("{steps} (one per step)"),
+            ));
         }
         let stamps: Vec<u64> = qs.iter().map(|(t, _)| *t).collect();
         let aligned = |topic: &str, got: &[u64], optional: bool| -> Result<bool, RecordingError> {
@@ -333,15 +450,31 @@ impl Streams<'_> {
                 return Ok(false);
             }
             if got.len() != steps {
-                return Err(self.mismatch(index, topic, got.len(), format!("{steps} (one per step)")));
+                return Err(self.mismatch(
+                    index,
+                    topic,
+                    got.len(),
+                    format!("{steps} (one per step)"),
+                ));
             }
             if let Some(i) = got.iter().zip(&stamps).position(|(a, b)| a != b) {
-                return Err(self.msg_err(topic, got[i], format!("episode {index} step {i}: stamp differs from the joint state's {}", stamps[i])));
+                return Err(self.msg_err(
+                    topic,
+                    got[i],
+                    format!(
+                        "episode {index} step {i}: stamp differs from the joint state's {}",
+                        stamps[i]
+                    ),
+                ));
             }
             Ok(true)
         };
         let as_ = self.a.range(start, end);
-        aligned(&self.a.topic, &as_.iter().map(|x| x.0).collect::<Vec<_>>(), false)?;
+        aligned(
+            &self.a.topic,
+            &as_.iter().map(|x| x.0).collect::<Vec<_>>(),
+            false,
+        )?;
         let mut q = Series::new(names.len());
         let mut a = Series::new(names.len());
         for ((t, m), (ta, ma)) in qs.iter().zip(as_) {
@@ -350,15 +483,37 @@ impl Streams<'_> {
         }
         let imgs = self.img.range(start, end);
         let mut frames = Vec::new();
-        if aligned(&self.img.topic, &imgs.iter().map(|x| x.0).collect::<Vec<_>>(), true)? {
+        if aligned(
+            &self.img.topic,
+            &imgs.iter().map(|x| x.0).collect::<Vec<_>>(),
+            true,
+        )? {
             for (t, m) in imgs {
                 frames.push(self.frame(*t, m)?);
             }
         }
-        let trk: Vec<(u64, &TrackedPoints)> = self.trk.range(start, end).iter().map(|(t, m)| (*t, m)).collect();
-        aligned(&self.trk.topic, &trk.iter().map(|x| x.0).collect::<Vec<_>>(), true)?;
-        let feat: Vec<(u64, &FeatureVector)> = self.feat.range(start, end).iter().map(|(t, m)| (*t, m)).collect();
-        aligned(&self.feat.topic, &feat.iter().map(|x| x.0).collect::<Vec<_>>(), true)?;
+        let trk: Vec<(u64, &TrackedPoints)> = self
+            .trk
+            .range(start, end)
+            .iter()
+            .map(|(t, m)| (*t, m))
+            .collect();
+        aligned(
+            &self.trk.topic,
+            &trk.iter().map(|x| x.0).collect::<Vec<_>>(),
+            true,
+        )?;
+        let feat: Vec<(u64, &FeatureVector)> = self
+            .feat
+            .range(start, end)
+            .iter()
+            .map(|(t, m)| (*t, m))
+            .collect();
+        aligned(
+            &self.feat.topic,
+            &feat.iter().map(|x| x.0).collect::<Vec<_>>(),
+            true,
+        )?;
         let ep = Episode {
             meta,
             stamps_ns: stamps,
@@ -368,7 +523,11 @@ impl Streams<'_> {
             tracks: self.tracks(index, &trk)?,
             features: self.features(index, &feat)?,
         };
-        ep.validate().map_err(|source| RecordingError::Invalid { path: path.to_path_buf(), episode: index, source })?;
+        ep.validate().map_err(|source| RecordingError::Invalid {
+            path: path.to_path_buf(),
+            episode: index,
+            source,
+        })?;
         Ok(ep)
     }
 
@@ -404,9 +563,15 @@ impl Streams<'_> {
                 self.joint_row(&self.a.topic, t, m, &names, &mut a)?;
             }
         }
-        let mut diffs: Vec<u64> = clock.windows(2).map(|w| w[1].saturating_sub(w[0])).collect();
+        let mut diffs: Vec<u64> = clock
+            .windows(2)
+            .map(|w| w[1].saturating_sub(w[0]))
+            .collect();
         diffs.sort_unstable();
-        let dt_secs = diffs.get(diffs.len() / 2).map(|&d| d as f64 * 1e-9).unwrap_or(0.0);
+        let dt_secs = diffs
+            .get(diffs.len() / 2)
+            .map(|&d| d as f64 * 1e-9)
+            .unwrap_or(0.0);
         let camera = match self.info.items.first() {
             Some((_, ci)) => Some(CameraSpec {
                 width_px: ci.width,
@@ -432,23 +597,47 @@ impl Streams<'_> {
         let steps = clock.len();
         let trk: Vec<(u64, &TrackedPoints)> = self.trk.items.iter().map(|(t, m)| (*t, m)).collect();
         if !trk.is_empty() && trk.len() != steps {
-            return Err(self.mismatch(0, &self.trk.topic, trk.len(), format!("{steps} (one per step)")));
+            return Err(self.mismatch(
+                0,
+                &self.trk.topic,
+                trk.len(),
+                format!("{steps} (one per step)"),
+            ));
         }
-        let feat: Vec<(u64, &FeatureVector)> = self.feat.items.iter().map(|(t, m)| (*t, m)).collect();
+        let feat: Vec<(u64, &FeatureVector)> =
+            self.feat.items.iter().map(|(t, m)| (*t, m)).collect();
         if !feat.is_empty() && feat.len() != steps {
-            return Err(self.mismatch(0, &self.feat.topic, feat.len(), format!("{steps} (one per step)")));
+            return Err(self.mismatch(
+                0,
+                &self.feat.topic,
+                feat.len(),
+                format!("{steps} (one per step)"),
+            ));
         }
         let task = if cfg.episode.task.is_empty() {
-            path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "unknown".into())
+            path.file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "unknown".into())
         } else {
             cfg.episode.task.clone()
         };
-        let robot = if cfg.episode.robot.is_empty() { "unknown".to_string() } else { cfg.episode.robot.clone() };
+        let robot = if cfg.episode.robot.is_empty() {
+            "unknown".to_string()
+        } else {
+            cfg.episode.robot.clone()
+        };
         let ep = Episode {
             meta: EpisodeMeta {
                 task,
                 robot,
-                joints: names.into_iter().map(|name| JointSpec { name, lower: None, upper: None }).collect(),
+                joints: names
+                    .into_iter()
+                    .map(|name| JointSpec {
+                        name,
+                        lower: None,
+                        upper: None,
+                    })
+                    .collect(),
                 dt_secs,
                 camera,
                 goal: None,
@@ -464,7 +653,11 @@ impl Streams<'_> {
             tracks: self.tracks(0, &trk)?,
             features: self.features(0, &feat)?,
         };
-        ep.validate().map_err(|source| RecordingError::Invalid { path: path.to_path_buf(), episode: 0, source })?;
+        ep.validate().map_err(|source| RecordingError::Invalid {
+            path: path.to_path_buf(),
+            episode: 0,
+            source,
+        })?;
         Ok(ep)
     }
 }

@@ -68,8 +68,10 @@ pub struct ReadConfig {
 impl ReadConfig {
     /// Loads a topic-map TOML file.
     pub fn load(path: &Path) -> Result<Self, super::RecordingError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| super::RecordingError::Io { path: path.to_path_buf(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| super::RecordingError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
         toml::from_str(&text).map_err(|e| super::RecordingError::Config {
             path: path.to_path_buf(),
             reason: e.to_string(),

@@ -11,7 +11,7 @@ use mcap::records::{MessageHeader, Metadata};
 
 use super::episode::{Episode, ImageFormat};
 use super::msgs::*;
-use super::{RecordingError, TopicMap, FORMAT_VERSION, META_EPISODE, META_RECORDING};
+use super::{FORMAT_VERSION, META_EPISODE, META_RECORDING, RecordingError, TopicMap};
 
 /// Frame id of the camera optical frame in the messages we write.
 pub const CAMERA_FRAME: &str = "camera";
@@ -19,9 +19,19 @@ pub const CAMERA_FRAME: &str = "camera";
 pub const BASE_FRAME: &str = "base";
 
 /// Colour of visible tracked points in the annotation overlay (green).
-pub const TRACK_VISIBLE_COLOR: Color = Color { r: 0.1, g: 0.9, b: 0.2, a: 1.0 };
+pub const TRACK_VISIBLE_COLOR: Color = Color {
+    r: 0.1,
+    g: 0.9,
+    b: 0.2,
+    a: 1.0,
+};
 /// Colour of hidden tracked points (grey, half transparent).
-pub const TRACK_HIDDEN_COLOR: Color = Color { r: 0.6, g: 0.6, b: 0.6, a: 0.5 };
+pub const TRACK_HIDDEN_COLOR: Color = Color {
+    r: 0.6,
+    g: 0.6,
+    b: 0.6,
+    a: 0.5,
+};
 
 struct Channels {
     joint_states: u16,
@@ -63,16 +73,35 @@ pub fn write_recording(
     topics: &TopicMap,
     info: &BTreeMap<String, String>,
 ) -> Result<(), RecordingError> {
-    let io_err = |source| RecordingError::Io { path: path.to_path_buf(), source };
+    let io_err = |source| RecordingError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
     let dir = match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => p,
         _ => Path::new("."),
     };
-    let mut tmp = tempfile::Builder::new().prefix(".kubm-").suffix(".mcap.tmp").tempfile_in(dir).map_err(io_err)?;
+    let mut tmp = tempfile::Builder::new()
+        .prefix(".kubm-")
+        .suffix(".mcap.tmp")
+        .tempfile_in(dir)
+        .map_err(io_err)?;
     {
         let mut buffered = std::io::BufWriter::with_capacity(1 << 20, tmp.as_file_mut());
         write_to(&mut buffered, episodes, topics, info, path)?;
         buffered.flush().map_err(io_err)?;
+    }
+    // Temporary files are private (0600); give the recording ordinary permissions,
+    // or those of the file it replaces.
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(path)
+            .map(|m| m.permissions().mode())
+            .unwrap_or(0o644);
+        tmp.as_file()
+            .set_permissions(std::fs::Permissions::from_mode(mode))
+            .map_err(io_err)?;
     }
     tmp.as_file().sync_all().map_err(io_err)?;
     tmp.persist(path).map_err(|e| io_err(e.error))?;
@@ -87,19 +116,28 @@ fn write_to<W: Write + Seek>(
     path: &Path,
 ) -> Result<(), RecordingError> {
     for (i, ep) in episodes.iter().enumerate() {
-        ep.validate().map_err(|e| RecordingError::Invalid { path: path.to_path_buf(), episode: i, source: e })?;
+        ep.validate().map_err(|e| RecordingError::Invalid {
+            path: path.to_path_buf(),
+            episode: i,
+            source: e,
+        })?;
         if i > 0 && episodes[i - 1].stamps_ns.last() >= ep.stamps_ns.first() {
             return Err(RecordingError::Invalid {
                 path: path.to_path_buf(),
                 episode: i,
                 source: super::episode::InvalidEpisode {
                     field: "stamps[0]".into(),
-                    expected: "a time after the previous episode's last step (episodes must not overlap)".into(),
+                    expected:
+                        "a time after the previous episode's last step (episodes must not overlap)"
+                            .into(),
                 },
             });
         }
     }
-    let mcap_err = |source| RecordingError::Mcap { path: path.to_path_buf(), source };
+    let mcap_err = |source| RecordingError::Mcap {
+        path: path.to_path_buf(),
+        source,
+    };
     let opts = mcap::WriteOptions::new()
         .profile("ros2")
         .library(concat!("kubm ", env!("CARGO_PKG_VERSION")))
@@ -108,30 +146,87 @@ fn write_to<W: Write + Seek>(
         .chunk_size(Some(4 << 20));
     let mut w = opts.create(out).map_err(mcap_err)?;
     let ch = Channels {
-        joint_states: add(&mut w, &topics.joint_states, JointState::NAME, JointState::schema_text()).map_err(mcap_err)?,
-        joint_commands: add(&mut w, &topics.joint_commands, JointState::NAME, JointState::schema_text())
-            .map_err(mcap_err)?,
-        image: add(&mut w, &topics.image, CompressedImage::NAME, CompressedImage::schema_text()).map_err(mcap_err)?,
-        camera_info: add(&mut w, &topics.camera_info, CameraInfo::NAME, CameraInfo::schema_text()).map_err(mcap_err)?,
-        tracks: add(&mut w, &topics.tracks, TrackedPoints::NAME, TrackedPoints::schema_text()).map_err(mcap_err)?,
-        annotations: add(&mut w, &topics.annotations, ImageAnnotations::NAME, ImageAnnotations::schema_text())
-            .map_err(mcap_err)?,
-        features: add(&mut w, &topics.features, FeatureVector::NAME, FeatureVector::schema_text()).map_err(mcap_err)?,
-        events: add(&mut w, &topics.events, EpisodeEventMsg::NAME, EpisodeEventMsg::schema_text())
-            .map_err(mcap_err)?,
+        joint_states: add(
+            &mut w,
+            &topics.joint_states,
+            JointState::NAME,
+            JointState::schema_text(),
+        )
+        .map_err(mcap_err)?,
+        joint_commands: add(
+            &mut w,
+            &topics.joint_commands,
+            JointState::NAME,
+            JointState::schema_text(),
+        )
+        .map_err(mcap_err)?,
+        image: add(
+            &mut w,
+            &topics.image,
+            CompressedImage::NAME,
+            CompressedImage::schema_text(),
+        )
+        .map_err(mcap_err)?,
+        camera_info: add(
+            &mut w,
+            &topics.camera_info,
+            CameraInfo::NAME,
+            CameraInfo::schema_text(),
+        )
+        .map_err(mcap_err)?,
+        tracks: add(
+            &mut w,
+            &topics.tracks,
+            TrackedPoints::NAME,
+            TrackedPoints::schema_text(),
+        )
+        .map_err(mcap_err)?,
+        annotations: add(
+            &mut w,
+            &topics.annotations,
+            ImageAnnotations::NAME,
+            ImageAnnotations::schema_text(),
+        )
+        .map_err(mcap_err)?,
+        features: add(
+            &mut w,
+            &topics.features,
+            FeatureVector::NAME,
+            FeatureVector::schema_text(),
+        )
+        .map_err(mcap_err)?,
+        events: add(
+            &mut w,
+            &topics.events,
+            EpisodeEventMsg::NAME,
+            EpisodeEventMsg::schema_text(),
+        )
+        .map_err(mcap_err)?,
     };
 
     let mut rec = info.clone();
     rec.insert("format_version".to_string(), FORMAT_VERSION.to_string());
     rec.insert("episodes".to_string(), episodes.len().to_string());
-    rec.insert("writer".to_string(), concat!("kubm ", env!("CARGO_PKG_VERSION")).to_string());
-    w.write_metadata(&Metadata { name: META_RECORDING.into(), metadata: rec }).map_err(mcap_err)?;
+    rec.insert(
+        "writer".to_string(),
+        concat!("kubm ", env!("CARGO_PKG_VERSION")).to_string(),
+    );
+    w.write_metadata(&Metadata {
+        name: META_RECORDING.into(),
+        metadata: rec,
+    })
+    .map_err(mcap_err)?;
 
     let mut seq = BTreeMap::<u16, u32>::new();
     let mut put = |w: &mut mcap::Writer<W>, channel_id: u16, stamp_ns: u64, data: &[u8]| {
         let s = seq.entry(channel_id).or_insert(0);
         *s += 1;
-        let header = MessageHeader { channel_id, sequence: *s, log_time: stamp_ns, publish_time: stamp_ns };
+        let header = MessageHeader {
+            channel_id,
+            sequence: *s,
+            log_time: stamp_ns,
+            publish_time: stamp_ns,
+        };
         w.write_to_known_channel(&header, data)
     };
 
@@ -150,7 +245,11 @@ fn write_to<W: Write + Seek>(
         m.insert("split".to_string(), ep.meta.split.to_string());
         m.insert("success".to_string(), ep.meta.success.to_string());
         m.insert("meta_json".to_string(), meta_json);
-        w.write_metadata(&Metadata { name: META_EPISODE.into(), metadata: m }).map_err(mcap_err)?;
+        w.write_metadata(&Metadata {
+            name: META_EPISODE.into(),
+            metadata: m,
+        })
+        .map_err(mcap_err)?;
 
         let names: Vec<String> = ep.meta.joints.iter().map(|j| j.name.clone()).collect();
         let camera_info = ep.meta.camera.as_ref().map(|c| CameraInfo {
@@ -161,7 +260,9 @@ fn write_to<W: Write + Seek>(
             d: vec![0.0; 5],
             k: [c.fx_px, 0.0, c.cx_px, 0.0, c.fy_px, c.cy_px, 0.0, 0.0, 1.0],
             r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-            p: [c.fx_px, 0.0, c.cx_px, 0.0, 0.0, c.fy_px, c.cy_px, 0.0, 0.0, 0.0, 1.0, 0.0],
+            p: [
+                c.fx_px, 0.0, c.cx_px, 0.0, 0.0, c.fy_px, c.cy_px, 0.0, 0.0, 0.0, 1.0, 0.0,
+            ],
             ..Default::default()
         });
         for t in 0..ep.len() {
@@ -203,11 +304,20 @@ fn write_to<W: Write + Seek>(
                 let ann = ImageAnnotations {
                     points: vec![PointsAnnotation {
                         stamp_ns: stamp,
-                        points_px: pts.iter().map(|p| [f64::from(p[0]), f64::from(p[1])]).collect(),
+                        points_px: pts
+                            .iter()
+                            .map(|p| [f64::from(p[0]), f64::from(p[1])])
+                            .collect(),
                         outline_color: TRACK_VISIBLE_COLOR,
                         outline_colors: vis
                             .iter()
-                            .map(|&v| if v { TRACK_VISIBLE_COLOR } else { TRACK_HIDDEN_COLOR })
+                            .map(|&v| {
+                                if v {
+                                    TRACK_VISIBLE_COLOR
+                                } else {
+                                    TRACK_HIDDEN_COLOR
+                                }
+                            })
                             .collect(),
                         fill_color: TRACK_VISIBLE_COLOR,
                         thickness: 2.0,

@@ -9,11 +9,12 @@ pub mod tracker;
 pub mod world;
 
 use crate::recording::{
-    CameraSpec, Episode, EpisodeEvent, EpisodeMeta, EventKind, Frame, ImageFormat, JointSpec, Series, Split, Tracks,
+    CameraSpec, Episode, EpisodeEvent, EpisodeMeta, EventKind, Frame, ImageFormat, JointSpec,
+    Series, Split, Tracks,
 };
 use rng::Rng;
-use tasks::{success_now, Expert, TaskInstance, TaskKind, HOME, SUCCESS_STEPS};
-use world::{World, D_Q, JOINT_LIMITS, JOINT_NAMES};
+use tasks::{Expert, HOME, SUCCESS_STEPS, TaskInstance, TaskKind, success_now};
+use world::{D_Q, JOINT_LIMITS, JOINT_NAMES, World};
 
 /// Name recorded as the robot of simulated episodes.
 pub const ROBOT_NAME: &str = "kubm_planar_hand_2f3j";
@@ -38,14 +39,20 @@ pub enum Perturbation {
 impl Perturbation {
     /// Parses `object@STEP`, `goal@STEP`, `blackout@STEP` or `blackout@STEP..END`.
     pub fn parse(s: &str) -> Result<Self, SimError> {
-        let bad = || SimError::Config(format!("perturbation `{s}`: expected object@STEP, goal@STEP or blackout@STEP[..END]"));
+        let bad = || {
+            SimError::Config(format!(
+                "perturbation `{s}`: expected object@STEP, goal@STEP or blackout@STEP[..END]"
+            ))
+        };
         let (kind, at) = s.split_once('@').ok_or_else(bad)?;
         let (from, to) = match at.split_once("..") {
             Some((a, b)) => (a, Some(b)),
             None => (at, None),
         };
         let step: usize = from.parse().map_err(|_| bad())?;
-        let until = to.map(|t| t.parse::<usize>().map_err(|_| bad())).transpose()?;
+        let until = to
+            .map(|t| t.parse::<usize>().map_err(|_| bad()))
+            .transpose()?;
         match (kind, until) {
             ("object", None) => Ok(Perturbation::Object { step }),
             ("goal", None) => Ok(Perturbation::Goal { step }),
@@ -61,7 +68,9 @@ impl Perturbation {
 
     fn step(&self) -> usize {
         match *self {
-            Perturbation::Object { step } | Perturbation::Goal { step } | Perturbation::Blackout { step, .. } => step,
+            Perturbation::Object { step }
+            | Perturbation::Goal { step }
+            | Perturbation::Blackout { step, .. } => step,
         }
     }
 }
@@ -109,23 +118,39 @@ impl SimConfig {
             return bad(format!("steps: expected at least 2, found {}", self.steps));
         }
         if !(64..=1024).contains(&self.image_px) {
-            return bad(format!("image size: expected 64 to 1024 pixels, found {}", self.image_px));
+            return bad(format!(
+                "image size: expected 64 to 1024 pixels, found {}",
+                self.image_px
+            ));
         }
         if !(0.0..=1.0).contains(&self.test_fraction) {
-            return bad(format!("test fraction: expected 0 to 1, found {}", self.test_fraction));
+            return bad(format!(
+                "test fraction: expected 0 to 1, found {}",
+                self.test_fraction
+            ));
         }
         if self.n_points == 0 {
             return bad("points: expected at least 1".into());
         }
         if !(self.noise_px.is_finite() && self.noise_px >= 0.0) {
-            return bad(format!("tracker noise: expected a non-negative number, found {}", self.noise_px));
+            return bad(format!(
+                "tracker noise: expected a non-negative number, found {}",
+                self.noise_px
+            ));
         }
         for p in &self.perturbations {
             if p.step() >= self.steps {
-                return bad(format!("perturbation at step {}: episodes have {} steps", p.step(), self.steps));
+                return bad(format!(
+                    "perturbation at step {}: episodes have {} steps",
+                    p.step(),
+                    self.steps
+                ));
             }
             if matches!(p, Perturbation::Goal { .. }) && !self.task.goal_conditioned() {
-                return bad(format!("goal perturbation: task `{}` has no goal", self.task.name()));
+                return bad(format!(
+                    "goal perturbation: task `{}` has no goal",
+                    self.task.name()
+                ));
             }
         }
         Ok(())
@@ -148,7 +173,11 @@ pub enum SimError {
     #[error("simulator config: {0}")]
     Config(String),
     #[error("episode {episode}: cannot encode frame {step}: {reason}")]
-    Encode { episode: usize, step: usize, reason: String },
+    Encode {
+        episode: usize,
+        step: usize,
+        reason: String,
+    },
 }
 
 /// The joint list of the simulated hand.
@@ -156,16 +185,32 @@ pub fn joint_specs() -> Vec<JointSpec> {
     JOINT_NAMES
         .iter()
         .zip(JOINT_LIMITS.iter())
-        .map(|(n, &(lo, hi))| JointSpec { name: (*n).to_string(), lower: Some(lo), upper: Some(hi) })
+        .map(|(n, &(lo, hi))| JointSpec {
+            name: (*n).to_string(),
+            lower: Some(lo),
+            upper: Some(hi),
+        })
         .collect()
 }
 
 /// Random offset of an object perturbation, per task.
 fn object_offset(task: TaskKind, rng: &mut Rng) -> (f64, f64, f64) {
     match task {
-        TaskKind::Relocate => (rng.sign() * rng.uniform(0.03, 0.06), rng.uniform(-0.03, 0.03), 0.0),
-        TaskKind::Reorient => (rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), rng.sign() * rng.uniform(0.3, 0.6)),
-        TaskKind::Open => (rng.sign() * rng.uniform(0.02, 0.04), rng.uniform(-0.01, 0.02), 0.0),
+        TaskKind::Relocate => (
+            rng.sign() * rng.uniform(0.03, 0.06),
+            rng.uniform(-0.03, 0.03),
+            0.0,
+        ),
+        TaskKind::Reorient => (
+            rng.uniform(-0.02, 0.02),
+            rng.uniform(-0.02, 0.02),
+            rng.sign() * rng.uniform(0.3, 0.6),
+        ),
+        TaskKind::Open => (
+            rng.sign() * rng.uniform(0.02, 0.04),
+            rng.uniform(-0.01, 0.02),
+            0.0,
+        ),
     }
 }
 
@@ -176,7 +221,10 @@ fn moved_goal(task: TaskKind, world: &World, rng: &mut Rng) -> Option<Vec<f64>> 
         TaskKind::Relocate => {
             let dist = rng.uniform(0.06, 0.12);
             let bearing = rng.uniform(-40f64.to_radians(), 40f64.to_radians());
-            Some(vec![p.x_m - dist * bearing.sin(), p.y_m + dist * bearing.cos()])
+            Some(vec![
+                p.x_m - dist * bearing.sin(),
+                p.y_m + dist * bearing.cos(),
+            ])
         }
         TaskKind::Reorient => {
             let delta = rng.sign() * rng.uniform(30f64.to_radians(), 65f64.to_radians());
@@ -194,7 +242,12 @@ pub fn generate_episode(cfg: &SimConfig, index: usize) -> Result<Episode, SimErr
     let cam: CameraSpec = camera::default_camera(cfg.image_px);
     let mut world = World::new(inst.shape, inst.object, &HOME);
     let mut expert = Expert::new(cfg.task);
-    let mut tracker = tracker::Tracker::new(inst.shape, cfg.n_points, cfg.noise_px, Rng::derive(cfg.seed ^ 0x7472_6B, index as u64));
+    let mut tracker = tracker::Tracker::new(
+        inst.shape,
+        cfg.n_points,
+        cfg.noise_px,
+        Rng::derive(cfg.seed ^ 0x0074_726B, index as u64),
+    );
     let mut goal = inst.goal.clone();
 
     let start = cfg.episode_start_ns(index);
@@ -203,7 +256,11 @@ pub fn generate_episode(cfg: &SimConfig, index: usize) -> Result<Episode, SimErr
     let mut q = Series::new(D_Q);
     let mut a = Series::new(D_Q);
     let mut frames = Vec::with_capacity(if cfg.render { cfg.steps } else { 0 });
-    let mut tracks = Tracks { n_points: cfg.n_points, points_px: Vec::new(), visible: Vec::new() };
+    let mut tracks = Tracks {
+        n_points: cfg.n_points,
+        points_px: Vec::new(),
+        visible: Vec::new(),
+    };
     let mut events = Vec::new();
     let mut success_steps = 0;
 
@@ -214,7 +271,14 @@ pub fn generate_episode(cfg: &SimConfig, index: usize) -> Result<Episode, SimErr
                     let (dx, dy, dth) = object_offset(cfg.task, &mut perturb_rng);
                     world.move_object(dx, dy, dth);
                     expert.regrasp();
-                    events.push(EpisodeEvent { step: t, kind: EventKind::ObjectMoved { dx_m: dx, dy_m: dy, dtheta_rad: dth } });
+                    events.push(EpisodeEvent {
+                        step: t,
+                        kind: EventKind::ObjectMoved {
+                            dx_m: dx,
+                            dy_m: dy,
+                            dtheta_rad: dth,
+                        },
+                    });
                 }
                 Perturbation::Goal { .. } => {
                     if let Some(g) = moved_goal(cfg.task, &world, &mut perturb_rng) {
@@ -222,11 +286,17 @@ pub fn generate_episode(cfg: &SimConfig, index: usize) -> Result<Episode, SimErr
                         if cfg.task == TaskKind::Relocate {
                             expert.regrasp();
                         }
-                        events.push(EpisodeEvent { step: t, kind: EventKind::GoalMoved { goal: g } });
+                        events.push(EpisodeEvent {
+                            step: t,
+                            kind: EventKind::GoalMoved { goal: g },
+                        });
                     }
                 }
                 Perturbation::Blackout { until, .. } => {
-                    events.push(EpisodeEvent { step: t, kind: EventKind::Blackout { until_step: until } });
+                    events.push(EpisodeEvent {
+                        step: t,
+                        kind: EventKind::Blackout { until_step: until },
+                    });
                 }
             }
         }
@@ -241,9 +311,17 @@ pub fn generate_episode(cfg: &SimConfig, index: usize) -> Result<Episode, SimErr
         tracks.visible.extend_from_slice(&vis);
         if cfg.render {
             let rgb = camera::render(&cam, &world, &inst, goal.as_deref(), blackout);
-            let png = camera::encode_png(&rgb, cam.width_px, cam.height_px)
-                .map_err(|e| SimError::Encode { episode: index, step: t, reason: e.to_string() })?;
-            frames.push(Frame { format: ImageFormat::Png, data: png });
+            let png = camera::encode_png(&rgb, cam.width_px, cam.height_px).map_err(|e| {
+                SimError::Encode {
+                    episode: index,
+                    step: t,
+                    reason: e.to_string(),
+                }
+            })?;
+            frames.push(Frame {
+                format: ImageFormat::Png,
+                data: png,
+            });
         }
         let cmd = expert.act(&world, goal.as_deref());
         a.push(&cmd);
@@ -254,7 +332,11 @@ pub fn generate_episode(cfg: &SimConfig, index: usize) -> Result<Episode, SimErr
         }
     }
 
-    let split = if index >= cfg.episodes - cfg.test_episodes().min(cfg.episodes) { Split::Test } else { Split::Train };
+    let split = if index >= cfg.episodes - cfg.test_episodes().min(cfg.episodes) {
+        Split::Test
+    } else {
+        Split::Train
+    };
     Ok(Episode {
         meta: EpisodeMeta {
             task: cfg.task.name().into(),
@@ -278,7 +360,10 @@ pub fn generate_episode(cfg: &SimConfig, index: usize) -> Result<Episode, SimErr
 }
 
 /// Generates every episode of `cfg`, calling `progress` after each one.
-pub fn generate(cfg: &SimConfig, mut progress: impl FnMut(usize)) -> Result<Vec<Episode>, SimError> {
+pub fn generate(
+    cfg: &SimConfig,
+    mut progress: impl FnMut(usize),
+) -> Result<Vec<Episode>, SimError> {
     cfg.validate()?;
     let mut out = Vec::with_capacity(cfg.episodes);
     for i in 0..cfg.episodes {

@@ -88,11 +88,23 @@ impl TaskInstance {
         match kind {
             TaskKind::Relocate => {
                 let radius_m = rng.uniform(0.018, 0.024);
-                let object = Pose2::new(rng.uniform(-0.08, 0.08), rng.uniform(-0.04, 0.04), rng.uniform(-PI, PI));
+                let object = Pose2::new(
+                    rng.uniform(-0.08, 0.08),
+                    rng.uniform(-0.04, 0.04),
+                    rng.uniform(-PI, PI),
+                );
                 let dist = rng.uniform(0.06, 0.12);
                 let bearing = rng.uniform(-40f64.to_radians(), 40f64.to_radians());
-                let goal = vec![object.x_m - dist * bearing.sin(), object.y_m + dist * bearing.cos()];
-                Self { kind, shape: ObjectShape::Disc { radius_m }, object, goal: Some(goal) }
+                let goal = vec![
+                    object.x_m - dist * bearing.sin(),
+                    object.y_m + dist * bearing.cos(),
+                ];
+                Self {
+                    kind,
+                    shape: ObjectShape::Disc { radius_m },
+                    object,
+                    goal: Some(goal),
+                }
             }
             TaskKind::Reorient => {
                 let half_len_m = rng.uniform(0.04, 0.055);
@@ -100,12 +112,28 @@ impl TaskInstance {
                 let object = Pose2::new(rng.uniform(-0.05, 0.05), rng.uniform(-0.02, 0.04), angle);
                 let delta = rng.sign() * rng.uniform(30f64.to_radians(), 65f64.to_radians());
                 let goal = vec![wrap_half_turn(angle + delta)];
-                Self { kind, shape: ObjectShape::Bar { half_len_m, half_width_m: 0.009 }, object, goal: Some(goal) }
+                Self {
+                    kind,
+                    shape: ObjectShape::Bar {
+                        half_len_m,
+                        half_width_m: 0.009,
+                    },
+                    object,
+                    goal: Some(goal),
+                }
             }
             TaskKind::Open => {
                 let half_len_m = rng.uniform(0.065, 0.085);
                 let object = Pose2::new(rng.uniform(-0.14, -0.08), rng.uniform(-0.02, 0.05), 0.0);
-                Self { kind, shape: ObjectShape::Door { half_len_m, half_width_m: 0.008 }, object, goal: None }
+                Self {
+                    kind,
+                    shape: ObjectShape::Door {
+                        half_len_m,
+                        half_width_m: 0.008,
+                    },
+                    object,
+                    goal: None,
+                }
             }
         }
     }
@@ -126,8 +154,12 @@ pub fn axis_angle_diff(a: f64, b: f64) -> f64 {
 pub fn success_now(kind: TaskKind, world: &World, goal: Option<&[f64]>) -> bool {
     let p = world.object_pose();
     match (kind, goal) {
-        (TaskKind::Relocate, Some(g)) => ((p.x_m - g[0]).powi(2) + (p.y_m - g[1]).powi(2)).sqrt() < RELOCATE_TOL_M,
-        (TaskKind::Reorient, Some(g)) => axis_angle_diff(p.theta_rad, g[0]).abs() < REORIENT_TOL_RAD,
+        (TaskKind::Relocate, Some(g)) => {
+            ((p.x_m - g[0]).powi(2) + (p.y_m - g[1]).powi(2)).sqrt() < RELOCATE_TOL_M
+        }
+        (TaskKind::Reorient, Some(g)) => {
+            axis_angle_diff(p.theta_rad, g[0]).abs() < REORIENT_TOL_RAD
+        }
         (TaskKind::Open, _) => door_angle(world) > OPEN_ANGLE_RAD,
         _ => false,
     }
@@ -150,11 +182,16 @@ fn approach(cur: [f64; 3], target: [f64; 3], max_lin: f64, max_ang: f64) -> [f64
 }
 
 fn lerp3(a: [f64; 3], b: [f64; 3], t: f64) -> [f64; 3] {
-    [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t]
+    [
+        a[0] + (b[0] - a[0]) * t,
+        a[1] + (b[1] - a[1]) * t,
+        a[2] + (b[2] - a[2]) * t,
+    ]
 }
 
 fn close_to(a: [f64; 3], b: [f64; 3], lin: f64, ang: f64) -> bool {
-    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt() < lin && wrap_angle(a[2] - b[2]).abs() < ang
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt() < lin
+        && wrap_angle(a[2] - b[2]).abs() < ang
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -232,12 +269,21 @@ impl Expert {
                     // Hold the end that lets the hand face away from its home (forward).
                     self.bar_side = if p.theta_rad.sin() >= 0.0 { 1.0 } else { -1.0 };
                 }
-                let u = [self.bar_side * p.theta_rad.cos(), self.bar_side * p.theta_rad.sin()];
+                let u = [
+                    self.bar_side * p.theta_rad.cos(),
+                    self.bar_side * p.theta_rad.sin(),
+                ];
                 let off = half_len_m + PALM_HALF[1] + 0.012;
                 let yaw = (-u[0]).atan2(u[1]);
                 ([p.x_m - u[0] * off, p.y_m - u[1] * off, yaw], u)
             }
-            (TaskKind::Open, ObjectShape::Door { half_len_m, half_width_m }) => {
+            (
+                TaskKind::Open,
+                ObjectShape::Door {
+                    half_len_m,
+                    half_width_m,
+                },
+            ) => {
                 let hinge = world.hinge_pose().unwrap_or_default();
                 let phi = door_angle(world) + hinge.theta_rad;
                 let rho = 1.5 * half_len_m;
@@ -269,11 +315,19 @@ impl Expert {
         match self.phase {
             Phase::PreGrasp => {
                 let standoff = 0.11;
-                let pre = [grasp[0] - dir[0] * standoff, grasp[1] - dir[1] * standoff, grasp[2]];
+                let pre = [
+                    grasp[0] - dir[0] * standoff,
+                    grasp[1] - dir[1] * standoff,
+                    grasp[2],
+                ];
                 self.base_cmd = approach(self.base_cmd, pre, MAX_LIN_STEP_M, MAX_ANG_STEP_RAD);
                 // Travel with the fingers straight; open them once at the stand-off.
                 let near = close_to(self.base_cmd, pre, 0.02, 0.2);
-                let fingers = if near { approach_fingers } else { FINGERS_TRAVEL };
+                let fingers = if near {
+                    approach_fingers
+                } else {
+                    FINGERS_TRAVEL
+                };
                 self.fingers_cmd = approach_finger(self.fingers_cmd, fingers, 0.15);
                 if close_to(self.base_cmd, pre, 1e-4, 1e-3)
                     && close_to(q_base(world), pre, 0.006, 0.06)
@@ -283,11 +337,17 @@ impl Expert {
                 }
             }
             Phase::Approach => {
-                self.base_cmd = approach(self.base_cmd, grasp, 0.6 * MAX_LIN_STEP_M, MAX_ANG_STEP_RAD);
-                if close_to(self.base_cmd, grasp, 1e-4, 1e-3) && close_to(q_base(world), grasp, 0.005, 0.06)
+                self.base_cmd =
+                    approach(self.base_cmd, grasp, 0.6 * MAX_LIN_STEP_M, MAX_ANG_STEP_RAD);
+                if close_to(self.base_cmd, grasp, 1e-4, 1e-3)
+                    && close_to(q_base(world), grasp, 0.005, 0.06)
                     || self.steps_in_phase > 25
                 {
-                    self.set_phase(if self.kind == TaskKind::Open { Phase::Act } else { Phase::Close { step: 0 } });
+                    self.set_phase(if self.kind == TaskKind::Open {
+                        Phase::Act
+                    } else {
+                        Phase::Close { step: 0 }
+                    });
                 }
             }
             Phase::Close { step } => {

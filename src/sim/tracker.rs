@@ -17,9 +17,17 @@ pub fn sample_object_points(shape: ObjectShape, n: usize, rng: &mut Rng) -> Vec<
                 let a = rng.uniform(0.0, std::f64::consts::TAU);
                 [r * a.cos(), r * a.sin()]
             }
-            ObjectShape::Bar { half_len_m, half_width_m } | ObjectShape::Door { half_len_m, half_width_m } => {
-                [rng.uniform(-half_len_m, half_len_m) * 0.97, rng.uniform(-half_width_m, half_width_m) * 0.9]
+            ObjectShape::Bar {
+                half_len_m,
+                half_width_m,
             }
+            | ObjectShape::Door {
+                half_len_m,
+                half_width_m,
+            } => [
+                rng.uniform(-half_len_m, half_len_m) * 0.97,
+                rng.uniform(-half_width_m, half_width_m) * 0.9,
+            ],
         })
         .collect()
 }
@@ -36,12 +44,22 @@ pub struct Tracker {
 impl Tracker {
     pub fn new(shape: ObjectShape, n_points: usize, noise_px: f64, mut rng: Rng) -> Self {
         let local_points = sample_object_points(shape, n_points, &mut rng);
-        Self { local_points, noise_px, rng, last_px: vec![[0.0, 0.0]; n_points] }
+        Self {
+            local_points,
+            noise_px,
+            rng,
+            last_px: vec![[0.0, 0.0]; n_points],
+        }
     }
 
     /// Observes the points now. During a blackout the tracker reports nothing:
     /// every point is not visible and keeps its last reported position.
-    pub fn observe(&mut self, world: &World, cam: &CameraSpec, blackout: bool) -> (Vec<[f32; 2]>, Vec<bool>) {
+    pub fn observe(
+        &mut self,
+        world: &World,
+        cam: &CameraSpec,
+        blackout: bool,
+    ) -> (Vec<[f32; 2]>, Vec<bool>) {
         let n = self.local_points.len();
         if blackout {
             return (self.last_px.clone(), vec![false; n]);
@@ -55,7 +73,8 @@ impl Tracker {
             let px = project(cam, pw);
             let u = px[0] + self.noise_px * self.rng.normal();
             let v = px[1] + self.noise_px * self.rng.normal();
-            let inside = u >= 0.0 && v >= 0.0 && u < f64::from(cam.width_px) && v < f64::from(cam.height_px);
+            let inside =
+                u >= 0.0 && v >= 0.0 && u < f64::from(cam.width_px) && v < f64::from(cam.height_px);
             let covered = hand.iter().any(|h| h.covers(pw));
             pts.push([u as f32, v as f32]);
             vis.push(inside && !covered);

@@ -10,8 +10,10 @@ use rapier2d::prelude::*;
 /// Joint order of the hand: base x, base y, base yaw, then two fingers of three
 /// joints each, proximal to distal. Finger angles are positive when flexing
 /// towards the palm's centre line.
-pub const JOINT_NAMES: [&str; 9] =
-    ["base_x", "base_y", "base_yaw", "left_j1", "left_j2", "left_j3", "right_j1", "right_j2", "right_j3"];
+pub const JOINT_NAMES: [&str; 9] = [
+    "base_x", "base_y", "base_yaw", "left_j1", "left_j2", "left_j3", "right_j1", "right_j2",
+    "right_j3",
+];
 /// Position limits, in the order of [`JOINT_NAMES`] (metres and radians).
 pub const JOINT_LIMITS: [(f64, f64); 9] = [
     (-0.25, 0.25),
@@ -58,12 +60,19 @@ pub struct Pose2 {
 
 impl Pose2 {
     pub fn new(x_m: f64, y_m: f64, theta_rad: f64) -> Self {
-        Self { x_m, y_m, theta_rad }
+        Self {
+            x_m,
+            y_m,
+            theta_rad,
+        }
     }
     /// Maps a point from this pose's local frame into the world.
     pub fn apply(&self, p: [f64; 2]) -> [f64; 2] {
         let (s, c) = self.theta_rad.sin_cos();
-        [self.x_m + c * p[0] - s * p[1], self.y_m + s * p[0] + c * p[1]]
+        [
+            self.x_m + c * p[0] - s * p[1],
+            self.y_m + s * p[0] + c * p[1],
+        ]
     }
     /// Maps a world point into this pose's local frame.
     pub fn inverse_apply(&self, p: [f64; 2]) -> [f64; 2] {
@@ -79,18 +88,30 @@ pub enum HandPart {
     /// The palm: a box with these half extents at this pose.
     Palm { pose: Pose2, half: [f64; 2] },
     /// A finger link: a capsule between two world points.
-    Link { a: [f64; 2], b: [f64; 2], radius_m: f64 },
+    Link {
+        a: [f64; 2],
+        b: [f64; 2],
+        radius_m: f64,
+    },
 }
 
+/// How far the hand's visible body reaches past its contact shape, metres. The
+/// contact shapes are the cross-section at the object's height; seen from above,
+/// fingers and palm are wider (finger pads curl over the object's top), so they
+/// hide points this close to them. The camera draws the hand this wide too.
+pub const VISUAL_MARGIN_M: f64 = 0.006;
+
 impl HandPart {
-    /// True if the world point lies under this part (seen from above).
+    /// True if the world point lies under this part's visible body (seen from above).
     pub fn covers(&self, p: [f64; 2]) -> bool {
         match *self {
             HandPart::Palm { pose, half } => {
                 let l = pose.inverse_apply(p);
-                l[0].abs() <= half[0] && l[1].abs() <= half[1]
+                l[0].abs() <= half[0] + VISUAL_MARGIN_M && l[1].abs() <= half[1] + VISUAL_MARGIN_M
             }
-            HandPart::Link { a, b, radius_m } => segment_distance(p, a, b) <= radius_m,
+            HandPart::Link { a, b, radius_m } => {
+                segment_distance(p, a, b) <= radius_m + VISUAL_MARGIN_M
+            }
         }
     }
 }
@@ -99,7 +120,11 @@ fn segment_distance(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
     let ab = [b[0] - a[0], b[1] - a[1]];
     let ap = [p[0] - a[0], p[1] - a[1]];
     let len2 = ab[0] * ab[0] + ab[1] * ab[1];
-    let t = if len2 > 0.0 { ((ap[0] * ab[0] + ap[1] * ab[1]) / len2).clamp(0.0, 1.0) } else { 0.0 };
+    let t = if len2 > 0.0 {
+        ((ap[0] * ab[0] + ap[1] * ab[1]) / len2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     let d = [ap[0] - t * ab[0], ap[1] - t * ab[1]];
     (d[0] * d[0] + d[1] * d[1]).sqrt()
 }
@@ -107,7 +132,11 @@ fn segment_distance(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
 /// Wraps an angle to (-pi, pi].
 pub fn wrap_angle(a: f64) -> f64 {
     let t = a.rem_euclid(std::f64::consts::TAU);
-    if t > std::f64::consts::PI { t - std::f64::consts::TAU } else { t }
+    if t > std::f64::consts::PI {
+        t - std::f64::consts::TAU
+    } else {
+        t
+    }
 }
 
 const HAND_GROUP: Group = Group::GROUP_1;
@@ -161,7 +190,8 @@ impl World {
             .density(400.0)
             .friction(0.6)
             .collision_groups(hand_groups());
-        pw.colliders.insert_with_parent(palm_collider, palm, &mut pw.bodies);
+        pw.colliders
+            .insert_with_parent(palm_collider, palm, &mut pw.bodies);
 
         // Fingers start straight; the controller then drives them to `home`.
         let mut links = [[palm; 3]; 2];
@@ -187,7 +217,11 @@ impl World {
                 pw.colliders.insert_with_parent(col, body, &mut pw.bodies);
                 let (lo, hi) = JOINT_LIMITS[3 + 3 * f + l];
                 let sign = finger_sign(f);
-                let limits = if sign > 0.0 { [lo as f32, hi as f32] } else { [-hi as f32, -lo as f32] };
+                let limits = if sign > 0.0 {
+                    [lo as f32, hi as f32]
+                } else {
+                    [-hi as f32, -lo as f32]
+                };
                 let joint = RevoluteJointBuilder::new()
                     .local_anchor1(v(parent_anchor))
                     .local_anchor2(v([0.0, -len / 2.0]))
@@ -218,7 +252,10 @@ impl World {
                 pw.colliders.insert_with_parent(c, b, &mut pw.bodies);
                 (b, None)
             }
-            ObjectShape::Bar { half_len_m, half_width_m } => {
+            ObjectShape::Bar {
+                half_len_m,
+                half_width_m,
+            } => {
                 let b = pw.bodies.insert(
                     RigidBodyBuilder::dynamic()
                         .translation(v([object.x_m, object.y_m]))
@@ -234,9 +271,14 @@ impl World {
                 pw.colliders.insert_with_parent(c, b, &mut pw.bodies);
                 (b, None)
             }
-            ObjectShape::Door { half_len_m, half_width_m } => {
+            ObjectShape::Door {
+                half_len_m,
+                half_width_m,
+            } => {
                 let hinge_body = pw.bodies.insert(
-                    RigidBodyBuilder::fixed().translation(v([object.x_m, object.y_m])).rotation(object.theta_rad as f32),
+                    RigidBodyBuilder::fixed()
+                        .translation(v([object.x_m, object.y_m]))
+                        .rotation(object.theta_rad as f32),
                 );
                 let center = object.apply([half_len_m, 0.0]);
                 let b = pw.bodies.insert(
@@ -260,7 +302,16 @@ impl World {
             }
         };
 
-        let mut world = Self { pw, palm, links, finger_joints, object: object_body, hinge, shape, target: *home };
+        let mut world = Self {
+            pw,
+            palm,
+            links,
+            finger_joints,
+            object: object_body,
+            hinge,
+            shape,
+            target: *home,
+        };
         world.set_targets(home);
         for _ in 0..40 {
             world.physics_step();
@@ -280,8 +331,13 @@ impl World {
         for f in 0..2 {
             for l in 0..3 {
                 let t = (finger_sign(f) * self.target[3 + 3 * f + l]) as f32;
-                if let Some(j) = self.pw.impulse_joints.get_mut(self.finger_joints[f][l], true) {
-                    j.data.set_motor_position(JointAxis::AngX, t, FINGER_KP, FINGER_KD);
+                if let Some(j) = self
+                    .pw
+                    .impulse_joints
+                    .get_mut(self.finger_joints[f][l], true)
+                {
+                    j.data
+                        .set_motor_position(JointAxis::AngX, t, FINGER_KP, FINGER_KD);
                 }
             }
         }
@@ -319,7 +375,11 @@ impl World {
     fn body_pose(&self, h: RigidBodyHandle) -> Pose2 {
         let b = &self.pw.bodies[h];
         let t = b.translation();
-        Pose2::new(f64::from(t.x), f64::from(t.y), f64::from(b.rotation().angle()))
+        Pose2::new(
+            f64::from(t.x),
+            f64::from(t.y),
+            f64::from(b.rotation().angle()),
+        )
     }
 
     /// Measured joint positions.
@@ -352,14 +412,20 @@ impl World {
 
     /// The hand's parts in world coordinates.
     pub fn hand_parts(&self) -> [HandPart; 7] {
-        let palm = HandPart::Palm { pose: self.body_pose(self.palm), half: PALM_HALF };
+        let palm = HandPart::Palm {
+            pose: self.body_pose(self.palm),
+            half: PALM_HALF,
+        };
         let mut out = [palm; 7];
         for f in 0..2 {
             for l in 0..3 {
                 let pose = self.body_pose(self.links[f][l]);
                 let h = LINK_LEN[l] / 2.0;
-                out[1 + 3 * f + l] =
-                    HandPart::Link { a: pose.apply([0.0, -h]), b: pose.apply([0.0, h]), radius_m: LINK_RADIUS };
+                out[1 + 3 * f + l] = HandPart::Link {
+                    a: pose.apply([0.0, -h]),
+                    b: pose.apply([0.0, h]),
+                    radius_m: LINK_RADIUS,
+                };
             }
         }
         out
@@ -372,8 +438,13 @@ impl World {
         let pivot = self.hinge_pose().unwrap_or_else(|| self.object_pose());
         for h in moved {
             let p = self.body_pose(h);
-            let rel = Pose2::new(0.0, 0.0, dtheta_rad).apply([p.x_m - pivot.x_m, p.y_m - pivot.y_m]);
-            let np = Pose2::new(pivot.x_m + rel[0] + dx_m, pivot.y_m + rel[1] + dy_m, p.theta_rad + dtheta_rad);
+            let rel =
+                Pose2::new(0.0, 0.0, dtheta_rad).apply([p.x_m - pivot.x_m, p.y_m - pivot.y_m]);
+            let np = Pose2::new(
+                pivot.x_m + rel[0] + dx_m,
+                pivot.y_m + rel[1] + dy_m,
+                p.theta_rad + dtheta_rad,
+            );
             let b = &mut self.pw.bodies[h];
             b.set_position(Pose::new(v([np.x_m, np.y_m]), np.theta_rad as f32), true);
             b.set_linvel(Vector::ZERO, true);

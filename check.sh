@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Installs what the tests need, then runs every check: formatting, clippy with
+# warnings as errors, and all tests (unit, integration, and the interoperability
+# checks against the official Python MCAP reader and writer).
+set -euo pipefail
+cd "$(dirname "$0")"
+
+# Builds are shared between runs through a target folder outside the clone;
+# set CARGO_TARGET_DIR to build somewhere else (an empty folder builds from scratch).
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/kubm/target}"
+export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
+
+echo "== python packages for the interop tests"
+python3 -m pip install --quiet --disable-pip-version-check --root-user-action=ignore -r tests/interop/requirements.txt
+
+echo "== rustfmt and clippy"
+rustup component add rustfmt clippy >/dev/null 2>&1 || true
+cargo fmt --all -- --check
+cargo clippy --release --all-targets --locked -- -D warnings
+
+echo "== tests"
+cargo test --release --locked

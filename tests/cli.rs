@@ -1,0 +1,348 @@
+//! The `kubm` command line, run as a user would: generate, summarise, import
+//! tracks, and fail clearly on bad input.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn kubm(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_kubm"))
+        .args(args)
+        .output()
+        .expect("runs kubm")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = kubm(args);
+    assert!(
+        out.status.success(),
+        "kubm {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn fails(args: &[&str]) -> String {
+    let out = kubm(args);
+    assert!(!out.status.success(), "kubm {args:?} should fail");
+    let err = String::from_utf8(out.stderr).unwrap();
+    assert!(!err.contains("panicked"), "kubm {args:?} panicked: {err}");
+    err
+}
+
+fn npy(shape: &[usize], descr: &str, body: Vec<u8>) -> Vec<u8> {
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    let shape_s = if shape.len() == 1 {
+        format!("({},)", dims[0])
+    } else {
+        format!("({})", dims.join(", "))
+    };
+    let mut header =
+        format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_s}, }}");
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut out = b"\x93NUMPY\x01\x00".to_vec();
+    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    out.extend(body);
+    out
+}
+
+fn tracks_npy(t: usize, n: usize) -> Vec<u8> {
+    let body = (0..t * n * 2)
+        .flat_map(|i| (10.0 + (i % 97) as f32 * 0.5).to_le_bytes())
+        .collect();
+    npy(&[1, t, n, 2], "<f4", body)
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn generate_then_info() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("open.mcap");
+    let msg = ok(&[
+        "sim",
+        "generate",
+        "--task",
+        "open",
+        "--episodes",
+        "3",
+        "--steps",
+        "40",
+        "--test-fraction",
+        "0.34",
+        "--image-size",
+        "96",
+        "--out",
+        s(&out),
+    ]);
+    assert!(msg.contains("wrote 3 episodes of open"), "{msg}");
+    let info = ok(&["info", s(&out), "--episodes"]);
+    for needle in [
+        "episodes: 3",
+        "steps: 120",
+        "task open: 3 episodes (2 train, 1 test)",
+        "base_yaw",
+        "right_j3",
+        "camera: 96x96 px",
+        "/kubm/joint_commands",
+        "sensor_msgs/msg/CompressedImage",
+        "kubm_msgs/msg/TrackedPoints",
+        "made by: kubm sim generate --task open --episodes 3",
+    ] {
+        assert!(info.contains(needle), "`{needle}` missing from:\n{info}");
+    }
+    assert!(
+        ok(&[
+            "--quiet",
+            "sim",
+            "generate",
+            "--task",
+            "relocate",
+            "--episodes",
+            "1",
+            "--steps",
+            "5",
+            "--out",
+            s(&out)
+        ])
+        .is_empty()
+    );
+}
+
+#[test]
+fn bad_input_fails_with_a_clear_message() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("missing.mcap");
+    let err = fails(&["info", s(&missing)]);
+    assert!(err.contains("missing.mcap"), "{err}");
+
+    let junk = dir.path().join("junk.mcap");
+    std::fs::write(&junk, b"this is not an mcap file at all").unwrap();
+    let err = fails(&["info", s(&junk)]);
+    assert!(err.contains("junk.mcap") && err.contains("MCAP"), "{err}");
+
+    let err = fails(&["sim", "generate", "--task", "juggle", "--out", s(&junk)]);
+    assert!(err.contains("juggle") && err.contains("relocate"), "{err}");
+    let err = fails(&[
+        "sim",
+        "generate",
+        "--task",
+        "open",
+        "--perturb",
+        "goal@3",
+        "--out",
+        s(&junk),
+    ]);
+    assert!(err.contains("no goal"), "{err}");
+    // Nothing was written over the junk file.
+    assert_eq!(
+        std::fs::read(&junk).unwrap(),
+        b"this is not an mcap file at all"
+    );
+}
+
+#[test]
+fn import_tracks_attaches_and_checks_shapes() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("rec.mcap");
+    ok(&[
+        "sim",
+        "generate",
+        "--task",
+        "reorient",
+        "--episodes",
+        "2",
+        "--steps",
+        "12",
+        "--image-size",
+        "64",
+        "--out",
+        s(&rec),
+    ]);
+
+    let tracks = dir.path().join("tracks.npy");
+    std::fs::write(&tracks, tracks_npy(12, 32)).unwrap();
+    let vis = dir.path().join("visibility.npy");
+    std::fs::write(
+        &vis,
+        npy(
+            &[12, 32],
+            "|b1",
+            (0..12 * 32).map(|i| u8::from(i % 3 != 0)).collect(),
+        ),
+    )
+    .unwrap();
+    let out = dir.path().join("out.mcap");
+    let msg = ok(&[
+        "import-tracks",
+        "--recording",
+        s(&rec),
+        "--episode",
+        "1",
+        "--tracks",
+        s(&tracks),
+        "--visibility",
+        s(&vis),
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        msg.contains("attached 32 points x 12 steps to episode 1"),
+        "{msg}"
+    );
+    let info = ok(&["info", s(&out), "--episodes"]);
+    let lines: Vec<&str> = info.lines().filter(|l| l.contains("reorient  ")).collect();
+    assert_eq!(lines.len(), 2, "{info}");
+    assert!(
+        lines[0].trim_end().ends_with("256"),
+        "episode 0 keeps its 256 points: {}",
+        lines[0]
+    );
+    assert!(
+        lines[1].contains(" 32"),
+        "episode 1 has the imported 32 points: {}",
+        lines[1]
+    );
+
+    // Wrong number of steps.
+    let short = dir.path().join("short.npy");
+    std::fs::write(&short, tracks_npy(11, 32)).unwrap();
+    let err = fails(&[
+        "import-tracks",
+        "--recording",
+        s(&rec),
+        "--tracks",
+        s(&short),
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        err.contains("short.npy") && err.contains("11 steps") && err.contains("12 steps"),
+        "{err}"
+    );
+    // Wrong shape.
+    let bad = dir.path().join("bad.npy");
+    std::fs::write(&bad, npy(&[12, 32, 3], "<f4", vec![0; 12 * 32 * 3 * 4])).unwrap();
+    let err = fails(&[
+        "import-tracks",
+        "--recording",
+        s(&rec),
+        "--tracks",
+        s(&bad),
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        err.contains("bad.npy") && err.contains("[T, N, 2]") && err.contains("[12, 32, 3]"),
+        "{err}"
+    );
+    // Visibility that does not match.
+    let err = fails(&[
+        "import-tracks",
+        "--recording",
+        s(&rec),
+        "--tracks",
+        s(&tracks),
+        "--visibility",
+        s(&short),
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        err.contains("short.npy") && err.contains("visibility"),
+        "{err}"
+    );
+    // NaN in the tracks.
+    let mut body: Vec<u8> = (0..12 * 32 * 2)
+        .flat_map(|_| 1.0f32.to_le_bytes())
+        .collect();
+    body[40..44].copy_from_slice(&f32::NAN.to_le_bytes());
+    let nan = dir.path().join("nan.npy");
+    std::fs::write(&nan, npy(&[12, 32, 2], "<f4", body)).unwrap();
+    let err = fails(&[
+        "import-tracks",
+        "--recording",
+        s(&rec),
+        "--tracks",
+        s(&nan),
+        "--out",
+        s(&out),
+    ]);
+    assert!(err.contains("nan.npy") && err.contains("finite"), "{err}");
+    // Episode out of range.
+    let err = fails(&[
+        "import-tracks",
+        "--recording",
+        s(&rec),
+        "--episode",
+        "7",
+        "--tracks",
+        s(&tracks),
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        err.contains("--episode 7") && err.contains("2 episodes"),
+        "{err}"
+    );
+}
+
+#[test]
+fn help_has_examples() {
+    for cmd in [
+        &["sim", "generate", "--help"][..],
+        &["info", "--help"],
+        &["import-tracks", "--help"],
+    ] {
+        let h = ok(cmd);
+        assert!(h.contains("Examples:"), "{cmd:?}: {h}");
+    }
+}
+
+fn samples() -> Vec<PathBuf> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings");
+    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .collect();
+    v.sort();
+    v
+}
+
+/// The committed samples record the command that made them; running it again
+/// must give the same bytes.
+#[test]
+fn committed_samples_regenerate_byte_for_byte() {
+    let files = samples();
+    assert_eq!(files.len(), 3, "one sample per task in recordings/");
+    let dir = tempfile::tempdir().unwrap();
+    for f in files {
+        let rec = kubm::recording::read_recording(&f, &Default::default()).unwrap();
+        let cmd = rec
+            .info
+            .get("generator")
+            .expect("generator recorded")
+            .clone();
+        let args: Vec<&str> = cmd.split_whitespace().collect();
+        assert_eq!(&args[..3], ["kubm", "sim", "generate"]);
+        let out = dir.path().join(f.file_name().unwrap());
+        let mut full: Vec<&str> = args[1..].to_vec();
+        full.extend(["--quiet", "--out", s(&out)]);
+        ok(&full);
+        let a = std::fs::read(&f).unwrap();
+        let b = std::fs::read(&out).unwrap();
+        assert!(
+            a == b,
+            "{} does not regenerate byte for byte ({} vs {} bytes)",
+            f.display(),
+            a.len(),
+            b.len()
+        );
+    }
+}

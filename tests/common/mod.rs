@@ -1,0 +1,89 @@
+//! Helpers shared by the integration tests.
+#![allow(dead_code)]
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use kubm::recording::{Episode, Series};
+use kubm::sim::{self, SimConfig, tasks::TaskKind};
+
+/// A few short simulated episodes with frames and tracks.
+pub fn small_episodes(task: TaskKind, n: usize, steps: usize) -> Vec<Episode> {
+    let mut cfg = SimConfig::new(task);
+    cfg.episodes = n;
+    cfg.steps = steps;
+    cfg.image_px = 64;
+    cfg.n_points = 16;
+    cfg.test_fraction = 0.5;
+    sim::generate(&cfg, |_| {}).expect("sim generates")
+}
+
+/// Adds a deterministic external feature stream to an episode.
+pub fn with_features(mut ep: Episode, dim: usize) -> Episode {
+    let mut f = Series::new(dim);
+    for t in 0..ep.len() {
+        let row: Vec<f64> = (0..dim)
+            .map(|k| (t * dim + k) as f64 * 0.25 - 3.0)
+            .collect();
+        f.push(&row);
+    }
+    ep.features = Some(f);
+    ep
+}
+
+/// Copies an MCAP file message by message through `edit`, which may change or
+/// drop messages (return None). Schemas, channels and metadata are kept.
+pub fn rewrite(
+    input: &[u8],
+    mut edit: impl FnMut(&str, u32, Vec<u8>) -> Option<Vec<u8>>,
+) -> Vec<u8> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    {
+        let mut w = mcap::WriteOptions::new()
+            .profile("ros2")
+            .create(&mut out)
+            .unwrap();
+        for rec in mcap::read::LinearReader::new(input).unwrap() {
+            if let mcap::records::Record::Metadata(m) = rec.unwrap() {
+                w.write_metadata(&m).unwrap();
+            }
+        }
+        let mut ids: BTreeMap<String, u16> = BTreeMap::new();
+        for msg in mcap::MessageStream::new(input).unwrap() {
+            let msg = msg.unwrap();
+            let ch = &msg.channel;
+            let id = match ids.get(&ch.topic) {
+                Some(&id) => id,
+                None => {
+                    let s = ch.schema.as_ref().unwrap();
+                    let sid = w.add_schema(&s.name, &s.encoding, &s.data).unwrap();
+                    let id = w
+                        .add_channel(sid, &ch.topic, &ch.message_encoding, &ch.metadata)
+                        .unwrap();
+                    ids.insert(ch.topic.clone(), id);
+                    id
+                }
+            };
+            if let Some(data) = edit(&ch.topic, msg.sequence, msg.data.into_owned()) {
+                let header = mcap::records::MessageHeader {
+                    channel_id: id,
+                    sequence: msg.sequence,
+                    log_time: msg.log_time,
+                    publish_time: msg.publish_time,
+                };
+                w.write_to_known_channel(&header, &data).unwrap();
+            }
+        }
+        w.finish().unwrap();
+    }
+    out.into_inner()
+}
+
+pub fn files_in(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    v.sort();
+    v
+}

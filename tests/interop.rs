@@ -1,0 +1,190 @@
+//! Interoperability with the official Python MCAP stack (`mcap` and
+//! `mcap-ros2-support`): it decodes every message we write, and we read a bag
+//! it writes. `./check.sh` installs the Python packages
+//! (tests/interop/requirements.txt).
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::Command;
+
+use kubm::recording::{ReadConfig, TopicMap, read_recording, write_recording};
+use kubm::sim::tasks::TaskKind;
+
+fn python(script: &str, arg: &Path) -> String {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/interop")
+        .join(script);
+    let out = Command::new("python3")
+        .arg(&script)
+        .arg(arg)
+        .output()
+        .expect("python3 runs (install with ./check.sh or pip install -r tests/interop/requirements.txt)");
+    assert!(
+        out.status.success(),
+        "{} failed (are `mcap` and `mcap-ros2-support` installed? ./check.sh installs them):\n{}",
+        script.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+#[test]
+fn python_reader_decodes_every_message_we_write() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("kubm.mcap");
+    let eps = common::small_episodes(TaskKind::Relocate, 2, 10);
+    let eps: Vec<_> = eps
+        .into_iter()
+        .map(|e| common::with_features(e, 4))
+        .collect();
+    write_recording(&path, &eps, &TopicMap::default(), &BTreeMap::new()).unwrap();
+
+    let out = python("read_kubm.py", &path);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["profile"], "ros2");
+    for topic in [
+        "/kubm/joint_states",
+        "/kubm/joint_commands",
+        "/kubm/camera/image/compressed",
+        "/kubm/camera/camera_info",
+        "/kubm/camera/tracks",
+        "/kubm/camera/annotations",
+        "/kubm/features",
+    ] {
+        assert_eq!(v["counts"][topic], 20, "{topic}: {out}");
+    }
+    assert_eq!(v["message_count"], 140);
+    assert_eq!(
+        v["schemas"]["/kubm/camera/annotations"],
+        "foxglove_msgs/msg/ImageAnnotations"
+    );
+    let js = &v["first"]["/kubm/joint_states"];
+    let names: Vec<&str> = js["name"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n.as_str().unwrap())
+        .collect();
+    assert_eq!(names, kubm::sim::world::JOINT_NAMES);
+    let pos: Vec<f64> = js["position"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    assert_eq!(pos, eps[0].q.row(0));
+    let cmd: Vec<f64> = v["first"]["/kubm/joint_commands"]["position"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    assert_eq!(cmd, eps[0].a.row(0));
+    let tr = &v["first"]["/kubm/camera/tracks"];
+    assert_eq!(tr["n"], 16);
+    let x0 = tr["x_px"][0].as_f64().unwrap();
+    assert_eq!(x0 as f32, eps[0].tracks.as_ref().unwrap().points_px[0][0]);
+    assert_eq!(v["first"]["/kubm/camera/image/compressed"]["png"], true);
+    assert_eq!(v["first"]["/kubm/camera/camera_info"]["width"], 64);
+    assert_eq!(v["first"]["/kubm/camera/annotations"]["points"], 16);
+    assert_eq!(v["first"]["/kubm/camera/annotations"]["type"], 1);
+    let meta: Vec<&str> = v["metadata"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m.as_str().unwrap())
+        .collect();
+    assert_eq!(meta, ["kubm.recording", "kubm.episode", "kubm.episode"]);
+}
+
+#[test]
+fn we_read_a_bag_written_by_the_python_stack() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("robot_bag.mcap");
+    python("write_bag.py", &path);
+    let cfg_path = dir.path().join("topics.toml");
+    std::fs::write(
+        &cfg_path,
+        r#"
+[topics]
+joint_states = "/robot/joint_states"
+joint_commands = "/robot/joint_commands"
+image = "/cam/color/image/compressed"
+camera_info = "/cam/color/camera_info"
+
+[episode]
+task = "pour"
+robot = "arm3"
+split = "test"
+"#,
+    )
+    .unwrap();
+    let cfg = ReadConfig::load(&cfg_path).unwrap();
+    let rec = read_recording(&path, &cfg).unwrap();
+    assert!(!rec.native);
+    assert_eq!(rec.episodes.len(), 1);
+    let e = &rec.episodes[0];
+    assert_eq!(e.meta.task, "pour");
+    assert_eq!(e.meta.robot, "arm3");
+    assert_eq!(e.meta.split, kubm::recording::Split::Test);
+    // Steps follow the 10 Hz camera; joints (50 Hz) are sampled at the frame times.
+    assert_eq!(e.len(), 12);
+    assert!((e.meta.dt_secs - 0.1).abs() < 1e-9);
+    let names: Vec<&str> = e.meta.joints.iter().map(|j| j.name.as_str()).collect();
+    assert_eq!(names, ["shoulder", "elbow", "wrist"]);
+    for k in 0..12 {
+        let i = 5 * k; // joint message at the frame's stamp
+        assert_eq!(e.q.row(k), [0.01 * i as f64, -0.02 * i as f64, 0.5]);
+        // Commands were published in another joint order; we reorder by name.
+        assert_eq!(e.a.row(k), [0.01 * i as f64 + 0.005, -0.02 * i as f64, 0.5]);
+    }
+    let cam = e.meta.camera.as_ref().unwrap();
+    assert_eq!(
+        (cam.width_px, cam.height_px, cam.fx_px, cam.cy_px),
+        (32, 24, 40.0, 12.0)
+    );
+    let img = e.frames[3].decode_rgb().unwrap();
+    assert_eq!((img.width(), img.height()), (32, 24));
+    assert_eq!(img.get_pixel(5, 5).0, [30, 30, 30]);
+
+    // Without the topic map, the missing topic is named.
+    let err = read_recording(&path, &ReadConfig::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("robot_bag.mcap") && err.contains("/kubm/joint_states"),
+        "{err}"
+    );
+}
+
+#[test]
+fn numpy_point_tracks_import() {
+    let dir = tempfile::tempdir().unwrap();
+    let npz = dir.path().join("cotracker.npz");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/interop/make_tracks.py");
+    let out = Command::new("python3")
+        .arg(&script)
+        .arg(&npz)
+        .args(["8", "24"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let tracks = kubm::recording::tracks::load_point_tracks(&npz, None).unwrap();
+    assert_eq!((tracks.steps(), tracks.n_points), (8, 24));
+    // make_tracks.py: x = 10 + t + k, y = 20 + 2t; visible unless (t + k) % 5 == 0.
+    for t in 0..8 {
+        for k in 0..24 {
+            assert_eq!(
+                tracks.points_at(t)[k],
+                [(10 + t + k) as f32, (20 + 2 * t) as f32]
+            );
+            assert_eq!(tracks.visible_at(t)[k], (t + k) % 5 != 0);
+        }
+    }
+}
