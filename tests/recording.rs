@@ -348,3 +348,48 @@ fn episode_validation_names_fields() {
     e.a.dim = 3;
     assert_eq!(e.validate().unwrap_err().field, "a");
 }
+
+#[test]
+fn same_named_type_with_another_layout_is_refused() {
+    let eps = common::small_episodes(TaskKind::Relocate, 1, 4);
+    let good = encode_recording(&eps, &TopicMap::default(), &no_info()).unwrap();
+    // Rewrite the file with a JointState schema whose effort field is float32.
+    let mut out = std::io::Cursor::new(Vec::new());
+    {
+        let mut w = mcap::WriteOptions::new().create(&mut out).unwrap();
+        let mut ids = BTreeMap::new();
+        for msg in mcap::MessageStream::new(&good).unwrap() {
+            let msg = msg.unwrap();
+            let ch = &msg.channel;
+            let id = *ids.entry(ch.topic.clone()).or_insert_with(|| {
+                let s = ch.schema.as_ref().unwrap();
+                let text = String::from_utf8_lossy(&s.data)
+                    .replace("float64[] effort", "float32[] effort");
+                let sid = w.add_schema(&s.name, &s.encoding, text.as_bytes()).unwrap();
+                w.add_channel(sid, &ch.topic, "cdr", &BTreeMap::new())
+                    .unwrap()
+            });
+            let h = mcap::records::MessageHeader {
+                channel_id: id,
+                sequence: msg.sequence,
+                log_time: msg.log_time,
+                publish_time: msg.log_time,
+            };
+            w.write_to_known_channel(&h, &msg.data).unwrap();
+        }
+        w.finish().unwrap();
+    }
+    let e = read(out.get_ref()).unwrap_err();
+    let msg = e.to_string();
+    assert!(matches!(e, RecordingError::Schema { .. }), "{msg}");
+    assert!(
+        msg.contains("float32[] effort") && msg.contains("/kubm/joint_"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn an_empty_recording_is_refused() {
+    let e = encode_recording(&[], &TopicMap::default(), &no_info()).unwrap_err();
+    assert!(e.to_string().contains("no episodes"), "{e}");
+}

@@ -6,6 +6,7 @@ mod episode;
 pub mod msgs;
 pub mod npy;
 mod reader;
+mod schema;
 mod topics;
 pub mod tracks;
 mod writer;

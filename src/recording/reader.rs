@@ -82,7 +82,12 @@ fn short_schema(name: &str) -> String {
     name.replace("/msg/", "/")
 }
 
-fn check_schema(path: &Path, ch: &mcap::Channel<'_>, expected: &str) -> Result<(), RecordingError> {
+fn check_schema(
+    path: &Path,
+    ch: &mcap::Channel<'_>,
+    expected: &str,
+    expected_text: &str,
+) -> Result<(), RecordingError> {
     let found = ch.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
     let enc = ch
         .schema
@@ -100,7 +105,17 @@ fn check_schema(path: &Path, ch: &mcap::Channel<'_>, expected: &str) -> Result<(
             expected: format!("{expected} (ros2msg, messages cdr)"),
         });
     }
-    Ok(())
+    let text = ch
+        .schema
+        .as_ref()
+        .map(|s| String::from_utf8_lossy(&s.data).into_owned())
+        .unwrap_or_default();
+    super::schema::check_layout(&text, expected_text).map_err(|why| RecordingError::Schema {
+        path: path.to_path_buf(),
+        topic: ch.topic.clone(),
+        found: format!("{found} whose definition differs: {why}"),
+        expected: format!("the standard {expected} definition"),
+    })
 }
 
 fn stamp_or(header_ns: u64, log_time: u64) -> u64 {
@@ -170,7 +185,7 @@ pub fn read_recording_bytes(
         macro_rules! take {
             ($stream:ident, $ty:ty) => {{
                 if checked.insert(ch.id, ()).is_none() {
-                    check_schema(path, ch, <$ty>::NAME)?;
+                    check_schema(path, ch, <$ty>::NAME, &<$ty>::schema_text())?;
                 }
                 let m = <$ty>::decode(&msg.data).map_err(|e| bad(e.to_string()))?;
                 $stream

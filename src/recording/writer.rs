@@ -115,6 +115,13 @@ fn write_to<W: Write + Seek>(
     info: &BTreeMap<String, String>,
     path: &Path,
 ) -> Result<(), RecordingError> {
+    if episodes.is_empty() {
+        return Err(RecordingError::Encode {
+            path: path.to_path_buf(),
+            what: "the recording".into(),
+            reason: "no episodes to write".into(),
+        });
+    }
     for (i, ep) in episodes.iter().enumerate() {
         ep.validate().map_err(|e| RecordingError::Invalid {
             path: path.to_path_buf(),

@@ -114,6 +114,9 @@ impl SimConfig {
 
     pub fn validate(&self) -> Result<(), SimError> {
         let bad = |m: String| Err(SimError::Config(m));
+        if self.episodes == 0 {
+            return bad("episodes: expected at least 1".into());
+        }
         if self.steps < 2 {
             return bad(format!("steps: expected at least 2, found {}", self.steps));
         }
