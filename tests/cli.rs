@@ -30,23 +30,7 @@ fn fails(args: &[&str]) -> String {
 }
 
 fn npy(shape: &[usize], descr: &str, body: Vec<u8>) -> Vec<u8> {
-    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let shape_s = if shape.len() == 1 {
-        format!("({},)", dims[0])
-    } else {
-        format!("({})", dims.join(", "))
-    };
-    let mut header =
-        format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_s}, }}");
-    while (10 + header.len() + 1) % 64 != 0 {
-        header.push(' ');
-    }
-    header.push('\n');
-    let mut out = b"\x93NUMPY\x01\x00".to_vec();
-    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-    out.extend_from_slice(header.as_bytes());
-    out.extend(body);
-    out
+    kubm::recording::npy::encode_npy(descr, shape, &body)
 }
 
 fn tracks_npy(t: usize, n: usize) -> Vec<u8> {

@@ -200,34 +200,31 @@ pub fn npz_members(bytes: &[u8]) -> Vec<String> {
         .unwrap_or_default()
 }
 
+/// Encodes a `.npy` (format 1.0, C order) from raw little-endian element bytes,
+/// e.g. to hand tracks to NumPy or to build test inputs.
+pub fn encode_npy(descr: &str, shape: &[usize], body: &[u8]) -> Vec<u8> {
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    let shape_s = match dims.len() {
+        1 => format!("({},)", dims[0]),
+        _ => format!("({})", dims.join(", ")),
+    };
+    let mut header =
+        format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_s}, }}");
+    // Pad so the data starts on a 64-byte boundary, as NumPy does.
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut out = b"\x93NUMPY\x01\x00".to_vec();
+    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    out.extend_from_slice(body);
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    pub(crate) fn npy_bytes(descr: &str, shape: &[usize], body: &[u8]) -> Vec<u8> {
-        let shape_s = match shape.len() {
-            1 => format!("({},)", shape[0]),
-            _ => format!(
-                "({})",
-                shape
-                    .iter()
-                    .map(|d| d.to_string())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            ),
-        };
-        let mut header =
-            format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_s}, }}");
-        while (10 + header.len() + 1) % 64 != 0 {
-            header.push(' ');
-        }
-        header.push('\n');
-        let mut out = b"\x93NUMPY\x01\x00".to_vec();
-        out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-        out.extend_from_slice(header.as_bytes());
-        out.extend_from_slice(body);
-        out
-    }
 
     #[test]
     fn parses_f4_array() {
@@ -235,16 +232,16 @@ mod tests {
             .iter()
             .flat_map(|x| x.to_le_bytes())
             .collect();
-        let a = parse_npy(&npy_bytes("<f4", &[1, 3, 2], &body)).unwrap();
+        let a = parse_npy(&encode_npy("<f4", &[1, 3, 2], &body)).unwrap();
         assert_eq!(a.shape, vec![1, 3, 2]);
         assert_eq!(a.data, vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
     }
 
     #[test]
     fn rejects_short_body_and_bad_dtype() {
-        let e = parse_npy(&npy_bytes("<f4", &[2, 2], &[0; 12])).unwrap_err();
+        let e = parse_npy(&encode_npy("<f4", &[2, 2], &[0; 12])).unwrap_err();
         assert_eq!(e.what, "data");
-        let e = parse_npy(&npy_bytes(">f4", &[1], &[0; 4])).unwrap_err();
+        let e = parse_npy(&encode_npy(">f4", &[1], &[0; 4])).unwrap_err();
         assert_eq!(e.what, "descr");
         assert!(parse_npy(b"not numpy").is_err());
     }

@@ -237,39 +237,15 @@ impl World {
 
         let (object_body, hinge) = match shape {
             ObjectShape::Disc { radius_m } => {
-                let b = pw.bodies.insert(
-                    RigidBodyBuilder::dynamic()
-                        .translation(v([object.x_m, object.y_m]))
-                        .rotation(object.theta_rad as f32)
-                        .linear_damping(5.0)
-                        .angular_damping(5.0)
-                        .can_sleep(false),
-                );
-                let c = ColliderBuilder::ball(radius_m as f32)
-                    .density(30.0)
-                    .friction(0.8)
-                    .collision_groups(object_groups());
-                pw.colliders.insert_with_parent(c, b, &mut pw.bodies);
-                (b, None)
+                let collider = ColliderBuilder::ball(radius_m as f32);
+                (table_object(&mut pw, object, collider), None)
             }
             ObjectShape::Bar {
                 half_len_m,
                 half_width_m,
             } => {
-                let b = pw.bodies.insert(
-                    RigidBodyBuilder::dynamic()
-                        .translation(v([object.x_m, object.y_m]))
-                        .rotation(object.theta_rad as f32)
-                        .linear_damping(5.0)
-                        .angular_damping(5.0)
-                        .can_sleep(false),
-                );
-                let c = ColliderBuilder::cuboid(half_len_m as f32, half_width_m as f32)
-                    .density(30.0)
-                    .friction(0.8)
-                    .collision_groups(object_groups());
-                pw.colliders.insert_with_parent(c, b, &mut pw.bodies);
-                (b, None)
+                let collider = ColliderBuilder::cuboid(half_len_m as f32, half_width_m as f32);
+                (table_object(&mut pw, object, collider), None)
             }
             ObjectShape::Door {
                 half_len_m,
@@ -451,6 +427,24 @@ impl World {
             b.set_angvel(0.0, true);
         }
     }
+}
+
+/// A free object sliding on the table: table friction is damping.
+fn table_object(pw: &mut PhysicsWorld, pose: Pose2, collider: ColliderBuilder) -> RigidBodyHandle {
+    let b = pw.bodies.insert(
+        RigidBodyBuilder::dynamic()
+            .translation(v([pose.x_m, pose.y_m]))
+            .rotation(pose.theta_rad as f32)
+            .linear_damping(5.0)
+            .angular_damping(5.0)
+            .can_sleep(false),
+    );
+    let c = collider
+        .density(30.0)
+        .friction(0.8)
+        .collision_groups(object_groups());
+    pw.colliders.insert_with_parent(c, b, &mut pw.bodies);
+    b
 }
 
 fn finger_sign(f: usize) -> f64 {
