@@ -393,3 +393,38 @@ fn an_empty_recording_is_refused() {
     let e = encode_recording(&[], &TopicMap::default(), &no_info()).unwrap_err();
     assert!(e.to_string().contains("no episodes"), "{e}");
 }
+
+/// Found by fuzzing: a chunk header that declares an absurd uncompressed size
+/// made the MCAP reader try to allocate it.
+#[test]
+fn absurd_chunk_size_is_an_error_not_an_abort() {
+    let eps = common::small_episodes(TaskKind::Relocate, 1, 4);
+    let mut bytes = encode_recording(&eps, &TopicMap::default(), &no_info()).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    // Chunk record: opcode (1) + length (8) + start (8) + end (8) + uncompressed_size (8).
+    let at = summary.chunk_indexes[0].chunk_start_offset as usize + 1 + 8 + 8 + 8;
+    bytes[at..at + 8].copy_from_slice(&0x2f6d_6163_2f00_0009u64.to_le_bytes());
+    let e = read(&bytes).unwrap_err();
+    let msg = e.to_string();
+    assert!(matches!(e, RecordingError::Corrupt { .. }), "{msg}");
+    assert!(
+        msg.contains("declares") && msg.contains("test.mcap"),
+        "{msg}"
+    );
+}
+
+/// Inputs the fuzzer once crashed on must now give clean errors.
+#[test]
+fn fuzz_regressions_give_errors() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/regressions");
+    let mut n = 0;
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let p = entry.unwrap().path();
+        if p.extension().is_some_and(|e| e == "mcap") {
+            let bytes = std::fs::read(&p).unwrap();
+            assert!(read(&bytes).is_err(), "{}", p.display());
+            n += 1;
+        }
+    }
+    assert!(n > 0);
+}

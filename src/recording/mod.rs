@@ -45,6 +45,8 @@ pub enum RecordingError {
         path: PathBuf,
         source: mcap::McapError,
     },
+    #[error("{}: corrupt MCAP file: {reason}", path.display())]
+    Corrupt { path: PathBuf, reason: String },
     #[error("{}: bad topic map: {reason}", path.display())]
     Config { path: PathBuf, reason: String },
     #[error("{}: topic `{topic}`: schema is `{found}`, expected {expected}", path.display())]

@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use mcap::read::Options;
+use mcap::sans_io::{LinearReaderOptions, MessageReadEvent, MessageReader};
 
 use super::episode::*;
 use super::msgs::*;
@@ -29,6 +29,37 @@ pub struct Recording {
     pub native: bool,
     /// The `kubm.recording` metadata record (writer, format version, generator config).
     pub info: BTreeMap<String, String>,
+}
+
+/// Largest decompressed chunk we accept (256 MiB); writers use a few MiB.
+pub const MAX_CHUNK_BYTES: u64 = 256 << 20;
+
+/// Messages in file order, like `mcap::MessageStream` but with every record's
+/// length bounded (so a corrupt length inside a chunk cannot make the reader
+/// allocate it) and chunk CRCs checked.
+fn bounded_messages(
+    bytes: &[u8],
+) -> impl Iterator<Item = mcap::McapResult<mcap::Message<'static>>> + '_ {
+    let options = LinearReaderOptions::default()
+        .with_record_length_limit(MAX_CHUNK_BYTES as usize)
+        .with_validate_chunk_crcs(true);
+    let mut reader = MessageReader::new_with_options(options);
+    let mut rest = bytes;
+    std::iter::from_fn(move || {
+        while let Some(event) = reader.next_event() {
+            match event {
+                Ok(MessageReadEvent::ReadRequest(need)) => {
+                    let n = need.min(rest.len());
+                    reader.insert(n).copy_from_slice(&rest[..n]);
+                    reader.notify_read(n);
+                    rest = &rest[n..];
+                }
+                Ok(MessageReadEvent::Message(m)) => return Some(Ok(m)),
+                Err(e) => return Some(Err(e)),
+            }
+        }
+        None
+    })
 }
 
 /// Reads a recording from disk.
@@ -138,12 +169,28 @@ pub fn read_recording_bytes(
     let mut episode_records = Vec::new();
     let mut info = BTreeMap::new();
     for rec in mcap::read::LinearReader::new(bytes).map_err(mcap_err)? {
-        if let mcap::records::Record::Metadata(m) = rec.map_err(mcap_err)? {
-            if m.name == META_EPISODE {
-                episode_records.push(m.metadata);
-            } else if m.name == META_RECORDING {
-                info = m.metadata;
+        match rec.map_err(mcap_err)? {
+            mcap::records::Record::Metadata(m) => {
+                if m.name == META_EPISODE {
+                    episode_records.push(m.metadata);
+                } else if m.name == META_RECORDING {
+                    info = m.metadata;
+                }
             }
+            // The mcap reader allocates a chunk's declared size before decompressing it.
+            mcap::records::Record::Chunk { header, data } => {
+                if header.uncompressed_size > MAX_CHUNK_BYTES {
+                    return Err(RecordingError::Corrupt {
+                        path: path.to_path_buf(),
+                        reason: format!(
+                            "a chunk ({} bytes compressed) declares {} bytes uncompressed; at most {MAX_CHUNK_BYTES} are read",
+                            data.len(),
+                            header.uncompressed_size
+                        ),
+                    });
+                }
+            }
+            _ => {}
         }
     }
 
@@ -157,9 +204,7 @@ pub fn read_recording_bytes(
     let mut summary: BTreeMap<String, TopicSummary> = BTreeMap::new();
     let mut checked: BTreeMap<u16, ()> = BTreeMap::new();
 
-    let stream = mcap::MessageStream::new_with_options(bytes, Options::ValidateChunkCrcs.into())
-        .map_err(mcap_err)?;
-    for msg in stream {
+    for msg in bounded_messages(bytes) {
         let msg = msg.map_err(mcap_err)?;
         let ch = &msg.channel;
         let entry = summary
