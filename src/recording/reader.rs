@@ -178,17 +178,17 @@ pub fn read_recording_bytes(
                 }
             }
             // The mcap reader allocates a chunk's declared size before decompressing it.
-            mcap::records::Record::Chunk { header, data } => {
-                if header.uncompressed_size > MAX_CHUNK_BYTES {
-                    return Err(RecordingError::Corrupt {
-                        path: path.to_path_buf(),
-                        reason: format!(
-                            "a chunk ({} bytes compressed) declares {} bytes uncompressed; at most {MAX_CHUNK_BYTES} are read",
-                            data.len(),
-                            header.uncompressed_size
-                        ),
-                    });
-                }
+            mcap::records::Record::Chunk { header, data }
+                if header.uncompressed_size > MAX_CHUNK_BYTES =>
+            {
+                return Err(RecordingError::Corrupt {
+                    path: path.to_path_buf(),
+                    reason: format!(
+                        "a chunk ({} bytes compressed) declares {} bytes uncompressed; at most {MAX_CHUNK_BYTES} are read",
+                        data.len(),
+                        header.uncompressed_size
+                    ),
+                });
             }
             _ => {}
         }
