@@ -2,7 +2,11 @@
 //!
 //! The modules follow the data: recordings -> features -> model -> plan ->
 //! monitor -> { view, export, bridge }. A module depends only on modules to
-//! its left.
+//! its left; `sim` produces recordings, `rng` serves everyone.
 
+pub mod features;
+pub mod model;
+pub mod plan;
 pub mod recording;
+pub mod rng;
 pub mod sim;

@@ -39,6 +39,18 @@ enum Command {
                       kubm import-tracks --recording bag.mcap --topic-map topics.toml --episode 0 \\\n      --tracks tracks.npy --visibility visibility.npy --out bag_tracked.mcap"
     )]
     ImportTracks(ImportArgs),
+    /// Train the flow autoencoder and a K-UBM on the train split of recordings.
+    #[command(
+        after_help = "Examples:\n  kubm train --data relocate.mcap --out models/relocate\n  \
+                            kubm train --config train.toml --data a.mcap b.mcap --out models/ab --epochs 50 --seed 3"
+    )]
+    Train(TrainArgs),
+    /// Roll a trained model out from an episode's initial state and print or write the plan.
+    #[command(
+        after_help = "Examples:\n  kubm plan --model models/relocate --episode relocate.mcap:45\n  \
+                            kubm plan --model models/relocate --episode relocate.mcap:0 --horizon 200 --out plan.csv"
+    )]
+    Plan(PlanArgs),
 }
 
 #[derive(Subcommand)]
@@ -133,6 +145,57 @@ struct ImportArgs {
     out: PathBuf,
 }
 
+#[derive(Args)]
+struct TrainArgs {
+    /// Training config (TOML); paper defaults without one.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Recordings to learn from: train-split episodes train, test-split episodes validate.
+    #[arg(long, required = true, num_args = 1..)]
+    data: Vec<PathBuf>,
+    /// Model folder to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Topic map (TOML) for bags recorded with other topic names.
+    #[arg(long)]
+    topic_map: Option<PathBuf>,
+    /// K-UBM epochs (overrides the config).
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Flow autoencoder epochs (overrides the config).
+    #[arg(long)]
+    ae_epochs: Option<usize>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Prediction horizon H of the multi-step loss.
+    #[arg(long)]
+    horizon: Option<usize>,
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Visual features: flow (from tracked points) or external (stored in the recording).
+    #[arg(long)]
+    features: Option<String>,
+}
+
+#[derive(Args)]
+struct PlanArgs {
+    /// Model folder written by `kubm train`.
+    #[arg(long)]
+    model: PathBuf,
+    /// Episode to start from, as FILE:INDEX.
+    #[arg(long)]
+    episode: String,
+    /// Plan steps (default: the episode's length).
+    #[arg(long)]
+    horizon: Option<usize>,
+    /// Write the plan as CSV (step, planned and demonstrated actions).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Topic map (TOML) for bags recorded with other topic names.
+    #[arg(long)]
+    topic_map: Option<PathBuf>,
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let quiet = cli.quiet;
@@ -149,6 +212,8 @@ fn main() -> ExitCode {
         }
         Command::Info(a) => info(a),
         Command::ImportTracks(a) => import_tracks(a, quiet),
+        Command::Train(a) => train_cmd(a, quiet),
+        Command::Plan(a) => plan_cmd(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -401,6 +466,214 @@ fn import_tracks(a: ImportArgs, quiet: bool) -> Result<()> {
             "attached {points} points x {steps} steps to episode {} and wrote {}",
             a.episode,
             a.out.display()
+        );
+    }
+    Ok(())
+}
+
+fn train_cmd(a: TrainArgs, quiet: bool) -> Result<()> {
+    use kubm::model::{self, FeatureSource, ModelMeta, TrainConfig, TrainEvent};
+    let mut cfg = match &a.config {
+        Some(p) => TrainConfig::load(p)?,
+        None => TrainConfig::default(),
+    };
+    if let Some(e) = a.epochs {
+        cfg.kubm.epochs = e;
+    }
+    if let Some(e) = a.ae_epochs {
+        cfg.flow_ae.epochs = e;
+    }
+    if let Some(s) = a.seed {
+        cfg.seed = s;
+    }
+    if let Some(h) = a.horizon {
+        cfg.kubm.horizon = h;
+    }
+    if let Some(b) = a.batch_size {
+        cfg.kubm.batch_size = b;
+    }
+    if let Some(f) = &a.features {
+        cfg.features = match f.as_str() {
+            "flow" => FeatureSource::Flow,
+            "external" => FeatureSource::External,
+            other => bail!("--features: unknown source `{other}`; expected flow or external"),
+        };
+    }
+    let read_cfg = load_config(a.topic_map.as_deref())?;
+    let mut episodes = Vec::new();
+    for f in &a.data {
+        episodes.extend(recording::read_recording(f, &read_cfg)?.episodes);
+    }
+    let train: Vec<&recording::Episode> = episodes
+        .iter()
+        .filter(|e| e.meta.split == recording::Split::Train)
+        .collect();
+    let val: Vec<&recording::Episode> = episodes
+        .iter()
+        .filter(|e| e.meta.split == recording::Split::Test)
+        .collect();
+    if train.is_empty() {
+        bail!(
+            "no train-split episodes in {}",
+            a.data
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    let first = train[0];
+    let ae_epochs = if cfg.features == FeatureSource::Flow {
+        cfg.flow_ae.epochs
+    } else {
+        0
+    };
+    let pb = progress(
+        (ae_epochs + cfg.kubm.epochs) as u64,
+        quiet,
+        "flow autoencoder",
+    );
+    let started = std::time::Instant::now();
+    let outcome = model::train(&train, &val, &cfg, |ev| match ev {
+        TrainEvent::FlowAe(e) => {
+            pb.set_message(format!("flow autoencoder: mse {:.3e}", e.loss));
+            pb.inc(1);
+        }
+        TrainEvent::Kubm(e) => {
+            let val = e
+                .val_loss
+                .map(|v| format!(" val {v:.4}"))
+                .unwrap_or_default();
+            pb.set_message(format!(
+                "K-UBM: loss {:.4}{val} rho(K) {:.4}",
+                e.train_loss, e.spectral_radius
+            ));
+            pb.inc(1);
+        }
+    })?;
+    pb.finish_and_clear();
+    let d_xi = outcome.d_q + outcome.d_feat + outcome.d_goal;
+    let last = outcome.log.last();
+    let meta = ModelMeta {
+        format: model::checkpoint::MODEL_FORMAT,
+        kubm_version: env!("CARGO_PKG_VERSION").into(),
+        seed: cfg.seed,
+        features: cfg.features,
+        kubm: cfg.kubm.clone(),
+        flow_ae: (cfg.features == FeatureSource::Flow).then(|| cfg.flow_ae.clone()),
+        d_q: outcome.d_q,
+        d_feat: outcome.d_feat,
+        d_goal: outcome.d_goal,
+        d_xi,
+        d_z: cfg.kubm.d_z(d_xi),
+        scale: outcome.scale,
+        image_width_px: first.meta.camera.as_ref().map(|c| c.width_px),
+        image_height_px: first.meta.camera.as_ref().map(|c| c.height_px),
+        joint_names: first.meta.joints.iter().map(|j| j.name.clone()).collect(),
+        task: first.meta.task.clone(),
+        dt_secs: first.meta.dt_secs,
+        trained_on: a.data.iter().map(|p| p.display().to_string()).collect(),
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+        epochs_done: outcome.log.len(),
+        final_train_loss: last.map(|e| e.train_loss),
+        final_val_loss: last.and_then(|e| e.val_loss),
+    };
+    model::save_model(&a.out, &outcome, &meta)?;
+    if let Some((epoch, loss)) = outcome.diverged {
+        bail!(
+            "training diverged at epoch {epoch} (loss {loss}); kept the weights of the last good epoch ({}) in {}",
+            outcome.log.len(),
+            a.out.display()
+        );
+    }
+    if !quiet {
+        let ae = outcome
+            .flow_log
+            .last()
+            .map(|e| format!("flow autoencoder mse {:.3e}, ", e.loss))
+            .unwrap_or_default();
+        println!(
+            "trained on {} demos ({} validation) in {:.1} s: {ae}K-UBM loss {:.4}{}, spectral radius {:.4}; wrote {}",
+            train.len(),
+            val.len(),
+            started.elapsed().as_secs_f64(),
+            meta.final_train_loss.unwrap_or(f64::NAN),
+            meta.final_val_loss
+                .map(|v| format!(" (val {v:.4})"))
+                .unwrap_or_default(),
+            last.map_or(f64::NAN, |e| e.spectral_radius),
+            a.out.display()
+        );
+    }
+    Ok(())
+}
+
+/// Parses `FILE:INDEX`.
+fn episode_ref(s: &str) -> Result<(PathBuf, usize)> {
+    let (file, idx) = s
+        .rsplit_once(':')
+        .with_context(|| format!("--episode `{s}`: expected FILE:INDEX"))?;
+    let idx = idx
+        .parse()
+        .with_context(|| format!("--episode `{s}`: `{idx}` is not an episode index"))?;
+    Ok((PathBuf::from(file), idx))
+}
+
+fn plan_cmd(a: PlanArgs) -> Result<()> {
+    use kubm::plan::Planner;
+    let model = kubm::model::load_model(&a.model)?;
+    let planner = Planner::from_model(&model)?;
+    let (file, idx) = episode_ref(&a.episode)?;
+    let rec = recording::read_recording(&file, &load_config(a.topic_map.as_deref())?)?;
+    let n = rec.episodes.len();
+    let ep = rec
+        .episodes
+        .get(idx)
+        .with_context(|| format!("--episode: {} has {n} episodes", file.display()))?;
+    let xi0 = kubm::plan::initial_state(&model.meta, &planner, ep)?;
+    let horizon = a.horizon.unwrap_or(ep.len());
+    let started = std::time::Instant::now();
+    let plan = planner.plan(&xi0, horizon);
+    let secs = started.elapsed().as_secs_f64();
+    let names = &model.meta.joint_names;
+    let mut csv = String::from("step");
+    for j in names {
+        csv.push_str(&format!(",plan_{j}"));
+    }
+    for j in names {
+        csv.push_str(&format!(",demo_{j}"));
+    }
+    csv.push('\n');
+    let mut sq = 0.0;
+    let mut count = 0usize;
+    for t in 0..horizon {
+        csv.push_str(&(t + 1).to_string());
+        for v in plan.action(t) {
+            csv.push_str(&format!(",{v}"));
+        }
+        // Plan step t + 1 is the demo's command a_t (the model starts from a_{-1} = q_0).
+        if t < ep.len() {
+            for (p, d) in plan.action(t).iter().zip(ep.a.row(t)) {
+                csv.push_str(&format!(",{d}"));
+                sq += (f64::from(*p) - d).powi(2);
+                count += 1;
+            }
+        }
+        csv.push('\n');
+    }
+    match &a.out {
+        Some(out) => {
+            std::fs::write(out, &csv).with_context(|| format!("writing {}", out.display()))?;
+            println!("wrote {horizon} plan steps to {}", out.display());
+        }
+        None => print!("{csv}"),
+    }
+    if count > 0 {
+        eprintln!(
+            "action RMSE vs the demonstration over {} steps: {:.4}; planning took {:.1} us",
+            count / names.len().max(1),
+            (sq / count as f64).sqrt(),
+            secs * 1e6
         );
     }
     Ok(())

@@ -330,3 +330,111 @@ fn committed_samples_regenerate_byte_for_byte() {
         );
     }
 }
+
+#[test]
+fn train_then_plan() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("open.mcap");
+    ok(&[
+        "sim",
+        "generate",
+        "--task",
+        "open",
+        "--episodes",
+        "4",
+        "--steps",
+        "30",
+        "--no-frames",
+        "--test-fraction",
+        "0.25",
+        "--out",
+        s(&rec),
+    ]);
+    let cfg = dir.path().join("train.toml");
+    std::fs::write(
+        &cfg,
+        "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\n",
+    )
+    .unwrap();
+    let model = dir.path().join("model");
+    let msg = ok(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--data",
+        s(&rec),
+        "--out",
+        s(&model),
+        "--epochs",
+        "3",
+        "--ae-epochs",
+        "3",
+        "--horizon",
+        "5",
+        "--seed",
+        "2",
+    ]);
+    assert!(msg.contains("trained on 3 demos (1 validation)"), "{msg}");
+    for f in [
+        "model.json",
+        "kubm.safetensors",
+        "flow_ae.safetensors",
+        "train_log.csv",
+        "flow_ae_log.csv",
+    ] {
+        assert!(model.join(f).exists(), "{f} missing");
+    }
+    let log = std::fs::read_to_string(model.join("train_log.csv")).unwrap();
+    assert_eq!(log.lines().count(), 4, "header + 3 epochs:\n{log}");
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(model.join("model.json")).unwrap()).unwrap();
+    assert_eq!(meta["seed"], 2);
+    assert_eq!(meta["kubm"]["horizon"], 5);
+    assert_eq!(meta["d_z"], 9 + 128 + 16);
+
+    let out = kubm(&[
+        "plan",
+        "--model",
+        s(&model),
+        "--episode",
+        &format!("{}:3", s(&rec)),
+        "--horizon",
+        "40",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let csv = String::from_utf8(out.stdout).unwrap();
+    assert_eq!(csv.lines().count(), 41);
+    assert!(csv.starts_with("step,plan_base_x,"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("action RMSE"));
+
+    let err = fails(&[
+        "plan",
+        "--model",
+        s(&dir.path().join("nope")),
+        "--episode",
+        &format!("{}:0", s(&rec)),
+    ]);
+    assert!(err.contains("nope") && err.contains("model.json"), "{err}");
+    let err = fails(&[
+        "plan",
+        "--model",
+        s(&model),
+        "--episode",
+        "just_a_file.mcap",
+    ]);
+    assert!(err.contains("FILE:INDEX"), "{err}");
+    let err = fails(&[
+        "train",
+        "--data",
+        s(&rec),
+        "--out",
+        s(&model),
+        "--features",
+        "pixels",
+    ]);
+    assert!(err.contains("pixels"), "{err}");
+}

@@ -3,7 +3,7 @@
 //! point tracker. Deterministic for a given seed.
 
 pub mod camera;
-pub mod rng;
+pub use crate::rng;
 pub mod tasks;
 pub mod tracker;
 pub mod world;
@@ -12,7 +12,7 @@ use crate::recording::{
     CameraSpec, Episode, EpisodeEvent, EpisodeMeta, EventKind, Frame, ImageFormat, JointSpec,
     Series, Split, Tracks,
 };
-use rng::Rng;
+use crate::rng::Rng;
 use tasks::{Expert, HOME, SUCCESS_STEPS, TaskInstance, TaskKind, success_now};
 use world::{D_Q, JOINT_LIMITS, JOINT_NAMES, World};
 

@@ -4,8 +4,8 @@
 //! has its randomisation ranges, its success rule, and a scripted expert that
 //! uses privileged state (true object pose) to produce joint targets.
 
-use super::rng::Rng;
 use super::world::*;
+use crate::rng::Rng;
 use std::f64::consts::PI;
 
 /// A built-in task.

@@ -4,9 +4,9 @@
 //! outside the image) as not visible.
 
 use super::camera::project;
-use super::rng::Rng;
 use super::world::{ObjectShape, World};
 use crate::recording::CameraSpec;
+use crate::rng::Rng;
 
 /// Samples `n` points uniformly on the object's top face, in its local frame.
 pub fn sample_object_points(shape: ObjectShape, n: usize, rng: &mut Rng) -> Vec<[f64; 2]> {

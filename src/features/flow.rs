@@ -1,0 +1,218 @@
+//! Object flow features: 256 tracked points as a 2x16x16 grid, compressed to a
+//! 128-d feature by the paper's convolutional autoencoder.
+//!
+//! Grid order: point k goes to row k / 16, column k % 16; channel 0 holds
+//! x / image width, channel 1 holds y / image height, so targets are in [0, 1]
+//! (the decoder ends in a ReLU).
+
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::{
+    Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig, Optimizer, VarBuilder, VarMap,
+};
+use serde::{Deserialize, Serialize};
+
+use super::{FeatureError, init};
+use crate::rng::Rng;
+
+/// Points per frame the flow features expect.
+pub const FLOW_POINTS: usize = 256;
+/// Side of the point grid.
+pub const GRID_SIDE: usize = 16;
+/// Dimension of a flow feature (2 x 8 x 8).
+pub const FLOW_FEATURE_DIM: usize = 128;
+/// Values in one grid (2 x 16 x 16).
+pub const GRID_LEN: usize = 2 * FLOW_POINTS;
+
+/// Writes one frame's points into a normalised grid (`out.len() == 512`).
+pub fn grid_from_points(points_px: &[[f32; 2]], width_px: f32, height_px: f32, out: &mut [f32]) {
+    for (k, p) in points_px.iter().take(FLOW_POINTS).enumerate() {
+        out[k] = p[0] / width_px;
+        out[FLOW_POINTS + k] = p[1] / height_px;
+    }
+}
+
+/// Reads points (pixels) back out of a grid.
+pub fn points_from_grid(grid: &[f32], width_px: f32, height_px: f32) -> Vec<[f32; 2]> {
+    (0..FLOW_POINTS)
+        .map(|k| [grid[k] * width_px, grid[FLOW_POINTS + k] * height_px])
+        .collect()
+}
+
+/// Autoencoder shape and training settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FlowAeConfig {
+    pub hidden_channels: usize,
+    pub epochs: usize,
+    pub batch_size: usize,
+    pub lr: f64,
+    /// Learning rate multiplier per epoch (exponential decay).
+    pub lr_decay: f64,
+}
+
+impl Default for FlowAeConfig {
+    fn default() -> Self {
+        Self {
+            hidden_channels: 8,
+            epochs: 300,
+            batch_size: 256,
+            lr: 3e-3,
+            lr_decay: 0.995,
+        }
+    }
+}
+
+/// The flow autoencoder. Tensor names follow a PyTorch `nn.Sequential` for
+/// encoder and decoder (`encoder.0` conv, `encoder.2` 1x1 conv, `decoder.0` 1x1
+/// transposed conv, `decoder.2` transposed conv), so weights move between the two.
+pub struct FlowAutoencoder {
+    enc0: Conv2d,
+    enc2: Conv2d,
+    dec0: ConvTranspose2d,
+    dec2: ConvTranspose2d,
+}
+
+const DOWN: Conv2dConfig = Conv2dConfig {
+    padding: 1,
+    stride: 2,
+    dilation: 1,
+    groups: 1,
+    cudnn_fwd_algo: None,
+};
+const UP: ConvTranspose2dConfig = ConvTranspose2dConfig {
+    padding: 1,
+    output_padding: 0,
+    stride: 2,
+    dilation: 1,
+};
+
+impl FlowAutoencoder {
+    pub fn new(cfg: &FlowAeConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let h = cfg.hidden_channels;
+        let enc = vb.pp("encoder");
+        let dec = vb.pp("decoder");
+        Ok(Self {
+            enc0: candle_nn::conv2d(2, h, 4, DOWN, enc.pp("0"))?,
+            enc2: candle_nn::conv2d(h, 2, 1, Conv2dConfig::default(), enc.pp("2"))?,
+            dec0: candle_nn::conv_transpose2d(
+                2,
+                h,
+                1,
+                ConvTranspose2dConfig::default(),
+                dec.pp("0"),
+            )?,
+            dec2: candle_nn::conv_transpose2d(h, 2, 4, UP, dec.pp("2"))?,
+        })
+    }
+
+    /// Seeded initial weights, as PyTorch would draw them.
+    pub fn init(cfg: &FlowAeConfig, seed: u64) -> candle_core::Result<VarMap> {
+        let map = VarMap::new();
+        let mut rng = Rng::derive(seed, 0xAE);
+        let h = cfg.hidden_channels;
+        // Conv2d fan_in = in * k * k; ConvTranspose2d fan_in (PyTorch) = out * k * k.
+        init::torch_default(&map, "encoder.0", &[h, 2, 4, 4], h, 2 * 16, &mut rng)?;
+        init::torch_default(&map, "encoder.2", &[2, h, 1, 1], 2, h, &mut rng)?;
+        init::torch_default(&map, "decoder.0", &[2, h, 1, 1], h, h, &mut rng)?;
+        init::torch_default(&map, "decoder.2", &[h, 2, 4, 4], 2, 2 * 16, &mut rng)?;
+        Ok(map)
+    }
+
+    /// Grids `[B, 2, 16, 16]` to features `[B, 128]`.
+    pub fn encode(&self, grid: &Tensor) -> candle_core::Result<Tensor> {
+        let x = self.enc0.forward(grid)?.relu()?;
+        let z = self.enc2.forward(&x)?;
+        z.flatten_from(1)
+    }
+
+    /// Features `[B, 128]` to grids `[B, 2, 16, 16]`.
+    pub fn decode(&self, feature: &Tensor) -> candle_core::Result<Tensor> {
+        let b = feature.dim(0)?;
+        let z = feature.reshape((b, 2, GRID_SIDE / 2, GRID_SIDE / 2))?;
+        let x = self.dec0.forward(&z)?.relu()?;
+        self.dec2.forward(&x)?.relu()
+    }
+
+    pub fn reconstruct(&self, grid: &Tensor) -> candle_core::Result<Tensor> {
+        self.decode(&self.encode(grid)?)
+    }
+}
+
+/// One epoch of autoencoder training.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FlowAeEpoch {
+    pub epoch: usize,
+    /// Mean squared error on normalised grids.
+    pub loss: f64,
+    pub lr: f64,
+}
+
+/// Trains the autoencoder on grids (`grids.len() == n * 512`), every frame on its
+/// own, shuffled with `seed`. Calls `progress` after each epoch.
+pub fn train_flow_ae(
+    grids: &[f32],
+    cfg: &FlowAeConfig,
+    seed: u64,
+    mut progress: impl FnMut(&FlowAeEpoch),
+) -> Result<(VarMap, Vec<FlowAeEpoch>), FeatureError> {
+    let n = grids.len() / GRID_LEN;
+    if n == 0 {
+        return Err(FeatureError::Config(
+            "flow autoencoder: no frames to train on".into(),
+        ));
+    }
+    if cfg.batch_size == 0 || cfg.epochs == 0 {
+        return Err(FeatureError::Config(
+            "flow autoencoder: epochs and batch_size must be positive".into(),
+        ));
+    }
+    let map = FlowAutoencoder::init(cfg, seed)?;
+    let vb = VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu);
+    let model = FlowAutoencoder::new(cfg, vb)?;
+    let params = candle_nn::ParamsAdamW {
+        lr: cfg.lr,
+        weight_decay: 0.0,
+        ..Default::default()
+    };
+    let mut opt = candle_nn::AdamW::new(map.all_vars(), params)?;
+    let all = Tensor::from_slice(grids, (n, 2, GRID_SIDE, GRID_SIDE), &Device::Cpu)?;
+    let mut rng = Rng::derive(seed, 0xAE_5EED);
+    let mut order: Vec<u32> = (0..n as u32).collect();
+    let mut log = Vec::with_capacity(cfg.epochs);
+    let mut lr = cfg.lr;
+    for epoch in 0..cfg.epochs {
+        shuffle(&mut order, &mut rng);
+        let mut sum = 0.0;
+        for batch in order.chunks(cfg.batch_size) {
+            let idx = Tensor::from_slice(batch, batch.len(), &Device::Cpu)?;
+            let x = all.index_select(&idx, 0)?;
+            let loss = model.reconstruct(&x)?.sub(&x)?.sqr()?.mean_all()?;
+            opt.backward_step(&loss)?;
+            sum += f64::from(loss.to_scalar::<f32>()?) * batch.len() as f64;
+        }
+        let e = FlowAeEpoch {
+            epoch,
+            loss: sum / n as f64,
+            lr,
+        };
+        if !e.loss.is_finite() {
+            return Err(FeatureError::Config(format!(
+                "flow autoencoder diverged at epoch {epoch} (loss {}); lower flow_ae.lr",
+                e.loss
+            )));
+        }
+        progress(&e);
+        log.push(e);
+        lr *= cfg.lr_decay;
+        opt.set_learning_rate(lr);
+    }
+    Ok((map, log))
+}
+
+/// Fisher-Yates shuffle with our generator.
+pub fn shuffle<T>(v: &mut [T], rng: &mut Rng) {
+    for i in (1..v.len()).rev() {
+        let j = (rng.next_u64() % (i as u64 + 1)) as usize;
+        v.swap(i, j);
+    }
+}

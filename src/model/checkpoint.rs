@@ -1,0 +1,276 @@
+//! Model folders: `flow_ae.safetensors` and `kubm.safetensors` with stable
+//! tensor names, `model.json` with dimensions, scale, normalisation and the
+//! training config, and the training logs as CSV. Every file is written to a
+//! temporary file and renamed into place.
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use super::ModelError;
+use super::dataset::FeatureSource;
+use super::kubm::{KOOPMAN_NAME, KubmConfig};
+use super::train::{TrainConfig, TrainOutcome};
+use crate::features::flow::FlowAeConfig;
+
+pub const MODEL_JSON: &str = "model.json";
+pub const KUBM_WEIGHTS: &str = "kubm.safetensors";
+pub const FLOW_WEIGHTS: &str = "flow_ae.safetensors";
+pub const TRAIN_LOG: &str = "train_log.csv";
+pub const FLOW_LOG: &str = "flow_ae_log.csv";
+/// Version of the model folder layout.
+pub const MODEL_FORMAT: u32 = 1;
+
+/// What `model.json` holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelMeta {
+    pub format: u32,
+    pub kubm_version: String,
+    pub seed: u64,
+    pub features: FeatureSource,
+    pub kubm: KubmConfig,
+    pub flow_ae: Option<FlowAeConfig>,
+    pub d_q: usize,
+    pub d_feat: usize,
+    pub d_goal: usize,
+    pub d_xi: usize,
+    pub d_z: usize,
+    /// Visual features are multiplied by this before entering the model.
+    pub scale: f64,
+    /// Tracked points are divided by these to form the flow grid.
+    pub image_width_px: Option<u32>,
+    pub image_height_px: Option<u32>,
+    pub joint_names: Vec<String>,
+    pub task: String,
+    pub dt_secs: f64,
+    /// Recordings the model was trained on, and how it was trained.
+    pub trained_on: Vec<String>,
+    pub command: String,
+    pub epochs_done: usize,
+    pub final_train_loss: Option<f64>,
+    pub final_val_loss: Option<f64>,
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ModelError + '_ {
+    move |source| ModelError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Writes `bytes` to `dir/name` through a temporary file.
+fn write_atomic(
+    dir: &Path,
+    name: &str,
+    write: impl FnOnce(&Path) -> Result<(), ModelError>,
+) -> Result<(), ModelError> {
+    let path = dir.join(name);
+    let tmp = dir.join(format!(".{name}.tmp"));
+    write(&tmp)?;
+    std::fs::rename(&tmp, &path).map_err(io_err(&path))
+}
+
+fn write_text(dir: &Path, name: &str, text: &str) -> Result<(), ModelError> {
+    write_atomic(dir, name, |tmp| {
+        let mut f = std::fs::File::create(tmp).map_err(io_err(tmp))?;
+        f.write_all(text.as_bytes()).map_err(io_err(tmp))?;
+        f.sync_all().map_err(io_err(tmp))
+    })
+}
+
+fn write_tensors(dir: &Path, name: &str, map: &candle_nn::VarMap) -> Result<(), ModelError> {
+    let data = map
+        .data()
+        .lock()
+        .map_err(|_| ModelError::Config("variable map lock poisoned".into()))?;
+    let tensors: HashMap<String, Tensor> = data
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    drop(data);
+    write_atomic(dir, name, |tmp| {
+        candle_core::safetensors::save(&tensors, tmp).map_err(|e| ModelError::Checkpoint {
+            path: tmp.to_path_buf(),
+            reason: e.to_string(),
+        })
+    })
+}
+
+/// Saves a trained model into `dir` (created if needed).
+pub fn save_model(dir: &Path, out: &TrainOutcome, meta: &ModelMeta) -> Result<(), ModelError> {
+    std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+    write_tensors(dir, KUBM_WEIGHTS, &out.kubm)?;
+    if let Some(f) = &out.flow_ae {
+        write_tensors(dir, FLOW_WEIGHTS, f)?;
+        let mut csv = String::from("epoch,loss,lr\n");
+        for e in &out.flow_log {
+            csv.push_str(&format!("{},{},{}\n", e.epoch, e.loss, e.lr));
+        }
+        write_text(dir, FLOW_LOG, &csv)?;
+    }
+    let mut csv = String::from("epoch,train_loss,val_loss,spectral_radius,secs\n");
+    for e in &out.log {
+        let val = e.val_loss.map(|v| v.to_string()).unwrap_or_default();
+        csv.push_str(&format!(
+            "{},{},{},{},{:.3}\n",
+            e.epoch, e.train_loss, val, e.spectral_radius, e.secs
+        ));
+    }
+    write_text(dir, TRAIN_LOG, &csv)?;
+    let json = serde_json::to_string_pretty(meta).map_err(|e| ModelError::Checkpoint {
+        path: dir.join(MODEL_JSON),
+        reason: e.to_string(),
+    })?;
+    write_text(dir, MODEL_JSON, &json)
+}
+
+/// A model folder read back: metadata and named tensors (f32).
+#[derive(Debug, Clone)]
+pub struct LoadedModel {
+    pub dir: PathBuf,
+    pub meta: ModelMeta,
+    pub kubm: HashMap<String, Tensor>,
+    pub flow_ae: Option<HashMap<String, Tensor>>,
+}
+
+impl LoadedModel {
+    /// A tensor's values, row-major.
+    pub fn values(&self, name: &str) -> Result<Vec<f32>, ModelError> {
+        let t = self
+            .kubm
+            .get(name)
+            .or_else(|| self.flow_ae.as_ref().and_then(|f| f.get(name)))
+            .ok_or_else(|| ModelError::Checkpoint {
+                path: self.dir.clone(),
+                reason: format!("missing tensor `{name}`"),
+            })?;
+        Ok(t.flatten_all()?.to_vec1::<f32>()?)
+    }
+}
+
+fn load_tensors(path: &Path) -> Result<HashMap<String, Tensor>, ModelError> {
+    if !path.exists() {
+        return Err(ModelError::Checkpoint {
+            path: path.to_path_buf(),
+            reason: "file not found".into(),
+        });
+    }
+    let map =
+        candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| ModelError::Checkpoint {
+            path: path.to_path_buf(),
+            reason: format!("not a readable safetensors file: {e}"),
+        })?;
+    map.into_iter()
+        .map(|(k, v)| Ok((k, v.to_dtype(DType::F32)?)))
+        .collect::<Result<_, candle_core::Error>>()
+        .map_err(ModelError::from)
+}
+
+fn expect_shape(
+    path: &Path,
+    tensors: &HashMap<String, Tensor>,
+    name: &str,
+    shape: &[usize],
+) -> Result<(), ModelError> {
+    let t = tensors.get(name).ok_or_else(|| ModelError::Checkpoint {
+        path: path.to_path_buf(),
+        reason: format!("missing tensor `{name}`"),
+    })?;
+    if t.dims() != shape {
+        return Err(ModelError::Checkpoint {
+            path: path.to_path_buf(),
+            reason: format!(
+                "tensor `{name}` has shape {:?}, expected {shape:?}",
+                t.dims()
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// The tensor names and shapes a K-UBM with this config has.
+pub fn kubm_shapes(cfg: &KubmConfig, d_xi: usize) -> Vec<(String, Vec<usize>)> {
+    let mut out = Vec::new();
+    for (name, (fan_in, fan_out)) in cfg.layer_names().into_iter().zip(cfg.layer_dims(d_xi)) {
+        out.push((format!("{name}.weight"), vec![fan_out, fan_in]));
+        out.push((format!("{name}.bias"), vec![fan_out]));
+    }
+    let d_z = cfg.d_z(d_xi);
+    out.push((KOOPMAN_NAME.to_string(), vec![d_z, d_z]));
+    out
+}
+
+/// The tensor names and shapes of the flow autoencoder.
+pub fn flow_shapes(cfg: &FlowAeConfig) -> Vec<(String, Vec<usize>)> {
+    let h = cfg.hidden_channels;
+    [
+        ("encoder.0", vec![h, 2, 4, 4], h),
+        ("encoder.2", vec![2, h, 1, 1], 2),
+        ("decoder.0", vec![2, h, 1, 1], h),
+        ("decoder.2", vec![h, 2, 4, 4], 2),
+    ]
+    .into_iter()
+    .flat_map(|(n, w, b)| [(format!("{n}.weight"), w), (format!("{n}.bias"), vec![b])])
+    .collect()
+}
+
+/// Loads a model folder, checking every tensor's presence and shape.
+pub fn load_model(dir: &Path) -> Result<LoadedModel, ModelError> {
+    let meta_path = dir.join(MODEL_JSON);
+    let text = std::fs::read_to_string(&meta_path).map_err(io_err(&meta_path))?;
+    let meta: ModelMeta = serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint {
+        path: meta_path.clone(),
+        reason: e.to_string(),
+    })?;
+    if meta.format != MODEL_FORMAT {
+        return Err(ModelError::Checkpoint {
+            path: meta_path,
+            reason: format!(
+                "model format {}, this kubm reads {MODEL_FORMAT}",
+                meta.format
+            ),
+        });
+    }
+    if meta.d_xi != meta.d_q + meta.d_feat + meta.d_goal || meta.d_z != meta.kubm.d_z(meta.d_xi) {
+        return Err(ModelError::Checkpoint {
+            path: meta_path,
+            reason: "inconsistent dimensions d_q, d_feat, d_goal, d_xi, d_z".into(),
+        });
+    }
+    let kpath = dir.join(KUBM_WEIGHTS);
+    let kubm = load_tensors(&kpath)?;
+    for (name, shape) in kubm_shapes(&meta.kubm, meta.d_xi) {
+        expect_shape(&kpath, &kubm, &name, &shape)?;
+    }
+    let flow_ae = match (&meta.features, &meta.flow_ae) {
+        (FeatureSource::Flow, Some(cfg)) => {
+            let fpath = dir.join(FLOW_WEIGHTS);
+            let f = load_tensors(&fpath)?;
+            for (name, shape) in flow_shapes(cfg) {
+                expect_shape(&fpath, &f, &name, &shape)?;
+            }
+            Some(f)
+        }
+        _ => None,
+    };
+    Ok(LoadedModel {
+        dir: dir.to_path_buf(),
+        meta,
+        kubm,
+        flow_ae,
+    })
+}
+
+impl TrainConfig {
+    /// Reads a TOML training config; unknown keys are errors.
+    pub fn load(path: &Path) -> Result<Self, ModelError> {
+        let text = std::fs::read_to_string(path).map_err(io_err(path))?;
+        toml::from_str(&text).map_err(|e| ModelError::Checkpoint {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })
+    }
+}

@@ -1,0 +1,184 @@
+//! The K-UBM itself: a lifting MLP `g`, the state-inclusive latent
+//! `z = [xi, g(xi)]`, a square Koopman matrix `K` with `z_{t+1} = K z_t`, and the
+//! multi-step coherence loss `mean_t sum_{l=1..H} ||K^l z_t - z_{t+l}||^2`.
+
+use candle_core::{DType, Device, IndexOp, Module, Tensor};
+use candle_nn::{Linear, VarBuilder, VarMap};
+use serde::{Deserialize, Serialize};
+
+use crate::features::init;
+use crate::rng::Rng;
+
+/// Model shape and training recipe; defaults are the paper's.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct KubmConfig {
+    /// Hidden layer widths of the lifting MLP.
+    pub hidden: Vec<usize>,
+    /// Output size of the lifting MLP.
+    pub lift_dim: usize,
+    /// Prediction horizon H of the multi-step loss.
+    pub horizon: usize,
+    pub lr_lift: f64,
+    pub lr_koopman: f64,
+    /// Use `lr_koopman` for K (otherwise K learns at `lr_lift`).
+    pub separate_koopman_lr: bool,
+    /// Start K at the identity (otherwise PyTorch's nn.Linear default).
+    pub identity_init: bool,
+    /// Clip the global gradient norm over lift and K to this value; 0 turns it off.
+    pub clip_grad_norm: f64,
+    /// Detach the targets z_{t+l} (the paper trains through them).
+    pub stop_gradient_targets: bool,
+    pub epochs: usize,
+    pub batch_size: usize,
+}
+
+impl Default for KubmConfig {
+    fn default() -> Self {
+        Self {
+            hidden: vec![128, 256],
+            lift_dim: 256,
+            horizon: 15,
+            lr_lift: 5e-4,
+            lr_koopman: 5e-5,
+            separate_koopman_lr: true,
+            identity_init: true,
+            clip_grad_norm: 1.0,
+            stop_gradient_targets: false,
+            epochs: 200,
+            batch_size: 128,
+        }
+    }
+}
+
+impl KubmConfig {
+    pub fn d_z(&self, d_xi: usize) -> usize {
+        d_xi + self.lift_dim
+    }
+
+    /// Names of the lifting layers: `lift.0`, `lift.2`, ... as in a PyTorch
+    /// `nn.Sequential` with ReLUs between the linear layers.
+    pub fn layer_names(&self) -> Vec<String> {
+        (0..=self.hidden.len())
+            .map(|i| format!("lift.{}", 2 * i))
+            .collect()
+    }
+
+    /// `(fan_in, fan_out)` of every lifting layer.
+    pub fn layer_dims(&self, d_xi: usize) -> Vec<(usize, usize)> {
+        let mut dims = Vec::new();
+        let mut fan_in = d_xi;
+        for &h in self.hidden.iter().chain(std::iter::once(&self.lift_dim)) {
+            dims.push((fan_in, h));
+            fan_in = h;
+        }
+        dims
+    }
+}
+
+/// Tensor name of the Koopman matrix.
+pub const KOOPMAN_NAME: &str = "koopman.weight";
+
+/// The lifting network and Koopman matrix.
+pub struct Kubm {
+    layers: Vec<Linear>,
+    koopman: Tensor,
+    d_xi: usize,
+}
+
+impl Kubm {
+    /// Seeded initial weights: PyTorch's nn.Linear default for the lift; K the
+    /// identity (or nn.Linear's default when `identity_init` is off).
+    pub fn init(d_xi: usize, cfg: &KubmConfig, seed: u64) -> candle_core::Result<VarMap> {
+        let map = VarMap::new();
+        let mut rng = Rng::derive(seed, 0x4B55_424D);
+        for (name, (fan_in, fan_out)) in cfg.layer_names().iter().zip(cfg.layer_dims(d_xi)) {
+            init::torch_default(&map, name, &[fan_out, fan_in], fan_out, fan_in, &mut rng)?;
+        }
+        let d_z = cfg.d_z(d_xi);
+        if cfg.identity_init {
+            init::insert(
+                &map,
+                KOOPMAN_NAME,
+                Tensor::eye(d_z, DType::F32, &Device::Cpu)?,
+            )?;
+        } else {
+            init::uniform(
+                &map,
+                KOOPMAN_NAME,
+                &[d_z, d_z],
+                1.0 / (d_z as f64).sqrt(),
+                &mut rng,
+            )?;
+        }
+        Ok(map)
+    }
+
+    pub fn new(d_xi: usize, cfg: &KubmConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let mut layers = Vec::new();
+        for (name, (fan_in, fan_out)) in cfg.layer_names().iter().zip(cfg.layer_dims(d_xi)) {
+            layers.push(candle_nn::linear(fan_in, fan_out, vb.pp(name))?);
+        }
+        let d_z = cfg.d_z(d_xi);
+        let koopman = vb.get((d_z, d_z), KOOPMAN_NAME)?;
+        Ok(Self {
+            layers,
+            koopman,
+            d_xi,
+        })
+    }
+
+    pub fn koopman(&self) -> &Tensor {
+        &self.koopman
+    }
+
+    /// `g(xi)`: `[N, d_xi]` to `[N, lift_dim]`.
+    pub fn lift(&self, xi: &Tensor) -> candle_core::Result<Tensor> {
+        let mut x = xi.clone();
+        for (i, l) in self.layers.iter().enumerate() {
+            x = l.forward(&x)?;
+            if i + 1 < self.layers.len() {
+                x = x.relu()?;
+            }
+        }
+        Ok(x)
+    }
+
+    /// `z = [xi, g(xi)]`: `[N, d_xi]` to `[N, d_z]`.
+    pub fn latent(&self, xi: &Tensor) -> candle_core::Result<Tensor> {
+        Tensor::cat(&[xi, &self.lift(xi)?], 1)
+    }
+
+    /// The multi-step loss over windows `[B, H+1, d_xi]`: the mean over windows
+    /// of the sum over steps l = 1..H and latent coordinates of the squared error.
+    pub fn loss(
+        &self,
+        windows: &Tensor,
+        stop_gradient_targets: bool,
+    ) -> candle_core::Result<Tensor> {
+        let (b, len, d) = windows.dims3()?;
+        debug_assert_eq!(d, self.d_xi);
+        let z = self
+            .latent(&windows.reshape((b * len, d))?)?
+            .reshape((b, len, ()))?;
+        let kt = self.koopman.t()?;
+        let mut pred = z.i((.., 0, ..))?;
+        let mut total: Option<Tensor> = None;
+        for l in 1..len {
+            pred = pred.matmul(&kt)?;
+            let mut target = z.i((.., l, ..))?;
+            if stop_gradient_targets {
+                target = target.detach();
+            }
+            let err = pred.sub(&target)?.sqr()?.sum_all()?;
+            total = Some(match total {
+                Some(t) => (t + err)?,
+                None => err,
+            });
+        }
+        match total {
+            Some(t) => t / b as f64,
+            None => Tensor::zeros((), DType::F32, &Device::Cpu),
+        }
+    }
+}

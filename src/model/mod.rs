@@ -1,0 +1,35 @@
+//! Behavioral models: the Koopman unified behavioral model (K-UBM) with its
+//! training and checkpoints, and the data set built from recordings.
+
+pub mod checkpoint;
+pub mod dataset;
+pub mod kubm;
+pub mod train;
+
+pub use checkpoint::{LoadedModel, ModelMeta, load_model, save_model};
+pub use dataset::{DemoSet, FeatureSource};
+pub use kubm::{Kubm, KubmConfig};
+pub use train::{KubmEpoch, TrainConfig, TrainEvent, TrainOutcome, train};
+
+/// Why a model could not be trained, saved or loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("tensor computation failed: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Feature(#[from] crate::features::FeatureError),
+    #[error("data: {0}")]
+    Data(String),
+    #[error("config: {0}")]
+    Config(String),
+    #[error("{}: {reason}", path.display())]
+    Checkpoint {
+        path: std::path::PathBuf,
+        reason: String,
+    },
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: std::path::PathBuf,
+        source: std::io::Error,
+    },
+}

@@ -1,0 +1,302 @@
+//! Training: the flow autoencoder first, then the lift and K together with two
+//! Adam optimisers (separate learning rates), global gradient-norm clipping,
+//! validation on held-out demos, and a stop on divergence that keeps the last
+//! good weights.
+
+use std::collections::HashMap;
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{Optimizer, VarBuilder, VarMap};
+use serde::{Deserialize, Serialize};
+
+use super::ModelError;
+use super::dataset::{DemoSet, FeatureSource, batches};
+use super::kubm::{KOOPMAN_NAME, Kubm, KubmConfig};
+use crate::features::flow::{FlowAeConfig, FlowAeEpoch, FlowAutoencoder, GRID_LEN, train_flow_ae};
+use crate::recording::Episode;
+use crate::rng::Rng;
+
+/// Everything `kubm train` reads from its TOML config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub seed: u64,
+    pub features: FeatureSource,
+    pub flow_ae: FlowAeConfig,
+    pub kubm: KubmConfig,
+}
+
+/// One K-UBM epoch.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct KubmEpoch {
+    pub epoch: usize,
+    pub train_loss: f64,
+    pub val_loss: Option<f64>,
+    pub spectral_radius: f64,
+    pub secs: f64,
+}
+
+/// Progress reported while training.
+#[derive(Debug, Clone, Copy)]
+pub enum TrainEvent<'a> {
+    FlowAe(&'a FlowAeEpoch),
+    Kubm(&'a KubmEpoch),
+}
+
+/// A trained model (or the last good one, when training diverged).
+pub struct TrainOutcome {
+    pub config: TrainConfig,
+    pub flow_ae: Option<VarMap>,
+    pub kubm: VarMap,
+    pub d_q: usize,
+    pub d_feat: usize,
+    pub d_goal: usize,
+    pub scale: f64,
+    pub flow_log: Vec<FlowAeEpoch>,
+    pub log: Vec<KubmEpoch>,
+    /// Set when training stopped early: the epoch and loss that diverged.
+    pub diverged: Option<(usize, f64)>,
+}
+
+/// Largest modulus among the eigenvalues of K.
+pub fn spectral_radius(k: &Tensor) -> Result<f64, ModelError> {
+    Ok(eigenvalues(k)?.iter().map(|c| c.norm()).fold(0.0, f64::max))
+}
+
+/// The eigenvalues of a square matrix tensor (faer, in f64).
+pub fn eigenvalues(k: &Tensor) -> Result<Vec<faer::c64>, ModelError> {
+    let (n, m) = k.dims2()?;
+    if n != m {
+        return Err(ModelError::Config(format!("K is {n} x {m}, not square")));
+    }
+    let data = k.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
+    let mat = faer::Mat::<f64>::from_fn(n, n, |i, j| data[i * n + j]);
+    mat.eigenvalues()
+        .map_err(|e| ModelError::Config(format!("eigenvalues of K did not converge: {e:?}")))
+}
+
+fn snapshot(map: &VarMap) -> Result<HashMap<String, Tensor>, ModelError> {
+    let data = map
+        .data()
+        .lock()
+        .map_err(|_| ModelError::Config("variable map lock poisoned".into()))?;
+    let mut out = HashMap::new();
+    for (k, v) in data.iter() {
+        out.insert(k.clone(), v.as_tensor().copy()?);
+    }
+    Ok(out)
+}
+
+fn restore(map: &VarMap, snap: &HashMap<String, Tensor>) -> Result<(), ModelError> {
+    let data = map
+        .data()
+        .lock()
+        .map_err(|_| ModelError::Config("variable map lock poisoned".into()))?;
+    for (k, v) in data.iter() {
+        if let Some(t) = snap.get(k) {
+            v.set(t)?;
+        }
+    }
+    Ok(())
+}
+
+/// Clips the global L2 norm of the gradients of `vars` to `max_norm` (as
+/// PyTorch's `clip_grad_norm_`). Returns the norm before clipping.
+pub fn clip_grad_norm(
+    grads: &mut candle_core::backprop::GradStore,
+    vars: &[Var],
+    max_norm: f64,
+) -> Result<f64, ModelError> {
+    let mut sq = 0.0f64;
+    for v in vars {
+        if let Some(g) = grads.get(v) {
+            sq += f64::from(g.sqr()?.sum_all()?.to_scalar::<f32>()?);
+        }
+    }
+    let norm = sq.sqrt();
+    if max_norm > 0.0 && norm > max_norm {
+        let factor = max_norm / (norm + 1e-6);
+        for v in vars {
+            if let Some(g) = grads.get(v) {
+                let scaled = (g * factor)?;
+                grads.insert(v, scaled);
+            }
+        }
+    }
+    Ok(norm)
+}
+
+fn mean_loss(model: &Kubm, batches: &[Tensor], stop_grad: bool) -> Result<f64, ModelError> {
+    let (mut sum, mut n) = (0.0, 0usize);
+    for b in batches {
+        let count = b.dim(0)?;
+        sum += f64::from(model.loss(b, stop_grad)?.to_scalar::<f32>()?) * count as f64;
+        n += count;
+    }
+    Ok(if n == 0 { f64::NAN } else { sum / n as f64 })
+}
+
+/// Trains the flow autoencoder (flow features) and the K-UBM on `train`,
+/// validating on `val` (may be empty).
+pub fn train(
+    train: &[&Episode],
+    val: &[&Episode],
+    cfg: &TrainConfig,
+    mut progress: impl FnMut(TrainEvent<'_>),
+) -> Result<TrainOutcome, ModelError> {
+    let kcfg = &cfg.kubm;
+    if kcfg.horizon == 0 || kcfg.batch_size == 0 || kcfg.lift_dim == 0 {
+        return Err(ModelError::Config(
+            "kubm: horizon, batch_size and lift_dim must be positive".into(),
+        ));
+    }
+    // 1. Flow autoencoder.
+    let (flow_map, flow_log) = match cfg.features {
+        FeatureSource::Flow => {
+            let mut grids = Vec::new();
+            for (i, ep) in train.iter().enumerate() {
+                grids.extend(super::dataset::episode_grids(ep, i)?);
+            }
+            debug_assert_eq!(grids.len() % GRID_LEN, 0);
+            let (map, log) = train_flow_ae(&grids, &cfg.flow_ae, cfg.seed, |e| {
+                progress(TrainEvent::FlowAe(e))
+            })?;
+            (Some(map), log)
+        }
+        FeatureSource::External => (None, Vec::new()),
+    };
+    let ae = match &flow_map {
+        Some(m) => Some(FlowAutoencoder::new(
+            &cfg.flow_ae,
+            VarBuilder::from_varmap(m, DType::F32, &Device::Cpu),
+        )?),
+        None => None,
+    };
+
+    // 2. Behavioral states, scale, windows.
+    let train_set = DemoSet::from_episodes(train, cfg.features, ae.as_ref())?;
+    let scale = train_set.scale();
+    let d_xi = train_set.d_xi();
+    let len = kcfg.horizon + 1;
+    let (count, windows) = train_set.windows(scale, kcfg.horizon);
+    if count == 0 {
+        return Err(ModelError::Data(format!(
+            "no training window of {len} steps: every demo is shorter than horizon + 1"
+        )));
+    }
+    let val_batches = if val.is_empty() {
+        Vec::new()
+    } else {
+        let val_set = DemoSet::from_episodes(val, cfg.features, ae.as_ref())?;
+        if val_set.d_xi() != d_xi {
+            return Err(ModelError::Data(
+                "validation demos have other dimensions than the training demos".into(),
+            ));
+        }
+        let (vc, vw) = val_set.windows(scale, kcfg.horizon);
+        if vc == 0 {
+            Vec::new()
+        } else {
+            batches(&vw, vc, len, d_xi, 1024, &mut Rng::new(0))?
+        }
+    };
+
+    // 3. Model and optimisers.
+    let map = Kubm::init(d_xi, kcfg, cfg.seed)?;
+    let model = Kubm::new(
+        d_xi,
+        kcfg,
+        VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu),
+    )?;
+    let (lift_vars, k_vars) = {
+        let data = map
+            .data()
+            .lock()
+            .map_err(|_| ModelError::Config("variable map lock poisoned".into()))?;
+        let mut lift = Vec::new();
+        let mut k = Vec::new();
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        for n in names {
+            if n == KOOPMAN_NAME {
+                k.push(data[n].clone())
+            } else {
+                lift.push(data[n].clone())
+            }
+        }
+        (lift, k)
+    };
+    let all_vars: Vec<Var> = lift_vars.iter().chain(&k_vars).cloned().collect();
+    let adam = |lr: f64| candle_nn::ParamsAdamW {
+        lr,
+        weight_decay: 0.0,
+        ..Default::default()
+    };
+    let k_lr = if kcfg.separate_koopman_lr {
+        kcfg.lr_koopman
+    } else {
+        kcfg.lr_lift
+    };
+    let mut opt_lift = candle_nn::AdamW::new(lift_vars, adam(kcfg.lr_lift))?;
+    let mut opt_k = candle_nn::AdamW::new(k_vars, adam(k_lr))?;
+
+    let mut rng = Rng::derive(cfg.seed, 0x7472_6169);
+    let mut log = Vec::with_capacity(kcfg.epochs);
+    let mut last_good = snapshot(&map)?;
+    let mut diverged = None;
+    let mut first_loss: Option<f64> = None;
+    for epoch in 0..kcfg.epochs {
+        let start = Instant::now();
+        let mut sum = 0.0;
+        let mut bad = None;
+        for b in batches(&windows, count, len, d_xi, kcfg.batch_size, &mut rng)? {
+            let loss = model.loss(&b, kcfg.stop_gradient_targets)?;
+            let value = f64::from(loss.to_scalar::<f32>()?);
+            if !value.is_finite() {
+                bad = Some(value);
+                break;
+            }
+            let mut grads = loss.backward()?;
+            clip_grad_norm(&mut grads, &all_vars, kcfg.clip_grad_norm)?;
+            opt_lift.step(&grads)?;
+            opt_k.step(&grads)?;
+            sum += value * b.dim(0)? as f64;
+        }
+        let train_loss = bad.unwrap_or(sum / count as f64);
+        let limit = first_loss.map_or(f64::INFINITY, |f| 1e6 * f.max(1e-12));
+        if bad.is_some() || !train_loss.is_finite() || train_loss > limit {
+            restore(&map, &last_good)?;
+            diverged = Some((epoch, train_loss));
+            break;
+        }
+        first_loss.get_or_insert(train_loss);
+        let val_loss = if val_batches.is_empty() {
+            None
+        } else {
+            Some(mean_loss(&model, &val_batches, kcfg.stop_gradient_targets)?)
+        };
+        let e = KubmEpoch {
+            epoch,
+            train_loss,
+            val_loss,
+            spectral_radius: spectral_radius(model.koopman())?,
+            secs: start.elapsed().as_secs_f64(),
+        };
+        progress(TrainEvent::Kubm(&e));
+        log.push(e);
+        last_good = snapshot(&map)?;
+    }
+    Ok(TrainOutcome {
+        config: cfg.clone(),
+        flow_ae: flow_map,
+        kubm: map,
+        d_q: train_set.d_q,
+        d_feat: train_set.d_feat,
+        d_goal: train_set.d_goal,
+        scale,
+        flow_log,
+        log,
+        diverged,
+    })
+}

@@ -1,0 +1,153 @@
+//! The flow autoencoder's forward passes in plain Rust, so planning and
+//! monitoring need no tensor framework: encoder Conv(2->h, 4x4, stride 2, pad 1),
+//! ReLU, Conv(h->2, 1x1); decoder ConvT(2->h, 1x1), ReLU, ConvT(h->2, 4x4,
+//! stride 2, pad 1), ReLU. Weight layouts are PyTorch's (Conv `[out, in, kh, kw]`,
+//! ConvTranspose `[in, out, kh, kw]`).
+
+use std::collections::HashMap;
+
+use candle_core::Tensor;
+
+use crate::features::flow::{
+    FLOW_FEATURE_DIM, GRID_LEN, GRID_SIDE, grid_from_points, points_from_grid,
+};
+use crate::model::ModelError;
+
+const S: usize = GRID_SIDE; // 16
+const L: usize = GRID_SIDE / 2; // 8
+
+#[derive(Debug, Clone)]
+pub struct FlowNet {
+    h: usize,
+    e0_w: Vec<f32>,
+    e0_b: Vec<f32>,
+    e2_w: Vec<f32>,
+    e2_b: Vec<f32>,
+    d0_w: Vec<f32>,
+    d0_b: Vec<f32>,
+    d2_w: Vec<f32>,
+    d2_b: Vec<f32>,
+}
+
+fn values(t: &HashMap<String, Tensor>, name: &str) -> Result<Vec<f32>, ModelError> {
+    let v = t
+        .get(name)
+        .ok_or_else(|| ModelError::Data(format!("flow autoencoder: missing tensor `{name}`")))?;
+    Ok(v.flatten_all()?.to_vec1::<f32>()?)
+}
+
+impl FlowNet {
+    pub fn from_tensors(t: &HashMap<String, Tensor>, hidden: usize) -> Result<Self, ModelError> {
+        Ok(Self {
+            h: hidden,
+            e0_w: values(t, "encoder.0.weight")?,
+            e0_b: values(t, "encoder.0.bias")?,
+            e2_w: values(t, "encoder.2.weight")?,
+            e2_b: values(t, "encoder.2.bias")?,
+            d0_w: values(t, "decoder.0.weight")?,
+            d0_b: values(t, "decoder.0.bias")?,
+            d2_w: values(t, "decoder.2.weight")?,
+            d2_b: values(t, "decoder.2.bias")?,
+        })
+    }
+
+    /// Grid `[2, 16, 16]` to feature `[2, 8, 8]` (flattened, 128 values).
+    pub fn encode(&self, grid: &[f32]) -> Vec<f32> {
+        let h = self.h;
+        let mut hid = vec![0.0f32; h * L * L];
+        for o in 0..h {
+            for y in 0..L {
+                for x in 0..L {
+                    let mut acc = self.e0_b[o];
+                    for c in 0..2 {
+                        for ky in 0..4 {
+                            let iy = (2 * y + ky) as isize - 1;
+                            if !(0..S as isize).contains(&iy) {
+                                continue;
+                            }
+                            for kx in 0..4 {
+                                let ix = (2 * x + kx) as isize - 1;
+                                if !(0..S as isize).contains(&ix) {
+                                    continue;
+                                }
+                                acc += self.e0_w[((o * 2 + c) * 4 + ky) * 4 + kx]
+                                    * grid[(c * S + iy as usize) * S + ix as usize];
+                            }
+                        }
+                    }
+                    hid[(o * L + y) * L + x] = acc.max(0.0);
+                }
+            }
+        }
+        let mut out = vec![0.0f32; FLOW_FEATURE_DIM];
+        for o in 0..2 {
+            for p in 0..L * L {
+                let mut acc = self.e2_b[o];
+                for c in 0..h {
+                    acc += self.e2_w[o * h + c] * hid[c * L * L + p];
+                }
+                out[o * L * L + p] = acc;
+            }
+        }
+        out
+    }
+
+    /// Feature (128 values) to grid `[2, 16, 16]`.
+    pub fn decode(&self, feature: &[f32]) -> Vec<f32> {
+        let h = self.h;
+        let mut hid = vec![0.0f32; h * L * L];
+        for o in 0..h {
+            for p in 0..L * L {
+                let mut acc = self.d0_b[o];
+                for c in 0..2 {
+                    // ConvTranspose weight [in=2, out=h, 1, 1].
+                    acc += self.d0_w[c * h + o] * feature[c * L * L + p];
+                }
+                hid[o * L * L + p] = acc.max(0.0);
+            }
+        }
+        let mut grid = vec![0.0f32; GRID_LEN];
+        for o in 0..2 {
+            grid[o * S * S..(o + 1) * S * S].fill(self.d2_b[o]);
+        }
+        // Transposed conv: each input pixel scatters a 4x4 kernel at stride 2, offset -1.
+        for c in 0..h {
+            for y in 0..L {
+                for x in 0..L {
+                    let v = hid[(c * L + y) * L + x];
+                    if v == 0.0 {
+                        continue;
+                    }
+                    for o in 0..2 {
+                        for ky in 0..4 {
+                            let oy = (2 * y + ky) as isize - 1;
+                            if !(0..S as isize).contains(&oy) {
+                                continue;
+                            }
+                            for kx in 0..4 {
+                                let ox = (2 * x + kx) as isize - 1;
+                                if !(0..S as isize).contains(&ox) {
+                                    continue;
+                                }
+                                grid[(o * S + oy as usize) * S + ox as usize] +=
+                                    v * self.d2_w[((c * 2 + o) * 4 + ky) * 4 + kx];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        grid.iter_mut().for_each(|g| *g = g.max(0.0));
+        grid
+    }
+
+    pub fn encode_points(&self, points_px: &[[f32; 2]], width_px: f32, height_px: f32) -> Vec<f32> {
+        let mut grid = vec![0.0f32; GRID_LEN];
+        grid_from_points(points_px, width_px, height_px, &mut grid);
+        self.encode(&grid)
+    }
+
+    pub fn decode_points(&self, feature: &[f32], width_px: f32, height_px: f32) -> Vec<[f32; 2]> {
+        points_from_grid(&self.decode(feature), width_px, height_px)
+    }
+}

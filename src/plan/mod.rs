@@ -1,0 +1,245 @@
+//! Planning with a trained K-UBM: encode the initial behavioral state, roll
+//! `z_{t+1} = K z_t` out to any horizon, read actions (the first `d_q` latent
+//! coordinates) and predicted features (the next ones, divided by the scale),
+//! and decode features to points. Plain `nalgebra` in f32, independent of the
+//! training framework; the rollout allocates nothing per step.
+
+pub mod flow_net;
+
+use nalgebra::{DMatrix, DVector};
+
+use crate::features::FLOW_POINTS;
+use crate::model::kubm::KOOPMAN_NAME;
+use crate::model::{FeatureSource, LoadedModel, ModelError, ModelMeta};
+use crate::recording::Episode;
+use flow_net::FlowNet;
+
+/// A plan: `horizon` steps of actions and predicted visual features.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Plan {
+    pub horizon: usize,
+    pub d_q: usize,
+    pub d_feat: usize,
+    /// `horizon x d_q`; row t is the action for plan step t + 1.
+    pub actions: Vec<f32>,
+    /// `horizon x d_feat`, unscaled (the feature space of the recording).
+    pub features: Vec<f32>,
+}
+
+impl Plan {
+    pub fn action(&self, t: usize) -> &[f32] {
+        &self.actions[t * self.d_q..(t + 1) * self.d_q]
+    }
+    pub fn feature(&self, t: usize) -> &[f32] {
+        &self.features[t * self.d_feat..(t + 1) * self.d_feat]
+    }
+}
+
+/// The runtime form of a trained model.
+#[derive(Debug, Clone)]
+pub struct Planner {
+    pub d_q: usize,
+    pub d_feat: usize,
+    pub d_goal: usize,
+    pub d_xi: usize,
+    pub d_z: usize,
+    pub scale: f32,
+    layers: Vec<(DMatrix<f32>, DVector<f32>)>,
+    k: DMatrix<f32>,
+    flow: Option<FlowNet>,
+    image_px: Option<(f32, f32)>,
+}
+
+/// Reusable buffers for [`Planner::rollout_into`].
+#[derive(Debug, Clone)]
+pub struct Scratch {
+    a: DVector<f32>,
+    b: DVector<f32>,
+}
+
+impl Planner {
+    pub fn from_model(m: &LoadedModel) -> Result<Self, ModelError> {
+        let meta = &m.meta;
+        let mut layers = Vec::new();
+        for (name, (fan_in, fan_out)) in meta
+            .kubm
+            .layer_names()
+            .iter()
+            .zip(meta.kubm.layer_dims(meta.d_xi))
+        {
+            let w = m.values(&format!("{name}.weight"))?;
+            let b = m.values(&format!("{name}.bias"))?;
+            layers.push((
+                DMatrix::from_row_slice(fan_out, fan_in, &w),
+                DVector::from_vec(b),
+            ));
+        }
+        let k = DMatrix::from_row_slice(meta.d_z, meta.d_z, &m.values(KOOPMAN_NAME)?);
+        let flow = match (&m.flow_ae, &meta.flow_ae) {
+            (Some(t), Some(cfg)) => Some(FlowNet::from_tensors(t, cfg.hidden_channels)?),
+            _ => None,
+        };
+        let image_px = match (meta.image_width_px, meta.image_height_px) {
+            (Some(w), Some(h)) => Some((w as f32, h as f32)),
+            _ => None,
+        };
+        Ok(Self {
+            d_q: meta.d_q,
+            d_feat: meta.d_feat,
+            d_goal: meta.d_goal,
+            d_xi: meta.d_xi,
+            d_z: meta.d_z,
+            scale: meta.scale as f32,
+            layers,
+            k,
+            flow,
+            image_px,
+        })
+    }
+
+    /// The Koopman matrix.
+    pub fn koopman(&self) -> &DMatrix<f32> {
+        &self.k
+    }
+
+    /// `xi = [a, s phi, s goal]`.
+    pub fn behavioral_state(&self, action: &[f32], feature: &[f32], goal: &[f32]) -> Vec<f32> {
+        let mut xi = Vec::with_capacity(self.d_xi);
+        xi.extend_from_slice(action);
+        xi.extend(feature.iter().chain(goal).map(|&v| v * self.scale));
+        xi
+    }
+
+    /// `z = [xi, g(xi)]`.
+    pub fn latent(&self, xi: &[f32]) -> DVector<f32> {
+        let mut x = DVector::from_column_slice(xi);
+        for (i, (w, b)) in self.layers.iter().enumerate() {
+            let mut y = b.clone();
+            y.gemv(1.0, w, &x, 1.0);
+            if i + 1 < self.layers.len() {
+                y.apply(|v| *v = v.max(0.0));
+            }
+            x = y;
+        }
+        let mut z = DVector::zeros(self.d_z);
+        z.rows_mut(0, self.d_xi).copy_from_slice(xi);
+        z.rows_mut(self.d_xi, self.d_z - self.d_xi).copy_from(&x);
+        z
+    }
+
+    pub fn scratch(&self) -> Scratch {
+        Scratch {
+            a: DVector::zeros(self.d_z),
+            b: DVector::zeros(self.d_z),
+        }
+    }
+
+    /// Rolls `z0` out for `horizon` steps into `plan` (resized once, no
+    /// allocation per step).
+    pub fn rollout_into(
+        &self,
+        z0: &DVector<f32>,
+        horizon: usize,
+        plan: &mut Plan,
+        s: &mut Scratch,
+    ) {
+        plan.horizon = horizon;
+        plan.d_q = self.d_q;
+        plan.d_feat = self.d_feat;
+        plan.actions.resize(horizon * self.d_q, 0.0);
+        plan.features.resize(horizon * self.d_feat, 0.0);
+        s.a.copy_from(z0);
+        let inv = 1.0 / self.scale;
+        for t in 0..horizon {
+            s.b.gemv(1.0, &self.k, &s.a, 0.0);
+            std::mem::swap(&mut s.a, &mut s.b);
+            plan.actions[t * self.d_q..(t + 1) * self.d_q]
+                .copy_from_slice(&s.a.as_slice()[..self.d_q]);
+            let f = &s.a.as_slice()[self.d_q..self.d_q + self.d_feat];
+            for (o, &v) in plan.features[t * self.d_feat..(t + 1) * self.d_feat]
+                .iter_mut()
+                .zip(f)
+            {
+                *o = v * inv;
+            }
+        }
+    }
+
+    /// Plans `horizon` steps from a behavioral state.
+    pub fn plan(&self, xi0: &[f32], horizon: usize) -> Plan {
+        let z0 = self.latent(xi0);
+        let mut plan = Plan::default();
+        self.rollout_into(&z0, horizon, &mut plan, &mut self.scratch());
+        plan
+    }
+
+    /// The flow feature of one frame of 256 tracked points (pixels).
+    pub fn flow_feature(&self, points_px: &[[f32; 2]]) -> Option<Vec<f32>> {
+        let (w, h) = self.image_px?;
+        Some(self.flow.as_ref()?.encode_points(points_px, w, h))
+    }
+
+    /// The 256 points (pixels) a flow feature stands for.
+    pub fn decode_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>> {
+        let (w, h) = self.image_px?;
+        Some(self.flow.as_ref()?.decode_points(feature, w, h))
+    }
+}
+
+/// The initial behavioral state `xi_0 = [q_0, s phi_0, s goal]` of an episode
+/// for a trained model (the first row of the modified data set).
+pub fn initial_state(
+    meta: &ModelMeta,
+    planner: &Planner,
+    ep: &Episode,
+) -> Result<Vec<f32>, ModelError> {
+    if ep.d_q() != meta.d_q || ep.is_empty() {
+        return Err(ModelError::Data(format!(
+            "episode has {} joints and {} steps; the model needs {} joints and at least one step",
+            ep.d_q(),
+            ep.len(),
+            meta.d_q
+        )));
+    }
+    let q0: Vec<f32> = ep.q.row(0).iter().map(|&x| x as f32).collect();
+    let phi0 = match meta.features {
+        FeatureSource::Flow => {
+            let tracks = ep
+                .tracks
+                .as_ref()
+                .ok_or_else(|| ModelError::Data("episode has no tracked points".into()))?;
+            if tracks.n_points != FLOW_POINTS {
+                return Err(ModelError::Data(format!(
+                    "episode has {} points per frame, the model needs {FLOW_POINTS}",
+                    tracks.n_points
+                )));
+            }
+            planner.flow_feature(tracks.points_at(0)).ok_or_else(|| {
+                ModelError::Data("model has no flow autoencoder or image size".into())
+            })?
+        }
+        FeatureSource::External => {
+            let f = ep
+                .features
+                .as_ref()
+                .ok_or_else(|| ModelError::Data("episode has no external features".into()))?;
+            f.row(0).iter().map(|&x| x as f32).collect()
+        }
+    };
+    if phi0.len() != meta.d_feat {
+        return Err(ModelError::Data(format!(
+            "feature of {} values, the model needs {}",
+            phi0.len(),
+            meta.d_feat
+        )));
+    }
+    let goal: Vec<f32> = ep.meta.goal.iter().flatten().map(|&g| g as f32).collect();
+    if goal.len() != meta.d_goal {
+        return Err(ModelError::Data(format!(
+            "goal of {} values, the model needs {}",
+            goal.len(),
+            meta.d_goal
+        )));
+    }
+    Ok(planner.behavioral_state(&q0, &phi0, &goal))
+}
