@@ -51,6 +51,32 @@ enum Command {
                             kubm plan --model models/relocate --episode relocate.mcap:0 --horizon 200 --out plan.csv"
     )]
     Plan(PlanArgs),
+    /// Plan once from each episode's start and compare with the demonstration.
+    #[command(
+        name = "eval-open-loop",
+        after_help = "Examples:\n  kubm eval-open-loop --model models/relocate --data relocate.mcap\n  \
+                      kubm eval-open-loop --model models/relocate --data relocate.mcap --split all --out eval/relocate"
+    )]
+    EvalOpenLoop(EvalArgs),
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// Model folder written by `kubm train`.
+    #[arg(long)]
+    model: PathBuf,
+    /// Recordings holding the episodes to evaluate.
+    #[arg(long, required = true, num_args = 1..)]
+    data: Vec<PathBuf>,
+    /// Which episodes: test, train or all.
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Folder for episodes.csv, curves.csv, eigenvalues.csv and report.json.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Topic map (TOML) for bags recorded with other topic names.
+    #[arg(long)]
+    topic_map: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]
@@ -214,6 +240,7 @@ fn main() -> ExitCode {
         Command::ImportTracks(a) => import_tracks(a, quiet),
         Command::Train(a) => train_cmd(a, quiet),
         Command::Plan(a) => plan_cmd(a),
+        Command::EvalOpenLoop(a) => eval_cmd(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -674,6 +701,135 @@ fn plan_cmd(a: PlanArgs) -> Result<()> {
             count / names.len().max(1),
             (sq / count as f64).sqrt(),
             secs * 1e6
+        );
+    }
+    Ok(())
+}
+
+fn eval_cmd(a: EvalArgs) -> Result<()> {
+    use kubm::eval::open_loop::{PERCENTILES, evaluate};
+    let split = match a.split.as_str() {
+        "test" => Some(recording::Split::Test),
+        "train" => Some(recording::Split::Train),
+        "all" => None,
+        other => bail!("--split: `{other}`; expected test, train or all"),
+    };
+    let model = kubm::model::load_model(&a.model)?;
+    let read_cfg = load_config(a.topic_map.as_deref())?;
+    let mut episodes = Vec::new();
+    for f in &a.data {
+        episodes.extend(recording::read_recording(f, &read_cfg)?.episodes);
+    }
+    let chosen: Vec<(usize, &recording::Episode)> = episodes
+        .iter()
+        .enumerate()
+        .filter(|(_, e)| split.is_none_or(|s| e.meta.split == s))
+        .collect();
+    if chosen.is_empty() {
+        bail!("no {} episodes in the data (try --split all)", a.split);
+    }
+    let report = evaluate(&model, &chosen)?;
+    println!(
+        "{:>4} {:>5} {:>11} {:>13} {:>13} {:>13} {:>13} {:>10} {:>10}",
+        "ep",
+        "steps",
+        "action_rmse",
+        "jerk_arm_plan",
+        "jerk_arm_demo",
+        "jerk_hand_plan",
+        "jerk_hand_demo",
+        "pts_px@50",
+        "pts_px@100"
+    );
+    let mut csv = String::from(
+        "episode,steps,action_rmse,plan_jerk_arm,demo_jerk_arm,plan_jerk_hand,demo_jerk_hand\n",
+    );
+    for e in &report.episodes {
+        let pt = |i: usize| {
+            e.point_rmse_px
+                .get(i)
+                .map_or("-".to_string(), |v| format!("{v:.2}"))
+        };
+        println!(
+            "{:>4} {:>5} {:>11.4} {:>13.1} {:>13.1} {:>13.1} {:>13.1} {:>10} {:>10}",
+            e.index,
+            e.steps,
+            e.action_rmse,
+            e.plan_jerk_arm,
+            e.demo_jerk_arm,
+            e.plan_jerk_hand,
+            e.demo_jerk_hand,
+            pt(5),
+            pt(10)
+        );
+        csv.push_str(&format!(
+            "{},{},{},{},{},{},{}\n",
+            e.index,
+            e.steps,
+            e.action_rmse,
+            e.plan_jerk_arm,
+            e.demo_jerk_arm,
+            e.plan_jerk_hand,
+            e.demo_jerk_hand
+        ));
+    }
+    println!(
+        "mean action RMSE: {:.4} over {} episodes",
+        report.mean_action_rmse,
+        report.episodes.len()
+    );
+    let mut curves = String::from("percentile,point_rmse_px,feature_cosine\n");
+    println!(
+        "{:>10} {:>14} {:>14}",
+        "percentile", "point_rmse_px", "feature_cos"
+    );
+    for (i, p) in PERCENTILES.iter().enumerate() {
+        let r = report.mean_point_rmse_px.get(i).copied();
+        let c = report.mean_feature_cosine.get(i).copied();
+        let f = |v: Option<f64>, d: usize| v.map_or("-".to_string(), |v| format!("{v:.d$}"));
+        println!("{:>9}% {:>14} {:>14}", p, f(r, 2), f(c, 4));
+        curves.push_str(&format!(
+            "{p},{},{}\n",
+            r.map(|v| v.to_string()).unwrap_or_default(),
+            c.map(|v| v.to_string()).unwrap_or_default()
+        ));
+    }
+    let top: Vec<String> = report
+        .eigenvalues
+        .iter()
+        .take(6)
+        .map(|(re, im)| format!("{re:.4}{im:+.4}i"))
+        .collect();
+    println!(
+        "spectral radius {:.5}; largest eigenvalues {}",
+        report.spectral_radius,
+        top.join(", ")
+    );
+    println!(
+        "jerk split: arm/base joints {:?}, the rest hand",
+        report.arm_joints
+    );
+    if let Some(dir) = &a.out {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let mut eig = String::from("re,im,modulus\n");
+        for (re, im) in &report.eigenvalues {
+            eig.push_str(&format!("{re},{im},{}\n", re.hypot(*im)));
+        }
+        let json = serde_json::to_string_pretty(&report)?;
+        for (name, text) in [
+            ("episodes.csv", &csv),
+            ("curves.csv", &curves),
+            ("eigenvalues.csv", &eig),
+            ("report.json", &json),
+        ] {
+            let path = dir.join(name);
+            let tmp = dir.join(format!(".{name}.tmp"));
+            std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+            std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))?;
+        }
+        println!(
+            "wrote episodes.csv, curves.csv, eigenvalues.csv and report.json to {}",
+            dir.display()
         );
     }
     Ok(())

@@ -438,3 +438,87 @@ fn train_then_plan() {
     ]);
     assert!(err.contains("pixels"), "{err}");
 }
+
+#[test]
+fn eval_open_loop_reports_and_writes_csv() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("relocate.mcap");
+    ok(&[
+        "sim",
+        "generate",
+        "--task",
+        "relocate",
+        "--episodes",
+        "3",
+        "--steps",
+        "24",
+        "--no-frames",
+        "--test-fraction",
+        "0.34",
+        "--out",
+        s(&rec),
+    ]);
+    let cfg = dir.path().join("train.toml");
+    std::fs::write(
+        &cfg,
+        "[kubm]\nhidden = [16]\nlift_dim = 8\nhorizon = 4\n[flow_ae]\nbatch_size = 16\n",
+    )
+    .unwrap();
+    let model = dir.path().join("model");
+    ok(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--data",
+        s(&rec),
+        "--out",
+        s(&model),
+        "--epochs",
+        "2",
+        "--ae-epochs",
+        "2",
+    ]);
+    let out = dir.path().join("eval");
+    let report = ok(&[
+        "eval-open-loop",
+        "--model",
+        s(&model),
+        "--data",
+        s(&rec),
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        report.contains("mean action RMSE") && report.contains("over 1 episodes"),
+        "{report}"
+    );
+    assert!(
+        report.contains("spectral radius") && report.contains("100%"),
+        "{report}"
+    );
+    let curves = std::fs::read_to_string(out.join("curves.csv")).unwrap();
+    assert_eq!(curves.lines().count(), 12);
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(
+        json["episodes"][0]["point_rmse_px"]
+            .as_array()
+            .unwrap()
+            .len(),
+        11
+    );
+    assert_eq!(
+        json["eigenvalues"].as_array().unwrap().len(),
+        9 + 128 + 2 + 8
+    );
+    let err = fails(&[
+        "eval-open-loop",
+        "--model",
+        s(&model),
+        "--data",
+        s(&rec),
+        "--split",
+        "val",
+    ]);
+    assert!(err.contains("val"), "{err}");
+}

@@ -158,3 +158,53 @@ fn rollout_into_reuses_its_buffers() {
     );
     assert_eq!(plan, first);
 }
+
+#[test]
+fn spectral_form_agrees_with_the_rollout() {
+    let (dir, eps) = trained_model_dir(FeatureSource::External);
+    let m = load_model(dir.path()).unwrap();
+    let planner = Planner::from_model(&m).unwrap();
+    let spectral = kubm::plan::spectral::SpectralPlanner::from_planner(&planner).unwrap();
+    let xi0 = kubm::plan::initial_state(&m.meta, &planner, &eps[2]).unwrap();
+    let z0 = planner.latent(&xi0);
+    let horizon = 60;
+    let rollout = planner.plan(&xi0, horizon);
+    let batch = spectral.plan(&z0, horizon);
+    let coeffs = spectral.coefficients(&z0);
+    let mut a = vec![0.0; 9];
+    let mut f = vec![0.0; 3];
+    let mut worst = 0.0f32;
+    for t in 0..horizon {
+        spectral.at(&coeffs, t + 1, &mut a, &mut f);
+        for ((&r, &b), &d) in rollout.action(t).iter().zip(batch.action(t)).zip(&a) {
+            let tol = 1e-3 * r.abs().max(1.0);
+            worst = worst.max((r - b).abs()).max((r - d).abs());
+            assert!(
+                (r - b).abs() < tol && (r - d).abs() < tol,
+                "step {t}: rollout {r}, batch {b}, direct {d}"
+            );
+        }
+        for ((&r, &b), &d) in rollout.feature(t).iter().zip(batch.feature(t)).zip(&f) {
+            let tol = 1e-3 * r.abs().max(1.0);
+            assert!(
+                (r - b).abs() < tol && (r - d).abs() < tol,
+                "feature at step {t}: {r}, {b}, {d}"
+            );
+        }
+    }
+    assert!(worst < 1e-3, "{worst}");
+    // The spectral radius is the largest eigenvalue modulus.
+    let rho = spectral
+        .eigenvalues()
+        .iter()
+        .map(|c| c.norm())
+        .fold(0.0, f64::max);
+    let k = Tensor::from_slice(
+        planner.koopman().transpose().as_slice(),
+        (m.meta.d_z, m.meta.d_z),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let rho2 = kubm::model::train::spectral_radius(&k).unwrap();
+    assert!((rho - rho2).abs() < 1e-9, "{rho} vs {rho2}");
+}

@@ -5,6 +5,7 @@
 //! training framework; the rollout allocates nothing per step.
 
 pub mod flow_net;
+pub mod spectral;
 
 use nalgebra::{DMatrix, DVector};
 
@@ -95,6 +96,30 @@ impl Planner {
             flow,
             image_px,
         })
+    }
+
+    /// A planner from raw weights: lifting layers `(W [out x in], b)` and K.
+    pub fn from_parts(
+        d_q: usize,
+        d_feat: usize,
+        d_goal: usize,
+        scale: f32,
+        layers: Vec<(DMatrix<f32>, DVector<f32>)>,
+        k: DMatrix<f32>,
+    ) -> Self {
+        let d_xi = d_q + d_feat + d_goal;
+        Self {
+            d_q,
+            d_feat,
+            d_goal,
+            d_xi,
+            d_z: k.nrows(),
+            scale,
+            layers,
+            k,
+            flow: None,
+            image_px: None,
+        }
     }
 
     /// The Koopman matrix.

@@ -1,0 +1,3 @@
+//! Evaluation of trained models against demonstrations.
+
+pub mod open_loop;

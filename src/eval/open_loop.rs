@@ -1,0 +1,187 @@
+//! Open-loop evaluation: plan once from each episode's initial state and compare
+//! the whole plan with the demonstration: action RMSE, flow-point RMSE and
+//! feature cosine similarity at normalised trajectory percentiles, RMS jerk of
+//! the plan (arm/base and hand joints separately), and K's spectrum.
+
+use serde::Serialize;
+
+use crate::model::{FeatureSource, LoadedModel, ModelError};
+use crate::plan::{Planner, initial_state};
+use crate::recording::Episode;
+
+/// Percentiles of the trajectory at which curves are sampled (0, 10, ..., 100).
+pub const PERCENTILES: [usize; 11] = [0, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100];
+
+/// One episode's figures.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpisodeEval {
+    pub index: usize,
+    pub steps: usize,
+    pub action_rmse: f64,
+    /// RMS jerk (third difference over dt^3) of the plan, arm/base joints.
+    pub plan_jerk_arm: f64,
+    pub plan_jerk_hand: f64,
+    /// The same for the demonstrated commands.
+    pub demo_jerk_arm: f64,
+    pub demo_jerk_hand: f64,
+    /// Flow-point RMSE in pixels (visible points) at each percentile; empty without flow features.
+    pub point_rmse_px: Vec<f64>,
+    /// Cosine similarity of predicted and observed features at each percentile.
+    pub feature_cosine: Vec<f64>,
+}
+
+/// The whole evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct OpenLoopReport {
+    pub episodes: Vec<EpisodeEval>,
+    pub mean_action_rmse: f64,
+    pub mean_point_rmse_px: Vec<f64>,
+    pub mean_feature_cosine: Vec<f64>,
+    pub spectral_radius: f64,
+    /// Eigenvalues of K as (re, im), largest modulus first.
+    pub eigenvalues: Vec<(f64, f64)>,
+    /// Joints counted as arm/base for the jerk split.
+    pub arm_joints: Vec<String>,
+}
+
+/// Joints whose names mark them as arm or base (`base*`, `arm*`, `shoulder*`,
+/// `elbow*`, `wrist*`); every other joint is a hand joint.
+pub fn is_arm_joint(name: &str) -> bool {
+    let n = name.to_ascii_lowercase();
+    ["base", "arm", "shoulder", "elbow", "wrist"]
+        .iter()
+        .any(|p| n.starts_with(p))
+}
+
+/// RMS jerk of a `steps x d` trajectory over the selected columns.
+pub fn rms_jerk(traj: &[f32], d: usize, cols: &[usize], dt_secs: f64) -> f64 {
+    let steps = traj.len() / d.max(1);
+    if steps < 4 || cols.is_empty() {
+        return 0.0;
+    }
+    let dt3 = dt_secs.powi(3);
+    let (mut sum, mut n) = (0.0, 0usize);
+    for t in 0..steps - 3 {
+        for &j in cols {
+            let x = |k: usize| f64::from(traj[(t + k) * d + j]);
+            let jerk = (x(3) - 3.0 * x(2) + 3.0 * x(1) - x(0)) / dt3;
+            sum += jerk * jerk;
+            n += 1;
+        }
+    }
+    (sum / n as f64).sqrt()
+}
+
+fn cosine(a: &[f32], b: &[f32]) -> f64 {
+    let dot: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| f64::from(*x) * f64::from(*y))
+        .sum();
+    let na: f64 = a.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt();
+    let nb: f64 = b.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt();
+    if na == 0.0 || nb == 0.0 {
+        0.0
+    } else {
+        dot / (na * nb)
+    }
+}
+
+fn mean_columns(rows: &[&Vec<f64>]) -> Vec<f64> {
+    let Some(first) = rows.first() else {
+        return Vec::new();
+    };
+    (0..first.len())
+        .map(|i| rows.iter().map(|r| r[i]).sum::<f64>() / rows.len() as f64)
+        .collect()
+}
+
+/// Evaluates a model on episodes.
+pub fn evaluate(
+    model: &LoadedModel,
+    episodes: &[(usize, &Episode)],
+) -> Result<OpenLoopReport, ModelError> {
+    let planner = Planner::from_model(model)?;
+    let meta = &model.meta;
+    let arm: Vec<usize> = (0..meta.d_q)
+        .filter(|&j| meta.joint_names.get(j).is_some_and(|n| is_arm_joint(n)))
+        .collect();
+    let hand: Vec<usize> = (0..meta.d_q).filter(|j| !arm.contains(j)).collect();
+    let mut out = Vec::new();
+    for &(index, ep) in episodes {
+        let xi0 = initial_state(meta, &planner, ep)?;
+        let t_len = ep.len();
+        let plan = planner.plan(&xi0, t_len);
+        // Plan step t (z_{t+1}) is the demo's command a_t and the feature of frame t.
+        let mut sq = 0.0;
+        for t in 0..t_len {
+            for (p, d) in plan.action(t).iter().zip(ep.a.row(t)) {
+                sq += (f64::from(*p) - d).powi(2);
+            }
+        }
+        let action_rmse = (sq / (t_len * meta.d_q) as f64).sqrt();
+        let demo: Vec<f32> = ep.a.data.iter().map(|&x| x as f32).collect();
+        let at = |p: usize| ((p as f64 / 100.0) * (t_len - 1) as f64).round() as usize;
+        let mut point_rmse_px = Vec::new();
+        let mut feature_cosine = Vec::new();
+        for &p in &PERCENTILES {
+            let t = at(p);
+            let observed: Option<Vec<f32>> = match meta.features {
+                FeatureSource::Flow => ep
+                    .tracks
+                    .as_ref()
+                    .and_then(|tr| planner.flow_feature(tr.points_at(t))),
+                FeatureSource::External => ep
+                    .features
+                    .as_ref()
+                    .map(|f| f.row(t).iter().map(|&x| x as f32).collect()),
+            };
+            if let Some(obs) = observed {
+                feature_cosine.push(cosine(plan.feature(t), &obs));
+            }
+            if let (Some(pred), Some(tr)) =
+                (planner.decode_points(plan.feature(t)), ep.tracks.as_ref())
+            {
+                let (mut s, mut n) = (0.0, 0usize);
+                for ((pp, op), &v) in pred.iter().zip(tr.points_at(t)).zip(tr.visible_at(t)) {
+                    if v {
+                        s += f64::from(pp[0] - op[0]).powi(2) + f64::from(pp[1] - op[1]).powi(2);
+                        n += 1;
+                    }
+                }
+                if n > 0 {
+                    point_rmse_px.push((s / n as f64).sqrt());
+                } else {
+                    point_rmse_px.push(f64::NAN);
+                }
+            }
+        }
+        out.push(EpisodeEval {
+            index,
+            steps: t_len,
+            action_rmse,
+            plan_jerk_arm: rms_jerk(&plan.actions, meta.d_q, &arm, meta.dt_secs),
+            plan_jerk_hand: rms_jerk(&plan.actions, meta.d_q, &hand, meta.dt_secs),
+            demo_jerk_arm: rms_jerk(&demo, meta.d_q, &arm, meta.dt_secs),
+            demo_jerk_hand: rms_jerk(&demo, meta.d_q, &hand, meta.dt_secs),
+            point_rmse_px,
+            feature_cosine,
+        });
+    }
+    let n = out.len().max(1) as f64;
+    let mut eig: Vec<(f64, f64)> = crate::plan::spectral::SpectralPlanner::from_planner(&planner)
+        .map(|s| s.eigenvalues().iter().map(|c| (c.re, c.im)).collect())
+        .unwrap_or_default();
+    eig.sort_by(|a, b| (b.0.hypot(b.1)).total_cmp(&a.0.hypot(a.1)));
+    Ok(OpenLoopReport {
+        mean_action_rmse: out.iter().map(|e| e.action_rmse).sum::<f64>() / n,
+        mean_point_rmse_px: mean_columns(&out.iter().map(|e| &e.point_rmse_px).collect::<Vec<_>>()),
+        mean_feature_cosine: mean_columns(
+            &out.iter().map(|e| &e.feature_cosine).collect::<Vec<_>>(),
+        ),
+        spectral_radius: eig.first().map_or(0.0, |e| e.0.hypot(e.1)),
+        eigenvalues: eig,
+        arm_joints: arm.iter().map(|&j| meta.joint_names[j].clone()).collect(),
+        episodes: out,
+    })
+}

@@ -1,0 +1,188 @@
+//! The KODex baseline: fixed polynomial (and trigonometric) lifts of the robot
+//! state `x_h` and visual state `x_o`, and K by (ridge) least squares on
+//! one-step pairs (EDMD). Lifts V1, V2, V3 follow the paper's appendix:
+//!
+//! - base: `[x_h, x_h^2, x_o, x_o^2]` (element-wise powers)
+//! - V1: base, `x_o^3`, `{x_h,i x_h,j}_{i<j}`, `x_h^3`
+//! - V2: base, `{x_h,i x_h,j}_{i<j}`, `x_h^3`
+//! - V3: V2, `cos x_h`, `sin x_h`, `cos x_o`, `sin x_o`
+//!
+//! Every lift starts with `x_h` and then `x_h^2`, `x_o`, so actions and features
+//! read straight out of the lifted state.
+
+use nalgebra::{DMatrix, DVector};
+use serde::{Deserialize, Serialize};
+
+use super::ModelError;
+use crate::plan::Plan;
+
+/// Which polynomial basis to lift with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LiftVariant {
+    V1,
+    V2,
+    V3,
+}
+
+impl LiftVariant {
+    pub fn parse(s: &str) -> Option<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "v1" => Some(Self::V1),
+            "v2" => Some(Self::V2),
+            "v3" => Some(Self::V3),
+            _ => None,
+        }
+    }
+
+    /// Dimension of the lifted state.
+    pub fn dim(self, n_h: usize, n_o: usize) -> usize {
+        let base = 2 * n_h + 2 * n_o;
+        let v2 = base + n_h * n_h.saturating_sub(1) / 2 + n_h;
+        match self {
+            Self::V1 => v2 + n_o,
+            Self::V2 => v2,
+            Self::V3 => v2 + 2 * n_h + 2 * n_o,
+        }
+    }
+
+    /// Lifts `[x_h, x_o]` into `out` (cleared first).
+    pub fn lift(self, x_h: &[f64], x_o: &[f64], out: &mut Vec<f64>) {
+        out.clear();
+        out.extend_from_slice(x_h);
+        out.extend(x_h.iter().map(|x| x * x));
+        out.extend_from_slice(x_o);
+        out.extend(x_o.iter().map(|x| x * x));
+        if self == Self::V1 {
+            out.extend(x_o.iter().map(|x| x * x * x));
+        }
+        for i in 0..x_h.len() {
+            for j in i + 1..x_h.len() {
+                out.push(x_h[i] * x_h[j]);
+            }
+        }
+        out.extend(x_h.iter().map(|x| x * x * x));
+        if self == Self::V3 {
+            out.extend(x_h.iter().map(|x| x.cos()));
+            out.extend(x_h.iter().map(|x| x.sin()));
+            out.extend(x_o.iter().map(|x| x.cos()));
+            out.extend(x_o.iter().map(|x| x.sin()));
+        }
+    }
+}
+
+/// A fitted KODex model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Kodex {
+    pub variant: LiftVariant,
+    pub n_h: usize,
+    pub n_o: usize,
+    /// Visual states are multiplied by this before lifting (as in K-UBM).
+    pub scale: f64,
+    /// `d x d`, `psi_{t+1} = K psi_t`.
+    pub k: DMatrix<f64>,
+}
+
+impl Kodex {
+    /// Fits K on sequences of states `[x_h, x_o]` (`len x (n_h + n_o)` each):
+    /// `K = Psi' Psi^T (Psi Psi^T + ridge I)^-1`.
+    pub fn fit(
+        sequences: &[Vec<f64>],
+        n_h: usize,
+        n_o: usize,
+        variant: LiftVariant,
+        ridge: f64,
+        scale: f64,
+    ) -> Result<Self, ModelError> {
+        let n = n_h + n_o;
+        let d = variant.dim(n_h, n_o);
+        let pairs: usize = sequences
+            .iter()
+            .map(|s| (s.len() / n).saturating_sub(1))
+            .sum();
+        if pairs == 0 {
+            return Err(ModelError::Data(
+                "KODex: no consecutive state pairs to fit".into(),
+            ));
+        }
+        let mut g = DMatrix::<f64>::zeros(d, d); // Psi Psi^T
+        let mut c = DMatrix::<f64>::zeros(d, d); // Psi' Psi^T
+        let mut psi = Vec::with_capacity(d);
+        let mut next = Vec::with_capacity(d);
+        for s in sequences {
+            let steps = s.len() / n;
+            for t in 0..steps.saturating_sub(1) {
+                variant.lift(
+                    &s[t * n..t * n + n_h],
+                    &s[t * n + n_h..(t + 1) * n],
+                    &mut psi,
+                );
+                variant.lift(
+                    &s[(t + 1) * n..(t + 1) * n + n_h],
+                    &s[(t + 1) * n + n_h..(t + 2) * n],
+                    &mut next,
+                );
+                let p = DVector::from_column_slice(&psi);
+                let q = DVector::from_column_slice(&next);
+                g.ger(1.0, &p, &p, 1.0);
+                c.ger(1.0, &q, &p, 1.0);
+            }
+        }
+        for i in 0..d {
+            g[(i, i)] += ridge;
+        }
+        // K G = C, G symmetric: K^T = G^-1 C^T.
+        let kt = match g.clone().cholesky() {
+            Some(ch) => ch.solve(&c.transpose()),
+            None => g.lu().solve(&c.transpose()).ok_or_else(|| {
+                ModelError::Data(
+                    "KODex: the lifted states are degenerate; add a ridge (--ridge)".into(),
+                )
+            })?,
+        };
+        Ok(Self {
+            variant,
+            n_h,
+            n_o,
+            scale,
+            k: kt.transpose(),
+        })
+    }
+
+    pub fn dim(&self) -> usize {
+        self.variant.dim(self.n_h, self.n_o)
+    }
+
+    /// Plans `horizon` steps from `[x_h, x_o]` (x_o already scaled); actions are
+    /// `x_h`, features `x_o / scale`.
+    pub fn plan(&self, x0: &[f64], horizon: usize) -> Plan {
+        let mut psi = Vec::new();
+        self.variant.lift(
+            &x0[..self.n_h],
+            &x0[self.n_h..self.n_h + self.n_o],
+            &mut psi,
+        );
+        let mut z = DVector::from_vec(psi);
+        let mut nz = DVector::zeros(z.len());
+        let mut plan = Plan {
+            horizon,
+            d_q: self.n_h,
+            d_feat: self.n_o,
+            ..Plan::default()
+        };
+        let o = 2 * self.n_h;
+        for _ in 0..horizon {
+            nz.gemv(1.0, &self.k, &z, 0.0);
+            std::mem::swap(&mut z, &mut nz);
+            plan.actions
+                .extend(z.iter().take(self.n_h).map(|&v| v as f32));
+            plan.features.extend(
+                z.iter()
+                    .skip(o)
+                    .take(self.n_o)
+                    .map(|&v| (v / self.scale) as f32),
+            );
+        }
+        plan
+    }
+}
