@@ -202,8 +202,50 @@ pub fn train(
         }
     };
 
-    // 3. Model and optimisers.
-    let map = Kubm::init(d_xi, kcfg, cfg.seed)?;
+    // 3. Lift and K.
+    let fit = fit_kubm(&windows, count, d_xi, &val_batches, kcfg, cfg.seed, |e| {
+        progress(TrainEvent::Kubm(e))
+    })?;
+    Ok(TrainOutcome {
+        config: cfg.clone(),
+        flow_ae: flow_map,
+        kubm: fit.map,
+        d_q: train_set.d_q,
+        d_feat: train_set.d_feat,
+        d_goal: train_set.d_goal,
+        scale,
+        flow_log,
+        log: fit.log,
+        diverged: fit.diverged,
+    })
+}
+
+/// K-UBM weights fitted on ready windows.
+pub struct KubmFit {
+    pub map: VarMap,
+    pub log: Vec<KubmEpoch>,
+    pub diverged: Option<(usize, f64)>,
+}
+
+/// Trains the lift and K on `count` windows of `horizon + 1` states
+/// (`windows.len() == count * (horizon + 1) * d_xi`), validating on `val_batches`.
+pub fn fit_kubm(
+    windows: &[f32],
+    count: usize,
+    d_xi: usize,
+    val_batches: &[Tensor],
+    kcfg: &KubmConfig,
+    seed: u64,
+    mut on_epoch: impl FnMut(&KubmEpoch),
+) -> Result<KubmFit, ModelError> {
+    let len = kcfg.horizon + 1;
+    if count == 0 || windows.len() != count * len * d_xi {
+        return Err(ModelError::Data(format!(
+            "{} window values, expected {count} windows of {len} x {d_xi}",
+            windows.len()
+        )));
+    }
+    let map = Kubm::init(d_xi, kcfg, seed)?;
     let model = Kubm::new(
         d_xi,
         kcfg,
@@ -241,7 +283,7 @@ pub fn train(
     let mut opt_lift = candle_nn::AdamW::new(lift_vars, adam(kcfg.lr_lift))?;
     let mut opt_k = candle_nn::AdamW::new(k_vars, adam(k_lr))?;
 
-    let mut rng = Rng::derive(cfg.seed, 0x7472_6169);
+    let mut rng = Rng::derive(seed, 0x7472_6169);
     let mut log = Vec::with_capacity(kcfg.epochs);
     let mut last_good = snapshot(&map)?;
     let mut diverged = None;
@@ -283,20 +325,9 @@ pub fn train(
             spectral_radius: spectral_radius(model.koopman())?,
             secs: start.elapsed().as_secs_f64(),
         };
-        progress(TrainEvent::Kubm(&e));
+        on_epoch(&e);
         log.push(e);
         last_good = snapshot(&map)?;
     }
-    Ok(TrainOutcome {
-        config: cfg.clone(),
-        flow_ae: flow_map,
-        kubm: map,
-        d_q: train_set.d_q,
-        d_feat: train_set.d_feat,
-        d_goal: train_set.d_goal,
-        scale,
-        flow_log,
-        log,
-        diverged,
-    })
+    Ok(KubmFit { map, log, diverged })
 }
