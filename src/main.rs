@@ -58,6 +58,36 @@ enum Command {
                       kubm eval-open-loop --model models/relocate --data relocate.mcap --split all --out eval/relocate"
     )]
     EvalOpenLoop(EvalArgs),
+    /// Fit the KODex baseline (polynomial lift V1, V2 or V3, K by least squares).
+    #[command(
+        name = "train-kodex",
+        after_help = "Examples:\n  kubm train-kodex --data relocate.mcap --flow-model models/relocate --lift v2 --out models/relocate_kodex\n  \
+                      kubm plan --model models/relocate_kodex --episode relocate.mcap:45"
+    )]
+    TrainKodex(KodexArgs),
+}
+
+#[derive(Args)]
+struct KodexArgs {
+    /// Recordings to fit on (train-split episodes).
+    #[arg(long, required = true, num_args = 1..)]
+    data: Vec<PathBuf>,
+    /// Model folder to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Lift: v1, v2 or v3.
+    #[arg(long, default_value = "v2")]
+    lift: String,
+    /// Ridge (Tikhonov) weight of the least squares.
+    #[arg(long, default_value_t = 1e-6)]
+    ridge: f64,
+    /// K-UBM model folder whose flow autoencoder encodes the tracked points;
+    /// without it the recordings' external features are used.
+    #[arg(long)]
+    flow_model: Option<PathBuf>,
+    /// Topic map (TOML) for bags recorded with other topic names.
+    #[arg(long)]
+    topic_map: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -241,6 +271,7 @@ fn main() -> ExitCode {
         Command::Train(a) => train_cmd(a, quiet),
         Command::Plan(a) => plan_cmd(a),
         Command::EvalOpenLoop(a) => eval_cmd(a),
+        Command::TrainKodex(a) => kodex_cmd(a, quiet),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -648,8 +679,6 @@ fn episode_ref(s: &str) -> Result<(PathBuf, usize)> {
 
 fn plan_cmd(a: PlanArgs) -> Result<()> {
     use kubm::plan::Planner;
-    let model = kubm::model::load_model(&a.model)?;
-    let planner = Planner::from_model(&model)?;
     let (file, idx) = episode_ref(&a.episode)?;
     let rec = recording::read_recording(&file, &load_config(a.topic_map.as_deref())?)?;
     let n = rec.episodes.len();
@@ -657,12 +686,20 @@ fn plan_cmd(a: PlanArgs) -> Result<()> {
         .episodes
         .get(idx)
         .with_context(|| format!("--episode: {} has {n} episodes", file.display()))?;
-    let xi0 = kubm::plan::initial_state(&model.meta, &planner, ep)?;
     let horizon = a.horizon.unwrap_or(ep.len());
     let started = std::time::Instant::now();
-    let plan = planner.plan(&xi0, horizon);
+    let (plan, names) = if a.model.join(kubm::model::kodex::KODEX_JSON).exists() {
+        let (kodex, meta) = kubm::model::kodex::load_kodex(&a.model)?;
+        let x0 = kodex_state(&meta, ep)?;
+        (kodex.plan(&x0, horizon), meta.joint_names)
+    } else {
+        let model = kubm::model::load_model(&a.model)?;
+        let planner = Planner::from_model(&model)?;
+        let xi0 = kubm::plan::initial_state(&model.meta, &planner, ep)?;
+        (planner.plan(&xi0, horizon), model.meta.joint_names)
+    };
     let secs = started.elapsed().as_secs_f64();
-    let names = &model.meta.joint_names;
+    let names = &names;
     let mut csv = String::from("step");
     for j in names {
         csv.push_str(&format!(",plan_{j}"));
@@ -830,6 +867,137 @@ fn eval_cmd(a: EvalArgs) -> Result<()> {
         println!(
             "wrote episodes.csv, curves.csv, eigenvalues.csv and report.json to {}",
             dir.display()
+        );
+    }
+    Ok(())
+}
+
+/// Per-frame features for KODex: the flow model's encoding of the tracked points,
+/// or the recording's external features.
+fn kodex_features(
+    flow: Option<&kubm::plan::Planner>,
+    ep: &recording::Episode,
+) -> Result<recording::Series> {
+    match flow {
+        Some(p) => {
+            let tracks = ep
+                .tracks
+                .as_ref()
+                .context("episode has no tracked points for the flow features")?;
+            let mut s = recording::Series::new(kubm::features::FLOW_FEATURE_DIM);
+            for t in 0..ep.len() {
+                let f = p
+                    .flow_feature(tracks.points_at(t))
+                    .context("the flow model has no flow autoencoder")?;
+                s.push(&f.iter().map(|&x| f64::from(x)).collect::<Vec<_>>());
+            }
+            Ok(s)
+        }
+        None => ep
+            .features
+            .clone()
+            .context("episode has no external features; pass --flow-model"),
+    }
+}
+
+/// `[q_0, s phi_0, s goal]` for a KODex model.
+fn kodex_state(meta: &kubm::model::kodex::KodexMeta, ep: &recording::Episode) -> Result<Vec<f64>> {
+    let flow = match &meta.flow_model {
+        Some(dir) => Some(kubm::plan::Planner::from_model(&kubm::model::load_model(
+            Path::new(dir),
+        )?)?),
+        None => None,
+    };
+    let feats = kodex_features(flow.as_ref(), ep)?;
+    let mut x: Vec<f64> = ep.q.row(0).to_vec();
+    x.extend(
+        feats
+            .row(0)
+            .iter()
+            .chain(ep.meta.goal.iter().flatten())
+            .map(|v| v * meta.scale),
+    );
+    if x.len() != meta.n_h + meta.n_o {
+        bail!(
+            "episode gives a state of {} values, the KODex model needs {}",
+            x.len(),
+            meta.n_h + meta.n_o
+        );
+    }
+    Ok(x)
+}
+
+fn kodex_cmd(a: KodexArgs, quiet: bool) -> Result<()> {
+    use kubm::model::kodex::{Kodex, KodexMeta, LiftVariant, save_kodex};
+    use kubm::model::{FeatureSource, dataset::DemoSet};
+    let variant = LiftVariant::parse(&a.lift)
+        .with_context(|| format!("--lift: `{}`; expected v1, v2 or v3", a.lift))?;
+    let flow = match &a.flow_model {
+        Some(dir) => Some(kubm::plan::Planner::from_model(&kubm::model::load_model(
+            dir,
+        )?)?),
+        None => None,
+    };
+    let read_cfg = load_config(a.topic_map.as_deref())?;
+    let mut episodes = Vec::new();
+    for f in &a.data {
+        for mut ep in recording::read_recording(f, &read_cfg)?.episodes {
+            if ep.meta.split == recording::Split::Train {
+                ep.features = Some(kodex_features(flow.as_ref(), &ep)?);
+                episodes.push(ep);
+            }
+        }
+    }
+    if episodes.is_empty() {
+        bail!("no train-split episodes in the data");
+    }
+    let refs: Vec<&recording::Episode> = episodes.iter().collect();
+    let set = DemoSet::from_episodes(&refs, FeatureSource::External, None)?;
+    let scale = set.scale();
+    let sequences: Vec<Vec<f64>> = set
+        .demos
+        .iter()
+        .map(|d| {
+            set.behavioral_states(d, scale)
+                .iter()
+                .map(|&v| f64::from(v))
+                .collect()
+        })
+        .collect();
+    let started = std::time::Instant::now();
+    let model = Kodex::fit(&sequences, set.d_q, set.d_v(), variant, a.ridge, scale)?;
+    let pairs: usize = set.demos.iter().map(|d| d.steps - 1).sum();
+    let first = &episodes[0];
+    let meta = KodexMeta {
+        variant,
+        n_h: set.d_q,
+        n_o: set.d_v(),
+        d_feat: set.d_feat,
+        d_goal: set.d_goal,
+        scale,
+        ridge: a.ridge,
+        features: if flow.is_some() {
+            FeatureSource::Flow
+        } else {
+            FeatureSource::External
+        },
+        flow_model: a.flow_model.as_ref().map(|p| p.display().to_string()),
+        joint_names: first.meta.joints.iter().map(|j| j.name.clone()).collect(),
+        dt_secs: first.meta.dt_secs,
+        task: first.meta.task.clone(),
+        trained_on: a.data.iter().map(|p| p.display().to_string()).collect(),
+        pairs,
+    };
+    save_kodex(&a.out, &model, &meta)?;
+    if !quiet {
+        println!(
+            "fitted KODex {:?} (lift {}) on {} pairs from {} demos in {:.2} s; wrote {}",
+            variant,
+            model.dim(),
+            pairs,
+            episodes.len(),
+            started.elapsed().as_secs_f64(),
+            a.out.display()
         );
     }
     Ok(())

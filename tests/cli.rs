@@ -411,6 +411,44 @@ fn train_then_plan() {
     assert!(csv.starts_with("step,plan_base_x,"));
     assert!(String::from_utf8_lossy(&out.stderr).contains("action RMSE"));
 
+    // The KODex baseline on the same data, with the K-UBM's flow features.
+    let kodex = dir.path().join("kodex");
+    let msg = ok(&[
+        "train-kodex",
+        "--data",
+        s(&rec),
+        "--flow-model",
+        s(&model),
+        "--lift",
+        "v1",
+        "--out",
+        s(&kodex),
+    ]);
+    assert!(
+        msg.contains("fitted KODex V1") && msg.contains("90 pairs from 3 demos"),
+        "{msg}"
+    );
+    let csv = ok(&[
+        "plan",
+        "--model",
+        s(&kodex),
+        "--episode",
+        &format!("{}:0", s(&rec)),
+        "--horizon",
+        "12",
+    ]);
+    assert_eq!(csv.lines().count(), 13);
+    let err = fails(&[
+        "train-kodex",
+        "--data",
+        s(&rec),
+        "--lift",
+        "v9",
+        "--out",
+        s(&kodex),
+    ]);
+    assert!(err.contains("v9"), "{err}");
+
     let err = fails(&[
         "plan",
         "--model",

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
-use kubm::model::{load_model, Kubm, KubmConfig};
+use kubm::model::{Kubm, KubmConfig, load_model};
 use kubm::plan::Planner;
 
 fn fixtures() -> std::path::PathBuf {
@@ -26,14 +26,36 @@ fn close_rollout(a: f32, b: f32) -> bool {
 
 #[test]
 fn loss_and_gradients_match_pytorch() {
-    let t = candle_core::safetensors::load(fixtures().join("kubm_torch_grads.safetensors"), &Device::Cpu).unwrap();
-    let cfg = KubmConfig { hidden: vec![8, 8], lift_dim: 5, identity_init: false, ..KubmConfig::default() };
+    let t = candle_core::safetensors::load(
+        fixtures().join("kubm_torch_grads.safetensors"),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let cfg = KubmConfig {
+        hidden: vec![8, 8],
+        lift_dim: 5,
+        identity_init: false,
+        ..KubmConfig::default()
+    };
     let map = VarMap::new();
-    let names = ["lift.0.weight", "lift.0.bias", "lift.2.weight", "lift.2.bias", "lift.4.weight", "lift.4.bias", "koopman.weight"];
+    let names = [
+        "lift.0.weight",
+        "lift.0.bias",
+        "lift.2.weight",
+        "lift.2.bias",
+        "lift.4.weight",
+        "lift.4.bias",
+        "koopman.weight",
+    ];
     for n in names {
         kubm::features::init::insert(&map, n, t[n].clone()).unwrap();
     }
-    let model = Kubm::new(6, &cfg, VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu)).unwrap();
+    let model = Kubm::new(
+        6,
+        &cfg,
+        VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
     let loss = model.loss(&t["windows"], false).unwrap();
     let got = loss.to_scalar::<f32>().unwrap();
     let want = t["loss"].to_vec1::<f32>().unwrap()[0];
@@ -41,8 +63,18 @@ fn loss_and_gradients_match_pytorch() {
     let grads = loss.backward().unwrap();
     let vars = map.data().lock().unwrap().clone();
     for n in names {
-        let g = grads.get(&vars[n]).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let w = t[&format!("grad.{n}")].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let g = grads
+            .get(&vars[n])
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let w = t[&format!("grad.{n}")]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         assert_eq!(g.len(), w.len(), "{n}");
         for (i, (a, b)) in g.iter().zip(&w).enumerate() {
             assert!(close(*a, *b), "grad of {n}[{i}]: {a} vs PyTorch {b}");
@@ -55,7 +87,8 @@ fn a_pytorch_checkpoint_plans_the_same() {
     let dir = fixtures().join("torch_model");
     let m = load_model(&dir).unwrap();
     let planner = Planner::from_model(&m).unwrap();
-    let expect = candle_core::safetensors::load(dir.join("plan.safetensors"), &Device::Cpu).unwrap();
+    let expect =
+        candle_core::safetensors::load(dir.join("plan.safetensors"), &Device::Cpu).unwrap();
     let xi0 = expect["xi0"].to_vec1::<f32>().unwrap();
     let actions = expect["actions"].to_vec2::<f32>().unwrap();
     let features = expect["features"].to_vec2::<f32>().unwrap();
@@ -65,7 +98,10 @@ fn a_pytorch_checkpoint_plans_the_same() {
             assert!(close_rollout(*a, *b), "step {t}: action {a} vs PyTorch {b}");
         }
         for (a, b) in plan.feature(t).iter().zip(&features[t]) {
-            assert!(close_rollout(*a, *b), "step {t}: feature {a} vs PyTorch {b}");
+            assert!(
+                close_rollout(*a, *b),
+                "step {t}: feature {a} vs PyTorch {b}"
+            );
         }
     }
 }

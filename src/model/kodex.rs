@@ -186,3 +186,109 @@ impl Kodex {
         plan
     }
 }
+
+/// What a KODex model folder's `kodex.json` holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KodexMeta {
+    pub variant: LiftVariant,
+    /// Robot state (action) dimension.
+    pub n_h: usize,
+    /// Visual state dimension: features then goal.
+    pub n_o: usize,
+    pub d_feat: usize,
+    pub d_goal: usize,
+    pub scale: f64,
+    pub ridge: f64,
+    pub features: super::FeatureSource,
+    /// K-UBM model folder whose flow autoencoder made the features.
+    pub flow_model: Option<String>,
+    pub joint_names: Vec<String>,
+    pub dt_secs: f64,
+    pub task: String,
+    pub trained_on: Vec<String>,
+    pub pairs: usize,
+}
+
+pub const KODEX_JSON: &str = "kodex.json";
+pub const KODEX_WEIGHTS: &str = "kodex.safetensors";
+
+/// Saves K (`koopman.weight`, f64) and `kodex.json` into `dir`.
+pub fn save_kodex(
+    dir: &std::path::Path,
+    model: &Kodex,
+    meta: &KodexMeta,
+) -> Result<(), ModelError> {
+    let io = |path: &std::path::Path| {
+        let path = path.to_path_buf();
+        move |source| ModelError::Io { path, source }
+    };
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let d = model.dim();
+    let k = candle_core::Tensor::from_slice(
+        model.k.transpose().as_slice(),
+        (d, d),
+        &candle_core::Device::Cpu,
+    )?;
+    let tmp = dir.join(format!(".{KODEX_WEIGHTS}.tmp"));
+    let map = std::collections::HashMap::from([("koopman.weight".to_string(), k)]);
+    candle_core::safetensors::save(&map, &tmp).map_err(|e| ModelError::Checkpoint {
+        path: tmp.clone(),
+        reason: e.to_string(),
+    })?;
+    std::fs::rename(&tmp, dir.join(KODEX_WEIGHTS)).map_err(io(&tmp))?;
+    let json = serde_json::to_string_pretty(meta).map_err(|e| ModelError::Checkpoint {
+        path: dir.join(KODEX_JSON),
+        reason: e.to_string(),
+    })?;
+    let tmp = dir.join(format!(".{KODEX_JSON}.tmp"));
+    std::fs::write(&tmp, json).map_err(io(&tmp))?;
+    std::fs::rename(&tmp, dir.join(KODEX_JSON)).map_err(io(&tmp))
+}
+
+/// Loads a KODex model folder, checking K's shape against the lift.
+pub fn load_kodex(dir: &std::path::Path) -> Result<(Kodex, KodexMeta), ModelError> {
+    let jp = dir.join(KODEX_JSON);
+    let text = std::fs::read_to_string(&jp).map_err(|source| ModelError::Io {
+        path: jp.clone(),
+        source,
+    })?;
+    let meta: KodexMeta = serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint {
+        path: jp.clone(),
+        reason: e.to_string(),
+    })?;
+    let wp = dir.join(KODEX_WEIGHTS);
+    let t = candle_core::safetensors::load(&wp, &candle_core::Device::Cpu).map_err(|e| {
+        ModelError::Checkpoint {
+            path: wp.clone(),
+            reason: format!("not a readable safetensors file: {e}"),
+        }
+    })?;
+    let k = t
+        .get("koopman.weight")
+        .ok_or_else(|| ModelError::Checkpoint {
+            path: wp.clone(),
+            reason: "missing tensor `koopman.weight`".into(),
+        })?;
+    let d = meta.variant.dim(meta.n_h, meta.n_o);
+    if k.dims() != [d, d] {
+        return Err(ModelError::Checkpoint {
+            path: wp,
+            reason: format!(
+                "tensor `koopman.weight` has shape {:?}, expected [{d}, {d}]",
+                k.dims()
+            ),
+        });
+    }
+    let data = k
+        .to_dtype(candle_core::DType::F64)?
+        .flatten_all()?
+        .to_vec1::<f64>()?;
+    let model = Kodex {
+        variant: meta.variant,
+        n_h: meta.n_h,
+        n_o: meta.n_o,
+        scale: meta.scale,
+        k: DMatrix::from_row_slice(d, d, &data),
+    };
+    Ok((model, meta))
+}

@@ -292,7 +292,7 @@ pub fn fit_kubm(
         let start = Instant::now();
         let mut sum = 0.0;
         let mut bad = None;
-        for b in batches(&windows, count, len, d_xi, kcfg.batch_size, &mut rng)? {
+        for b in batches(windows, count, len, d_xi, kcfg.batch_size, &mut rng)? {
             let loss = model.loss(&b, kcfg.stop_gradient_targets)?;
             let value = f64::from(loss.to_scalar::<f32>()?);
             if !value.is_finite() {
@@ -316,7 +316,7 @@ pub fn fit_kubm(
         let val_loss = if val_batches.is_empty() {
             None
         } else {
-            Some(mean_loss(&model, &val_batches, kcfg.stop_gradient_targets)?)
+            Some(mean_loss(&model, val_batches, kcfg.stop_gradient_targets)?)
         };
         let e = KubmEpoch {
             epoch,
