@@ -1,8 +1,15 @@
 //! The spectral form of a plan. With `K = V diag(lambda) V^-1`,
 //! `z_t = V diag(lambda^t) c` where `c = V^-1 z_0`: any step evaluates directly,
-//! and a whole plan is two real matrix products
-//! `Re(P V_out^T) = P_re V_re^T - P_im V_im^T` with `P[t, i] = c_i lambda_i^(t+1)`,
-//! over only the latent coordinates that are read out (actions, features).
+//! and a whole plan is one real matrix product over only the latent coordinates
+//! that are read out (actions, features).
+//!
+//! K is real, so its eigenvalues are real or come in conjugate pairs. A real
+//! mode (eigenvector rotated to be real) contributes `v c lambda^t`; a pair
+//! contributes `2 Re(v c lambda^t)` and is stored once. Both become real
+//! columns, laid out as `[real modes | pair real parts | pair imaginary parts]`:
+//! `d_z` columns in all, so the coefficients are one real `d_z x d_z` product
+//! with `z_0`, the powers advance as straight vector loops, and the plan is one
+//! `T x d_z` by `d_z x d_out` product.
 
 use faer::c64;
 use nalgebra::{DMatrix, DVector};
@@ -18,13 +25,25 @@ pub struct SpectralPlanner {
     pub d_z: usize,
     scale: f32,
     eigenvalues: Vec<c64>,
-    /// `V^-1`, row-major `d_z x d_z`.
-    v_inv: Vec<c64>,
-    /// Rows of V for the read-out coordinates, transposed: `d_z x d_out`, real and imaginary parts.
-    vt_re: DMatrix<f32>,
-    vt_im: DMatrix<f32>,
-    /// `max |V| * max |V^-1|`-style bound on how far the spectral form may drift from the rollout.
-    pub conditioning: f64,
+    /// Real eigenvalues, one per leading column.
+    real: Vec<f32>,
+    /// Upper members of conjugate pairs (real and imaginary parts).
+    pair_re: Vec<f32>,
+    pair_im: Vec<f32>,
+    /// Real rows mapping `z_0` to the column coefficients: `d_z x d_z`.
+    coef: DMatrix<f32>,
+    /// Real basis: `d_out` read-out coordinates by `d_z` columns.
+    basis: DMatrix<f32>,
+}
+
+/// Reusable buffers for [`SpectralPlanner::plan_into`].
+#[derive(Debug, Clone)]
+pub struct SpectralScratch {
+    state: DVector<f32>,
+    /// `d_z x T`: column t holds the column values at plan step t + 1.
+    powers: DMatrix<f32>,
+    /// `d_out x T`: column t is plan step t + 1.
+    out: DMatrix<f32>,
 }
 
 impl SpectralPlanner {
@@ -44,39 +63,71 @@ impl SpectralPlanner {
         let s = evd.S();
         let eigenvalues: Vec<c64> = (0..n).map(|i| s[i]).collect();
         let v = faer::Mat::<c64>::from_fn(n, n, |i, j| u[(i, j)]);
-        let lu = v.partial_piv_lu();
-        let inv = faer::linalg::solvers::DenseSolveCore::inverse(&lu);
-        let mut v_inv = Vec::with_capacity(n * n);
-        let mut max_inv = 0.0f64;
-        for i in 0..n {
-            for j in 0..n {
-                let x = inv[(i, j)];
-                if !(x.re.is_finite() && x.im.is_finite()) {
-                    return Err(ModelError::Config(
-                        "K is defective: its eigenvectors are not invertible".into(),
-                    ));
-                }
-                max_inv = max_inv.max(x.norm());
-                v_inv.push(x);
+        let inv = faer::linalg::solvers::DenseSolveCore::inverse(&v.partial_piv_lu());
+        let d_out = d_q + d_feat;
+        let (mut real, mut pair) = (Vec::new(), Vec::new());
+        // (coefficient row, basis column) for each real column, in layout order.
+        let (mut real_cols, mut pair_re_cols, mut pair_im_cols) =
+            (Vec::new(), Vec::new(), Vec::new());
+        for (i, &lambda) in eigenvalues.iter().enumerate() {
+            let tol = 1e-10 * lambda.norm().max(1.0);
+            if lambda.im.abs() <= tol {
+                // Rotate the eigenvector so its largest entry is real; the row of V^-1 turns the other way.
+                let kmax = (0..n)
+                    .max_by(|&a, &b| u[(a, i)].norm().total_cmp(&u[(b, i)].norm()))
+                    .unwrap_or(0);
+                let phase = u[(kmax, i)] / u[(kmax, i)].norm().max(f64::MIN_POSITIVE);
+                let rot = phase.conj();
+                real.push(lambda.re as f32);
+                real_cols.push((
+                    (0..n)
+                        .map(|j| (inv[(i, j)] * phase).re)
+                        .collect::<Vec<f64>>(),
+                    (0..d_out)
+                        .map(|o| (u[(o, i)] * rot).re)
+                        .collect::<Vec<f64>>(),
+                ));
+            } else if lambda.im > 0.0 {
+                pair.push(lambda);
+                pair_re_cols.push((
+                    (0..n).map(|j| inv[(i, j)].re).collect(),
+                    (0..d_out).map(|o| 2.0 * u[(o, i)].re).collect(),
+                ));
+                pair_im_cols.push((
+                    (0..n).map(|j| inv[(i, j)].im).collect(),
+                    (0..d_out).map(|o| -2.0 * u[(o, i)].im).collect(),
+                ));
             }
         }
-        let d_out = d_q + d_feat;
-        let vt_re = DMatrix::from_fn(n, d_out, |i, o| u[(o, i)].re as f32);
-        let vt_im = DMatrix::from_fn(n, d_out, |i, o| u[(o, i)].im as f32);
-        let max_v = (0..n)
-            .flat_map(|i| (0..n).map(move |j| (i, j)))
-            .map(|(i, j)| u[(i, j)].norm())
-            .fold(0.0, f64::max);
+        let cols: Vec<(Vec<f64>, Vec<f64>)> = real_cols
+            .into_iter()
+            .chain(pair_re_cols)
+            .chain(pair_im_cols)
+            .collect();
+        if cols.len() != n
+            || cols
+                .iter()
+                .any(|(r, b)| r.iter().chain(b).any(|x| !x.is_finite()))
+        {
+            return Err(ModelError::Config(
+                "K has no full set of eigenvectors in conjugate pairs (defective or ill-conditioned)".into(),
+            ));
+        }
+        let coef = DMatrix::from_fn(n, n, |r, j| cols[r].0[j] as f32);
+        let basis = DMatrix::from_fn(d_out, n, |o, c| cols[c].1[o] as f32);
+        let pair_re = pair.iter().map(|l| l.re as f32).collect();
+        let pair_im = pair.iter().map(|l| l.im as f32).collect();
         Ok(Self {
             d_q,
             d_feat,
             d_z: n,
             scale,
             eigenvalues,
-            v_inv,
-            vt_re,
-            vt_im,
-            conditioning: max_v * max_inv * n as f64,
+            real,
+            pair_re,
+            pair_im,
+            coef,
+            basis,
         })
     }
 
@@ -88,34 +139,69 @@ impl SpectralPlanner {
         &self.eigenvalues
     }
 
-    /// `c = V^-1 z_0`.
-    pub fn coefficients(&self, z0: &DVector<f32>) -> Vec<c64> {
-        let n = self.d_z;
-        (0..n)
-            .map(|i| {
-                let row = &self.v_inv[i * n..(i + 1) * n];
-                row.iter()
-                    .zip(z0.iter())
-                    .fold(c64::new(0.0, 0.0), |acc, (a, &z)| acc + *a * f64::from(z))
-            })
-            .collect()
+    pub fn scratch(&self, horizon: usize) -> SpectralScratch {
+        SpectralScratch {
+            state: DVector::zeros(self.d_z),
+            powers: DMatrix::zeros(self.d_z, horizon),
+            out: DMatrix::zeros(self.d_q + self.d_feat, horizon),
+        }
     }
 
-    /// Actions and features at plan step `t` (1-based: `z_t = K^t z_0`), written to
-    /// `action` (`d_q`) and `feature` (`d_feat`, unscaled).
-    pub fn at(&self, coeffs: &[c64], t: usize, action: &mut [f32], feature: &mut [f32]) {
-        let p: Vec<c64> = coeffs
-            .iter()
-            .zip(&self.eigenvalues)
-            .map(|(c, l)| *c * l.powi(t as i32))
-            .collect();
+    /// Column coefficients for `z0`.
+    pub fn coefficients(&self, z0: &DVector<f32>) -> DVector<f32> {
+        let mut c = DVector::zeros(self.d_z);
+        c.gemv(1.0, &self.coef, z0, 0.0);
+        c
+    }
+
+    /// Advances the column values one step: real modes scale, pairs rotate.
+    fn advance(&self, state: &mut [f32]) {
+        let nr = self.real.len();
+        let np = self.pair_re.len();
+        for (x, &l) in state[..nr].iter_mut().zip(&self.real) {
+            *x *= l;
+        }
+        let (re, im) = state[nr..].split_at_mut(np);
+        for (((xr, xi), &lr), &li) in re
+            .iter_mut()
+            .zip(im.iter_mut())
+            .zip(&self.pair_re)
+            .zip(&self.pair_im)
+        {
+            let r = *xr * lr - *xi * li;
+            *xi = *xr * li + *xi * lr;
+            *xr = r;
+        }
+    }
+
+    /// Fills `row` (length `d_z`) with the column values at step `t` (`z_t = K^t z_0`),
+    /// by powers in f64 (direct, for any t).
+    fn powers_at(&self, coeffs: &DVector<f32>, t: usize, row: &mut [f32]) {
+        let nr = self.real.len();
+        let np = self.pair_re.len();
+        for (k, &l) in self.real.iter().enumerate() {
+            row[k] = (f64::from(coeffs[k]) * f64::from(l).powi(t as i32)) as f32;
+        }
+        for k in 0..np {
+            let l = c64::new(f64::from(self.pair_re[k]), f64::from(self.pair_im[k]));
+            let c = c64::new(f64::from(coeffs[nr + k]), f64::from(coeffs[nr + np + k]))
+                * l.powi(t as i32);
+            row[nr + k] = c.re as f32;
+            row[nr + np + k] = c.im as f32;
+        }
+    }
+
+    /// Actions and features (unscaled) at plan step `t` (1-based: `z_t = K^t z_0`).
+    pub fn at(&self, coeffs: &DVector<f32>, t: usize, action: &mut [f32], feature: &mut [f32]) {
+        let mut row = vec![0.0f32; self.d_z];
+        self.powers_at(coeffs, t, &mut row);
         let inv = 1.0 / self.scale;
         for o in 0..self.d_q + self.d_feat {
-            let mut acc = 0.0f64;
-            for (i, pi) in p.iter().enumerate() {
-                acc +=
-                    pi.re * f64::from(self.vt_re[(i, o)]) - pi.im * f64::from(self.vt_im[(i, o)]);
-            }
+            let acc: f64 = row
+                .iter()
+                .enumerate()
+                .map(|(c, &p)| f64::from(p) * f64::from(self.basis[(o, c)]))
+                .sum();
             if o < self.d_q {
                 action[o] = acc as f32;
             } else {
@@ -124,41 +210,47 @@ impl SpectralPlanner {
         }
     }
 
+    /// A whole plan of `horizon` steps from `z0` into `plan`, reusing `s` (sized by
+    /// [`Self::scratch`] for this horizon).
+    pub fn plan_into(
+        &self,
+        z0: &DVector<f32>,
+        horizon: usize,
+        plan: &mut Plan,
+        s: &mut SpectralScratch,
+    ) {
+        if s.powers.ncols() != horizon || s.powers.nrows() != self.d_z {
+            *s = self.scratch(horizon);
+        }
+        s.state.gemv(1.0, &self.coef, z0, 0.0);
+        for t in 0..horizon {
+            self.advance(s.state.as_mut_slice());
+            s.powers.column_mut(t).copy_from(&s.state);
+        }
+        s.out.gemm(1.0, &self.basis, &s.powers, 0.0);
+        plan.horizon = horizon;
+        plan.d_q = self.d_q;
+        plan.d_feat = self.d_feat;
+        plan.actions.resize(horizon * self.d_q, 0.0);
+        plan.features.resize(horizon * self.d_feat, 0.0);
+        let inv = 1.0 / self.scale;
+        for t in 0..horizon {
+            let col = s.out.column(t);
+            plan.actions[t * self.d_q..(t + 1) * self.d_q]
+                .copy_from_slice(&col.as_slice()[..self.d_q]);
+            for (f, &v) in plan.features[t * self.d_feat..(t + 1) * self.d_feat]
+                .iter_mut()
+                .zip(&col.as_slice()[self.d_q..])
+            {
+                *f = v * inv;
+            }
+        }
+    }
+
     /// A whole plan of `horizon` steps from `z0`.
     pub fn plan(&self, z0: &DVector<f32>, horizon: usize) -> Plan {
-        let coeffs = self.coefficients(z0);
-        let n = self.d_z;
-        let mut p_re = DMatrix::<f32>::zeros(horizon, n);
-        let mut p_im = DMatrix::<f32>::zeros(horizon, n);
-        for (i, (c, l)) in coeffs.iter().zip(&self.eigenvalues).enumerate() {
-            let mut x = *c;
-            for t in 0..horizon {
-                x *= *l;
-                p_re[(t, i)] = x.re as f32;
-                p_im[(t, i)] = x.im as f32;
-            }
-        }
-        let d_out = self.d_q + self.d_feat;
-        let mut out = DMatrix::<f32>::zeros(horizon, d_out);
-        out.gemm(1.0, &p_re, &self.vt_re, 0.0);
-        out.gemm(-1.0, &p_im, &self.vt_im, 1.0);
-        let inv = 1.0 / self.scale;
-        let mut plan = Plan {
-            horizon,
-            d_q: self.d_q,
-            d_feat: self.d_feat,
-            actions: Vec::with_capacity(horizon * self.d_q),
-            features: Vec::with_capacity(horizon * self.d_feat),
-        };
-        for t in 0..horizon {
-            for o in 0..d_out {
-                if o < self.d_q {
-                    plan.actions.push(out[(t, o)]);
-                } else {
-                    plan.features.push(out[(t, o)] * inv);
-                }
-            }
-        }
+        let mut plan = Plan::default();
+        self.plan_into(z0, horizon, &mut plan, &mut self.scratch(horizon));
         plan
     }
 }
