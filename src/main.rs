@@ -101,7 +101,7 @@ struct EvalArgs {
     /// Which episodes: test, train or all.
     #[arg(long, default_value = "test")]
     split: String,
-    /// Folder for episodes.csv, curves.csv, eigenvalues.csv and report.json.
+    /// Folder for episodes.csv, curves.csv, curves.png, eigenvalues.csv and report.json.
     #[arg(long)]
     out: Option<PathBuf>,
     /// Topic map (TOML) for bags recorded with other topic names.
@@ -864,8 +864,14 @@ fn eval_cmd(a: EvalArgs) -> Result<()> {
             std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
             std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))?;
         }
+        let title = format!(
+            "{}: open-loop plans vs {} demos",
+            model.meta.task,
+            report.episodes.len()
+        );
+        kubm::eval::plot::error_curves_png(&report, &title, &dir.join("curves.png"))?;
         println!(
-            "wrote episodes.csv, curves.csv, eigenvalues.csv and report.json to {}",
+            "wrote episodes.csv, curves.csv, curves.png, eigenvalues.csv and report.json to {}",
             dir.display()
         );
     }

@@ -534,6 +534,8 @@ fn eval_open_loop_reports_and_writes_csv() {
         report.contains("spectral radius") && report.contains("100%"),
         "{report}"
     );
+    let png = image::open(out.join("curves.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (1000, 420));
     let curves = std::fs::read_to_string(out.join("curves.csv")).unwrap();
     assert_eq!(curves.lines().count(), 12);
     let json: serde_json::Value =
