@@ -331,40 +331,67 @@ fn committed_samples_regenerate_byte_for_byte() {
     }
 }
 
+/// A small recording (no frames) and a small model trained on it.
+struct Setup {
+    task: &'static str,
+    episodes: &'static str,
+    steps: &'static str,
+    test_fraction: &'static str,
+}
+
+impl Setup {
+    /// Returns the recording, the model folder and what `kubm train` printed.
+    fn train(&self, dir: &Path, toml: &str, extra: &[&str]) -> (PathBuf, PathBuf, String) {
+        let rec = dir.join(format!("{}.mcap", self.task));
+        let generate = [
+            "sim",
+            "generate",
+            "--task",
+            self.task,
+            "--episodes",
+            self.episodes,
+            "--steps",
+            self.steps,
+        ];
+        ok(&[
+            &generate[..],
+            &[
+                "--no-frames",
+                "--test-fraction",
+                self.test_fraction,
+                "--out",
+                s(&rec),
+            ],
+        ]
+        .concat());
+        let cfg = dir.join("train.toml");
+        std::fs::write(&cfg, toml).unwrap();
+        let model = dir.join("model");
+        let train = [
+            "train",
+            "--config",
+            s(&cfg),
+            "--data",
+            s(&rec),
+            "--out",
+            s(&model),
+        ];
+        let msg = ok(&[&train[..], extra].concat());
+        (rec, model, msg)
+    }
+}
+
 #[test]
 fn train_then_plan() {
     let dir = tempfile::tempdir().unwrap();
-    let rec = dir.path().join("open.mcap");
-    ok(&[
-        "sim",
-        "generate",
-        "--task",
-        "open",
-        "--episodes",
-        "4",
-        "--steps",
-        "30",
-        "--no-frames",
-        "--test-fraction",
-        "0.25",
-        "--out",
-        s(&rec),
-    ]);
-    let cfg = dir.path().join("train.toml");
-    std::fs::write(
-        &cfg,
-        "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\n",
-    )
-    .unwrap();
-    let model = dir.path().join("model");
-    let msg = ok(&[
-        "train",
-        "--config",
-        s(&cfg),
-        "--data",
-        s(&rec),
-        "--out",
-        s(&model),
+    let setup = Setup {
+        task: "open",
+        episodes: "4",
+        steps: "30",
+        test_fraction: "0.25",
+    };
+    let toml = "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\n";
+    let extra = [
         "--epochs",
         "3",
         "--ae-epochs",
@@ -373,7 +400,8 @@ fn train_then_plan() {
         "5",
         "--seed",
         "2",
-    ]);
+    ];
+    let (rec, model, msg) = setup.train(dir.path(), toml, &extra);
     assert!(msg.contains("trained on 3 demos (1 validation)"), "{msg}");
     for f in [
         "model.json",
@@ -480,42 +508,14 @@ fn train_then_plan() {
 #[test]
 fn eval_open_loop_reports_and_writes_csv() {
     let dir = tempfile::tempdir().unwrap();
-    let rec = dir.path().join("relocate.mcap");
-    ok(&[
-        "sim",
-        "generate",
-        "--task",
-        "relocate",
-        "--episodes",
-        "3",
-        "--steps",
-        "24",
-        "--no-frames",
-        "--test-fraction",
-        "0.34",
-        "--out",
-        s(&rec),
-    ]);
-    let cfg = dir.path().join("train.toml");
-    std::fs::write(
-        &cfg,
-        "[kubm]\nhidden = [16]\nlift_dim = 8\nhorizon = 4\n[flow_ae]\nbatch_size = 16\n",
-    )
-    .unwrap();
-    let model = dir.path().join("model");
-    ok(&[
-        "train",
-        "--config",
-        s(&cfg),
-        "--data",
-        s(&rec),
-        "--out",
-        s(&model),
-        "--epochs",
-        "2",
-        "--ae-epochs",
-        "2",
-    ]);
+    let setup = Setup {
+        task: "relocate",
+        episodes: "3",
+        steps: "24",
+        test_fraction: "0.34",
+    };
+    let toml = "[kubm]\nhidden = [16]\nlift_dim = 8\nhorizon = 4\n[flow_ae]\nbatch_size = 16\n";
+    let (rec, model, _) = setup.train(dir.path(), toml, &["--epochs", "2", "--ae-epochs", "2"]);
     let out = dir.path().join("eval");
     let report = ok(&[
         "eval-open-loop",

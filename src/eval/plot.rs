@@ -22,6 +22,57 @@ fn register() {
     let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
 }
 
+/// One chart: every episode's curve faint, the mean bold.
+struct Panel {
+    caption: &'static str,
+    y_desc: &'static str,
+    y: std::ops::Range<f64>,
+}
+
+impl Panel {
+    fn draw<DB: DrawingBackend>(
+        &self,
+        area: &DrawingArea<DB, plotters::coord::Shift>,
+        xs: &[f64],
+        curves: &[&[f64]],
+        mean: &[f64],
+        faint: RGBColor,
+        bold: RGBColor,
+    ) -> Result<(), String> {
+        let mut c = ChartBuilder::on(area)
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(56)
+            .caption(self.caption, ("sans-serif", 16))
+            .build_cartesian_2d(0f64..100f64, self.y.clone())
+            .map_err(|e| e.to_string())?;
+        c.configure_mesh()
+            .x_desc("trajectory %")
+            .y_desc(self.y_desc)
+            .draw()
+            .map_err(|e| e.to_string())?;
+        for curve in curves {
+            let pts: Vec<(f64, f64)> = xs
+                .iter()
+                .copied()
+                .zip(curve.iter().copied())
+                .filter(|p| p.1.is_finite())
+                .collect();
+            c.draw_series(LineSeries::new(pts, faint))
+                .map_err(|e| e.to_string())?;
+        }
+        let pts: Vec<(f64, f64)> = xs
+            .iter()
+            .copied()
+            .zip(mean.iter().copied())
+            .filter(|p| p.1.is_finite())
+            .collect();
+        c.draw_series(LineSeries::new(pts, bold.stroke_width(3)))
+            .map_err(|e| e.to_string())?;
+        Ok(())
+    }
+}
+
 /// Draws flow-point RMSE and feature cosine similarity against the trajectory
 /// percentile: every episode faint, the mean bold. Written atomically.
 pub fn error_curves_png(
@@ -51,64 +102,46 @@ pub fn error_curves_png(
             .flat_map(|e| e.point_rmse_px.iter().copied())
             .filter(|v| v.is_finite())
             .fold(1.0f64, f64::max);
-        let mut c = ChartBuilder::on(&left)
-            .margin(12)
-            .x_label_area_size(36)
-            .y_label_area_size(56)
-            .caption("flow-point RMSE (px, visible points)", ("sans-serif", 16))
-            .build_cartesian_2d(0f64..100f64, 0f64..max_px * 1.05)
-            .map_err(|e| err(e.to_string()))?;
-        c.configure_mesh()
-            .x_desc("trajectory %")
-            .y_desc("px")
-            .draw()
-            .map_err(|e| err(e.to_string()))?;
-        for e in &report.episodes {
-            let pts: Vec<(f64, f64)> = xs
-                .iter()
-                .copied()
-                .zip(e.point_rmse_px.iter().copied())
-                .filter(|p| p.1.is_finite())
-                .collect();
-            c.draw_series(LineSeries::new(pts, RGBColor(150, 170, 220)))
-                .map_err(|e| err(e.to_string()))?;
-        }
-        let mean: Vec<(f64, f64)> = xs
+        let rmse: Vec<&[f64]> = report
+            .episodes
             .iter()
-            .copied()
-            .zip(report.mean_point_rmse_px.iter().copied())
+            .map(|e| e.point_rmse_px.as_slice())
             .collect();
-        c.draw_series(LineSeries::new(mean, BLUE.stroke_width(3)))
-            .map_err(|e| err(e.to_string()))?;
-
-        let mut c = ChartBuilder::on(&right)
-            .margin(12)
-            .x_label_area_size(36)
-            .y_label_area_size(56)
-            .caption("feature cosine similarity", ("sans-serif", 16))
-            .build_cartesian_2d(0f64..100f64, -1f64..1.05f64)
-            .map_err(|e| err(e.to_string()))?;
-        c.configure_mesh()
-            .x_desc("trajectory %")
-            .y_desc("cos")
-            .draw()
-            .map_err(|e| err(e.to_string()))?;
-        for e in &report.episodes {
-            let pts: Vec<(f64, f64)> = xs
-                .iter()
-                .copied()
-                .zip(e.feature_cosine.iter().copied())
-                .collect();
-            c.draw_series(LineSeries::new(pts, RGBColor(230, 170, 150)))
-                .map_err(|e| err(e.to_string()))?;
-        }
-        let mean: Vec<(f64, f64)> = xs
+        let panel = Panel {
+            caption: "flow-point RMSE (px, visible points)",
+            y_desc: "px",
+            y: 0.0..max_px * 1.05,
+        };
+        panel
+            .draw(
+                &left,
+                &xs,
+                &rmse,
+                &report.mean_point_rmse_px,
+                RGBColor(150, 170, 220),
+                BLUE,
+            )
+            .map_err(err)?;
+        let cos: Vec<&[f64]> = report
+            .episodes
             .iter()
-            .copied()
-            .zip(report.mean_feature_cosine.iter().copied())
+            .map(|e| e.feature_cosine.as_slice())
             .collect();
-        c.draw_series(LineSeries::new(mean, RED.stroke_width(3)))
-            .map_err(|e| err(e.to_string()))?;
+        let panel = Panel {
+            caption: "feature cosine similarity",
+            y_desc: "cos",
+            y: -1.0..1.05,
+        };
+        panel
+            .draw(
+                &right,
+                &xs,
+                &cos,
+                &report.mean_feature_cosine,
+                RGBColor(230, 170, 150),
+                RED,
+            )
+            .map_err(err)?;
         root.present().map_err(|e| err(e.to_string()))?;
     }
     let mut png = Vec::new();
