@@ -57,7 +57,7 @@ pub struct ModelMeta {
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ModelError + '_ {
     move |source| ModelError::Io {
         path: path.to_path_buf(),
-        source,
+        cause: source,
     }
 }
 

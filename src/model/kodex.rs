@@ -220,7 +220,10 @@ pub fn save_kodex(
 ) -> Result<(), ModelError> {
     let io = |path: &std::path::Path| {
         let path = path.to_path_buf();
-        move |source| ModelError::Io { path, source }
+        move |source| ModelError::Io {
+            path,
+            cause: source,
+        }
     };
     std::fs::create_dir_all(dir).map_err(io(dir))?;
     let d = model.dim();
@@ -250,7 +253,7 @@ pub fn load_kodex(dir: &std::path::Path) -> Result<(Kodex, KodexMeta), ModelErro
     let jp = dir.join(KODEX_JSON);
     let text = std::fs::read_to_string(&jp).map_err(|source| ModelError::Io {
         path: jp.clone(),
-        source,
+        cause: source,
     })?;
     let meta: KodexMeta = serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint {
         path: jp.clone(),

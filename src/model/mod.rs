@@ -28,9 +28,9 @@ pub enum ModelError {
         path: std::path::PathBuf,
         reason: String,
     },
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {cause}", path.display())]
     Io {
         path: std::path::PathBuf,
-        source: std::io::Error,
+        cause: std::io::Error,
     },
 }

@@ -3,6 +3,7 @@
 
 mod cdr;
 mod episode;
+mod mcap_guard;
 pub mod msgs;
 pub mod npy;
 mod reader;
@@ -35,15 +36,15 @@ pub const META_EPISODE: &str = "kubm.episode";
 /// Why a recording could not be read or written. Every variant names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum RecordingError {
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {cause}", path.display())]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        cause: std::io::Error,
     },
-    #[error("{}: not a readable MCAP file: {source}", path.display())]
+    #[error("{}: not a readable MCAP file: {cause}", path.display())]
     Mcap {
         path: PathBuf,
-        source: mcap::McapError,
+        cause: mcap::McapError,
     },
     #[error("{}: corrupt MCAP file: {reason}", path.display())]
     Corrupt { path: PathBuf, reason: String },
@@ -84,11 +85,11 @@ pub enum RecordingError {
         found: usize,
         expected: String,
     },
-    #[error("{}: episode {episode}: {source}", path.display())]
+    #[error("{}: episode {episode}: {cause}", path.display())]
     Invalid {
         path: PathBuf,
         episode: usize,
-        source: InvalidEpisode,
+        cause: InvalidEpisode,
     },
     #[error("{}: cannot encode {what}: {reason}", path.display())]
     Encode {

@@ -5,7 +5,13 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use mcap::sans_io::{LinearReaderOptions, MessageReadEvent, MessageReader};
+use std::borrow::Cow;
+
+use mcap::read::ChannelAccumulator;
+use mcap::records::{Record, op};
+use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+
+use super::mcap_guard;
 
 use super::episode::*;
 use super::msgs::*;
@@ -34,31 +40,93 @@ pub struct Recording {
 /// Largest decompressed chunk we accept (256 MiB); writers use a few MiB.
 pub const MAX_CHUNK_BYTES: u64 = 256 << 20;
 
-/// Messages in file order, like `mcap::MessageStream` but with every record's
-/// length bounded (so a corrupt length inside a chunk cannot make the reader
-/// allocate it) and chunk CRCs checked.
-fn bounded_messages(
+/// Drives the sans-io MCAP reader over `bytes`, handing each raw record to `f`
+/// after its length fields are checked (see `mcap_guard`).
+fn for_each_record(
     bytes: &[u8],
-) -> impl Iterator<Item = mcap::McapResult<mcap::Message<'static>>> + '_ {
+    path: &Path,
+    options: LinearReaderOptions,
+    mut f: impl FnMut(u8, &[u8]) -> Result<(), RecordingError>,
+) -> Result<(), RecordingError> {
+    let mut reader = LinearReader::new_with_options(options);
+    let mut rest = bytes;
+    while let Some(event) = reader.next_event() {
+        match event.map_err(|source| RecordingError::Mcap {
+            path: path.to_path_buf(),
+            cause: source,
+        })? {
+            LinearReadEvent::ReadRequest(need) => {
+                let n = need.min(rest.len());
+                reader.insert(n).copy_from_slice(&rest[..n]);
+                reader.notify_read(n);
+                rest = &rest[n..];
+            }
+            LinearReadEvent::Record { opcode, data } => {
+                mcap_guard::check_record(opcode, data).map_err(|reason| {
+                    RecordingError::Corrupt {
+                        path: path.to_path_buf(),
+                        reason,
+                    }
+                })?;
+                f(opcode, data)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Every message in file order, linked to its channel and schema, with chunk
+/// CRCs checked and every record length bounded.
+fn for_each_message(
+    bytes: &[u8],
+    path: &Path,
+    mut f: impl FnMut(mcap::Message<'static>) -> Result<(), RecordingError>,
+) -> Result<(), RecordingError> {
     let options = LinearReaderOptions::default()
         .with_record_length_limit(MAX_CHUNK_BYTES as usize)
         .with_validate_chunk_crcs(true);
-    let mut reader = MessageReader::new_with_options(options);
-    let mut rest = bytes;
-    std::iter::from_fn(move || {
-        while let Some(event) = reader.next_event() {
-            match event {
-                Ok(MessageReadEvent::ReadRequest(need)) => {
-                    let n = need.min(rest.len());
-                    reader.insert(n).copy_from_slice(&rest[..n]);
-                    reader.notify_read(n);
-                    rest = &rest[n..];
-                }
-                Ok(MessageReadEvent::Message(m)) => return Some(Ok(m)),
-                Err(e) => return Some(Err(e)),
-            }
+    let mcap_err = |source| RecordingError::Mcap {
+        path: path.to_path_buf(),
+        cause: source,
+    };
+    let mut channels = ChannelAccumulator::default();
+    let mut past_data_end = false;
+    for_each_record(bytes, path, options, |opcode, data| {
+        if past_data_end {
+            return Ok(());
         }
-        None
+        match opcode {
+            op::DATA_END => past_data_end = true,
+            op::SCHEMA | op::CHANNEL | op::MESSAGE => {
+                match mcap::parse_record(opcode, data).map_err(mcap_err)? {
+                    Record::Schema { header, data } => {
+                        channels
+                            .add_schema(header, Cow::Owned(data.into_owned()))
+                            .map_err(mcap_err)?;
+                    }
+                    Record::Channel(c) => channels.add_channel(c).map_err(mcap_err)?,
+                    Record::Message { header, data } => {
+                        let channel = channels
+                            .get(header.channel_id)
+                            .ok_or(mcap::McapError::UnknownChannel(
+                                header.sequence,
+                                header.channel_id,
+                            ))
+                            .map_err(mcap_err)?;
+                        f(mcap::Message {
+                            channel,
+                            sequence: header.sequence,
+                            log_time: header.log_time,
+                            publish_time: header.publish_time,
+                            data: Cow::Owned(data.into_owned()),
+                        })?;
+                    }
+                    _ => {}
+                }
+            }
+            _ => {}
+        }
+        Ok(())
     })
 }
 
@@ -66,7 +134,7 @@ fn bounded_messages(
 pub fn read_recording(path: &Path, cfg: &ReadConfig) -> Result<Recording, RecordingError> {
     let bytes = std::fs::read(path).map_err(|source| RecordingError::Io {
         path: path.to_path_buf(),
-        source,
+        cause: source,
     })?;
     read_recording_bytes(&bytes, path, cfg)
 }
@@ -161,38 +229,46 @@ pub fn read_recording_bytes(
 ) -> Result<Recording, RecordingError> {
     let mcap_err = |source| RecordingError::Mcap {
         path: path.to_path_buf(),
-        source,
+        cause: source,
     };
     let topics = &cfg.topics;
 
     // Pass 1: metadata records (outside chunks; chunks are skipped whole).
     let mut episode_records = Vec::new();
     let mut info = BTreeMap::new();
-    for rec in mcap::read::LinearReader::new(bytes).map_err(mcap_err)? {
-        match rec.map_err(mcap_err)? {
-            mcap::records::Record::Metadata(m) => {
-                if m.name == META_EPISODE {
-                    episode_records.push(m.metadata);
-                } else if m.name == META_RECORDING {
-                    info = m.metadata;
+    let pass1 = LinearReaderOptions::default()
+        .with_record_length_limit(bytes.len())
+        .with_emit_chunks(true);
+    for_each_record(bytes, path, pass1, |opcode, data| {
+        match opcode {
+            op::METADATA => {
+                if let Record::Metadata(m) = mcap::parse_record(opcode, data).map_err(mcap_err)? {
+                    if m.name == META_EPISODE {
+                        episode_records.push(m.metadata);
+                    } else if m.name == META_RECORDING {
+                        info = m.metadata;
+                    }
                 }
             }
-            // The mcap reader allocates a chunk's declared size before decompressing it.
-            mcap::records::Record::Chunk { header, data }
-                if header.uncompressed_size > MAX_CHUNK_BYTES =>
-            {
-                return Err(RecordingError::Corrupt {
-                    path: path.to_path_buf(),
-                    reason: format!(
-                        "a chunk ({} bytes compressed) declares {} bytes uncompressed; at most {MAX_CHUNK_BYTES} are read",
-                        data.len(),
-                        header.uncompressed_size
-                    ),
-                });
+            // Bytes 16..24 of a chunk record are its declared uncompressed size.
+            op::CHUNK => {
+                let mut a = [0u8; 8];
+                a.copy_from_slice(&data[16..24]);
+                let uncompressed = u64::from_le_bytes(a);
+                if uncompressed > MAX_CHUNK_BYTES {
+                    return Err(RecordingError::Corrupt {
+                        path: path.to_path_buf(),
+                        reason: format!(
+                            "a chunk ({} bytes) declares {uncompressed} bytes uncompressed; at most {MAX_CHUNK_BYTES} are read",
+                            data.len()
+                        ),
+                    });
+                }
             }
             _ => {}
         }
-    }
+        Ok(())
+    })?;
 
     // Pass 2: messages, checked against their schemas and decoded.
     let mut q_stream = Stream::<JointState>::new(&topics.joint_states);
@@ -204,8 +280,7 @@ pub fn read_recording_bytes(
     let mut summary: BTreeMap<String, TopicSummary> = BTreeMap::new();
     let mut checked: BTreeMap<u16, ()> = BTreeMap::new();
 
-    for msg in bounded_messages(bytes) {
-        let msg = msg.map_err(mcap_err)?;
+    for_each_message(bytes, path, |msg| {
         let ch = &msg.channel;
         let entry = summary
             .entry(ch.topic.clone())
@@ -251,7 +326,8 @@ pub fn read_recording_bytes(
         } else if topic == feat_stream.topic && feat_stream.enabled() {
             take!(feat_stream, FeatureVector)
         }
-    }
+        Ok(())
+    })?;
     q_stream.sort();
     a_stream.sort();
     img_stream.sort();
@@ -586,7 +662,7 @@ impl Streams<'_> {
         ep.validate().map_err(|source| RecordingError::Invalid {
             path: path.to_path_buf(),
             episode: index,
-            source,
+            cause: source,
         })?;
         Ok(ep)
     }
@@ -716,7 +792,7 @@ impl Streams<'_> {
         ep.validate().map_err(|source| RecordingError::Invalid {
             path: path.to_path_buf(),
             episode: 0,
-            source,
+            cause: source,
         })?;
         Ok(ep)
     }

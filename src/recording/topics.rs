@@ -70,7 +70,7 @@ impl ReadConfig {
     pub fn load(path: &Path) -> Result<Self, super::RecordingError> {
         let text = std::fs::read_to_string(path).map_err(|source| super::RecordingError::Io {
             path: path.to_path_buf(),
-            source,
+            cause: source,
         })?;
         toml::from_str(&text).map_err(|e| super::RecordingError::Config {
             path: path.to_path_buf(),

@@ -17,7 +17,7 @@ fn tracks_err(path: &Path, reason: impl Into<String>) -> RecordingError {
 fn read(path: &Path) -> Result<Vec<u8>, RecordingError> {
     std::fs::read(path).map_err(|source| RecordingError::Io {
         path: path.to_path_buf(),
-        source,
+        cause: source,
     })
 }
 

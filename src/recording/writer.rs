@@ -75,7 +75,7 @@ pub fn write_recording(
 ) -> Result<(), RecordingError> {
     let io_err = |source| RecordingError::Io {
         path: path.to_path_buf(),
-        source,
+        cause: source,
     };
     let dir = match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => p,
@@ -126,13 +126,13 @@ fn write_to<W: Write + Seek>(
         ep.validate().map_err(|e| RecordingError::Invalid {
             path: path.to_path_buf(),
             episode: i,
-            source: e,
+            cause: e,
         })?;
         if i > 0 && episodes[i - 1].stamps_ns.last() >= ep.stamps_ns.first() {
             return Err(RecordingError::Invalid {
                 path: path.to_path_buf(),
                 episode: i,
-                source: super::episode::InvalidEpisode {
+                cause: super::episode::InvalidEpisode {
                     field: "stamps[0]".into(),
                     expected:
                         "a time after the previous episode's last step (episodes must not overlap)"
@@ -143,7 +143,7 @@ fn write_to<W: Write + Seek>(
     }
     let mcap_err = |source| RecordingError::Mcap {
         path: path.to_path_buf(),
-        source,
+        cause: source,
     };
     let opts = mcap::WriteOptions::new()
         .profile("ros2")
