@@ -156,6 +156,9 @@ impl<T> Stream<T> {
         !self.topic.is_empty()
     }
     fn range(&self, lo: u64, hi: u64) -> &[(u64, T)] {
+        if lo > hi {
+            return &[];
+        }
         let a = self.items.partition_point(|(t, _)| *t < lo);
         let b = self.items.partition_point(|(t, _)| *t <= hi);
         &self.items[a..b]
@@ -569,6 +572,13 @@ impl Streams<'_> {
         let start = meta_u64(path, rec, "start_ns")?;
         let end = meta_u64(path, rec, "end_ns")?;
         let steps = meta_u64(path, rec, "steps")? as usize;
+        if start > end {
+            return Err(RecordingError::Metadata {
+                path: path.to_path_buf(),
+                record: META_EPISODE.into(),
+                reason: format!("episode {index}: start_ns {start} is after end_ns {end}"),
+            });
+        }
         let names: Vec<String> = meta.joints.iter().map(|j| j.name.clone()).collect();
 
         let qs = self.q.range(start, end);
