@@ -247,6 +247,9 @@ struct PlanArgs {
     /// Write the plan as CSV (step, planned and demonstrated actions).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Write the predicted object points as CSV (step, point, x_px, y_px); K-UBM flow models.
+    #[arg(long)]
+    points_out: Option<PathBuf>,
     /// Topic map (TOML) for bags recorded with other topic names.
     #[arg(long)]
     topic_map: Option<PathBuf>,
@@ -696,7 +699,20 @@ fn plan_cmd(a: PlanArgs) -> Result<()> {
         let model = kubm::model::load_model(&a.model)?;
         let planner = Planner::from_model(&model)?;
         let xi0 = kubm::plan::initial_state(&model.meta, &planner, ep)?;
-        (planner.plan(&xi0, horizon), model.meta.joint_names)
+        let plan = planner.plan(&xi0, horizon);
+        if let Some(path) = &a.points_out {
+            let points = planner
+                .plan_points(&plan)
+                .context("--points-out: the model has no flow autoencoder")?;
+            let mut csv = String::from("step,point,x_px,y_px\n");
+            for (t, pts) in points.iter().enumerate() {
+                for (k, p) in pts.iter().enumerate() {
+                    csv.push_str(&format!("{},{k},{},{}\n", t + 1, p[0], p[1]));
+                }
+            }
+            std::fs::write(path, csv).with_context(|| format!("writing {}", path.display()))?;
+        }
+        (plan, model.meta.joint_names)
     };
     let secs = started.elapsed().as_secs_f64();
     let names = &names;

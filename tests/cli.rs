@@ -437,6 +437,22 @@ fn train_then_plan() {
     let csv = String::from_utf8(out.stdout).unwrap();
     assert_eq!(csv.lines().count(), 41);
     assert!(csv.starts_with("step,plan_base_x,"));
+    let points = dir.path().join("points.csv");
+    ok(&[
+        "plan",
+        "--model",
+        s(&model),
+        "--episode",
+        &format!("{}:3", s(&rec)),
+        "--horizon",
+        "5",
+        "--points-out",
+        s(&points),
+        "--out",
+        s(&dir.path().join("p.csv")),
+    ]);
+    let pts = std::fs::read_to_string(&points).unwrap();
+    assert_eq!(pts.lines().count(), 1 + 5 * 256);
     assert!(String::from_utf8_lossy(&out.stderr).contains("action RMSE"));
 
     // The KODex baseline on the same data, with the K-UBM's flow features.

@@ -204,6 +204,14 @@ impl Planner {
         Some(self.flow.as_ref()?.encode_points(points_px, w, h))
     }
 
+    /// The predicted points (pixels) of every step of a plan, decoded from its
+    /// features; `None` without a flow autoencoder.
+    pub fn plan_points(&self, plan: &Plan) -> Option<Vec<Vec<[f32; 2]>>> {
+        (0..plan.horizon)
+            .map(|t| self.decode_points(plan.feature(t)))
+            .collect()
+    }
+
     /// The 256 points (pixels) a flow feature stands for.
     pub fn decode_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>> {
         let (w, h) = self.image_px?;
