@@ -767,6 +767,12 @@ fn eval_cmd(a: EvalArgs) -> Result<()> {
         "all" => None,
         other => bail!("--split: `{other}`; expected test, train or all"),
     };
+    if a.model.join(kubm::model::kodex::KODEX_JSON).exists() {
+        bail!(
+            "{}: eval-open-loop evaluates K-UBM model folders; plan a KODex model with `kubm plan`",
+            a.model.display()
+        );
+    }
     let model = kubm::model::load_model(&a.model)?;
     let read_cfg = load_config(a.topic_map.as_deref())?;
     let mut episodes = Vec::new();
