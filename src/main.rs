@@ -692,9 +692,9 @@ fn plan_cmd(a: PlanArgs) -> Result<()> {
     let horizon = a.horizon.unwrap_or(ep.len());
     let started = std::time::Instant::now();
     let (plan, names) = if a.model.join(kubm::model::kodex::KODEX_JSON).exists() {
-        let (kodex, meta) = kubm::model::kodex::load_kodex(&a.model)?;
-        let x0 = kodex_state(&meta, ep)?;
-        (kodex.plan(&x0, horizon), meta.joint_names)
+        let m = kubm::eval::open_loop::KodexModel::load(&a.model)?;
+        let x0 = m.initial_state(ep)?;
+        (m.kodex.plan(&x0, horizon), m.meta.joint_names)
     } else {
         let model = kubm::model::load_model(&a.model)?;
         let planner = Planner::from_model(&model)?;
@@ -767,13 +767,17 @@ fn eval_cmd(a: EvalArgs) -> Result<()> {
         "all" => None,
         other => bail!("--split: `{other}`; expected test, train or all"),
     };
-    if a.model.join(kubm::model::kodex::KODEX_JSON).exists() {
-        bail!(
-            "{}: eval-open-loop evaluates K-UBM model folders; plan a KODex model with `kubm plan`",
-            a.model.display()
-        );
-    }
-    let model = kubm::model::load_model(&a.model)?;
+    use kubm::eval::open_loop::{KodexModel, KubmModel, OpenLoopModel};
+    let (model, task): (Box<dyn OpenLoopModel>, String) =
+        if a.model.join(kubm::model::kodex::KODEX_JSON).exists() {
+            let m = KodexModel::load(&a.model)?;
+            let task = format!("{} (KODex {:?})", m.meta.task, m.meta.variant);
+            (Box::new(m), task)
+        } else {
+            let m = KubmModel::new(&kubm::model::load_model(&a.model)?)?;
+            let task = m.meta.task.clone();
+            (Box::new(m), task)
+        };
     let read_cfg = load_config(a.topic_map.as_deref())?;
     let mut episodes = Vec::new();
     for f in &a.data {
@@ -787,7 +791,7 @@ fn eval_cmd(a: EvalArgs) -> Result<()> {
     if chosen.is_empty() {
         bail!("no {} episodes in the data (try --split all)", a.split);
     }
-    let report = evaluate(&model, &chosen)?;
+    let report = evaluate(model.as_ref(), &chosen)?;
     println!(
         "{:>4} {:>5} {:>11} {:>13} {:>13} {:>13} {:>13} {:>10} {:>10}",
         "ep",
@@ -886,11 +890,7 @@ fn eval_cmd(a: EvalArgs) -> Result<()> {
             std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
             std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))?;
         }
-        let title = format!(
-            "{}: open-loop plans vs {} demos",
-            model.meta.task,
-            report.episodes.len()
-        );
+        let title = format!("{task}: open-loop plans vs {} demos", report.episodes.len());
         kubm::eval::plot::error_curves_png(&report, &title, &dir.join("curves.png"))?;
         println!(
             "wrote episodes.csv, curves.csv, curves.png, eigenvalues.csv and report.json to {}",
@@ -898,61 +898,6 @@ fn eval_cmd(a: EvalArgs) -> Result<()> {
         );
     }
     Ok(())
-}
-
-/// Per-frame features for KODex: the flow model's encoding of the tracked points,
-/// or the recording's external features.
-fn kodex_features(
-    flow: Option<&kubm::plan::Planner>,
-    ep: &recording::Episode,
-) -> Result<recording::Series> {
-    match flow {
-        Some(p) => {
-            let tracks = ep
-                .tracks
-                .as_ref()
-                .context("episode has no tracked points for the flow features")?;
-            let mut s = recording::Series::new(kubm::features::FLOW_FEATURE_DIM);
-            for t in 0..ep.len() {
-                let f = p
-                    .flow_feature(tracks.points_at(t))
-                    .context("the flow model has no flow autoencoder")?;
-                s.push(&f.iter().map(|&x| f64::from(x)).collect::<Vec<_>>());
-            }
-            Ok(s)
-        }
-        None => ep
-            .features
-            .clone()
-            .context("episode has no external features; pass --flow-model"),
-    }
-}
-
-/// `[q_0, s phi_0, s goal]` for a KODex model.
-fn kodex_state(meta: &kubm::model::kodex::KodexMeta, ep: &recording::Episode) -> Result<Vec<f64>> {
-    let flow = match &meta.flow_model {
-        Some(dir) => Some(kubm::plan::Planner::from_model(&kubm::model::load_model(
-            Path::new(dir),
-        )?)?),
-        None => None,
-    };
-    let feats = kodex_features(flow.as_ref(), ep)?;
-    let mut x: Vec<f64> = ep.q.row(0).to_vec();
-    x.extend(
-        feats
-            .row(0)
-            .iter()
-            .chain(ep.meta.goal.iter().flatten())
-            .map(|v| v * meta.scale),
-    );
-    if x.len() != meta.n_h + meta.n_o {
-        bail!(
-            "episode gives a state of {} values, the KODex model needs {}",
-            x.len(),
-            meta.n_h + meta.n_o
-        );
-    }
-    Ok(x)
 }
 
 fn kodex_cmd(a: KodexArgs, quiet: bool) -> Result<()> {
@@ -971,7 +916,15 @@ fn kodex_cmd(a: KodexArgs, quiet: bool) -> Result<()> {
     for f in &a.data {
         for mut ep in recording::read_recording(f, &read_cfg)?.episodes {
             if ep.meta.split == recording::Split::Train {
-                ep.features = Some(kodex_features(flow.as_ref(), &ep)?);
+                let mut feats = recording::Series::new(0);
+                for t in 0..ep.len() {
+                    let f = kubm::eval::open_loop::kodex_feature(flow.as_ref(), &ep, t)?;
+                    if t == 0 {
+                        feats = recording::Series::new(f.len());
+                    }
+                    feats.push(&f.iter().map(|&x| f64::from(x)).collect::<Vec<_>>());
+                }
+                ep.features = Some(feats);
                 episodes.push(ep);
             }
         }

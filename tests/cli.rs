@@ -482,6 +482,11 @@ fn train_then_plan() {
         "12",
     ]);
     assert_eq!(csv.lines().count(), 13);
+    let report = ok(&["eval-open-loop", "--model", s(&kodex), "--data", s(&rec)]);
+    assert!(
+        report.contains("mean action RMSE") && report.contains("over 1 episodes"),
+        "{report}"
+    );
     let err = fails(&[
         "train-kodex",
         "--data",

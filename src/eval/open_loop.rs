@@ -5,8 +5,9 @@
 
 use serde::Serialize;
 
-use crate::model::{FeatureSource, LoadedModel, ModelError};
-use crate::plan::{Planner, initial_state};
+use crate::model::kodex::{Kodex, KodexMeta};
+use crate::model::{FeatureSource, LoadedModel, ModelError, ModelMeta};
+use crate::plan::{Plan, Planner, initial_state};
 use crate::recording::Episode;
 
 /// Percentiles of the trajectory at which curves are sampled (0, 10, ..., 100).
@@ -96,22 +97,186 @@ fn mean_columns(rows: &[&Vec<f64>]) -> Vec<f64> {
         .collect()
 }
 
+/// What the evaluator needs from a model: K-UBM and KODex both provide it.
+pub trait OpenLoopModel {
+    fn joint_names(&self) -> &[String];
+    fn dt_secs(&self) -> f64;
+    /// The plan from the episode's initial state, one step per episode step.
+    fn plan_episode(&self, ep: &Episode) -> Result<Plan, ModelError>;
+    /// The observed feature of frame `t`, in the plan's feature space.
+    fn observed_feature(&self, ep: &Episode, t: usize) -> Option<Vec<f32>>;
+    /// Points (pixels) a predicted feature stands for, with flow features.
+    fn decode_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>>;
+    /// Eigenvalues of K as (re, im).
+    fn eigenvalues(&self) -> Vec<(f64, f64)>;
+}
+
+/// A K-UBM model folder, ready to evaluate.
+pub struct KubmModel {
+    pub meta: ModelMeta,
+    pub planner: Planner,
+}
+
+impl KubmModel {
+    pub fn new(model: &LoadedModel) -> Result<Self, ModelError> {
+        Ok(Self {
+            meta: model.meta.clone(),
+            planner: Planner::from_model(model)?,
+        })
+    }
+}
+
+impl OpenLoopModel for KubmModel {
+    fn joint_names(&self) -> &[String] {
+        &self.meta.joint_names
+    }
+    fn dt_secs(&self) -> f64 {
+        self.meta.dt_secs
+    }
+    fn plan_episode(&self, ep: &Episode) -> Result<Plan, ModelError> {
+        let xi0 = initial_state(&self.meta, &self.planner, ep)?;
+        Ok(self.planner.plan(&xi0, ep.len()))
+    }
+    fn observed_feature(&self, ep: &Episode, t: usize) -> Option<Vec<f32>> {
+        match self.meta.features {
+            FeatureSource::Flow => ep
+                .tracks
+                .as_ref()
+                .and_then(|tr| self.planner.flow_feature(tr.points_at(t))),
+            FeatureSource::External => ep
+                .features
+                .as_ref()
+                .map(|f| f.row(t).iter().map(|&x| x as f32).collect()),
+        }
+    }
+    fn decode_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>> {
+        self.planner.decode_points(feature)
+    }
+    fn eigenvalues(&self) -> Vec<(f64, f64)> {
+        crate::plan::spectral::SpectralPlanner::from_planner(&self.planner)
+            .map(|s| s.eigenvalues().iter().map(|c| (c.re, c.im)).collect())
+            .unwrap_or_default()
+    }
+}
+
+/// A KODex model folder, with the K-UBM folder whose autoencoder made its flow features.
+pub struct KodexModel {
+    pub meta: KodexMeta,
+    pub kodex: Kodex,
+    pub flow: Option<Planner>,
+}
+
+impl KodexModel {
+    pub fn load(dir: &std::path::Path) -> Result<Self, ModelError> {
+        let (kodex, meta) = crate::model::kodex::load_kodex(dir)?;
+        let flow = match &meta.flow_model {
+            Some(d) => Some(Planner::from_model(&crate::model::load_model(
+                std::path::Path::new(d),
+            )?)?),
+            None => None,
+        };
+        Ok(Self { meta, kodex, flow })
+    }
+
+    /// The initial state `[q_0, s phi_0, s goal]`.
+    pub fn initial_state(&self, ep: &Episode) -> Result<Vec<f64>, ModelError> {
+        if ep.is_empty() {
+            return Err(ModelError::Data("episode has no steps".into()));
+        }
+        let phi0 = kodex_feature(self.flow.as_ref(), ep, 0)?;
+        let mut x: Vec<f64> = ep.q.row(0).to_vec();
+        x.extend(
+            phi0.iter()
+                .map(|&v| f64::from(v))
+                .chain(ep.meta.goal.iter().flatten().copied())
+                .map(|v| v * self.meta.scale),
+        );
+        if x.len() != self.meta.n_h + self.meta.n_o {
+            return Err(ModelError::Data(format!(
+                "episode gives a state of {} values, the KODex model needs {}",
+                x.len(),
+                self.meta.n_h + self.meta.n_o
+            )));
+        }
+        Ok(x)
+    }
+}
+
+/// Frame `t`'s feature for KODex: the flow model's encoding of the tracked
+/// points, or the recording's external feature.
+pub fn kodex_feature(
+    flow: Option<&Planner>,
+    ep: &Episode,
+    t: usize,
+) -> Result<Vec<f32>, ModelError> {
+    match flow {
+        Some(p) => {
+            let tracks = ep
+                .tracks
+                .as_ref()
+                .ok_or_else(|| ModelError::Data("episode has no tracked points".into()))?;
+            p.flow_feature(tracks.points_at(t))
+                .ok_or_else(|| ModelError::Data("the flow model has no flow autoencoder".into()))
+        }
+        None => ep
+            .features
+            .as_ref()
+            .map(|f| f.row(t).iter().map(|&x| x as f32).collect())
+            .ok_or_else(|| {
+                ModelError::Data("episode has no external features; fit with a flow model".into())
+            }),
+    }
+}
+
+impl OpenLoopModel for KodexModel {
+    fn joint_names(&self) -> &[String] {
+        &self.meta.joint_names
+    }
+    fn dt_secs(&self) -> f64 {
+        self.meta.dt_secs
+    }
+    fn plan_episode(&self, ep: &Episode) -> Result<Plan, ModelError> {
+        Ok(self.kodex.plan(&self.initial_state(ep)?, ep.len()))
+    }
+    fn observed_feature(&self, ep: &Episode, t: usize) -> Option<Vec<f32>> {
+        let mut f = kodex_feature(self.flow.as_ref(), ep, t).ok()?;
+        f.extend(ep.meta.goal.iter().flatten().map(|&g| g as f32));
+        Some(f)
+    }
+    fn decode_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>> {
+        self.flow
+            .as_ref()?
+            .decode_points(feature.get(..self.meta.d_feat)?)
+    }
+    fn eigenvalues(&self) -> Vec<(f64, f64)> {
+        let d = self.kodex.dim();
+        let m = faer::Mat::<f64>::from_fn(d, d, |i, j| self.kodex.k[(i, j)]);
+        m.eigenvalues()
+            .map(|v| v.iter().map(|c| (c.re, c.im)).collect())
+            .unwrap_or_default()
+    }
+}
+
 /// Evaluates a model on episodes.
 pub fn evaluate(
-    model: &LoadedModel,
+    model: &dyn OpenLoopModel,
     episodes: &[(usize, &Episode)],
 ) -> Result<OpenLoopReport, ModelError> {
-    let planner = Planner::from_model(model)?;
-    let meta = &model.meta;
-    let arm: Vec<usize> = (0..meta.d_q)
-        .filter(|&j| meta.joint_names.get(j).is_some_and(|n| is_arm_joint(n)))
-        .collect();
-    let hand: Vec<usize> = (0..meta.d_q).filter(|j| !arm.contains(j)).collect();
+    let names = model.joint_names();
+    let d_q = names.len();
+    let dt = model.dt_secs();
+    let arm: Vec<usize> = (0..d_q).filter(|&j| is_arm_joint(&names[j])).collect();
+    let hand: Vec<usize> = (0..d_q).filter(|j| !arm.contains(j)).collect();
     let mut out = Vec::new();
     for &(index, ep) in episodes {
-        let xi0 = initial_state(meta, &planner, ep)?;
+        let plan = model.plan_episode(ep)?;
         let t_len = ep.len();
-        let plan = planner.plan(&xi0, t_len);
+        if plan.d_q != d_q || ep.d_q() != d_q {
+            return Err(ModelError::Data(format!(
+                "episode {index}: {} joints, the model plans {d_q}",
+                ep.d_q()
+            )));
+        }
         // Plan step t (z_{t+1}) is the demo's command a_t and the feature of frame t.
         let mut sq = 0.0;
         for t in 0..t_len {
@@ -119,28 +284,19 @@ pub fn evaluate(
                 sq += (f64::from(*p) - d).powi(2);
             }
         }
-        let action_rmse = (sq / (t_len * meta.d_q) as f64).sqrt();
+        let action_rmse = (sq / (t_len * d_q) as f64).sqrt();
         let demo: Vec<f32> = ep.a.data.iter().map(|&x| x as f32).collect();
         let at = |p: usize| ((p as f64 / 100.0) * (t_len - 1) as f64).round() as usize;
         let mut point_rmse_px = Vec::new();
         let mut feature_cosine = Vec::new();
         for &p in &PERCENTILES {
             let t = at(p);
-            let observed: Option<Vec<f32>> = match meta.features {
-                FeatureSource::Flow => ep
-                    .tracks
-                    .as_ref()
-                    .and_then(|tr| planner.flow_feature(tr.points_at(t))),
-                FeatureSource::External => ep
-                    .features
-                    .as_ref()
-                    .map(|f| f.row(t).iter().map(|&x| x as f32).collect()),
-            };
+            let observed = model.observed_feature(ep, t);
             if let Some(obs) = observed {
                 feature_cosine.push(cosine(plan.feature(t), &obs));
             }
             if let (Some(pred), Some(tr)) =
-                (planner.decode_points(plan.feature(t)), ep.tracks.as_ref())
+                (model.decode_points(plan.feature(t)), ep.tracks.as_ref())
             {
                 let (mut s, mut n) = (0.0, 0usize);
                 for ((pp, op), &v) in pred.iter().zip(tr.points_at(t)).zip(tr.visible_at(t)) {
@@ -160,18 +316,16 @@ pub fn evaluate(
             index,
             steps: t_len,
             action_rmse,
-            plan_jerk_arm: rms_jerk(&plan.actions, meta.d_q, &arm, meta.dt_secs),
-            plan_jerk_hand: rms_jerk(&plan.actions, meta.d_q, &hand, meta.dt_secs),
-            demo_jerk_arm: rms_jerk(&demo, meta.d_q, &arm, meta.dt_secs),
-            demo_jerk_hand: rms_jerk(&demo, meta.d_q, &hand, meta.dt_secs),
+            plan_jerk_arm: rms_jerk(&plan.actions, d_q, &arm, dt),
+            plan_jerk_hand: rms_jerk(&plan.actions, d_q, &hand, dt),
+            demo_jerk_arm: rms_jerk(&demo, d_q, &arm, dt),
+            demo_jerk_hand: rms_jerk(&demo, d_q, &hand, dt),
             point_rmse_px,
             feature_cosine,
         });
     }
     let n = out.len().max(1) as f64;
-    let mut eig: Vec<(f64, f64)> = crate::plan::spectral::SpectralPlanner::from_planner(&planner)
-        .map(|s| s.eigenvalues().iter().map(|c| (c.re, c.im)).collect())
-        .unwrap_or_default();
+    let mut eig = model.eigenvalues();
     eig.sort_by(|a, b| (b.0.hypot(b.1)).total_cmp(&a.0.hypot(a.1)));
     Ok(OpenLoopReport {
         mean_action_rmse: out.iter().map(|e| e.action_rmse).sum::<f64>() / n,
@@ -181,7 +335,7 @@ pub fn evaluate(
         ),
         spectral_radius: eig.first().map_or(0.0, |e| e.0.hypot(e.1)),
         eigenvalues: eig,
-        arm_joints: arm.iter().map(|&j| meta.joint_names[j].clone()).collect(),
+        arm_joints: arm.iter().map(|&j| names[j].clone()).collect(),
         episodes: out,
     })
 }
