@@ -2,7 +2,7 @@
 //! `z = [xi, g(xi)]`, a square Koopman matrix `K` with `z_{t+1} = K z_t`, and the
 //! multi-step coherence loss `mean_t sum_{l=1..H} ||K^l z_t - z_{t+l}||^2`.
 
-use candle_core::{DType, Device, IndexOp, Module, Tensor};
+use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{Linear, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
@@ -158,27 +158,27 @@ impl Kubm {
     ) -> candle_core::Result<Tensor> {
         let (b, len, d) = windows.dims3()?;
         debug_assert_eq!(d, self.d_xi);
+        // Time-major latents [len, B, d_z], so each step's slice is contiguous.
         let z = self
             .latent(&windows.reshape((b * len, d))?)?
-            .reshape((b, len, ()))?;
-        let kt = self.koopman.t()?;
-        let mut pred = z.i((.., 0, ..))?;
-        let mut total: Option<Tensor> = None;
-        for l in 1..len {
+            .reshape((b, len, ()))?
+            .transpose(0, 1)?
+            .contiguous()?;
+        if len < 2 {
+            return Tensor::zeros((), DType::F32, &Device::Cpu);
+        }
+        let kt = self.koopman.t()?.contiguous()?;
+        let mut pred = z.get(0)?;
+        let mut preds = Vec::with_capacity(len - 1);
+        for _ in 1..len {
             pred = pred.matmul(&kt)?;
-            let mut target = z.i((.., l, ..))?;
-            if stop_gradient_targets {
-                target = target.detach();
-            }
-            let err = pred.sub(&target)?.sqr()?.sum_all()?;
-            total = Some(match total {
-                Some(t) => (t + err)?,
-                None => err,
-            });
+            preds.push(pred.clone());
         }
-        match total {
-            Some(t) => t / b as f64,
-            None => Tensor::zeros((), DType::F32, &Device::Cpu),
+        let preds = Tensor::stack(&preds, 0)?;
+        let mut targets = z.narrow(0, 1, len - 1)?;
+        if stop_gradient_targets {
+            targets = targets.detach();
         }
+        preds.sub(&targets)?.sqr()?.sum_all()? / b as f64
     }
 }
