@@ -11,7 +11,13 @@ export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/kubm/target}"
 export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
 
 echo "== python packages for the interop tests"
-python3 -m pip install --quiet --disable-pip-version-check --root-user-action=ignore -r tests/interop/requirements.txt
+pip_install() {
+  python3 -m pip install --quiet --disable-pip-version-check --root-user-action=ignore "$@"
+}
+# A distribution's own python may refuse user installs (PEP 668); the packages
+# are only needed by these tests, so install them for it anyway.
+pip_install -r tests/interop/requirements.txt 2>/dev/null ||
+  pip_install --break-system-packages -r tests/interop/requirements.txt
 
 echo "== rustfmt and clippy"
 rustup component add rustfmt clippy >/dev/null 2>&1 || true
