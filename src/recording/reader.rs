@@ -168,6 +168,11 @@ impl<T> Stream<T> {
     }
 }
 
+/// The stamps of a stream's messages.
+fn stamps_of<T>(items: &[(u64, T)]) -> Vec<u64> {
+    items.iter().map(|(t, _)| *t).collect()
+}
+
 fn nearest<T>(items: &[(u64, T)], t: u64) -> Option<&T> {
     let i = items.partition_point(|(s, _)| *s < t);
     let after = items.get(i);
@@ -498,7 +503,7 @@ impl Streams<'_> {
     fn tracks(
         &self,
         episode: usize,
-        msgs: &[(u64, &TrackedPoints)],
+        msgs: &[(u64, TrackedPoints)],
     ) -> Result<Option<Tracks>, RecordingError> {
         let Some((_, first)) = msgs.first() else {
             return Ok(None);
@@ -532,7 +537,7 @@ impl Streams<'_> {
     fn features(
         &self,
         episode: usize,
-        msgs: &[(u64, &FeatureVector)],
+        msgs: &[(u64, FeatureVector)],
     ) -> Result<Option<Series>, RecordingError> {
         let Some((_, first)) = msgs.first() else {
             return Ok(None);
@@ -590,7 +595,7 @@ impl Streams<'_> {
                 format!("{steps} (one per step)"),
             ));
         }
-        let stamps: Vec<u64> = qs.iter().map(|(t, _)| *t).collect();
+        let stamps = stamps_of(qs);
         let aligned = |topic: &str, got: &[u64], optional: bool| -> Result<bool, RecordingError> {
             if optional && got.is_empty() {
                 return Ok(false);
@@ -616,11 +621,7 @@ impl Streams<'_> {
             Ok(true)
         };
         let as_ = self.a.range(start, end);
-        aligned(
-            &self.a.topic,
-            &as_.iter().map(|x| x.0).collect::<Vec<_>>(),
-            false,
-        )?;
+        aligned(&self.a.topic, &stamps_of(as_), false)?;
         let mut q = Series::new(names.len());
         let mut a = Series::new(names.len());
         for ((t, m), (ta, ma)) in qs.iter().zip(as_) {
@@ -629,45 +630,23 @@ impl Streams<'_> {
         }
         let imgs = self.img.range(start, end);
         let mut frames = Vec::new();
-        if aligned(
-            &self.img.topic,
-            &imgs.iter().map(|x| x.0).collect::<Vec<_>>(),
-            true,
-        )? {
+        if aligned(&self.img.topic, &stamps_of(imgs), true)? {
             for (t, m) in imgs {
                 frames.push(self.frame(*t, m)?);
             }
         }
-        let trk: Vec<(u64, &TrackedPoints)> = self
-            .trk
-            .range(start, end)
-            .iter()
-            .map(|(t, m)| (*t, m))
-            .collect();
-        aligned(
-            &self.trk.topic,
-            &trk.iter().map(|x| x.0).collect::<Vec<_>>(),
-            true,
-        )?;
-        let feat: Vec<(u64, &FeatureVector)> = self
-            .feat
-            .range(start, end)
-            .iter()
-            .map(|(t, m)| (*t, m))
-            .collect();
-        aligned(
-            &self.feat.topic,
-            &feat.iter().map(|x| x.0).collect::<Vec<_>>(),
-            true,
-        )?;
+        let trk = self.trk.range(start, end);
+        aligned(&self.trk.topic, &stamps_of(trk), true)?;
+        let feat = self.feat.range(start, end);
+        aligned(&self.feat.topic, &stamps_of(feat), true)?;
         let ep = Episode {
             meta,
             stamps_ns: stamps,
             q,
             a,
             frames,
-            tracks: self.tracks(index, &trk)?,
-            features: self.features(index, &feat)?,
+            tracks: self.tracks(index, trk)?,
+            features: self.features(index, feat)?,
         };
         ep.validate().map_err(|source| RecordingError::Invalid {
             path: path.to_path_buf(),
@@ -683,9 +662,9 @@ impl Streams<'_> {
     fn foreign_episode(&self, cfg: &ReadConfig) -> Result<Episode, RecordingError> {
         let path = self.path;
         let clock: Vec<u64> = if self.img.items.is_empty() {
-            self.q.items.iter().map(|x| x.0).collect()
+            stamps_of(&self.q.items)
         } else {
-            self.img.items.iter().map(|x| x.0).collect()
+            stamps_of(&self.img.items)
         };
         let names: Vec<String> = if cfg.episode.joints.is_empty() {
             self.q.items[0].1.name.clone()
@@ -741,7 +720,7 @@ impl Streams<'_> {
             frames.push(self.frame(*t, m)?);
         }
         let steps = clock.len();
-        let trk: Vec<(u64, &TrackedPoints)> = self.trk.items.iter().map(|(t, m)| (*t, m)).collect();
+        let trk = &self.trk.items;
         if !trk.is_empty() && trk.len() != steps {
             return Err(self.mismatch(
                 0,
@@ -750,8 +729,7 @@ impl Streams<'_> {
                 format!("{steps} (one per step)"),
             ));
         }
-        let feat: Vec<(u64, &FeatureVector)> =
-            self.feat.items.iter().map(|(t, m)| (*t, m)).collect();
+        let feat = &self.feat.items;
         if !feat.is_empty() && feat.len() != steps {
             return Err(self.mismatch(
                 0,
@@ -796,8 +774,8 @@ impl Streams<'_> {
             q,
             a,
             frames,
-            tracks: self.tracks(0, &trk)?,
-            features: self.features(0, &feat)?,
+            tracks: self.tracks(0, trk)?,
+            features: self.features(0, feat)?,
         };
         ep.validate().map_err(|source| RecordingError::Invalid {
             path: path.to_path_buf(),
