@@ -153,9 +153,8 @@ impl OpenLoopModel for KubmModel {
         self.planner.decode_points(feature)
     }
     fn eigenvalues(&self) -> Vec<(f64, f64)> {
-        crate::plan::spectral::SpectralPlanner::from_planner(&self.planner)
-            .map(|s| s.eigenvalues().iter().map(|c| (c.re, c.im)).collect())
-            .unwrap_or_default()
+        let k = self.planner.koopman();
+        crate::plan::spectral::eigenvalues(k.nrows(), |i, j| f64::from(k[(i, j)]))
     }
 }
 
@@ -249,11 +248,7 @@ impl OpenLoopModel for KodexModel {
             .decode_points(feature.get(..self.meta.d_feat)?)
     }
     fn eigenvalues(&self) -> Vec<(f64, f64)> {
-        let d = self.kodex.dim();
-        let m = faer::Mat::<f64>::from_fn(d, d, |i, j| self.kodex.k[(i, j)]);
-        m.eigenvalues()
-            .map(|v| v.iter().map(|c| (c.re, c.im)).collect())
-            .unwrap_or_default()
+        crate::plan::spectral::eigenvalues(self.kodex.dim(), |i, j| self.kodex.k[(i, j)])
     }
 }
 

@@ -17,6 +17,15 @@ use nalgebra::{DMatrix, DVector};
 use super::{Plan, Planner};
 use crate::model::ModelError;
 
+/// The eigenvalues (re, im) of the `n x n` matrix with entries `at(i, j)`, computed
+/// in f64 with faer; empty when the solver does not converge.
+pub fn eigenvalues(n: usize, at: impl Fn(usize, usize) -> f64) -> Vec<(f64, f64)> {
+    let m = faer::Mat::<f64>::from_fn(n, n, at);
+    m.eigenvalues()
+        .map(|v| v.iter().map(|c| (c.re, c.im)).collect())
+        .unwrap_or_default()
+}
+
 /// A planner in K's eigenbasis.
 #[derive(Debug, Clone)]
 pub struct SpectralPlanner {
