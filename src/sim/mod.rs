@@ -3,17 +3,18 @@
 //! point tracker. Deterministic for a given seed.
 
 pub mod camera;
+pub mod env;
 pub use crate::rng;
 pub mod tasks;
 pub mod tracker;
 pub mod world;
 
 use crate::recording::{
-    CameraSpec, Episode, EpisodeEvent, EpisodeMeta, EventKind, Frame, ImageFormat, JointSpec,
-    Series, Split, Tracks,
+    Episode, EpisodeMeta, Frame, ImageFormat, JointSpec, Series, Split, Tracks,
 };
 use crate::rng::Rng;
-use tasks::{Expert, HOME, SUCCESS_STEPS, TaskInstance, TaskKind, success_now};
+pub use env::{Env, ExpertPolicy, Observation};
+use tasks::TaskKind;
 use world::{D_Q, JOINT_LIMITS, JOINT_NAMES, World};
 
 /// Name recorded as the robot of simulated episodes.
@@ -66,7 +67,7 @@ impl Perturbation {
         }
     }
 
-    fn step(&self) -> usize {
+    pub fn step(&self) -> usize {
         match *self {
             Perturbation::Object { step }
             | Perturbation::Goal { step }
@@ -237,22 +238,10 @@ fn moved_goal(task: TaskKind, world: &World, rng: &mut Rng) -> Option<Vec<f64>> 
     }
 }
 
-/// Runs one episode and records it.
+/// Runs one episode with the scripted expert and records it.
 pub fn generate_episode(cfg: &SimConfig, index: usize) -> Result<Episode, SimError> {
-    let mut rng = Rng::derive(cfg.seed, index as u64);
-    let inst = TaskInstance::sample(cfg.task, &mut rng);
-    let mut perturb_rng = Rng::derive(cfg.seed ^ 0x5045_5254, index as u64);
-    let cam: CameraSpec = camera::default_camera(cfg.image_px);
-    let mut world = World::new(inst.shape, inst.object, &HOME);
-    let mut expert = Expert::new(cfg.task);
-    let mut tracker = tracker::Tracker::new(
-        inst.shape,
-        cfg.n_points,
-        cfg.noise_px,
-        Rng::derive(cfg.seed ^ 0x0074_726B, index as u64),
-    );
-    let mut goal = inst.goal.clone();
-
+    let mut env = Env::new(cfg, index);
+    let mut expert = ExpertPolicy::new(cfg.task);
     let start = cfg.episode_start_ns(index);
     let dt_ns = (DT_SECS * 1e9).round() as u64;
     let mut stamps = Vec::with_capacity(cfg.steps);
@@ -264,56 +253,16 @@ pub fn generate_episode(cfg: &SimConfig, index: usize) -> Result<Episode, SimErr
         points_px: Vec::new(),
         visible: Vec::new(),
     };
-    let mut events = Vec::new();
-    let mut success_steps = 0;
-
-    for t in 0..cfg.steps {
-        for p in cfg.perturbations.iter().filter(|p| p.step() == t) {
-            match *p {
-                Perturbation::Object { .. } => {
-                    let (dx, dy, dth) = object_offset(cfg.task, &mut perturb_rng);
-                    world.move_object(dx, dy, dth);
-                    expert.regrasp();
-                    events.push(EpisodeEvent {
-                        step: t,
-                        kind: EventKind::ObjectMoved {
-                            dx_m: dx,
-                            dy_m: dy,
-                            dtheta_rad: dth,
-                        },
-                    });
-                }
-                Perturbation::Goal { .. } => {
-                    if let Some(g) = moved_goal(cfg.task, &world, &mut perturb_rng) {
-                        goal = Some(g.clone());
-                        if cfg.task == TaskKind::Relocate {
-                            expert.regrasp();
-                        }
-                        events.push(EpisodeEvent {
-                            step: t,
-                            kind: EventKind::GoalMoved { goal: g },
-                        });
-                    }
-                }
-                Perturbation::Blackout { until, .. } => {
-                    events.push(EpisodeEvent {
-                        step: t,
-                        kind: EventKind::Blackout { until_step: until },
-                    });
-                }
-            }
-        }
-        let blackout = cfg.perturbations.iter().any(|p| match *p {
-            Perturbation::Blackout { step, until } => t >= step && until.is_none_or(|u| t < u),
-            _ => false,
-        });
+    while !env.done() {
+        let t = env.step_index();
+        let obs = env.observe();
         stamps.push(start + t as u64 * dt_ns);
-        q.push(&world.q());
-        let (pts, vis) = tracker.observe(&world, &cam, blackout);
-        tracks.points_px.extend_from_slice(&pts);
-        tracks.visible.extend_from_slice(&vis);
+        q.push(&obs.q);
+        tracks.points_px.extend_from_slice(&obs.points_px);
+        tracks.visible.extend_from_slice(&obs.visible);
         if cfg.render {
-            let rgb = camera::render(&cam, &world, &inst, goal.as_deref(), blackout);
+            let rgb = env.render(obs.blackout);
+            let cam = env.camera();
             let png = camera::encode_png(&rgb, cam.width_px, cam.height_px).map_err(|e| {
                 SimError::Encode {
                     episode: index,
@@ -326,13 +275,9 @@ pub fn generate_episode(cfg: &SimConfig, index: usize) -> Result<Episode, SimErr
                 data: png,
             });
         }
-        let cmd = expert.act(&world, goal.as_deref());
+        let cmd = expert.act(&env, &obs);
         a.push(&cmd);
-        world.set_targets(&cmd);
-        world.step();
-        if success_now(cfg.task, &world, goal.as_deref()) {
-            success_steps += 1;
-        }
+        env.act(&cmd);
     }
 
     let split = if index >= cfg.episodes - cfg.test_episodes().min(cfg.episodes) {
@@ -346,12 +291,12 @@ pub fn generate_episode(cfg: &SimConfig, index: usize) -> Result<Episode, SimErr
             robot: ROBOT_NAME.into(),
             joints: joint_specs(),
             dt_secs: DT_SECS,
-            camera: Some(cam),
-            goal: inst.goal,
+            camera: Some(env.camera().clone()),
+            goal: env.instance().goal.clone(),
             split,
             seed: cfg.seed,
-            success: success_steps >= SUCCESS_STEPS,
-            events,
+            success: env.success(),
+            events: env.events().to_vec(),
         },
         stamps_ns: stamps,
         q,
