@@ -7,6 +7,7 @@
 pub mod eval;
 pub mod features;
 pub mod model;
+pub mod monitor;
 pub mod plan;
 pub mod recording;
 pub mod rng;

@@ -9,6 +9,8 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
+mod cli;
+
 use kubm::recording::{self, ReadConfig, Recording};
 use kubm::sim::{self, Perturbation, SimConfig, tasks::TaskKind};
 
@@ -65,6 +67,24 @@ enum Command {
                       kubm plan --model models/relocate_kodex --episode relocate.mcap:45"
     )]
     TrainKodex(KodexArgs),
+    /// Train the reactive baseline (last two observations -> chunk of C commands).
+    #[command(
+        name = "train-reactive",
+        after_help = "Examples:\n  kubm train-reactive --data relocate.mcap --flow-model models/relocate/kubm --chunk 10 --out models/relocate/reactive-c10"
+    )]
+    TrainReactive(cli::ReactiveArgs),
+    /// Closed-loop runs in the simulator: success, triggers, delays, jerk, time per step.
+    #[command(
+        after_help = "Examples:\n  kubm eval --model models --tasks relocate,reorient,open --episodes 20 --scenario nominal,perturb,blackout --out results\n  \
+                      kubm eval --model models/open/kubm --tasks open --episodes 5 --scenario perturb --threshold 6 --out /tmp/open"
+    )]
+    Eval(cli::ClosedLoopArgs),
+    /// Sweep the replan threshold and debounce; report trigger ratio, false triggers, delay.
+    #[command(
+        after_help = "Examples:\n  kubm tune --model models/relocate/kubm --nominal nominal.mcap --perturbed perturbed.mcap --out tune/relocate\n  \
+                      kubm tune --model models/relocate/kubm --simulate 50 --write-config models/relocate/monitor.toml"
+    )]
+    Tune(cli::TuneArgs),
 }
 
 #[derive(Args)]
@@ -275,6 +295,9 @@ fn main() -> ExitCode {
         Command::Plan(a) => plan_cmd(a),
         Command::EvalOpenLoop(a) => eval_cmd(a),
         Command::TrainKodex(a) => kodex_cmd(a, quiet),
+        Command::TrainReactive(a) => cli::train_reactive(a, quiet),
+        Command::Eval(a) => cli::closed_loop_eval(a, quiet),
+        Command::Tune(a) => cli::tune_cmd(a, quiet),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

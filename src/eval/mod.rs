@@ -1,4 +1,7 @@
 //! Evaluation of trained models against demonstrations.
 
+pub mod closed_loop;
 pub mod open_loop;
 pub mod plot;
+pub mod report;
+pub mod tune;

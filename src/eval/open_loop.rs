@@ -334,3 +334,28 @@ pub fn evaluate(
         episodes: out,
     })
 }
+
+impl crate::monitor::PlanSource for KodexModel {
+    fn d_q(&self) -> usize {
+        self.meta.n_h
+    }
+    fn observe_feature(&self, points_px: &[[f32; 2]]) -> Option<Vec<f32>> {
+        self.flow.as_ref()?.flow_feature(points_px)
+    }
+    fn plan_from(&self, q: &[f64], feature: &[f32], goal: &[f64], horizon: usize) -> Plan {
+        let mut x: Vec<f64> = q.to_vec();
+        x.extend(
+            feature
+                .iter()
+                .map(|&v| f64::from(v))
+                .chain(goal.iter().copied())
+                .map(|v| v * self.meta.scale),
+        );
+        self.kodex.plan(&x, horizon)
+    }
+    fn predicted_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>> {
+        self.flow
+            .as_ref()?
+            .decode_points(feature.get(..self.meta.d_feat)?)
+    }
+}

@@ -73,6 +73,39 @@ impl Panel {
     }
 }
 
+type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// Draws into a white `w x h` canvas and writes it as PNG (temp file, rename).
+fn render_png(
+    path: &Path,
+    w: u32,
+    h: u32,
+    draw: impl FnOnce(&Area) -> Result<(), String>,
+) -> Result<(), PlotError> {
+    register();
+    let err = |reason: String| PlotError {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let mut rgb = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+        draw(&root).map_err(err)?;
+        root.present().map_err(|e| err(e.to_string()))?;
+    }
+    let mut png = Vec::new();
+    {
+        use image::ImageEncoder;
+        image::codecs::png::PngEncoder::new(&mut png)
+            .write_image(&rgb, w, h, image::ExtendedColorType::Rgb8)
+            .map_err(|e| err(e.to_string()))?;
+    }
+    let tmp = path.with_extension("png.tmp");
+    std::fs::write(&tmp, &png).map_err(|e| err(e.to_string()))?;
+    std::fs::rename(&tmp, path).map_err(|e| err(e.to_string()))
+}
+
 /// Draws flow-point RMSE and feature cosine similarity against the trajectory
 /// percentile: every episode faint, the mean bold. Written atomically.
 pub fn error_curves_png(
@@ -80,19 +113,11 @@ pub fn error_curves_png(
     title: &str,
     path: &Path,
 ) -> Result<(), PlotError> {
-    register();
-    let err = |reason: String| PlotError {
-        path: path.to_path_buf(),
-        reason,
-    };
-    let (w, h) = (1000u32, 420u32);
-    let mut rgb = vec![255u8; (w * h * 3) as usize];
-    {
-        let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    let w = 1000u32;
+    render_png(path, w, 420, |root| {
         let root = root
             .titled(title, ("sans-serif", 20))
-            .map_err(|e| err(e.to_string()))?;
+            .map_err(|e| e.to_string())?;
         let (left, right) = root.split_horizontally(w / 2);
         let xs: Vec<f64> = PERCENTILES.iter().map(|&p| p as f64).collect();
 
@@ -112,16 +137,14 @@ pub fn error_curves_png(
             y_desc: "px",
             y: 0.0..max_px * 1.05,
         };
-        panel
-            .draw(
-                &left,
-                &xs,
-                &rmse,
-                &report.mean_point_rmse_px,
-                RGBColor(150, 170, 220),
-                BLUE,
-            )
-            .map_err(err)?;
+        panel.draw(
+            &left,
+            &xs,
+            &rmse,
+            &report.mean_point_rmse_px,
+            RGBColor(150, 170, 220),
+            BLUE,
+        )?;
         let cos: Vec<&[f64]> = report
             .episodes
             .iter()
@@ -132,26 +155,281 @@ pub fn error_curves_png(
             y_desc: "cos",
             y: -1.0..1.05,
         };
-        panel
-            .draw(
-                &right,
-                &xs,
-                &cos,
-                &report.mean_feature_cosine,
-                RGBColor(230, 170, 150),
-                RED,
+        panel.draw(
+            &right,
+            &xs,
+            &cos,
+            &report.mean_feature_cosine,
+            RGBColor(230, 170, 150),
+            RED,
+        )
+    })
+}
+
+/// A monitor trace: the error per step, the threshold, triggers (red) and
+/// replans (green), and steps with nothing to compare (grey band).
+pub fn monitor_trace_png(
+    trace: &crate::monitor::MonitorTrace,
+    event_step: Option<usize>,
+    title: &str,
+    path: &Path,
+) -> Result<(), PlotError> {
+    let n = trace.steps.len().max(2) as f64;
+    let thr = trace.config.rule.threshold;
+    let max_e = trace
+        .steps
+        .iter()
+        .filter_map(|s| s.error)
+        .filter(|v| v.is_finite())
+        .fold(thr * 1.5, f64::max);
+    render_png(path, 900, 380, |root| {
+        let mut c = ChartBuilder::on(root)
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(56)
+            .caption(title, ("sans-serif", 16))
+            .build_cartesian_2d(0f64..n, 0f64..max_e * 1.05)
+            .map_err(|e| e.to_string())?;
+        c.configure_mesh()
+            .x_desc("step")
+            .y_desc(trace.config.metric.unit())
+            .draw()
+            .map_err(|e| e.to_string())?;
+        let dark: Vec<usize> = trace
+            .steps
+            .iter()
+            .filter(|s| s.error.is_none())
+            .map(|s| s.step)
+            .collect();
+        c.draw_series(dark.iter().map(|&t| {
+            Rectangle::new(
+                [(t as f64, 0.0), (t as f64 + 1.0, max_e * 1.05)],
+                RGBColor(225, 225, 225).filled(),
             )
-            .map_err(err)?;
-        root.present().map_err(|e| err(e.to_string()))?;
+        }))
+        .map_err(|e| e.to_string())?;
+        if let Some(p) = event_step {
+            c.draw_series(LineSeries::new(
+                [(p as f64, 0.0), (p as f64, max_e * 1.05)],
+                RGBColor(120, 60, 160).stroke_width(2),
+            ))
+            .map_err(|e| e.to_string())?;
+        }
+        c.draw_series(LineSeries::new(
+            [(0.0, thr), (n, thr)],
+            RGBColor(200, 120, 0).stroke_width(2),
+        ))
+        .map_err(|e| e.to_string())?
+        .label(format!("threshold {thr:.3}"))
+        .legend(|(x, y)| PathElement::new([(x, y), (x + 16, y)], RGBColor(200, 120, 0)));
+        // One line per run of steps with a value.
+        let mut run: Vec<(f64, f64)> = Vec::new();
+        let mut runs = Vec::new();
+        for s in &trace.steps {
+            match s.error {
+                Some(e) if e.is_finite() => run.push((s.step as f64, e)),
+                _ => runs.push(std::mem::take(&mut run)),
+            }
+        }
+        runs.push(run);
+        for r in runs.into_iter().filter(|r| !r.is_empty()) {
+            c.draw_series(LineSeries::new(r, BLUE.stroke_width(2)))
+                .map_err(|e| e.to_string())?;
+        }
+        c.draw_series(
+            trace
+                .steps
+                .iter()
+                .filter(|s| s.status == crate::monitor::StepStatus::Trigger)
+                .map(|s| Circle::new((s.step as f64, s.error.unwrap_or(thr)), 5, RED.filled())),
+        )
+        .map_err(|e| e.to_string())?;
+        c.draw_series(
+            trace.replans.iter().map(|r| {
+                TriangleMarker::new((r.step as f64, 0.0), 7, RGBColor(0, 150, 60).filled())
+            }),
+        )
+        .map_err(|e| e.to_string())?;
+        c.configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| e.to_string())
+    })
+}
+
+/// A threshold sweep: trigger ratio and false triggers per nominal episode
+/// against the threshold, one line pair per debounce value, the chosen point marked.
+pub fn sweep_png(
+    points: &[super::tune::SweepPoint],
+    chosen: Option<&super::tune::SweepPoint>,
+    unit: &str,
+    title: &str,
+    path: &Path,
+) -> Result<(), PlotError> {
+    let lo = points
+        .iter()
+        .map(|p| p.threshold)
+        .fold(f64::INFINITY, f64::min);
+    let hi = points
+        .iter()
+        .map(|p| p.threshold)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let (lo, hi) = if lo.is_finite() && hi > lo {
+        (lo, hi)
+    } else {
+        (0.0, 1.0)
+    };
+    let max_false = points
+        .iter()
+        .map(|p| p.false_triggers_per_episode)
+        .fold(1.0, f64::max);
+    let mut debounces: Vec<usize> = points.iter().map(|p| p.debounce).collect();
+    debounces.dedup();
+    let colors = [
+        BLUE,
+        RED,
+        RGBColor(0, 150, 60),
+        RGBColor(200, 120, 0),
+        BLACK,
+    ];
+    let w = 1000u32;
+    render_png(path, w, 420, |root| {
+        let root = root
+            .titled(title, ("sans-serif", 20))
+            .map_err(|e| e.to_string())?;
+        let (left, right) = root.split_horizontally(w / 2);
+        for (area, caption, y_max, pick) in [
+            (&left, "trigger ratio (perturbed)", 1.05, 0usize),
+            (
+                &right,
+                "false triggers per nominal episode",
+                max_false * 1.05,
+                1,
+            ),
+        ] {
+            let mut c = ChartBuilder::on(area)
+                .margin(12)
+                .x_label_area_size(36)
+                .y_label_area_size(56)
+                .caption(caption, ("sans-serif", 16))
+                .build_cartesian_2d(lo..hi, 0f64..y_max)
+                .map_err(|e| e.to_string())?;
+            c.configure_mesh()
+                .x_desc(format!("threshold ({unit})"))
+                .draw()
+                .map_err(|e| e.to_string())?;
+            let value = |p: &super::tune::SweepPoint| {
+                if pick == 0 {
+                    p.trigger_ratio
+                } else {
+                    p.false_triggers_per_episode
+                }
+            };
+            for (i, &d) in debounces.iter().enumerate() {
+                let color = colors[i % colors.len()];
+                let line: Vec<(f64, f64)> = points
+                    .iter()
+                    .filter(|p| p.debounce == d)
+                    .map(|p| (p.threshold, value(p)))
+                    .collect();
+                c.draw_series(LineSeries::new(line, color.stroke_width(2)))
+                    .map_err(|e| e.to_string())?
+                    .label(format!("debounce {d}"))
+                    .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], color));
+            }
+            if let Some(p) = chosen {
+                c.draw_series([Circle::new((p.threshold, value(p)), 6, BLACK.filled())])
+                    .map_err(|e| e.to_string())?;
+            }
+            c.configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .draw()
+                .map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    })
+}
+
+/// Success rate per policy, one panel per task, one bar colour per scenario.
+pub fn success_png(
+    scores: &[super::closed_loop::PolicyScore],
+    path: &Path,
+) -> Result<(), PlotError> {
+    let mut tasks: Vec<&str> = Vec::new();
+    let mut scenarios: Vec<&str> = Vec::new();
+    let mut policies: Vec<&str> = Vec::new();
+    for s in scores {
+        for (list, v) in [
+            (&mut tasks, s.task.as_str()),
+            (&mut scenarios, s.scenario.as_str()),
+            (&mut policies, s.policy.as_str()),
+        ] {
+            if !list.contains(&v) {
+                list.push(v);
+            }
+        }
     }
-    let mut png = Vec::new();
-    {
-        use image::ImageEncoder;
-        image::codecs::png::PngEncoder::new(&mut png)
-            .write_image(&rgb, w, h, image::ExtendedColorType::Rgb8)
-            .map_err(|e| err(e.to_string()))?;
-    }
-    let tmp = path.with_extension("png.tmp");
-    std::fs::write(&tmp, &png).map_err(|e| err(e.to_string()))?;
-    std::fs::rename(&tmp, path).map_err(|e| err(e.to_string()))
+    let colors = [BLUE, RED, RGBColor(0, 150, 60), RGBColor(200, 120, 0)];
+    let w = 420 * tasks.len().max(1) as u32;
+    render_png(path, w, 460, |root| {
+        let panels = root.split_evenly((1, tasks.len().max(1)));
+        for (area, task) in panels.iter().zip(&tasks) {
+            let mut c = ChartBuilder::on(area)
+                .margin(12)
+                .x_label_area_size(110)
+                .y_label_area_size(40)
+                .caption(*task, ("sans-serif", 16))
+                .build_cartesian_2d(0f64..policies.len() as f64, 0f64..1.05)
+                .map_err(|e| e.to_string())?;
+            let names = policies.clone();
+            c.configure_mesh()
+                .x_labels(policies.len() * 2 + 1)
+                .x_label_formatter(&|x| {
+                    let i = x.floor() as usize;
+                    if (x - i as f64 - 0.5).abs() < 0.26 {
+                        names.get(i).map_or(String::new(), |s| (*s).to_string())
+                    } else {
+                        String::new()
+                    }
+                })
+                .x_label_style(
+                    ("sans-serif", 11)
+                        .into_font()
+                        .transform(FontTransform::Rotate90),
+                )
+                .y_desc("success rate")
+                .draw()
+                .map_err(|e| e.to_string())?;
+            let width = 0.8 / scenarios.len().max(1) as f64;
+            for (k, sc) in scenarios.iter().enumerate() {
+                let color = colors[k % colors.len()];
+                let bars: Vec<Rectangle<(f64, f64)>> = scores
+                    .iter()
+                    .filter(|s| s.task == *task && s.scenario == *sc)
+                    .filter_map(|s| {
+                        let i = policies.iter().position(|p| *p == s.policy)? as f64;
+                        let x0 = i + 0.1 + k as f64 * width;
+                        Some(Rectangle::new(
+                            [(x0, 0.0), (x0 + width * 0.9, s.success_rate)],
+                            color.filled(),
+                        ))
+                    })
+                    .collect();
+                c.draw_series(bars)
+                    .map_err(|e| e.to_string())?
+                    .label(*sc)
+                    .legend(move |(x, y)| {
+                        Rectangle::new([(x, y - 5), (x + 12, y + 5)], color.filled())
+                    });
+            }
+            c.configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .draw()
+                .map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    })
 }

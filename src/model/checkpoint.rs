@@ -54,7 +54,7 @@ pub struct ModelMeta {
     pub final_val_loss: Option<f64>,
 }
 
-fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ModelError + '_ {
+pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ModelError + '_ {
     move |source| ModelError::Io {
         path: path.to_path_buf(),
         cause: source,
@@ -73,7 +73,7 @@ fn write_atomic(
     std::fs::rename(&tmp, &path).map_err(io_err(&path))
 }
 
-fn write_text(dir: &Path, name: &str, text: &str) -> Result<(), ModelError> {
+pub(crate) fn write_text(dir: &Path, name: &str, text: &str) -> Result<(), ModelError> {
     write_atomic(dir, name, |tmp| {
         let mut f = std::fs::File::create(tmp).map_err(io_err(tmp))?;
         f.write_all(text.as_bytes()).map_err(io_err(tmp))?;
@@ -81,7 +81,11 @@ fn write_text(dir: &Path, name: &str, text: &str) -> Result<(), ModelError> {
     })
 }
 
-fn write_tensors(dir: &Path, name: &str, map: &candle_nn::VarMap) -> Result<(), ModelError> {
+pub(crate) fn write_tensors(
+    dir: &Path,
+    name: &str,
+    map: &candle_nn::VarMap,
+) -> Result<(), ModelError> {
     let data = map
         .data()
         .lock()

@@ -5,6 +5,7 @@ pub mod checkpoint;
 pub mod dataset;
 pub mod kodex;
 pub mod kubm;
+pub mod reactive;
 pub mod train;
 
 pub use checkpoint::{LoadedModel, ModelMeta, load_model, save_model};

@@ -5,6 +5,7 @@
 //! training framework; the rollout allocates nothing per step.
 
 pub mod flow_net;
+pub mod mlp;
 pub mod spectral;
 
 use nalgebra::{DMatrix, DVector};
@@ -14,6 +15,7 @@ use crate::model::kubm::KOOPMAN_NAME;
 use crate::model::{FeatureSource, LoadedModel, ModelError, ModelMeta};
 use crate::recording::Episode;
 use flow_net::FlowNet;
+use mlp::Mlp;
 
 /// A plan: `horizon` steps of actions and predicted visual features.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -45,7 +47,7 @@ pub struct Planner {
     pub d_xi: usize,
     pub d_z: usize,
     pub scale: f32,
-    layers: Vec<(DMatrix<f32>, DVector<f32>)>,
+    lift: Mlp,
     k: DMatrix<f32>,
     flow: Option<FlowNet>,
     image_px: Option<(f32, f32)>,
@@ -61,20 +63,11 @@ pub struct Scratch {
 impl Planner {
     pub fn from_model(m: &LoadedModel) -> Result<Self, ModelError> {
         let meta = &m.meta;
-        let mut layers = Vec::new();
-        for (name, (fan_in, fan_out)) in meta
-            .kubm
-            .layer_names()
-            .iter()
-            .zip(meta.kubm.layer_dims(meta.d_xi))
-        {
-            let w = m.values(&format!("{name}.weight"))?;
-            let b = m.values(&format!("{name}.bias"))?;
-            layers.push((
-                DMatrix::from_row_slice(fan_out, fan_in, &w),
-                DVector::from_vec(b),
-            ));
-        }
+        let lift = Mlp::from_named(
+            &meta.kubm.layer_names(),
+            &meta.kubm.layer_dims(meta.d_xi),
+            |name, _| m.values(name),
+        )?;
         let k = DMatrix::from_row_slice(meta.d_z, meta.d_z, &m.values(KOOPMAN_NAME)?);
         let flow = match (&m.flow_ae, &meta.flow_ae) {
             (Some(t), Some(cfg)) => Some(FlowNet::from_tensors(t, cfg.hidden_channels)?),
@@ -91,7 +84,7 @@ impl Planner {
             d_xi: meta.d_xi,
             d_z: meta.d_z,
             scale: meta.scale as f32,
-            layers,
+            lift,
             k,
             flow,
             image_px,
@@ -115,7 +108,7 @@ impl Planner {
             d_xi,
             d_z: k.nrows(),
             scale,
-            layers,
+            lift: Mlp::new(layers),
             k,
             flow: None,
             image_px: None,
@@ -137,15 +130,7 @@ impl Planner {
 
     /// `z = [xi, g(xi)]`.
     pub fn latent(&self, xi: &[f32]) -> DVector<f32> {
-        let mut x = DVector::from_column_slice(xi);
-        for (i, (w, b)) in self.layers.iter().enumerate() {
-            let mut y = b.clone();
-            y.gemv(1.0, w, &x, 1.0);
-            if i + 1 < self.layers.len() {
-                y.apply(|v| *v = v.max(0.0));
-            }
-            x = y;
-        }
+        let x = self.lift.forward(xi);
         let mut z = DVector::zeros(self.d_z);
         z.rows_mut(0, self.d_xi).copy_from_slice(xi);
         z.rows_mut(self.d_xi, self.d_z - self.d_xi).copy_from(&x);

@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Reproduces the closed-loop results table in README: for each built-in task,
+# generate 50 demonstrations (40 train, 10 test), train K-UBM with the paper's
+# defaults, fit KODex (V2) and the reactive baseline (chunk sizes 1, 5, 10, 20),
+# tune the replan threshold on freshly simulated episodes, then run
+# `kubm eval` on every task and scenario. Steps whose outputs exist are skipped,
+# so an interrupted run continues where it stopped.
+#
+#   scripts/results.sh [OUT]      (default OUT: results)
+#   KUBM=path/to/kubm EVAL_EPISODES=20 scripts/results.sh OUT   (a given binary, fewer episodes)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/kubm/target}"
+out="${1:-results}"
+episodes="${EVAL_EPISODES:-50}"
+if [ -z "${KUBM:-}" ]; then
+  cargo build --release --locked
+fi
+kubm="${KUBM:-$CARGO_TARGET_DIR/release/kubm}"
+mkdir -p "$out/data" "$out/models"
+for task in relocate reorient open; do
+  data="$out/data/$task.mcap"
+  m="$out/models/$task"
+  [ -f "$data" ] || "$kubm" sim generate --task "$task" --episodes 50 --seed 0 --test-fraction 0.2 --out "$data"
+  [ -f "$m/kubm/model.json" ] || "$kubm" train --data "$data" --out "$m/kubm"
+  [ -f "$m/kodex/kodex.json" ] || "$kubm" train-kodex --data "$data" --flow-model "$m/kubm" --lift v2 --out "$m/kodex"
+  for c in 1 5 10 20; do
+    [ -f "$m/reactive-c$c/reactive.json" ] ||
+      "$kubm" train-reactive --data "$data" --flow-model "$m/kubm" --chunk "$c" --out "$m/reactive-c$c"
+  done
+  [ -f "$m/monitor.toml" ] ||
+    "$kubm" tune --model "$m/kubm" --simulate 50 --seed 2000 --out "$out/tune/$task" --write-config "$m/monitor.toml"
+done
+"$kubm" eval --model "$out/models" --episodes "$episodes" --scenario nominal,perturb,blackout --out "$out/eval"

@@ -1,0 +1,352 @@
+//! The model as its own runtime monitor: each step, compare the points (or
+//! features) the current plan predicted with what the tracker sees, decide by
+//! the trigger rule whether to replan, and if so re-encode the current state,
+//! roll a new plan and splice onto it. Everything that happened is kept in a
+//! [`MonitorTrace`] for plots, exports and evaluation.
+
+pub mod metric;
+pub mod splice;
+pub mod trigger;
+
+use serde::{Deserialize, Serialize};
+
+pub use metric::{ErrorMetric, PointErrors, StepError, cosine_error, point_errors};
+pub use splice::{Follower, SpliceConfig, closest_index};
+pub use trigger::{StepStatus, TriggerRule, TriggerState, triggers};
+
+use crate::plan::{Plan, Planner};
+
+/// A model the monitor can plan with: K-UBM, KODex, or anything with a
+/// predicted feature per step.
+pub trait PlanSource {
+    fn d_q(&self) -> usize;
+    /// The feature the model sees for a frame of tracked points (`None` when
+    /// the model has no flow encoder).
+    fn observe_feature(&self, points_px: &[[f32; 2]]) -> Option<Vec<f32>>;
+    /// A plan of `horizon` steps from joint state `q`, observed feature and goal;
+    /// step 0 is the command for the current step.
+    fn plan_from(&self, q: &[f64], feature: &[f32], goal: &[f64], horizon: usize) -> Plan;
+    /// The points (pixels) a predicted feature stands for.
+    fn predicted_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>>;
+}
+
+impl PlanSource for Planner {
+    fn d_q(&self) -> usize {
+        self.d_q
+    }
+    fn observe_feature(&self, points_px: &[[f32; 2]]) -> Option<Vec<f32>> {
+        self.flow_feature(points_px)
+    }
+    fn plan_from(&self, q: &[f64], feature: &[f32], goal: &[f64], horizon: usize) -> Plan {
+        let q: Vec<f32> = q.iter().map(|&v| v as f32).collect();
+        let goal: Vec<f32> = goal.iter().map(|&v| v as f32).collect();
+        self.plan(&self.behavioral_state(&q, feature, &goal), horizon)
+    }
+    fn predicted_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>> {
+        self.decode_points(feature)
+    }
+}
+
+/// Monitor settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MonitorConfig {
+    pub metric: ErrorMetric,
+    pub rule: TriggerRule,
+    pub splice: SpliceConfig,
+    /// Replan on triggers (off: monitor only, follow the first plan).
+    pub replan: bool,
+    /// Replan at once when the goal input changes.
+    pub replan_on_goal_change: bool,
+    /// Steps in every plan.
+    pub horizon: usize,
+    /// Fewest visible points that give an error value.
+    pub min_visible: usize,
+    /// Re-encode with the last command as the joint part of the state (as in
+    /// the training data, where the state holds the previous command); off:
+    /// the measured joint state.
+    pub replan_from_command: bool,
+}
+
+impl Default for MonitorConfig {
+    fn default() -> Self {
+        Self {
+            metric: ErrorMetric::Centroid,
+            rule: TriggerRule::default(),
+            splice: SpliceConfig::default(),
+            replan: true,
+            replan_on_goal_change: true,
+            horizon: 100,
+            min_visible: 8,
+            replan_from_command: true,
+        }
+    }
+}
+
+/// What the monitor is given at one step.
+#[derive(Debug, Clone, Copy)]
+pub struct MonitorInput<'a> {
+    pub step: usize,
+    /// Measured joint state.
+    pub q: &'a [f64],
+    /// Tracked points and their visibility (empty without a tracker).
+    pub points_px: &'a [[f32; 2]],
+    pub visible: &'a [bool],
+    /// The observed feature when it does not come from points (external features).
+    pub feature: Option<&'a [f32]>,
+    pub goal: &'a [f64],
+}
+
+/// Why a plan was replaced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReplanReason {
+    Monitor,
+    GoalChanged,
+}
+
+/// One replan.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Replan {
+    pub step: usize,
+    pub reason: ReplanReason,
+    /// The error that triggered it (none for a goal change without tracks).
+    pub error: Option<f64>,
+    pub threshold: f64,
+    pub old_plan: usize,
+    pub new_plan: usize,
+    /// Index of the new plan entered at `step`.
+    pub splice_index: usize,
+}
+
+/// One plan made during the episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanRecord {
+    pub id: usize,
+    /// Episode step the plan was made at.
+    pub step: usize,
+    pub splice_index: usize,
+    pub plan: Plan,
+}
+
+/// One step of the trace.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TraceStep {
+    pub step: usize,
+    /// The error of the monitor's metric (`None`: nothing to compare).
+    pub error: Option<f64>,
+    pub centroid_px: Option<f64>,
+    pub mean_point_px: Option<f64>,
+    pub cosine_error: Option<f64>,
+    pub visible: usize,
+    pub excluded: usize,
+    pub status: StepStatus,
+    /// The plan followed and its index at this step (before any replan made now).
+    pub plan_id: usize,
+    pub plan_index: usize,
+}
+
+/// Everything one monitored episode did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MonitorTrace {
+    pub config: MonitorConfig,
+    pub steps: Vec<TraceStep>,
+    pub replans: Vec<Replan>,
+    pub plans: Vec<PlanRecord>,
+    /// Commanded joints, `steps x d_q`.
+    pub commands: Vec<f64>,
+    pub d_q: usize,
+}
+
+impl MonitorTrace {
+    /// The metric's error per step.
+    pub fn errors(&self) -> Vec<Option<f64>> {
+        self.steps.iter().map(|s| s.error).collect()
+    }
+    /// Steps at which the rule triggered (whether or not a replan followed).
+    pub fn trigger_steps(&self) -> Vec<usize> {
+        self.steps
+            .iter()
+            .filter(|s| s.status == StepStatus::Trigger)
+            .map(|s| s.step)
+            .collect()
+    }
+    pub fn command(&self, t: usize) -> &[f64] {
+        &self.commands[t * self.d_q..(t + 1) * self.d_q]
+    }
+}
+
+/// Errors of the monitor.
+#[derive(Debug, thiserror::Error)]
+pub enum MonitorError {
+    #[error("monitor: {0}")]
+    Input(String),
+}
+
+/// A plan follower watched by its own predictions.
+pub struct Monitor<'a, S: PlanSource + ?Sized> {
+    source: &'a S,
+    trigger: TriggerState,
+    follower: Follower,
+    goal: Vec<f64>,
+    trace: MonitorTrace,
+}
+
+impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
+    /// Plans from the first observation.
+    pub fn start(
+        source: &'a S,
+        config: MonitorConfig,
+        input: &MonitorInput,
+    ) -> Result<Self, MonitorError> {
+        let feature = observed_feature(source, input)?;
+        let plan = source.plan_from(input.q, &feature, input.goal, config.horizon);
+        let follower = Follower::new(plan.clone(), 0, input.step, &config.splice);
+        Ok(Self {
+            source,
+            trigger: TriggerState::default(),
+            follower,
+            goal: input.goal.to_vec(),
+            trace: MonitorTrace {
+                steps: Vec::new(),
+                replans: Vec::new(),
+                plans: vec![PlanRecord {
+                    id: 0,
+                    step: input.step,
+                    splice_index: 0,
+                    plan,
+                }],
+                commands: Vec::new(),
+                d_q: source.d_q(),
+                config,
+            },
+        })
+    }
+
+    pub fn trace(&self) -> &MonitorTrace {
+        &self.trace
+    }
+    pub fn into_trace(self) -> MonitorTrace {
+        self.trace
+    }
+    pub fn current_plan(&self) -> &Plan {
+        self.follower.plan()
+    }
+
+    /// One control step: compare, maybe replan, and return the joint command.
+    pub fn step(&mut self, input: &MonitorInput) -> Result<Vec<f64>, MonitorError> {
+        let cfg = &self.trace.config;
+        let index = self.follower.index_at(input.step);
+        let plan = self.follower.plan();
+        let predicted_feature = if plan.horizon > 0 {
+            plan.feature(index).to_vec()
+        } else {
+            Vec::new()
+        };
+        let observed = observed_feature(self.source, input).ok();
+        let pts = match self.source.predicted_points(&predicted_feature) {
+            Some(pred) if !input.points_px.is_empty() => Some(point_errors(
+                &pred,
+                input.points_px,
+                input.visible,
+                cfg.min_visible,
+            )),
+            _ => None,
+        };
+        let tracks_ok = pts.is_none_or(|p| p.centroid_px.is_some());
+        let cos = observed
+            .as_ref()
+            .filter(|_| tracks_ok && !predicted_feature.is_empty())
+            .map(|o| cosine_error(&predicted_feature, o));
+        let error = match cfg.metric {
+            ErrorMetric::Centroid => pts.and_then(|p| p.centroid_px),
+            ErrorMetric::MeanPoint => pts.and_then(|p| p.mean_point_px),
+            ErrorMetric::Cosine => cos,
+        };
+        let rule = cfg.rule;
+        let status = self.trigger.update(&rule, error);
+        let goal_changed = cfg.replan_on_goal_change && input.goal != self.goal.as_slice();
+        let (visible, excluded) = pts.map_or((0, 0), |p| (p.visible, p.excluded));
+        self.trace.steps.push(TraceStep {
+            step: input.step,
+            error,
+            centroid_px: pts.and_then(|p| p.centroid_px),
+            mean_point_px: pts.and_then(|p| p.mean_point_px),
+            cosine_error: cos,
+            visible,
+            excluded,
+            status,
+            plan_id: self.follower.plan_id(),
+            plan_index: index,
+        });
+        let reason = if goal_changed {
+            Some(ReplanReason::GoalChanged)
+        } else if status == StepStatus::Trigger && self.trace.config.replan {
+            Some(ReplanReason::Monitor)
+        } else {
+            None
+        };
+        if let (Some(reason), Some(feature)) = (reason, observed) {
+            self.replan(input, &feature, reason, error);
+        }
+        let cmd = self.follower.command(input.step);
+        self.trace.commands.extend_from_slice(&cmd);
+        Ok(cmd)
+    }
+
+    fn replan(
+        &mut self,
+        input: &MonitorInput,
+        feature: &[f32],
+        reason: ReplanReason,
+        error: Option<f64>,
+    ) {
+        let cfg = &self.trace.config;
+        let joints = match self.follower.last_command() {
+            Some(c) if cfg.replan_from_command => c.to_vec(),
+            _ => input.q.to_vec(),
+        };
+        let plan = self
+            .source
+            .plan_from(&joints, feature, input.goal, cfg.horizon);
+        let splice_index = closest_index(&plan, input.q, cfg.splice.search_steps);
+        let new_id = self.trace.plans.len();
+        let replan = Replan {
+            step: input.step,
+            reason,
+            error,
+            threshold: cfg.rule.threshold,
+            old_plan: self.follower.plan_id(),
+            new_plan: new_id,
+            splice_index,
+        };
+        let splice = cfg.splice.clone();
+        if reason == ReplanReason::GoalChanged {
+            self.trigger.restart(&cfg.rule);
+        }
+        self.goal = input.goal.to_vec();
+        self.follower
+            .switch(plan.clone(), new_id, input.step, splice_index, &splice);
+        self.trace.plans.push(PlanRecord {
+            id: new_id,
+            step: input.step,
+            splice_index,
+            plan,
+        });
+        self.trace.replans.push(replan);
+    }
+}
+
+fn observed_feature<S: PlanSource + ?Sized>(
+    source: &S,
+    input: &MonitorInput,
+) -> Result<Vec<f32>, MonitorError> {
+    if let Some(f) = input.feature {
+        return Ok(f.to_vec());
+    }
+    source.observe_feature(input.points_px).ok_or_else(|| {
+        MonitorError::Input(
+            "the model has no flow encoder and no external feature was given".into(),
+        )
+    })
+}

@@ -1,0 +1,158 @@
+//! Switching from one plan to the next without a jump: find the point of the
+//! new plan closest to where the robot is, blend from the last command onto the
+//! new plan over a few steps, then follow it; every command is also held within
+//! a per-step change limit, so no splice can ask the joints to leap.
+
+use serde::{Deserialize, Serialize};
+
+use crate::plan::Plan;
+
+/// How a new plan takes over.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SpliceConfig {
+    /// Steps over which the command moves from the last command onto the new
+    /// plan (0: switch at once).
+    pub blend_steps: usize,
+    /// How many leading steps of the new plan are searched for the point
+    /// closest to the current joint state.
+    pub search_steps: usize,
+    /// Largest change of a commanded joint between consecutive steps (joint
+    /// units, rad or m): one value for every joint, or one per joint; empty
+    /// turns the limit off.
+    pub max_step_delta: Vec<f64>,
+}
+
+impl Default for SpliceConfig {
+    fn default() -> Self {
+        Self {
+            blend_steps: 5,
+            search_steps: 20,
+            max_step_delta: vec![0.2],
+        }
+    }
+}
+
+/// Index of the plan step (among the first `search_steps`) whose action is
+/// closest to `q` in the Euclidean norm.
+pub fn closest_index(plan: &Plan, q: &[f64], search_steps: usize) -> usize {
+    let n = plan.horizon.min(search_steps.max(1));
+    (0..n)
+        .map(|k| {
+            let d: f64 = plan
+                .action(k)
+                .iter()
+                .zip(q)
+                .map(|(&a, &b)| (f64::from(a) - b).powi(2))
+                .sum();
+            (k, d)
+        })
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map_or(0, |(k, _)| k)
+}
+
+/// Follows one plan at a time, blending onto each new one.
+#[derive(Debug, Clone)]
+pub struct Follower {
+    plan: Plan,
+    plan_id: usize,
+    /// Episode step at which `offset` is the plan index.
+    start_step: usize,
+    offset: usize,
+    blend_from: Option<Vec<f64>>,
+    blend_steps: usize,
+    last_command: Option<Vec<f64>>,
+    max_step_delta: Vec<f64>,
+}
+
+impl Follower {
+    /// Starts on `plan` at `step` with plan index 0 and no blend.
+    pub fn new(plan: Plan, plan_id: usize, step: usize, cfg: &SpliceConfig) -> Self {
+        Self {
+            plan,
+            plan_id,
+            start_step: step,
+            offset: 0,
+            blend_from: None,
+            blend_steps: 0,
+            last_command: None,
+            max_step_delta: cfg.max_step_delta.clone(),
+        }
+    }
+
+    pub fn plan(&self) -> &Plan {
+        &self.plan
+    }
+    pub fn plan_id(&self) -> usize {
+        self.plan_id
+    }
+    /// The command issued last.
+    pub fn last_command(&self) -> Option<&[f64]> {
+        self.last_command.as_deref()
+    }
+
+    /// The plan index that stands for episode `step` (held at the last step
+    /// once the plan runs out).
+    pub fn index_at(&self, step: usize) -> usize {
+        let i = self.offset + step.saturating_sub(self.start_step);
+        i.min(self.plan.horizon.saturating_sub(1))
+    }
+
+    /// Switches to `plan` at `step`, entering it at `splice_index`.
+    pub fn switch(
+        &mut self,
+        plan: Plan,
+        plan_id: usize,
+        step: usize,
+        splice_index: usize,
+        cfg: &SpliceConfig,
+    ) {
+        self.blend_from = self.last_command.clone();
+        self.blend_steps = cfg.blend_steps;
+        self.max_step_delta.clone_from(&cfg.max_step_delta);
+        self.plan = plan;
+        self.plan_id = plan_id;
+        self.start_step = step;
+        self.offset = splice_index;
+    }
+
+    /// The joint command for episode `step` (call once per step, in order).
+    pub fn command(&mut self, step: usize) -> Vec<f64> {
+        let d_q = self.plan.d_q;
+        let mut cmd: Vec<f64> = if self.plan.horizon == 0 {
+            self.last_command.clone().unwrap_or_else(|| vec![0.0; d_q])
+        } else {
+            self.plan
+                .action(self.index_at(step))
+                .iter()
+                .map(|&v| f64::from(v))
+                .collect()
+        };
+        let into = step.saturating_sub(self.start_step);
+        if let Some(from) = &self.blend_from {
+            if into < self.blend_steps {
+                let alpha = (into + 1) as f64 / self.blend_steps as f64;
+                for (c, &f) in cmd.iter_mut().zip(from) {
+                    *c = f + alpha * (*c - f);
+                }
+            } else {
+                self.blend_from = None;
+            }
+        }
+        if let Some(last) = &self.last_command {
+            let limits = &self.max_step_delta;
+            for (j, (c, &l)) in cmd.iter_mut().zip(last).enumerate() {
+                let limit = if limits.len() == 1 {
+                    limits.first()
+                } else {
+                    limits.get(j)
+                };
+                if let Some(&m) = limit {
+                    *c = c.clamp(l - m.abs(), l + m.abs());
+                }
+            }
+        }
+        self.last_command = Some(cmd.clone());
+        cmd
+    }
+}

@@ -1,0 +1,100 @@
+//! When an error trace asks for a replan: above a threshold for `debounce`
+//! consecutive steps, and not within `cooldown_steps` of the last trigger.
+//! A step with nothing to compare (a blackout) never triggers and breaks a run.
+//! The same rule runs live ([`TriggerState`]) and over stored traces
+//! ([`triggers`]), so a threshold sweep gives what the live monitor would do.
+
+use serde::{Deserialize, Serialize};
+
+/// The trigger rule.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TriggerRule {
+    /// Error above this counts (in the metric's unit).
+    pub threshold: f64,
+    /// Consecutive steps above the threshold needed to trigger (1: at once).
+    pub debounce: usize,
+    /// Steps after a trigger during which no new trigger fires.
+    pub cooldown_steps: usize,
+}
+
+impl Default for TriggerRule {
+    fn default() -> Self {
+        Self {
+            threshold: 8.0,
+            debounce: 2,
+            cooldown_steps: 10,
+        }
+    }
+}
+
+/// What the rule made of one step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StepStatus {
+    /// Nothing to compare (e.g. a blackout); never triggers.
+    NoTracks,
+    Below,
+    /// Above the threshold, `run` steps in a row, not yet triggering.
+    Above {
+        run: usize,
+    },
+    /// Above, but inside the cooldown after a trigger.
+    Cooldown,
+    Trigger,
+}
+
+/// The live state of the rule.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct TriggerState {
+    run: usize,
+    cooldown_left: usize,
+}
+
+impl TriggerState {
+    /// Feeds one step's error.
+    pub fn update(&mut self, rule: &TriggerRule, error: Option<f64>) -> StepStatus {
+        let cooling = self.cooldown_left > 0;
+        self.cooldown_left = self.cooldown_left.saturating_sub(1);
+        let Some(e) = error else {
+            self.run = 0;
+            return StepStatus::NoTracks;
+        };
+        // NaN counts as below: it never triggers.
+        if e.is_nan() || e <= rule.threshold {
+            self.run = 0;
+            return StepStatus::Below;
+        }
+        if cooling {
+            self.run = 0;
+            return StepStatus::Cooldown;
+        }
+        self.run += 1;
+        if self.run >= rule.debounce.max(1) {
+            self.run = 0;
+            self.cooldown_left = rule.cooldown_steps;
+            StepStatus::Trigger
+        } else {
+            StepStatus::Above { run: self.run }
+        }
+    }
+
+    /// Forgets any run in progress and starts a cooldown (after a replan
+    /// asked for by something other than the error, e.g. a new goal).
+    pub fn restart(&mut self, rule: &TriggerRule) {
+        self.run = 0;
+        self.cooldown_left = rule.cooldown_steps;
+    }
+}
+
+/// The steps at which `rule` triggers over a stored error trace (the plan is
+/// not changed by the triggers).
+pub fn triggers(errors: &[Option<f64>], rule: &TriggerRule) -> Vec<usize> {
+    let mut state = TriggerState::default();
+    errors
+        .iter()
+        .enumerate()
+        .filter(|(_, e)| state.update(rule, **e) == StepStatus::Trigger)
+        .map(|(t, _)| t)
+        .collect()
+}

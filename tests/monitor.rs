@@ -1,0 +1,377 @@
+//! The runtime monitor: error metrics, trigger rule, plan splicing, replanning,
+//! and the threshold sweep over stored traces.
+
+use kubm::eval::tune::{ErrorTrace, recommend, sweep, threshold_grid};
+use kubm::monitor::{
+    ErrorMetric, Follower, Monitor, MonitorConfig, MonitorInput, PlanSource, ReplanReason,
+    SpliceConfig, StepStatus, TriggerRule, TriggerState, closest_index, cosine_error, point_errors,
+    triggers,
+};
+use kubm::plan::Plan;
+
+fn rule(threshold: f64, debounce: usize, cooldown_steps: usize) -> TriggerRule {
+    TriggerRule {
+        threshold,
+        debounce,
+        cooldown_steps,
+    }
+}
+
+fn trace(values: &[f64]) -> Vec<Option<f64>> {
+    values
+        .iter()
+        .map(|&v| if v < 0.0 { None } else { Some(v) })
+        .collect()
+}
+
+#[test]
+fn debounce_needs_consecutive_steps_above() {
+    // -1 stands for a step with nothing to compare.
+    let e = trace(&[0.0, 5.0, 0.0, 5.0, 5.0, 0.0, 5.0, 5.0, 5.0]);
+    assert_eq!(triggers(&e, &rule(1.0, 1, 0)), vec![1, 3, 4, 6, 7, 8]);
+    assert_eq!(triggers(&e, &rule(1.0, 2, 0)), vec![4, 7]);
+    assert_eq!(triggers(&e, &rule(1.0, 3, 0)), vec![8]);
+    // Exactly at the threshold is not above it.
+    assert!(triggers(&trace(&[1.0, 1.0, 1.0]), &rule(1.0, 1, 0)).is_empty());
+}
+
+#[test]
+fn cooldown_holds_off_new_triggers() {
+    let e = trace(&[5.0; 12]);
+    assert_eq!(triggers(&e, &rule(1.0, 1, 3)), vec![0, 4, 8]);
+    assert_eq!(triggers(&e, &rule(1.0, 2, 3)), vec![1, 6, 11]);
+    let mut s = TriggerState::default();
+    let r = rule(1.0, 1, 2);
+    let statuses: Vec<StepStatus> = [5.0, 5.0, 5.0, 0.0, 5.0]
+        .iter()
+        .map(|&v| s.update(&r, Some(v)))
+        .collect();
+    assert_eq!(
+        statuses,
+        vec![
+            StepStatus::Trigger,
+            StepStatus::Cooldown,
+            StepStatus::Cooldown,
+            StepStatus::Below,
+            StepStatus::Trigger
+        ]
+    );
+}
+
+#[test]
+fn blackout_never_triggers_and_breaks_a_run() {
+    let dark = trace(&[-1.0; 30]);
+    assert!(triggers(&dark, &rule(0.0, 1, 0)).is_empty());
+    let mut s = TriggerState::default();
+    assert_eq!(s.update(&rule(0.0, 1, 0), None), StepStatus::NoTracks);
+    // Two above, a dark step, two above: debounce 3 never completes.
+    let e = trace(&[5.0, 5.0, -1.0, 5.0, 5.0]);
+    assert!(triggers(&e, &rule(1.0, 3, 0)).is_empty());
+    assert_eq!(triggers(&e, &rule(1.0, 2, 0)), vec![1, 4]);
+}
+
+#[test]
+fn point_errors_use_only_visible_points() {
+    let pred = [[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [100.0, 100.0]];
+    let obs = [[3.0, 4.0], [13.0, 4.0], [3.0, 14.0], [0.0, 0.0]];
+    let mut vis = [true, true, true, false];
+    let e = point_errors(&pred, &obs, &vis, 1);
+    assert_eq!((e.visible, e.excluded), (3, 1));
+    assert!((e.centroid_px.unwrap() - 5.0).abs() < 1e-9);
+    assert!((e.mean_point_px.unwrap() - 5.0).abs() < 1e-9);
+    // The hidden point's huge offset would count if it were visible.
+    vis[3] = true;
+    let e = point_errors(&pred, &obs, &vis, 1);
+    assert!(e.mean_point_px.unwrap() > 30.0);
+    // Too few visible points: no value.
+    let e = point_errors(&pred, &obs, &[false, true, false, false], 2);
+    assert_eq!((e.centroid_px, e.visible, e.excluded), (None, 1, 3));
+    assert!(cosine_error(&[1.0, 0.0], &[1.0, 0.0]).abs() < 1e-12);
+    assert!((cosine_error(&[1.0, 0.0], &[0.0, 2.0]) - 1.0).abs() < 1e-12);
+    assert_eq!(
+        ErrorMetric::parse("mean-point"),
+        Some(ErrorMetric::MeanPoint)
+    );
+}
+
+fn ramp_plan(horizon: usize, d_q: usize, from: f32, step: f32) -> Plan {
+    Plan {
+        horizon,
+        d_q,
+        d_feat: 2,
+        actions: (0..horizon * d_q)
+            .map(|i| from + step * (i / d_q) as f32)
+            .collect(),
+        features: vec![0.0; horizon * 2],
+    }
+}
+
+#[test]
+fn closest_index_finds_the_nearest_plan_step() {
+    let p = ramp_plan(30, 2, 0.0, 0.1);
+    assert_eq!(closest_index(&p, &[1.02, 1.02], 30), 10);
+    assert_eq!(closest_index(&p, &[1.02, 1.02], 5), 4, "search is bounded");
+    assert_eq!(closest_index(&p, &[-5.0, -5.0], 30), 0);
+}
+
+#[test]
+fn splice_never_jumps_more_than_the_limit() {
+    let limit = 0.05;
+    let cfg = SpliceConfig {
+        blend_steps: 5,
+        search_steps: 20,
+        max_step_delta: vec![limit],
+    };
+    let mut f = Follower::new(ramp_plan(100, 3, 0.0, 0.01), 0, 0, &cfg);
+    let mut cmds: Vec<Vec<f64>> = (0..20).map(|t| f.command(t)).collect();
+    // A new plan far from the current command (a jump of ~2).
+    f.switch(ramp_plan(100, 3, 2.0, 0.01), 1, 20, 0, &cfg);
+    cmds.extend((20..100).map(|t| f.command(t)));
+    let max_jump = cmds
+        .windows(2)
+        .flat_map(|w| w[0].iter().zip(&w[1]).map(|(a, b)| (b - a).abs()))
+        .fold(0.0, f64::max);
+    assert!(max_jump <= limit + 1e-12, "jump {max_jump}");
+    // It does reach the new plan and then follows it.
+    let last = &cmds[99];
+    assert!((last[0] - (2.0 + 0.01 * 79.0)).abs() < 1e-5, "{last:?}");
+
+    // Without a step limit, the blend alone spreads the gap over the blend steps.
+    let free = SpliceConfig {
+        max_step_delta: Vec::new(),
+        ..cfg.clone()
+    };
+    let mut f = Follower::new(ramp_plan(100, 1, 0.0, 0.0), 0, 0, &free);
+    let c0 = f.command(0)[0];
+    f.switch(ramp_plan(100, 1, 1.0, 0.0), 1, 1, 0, &free);
+    let steps: Vec<f64> = (1..8).map(|t| f.command(t)[0]).collect();
+    assert!(
+        (steps[0] - c0 - 0.2).abs() < 1e-6,
+        "first blend step is 1/5 of the gap: {steps:?}"
+    );
+    assert!((steps[4] - 1.0).abs() < 1e-6 && (steps[6] - 1.0).abs() < 1e-6);
+    // Per-joint limits.
+    let per_joint = SpliceConfig {
+        blend_steps: 0,
+        max_step_delta: vec![0.1, 0.5],
+        ..cfg
+    };
+    let mut f = Follower::new(ramp_plan(10, 2, 0.0, 0.0), 0, 0, &per_joint);
+    f.command(0);
+    f.switch(ramp_plan(10, 2, 1.0, 0.0), 1, 1, 0, &per_joint);
+    let c = f.command(1);
+    assert!(
+        (c[0] - 0.1).abs() < 1e-9 && (c[1] - 0.5).abs() < 1e-9,
+        "{c:?}"
+    );
+}
+
+/// A toy model: the feature is the centroid (x, y) of the points, the plan
+/// keeps it constant and moves every joint by +0.01 per step from `q`; a
+/// predicted feature stands for 4 points at that centroid.
+struct Toy;
+
+impl PlanSource for Toy {
+    fn d_q(&self) -> usize {
+        2
+    }
+    fn observe_feature(&self, points_px: &[[f32; 2]]) -> Option<Vec<f32>> {
+        let n = points_px.len() as f32;
+        let (sx, sy) = points_px
+            .iter()
+            .fold((0.0, 0.0), |(x, y), p| (x + p[0], y + p[1]));
+        Some(vec![sx / n, sy / n])
+    }
+    fn plan_from(&self, q: &[f64], feature: &[f32], _goal: &[f64], horizon: usize) -> Plan {
+        Plan {
+            horizon,
+            d_q: 2,
+            d_feat: 2,
+            actions: (0..horizon)
+                .flat_map(|t| q.iter().map(move |&v| (v + 0.01 * (t + 1) as f64) as f32))
+                .collect(),
+            features: (0..horizon).flat_map(|_| feature.to_vec()).collect(),
+        }
+    }
+    fn predicted_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>> {
+        Some(vec![[feature[0], feature[1]]; 4])
+    }
+}
+
+#[test]
+fn monitor_replans_when_the_object_moves_and_not_in_the_dark() {
+    let cfg = MonitorConfig {
+        rule: rule(5.0, 2, 5),
+        horizon: 50,
+        min_visible: 2,
+        ..MonitorConfig::default()
+    };
+    let mut q = vec![0.0, 0.0];
+    let mut monitor: Option<Monitor<Toy>> = None;
+    for t in 0..40 {
+        // The object sits at (10, 10), jumps to (30, 10) at step 10; the camera
+        // is dark at steps 25..30.
+        let x = if t < 10 { 10.0 } else { 30.0 };
+        let pts = [[x, 10.0]; 4];
+        let dark = (25..30).contains(&t);
+        let vis = [!dark; 4];
+        let input = MonitorInput {
+            step: t,
+            q: &q,
+            points_px: &pts,
+            visible: &vis,
+            feature: None,
+            goal: &[],
+        };
+        let m = match monitor.as_mut() {
+            Some(m) => m,
+            None => monitor.insert(Monitor::start(&Toy, cfg.clone(), &input).unwrap()),
+        };
+        q = m.step(&input).unwrap();
+    }
+    let trace = monitor.unwrap().into_trace();
+    assert_eq!(trace.steps.len(), 40);
+    assert_eq!(trace.replans.len(), 1, "{:?}", trace.replans);
+    let r = &trace.replans[0];
+    // Debounce 2: steps 10 and 11 are above, the trigger fires at 11.
+    assert_eq!(
+        (r.step, r.reason, r.old_plan, r.new_plan),
+        (11, ReplanReason::Monitor, 0, 1)
+    );
+    assert!((r.error.unwrap() - 20.0).abs() < 1e-4 && r.threshold == 5.0);
+    assert_eq!(trace.plans.len(), 2);
+    assert_eq!(trace.steps[10].status, StepStatus::Above { run: 1 });
+    assert_eq!(trace.steps[11].status, StepStatus::Trigger);
+    // After the replan the new plan predicts the moved object.
+    assert!(trace.steps[12].error.unwrap() < 1e-4);
+    for s in &trace.steps[25..30] {
+        assert_eq!(s.status, StepStatus::NoTracks);
+        assert_eq!((s.error, s.visible, s.excluded), (None, 0, 4));
+    }
+    assert_eq!(trace.trigger_steps(), vec![11]);
+    // The commands follow the plan: +0.01 per step.
+    assert!((trace.command(5)[0] - 0.06).abs() < 1e-6);
+
+    // Monitor only: the triggers are recorded (every cooldown + debounce
+    // steps while the error stays high), no replan is made.
+    let only = MonitorConfig {
+        replan: false,
+        ..cfg
+    };
+    static START: [[f32; 2]; 4] = [[10.0, 10.0]; 4];
+    static MOVED: [[f32; 2]; 4] = [[30.0, 10.0]; 4];
+    let input = |t: usize| MonitorInput {
+        step: t,
+        q: &[0.0, 0.0],
+        points_px: if t < 10 { &START } else { &MOVED },
+        visible: &[true; 4],
+        feature: None,
+        goal: &[],
+    };
+    let mut m = Monitor::start(&Toy, only, &input(0)).unwrap();
+    for t in 0..20 {
+        m.step(&input(t)).unwrap();
+    }
+    let tr = m.into_trace();
+    assert!(tr.replans.is_empty());
+    assert_eq!(tr.trigger_steps(), vec![11, 18]);
+}
+
+#[test]
+fn goal_change_replans_at_once() {
+    let cfg = MonitorConfig {
+        horizon: 20,
+        min_visible: 1,
+        ..MonitorConfig::default()
+    };
+    let pts = [[1.0f32, 1.0]; 4];
+    let vis = [true; 4];
+    let q = [0.0, 0.0];
+    let mk = |t: usize, goal: &'static [f64]| MonitorInput {
+        step: t,
+        q: &q,
+        points_px: &pts,
+        visible: &vis,
+        feature: None,
+        goal,
+    };
+    let mut m = Monitor::start(&Toy, cfg, &mk(0, &[1.0])).unwrap();
+    for t in 0..10 {
+        m.step(&mk(t, if t < 6 { &[1.0] } else { &[2.0] })).unwrap();
+    }
+    let tr = m.into_trace();
+    assert_eq!(tr.replans.len(), 1);
+    assert_eq!(
+        (tr.replans[0].step, tr.replans[0].reason),
+        (6, ReplanReason::GoalChanged)
+    );
+}
+
+#[test]
+fn sweep_counts_detections_false_triggers_and_delay() {
+    // Perturbed at step 10: errors jump to 6 at step 12 (delay 2).
+    let mut pert = vec![Some(1.0); 40];
+    for v in pert.iter_mut().skip(12) {
+        *v = Some(6.0);
+    }
+    // A nominal episode with one spike to 4 at step 5, and a late drift past
+    // the scored window (10 + 20 steps) that must not count.
+    let mut nom = vec![Some(1.0); 40];
+    nom[5] = Some(4.0);
+    for v in nom.iter_mut().skip(35) {
+        *v = Some(50.0);
+    }
+    let nominal = vec![ErrorTrace {
+        errors: nom,
+        event_step: None,
+    }];
+    let perturbed = vec![
+        ErrorTrace {
+            errors: pert.clone(),
+            event_step: Some(10),
+        },
+        ErrorTrace {
+            errors: vec![Some(1.0); 40],
+            event_step: Some(10),
+        },
+    ];
+    let pts = sweep(&nominal, &perturbed, &[3.0, 5.0], &[1, 2], 100);
+    assert_eq!(pts.len(), 4);
+    let at = |thr: f64, d: usize| {
+        *pts.iter()
+            .find(|p| p.threshold == thr && p.debounce == d)
+            .unwrap()
+    };
+    let p = at(3.0, 1);
+    assert_eq!((p.trigger_ratio, p.false_triggers_per_episode), (0.5, 1.0));
+    assert_eq!(p.mean_delay_steps, Some(2.0));
+    let p = at(5.0, 2);
+    assert_eq!((p.trigger_ratio, p.false_triggers_per_episode), (0.5, 0.0));
+    assert_eq!(p.mean_delay_steps, Some(3.0));
+    let best = recommend(&pts, 0.0).unwrap();
+    assert_eq!((best.threshold, best.debounce), (5.0, 1));
+    // Nothing under budget: fewest false triggers.
+    let best = recommend(&pts[..1], -1.0).unwrap();
+    assert_eq!(best.threshold, 3.0);
+
+    let grid = threshold_grid(&perturbed, 10);
+    assert!(!grid.is_empty() && grid.windows(2).all(|w| w[0] < w[1]));
+    assert!(grid[0] >= 1.0 && *grid.last().unwrap() <= 6.0);
+}
+
+#[test]
+fn sweep_of_a_hundred_episodes_is_fast_enough_to_measure() {
+    // Correctness at scale; the speed itself is measured by `cargo bench --bench monitor`.
+    let traces: Vec<ErrorTrace> = (0..100)
+        .map(|i| ErrorTrace {
+            errors: (0..100)
+                .map(|t| Some(((t * 7 + i * 13) % 50) as f64 * 0.2))
+                .collect(),
+            event_step: Some(15),
+        })
+        .collect();
+    let grid = threshold_grid(&traces, 60);
+    let pts = sweep(&traces, &traces, &grid, &[1, 2, 3, 5], 10);
+    assert_eq!(pts.len(), grid.len() * 4);
+    assert!(pts.iter().all(|p| (0.0..=1.0).contains(&p.trigger_ratio)));
+}
