@@ -2,32 +2,9 @@
 //! tracks, and fail clearly on bad input.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
-fn kubm(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_kubm"))
-        .args(args)
-        .output()
-        .expect("runs kubm")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = kubm(args);
-    assert!(
-        out.status.success(),
-        "kubm {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
-
-fn fails(args: &[&str]) -> String {
-    let out = kubm(args);
-    assert!(!out.status.success(), "kubm {args:?} should fail");
-    let err = String::from_utf8(out.stderr).unwrap();
-    assert!(!err.contains("panicked"), "kubm {args:?} panicked: {err}");
-    err
-}
+use common::{fails, kubm, ok, s};
 
 fn npy(shape: &[usize], descr: &str, body: Vec<u8>) -> Vec<u8> {
     kubm::recording::npy::encode_npy(descr, shape, &body)
@@ -38,10 +15,6 @@ fn tracks_npy(t: usize, n: usize) -> Vec<u8> {
         .flat_map(|i| (10.0 + (i % 97) as f32 * 0.5).to_le_bytes())
         .collect();
     npy(&[1, t, n, 2], "<f4", body)
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
 }
 
 #[test]

@@ -4,36 +4,12 @@
 //! scenario and check what it wrote.
 
 use std::path::Path;
-use std::process::Command;
 
+mod common;
+
+use common::{fails, ok, s};
 use kubm::eval::closed_loop::{ExpertRunner, Scenario, run_episodes, score};
 use kubm::sim::tasks::TaskKind;
-
-fn run(args: &[&str]) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_kubm"))
-        .args(args)
-        .output()
-        .expect("runs kubm");
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "kubm {args:?} failed: {err}");
-    assert!(!err.contains("panicked"), "{err}");
-    String::from_utf8(out.stdout).unwrap()
-}
-
-fn fails(args: &[&str]) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_kubm"))
-        .args(args)
-        .output()
-        .expect("runs kubm");
-    assert!(!out.status.success(), "kubm {args:?} should fail");
-    let err = String::from_utf8(out.stderr).unwrap();
-    assert!(!err.contains("panicked"), "{err}");
-    err
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
 
 fn png_size(path: &Path) -> (u32, u32) {
     let img = image::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
@@ -65,7 +41,7 @@ fn smoke(task: &str) {
         a.iter().map(|x| x.to_string()).collect::<Vec<_>>()
     };
     let g = gen_args(&data, &[]);
-    run(&g.iter().map(String::as_str).collect::<Vec<_>>());
+    ok(&g.iter().map(String::as_str).collect::<Vec<_>>());
     let cfg = dir.path().join("train.toml");
     std::fs::write(
         &cfg,
@@ -73,7 +49,7 @@ fn smoke(task: &str) {
     )
     .unwrap();
     let kubm_dir = m.join("kubm");
-    run(&[
+    ok(&[
         "train",
         "--config",
         s(&cfg),
@@ -89,7 +65,7 @@ fn smoke(task: &str) {
         "5",
         "--quiet",
     ]);
-    run(&[
+    ok(&[
         "train-kodex",
         "--data",
         s(&data),
@@ -101,7 +77,7 @@ fn smoke(task: &str) {
         s(&m.join("kodex")),
         "--quiet",
     ]);
-    let msg = run(&[
+    let msg = ok(&[
         "train-reactive",
         "--data",
         s(&data),
@@ -123,11 +99,11 @@ fn smoke(task: &str) {
     let nominal = dir.path().join("nominal.mcap");
     let perturbed = dir.path().join("perturbed.mcap");
     let g = gen_args(&nominal, &[]);
-    run(&g.iter().map(String::as_str).collect::<Vec<_>>());
+    ok(&g.iter().map(String::as_str).collect::<Vec<_>>());
     let g = gen_args(&perturbed, &["--perturb", "object@10"]);
-    run(&g.iter().map(String::as_str).collect::<Vec<_>>());
+    ok(&g.iter().map(String::as_str).collect::<Vec<_>>());
     let tune_dir = dir.path().join("tune");
-    let msg = run(&[
+    let msg = ok(&[
         "tune",
         "--model",
         s(&kubm_dir),
@@ -154,7 +130,7 @@ fn smoke(task: &str) {
         "{monitor}"
     );
     // And on freshly simulated episodes.
-    let msg = run(&[
+    let msg = ok(&[
         "tune",
         "--model",
         s(&kubm_dir),
@@ -169,7 +145,7 @@ fn smoke(task: &str) {
     );
 
     let out = dir.path().join("eval");
-    let msg = run(&[
+    let msg = ok(&[
         "eval",
         "--model",
         s(&root),

@@ -3,6 +3,7 @@
 
 use std::collections::BTreeMap;
 use std::path::Path;
+use std::process::{Command, Output};
 
 use kubm::recording::{Episode, Series};
 use kubm::sim::{self, SimConfig, tasks::TaskKind};
@@ -86,4 +87,37 @@ pub fn files_in(dir: &Path) -> Vec<String> {
         .collect();
     v.sort();
     v
+}
+
+/// Runs the `kubm` binary.
+pub fn kubm(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_kubm"))
+        .args(args)
+        .output()
+        .expect("runs kubm")
+}
+
+/// Runs `kubm`, expecting success; returns its stdout.
+pub fn ok(args: &[&str]) -> String {
+    let out = kubm(args);
+    assert!(
+        out.status.success(),
+        "kubm {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// Runs `kubm`, expecting a clean failure (no panic); returns its stderr.
+pub fn fails(args: &[&str]) -> String {
+    let out = kubm(args);
+    assert!(!out.status.success(), "kubm {args:?} should fail");
+    let err = String::from_utf8(out.stderr).unwrap();
+    assert!(!err.contains("panicked"), "kubm {args:?} panicked: {err}");
+    err
+}
+
+/// A path as a command-line argument.
+pub fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
 }
