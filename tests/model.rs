@@ -158,6 +158,112 @@ fn loss_is_the_sum_over_steps_of_squared_latent_errors() {
     );
 }
 
+/// The loss and its gradients by plain autodiff over elementary candle ops
+/// (broadcast bias add, ReLU, the chain of products): the reference the fused
+/// operations must reproduce.
+fn autodiff_loss(
+    map: &candle_nn::VarMap,
+    cfg: &KubmConfig,
+    windows: &Tensor,
+    stop: bool,
+) -> Tensor {
+    let data = map.data().lock().unwrap();
+    let get = |n: &str| data[n].as_tensor().clone();
+    let (b, len, d) = windows.dims3().unwrap();
+    let xi = windows.reshape((b * len, d)).unwrap();
+    let mut x = xi.clone();
+    let names = cfg.layer_names();
+    for (i, name) in names.iter().enumerate() {
+        let w = get(&format!("{name}.weight"));
+        let bias = get(&format!("{name}.bias"));
+        x = x
+            .matmul(&w.t().unwrap())
+            .unwrap()
+            .broadcast_add(&bias)
+            .unwrap();
+        if i + 1 < names.len() {
+            x = x.relu().unwrap();
+        }
+    }
+    let z = Tensor::cat(&[&xi, &x], 1)
+        .unwrap()
+        .reshape((b, len, ()))
+        .unwrap();
+    let kt = get(KOOPMAN_NAME).t().unwrap();
+    let mut pred = z.narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
+    let mut total = Tensor::zeros((), DType::F32, &Device::Cpu).unwrap();
+    for l in 1..len {
+        pred = pred.matmul(&kt).unwrap();
+        let mut target = z.narrow(1, l, 1).unwrap().squeeze(1).unwrap();
+        if stop {
+            target = target.detach();
+        }
+        total = (total + pred.sub(&target).unwrap().sqr().unwrap().sum_all().unwrap()).unwrap();
+    }
+    (total / b as f64).unwrap()
+}
+
+#[test]
+fn fused_loss_and_layers_match_plain_autodiff() {
+    let cfg = KubmConfig {
+        hidden: vec![6, 5],
+        lift_dim: 3,
+        identity_init: false,
+        ..KubmConfig::default()
+    };
+    let d_xi = 4;
+    let map = Kubm::init(d_xi, &cfg, 3).unwrap();
+    let model = Kubm::new(
+        d_xi,
+        &cfg,
+        VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let (b, len) = (3, 5);
+    let w: Vec<f32> = (0..b * len * d_xi)
+        .map(|i| ((i * 17) % 11) as f32 * 0.15 - 0.7)
+        .collect();
+    let windows = Tensor::from_slice(&w, (b, len, d_xi), &Device::Cpu).unwrap();
+    for stop in [false, true] {
+        let fused = model.loss(&windows, stop).unwrap();
+        let plain = autodiff_loss(&map, &cfg, &windows, stop);
+        let (lf, lp) = (
+            fused.to_scalar::<f32>().unwrap(),
+            plain.to_scalar::<f32>().unwrap(),
+        );
+        assert!((lf - lp).abs() <= 1e-5 * lp.abs().max(1.0), "{lf} vs {lp}");
+        let (gf, gp) = (fused.backward().unwrap(), plain.backward().unwrap());
+        for var in map.all_vars() {
+            let a = gf.get(&var).expect("fused gradient").flatten_all().unwrap();
+            let e = gp
+                .get(&var)
+                .expect("autodiff gradient")
+                .flatten_all()
+                .unwrap();
+            let diff = (&a - &e)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            let scale = e
+                .abs()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                .max(1e-3);
+            assert!(
+                diff <= 1e-4 * scale,
+                "stop {stop}: gradient off by {diff} (scale {scale})"
+            );
+        }
+    }
+}
+
 #[test]
 fn koopman_starts_at_identity_unless_told_otherwise() {
     let cfg = KubmConfig::default();

@@ -2,7 +2,7 @@
 //! `z = [xi, g(xi)]`, a square Koopman matrix `K` with `z_{t+1} = K z_t`, and the
 //! multi-step coherence loss `mean_t sum_{l=1..H} ||K^l z_t - z_{t+l}||^2`.
 
-use candle_core::{DType, Device, Module, Tensor};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::{Linear, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
@@ -132,14 +132,19 @@ impl Kubm {
         &self.koopman
     }
 
-    /// `g(xi)`: `[N, d_xi]` to `[N, lift_dim]`.
+    /// `g(xi)`: `[N, d_xi]` to `[N, lift_dim]`. Each layer is one fused
+    /// linear(+ReLU) operation with a hand-written backward pass.
     pub fn lift(&self, xi: &Tensor) -> candle_core::Result<Tensor> {
         let mut x = xi.clone();
         for (i, l) in self.layers.iter().enumerate() {
-            x = l.forward(&x)?;
-            if i + 1 < self.layers.len() {
-                x = x.relu()?;
-            }
+            let relu = i + 1 < self.layers.len();
+            x = match l.bias() {
+                Some(b) => super::fused::linear(&x, l.weight(), b, relu)?,
+                None => {
+                    let y = x.matmul(&l.weight().t()?)?;
+                    if relu { y.relu()? } else { y }
+                }
+            };
         }
         Ok(x)
     }
@@ -164,21 +169,9 @@ impl Kubm {
             .reshape((b, len, ()))?
             .transpose(0, 1)?
             .contiguous()?;
-        if len < 2 {
-            return Tensor::zeros((), DType::F32, &Device::Cpu);
-        }
-        let kt = self.koopman.t()?.contiguous()?;
-        let mut pred = z.get(0)?;
-        let mut preds = Vec::with_capacity(len - 1);
-        for _ in 1..len {
-            pred = pred.matmul(&kt)?;
-            preds.push(pred.clone());
-        }
-        let preds = Tensor::stack(&preds, 0)?;
-        let mut targets = z.narrow(0, 1, len - 1)?;
-        if stop_gradient_targets {
-            targets = targets.detach();
-        }
-        preds.sub(&targets)?.sqr()?.sum_all()? / b as f64
+        z.apply_op2(
+            &self.koopman,
+            super::fused::MultiStepLoss::new(stop_gradient_targets),
+        )
     }
 }

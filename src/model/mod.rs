@@ -3,6 +3,7 @@
 
 pub mod checkpoint;
 pub mod dataset;
+pub mod fused;
 pub mod kodex;
 pub mod kubm;
 pub mod reactive;
