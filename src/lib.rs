@@ -4,6 +4,7 @@
 //! monitor -> { view, export, bridge }. A module depends only on modules to
 //! its left; `sim` produces recordings, `rng` serves everyone.
 
+pub mod app;
 pub mod eval;
 pub mod features;
 pub mod model;

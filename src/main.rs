@@ -85,6 +85,21 @@ enum Command {
                       kubm tune --model models/relocate/kubm --simulate 50 --write-config models/relocate/monitor.toml"
     )]
     Tune(cli::TuneArgs),
+    /// The visual debugger: frames with tracked and predicted points, monitor error, threshold tuning.
+    #[command(
+        after_help = "Examples:\n  kubm view recordings/relocate_sample.mcap --model models/relocate/kubm\n  \
+                      xvfb-run kubm view demo/open.mcap --model models/open/kubm"
+    )]
+    View(ViewArgs),
+}
+
+#[derive(Args)]
+struct ViewArgs {
+    /// Recordings to open.
+    files: Vec<PathBuf>,
+    /// K-UBM model folder: predicted points, monitor error and plans.
+    #[arg(long)]
+    model: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -298,6 +313,7 @@ fn main() -> ExitCode {
         Command::TrainReactive(a) => cli::train_reactive(a, quiet),
         Command::Eval(a) => cli::closed_loop_eval(a, quiet),
         Command::Tune(a) => cli::tune_cmd(a, quiet),
+        Command::View(a) => kubm::app::run(a.files, a.model).map_err(anyhow::Error::msg),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,375 @@
+//! The interactive visual debugger (`kubm view`): episodes of recordings with
+//! the model's predicted points over the camera frames, the monitor error with
+//! its threshold and triggers, joint plans against the demonstration, the
+//! Koopman spectrum, and threshold tuning that re-evaluates every loaded
+//! episode at once.
+//!
+//! Shape: [`UiState`] is what the user chose (serde-persisted); [`ViewerApp`]
+//! holds it plus runtime handles (the loaded session, the loader thread, the
+//! texture cache). Panels are functions of the state that push [`Command`]s;
+//! the commands are applied once per frame. Loading runs on a named
+//! background thread that wakes the UI when done.
+
+pub mod data;
+mod panels;
+pub mod state;
+
+use std::collections::{HashMap, VecDeque};
+use std::path::PathBuf;
+use std::sync::mpsc::{Receiver, channel};
+
+use crate::eval::tune::{ErrorTrace, SweepPoint, sweep};
+use crate::monitor::{MonitorConfig, triggers};
+pub use data::{Session, ViewEpisode};
+pub use state::{Layer, Layers, UiState};
+
+/// Something the user asked for; applied once per frame.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Command {
+    SelectEpisode(usize),
+    SetFrame(usize),
+    StepFrame(i64),
+    TogglePlay,
+    SetThreshold(f64),
+    SetDebounce(usize),
+    ToggleLayer(Layer),
+    SetJoint(usize),
+}
+
+/// Trigger figures over every loaded episode at the current rule.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Summary {
+    pub nominal: usize,
+    pub perturbed: usize,
+    pub point: SweepPoint,
+}
+
+/// Decoded camera frames, a bounded number at a time.
+struct TextureCache {
+    capacity: usize,
+    map: HashMap<(usize, usize), egui::TextureHandle>,
+    order: VecDeque<(usize, usize)>,
+}
+
+impl TextureCache {
+    fn new(capacity: usize) -> Self {
+        Self {
+            capacity,
+            map: HashMap::new(),
+            order: VecDeque::new(),
+        }
+    }
+
+    fn get(
+        &mut self,
+        ctx: &egui::Context,
+        ep: &ViewEpisode,
+        key: (usize, usize),
+    ) -> Option<egui::TextureHandle> {
+        if let Some(t) = self.map.get(&key) {
+            return Some(t.clone());
+        }
+        let frame = ep.episode.frames.get(key.1)?;
+        let img = image::load_from_memory(&frame.data).ok()?.to_rgba8();
+        let size = [img.width() as usize, img.height() as usize];
+        let color = egui::ColorImage::from_rgba_unmultiplied(size, img.as_raw());
+        let tex = ctx.load_texture(
+            format!("frame-{}-{}", key.0, key.1),
+            color,
+            egui::TextureOptions::NEAREST,
+        );
+        if self.order.len() >= self.capacity
+            && let Some(old) = self.order.pop_front()
+        {
+            self.map.remove(&old);
+        }
+        self.order.push_back(key);
+        self.map.insert(key, tex.clone());
+        Some(tex)
+    }
+
+    fn len(&self) -> usize {
+        self.map.len()
+    }
+}
+
+/// The viewer.
+pub struct ViewerApp {
+    pub state: UiState,
+    session: Option<Session>,
+    loading: Option<Receiver<Result<Session, String>>>,
+    load_error: Option<String>,
+    commands: Vec<Command>,
+    textures: TextureCache,
+    play_clock: Option<f64>,
+    summary: Option<(crate::monitor::TriggerRule, Option<Summary>)>,
+}
+
+impl ViewerApp {
+    /// Starts loading `files` (and `model`) on a background thread.
+    pub fn new(
+        ctx: &egui::Context,
+        state: UiState,
+        files: Vec<PathBuf>,
+        model: Option<PathBuf>,
+    ) -> Self {
+        let (tx, rx) = channel();
+        let ctx = ctx.clone();
+        let monitor = MonitorConfig::default();
+        let spawned = std::thread::Builder::new()
+            .name("kubm-load".into())
+            .spawn(move || {
+                let result = data::load_session(&files, model.as_deref(), &monitor);
+                let _ = tx.send(result);
+                ctx.request_repaint();
+            });
+        let mut app = Self::with_session(state, None);
+        match spawned {
+            Ok(_) => app.loading = Some(rx),
+            Err(e) => app.load_error = Some(format!("cannot start the loader thread: {e}")),
+        }
+        app
+    }
+
+    /// A viewer on an already loaded session (or none).
+    pub fn with_session(state: UiState, session: Option<Session>) -> Self {
+        Self {
+            state,
+            session,
+            loading: None,
+            load_error: None,
+            commands: Vec::new(),
+            textures: TextureCache::new(64),
+            play_clock: None,
+            summary: None,
+        }
+    }
+
+    pub fn session(&self) -> Option<&Session> {
+        self.session.as_ref()
+    }
+    pub fn is_loading(&self) -> bool {
+        self.loading.is_some()
+    }
+    pub fn load_error(&self) -> Option<&str> {
+        self.load_error.as_deref()
+    }
+    /// Decoded frames held right now.
+    pub fn cached_frames(&self) -> usize {
+        self.textures.len()
+    }
+
+    pub fn push(&mut self, c: Command) {
+        self.commands.push(c);
+    }
+
+    fn current(&self) -> Option<&ViewEpisode> {
+        self.session.as_ref()?.episodes.get(self.state.episode)
+    }
+
+    /// Trigger steps of the current episode at the current rule.
+    pub fn current_triggers(&self) -> Vec<usize> {
+        self.current()
+            .and_then(|e| e.prediction.as_ref())
+            .map(|p| triggers(&p.trace.errors, &self.state.rule))
+            .unwrap_or_default()
+    }
+
+    /// Figures over every loaded episode at the current rule (recomputed when
+    /// the rule changes).
+    pub fn summary(&mut self) -> Option<Summary> {
+        let rule = self.state.rule;
+        if let Some((r, s)) = &self.summary
+            && *r == rule
+        {
+            return *s;
+        }
+        let s = self
+            .session
+            .as_ref()
+            .and_then(|session| compute_summary(session, &rule));
+        self.summary = Some((rule, s));
+        s
+    }
+
+    fn poll_loader(&mut self) {
+        let Some(rx) = &self.loading else { return };
+        match rx.try_recv() {
+            Ok(Ok(session)) => {
+                self.state.episode = self
+                    .state
+                    .episode
+                    .min(session.episodes.len().saturating_sub(1));
+                self.state.frame = 0;
+                self.session = Some(session);
+                self.summary = None;
+                self.loading = None;
+            }
+            Ok(Err(e)) => {
+                self.load_error = Some(e);
+                self.loading = None;
+            }
+            Err(std::sync::mpsc::TryRecvError::Empty) => {}
+            Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                self.load_error = Some("the loader stopped without an answer".into());
+                self.loading = None;
+            }
+        }
+    }
+
+    fn frame_count(&self) -> usize {
+        self.current().map_or(0, |e| e.episode.len())
+    }
+
+    /// Applies the queued commands.
+    pub fn apply_commands(&mut self) {
+        let commands = std::mem::take(&mut self.commands);
+        let n_eps = self.session.as_ref().map_or(0, |s| s.episodes.len());
+        for c in commands {
+            match c {
+                Command::SelectEpisode(i) if i < n_eps => {
+                    self.state.episode = i;
+                    self.state.frame = 0;
+                }
+                Command::SelectEpisode(_) => {}
+                Command::SetFrame(t) => {
+                    self.state.frame = t.min(self.frame_count().saturating_sub(1))
+                }
+                Command::StepFrame(d) => {
+                    let last = self.frame_count().saturating_sub(1) as i64;
+                    self.state.frame = (self.state.frame as i64 + d).clamp(0, last.max(0)) as usize;
+                }
+                Command::TogglePlay => {
+                    self.state.playing = !self.state.playing;
+                    self.play_clock = None;
+                }
+                Command::SetThreshold(t) if t.is_finite() => self.state.rule.threshold = t.max(0.0),
+                Command::SetThreshold(_) => {}
+                Command::SetDebounce(d) => self.state.rule.debounce = d.max(1),
+                Command::ToggleLayer(l) => {
+                    let v = self.state.layers.get_mut(l);
+                    *v = !*v;
+                }
+                Command::SetJoint(j) => self.state.joint = j,
+            }
+        }
+    }
+
+    fn advance_playback(&mut self, ctx: &egui::Context) {
+        if !self.state.playing {
+            return;
+        }
+        let now = ctx.input(|i| i.time);
+        let dt = self
+            .current()
+            .map_or(0.05, |e| e.episode.meta.dt_secs.max(1e-3));
+        let last = *self.play_clock.get_or_insert(now);
+        let steps = ((now - last) * f64::from(self.state.speed) / dt).floor();
+        if steps >= 1.0 {
+            self.play_clock = Some(last + steps * dt / f64::from(self.state.speed));
+            let end = self.frame_count().saturating_sub(1);
+            self.state.frame = (self.state.frame + steps as usize).min(end);
+            if self.state.frame == end {
+                self.state.playing = false;
+            }
+        }
+        ctx.request_repaint();
+    }
+
+    /// Draws the whole viewer into `ui` and applies what the user did.
+    pub fn show(&mut self, ui: &mut egui::Ui) {
+        self.poll_loader();
+        let ctx = ui.ctx().clone();
+        // Keys: arrows step, space plays.
+        let (left, right, space) = ctx.input(|i| {
+            (
+                i.key_pressed(egui::Key::ArrowLeft),
+                i.key_pressed(egui::Key::ArrowRight),
+                i.key_pressed(egui::Key::Space),
+            )
+        });
+        if left {
+            self.push(Command::StepFrame(-1));
+        }
+        if right {
+            self.push(Command::StepFrame(1));
+        }
+        if space {
+            self.push(Command::TogglePlay);
+        }
+        panels::show(self, ui);
+        self.apply_commands();
+        self.advance_playback(&ctx);
+    }
+}
+
+impl eframe::App for ViewerApp {
+    fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
+        self.show(ui);
+    }
+
+    fn save(&mut self, storage: &mut dyn eframe::Storage) {
+        eframe::set_value(storage, eframe::APP_KEY, &self.state);
+    }
+}
+
+/// Splits the loaded episodes into nominal and perturbed traces and scores the rule.
+fn compute_summary(session: &Session, rule: &crate::monitor::TriggerRule) -> Option<Summary> {
+    let (mut nominal, mut perturbed): (Vec<ErrorTrace>, Vec<ErrorTrace>) = (Vec::new(), Vec::new());
+    for e in &session.episodes {
+        if let Some(p) = &e.prediction {
+            if p.trace.event_step.is_some() {
+                perturbed.push(p.trace.clone());
+            } else {
+                nominal.push(p.trace.clone());
+            }
+        }
+    }
+    if nominal.is_empty() && perturbed.is_empty() {
+        return None;
+    }
+    let point = sweep(
+        &nominal,
+        &perturbed,
+        &[rule.threshold],
+        &[rule.debounce],
+        rule.cooldown_steps,
+    )
+    .into_iter()
+    .next()?;
+    Some(Summary {
+        nominal: nominal.len(),
+        perturbed: perturbed.len(),
+        point,
+    })
+}
+
+/// Opens the viewer window. Fails with a clear message when there is no display.
+pub fn run(files: Vec<PathBuf>, model: Option<PathBuf>) -> Result<(), String> {
+    let has_display =
+        std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
+    if !has_display {
+        return Err(
+            "no display (DISPLAY is not set): run under X11 or Xvfb (xvfb-run kubm view ...)"
+                .into(),
+        );
+    }
+    let options = eframe::NativeOptions {
+        viewport: egui::ViewportBuilder::default()
+            .with_title("kubm view")
+            .with_inner_size([1280.0, 800.0]),
+        ..Default::default()
+    };
+    eframe::run_native(
+        "kubm view",
+        options,
+        Box::new(move |cc| {
+            let state = cc
+                .storage
+                .and_then(|s| eframe::get_value::<UiState>(s, eframe::APP_KEY))
+                .unwrap_or_default();
+            Ok(Box::new(ViewerApp::new(&cc.egui_ctx, state, files, model)))
+        }),
+    )
+    .map_err(|e| format!("cannot open the viewer window: {e}"))
+}

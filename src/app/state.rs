@@ -1,0 +1,82 @@
+//! The viewer's persisted state: what the user chose (threshold, layers,
+//! selection, playback), kept apart from runtime handles so it can be saved
+//! and restored with serde.
+
+use serde::{Deserialize, Serialize};
+
+use crate::monitor::TriggerRule;
+
+/// Which overlays the frame view draws.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Layers {
+    /// Tracked points the tracker marks visible (green dots).
+    pub tracked: bool,
+    /// Tracked points the tracker marks hidden (grey rings).
+    pub hidden: bool,
+    /// Points the plan predicts (orange dots).
+    pub predicted: bool,
+    /// A line from each predicted point to its tracked point (red).
+    pub residuals: bool,
+}
+
+impl Default for Layers {
+    fn default() -> Self {
+        Self {
+            tracked: true,
+            hidden: true,
+            predicted: true,
+            residuals: true,
+        }
+    }
+}
+
+/// One layer of the frame view.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layer {
+    Tracked,
+    Hidden,
+    Predicted,
+    Residuals,
+}
+
+impl Layers {
+    pub fn get_mut(&mut self, layer: Layer) -> &mut bool {
+        match layer {
+            Layer::Tracked => &mut self.tracked,
+            Layer::Hidden => &mut self.hidden,
+            Layer::Predicted => &mut self.predicted,
+            Layer::Residuals => &mut self.residuals,
+        }
+    }
+}
+
+/// Everything the user set.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct UiState {
+    pub rule: TriggerRule,
+    pub layers: Layers,
+    /// Index into the session's episodes.
+    pub episode: usize,
+    pub frame: usize,
+    pub playing: bool,
+    /// Playback speed, in multiples of the recording's rate.
+    pub speed: f32,
+    /// Joint shown in the joint plot.
+    pub joint: usize,
+}
+
+impl Default for UiState {
+    fn default() -> Self {
+        Self {
+            rule: TriggerRule::default(),
+            layers: Layers::default(),
+            episode: 0,
+            frame: 0,
+            playing: false,
+            speed: 1.0,
+            joint: 0,
+        }
+    }
+}
