@@ -100,6 +100,12 @@ struct ViewArgs {
     /// K-UBM model folder: predicted points, monitor error and plans.
     #[arg(long)]
     model: Option<PathBuf>,
+    /// Episode to show first (index over all opened files).
+    #[arg(long)]
+    episode: Option<usize>,
+    /// Frame to show first.
+    #[arg(long)]
+    frame: Option<usize>,
 }
 
 #[derive(Args)]
@@ -313,7 +319,9 @@ fn main() -> ExitCode {
         Command::TrainReactive(a) => cli::train_reactive(a, quiet),
         Command::Eval(a) => cli::closed_loop_eval(a, quiet),
         Command::Tune(a) => cli::tune_cmd(a, quiet),
-        Command::View(a) => kubm::app::run(a.files, a.model).map_err(anyhow::Error::msg),
+        Command::View(a) => {
+            kubm::app::run(a.files, a.model, a.episode, a.frame).map_err(anyhow::Error::msg)
+        }
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -200,7 +200,11 @@ impl ViewerApp {
                     .state
                     .episode
                     .min(session.episodes.len().saturating_sub(1));
-                self.state.frame = 0;
+                let frames = session
+                    .episodes
+                    .get(self.state.episode)
+                    .map_or(0, |e| e.episode.len());
+                self.state.frame = self.state.frame.min(frames.saturating_sub(1));
                 self.session = Some(session);
                 self.summary = None;
                 self.loading = None;
@@ -345,7 +349,12 @@ fn compute_summary(session: &Session, rule: &crate::monitor::TriggerRule) -> Opt
 }
 
 /// Opens the viewer window. Fails with a clear message when there is no display.
-pub fn run(files: Vec<PathBuf>, model: Option<PathBuf>) -> Result<(), String> {
+pub fn run(
+    files: Vec<PathBuf>,
+    model: Option<PathBuf>,
+    episode: Option<usize>,
+    frame: Option<usize>,
+) -> Result<(), String> {
     let has_display =
         std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
     if !has_display {
@@ -364,10 +373,14 @@ pub fn run(files: Vec<PathBuf>, model: Option<PathBuf>) -> Result<(), String> {
         "kubm view",
         options,
         Box::new(move |cc| {
-            let state = cc
+            let mut state = cc
                 .storage
                 .and_then(|s| eframe::get_value::<UiState>(s, eframe::APP_KEY))
                 .unwrap_or_default();
+            if let Some(e) = episode {
+                state.episode = e;
+            }
+            state.frame = frame.unwrap_or(0);
             Ok(Box::new(ViewerApp::new(&cc.egui_ctx, state, files, model)))
         }),
     )

@@ -166,6 +166,7 @@ fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
     let threshold = app.state.rule.threshold;
     let trig = app.current_triggers();
     let mut new_threshold = None;
+    let mut joint_pick = None;
     let Some(ep) = app.current() else {
         return;
     };
@@ -226,10 +227,19 @@ fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
                 .map(|j| j.name.clone())
                 .collect();
             let j = app.state.joint.min(names.len().saturating_sub(1));
-            ui.label(format!(
-                "joint {}: plan (orange) vs demonstration (green)",
-                names.get(j).map_or("", String::as_str)
-            ));
+            ui.horizontal(|ui| {
+                let mut pick = j;
+                egui::ComboBox::from_label("plan (orange) vs demonstration (green)")
+                    .selected_text(names.get(j).map_or("", String::as_str))
+                    .show_ui(ui, |ui| {
+                        for (k, n) in names.iter().enumerate() {
+                            ui.selectable_value(&mut pick, k, n);
+                        }
+                    });
+                if pick != j {
+                    joint_pick = Some(pick);
+                }
+            });
             Plot::new("joint_plot")
                 .width(width)
                 .height(180.0)
@@ -274,6 +284,9 @@ fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
     });
     if let Some(t) = new_threshold {
         app.push(Command::SetThreshold(t));
+    }
+    if let Some(j) = joint_pick {
+        app.push(Command::SetJoint(j));
     }
 }
 
