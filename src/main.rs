@@ -91,6 +91,11 @@ enum Command {
                       xvfb-run kubm view demo/open.mcap --model models/open/kubm"
     )]
     View(ViewArgs),
+    /// Write an episode with the model's overlays (predicted points, residuals, monitor) for Foxglove.
+    #[command(
+        after_help = "Examples:\n  kubm export --format mcap --model models/relocate/kubm --data relocate.mcap --episode 45 --out annotated.mcap"
+    )]
+    Export(cli::export::ExportArgs),
 }
 
 #[derive(Args)]
@@ -319,6 +324,7 @@ fn main() -> ExitCode {
         Command::TrainReactive(a) => cli::train_reactive(a, quiet),
         Command::Eval(a) => cli::closed_loop_eval(a, quiet),
         Command::Tune(a) => cli::tune_cmd(a, quiet),
+        Command::Export(a) => cli::export::export(a, quiet),
         Command::View(a) => {
             kubm::app::run(a.files, a.model, a.episode, a.frame).map_err(anyhow::Error::msg)
         }

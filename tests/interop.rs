@@ -188,3 +188,81 @@ fn numpy_point_tracks_import() {
         }
     }
 }
+
+#[test]
+fn annotated_export_reads_back_in_python_and_in_kubm() {
+    let dir = tempfile::tempdir().unwrap();
+    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/relocate_sample.mcap");
+    let cfg = dir.path().join("train.toml");
+    std::fs::write(
+        &cfg,
+        "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\n",
+    )
+    .unwrap();
+    let model = dir.path().join("model");
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    common::ok(&[
+        "train",
+        "--config",
+        &s(&cfg),
+        "--data",
+        &s(&sample),
+        "--out",
+        &s(&model),
+        "--epochs",
+        "3",
+        "--ae-epochs",
+        "3",
+        "--horizon",
+        "5",
+        "--quiet",
+    ]);
+    let out = dir.path().join("annotated.mcap");
+    let msg = common::ok(&[
+        "export",
+        "--format",
+        "mcap",
+        "--model",
+        &s(&model),
+        "--data",
+        &s(&sample),
+        "--episode",
+        "1",
+        "--threshold",
+        "0",
+        "--debounce",
+        "1",
+        "--out",
+        &s(&out),
+    ]);
+    assert!(msg.contains("100 steps"), "{msg}");
+
+    let v: serde_json::Value = serde_json::from_str(&python("read_kubm.py", &out)).unwrap();
+    assert_eq!(v["counts"]["/kubm/monitor"], 100, "{v}");
+    assert_eq!(v["schemas"]["/kubm/monitor"], "kubm_msgs/msg/MonitorState");
+    assert_eq!(v["counts"]["/kubm/camera/annotations"], 100);
+    // Tracked points, predicted points, residual lines (pairs over visible points).
+    let sets = v["first"]["/kubm/camera/annotations"]["sets"]
+        .as_array()
+        .unwrap();
+    assert_eq!(sets.len(), 3, "{v}");
+    assert_eq!(
+        (sets[0][0].as_u64(), sets[0][1].as_u64()),
+        (Some(1), Some(256))
+    );
+    assert_eq!(
+        (sets[1][0].as_u64(), sets[1][1].as_u64()),
+        (Some(1), Some(256))
+    );
+    assert_eq!(sets[2][0].as_u64(), Some(4));
+    assert_eq!(sets[2][1].as_u64().unwrap() % 2, 0);
+    // Threshold 0, debounce 1, cooldown 10: triggers at 0, 11, 22, ... wherever the error is positive.
+    let triggered = v["counts"]["triggered"].as_u64().unwrap_or(0);
+    assert!((1..=10).contains(&triggered), "{v}");
+    assert_eq!(v["first"]["/kubm/monitor"]["threshold"], 0.0);
+
+    // kubm reads the annotated file like any recording.
+    let rec = read_recording(&out, &ReadConfig::default()).unwrap();
+    assert_eq!(rec.episodes.len(), 1);
+    assert_eq!(rec.episodes[0].len(), 100);
+}

@@ -3,6 +3,8 @@
 //! `tune` (threshold sweeps). Kept apart from `main.rs` so each file stays
 //! about one thing.
 
+pub mod export;
+
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};

@@ -384,6 +384,58 @@ pub struct Color {
     pub a: f64,
 }
 
+/// `kubm_msgs/msg/MonitorState`: the runtime monitor at one step, for plots.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MonitorState {
+    pub header: Header,
+    /// The monitor's error (NaN when there was nothing to compare).
+    pub error: f64,
+    pub has_error: bool,
+    pub threshold: f64,
+    pub visible: u32,
+    pub triggered: bool,
+}
+
+const MONITOR_STATE_MSG: &str = "# The runtime monitor at one step.
+std_msgs/Header header
+# Error between predicted and tracked points (NaN when has_error is false).
+float64 error
+bool has_error
+float64 threshold
+# Tracked points visible this step.
+uint32 visible
+# The trigger rule fired at this step.
+bool triggered
+";
+
+impl RosMessage for MonitorState {
+    const NAME: &'static str = "kubm_msgs/msg/MonitorState";
+    fn schema_text() -> String {
+        with_deps(MONITOR_STATE_MSG, &header_deps())
+    }
+    fn encode(&self) -> Vec<u8> {
+        let mut w = CdrWriter::with_capacity(64);
+        self.header.write(&mut w);
+        w.f64(self.error);
+        w.bool(self.has_error);
+        w.f64(self.threshold);
+        w.u32(self.visible);
+        w.bool(self.triggered);
+        w.finish()
+    }
+    fn decode(data: &[u8]) -> Result<Self, CdrError> {
+        let mut r = CdrReader::new(data)?;
+        Ok(Self {
+            header: Header::read(&mut r)?,
+            error: r.field("error").f64()?,
+            has_error: r.field("has_error").bool()?,
+            threshold: r.field("threshold").f64()?,
+            visible: r.field("visible").u32()?,
+            triggered: r.field("triggered").bool()?,
+        })
+    }
+}
+
 /// `foxglove_msgs/msg/ImageAnnotations` with one `POINTS` annotation per point set.
 /// Written only: Foxglove draws it over the image with the same stamp.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -391,15 +443,22 @@ pub struct ImageAnnotations {
     pub points: Vec<PointsAnnotation>,
 }
 
-/// One `foxglove_msgs/PointsAnnotation` of type `POINTS`.
+/// One `foxglove_msgs/PointsAnnotation`.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct PointsAnnotation {
     pub stamp_ns: u64,
+    /// [`PointsAnnotation::POINTS`] or [`PointsAnnotation::LINE_LIST`] (pairs of points).
+    pub kind: u8,
     pub points_px: Vec<[f64; 2]>,
     pub outline_color: Color,
     pub outline_colors: Vec<Color>,
     pub fill_color: Color,
     pub thickness: f64,
+}
+
+impl PointsAnnotation {
+    pub const POINTS: u8 = 1;
+    pub const LINE_LIST: u8 = 4;
 }
 
 const IMAGE_ANNOTATIONS_MSG: &str = "foxglove_msgs/CircleAnnotation[] circles
@@ -467,7 +526,7 @@ impl ImageAnnotations {
         w.len(self.points.len());
         for p in &self.points {
             write_time(&mut w, p.stamp_ns);
-            w.u8(1); // POINTS
+            w.u8(p.kind);
             w.len(p.points_px.len());
             for &[x, y] in &p.points_px {
                 w.f64(x);
@@ -519,6 +578,19 @@ mod tests {
             do_rectify: false,
         };
         assert_eq!(CameraInfo::decode(&m.encode()).unwrap(), m);
+    }
+
+    #[test]
+    fn monitor_state_round_trip() {
+        let m = MonitorState {
+            header: Header::new(9, "camera"),
+            error: 3.5,
+            has_error: true,
+            threshold: 8.0,
+            visible: 200,
+            triggered: false,
+        };
+        assert_eq!(MonitorState::decode(&m.encode()).unwrap(), m);
     }
 
     #[test]

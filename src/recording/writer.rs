@@ -54,6 +54,35 @@ fn add<W: Write + Seek>(
     w.add_channel(schema, topic, "cdr", &BTreeMap::new())
 }
 
+/// A model's view of one episode, written next to it so Foxglove draws it over
+/// the camera image: predicted points (and residual lines to the tracked
+/// points) in the annotations, the monitor's state per step on its own topic.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Overlay {
+    /// Predicted points per step (pixels).
+    pub predicted_px: Vec<Vec<[f32; 2]>>,
+    /// The monitor per step: error (`None`: nothing to compare), visible
+    /// points, whether the trigger rule fired.
+    pub monitor: Vec<(Option<f64>, u32, bool)>,
+    pub threshold: f64,
+}
+
+/// Topic of the monitor's state in annotated recordings.
+pub const MONITOR_TOPIC: &str = "/kubm/monitor";
+
+const PREDICTED_COLOR: Color = Color {
+    r: 1.0,
+    g: 0.59,
+    b: 0.12,
+    a: 1.0,
+};
+const RESIDUAL_COLOR: Color = Color {
+    r: 0.9,
+    g: 0.24,
+    b: 0.24,
+    a: 0.8,
+};
+
 /// Encodes episodes as an MCAP file in memory.
 pub fn encode_recording(
     episodes: &[Episode],
@@ -61,7 +90,14 @@ pub fn encode_recording(
     info: &BTreeMap<String, String>,
 ) -> Result<Vec<u8>, RecordingError> {
     let mut cursor = std::io::Cursor::new(Vec::new());
-    write_to(&mut cursor, episodes, topics, info, Path::new("<memory>"))?;
+    write_to(
+        &mut cursor,
+        episodes,
+        &[],
+        topics,
+        info,
+        Path::new("<memory>"),
+    )?;
     Ok(cursor.into_inner())
 }
 
@@ -70,6 +106,18 @@ pub fn encode_recording(
 pub fn write_recording(
     path: &Path,
     episodes: &[Episode],
+    topics: &TopicMap,
+    info: &BTreeMap<String, String>,
+) -> Result<(), RecordingError> {
+    write_recording_annotated(path, episodes, &[], topics, info)
+}
+
+/// [`write_recording`] with a model overlay for each episode that has one
+/// (`overlays[i]` belongs to `episodes[i]`; missing or `None`: no overlay).
+pub fn write_recording_annotated(
+    path: &Path,
+    episodes: &[Episode],
+    overlays: &[Option<Overlay>],
     topics: &TopicMap,
     info: &BTreeMap<String, String>,
 ) -> Result<(), RecordingError> {
@@ -88,7 +136,7 @@ pub fn write_recording(
         .map_err(io_err)?;
     {
         let mut buffered = std::io::BufWriter::with_capacity(1 << 20, tmp.as_file_mut());
-        write_to(&mut buffered, episodes, topics, info, path)?;
+        write_to(&mut buffered, episodes, overlays, topics, info, path)?;
         buffered.flush().map_err(io_err)?;
     }
     // Temporary files are private (0600); give the recording ordinary permissions,
@@ -111,6 +159,7 @@ pub fn write_recording(
 fn write_to<W: Write + Seek>(
     out: W,
     episodes: &[Episode],
+    overlays: &[Option<Overlay>],
     topics: &TopicMap,
     info: &BTreeMap<String, String>,
     path: &Path,
@@ -211,6 +260,21 @@ fn write_to<W: Write + Seek>(
         .map_err(mcap_err)?,
     };
 
+    // The monitor channel exists only in annotated recordings.
+    let monitor_channel = if overlays.iter().any(Option::is_some) {
+        Some(
+            add(
+                &mut w,
+                MONITOR_TOPIC,
+                MonitorState::NAME,
+                MonitorState::schema_text(),
+            )
+            .map_err(mcap_err)?,
+        )
+    } else {
+        None
+    };
+
     let mut rec = info.clone();
     rec.insert("format_version".to_string(), FORMAT_VERSION.to_string());
     rec.insert("episodes".to_string(), episodes.len().to_string());
@@ -238,6 +302,7 @@ fn write_to<W: Write + Seek>(
     };
 
     for (index, ep) in episodes.iter().enumerate() {
+        let overlay = overlays.get(index).and_then(Option::as_ref);
         let meta_json = serde_json::to_string(&ep.meta).map_err(|e| RecordingError::Encode {
             path: path.to_path_buf(),
             what: "episode metadata".into(),
@@ -308,9 +373,10 @@ fn write_to<W: Write + Seek>(
                     visible: vis.to_vec(),
                 };
                 put(&mut w, ch.tracks, stamp, &msg.encode()).map_err(mcap_err)?;
-                let ann = ImageAnnotations {
+                let mut ann = ImageAnnotations {
                     points: vec![PointsAnnotation {
                         stamp_ns: stamp,
+                        kind: PointsAnnotation::POINTS,
                         points_px: pts
                             .iter()
                             .map(|p| [f64::from(p[0]), f64::from(p[1])])
@@ -330,7 +396,50 @@ fn write_to<W: Write + Seek>(
                         thickness: 2.0,
                     }],
                 };
+                if let Some(pred) = overlay.and_then(|o| o.predicted_px.get(t)) {
+                    ann.points.push(PointsAnnotation {
+                        stamp_ns: stamp,
+                        kind: PointsAnnotation::POINTS,
+                        points_px: pred
+                            .iter()
+                            .map(|p| [f64::from(p[0]), f64::from(p[1])])
+                            .collect(),
+                        outline_color: PREDICTED_COLOR,
+                        outline_colors: Vec::new(),
+                        fill_color: PREDICTED_COLOR,
+                        thickness: 2.0,
+                    });
+                    let mut lines = Vec::new();
+                    for ((p, o), &v) in pred.iter().zip(pts).zip(vis) {
+                        if v {
+                            lines.push([f64::from(p[0]), f64::from(p[1])]);
+                            lines.push([f64::from(o[0]), f64::from(o[1])]);
+                        }
+                    }
+                    ann.points.push(PointsAnnotation {
+                        stamp_ns: stamp,
+                        kind: PointsAnnotation::LINE_LIST,
+                        points_px: lines,
+                        outline_color: RESIDUAL_COLOR,
+                        outline_colors: Vec::new(),
+                        fill_color: RESIDUAL_COLOR,
+                        thickness: 1.0,
+                    });
+                }
                 put(&mut w, ch.annotations, stamp, &ann.encode()).map_err(mcap_err)?;
+            }
+            if let (Some(o), Some(id)) = (overlay, monitor_channel)
+                && let Some(&(error, visible, triggered)) = o.monitor.get(t)
+            {
+                let msg = MonitorState {
+                    header: Header::new(stamp, CAMERA_FRAME),
+                    error: error.unwrap_or(f64::NAN),
+                    has_error: error.is_some(),
+                    threshold: o.threshold,
+                    visible,
+                    triggered,
+                };
+                put(&mut w, id, stamp, &msg.encode()).map_err(mcap_err)?;
             }
             if let Some(f) = &ep.features {
                 let msg = FeatureVector {

@@ -46,7 +46,13 @@ def main(path):
                 elif schema.name == "sensor_msgs/msg/CameraInfo":
                     first[channel.topic] = {"width": decoded.width, "height": decoded.height, "k": list(decoded.k)}
                 elif schema.name == "foxglove_msgs/msg/ImageAnnotations":
-                    first[channel.topic] = {"points": len(decoded.points[0].points), "type": decoded.points[0].type}
+                    first[channel.topic] = {"points": len(decoded.points[0].points), "type": decoded.points[0].type,
+                                            "sets": [[p.type, len(p.points)] for p in decoded.points]}
+                elif schema.name == "kubm_msgs/msg/MonitorState":
+                    first[channel.topic] = {"has_error": bool(decoded.has_error), "error": decoded.error,
+                                            "threshold": decoded.threshold, "visible": decoded.visible}
+            if schema.name == "kubm_msgs/msg/MonitorState" and decoded.triggered:
+                counts["triggered"] = counts.get("triggered", 0) + 1
     print(json.dumps({
         "profile": header.profile,
         "counts": counts,
