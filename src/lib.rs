@@ -13,3 +13,4 @@ pub mod plan;
 pub mod recording;
 pub mod rng;
 pub mod sim;
+pub mod viz;

@@ -266,3 +266,109 @@ fn annotated_export_reads_back_in_python_and_in_kubm() {
     assert_eq!(rec.episodes.len(), 1);
     assert_eq!(rec.episodes[0].len(), 100);
 }
+
+#[test]
+fn png_and_mp4_exports_burn_the_overlays_in() {
+    let dir = tempfile::tempdir().unwrap();
+    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/relocate_sample.mcap");
+    let cfg = dir.path().join("train.toml");
+    std::fs::write(
+        &cfg,
+        "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\n",
+    )
+    .unwrap();
+    let model = dir.path().join("model");
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    common::ok(&[
+        "train",
+        "--config",
+        &s(&cfg),
+        "--data",
+        &s(&sample),
+        "--out",
+        &s(&model),
+        "--epochs",
+        "3",
+        "--ae-epochs",
+        "3",
+        "--horizon",
+        "5",
+        "--quiet",
+    ]);
+    let pngs = dir.path().join("frames");
+    let msg = common::ok(&[
+        "export",
+        "--format",
+        "png",
+        "--model",
+        &s(&model),
+        "--data",
+        &s(&sample),
+        "--episode",
+        "0",
+        "--out",
+        &s(&pngs),
+    ]);
+    assert!(msg.contains("wrote 100 annotated frames"), "{msg}");
+    // The predicted points are drawn in orange where the model puts them.
+    let vm = kubm::app::data::load_view_model(&model).unwrap();
+    let rec = read_recording(&sample, &ReadConfig::default()).unwrap();
+    let pred = kubm::app::data::predict(
+        &vm,
+        &kubm::monitor::MonitorConfig::default(),
+        &rec.episodes[0],
+    )
+    .unwrap();
+    let t = 30;
+    let img = image::open(pngs.join(format!("frame_{t:04}.png")))
+        .unwrap()
+        .to_rgb8();
+    assert_eq!(img.dimensions(), (160, 160 + kubm::viz::STRIP_PX));
+    let orange = pred.points_px[t]
+        .iter()
+        .filter(|p| {
+            let px = img.get_pixel(p[0].round() as u32, p[1].round() as u32).0;
+            px[0] > 200 && (110..190).contains(&px[1]) && px[2] < 90
+        })
+        .count();
+    assert!(orange > 200, "{orange} of 256 predicted points are orange");
+
+    let mp4 = dir.path().join("episode.mp4");
+    let msg = common::ok(&[
+        "export",
+        "--format",
+        "mp4",
+        "--model",
+        &s(&model),
+        "--data",
+        &s(&sample),
+        "--episode",
+        "0",
+        "--out",
+        &s(&mp4),
+    ]);
+    assert!(msg.contains("100 frames at 20 fps"), "{msg}");
+    let probe = Command::new("ffprobe")
+        .args(["-v", "error", "-count_frames", "-select_streams", "v:0"])
+        .args([
+            "-show_entries",
+            "stream=codec_name,width,height,nb_read_frames",
+        ])
+        .args(["-of", "json"])
+        .arg(&mp4)
+        .output()
+        .expect("ffprobe runs (Debian package ffmpeg; ./check.sh installs it)");
+    assert!(
+        probe.status.success(),
+        "{}",
+        String::from_utf8_lossy(&probe.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&probe.stdout).unwrap();
+    let st = &v["streams"][0];
+    assert_eq!(st["codec_name"], "h264", "{v}");
+    assert_eq!(
+        (st["width"].as_u64(), st["height"].as_u64()),
+        (Some(160), Some(240))
+    );
+    assert_eq!(st["nb_read_frames"], "100");
+}

@@ -1,0 +1,211 @@
+//! Annotated frames for export: the camera image with the tracked points,
+//! the model's predicted points and the residuals between them burned in, and
+//! a strip under it plotting the monitor error against the threshold up to
+//! the current step. Same colours as the viewer.
+
+use tiny_skia::{LineCap, Paint, PathBuilder, Pixmap, Stroke, Transform};
+
+/// RGB colours of the overlays.
+pub const TRACKED_RGB: [u8; 3] = [60, 200, 90];
+pub const HIDDEN_RGB: [u8; 3] = [150, 150, 150];
+pub const PREDICTED_RGB: [u8; 3] = [255, 150, 30];
+pub const RESIDUAL_RGB: [u8; 3] = [230, 60, 60];
+const THRESHOLD_RGB: [u8; 3] = [255, 150, 30];
+const ERROR_RGB: [u8; 3] = [90, 140, 255];
+
+/// Height of the plot strip, pixels.
+pub const STRIP_PX: u32 = 80;
+
+fn paint(c: [u8; 3], a: u8) -> Paint<'static> {
+    let mut p = Paint::default();
+    p.set_color_rgba8(c[0], c[1], c[2], a);
+    p.anti_alias = true;
+    p
+}
+
+/// What one annotated frame shows.
+pub struct FrameOverlay<'a> {
+    pub tracked_px: &'a [[f32; 2]],
+    pub visible: &'a [bool],
+    pub predicted_px: Option<&'a [[f32; 2]]>,
+    /// The monitor error of every step (drawn up to `step`), with the threshold.
+    pub errors: Option<(&'a [Option<f64>], f64)>,
+    pub step: usize,
+    /// Steps at which the trigger rule fired.
+    pub triggers: &'a [usize],
+}
+
+/// Why a frame could not be annotated.
+#[derive(Debug, thiserror::Error)]
+pub enum VizError {
+    #[error("frame {step}: cannot decode the camera image: {reason}")]
+    Decode { step: usize, reason: String },
+    #[error("frame {step}: image of {width} x {height} pixels is too large to draw")]
+    Size {
+        step: usize,
+        width: u32,
+        height: u32,
+    },
+}
+
+/// Decodes a camera frame (PNG or JPEG) and draws the overlays on it; with
+/// errors, a plot strip is added below. Returns RGBA8 and its size.
+pub fn annotate(frame: &[u8], o: &FrameOverlay<'_>) -> Result<(Vec<u8>, u32, u32), VizError> {
+    let img = image::load_from_memory(frame)
+        .map_err(|e| VizError::Decode {
+            step: o.step,
+            reason: e.to_string(),
+        })?
+        .to_rgba8();
+    let (w, h) = img.dimensions();
+    let strip = if o.errors.is_some() { STRIP_PX } else { 0 };
+    let size_err = VizError::Size {
+        step: o.step,
+        width: w,
+        height: h,
+    };
+    let mut pix = Pixmap::new(w, h + strip).ok_or(size_err)?;
+    pix.fill(tiny_skia::Color::from_rgba8(20, 20, 20, 255));
+    // Opaque camera pixels: straight and premultiplied RGBA agree.
+    let row = (w * 4) as usize;
+    pix.data_mut()[..row * h as usize].copy_from_slice(img.as_raw());
+    draw_points(&mut pix, o);
+    if let Some((errors, threshold)) = o.errors {
+        draw_strip(&mut pix, errors, threshold, o.step, o.triggers, h, strip);
+    }
+    let (w, h) = (pix.width(), pix.height());
+    Ok((pix.take(), w, h))
+}
+
+fn draw_points(pix: &mut Pixmap, o: &FrameOverlay<'_>) {
+    let thin = Stroke {
+        width: 1.0,
+        line_cap: LineCap::Round,
+        ..Stroke::default()
+    };
+    if let Some(pred) = o.predicted_px {
+        let mut pb = PathBuilder::new();
+        for ((p, t), &v) in pred.iter().zip(o.tracked_px).zip(o.visible) {
+            if v {
+                pb.move_to(p[0], p[1]);
+                pb.line_to(t[0], t[1]);
+            }
+        }
+        if let Some(path) = pb.finish() {
+            pix.stroke_path(
+                &path,
+                &paint(RESIDUAL_RGB, 200),
+                &thin,
+                Transform::identity(),
+                None,
+            );
+        }
+    }
+    for (p, &v) in o.tracked_px.iter().zip(o.visible) {
+        if let Some(c) = PathBuilder::from_circle(p[0], p[1], if v { 1.5 } else { 2.0 }) {
+            if v {
+                pix.fill_path(
+                    &c,
+                    &paint(TRACKED_RGB, 255),
+                    tiny_skia::FillRule::Winding,
+                    Transform::identity(),
+                    None,
+                );
+            } else {
+                pix.stroke_path(
+                    &c,
+                    &paint(HIDDEN_RGB, 255),
+                    &thin,
+                    Transform::identity(),
+                    None,
+                );
+            }
+        }
+    }
+    for p in o.predicted_px.unwrap_or(&[]) {
+        if let Some(c) = PathBuilder::from_circle(p[0], p[1], 1.5) {
+            pix.fill_path(
+                &c,
+                &paint(PREDICTED_RGB, 255),
+                tiny_skia::FillRule::Winding,
+                Transform::identity(),
+                None,
+            );
+        }
+    }
+}
+
+fn draw_strip(
+    pix: &mut Pixmap,
+    errors: &[Option<f64>],
+    threshold: f64,
+    step: usize,
+    triggers: &[usize],
+    top: u32,
+    height: u32,
+) {
+    let w = pix.width() as f32;
+    let (top, height) = (top as f32 + 4.0, height as f32 - 8.0);
+    let max = errors
+        .iter()
+        .flatten()
+        .copied()
+        .filter(|v| v.is_finite())
+        .fold(threshold * 1.5, f64::max)
+        .max(1e-9);
+    let n = errors.len().max(2) as f32 - 1.0;
+    let x = |t: usize| t as f32 / n * (w - 1.0);
+    let y = |v: f64| top + height - (v / max) as f32 * height;
+    let line = Stroke {
+        width: 1.5,
+        ..Stroke::default()
+    };
+    let mut pb = PathBuilder::new();
+    pb.move_to(0.0, y(threshold));
+    pb.line_to(w, y(threshold));
+    if let Some(p) = pb.finish() {
+        pix.stroke_path(
+            &p,
+            &paint(THRESHOLD_RGB, 255),
+            &line,
+            Transform::identity(),
+            None,
+        );
+    }
+    let mut pb = PathBuilder::new();
+    let mut pen_down = false;
+    for (t, e) in errors.iter().enumerate().take(step + 1) {
+        match e {
+            Some(v) if v.is_finite() => {
+                if pen_down {
+                    pb.line_to(x(t), y(*v));
+                } else {
+                    pb.move_to(x(t), y(*v));
+                    pen_down = true;
+                }
+            }
+            _ => pen_down = false,
+        }
+    }
+    if let Some(p) = pb.finish() {
+        pix.stroke_path(
+            &p,
+            &paint(ERROR_RGB, 255),
+            &line,
+            Transform::identity(),
+            None,
+        );
+    }
+    for &t in triggers.iter().filter(|&&t| t <= step) {
+        let v = errors.get(t).copied().flatten().unwrap_or(threshold);
+        if let Some(c) = PathBuilder::from_circle(x(t), y(v), 3.0) {
+            pix.fill_path(
+                &c,
+                &paint(RESIDUAL_RGB, 255),
+                tiny_skia::FillRule::Winding,
+                Transform::identity(),
+                None,
+            );
+        }
+    }
+}
