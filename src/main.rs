@@ -96,6 +96,12 @@ enum Command {
         after_help = "Examples:\n  kubm export --format mcap --model models/relocate/kubm --data relocate.mcap --episode 45 --out annotated.mcap"
     )]
     Export(cli::export::ExportArgs),
+    /// Run one closed-loop episode with the monitor and replanning and send it to Rerun.
+    #[command(
+        after_help = "Examples:\n  kubm rollout --model models/relocate/kubm --seed 3 --scenario perturb --save-rrd rollout.rrd\n  \
+                      kubm rollout --model models/open/kubm --scenario blackout --rerun"
+    )]
+    Rollout(cli::rollout::RolloutArgs),
 }
 
 #[derive(Args)]
@@ -325,6 +331,7 @@ fn main() -> ExitCode {
         Command::Eval(a) => cli::closed_loop_eval(a, quiet),
         Command::Tune(a) => cli::tune_cmd(a, quiet),
         Command::Export(a) => cli::export::export(a, quiet),
+        Command::Rollout(a) => cli::rollout::rollout(a, quiet),
         Command::View(a) => {
             kubm::app::run(a.files, a.model, a.episode, a.frame).map_err(anyhow::Error::msg)
         }

@@ -372,3 +372,82 @@ fn png_and_mp4_exports_burn_the_overlays_in() {
     );
     assert_eq!(st["nb_read_frames"], "100");
 }
+
+#[test]
+fn rollout_rrd_verifies_with_the_rerun_cli() {
+    let dir = tempfile::tempdir().unwrap();
+    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/relocate_sample.mcap");
+    let cfg = dir.path().join("train.toml");
+    std::fs::write(
+        &cfg,
+        "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\n",
+    )
+    .unwrap();
+    let model = dir.path().join("model");
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    common::ok(&[
+        "train",
+        "--config",
+        &s(&cfg),
+        "--data",
+        &s(&sample),
+        "--out",
+        &s(&model),
+        "--epochs",
+        "3",
+        "--ae-epochs",
+        "3",
+        "--horizon",
+        "5",
+        "--quiet",
+    ]);
+    let rrd = dir.path().join("rollout.rrd");
+    let msg = common::ok(&[
+        "rollout",
+        "--model",
+        &s(&model),
+        "--seed",
+        "3",
+        "--scenario",
+        "perturb",
+        "--at",
+        "10",
+        "--steps",
+        "30",
+        "--threshold",
+        "2",
+        "--save-rrd",
+        &s(&rrd),
+    ]);
+    assert!(msg.contains("relocate / perturb seed 3"), "{msg}");
+    let rerun = |args: &[&str]| {
+        let out = Command::new("rerun")
+            .args(args)
+            .output()
+            .expect("the rerun CLI runs (pip install rerun-sdk==0.36.3; ./check.sh installs it)");
+        assert!(
+            out.status.success(),
+            "rerun {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr)
+    };
+    let verify = rerun(&["rrd", "verify", &s(&rrd)]);
+    assert!(verify.contains("verified without error"), "{verify}");
+    let printed = rerun(&["rrd", "print", &s(&rrd)]);
+    for entity in [
+        "/camera/image",
+        "/camera/tracked",
+        "/camera/predicted",
+        "/monitor/error",
+        "/monitor/threshold",
+        "/events",
+        "/joints/base_x/plan",
+        "/joints/base_x/executed",
+        "/joints/right_j3/measured",
+    ] {
+        assert!(printed.contains(entity), "{entity} missing");
+    }
+    // A blueprint store travels with the recording.
+    assert!(printed.contains("Blueprint"), "no blueprint");
+}

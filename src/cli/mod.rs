@@ -4,6 +4,7 @@
 //! about one thing.
 
 pub mod export;
+pub mod rollout;
 
 use std::path::{Path, PathBuf};
 
