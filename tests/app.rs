@@ -4,7 +4,7 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use egui_kittest::Harness;
 use egui_kittest::kittest::Queryable;
@@ -12,38 +12,10 @@ use kubm::app::data::load_session;
 use kubm::app::{Command, Layer, UiState, ViewerApp};
 use kubm::monitor::{MonitorConfig, triggers};
 
-use common::{ok, s};
+use common::s;
 
 fn sample() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/relocate_sample.mcap")
-}
-
-/// A tiny model trained on the relocate sample.
-fn tiny_model(dir: &Path) -> PathBuf {
-    let cfg = dir.join("train.toml");
-    std::fs::write(
-        &cfg,
-        "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\n",
-    )
-    .unwrap();
-    let out = dir.join("model");
-    ok(&[
-        "train",
-        "--config",
-        s(&cfg),
-        "--data",
-        s(&sample()),
-        "--out",
-        s(&out),
-        "--epochs",
-        "3",
-        "--ae-epochs",
-        "3",
-        "--horizon",
-        "5",
-        "--quiet",
-    ]);
-    out
+    common::sample_recording()
 }
 
 fn harness(app: ViewerApp) -> Harness<'static, ViewerApp> {
@@ -57,7 +29,7 @@ fn harness(app: ViewerApp) -> Harness<'static, ViewerApp> {
 #[test]
 fn browse_scrub_tune_and_toggle() {
     let dir = tempfile::tempdir().unwrap();
-    let model = tiny_model(dir.path());
+    let model = common::tiny_model(dir.path());
     let session = load_session(&[sample()], Some(&model), &MonitorConfig::default()).unwrap();
     assert_eq!(session.episodes.len(), 2);
     assert!(session.episodes.iter().all(|e| e.prediction.is_some()));

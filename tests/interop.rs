@@ -192,31 +192,9 @@ fn numpy_point_tracks_import() {
 #[test]
 fn annotated_export_reads_back_in_python_and_in_kubm() {
     let dir = tempfile::tempdir().unwrap();
-    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/relocate_sample.mcap");
-    let cfg = dir.path().join("train.toml");
-    std::fs::write(
-        &cfg,
-        "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\n",
-    )
-    .unwrap();
-    let model = dir.path().join("model");
+    let sample = common::sample_recording();
+    let model = common::tiny_model(dir.path());
     let s = |p: &Path| p.to_str().unwrap().to_string();
-    common::ok(&[
-        "train",
-        "--config",
-        &s(&cfg),
-        "--data",
-        &s(&sample),
-        "--out",
-        &s(&model),
-        "--epochs",
-        "3",
-        "--ae-epochs",
-        "3",
-        "--horizon",
-        "5",
-        "--quiet",
-    ]);
     let out = dir.path().join("annotated.mcap");
     let msg = common::ok(&[
         "export",
@@ -270,31 +248,9 @@ fn annotated_export_reads_back_in_python_and_in_kubm() {
 #[test]
 fn png_and_mp4_exports_burn_the_overlays_in() {
     let dir = tempfile::tempdir().unwrap();
-    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/relocate_sample.mcap");
-    let cfg = dir.path().join("train.toml");
-    std::fs::write(
-        &cfg,
-        "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\n",
-    )
-    .unwrap();
-    let model = dir.path().join("model");
+    let sample = common::sample_recording();
+    let model = common::tiny_model(dir.path());
     let s = |p: &Path| p.to_str().unwrap().to_string();
-    common::ok(&[
-        "train",
-        "--config",
-        &s(&cfg),
-        "--data",
-        &s(&sample),
-        "--out",
-        &s(&model),
-        "--epochs",
-        "3",
-        "--ae-epochs",
-        "3",
-        "--horizon",
-        "5",
-        "--quiet",
-    ]);
     let pngs = dir.path().join("frames");
     let msg = common::ok(&[
         "export",
@@ -376,31 +332,8 @@ fn png_and_mp4_exports_burn_the_overlays_in() {
 #[test]
 fn rollout_rrd_verifies_with_the_rerun_cli() {
     let dir = tempfile::tempdir().unwrap();
-    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/relocate_sample.mcap");
-    let cfg = dir.path().join("train.toml");
-    std::fs::write(
-        &cfg,
-        "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\n",
-    )
-    .unwrap();
-    let model = dir.path().join("model");
+    let model = common::tiny_model(dir.path());
     let s = |p: &Path| p.to_str().unwrap().to_string();
-    common::ok(&[
-        "train",
-        "--config",
-        &s(&cfg),
-        "--data",
-        &s(&sample),
-        "--out",
-        &s(&model),
-        "--epochs",
-        "3",
-        "--ae-epochs",
-        "3",
-        "--horizon",
-        "5",
-        "--quiet",
-    ]);
     let rrd = dir.path().join("rollout.rrd");
     let msg = common::ok(&[
         "rollout",

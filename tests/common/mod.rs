@@ -121,3 +121,37 @@ pub fn fails(args: &[&str]) -> String {
 pub fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
+
+/// The relocate sample recording in the repository.
+pub fn sample_recording() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/relocate_sample.mcap")
+}
+
+/// A tiny K-UBM trained in a few seconds on the relocate sample, in `dir/model`.
+pub fn tiny_model(dir: &Path) -> std::path::PathBuf {
+    let cfg = dir.join("train.toml");
+    std::fs::write(
+        &cfg,
+        "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\n",
+    )
+    .unwrap();
+    let out = dir.join("model");
+    let sample = sample_recording();
+    ok(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--data",
+        s(&sample),
+        "--out",
+        s(&out),
+        "--epochs",
+        "3",
+        "--ae-epochs",
+        "3",
+        "--horizon",
+        "5",
+        "--quiet",
+    ]);
+    out
+}
