@@ -102,11 +102,8 @@ fn browse_scrub_tune_and_toggle() {
     assert_eq!(app.state.frame, 99, "clamped to the last frame");
 }
 
-#[test]
-fn loads_in_the_background_and_reports_errors() {
-    let ctx = egui::Context::default();
-    let app = ViewerApp::new(&ctx, UiState::default(), vec![sample()], None);
-    let mut h = harness(app);
+/// Steps the harness until the background loader has answered (at most 4 s).
+fn wait_loaded(h: &mut Harness<'static, ViewerApp>) {
     for _ in 0..200 {
         if !h.state().is_loading() {
             break;
@@ -114,22 +111,26 @@ fn loads_in_the_background_and_reports_errors() {
         std::thread::sleep(std::time::Duration::from_millis(20));
         h.step();
     }
-    assert!(!h.state().is_loading());
+    assert!(
+        !h.state().is_loading(),
+        "the loader did not answer within 4 s"
+    );
     h.run();
+}
+
+#[test]
+fn loads_in_the_background_and_reports_errors() {
+    let ctx = egui::Context::default();
+    let app = ViewerApp::new(&ctx, UiState::default(), vec![sample()], None);
+    let mut h = harness(app);
+    wait_loaded(&mut h);
     assert_eq!(h.state().session().unwrap().episodes.len(), 2);
     h.get_by_label("no model predictions loaded");
 
     let missing = PathBuf::from("/nonexistent/file.mcap");
     let app = ViewerApp::new(&ctx, UiState::default(), vec![missing], None);
     let mut h = harness(app);
-    for _ in 0..200 {
-        if !h.state().is_loading() {
-            break;
-        }
-        std::thread::sleep(std::time::Duration::from_millis(20));
-        h.step();
-    }
-    h.run();
+    wait_loaded(&mut h);
     let err = h.state().load_error().unwrap().to_string();
     assert!(err.contains("/nonexistent/file.mcap"), "{err}");
     h.get_by_label_contains("error: ");
