@@ -148,3 +148,44 @@ fn without_a_display_view_says_so() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("no display"), "{err}");
 }
+
+#[test]
+fn export_button_writes_an_annotated_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let copy = dir.path().join("demo.mcap");
+    std::fs::copy(sample(), &copy).unwrap();
+    let session = load_session(
+        std::slice::from_ref(&copy),
+        Some(&model),
+        &MonitorConfig::default(),
+    )
+    .unwrap();
+    let state = UiState {
+        episode: 1,
+        ..UiState::default()
+    };
+    let mut h = harness(ViewerApp::with_session(state, Some(session)));
+    h.run();
+    h.get_by_label("export MCAP").click();
+    h.step();
+    for _ in 0..200 {
+        if !h.state().is_exporting() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        h.step();
+    }
+    h.run();
+    let status = h.state().export_status().unwrap().to_string();
+    let out = dir.path().join("demo.ep1.annotated.mcap");
+    assert!(
+        status.contains("exported") && status.contains("demo.ep1.annotated.mcap"),
+        "{status}"
+    );
+    let rec =
+        kubm::recording::read_recording(&out, &kubm::recording::ReadConfig::default()).unwrap();
+    assert_eq!(rec.episodes.len(), 1);
+    assert_eq!(rec.episodes[0].len(), 100);
+    h.get_by_label_contains("exported ");
+}

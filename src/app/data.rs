@@ -9,8 +9,9 @@ use std::path::{Path, PathBuf};
 use crate::eval::tune::{ErrorTrace, recorded_trace};
 use crate::model::{ModelMeta, load_model};
 use crate::monitor::MonitorConfig;
+use crate::monitor::{TriggerRule, triggers};
 use crate::plan::{Plan, Planner};
-use crate::recording::{Episode, ReadConfig, read_recording};
+use crate::recording::{Episode, Overlay, ReadConfig, read_recording};
 
 /// A trained model, ready for planning and monitoring.
 pub struct ViewModel {
@@ -126,4 +127,26 @@ pub fn load_session(
         }
     }
     Ok(session)
+}
+
+/// The overlay an annotated recording carries for `ep` at `rule`: predicted
+/// points, and per step the monitor error, visible count and whether it fired.
+pub fn overlay(ep: &Episode, pred: &EpisodePrediction, rule: &TriggerRule) -> Overlay {
+    let fired = triggers(&pred.trace.errors, rule);
+    let tracks = ep.tracks.as_ref();
+    Overlay {
+        predicted_px: pred.points_px.clone(),
+        monitor: pred
+            .trace
+            .errors
+            .iter()
+            .enumerate()
+            .map(|(t, &e)| {
+                let visible =
+                    tracks.map_or(0, |tr| tr.visible_at(t).iter().filter(|&&v| v).count());
+                (e, visible as u32, fired.contains(&t))
+            })
+            .collect(),
+        threshold: rule.threshold,
+    }
 }

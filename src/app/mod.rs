@@ -34,6 +34,8 @@ pub enum Command {
     SetDebounce(usize),
     ToggleLayer(Layer),
     SetJoint(usize),
+    /// Write the current episode with the model's overlays as MCAP next to its recording.
+    ExportMcap,
 }
 
 /// Trigger figures over every loaded episode at the current rule.
@@ -103,6 +105,8 @@ pub struct ViewerApp {
     textures: TextureCache,
     play_clock: Option<f64>,
     summary: Option<(crate::monitor::TriggerRule, Option<Summary>)>,
+    export: Option<Receiver<Result<PathBuf, String>>>,
+    export_status: Option<String>,
 }
 
 impl ViewerApp {
@@ -142,6 +146,8 @@ impl ViewerApp {
             textures: TextureCache::new(64),
             play_clock: None,
             summary: None,
+            export: None,
+            export_status: None,
         }
     }
 
@@ -154,6 +160,75 @@ impl ViewerApp {
     pub fn load_error(&self) -> Option<&str> {
         self.load_error.as_deref()
     }
+    /// What the last export did (path written or error), once it finished.
+    pub fn export_status(&self) -> Option<&str> {
+        self.export_status.as_deref()
+    }
+    pub fn is_exporting(&self) -> bool {
+        self.export.is_some()
+    }
+
+    /// Starts writing the current episode with its overlays on a background thread.
+    fn start_export(&mut self, ctx: &egui::Context) {
+        let Some(e) = self.current() else { return };
+        let Some(pred) = &e.prediction else {
+            self.export_status = Some("export needs a model (--model DIR)".into());
+            return;
+        };
+        let overlay = data::overlay(&e.episode, pred, &self.state.rule);
+        let stem = e
+            .file
+            .file_stem()
+            .map_or_else(|| "recording".into(), |s| s.to_string_lossy().into_owned());
+        let path = e
+            .file
+            .with_file_name(format!("{stem}.ep{}.annotated.mcap", e.index));
+        let episode = e.episode.clone();
+        let (tx, rx) = channel();
+        let ctx = ctx.clone();
+        let spawned = std::thread::Builder::new()
+            .name("kubm-export".into())
+            .spawn(move || {
+                let result = crate::recording::write_recording_annotated(
+                    &path,
+                    &[episode],
+                    &[Some(overlay)],
+                    &crate::recording::TopicMap::default(),
+                    &std::collections::BTreeMap::new(),
+                )
+                .map(|()| path)
+                .map_err(|e| e.to_string());
+                let _ = tx.send(result);
+                ctx.request_repaint();
+            });
+        match spawned {
+            Ok(_) => {
+                self.export = Some(rx);
+                self.export_status = None;
+            }
+            Err(e) => self.export_status = Some(format!("cannot start the export thread: {e}")),
+        }
+    }
+
+    fn poll_export(&mut self) {
+        let Some(rx) = &self.export else { return };
+        match rx.try_recv() {
+            Ok(Ok(path)) => {
+                self.export_status = Some(format!("exported {}", path.display()));
+                self.export = None;
+            }
+            Ok(Err(e)) => {
+                self.export_status = Some(format!("export failed: {e}"));
+                self.export = None;
+            }
+            Err(std::sync::mpsc::TryRecvError::Empty) => {}
+            Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                self.export_status = Some("export failed: the export thread stopped".into());
+                self.export = None;
+            }
+        }
+    }
+
     /// Decoded frames held right now.
     pub fn cached_frames(&self) -> usize {
         self.textures.len()
@@ -227,6 +302,10 @@ impl ViewerApp {
 
     /// Applies the queued commands.
     pub fn apply_commands(&mut self) {
+        self.apply_commands_in(None);
+    }
+
+    fn apply_commands_in(&mut self, ctx: Option<&egui::Context>) {
         let commands = std::mem::take(&mut self.commands);
         let n_eps = self.session.as_ref().map_or(0, |s| s.episodes.len());
         for c in commands {
@@ -255,6 +334,10 @@ impl ViewerApp {
                     *v = !*v;
                 }
                 Command::SetJoint(j) => self.state.joint = j,
+                Command::ExportMcap => match ctx {
+                    Some(ctx) => self.start_export(ctx),
+                    None => self.start_export(&egui::Context::default()),
+                },
             }
         }
     }
@@ -301,8 +384,9 @@ impl ViewerApp {
         if space {
             self.push(Command::TogglePlay);
         }
+        self.poll_export();
         panels::show(self, ui);
-        self.apply_commands();
+        self.apply_commands_in(Some(&ctx));
         self.advance_playback(&ctx);
     }
 }

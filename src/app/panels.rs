@@ -71,6 +71,21 @@ fn status_bar(app: &mut ViewerApp, ui: &mut egui::Ui) {
             }
         }
     });
+    ui.horizontal(|ui| {
+        if ui
+            .add_enabled(!app.is_exporting(), egui::Button::new("export MCAP"))
+            .on_hover_text("the current episode with predicted points, residuals and the monitor, next to its recording")
+            .clicked()
+        {
+            app.push(Command::ExportMcap);
+        }
+        if app.is_exporting() {
+            ui.spinner();
+        }
+        if let Some(s) = app.export_status() {
+            ui.label(s);
+        }
+    });
     if let Some(s) = app.session()
         && !s.warnings.is_empty()
     {

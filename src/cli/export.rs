@@ -10,7 +10,7 @@ use clap::Args;
 
 use kubm::app::data::{load_view_model, predict};
 use kubm::monitor::MonitorConfig;
-use kubm::recording::{self, Overlay, TopicMap};
+use kubm::recording::{self, TopicMap};
 
 #[derive(Args)]
 pub struct ExportArgs {
@@ -63,22 +63,7 @@ pub fn export(a: ExportArgs, quiet: bool) -> Result<()> {
         .map_err(anyhow::Error::msg)
         .with_context(|| format!("{} episode {}", a.data.display(), a.episode))?;
     let fired = kubm::monitor::triggers(&pred.trace.errors, &monitor.rule);
-    let tracks = ep.tracks.as_ref();
-    let overlay = Overlay {
-        predicted_px: pred.points_px.clone(),
-        monitor: pred
-            .trace
-            .errors
-            .iter()
-            .enumerate()
-            .map(|(t, &e)| {
-                let visible =
-                    tracks.map_or(0, |tr| tr.visible_at(t).iter().filter(|&&v| v).count());
-                (e, visible as u32, fired.contains(&t))
-            })
-            .collect(),
-        threshold: monitor.rule.threshold,
-    };
+    let overlay = kubm::app::data::overlay(&ep, &pred, &monitor.rule);
     if a.format != "mcap" {
         return export_frames(&a, &ep, &pred, &fired, monitor.rule.threshold, quiet);
     }
