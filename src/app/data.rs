@@ -6,7 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::eval::tune::{ErrorTrace, recorded_trace};
+use crate::eval::tune::{ErrorTrace, perturbation_step, replay_recorded};
 use crate::model::{ModelMeta, load_model};
 use crate::monitor::MonitorConfig;
 use crate::monitor::{TriggerRule, triggers};
@@ -78,11 +78,21 @@ pub fn predict(
     monitor: &MonitorConfig,
     ep: &Episode,
 ) -> Result<EpisodePrediction, String> {
-    let xi0 =
-        crate::plan::initial_state(&model.meta, &model.planner, ep).map_err(|e| e.to_string())?;
-    let plan = model.planner.plan(&xi0, ep.len());
+    // Checks joints, points, feature and goal against the model before planning.
+    crate::plan::initial_state(&model.meta, &model.planner, ep).map_err(|e| e.to_string())?;
+    let replay = replay_recorded(&model.planner, monitor, ep).map_err(|e| e.to_string())?;
+    let trace = ErrorTrace {
+        errors: replay.errors(),
+        event_step: perturbation_step(ep),
+    };
+    // The monitor's first plan is the episode's open-loop plan.
+    let plan = replay
+        .plans
+        .into_iter()
+        .next()
+        .map(|p| p.plan)
+        .ok_or_else(|| "the monitor made no plan".to_string())?;
     let points_px = model.planner.plan_points(&plan).unwrap_or_default();
-    let trace = recorded_trace(&model.planner, monitor, ep).map_err(|e| e.to_string())?;
     Ok(EpisodePrediction {
         plan,
         points_px,

@@ -169,7 +169,7 @@ impl ViewerApp {
     }
 
     /// Starts writing the current episode with its overlays on a background thread.
-    fn start_export(&mut self, ctx: &egui::Context) {
+    fn start_export(&mut self, ctx: Option<&egui::Context>) {
         let Some(e) = self.current() else { return };
         let Some(pred) = &e.prediction else {
             self.export_status = Some("export needs a model (--model DIR)".into());
@@ -185,7 +185,7 @@ impl ViewerApp {
             .with_file_name(format!("{stem}.ep{}.annotated.mcap", e.index));
         let episode = e.episode.clone();
         let (tx, rx) = channel();
-        let ctx = ctx.clone();
+        let ctx = ctx.cloned();
         let spawned = std::thread::Builder::new()
             .name("kubm-export".into())
             .spawn(move || {
@@ -199,7 +199,9 @@ impl ViewerApp {
                 .map(|()| path)
                 .map_err(|e| e.to_string());
                 let _ = tx.send(result);
-                ctx.request_repaint();
+                if let Some(ctx) = ctx {
+                    ctx.request_repaint();
+                }
             });
         match spawned {
             Ok(_) => {
@@ -334,10 +336,7 @@ impl ViewerApp {
                     *v = !*v;
                 }
                 Command::SetJoint(j) => self.state.joint = j,
-                Command::ExportMcap => match ctx {
-                    Some(ctx) => self.start_export(ctx),
-                    None => self.start_export(&egui::Context::default()),
-                },
+                Command::ExportMcap => self.start_export(ctx),
             }
         }
     }

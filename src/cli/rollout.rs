@@ -181,7 +181,7 @@ fn log_rollout(
         "monitor/error",
         &rerun::SeriesLines::new().with_colors([rerun::Color::from_rgb(90, 140, 255)]),
     )?;
-    let dt = 0.05;
+    let dt = kubm::sim::DT_SECS;
     for (t, s) in steps.iter().enumerate().take(n_steps) {
         rec.set_time_sequence("step", t as i64);
         rec.set_duration_secs("time", t as f64 * dt);

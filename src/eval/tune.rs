@@ -11,7 +11,9 @@
 
 use serde::Serialize;
 
-use crate::monitor::{Monitor, MonitorConfig, MonitorInput, PlanSource, TriggerRule, triggers};
+use crate::monitor::{
+    Monitor, MonitorConfig, MonitorInput, MonitorTrace, PlanSource, TriggerRule, triggers,
+};
 use crate::recording::{Episode, EventKind};
 
 use super::closed_loop::DETECTION_WINDOW;
@@ -39,13 +41,14 @@ pub struct SweepPoint {
     pub mean_delay_steps: Option<f64>,
 }
 
-/// The error trace of a recorded episode: plan once from its first frame and
-/// compare every frame with the plan (the plan is never replaced).
-pub fn recorded_trace<S: PlanSource + ?Sized>(
+/// The monitor run over a recorded episode: plan once from its first frame and
+/// compare every frame with the plan (the plan is never replaced). The trace's
+/// first plan is the episode's open-loop plan.
+pub fn replay_recorded<S: PlanSource + ?Sized>(
     source: &S,
     config: &MonitorConfig,
     ep: &Episode,
-) -> Result<ErrorTrace, crate::monitor::MonitorError> {
+) -> Result<MonitorTrace, crate::monitor::MonitorError> {
     let tracks = ep.tracks.as_ref().ok_or_else(|| {
         crate::monitor::MonitorError::Input("episode has no tracked points".into())
     })?;
@@ -70,9 +73,14 @@ pub fn recorded_trace<S: PlanSource + ?Sized>(
         };
         m.step(&input)?;
     }
-    let errors = monitor.map(|m| m.into_trace().errors()).unwrap_or_default();
-    let event_step = ep
-        .meta
+    monitor
+        .map(Monitor::into_trace)
+        .ok_or_else(|| crate::monitor::MonitorError::Input("episode has no steps".into()))
+}
+
+/// The step of an episode's first object or goal move, if any.
+pub fn perturbation_step(ep: &Episode) -> Option<usize> {
+    ep.meta
         .events
         .iter()
         .find(|e| {
@@ -81,8 +89,19 @@ pub fn recorded_trace<S: PlanSource + ?Sized>(
                 EventKind::ObjectMoved { .. } | EventKind::GoalMoved { .. }
             )
         })
-        .map(|e| e.step);
-    Ok(ErrorTrace { errors, event_step })
+        .map(|e| e.step)
+}
+
+/// The error trace of a recorded episode (see [`replay_recorded`]).
+pub fn recorded_trace<S: PlanSource + ?Sized>(
+    source: &S,
+    config: &MonitorConfig,
+    ep: &Episode,
+) -> Result<ErrorTrace, crate::monitor::MonitorError> {
+    Ok(ErrorTrace {
+        errors: replay_recorded(source, config, ep)?.errors(),
+        event_step: perturbation_step(ep),
+    })
 }
 
 /// `n` thresholds at evenly spaced quantiles (5 % to 99.5 %) of every error
