@@ -1,7 +1,7 @@
 //! The viewer's CPU cost per frame, driven headless by `egui_kittest` (the egui
 //! pass and the tessellation of what it painted; no GPU): a
-//! 640 x 640 camera frame with 256 tracked and 256 predicted points (plus
-//! residual lines) and the three plots, over a session of 100 loaded episodes;
+//! 640 x 640 camera frame with 256 tracked, 256 predicted and 256 replanned
+//! points (plus residual lines) and the three plots, over a session of 100 loaded episodes;
 //! and the threshold recompute over those 100 episodes (current episode's
 //! triggers and the all-episode summary), which runs on every slider move.
 
@@ -10,6 +10,7 @@ use egui_kittest::Harness;
 use kubm::app::data::{EpisodePrediction, Session, ViewEpisode};
 use kubm::app::{Command, UiState, ViewerApp};
 use kubm::eval::tune::ErrorTrace;
+use kubm::monitor::{MonitorConfig, MonitorTrace, PlanRecord, Replan, ReplanReason};
 use kubm::plan::Plan;
 use kubm::sim::{self, SimConfig, tasks::TaskKind};
 
@@ -44,16 +45,54 @@ fn session() -> Session {
             actions: episode.a.data.iter().map(|&v| v as f32 + 0.01).collect(),
             features: Vec::new(),
         };
+        // A replan at step 20: from then on a second plan's points show too.
+        let replanned_px = points_px
+            .iter()
+            .enumerate()
+            .map(|(t, pts)| (t >= 20).then(|| pts.iter().map(|p| [p[0] - 5.0, p[1]]).collect()))
+            .collect();
+        let monitor = MonitorTrace {
+            config: MonitorConfig::default(),
+            steps: Vec::new(),
+            replans: vec![Replan {
+                step: 20,
+                reason: ReplanReason::Monitor,
+                error: Some(12.0),
+                threshold: 8.0,
+                old_plan: 0,
+                new_plan: 1,
+                splice_index: 2,
+            }],
+            plans: vec![
+                PlanRecord {
+                    id: 0,
+                    step: 0,
+                    splice_index: 0,
+                    plan: plan.clone(),
+                },
+                PlanRecord {
+                    id: 1,
+                    step: 20,
+                    splice_index: 2,
+                    plan: plan.clone(),
+                },
+            ],
+            commands: episode.a.data.clone(),
+            d_q: episode.d_q(),
+        };
         episodes.push(ViewEpisode {
             file: "bench.mcap".into(),
             index: i,
             prediction: Some(EpisodePrediction {
                 plan,
                 points_px,
+                replanned_px,
                 trace: ErrorTrace {
                     errors,
                     event_step: (i % 2 == 1).then_some(15),
                 },
+                monitor,
+                closed_loop: true,
             }),
             episode,
         });

@@ -3,13 +3,18 @@
 # OpenGL): the picture in README.
 #
 #   scripts/screenshot.sh MODEL_DIR [RECORDING] [OUT_PNG]
+#   scripts/screenshot.sh demo [OUT_PNG]     # the window `kubm demo` opens
 # Needs the Debian packages xvfb, libgl1-mesa-dri and imagemagick.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/kubm/target}"
 model="$1"
-recording="${2:-recordings/relocate_sample.mcap}"
-out="${3:-docs/viewer.png}"
+if [ "$model" = demo ]; then
+  out="${2:-docs/demo.png}"
+else
+  recording="${2:-recordings/relocate_sample.mcap}"
+  out="${3:-docs/viewer.png}"
+fi
 kubm="${KUBM:-$CARGO_TARGET_DIR/release/kubm}"
 [ -n "${KUBM:-}" ] || cargo build --release --locked
 mkdir -p "$(dirname "$out")"
@@ -18,7 +23,11 @@ Xvfb "$display" -screen 0 1280x800x24 >/dev/null 2>&1 &
 xvfb=$!
 trap 'kill "$view" "$xvfb" 2>/dev/null || true' EXIT
 sleep 1
-DISPLAY="$display" "$kubm" view "$recording" --model "$model" --episode 1 --frame "${FRAME:-60}" &
+if [ "$model" = demo ]; then
+  DISPLAY="$display" "$kubm" demo --out "$(mktemp -d)" &
+else
+  DISPLAY="$display" "$kubm" view "$recording" --model "$model" --episode 1 --frame "${FRAME:-60}" &
+fi
 view=$!
 sleep "${WAIT_SECS:-8}"
 DISPLAY="$display" import -window root "$out.tmp.png"

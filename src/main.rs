@@ -26,6 +26,12 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The whole story in one command: train on simulated demonstrations (cached), run a perturbed
+    /// closed-loop episode with replanning, write MCAP/MP4/.rrd, open the viewer.
+    #[command(
+        after_help = "Examples:\n  cargo run --release -- demo\n  kubm demo --task relocate --seed 1003 --threshold 12\n  kubm demo --no-window --out /tmp/demo"
+    )]
+    Demo(cli::demo::DemoArgs),
     /// Built-in planar dexterous tasks: generate demonstrations.
     #[command(subcommand)]
     Sim(SimCommand),
@@ -91,15 +97,18 @@ enum Command {
                       xvfb-run kubm view demo/open.mcap --model models/open/kubm"
     )]
     View(ViewArgs),
-    /// Write an episode with the model's overlays (predicted points, residuals, monitor) for Foxglove.
+    /// Write an episode with the model's overlays (predicted points, residuals, monitor): MCAP, .rrd, PNG, MP4.
     #[command(
-        after_help = "Examples:\n  kubm export --format mcap --model models/relocate/kubm --data relocate.mcap --episode 45 --out annotated.mcap"
+        after_help = "Examples:\n  kubm export --format mcap --model models/relocate/kubm --data relocate.mcap --episode 45 --out annotated.mcap\n  \
+                      kubm export --format rrd --replan --model models/relocate/kubm --data relocate.mcap --episode 45 --out episode.rrd\n  \
+                      kubm export --format mp4 --model models/relocate/kubm --data relocate.mcap --episode 45 --out episode.mp4"
     )]
     Export(cli::export::ExportArgs),
-    /// Run one closed-loop episode with the monitor and replanning and send it to Rerun.
+    /// Run one closed-loop episode with the monitor and replanning (or replay a recorded one) and send it to Rerun.
     #[command(
         after_help = "Examples:\n  kubm rollout --model models/relocate/kubm --seed 3 --scenario perturb --save-rrd rollout.rrd\n  \
-                      kubm rollout --model models/open/kubm --scenario blackout --rerun"
+                      kubm rollout --model models/open/kubm --scenario blackout --rerun\n  \
+                      kubm rollout --model models/relocate/kubm --data relocate.mcap --episode 45 --save-rrd replay.rrd"
     )]
     Rollout(cli::rollout::RolloutArgs),
 }
@@ -332,6 +341,7 @@ fn main() -> ExitCode {
         Command::Tune(a) => cli::tune_cmd(a, quiet),
         Command::Export(a) => cli::export::export(a, quiet),
         Command::Rollout(a) => cli::rollout::rollout(a, quiet),
+        Command::Demo(a) => cli::demo::demo(a, quiet),
         Command::View(a) => {
             kubm::app::run(a.files, a.model, a.episode, a.frame).map_err(anyhow::Error::msg)
         }
@@ -593,7 +603,7 @@ fn import_tracks(a: ImportArgs, quiet: bool) -> Result<()> {
 }
 
 fn train_cmd(a: TrainArgs, quiet: bool) -> Result<()> {
-    use kubm::model::{self, FeatureSource, ModelMeta, TrainConfig, TrainEvent};
+    use kubm::model::{FeatureSource, TrainConfig};
     let mut cfg = match &a.config {
         Some(p) => TrainConfig::load(p)?,
         None => TrainConfig::default(),
@@ -625,6 +635,24 @@ fn train_cmd(a: TrainArgs, quiet: bool) -> Result<()> {
     for f in &a.data {
         episodes.extend(recording::read_recording(f, &read_cfg)?.episodes);
     }
+    let summary = train_and_save(&episodes, &a.data, &cfg, &a.out, quiet)?;
+    if !quiet {
+        println!("{summary}");
+    }
+    Ok(())
+}
+
+/// Trains the flow autoencoder and K-UBM on the train-split `episodes` (the
+/// test split validates), with a progress bar, and writes the model folder.
+/// Returns a one-line summary.
+fn train_and_save(
+    episodes: &[recording::Episode],
+    data: &[PathBuf],
+    cfg: &kubm::model::TrainConfig,
+    out: &Path,
+    quiet: bool,
+) -> Result<String> {
+    use kubm::model::{self, FeatureSource, ModelMeta, TrainEvent};
     let train: Vec<&recording::Episode> = episodes
         .iter()
         .filter(|e| e.meta.split == recording::Split::Train)
@@ -636,8 +664,7 @@ fn train_cmd(a: TrainArgs, quiet: bool) -> Result<()> {
     if train.is_empty() {
         bail!(
             "no train-split episodes in {}",
-            a.data
-                .iter()
+            data.iter()
                 .map(|p| p.display().to_string())
                 .collect::<Vec<_>>()
                 .join(", ")
@@ -655,7 +682,7 @@ fn train_cmd(a: TrainArgs, quiet: bool) -> Result<()> {
         "flow autoencoder",
     );
     let started = std::time::Instant::now();
-    let outcome = model::train(&train, &val, &cfg, |ev| match ev {
+    let outcome = model::train(&train, &val, cfg, |ev| match ev {
         TrainEvent::FlowAe(e) => {
             pb.set_message(format!("flow autoencoder: mse {:.3e}", e.loss));
             pb.inc(1);
@@ -693,27 +720,27 @@ fn train_cmd(a: TrainArgs, quiet: bool) -> Result<()> {
         joint_names: first.meta.joints.iter().map(|j| j.name.clone()).collect(),
         task: first.meta.task.clone(),
         dt_secs: first.meta.dt_secs,
-        trained_on: a.data.iter().map(|p| p.display().to_string()).collect(),
+        trained_on: data.iter().map(|p| p.display().to_string()).collect(),
         command: std::env::args().collect::<Vec<_>>().join(" "),
         epochs_done: outcome.log.len(),
         final_train_loss: last.map(|e| e.train_loss),
         final_val_loss: last.and_then(|e| e.val_loss),
     };
-    model::save_model(&a.out, &outcome, &meta)?;
+    model::save_model(out, &outcome, &meta)?;
     if let Some((epoch, loss)) = outcome.diverged {
         bail!(
             "training diverged at epoch {epoch} (loss {loss}); kept the weights of the last good epoch ({}) in {}",
             outcome.log.len(),
-            a.out.display()
+            out.display()
         );
     }
-    if !quiet {
+    {
         let ae = outcome
             .flow_log
             .last()
             .map(|e| format!("flow autoencoder mse {:.3e}, ", e.loss))
             .unwrap_or_default();
-        println!(
+        Ok(format!(
             "trained on {} demos ({} validation) in {:.1} s: {ae}K-UBM loss {:.4}{}, spectral radius {:.4}; wrote {}",
             train.len(),
             val.len(),
@@ -723,10 +750,9 @@ fn train_cmd(a: TrainArgs, quiet: bool) -> Result<()> {
                 .map(|v| format!(" (val {v:.4})"))
                 .unwrap_or_default(),
             last.map_or(f64::NAN, |e| e.spectral_radius),
-            a.out.display()
-        );
+            out.display()
+        ))
     }
-    Ok(())
 }
 
 /// Parses `FILE:INDEX`.

@@ -304,6 +304,16 @@ fn png_and_mp4_exports_burn_the_overlays_in() {
         &s(&mp4),
     ]);
     assert!(msg.contains("100 frames at 20 fps"), "{msg}");
+    let st = probe_video(&mp4);
+    assert_eq!(
+        (st["width"].as_u64(), st["height"].as_u64()),
+        (Some(160), Some(240))
+    );
+}
+
+/// The first video stream of `mp4` as ffprobe reports it; checks it is
+/// H.264 with 100 frames.
+fn probe_video(mp4: &Path) -> serde_json::Value {
     let probe = Command::new("ffprobe")
         .args(["-v", "error", "-count_frames", "-select_streams", "v:0"])
         .args([
@@ -320,13 +330,32 @@ fn png_and_mp4_exports_burn_the_overlays_in() {
         String::from_utf8_lossy(&probe.stderr)
     );
     let v: serde_json::Value = serde_json::from_slice(&probe.stdout).unwrap();
-    let st = &v["streams"][0];
+    let st = v["streams"][0].clone();
     assert_eq!(st["codec_name"], "h264", "{v}");
-    assert_eq!(
-        (st["width"].as_u64(), st["height"].as_u64()),
-        (Some(160), Some(240))
-    );
     assert_eq!(st["nb_read_frames"], "100");
+    st
+}
+
+/// Runs the `rerun` CLI; returns stdout and stderr.
+fn rerun(args: &[&str]) -> String {
+    let out = Command::new("rerun")
+        .args(args)
+        .output()
+        .expect("the rerun CLI runs (pip install rerun-sdk==0.36.3; ./check.sh installs it)");
+    assert!(
+        out.status.success(),
+        "rerun {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr)
+}
+
+/// Checks an .rrd with `rerun rrd verify` and returns `rerun rrd print`.
+fn verified_rrd(rrd: &Path) -> String {
+    let rrd = rrd.to_str().unwrap();
+    let verify = rerun(&["rrd", "verify", rrd]);
+    assert!(verify.contains("verified without error"), "{verify}");
+    rerun(&["rrd", "print", rrd])
 }
 
 #[test]
@@ -353,21 +382,7 @@ fn rollout_rrd_verifies_with_the_rerun_cli() {
         &s(&rrd),
     ]);
     assert!(msg.contains("relocate / perturb seed 3"), "{msg}");
-    let rerun = |args: &[&str]| {
-        let out = Command::new("rerun")
-            .args(args)
-            .output()
-            .expect("the rerun CLI runs (pip install rerun-sdk==0.36.3; ./check.sh installs it)");
-        assert!(
-            out.status.success(),
-            "rerun {args:?}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr)
-    };
-    let verify = rerun(&["rrd", "verify", &s(&rrd)]);
-    assert!(verify.contains("verified without error"), "{verify}");
-    let printed = rerun(&["rrd", "print", &s(&rrd)]);
+    let printed = verified_rrd(&rrd);
     for entity in [
         "/camera/image",
         "/camera/tracked",
@@ -383,4 +398,135 @@ fn rollout_rrd_verifies_with_the_rerun_cli() {
     }
     // A blueprint store travels with the recording.
     assert!(printed.contains("Blueprint"), "no blueprint");
+}
+
+#[test]
+fn recorded_episodes_go_to_rerun_with_the_replans() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let sample = common::sample_recording();
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    // A threshold this low makes the monitor replan over the recording.
+    let replay = dir.path().join("replay.rrd");
+    let msg = common::ok(&[
+        "rollout",
+        "--model",
+        &s(&model),
+        "--data",
+        &s(&sample),
+        "--episode",
+        "1",
+        "--threshold",
+        "0.5",
+        "--save-rrd",
+        &s(&replay),
+    ]);
+    assert!(msg.contains("episode 1 (replayed)"), "{msg}");
+    let replans: usize = msg
+        .split(" replans")
+        .next()
+        .and_then(|m| m.rsplit('(').next())
+        .and_then(|n| n.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no replan count in {msg}"));
+    assert!(replans > 0, "{msg}");
+    let printed = verified_rrd(&replay);
+    for entity in [
+        "/camera/image",
+        "/camera/tracked",
+        "/camera/replanned",
+        "/joints/base_x/executed",
+    ] {
+        assert!(printed.contains(entity), "{entity} missing");
+    }
+    // The export writes the same kind of file; without --replan, one plan only.
+    let exported = dir.path().join("export.rrd");
+    let msg = common::ok(&[
+        "export",
+        "--format",
+        "rrd",
+        "--model",
+        &s(&model),
+        "--data",
+        &s(&sample),
+        "--episode",
+        "1",
+        "--threshold",
+        "0.5",
+        "--out",
+        &s(&exported),
+    ]);
+    assert!(msg.contains("100 steps, 0 replans"), "{msg}");
+    let printed = verified_rrd(&exported);
+    assert!(printed.contains("/camera/predicted"));
+    assert!(!printed.contains("/camera/replanned"));
+    // Bad input names the file.
+    let err = common::fails(&[
+        "rollout",
+        "--model",
+        &s(&model),
+        "--data",
+        &s(&sample),
+        "--episode",
+        "7",
+        "--save-rrd",
+        &s(&replay),
+    ]);
+    assert!(
+        err.contains("episode 7 does not exist (the file has 2)"),
+        "{err}"
+    );
+}
+
+#[test]
+fn demo_without_a_display_writes_mcap_mp4_and_rrd_and_caches_the_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let cache = dir.path().join("cache");
+    let run = || {
+        let o = Command::new(env!("CARGO_BIN_EXE_kubm"))
+            .args(["demo", "--demos", "4", "--epochs", "2", "--cache"])
+            .arg(&cache)
+            .arg("--out")
+            .arg(&out)
+            .env_remove("DISPLAY")
+            .env_remove("WAYLAND_DISPLAY")
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        (
+            String::from_utf8(o.stdout).unwrap(),
+            String::from_utf8(o.stderr).unwrap(),
+        )
+    };
+    let (stdout, stderr) = run();
+    assert!(
+        stderr.contains("generated 4 open demonstrations"),
+        "{stderr}"
+    );
+    assert!(stderr.contains("open / perturb seed 1000"), "{stderr}");
+    assert!(
+        stdout.contains("no display (DISPLAY is not set)"),
+        "{stdout}"
+    );
+    for name in ["rollout.mcap", "rollout.rrd", "rollout.mp4"] {
+        assert!(
+            stdout.contains(&format!("{}", out.join(name).display())),
+            "{name}: {stdout}"
+        );
+    }
+    // The run reads back as one 100-step closed-loop episode with its overlays.
+    let rec = read_recording(&out.join("rollout.mcap"), &ReadConfig::default()).unwrap();
+    assert_eq!(rec.episodes.len(), 1);
+    assert_eq!(rec.episodes[0].len(), 100);
+    assert_eq!(
+        rec.episodes[0].meta.events.len(),
+        1,
+        "the perturbation is recorded"
+    );
+    let printed = verified_rrd(&out.join("rollout.rrd"));
+    assert!(printed.contains("/camera/predicted"));
+    probe_video(&out.join("rollout.mp4"));
+    // A second run uses the cached model.
+    let (_, stderr) = run();
+    assert!(stderr.contains("using the cached model"), "{stderr}");
 }

@@ -6,9 +6,9 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::eval::tune::{ErrorTrace, perturbation_step, replay_recorded};
+use crate::eval::tune::{ErrorTrace, perturbation_step, replay_monitor, replay_recorded};
 use crate::model::{ModelMeta, load_model};
-use crate::monitor::MonitorConfig;
+use crate::monitor::{MonitorConfig, MonitorTrace};
 use crate::monitor::{TriggerRule, triggers};
 use crate::plan::{Plan, Planner};
 use crate::recording::{Episode, Overlay, ReadConfig, read_recording};
@@ -24,10 +24,70 @@ pub struct ViewModel {
 
 /// The model's view of one episode.
 pub struct EpisodePrediction {
+    /// The first plan (from the first frame).
     pub plan: Plan,
-    /// Predicted points per step (pixels); empty without a flow decoder.
+    /// The first plan's predicted points per step (pixels); empty without a
+    /// flow decoder.
     pub points_px: Vec<Vec<[f32; 2]>>,
+    /// After a replan, the points of the plan followed at each step (`None`
+    /// while the first plan is followed).
+    pub replanned_px: Vec<Option<Vec<[f32; 2]>>>,
     pub trace: ErrorTrace,
+    /// Everything the monitor did: every step, plan and replan.
+    pub monitor: MonitorTrace,
+    /// The episode was run by this model in closed loop (its commands are the
+    /// model's); otherwise it is a recording the monitor was replayed over.
+    pub closed_loop: bool,
+}
+
+impl EpisodePrediction {
+    /// The view of a monitor trace over `ep`: the first plan's points, and
+    /// after each replan the followed plan's points.
+    pub fn from_trace(
+        planner: &Planner,
+        monitor: MonitorTrace,
+        ep: &Episode,
+        closed_loop: bool,
+    ) -> Result<Self, String> {
+        let plan = monitor
+            .plans
+            .first()
+            .map(|p| p.plan.clone())
+            .ok_or_else(|| "the monitor made no plan".to_string())?;
+        let points_px = planner.plan_points(&plan).unwrap_or_default();
+        let replanned_px = monitor
+            .steps
+            .iter()
+            .map(|s| {
+                if s.plan_id == 0 {
+                    return None;
+                }
+                let p = monitor.plans.iter().find(|p| p.id == s.plan_id)?;
+                let i = s.plan_index.min(p.plan.horizon.checked_sub(1)?);
+                planner.decode_points(p.plan.feature(i))
+            })
+            .collect();
+        let trace = ErrorTrace {
+            errors: monitor.errors(),
+            event_step: perturbation_step(ep),
+        };
+        Ok(Self {
+            plan,
+            points_px,
+            replanned_px,
+            trace,
+            monitor,
+            closed_loop,
+        })
+    }
+
+    /// The points of the plan the monitor compared with the tracker at step `t`.
+    pub fn monitored_px(&self, t: usize) -> Option<&[[f32; 2]]> {
+        match self.replanned_px.get(t) {
+            Some(Some(p)) => Some(p),
+            _ => self.points_px.get(t).map(Vec::as_slice),
+        }
+    }
 }
 
 /// One episode with everything derived from it.
@@ -72,32 +132,34 @@ pub fn load_view_model(dir: &Path) -> Result<ViewModel, String> {
     })
 }
 
-/// The model's plan, predicted points and error trace for one episode.
+/// The model's plan, predicted points and error trace for one episode
+/// (the monitor replayed with the plan never replaced).
 pub fn predict(
     model: &ViewModel,
     monitor: &MonitorConfig,
     ep: &Episode,
 ) -> Result<EpisodePrediction, String> {
+    predict_with(model, monitor, ep, false)
+}
+
+/// As [`predict`]; with `replan`, the monitor replans on its triggers as it
+/// would live, and the prediction holds every plan it made (the recorded
+/// commands stay what was executed).
+pub fn predict_with(
+    model: &ViewModel,
+    monitor: &MonitorConfig,
+    ep: &Episode,
+    replan: bool,
+) -> Result<EpisodePrediction, String> {
     // Checks joints, points, feature and goal against the model before planning.
     crate::plan::initial_state(&model.meta, &model.planner, ep).map_err(|e| e.to_string())?;
-    let replay = replay_recorded(&model.planner, monitor, ep).map_err(|e| e.to_string())?;
-    let trace = ErrorTrace {
-        errors: replay.errors(),
-        event_step: perturbation_step(ep),
-    };
-    // The monitor's first plan is the episode's open-loop plan.
-    let plan = replay
-        .plans
-        .into_iter()
-        .next()
-        .map(|p| p.plan)
-        .ok_or_else(|| "the monitor made no plan".to_string())?;
-    let points_px = model.planner.plan_points(&plan).unwrap_or_default();
-    Ok(EpisodePrediction {
-        plan,
-        points_px,
-        trace,
-    })
+    let trace = if replan {
+        replay_monitor(&model.planner, monitor, ep)
+    } else {
+        replay_recorded(&model.planner, monitor, ep)
+    }
+    .map_err(|e| e.to_string())?;
+    EpisodePrediction::from_trace(&model.planner, trace, ep, false)
 }
 
 /// Reads recordings and a model, computing every episode's prediction.
@@ -140,12 +202,13 @@ pub fn load_session(
 }
 
 /// The overlay an annotated recording carries for `ep` at `rule`: predicted
-/// points, and per step the monitor error, visible count and whether it fired.
+/// (and replanned) points, and per step the monitor error, visible count and whether it fired.
 pub fn overlay(ep: &Episode, pred: &EpisodePrediction, rule: &TriggerRule) -> Overlay {
     let fired = triggers(&pred.trace.errors, rule);
     let tracks = ep.tracks.as_ref();
     Overlay {
         predicted_px: pred.points_px.clone(),
+        replanned_px: pred.replanned_px.clone(),
         monitor: pred
             .trace
             .errors

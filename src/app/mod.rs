@@ -36,7 +36,19 @@ pub enum Command {
     SetJoint(usize),
     /// Write the current episode with the model's overlays as MCAP next to its recording.
     ExportMcap,
+    /// Magnify the frame view by `factor`, keeping image point `about_px` in place.
+    Zoom {
+        factor: f32,
+        about_px: [f32; 2],
+    },
+    /// Move the frame view by a screen offset, in image pixels.
+    Pan([f32; 2]),
+    /// Fit the frame to the panel again.
+    ResetView,
 }
+
+/// Frame view magnification limits.
+pub const ZOOM_RANGE: (f32, f32) = (1.0, 16.0);
 
 /// Trigger figures over every loaded episode at the current rule.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -337,7 +349,55 @@ impl ViewerApp {
                 }
                 Command::SetJoint(j) => self.state.joint = j,
                 Command::ExportMcap => self.start_export(ctx),
+                Command::Zoom { factor, about_px } if factor.is_finite() && factor > 0.0 => {
+                    let center = self.view_center();
+                    let zoom = (self.state.zoom * factor).clamp(ZOOM_RANGE.0, ZOOM_RANGE.1);
+                    let f = zoom / self.state.zoom;
+                    self.state.zoom = zoom;
+                    // The image point under the pointer stays where it is.
+                    self.state.view_center_px = Some([
+                        about_px[0] - (about_px[0] - center[0]) / f,
+                        about_px[1] - (about_px[1] - center[1]) / f,
+                    ]);
+                    self.clamp_view();
+                }
+                Command::Zoom { .. } => {}
+                Command::Pan(d) if d[0].is_finite() && d[1].is_finite() => {
+                    let c = self.view_center();
+                    self.state.view_center_px = Some([c[0] - d[0], c[1] - d[1]]);
+                    self.clamp_view();
+                }
+                Command::Pan(_) => {}
+                Command::ResetView => {
+                    self.state.zoom = 1.0;
+                    self.state.view_center_px = None;
+                }
             }
+        }
+    }
+
+    /// Size of the current episode's camera image, pixels.
+    pub fn image_size_px(&self) -> [f32; 2] {
+        self.current()
+            .and_then(|e| e.episode.meta.camera.as_ref())
+            .map_or([640.0, 480.0], |c| [c.width_px as f32, c.height_px as f32])
+    }
+
+    /// The image point at the centre of the frame view.
+    pub fn view_center(&self) -> [f32; 2] {
+        let [w, h] = self.image_size_px();
+        self.state.view_center_px.unwrap_or([w / 2.0, h / 2.0])
+    }
+
+    /// Keeps the view centre on the image.
+    fn clamp_view(&mut self) {
+        let [w, h] = self.image_size_px();
+        if let Some(c) = &mut self.state.view_center_px {
+            c[0] = c[0].clamp(0.0, w);
+            c[1] = c[1].clamp(0.0, h);
+        }
+        if self.state.zoom <= 1.0 {
+            self.state.view_center_px = None;
         }
     }
 
@@ -431,41 +491,63 @@ fn compute_summary(session: &Session, rule: &crate::monitor::TriggerRule) -> Opt
     })
 }
 
-/// Opens the viewer window. Fails with a clear message when there is no display.
-pub fn run(
-    files: Vec<PathBuf>,
-    model: Option<PathBuf>,
-    episode: Option<usize>,
-    frame: Option<usize>,
-) -> Result<(), String> {
+fn check_display() -> Result<(), String> {
     let has_display =
         std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
-    if !has_display {
-        return Err(
+    if has_display {
+        Ok(())
+    } else {
+        Err(
             "no display (DISPLAY is not set): run under X11 or Xvfb (xvfb-run kubm view ...)"
                 .into(),
-        );
+        )
     }
+}
+
+fn open_window(
+    make: impl FnOnce(&egui::Context, Option<UiState>) -> ViewerApp + 'static,
+) -> Result<(), String> {
+    check_display()?;
     let options = eframe::NativeOptions {
         viewport: egui::ViewportBuilder::default()
             .with_title("kubm view")
-            .with_inner_size([1280.0, 800.0]),
+            .with_inner_size([1280.0, 800.0])
+            .with_drag_and_drop(true),
         ..Default::default()
     };
     eframe::run_native(
         "kubm view",
         options,
         Box::new(move |cc| {
-            let mut state = cc
+            let stored = cc
                 .storage
-                .and_then(|s| eframe::get_value::<UiState>(s, eframe::APP_KEY))
-                .unwrap_or_default();
-            if let Some(e) = episode {
-                state.episode = e;
-            }
-            state.frame = frame.unwrap_or(0);
-            Ok(Box::new(ViewerApp::new(&cc.egui_ctx, state, files, model)))
+                .and_then(|s| eframe::get_value::<UiState>(s, eframe::APP_KEY));
+            Ok(Box::new(make(&cc.egui_ctx, stored)))
         }),
     )
     .map_err(|e| format!("cannot open the viewer window: {e}"))
+}
+
+/// Opens the viewer window on recordings (loaded in the background). Fails
+/// with a clear message when there is no display.
+pub fn run(
+    files: Vec<PathBuf>,
+    model: Option<PathBuf>,
+    episode: Option<usize>,
+    frame: Option<usize>,
+) -> Result<(), String> {
+    open_window(move |ctx, stored| {
+        let mut state = stored.unwrap_or_default();
+        if let Some(e) = episode {
+            state.episode = e;
+        }
+        state.frame = frame.unwrap_or(0);
+        ViewerApp::new(ctx, state, files, model)
+    })
+}
+
+/// Opens the viewer window on a session built elsewhere (e.g. a closed-loop
+/// run), starting from `state`.
+pub fn run_session(session: Session, state: UiState) -> Result<(), String> {
+    open_window(move |_, _| ViewerApp::with_session(state, Some(session)))
 }

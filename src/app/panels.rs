@@ -2,8 +2,9 @@
 //! [`Command`]s; none changes the state directly.
 //!
 //! Colours in the frame view: tracked visible points green, tracked hidden
-//! points as grey rings, predicted points orange, residuals (predicted to
-//! tracked) red lines.
+//! points as grey rings, the first plan's predicted points orange, after a
+//! replan the followed plan's points magenta, residuals (from the plan the
+//! monitor compares with to the tracked points) red lines.
 
 use egui::{Color32, Pos2, Stroke, Vec2};
 use egui_plot::{HLine, Line, Plot, PlotPoints, Points, VLine};
@@ -15,6 +16,8 @@ pub const TRACKED: Color32 = Color32::from_rgb(60, 200, 90);
 pub const HIDDEN: Color32 = Color32::from_rgb(150, 150, 150);
 pub const PREDICTED: Color32 = Color32::from_rgb(255, 150, 30);
 pub const RESIDUAL: Color32 = Color32::from_rgb(230, 60, 60);
+pub const REPLANNED: Color32 = Color32::from_rgb(220, 70, 220);
+pub const EVENT: Color32 = Color32::from_rgb(150, 80, 200);
 
 pub fn show(app: &mut ViewerApp, ui: &mut egui::Ui) {
     egui::Panel::top("status").show(ui, |ui| status_bar(app, ui));
@@ -133,6 +136,12 @@ fn episode_browser(app: &mut ViewerApp, ui: &mut egui::Ui) {
             "predicted points",
             PREDICTED,
         ),
+        (
+            Layer::Replanned,
+            layers.replanned,
+            "replanned points",
+            REPLANNED,
+        ),
         (Layer::Residuals, layers.residuals, "residuals", RESIDUAL),
     ] {
         let mut v = on;
@@ -173,7 +182,56 @@ fn timeline(app: &mut ViewerApp, ui: &mut egui::Ui) {
         if !trig.is_empty() {
             ui.label(format!("triggers at {trig:?}"));
         }
+        let replans = app.current_replans();
+        if !replans.is_empty() {
+            ui.colored_label(REPLANNED, format!("replanned at {replans:?}"));
+        }
     });
+    event_bar(app, ui, n);
+}
+
+/// A bar under the timeline with the current frame, the perturbation, the
+/// trigger steps at the current rule and the run's replans; click or drag
+/// on it to scrub.
+fn event_bar(app: &mut ViewerApp, ui: &mut egui::Ui, n: usize) {
+    let (rect, resp) = ui.allocate_exact_size(
+        Vec2::new(ui.available_width(), 16.0),
+        egui::Sense::click_and_drag(),
+    );
+    let painter = ui.painter_at(rect);
+    painter.rect_filled(rect, 2.0, Color32::from_gray(40));
+    let last = n.saturating_sub(1).max(1) as f32;
+    let x = |t: usize| rect.left() + t as f32 / last * rect.width();
+    let tick = |t: usize, color: Color32, h: f32| {
+        let top = rect.bottom() - rect.height() * h;
+        painter.line_segment(
+            [Pos2::new(x(t), top), Pos2::new(x(t), rect.bottom())],
+            Stroke::new(2.0, color),
+        );
+    };
+    if let Some(ev) = app
+        .current()
+        .and_then(|e| e.prediction.as_ref())
+        .and_then(|p| p.trace.event_step)
+    {
+        tick(ev, EVENT, 1.0);
+    }
+    for t in app.current_triggers() {
+        tick(t, RESIDUAL, 0.6);
+    }
+    for t in app.current_replans() {
+        tick(t, REPLANNED, 1.0);
+    }
+    tick(app.state.frame, Color32::WHITE, 1.0);
+    if (resp.clicked() || resp.dragged())
+        && let Some(p) = resp.interact_pointer_pos()
+    {
+        let t = ((p.x - rect.left()) / rect.width() * last).round().max(0.0) as usize;
+        app.push(Command::SetFrame(t));
+    }
+    resp.on_hover_text(
+        "white: frame; purple: perturbation; red: triggers at this threshold; magenta: replans of the run",
+    );
 }
 
 fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
@@ -216,10 +274,10 @@ fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
                                 .color(RESIDUAL),
                         );
                         if let Some(ev) = pred.trace.event_step {
-                            p.vline(
-                                VLine::new("perturbation", ev as f64)
-                                    .color(Color32::from_rgb(150, 80, 200)),
-                            );
+                            p.vline(VLine::new("perturbation", ev as f64).color(EVENT));
+                        }
+                        for r in &pred.monitor.replans {
+                            p.vline(VLine::new("replans", r.step as f64).color(REPLANNED));
                         }
                     }
                     p.hline(HLine::new("threshold", threshold).color(PREDICTED));
@@ -244,13 +302,18 @@ fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
             let j = app.state.joint.min(names.len().saturating_sub(1));
             ui.horizontal(|ui| {
                 let mut pick = j;
-                egui::ComboBox::from_label("plan (orange) vs demonstration (green)")
-                    .selected_text(names.get(j).map_or("", String::as_str))
-                    .show_ui(ui, |ui| {
-                        for (k, n) in names.iter().enumerate() {
-                            ui.selectable_value(&mut pick, k, n);
-                        }
-                    });
+                let executed = ep.prediction.as_ref().is_some_and(|p| p.closed_loop);
+                egui::ComboBox::from_label(if executed {
+                    "plan (orange), replans (magenta) vs executed (green)"
+                } else {
+                    "plan (orange), replans (magenta) vs demonstration (green)"
+                })
+                .selected_text(names.get(j).map_or("", String::as_str))
+                .show_ui(ui, |ui| {
+                    for (k, n) in names.iter().enumerate() {
+                        ui.selectable_value(&mut pick, k, n);
+                    }
+                });
                 if pick != j {
                     joint_pick = Some(pick);
                 }
@@ -262,12 +325,31 @@ fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
                     let demo: Vec<[f64; 2]> = (0..ep.episode.len())
                         .map(|t| [t as f64, ep.episode.a.row(t)[j]])
                         .collect();
-                    p.line(Line::new("demonstration", PlotPoints::from(demo)).color(TRACKED));
+                    let executed = ep.prediction.as_ref().is_some_and(|p| p.closed_loop);
+                    let name = if executed {
+                        "executed"
+                    } else {
+                        "demonstration"
+                    };
+                    p.line(Line::new(name, PlotPoints::from(demo)).color(TRACKED));
                     if let Some(pred) = &ep.prediction {
                         let plan: Vec<[f64; 2]> = (0..pred.plan.horizon)
-                            .map(|t| [t as f64, f64::from(pred.plan.action(t)[j])])
+                            .filter_map(|t| {
+                                Some([t as f64, f64::from(*pred.plan.action(t).get(j)?)])
+                            })
                             .collect();
                         p.line(Line::new("plan", PlotPoints::from(plan)).color(PREDICTED));
+                        // Each later plan from the step it was made at, entered at its splice index.
+                        for r in pred.monitor.plans.iter().skip(1) {
+                            let pts: Vec<[f64; 2]> = (r.splice_index..r.plan.horizon)
+                                .filter_map(|i| {
+                                    let t = r.step + i - r.splice_index;
+                                    Some([t as f64, f64::from(*r.plan.action(i).get(j)?)])
+                                })
+                                .take_while(|pt| pt[0] < ep.episode.len() as f64)
+                                .collect();
+                            p.line(Line::new("replans", PlotPoints::from(pts)).color(REPLANNED));
+                        }
                     }
                     p.vline(VLine::new("frame", frame).color(HIDDEN));
                 });
@@ -310,89 +392,145 @@ fn app_model_eigs(_ep: &super::ViewEpisode, app: &ViewerApp) -> Option<Vec<[f64;
     Some(m.eigenvalues.iter().map(|&(re, im)| [re, im]).collect())
 }
 
+/// What the frame view draws at one step.
+struct FramePoints {
+    tracked: Option<(Vec<[f32; 2]>, Vec<bool>)>,
+    predicted: Option<Vec<[f32; 2]>>,
+    replanned: Option<Vec<[f32; 2]>>,
+}
+
 fn frame_view(app: &mut ViewerApp, ui: &mut egui::Ui) {
     let ctx = ui.ctx().clone();
     let t = app.state.frame;
     let layers = app.state.layers;
     let key = (app.state.episode, t);
-    let (tex, size_px, points) = {
+    let (tex, pts) = {
         let Some(ep) = app
             .current_episode_index()
             .and_then(|i| app.session.as_ref()?.episodes.get(i))
         else {
             ui.centered_and_justified(|ui| {
-                ui.label("open a recording: kubm view FILE.mcap [--model DIR]")
+                ui.label(
+                    "open a recording: kubm view FILE.mcap [--model DIR], drop .mcap files or a model folder here, or use the open bar above",
+                )
             });
             return;
         };
-        let cam = ep
-            .episode
-            .meta
-            .camera
-            .as_ref()
-            .map_or((640.0, 480.0), |c| (c.width_px as f32, c.height_px as f32));
-        let tracked = ep
-            .episode
-            .tracks
-            .as_ref()
-            .map(|tr| (tr.points_at(t).to_vec(), tr.visible_at(t).to_vec()));
-        let predicted = ep
-            .prediction
-            .as_ref()
-            .and_then(|p| p.points_px.get(t).cloned());
-        let tex = app.textures.get(&ctx, ep, key);
-        (tex, cam, (tracked, predicted))
+        let pts = FramePoints {
+            tracked: ep
+                .episode
+                .tracks
+                .as_ref()
+                .filter(|tr| t < tr.steps())
+                .map(|tr| (tr.points_at(t).to_vec(), tr.visible_at(t).to_vec())),
+            predicted: ep
+                .prediction
+                .as_ref()
+                .and_then(|p| p.points_px.get(t).cloned()),
+            replanned: ep
+                .prediction
+                .as_ref()
+                .and_then(|p| p.replanned_px.get(t).cloned().flatten()),
+        };
+        (app.textures.get(&ctx, ep, key), pts)
     };
-    let avail = ui.available_size();
-    let scale = (avail.x / size_px.0).min(avail.y / size_px.1).max(0.1);
-    let (rect, _) = ui.allocate_exact_size(
-        Vec2::new(size_px.0 * scale, size_px.1 * scale),
-        egui::Sense::hover(),
-    );
+    let [w_px, h_px] = app.image_size_px();
+    let (rect, resp) = ui.allocate_exact_size(ui.available_size(), egui::Sense::click_and_drag());
+    // Image pixels to screen: the view centre sits at the panel centre.
+    let fit = (rect.width() / w_px).min(rect.height() / h_px).max(0.01);
+    let scale = fit * app.state.zoom;
+    let center = app.view_center();
+    let to_screen =
+        |p: [f32; 2]| rect.center() + Vec2::new(p[0] - center[0], p[1] - center[1]) * scale;
+    let to_image = |s: Pos2| {
+        let d = (s - rect.center()) / scale;
+        [center[0] + d.x, center[1] + d.y]
+    };
+    if resp.hovered() {
+        let (scroll, pointer) = ctx.input(|i| (i.smooth_scroll_delta.y, i.pointer.hover_pos()));
+        if scroll != 0.0
+            && let Some(p) = pointer
+        {
+            app.push(Command::Zoom {
+                factor: (scroll / 200.0).exp(),
+                about_px: to_image(p),
+            });
+        }
+    }
+    if resp.dragged() {
+        let d = resp.drag_delta() / scale;
+        app.push(Command::Pan([d.x, d.y]));
+    }
+    if resp.double_clicked() {
+        app.push(Command::ResetView);
+    }
     let painter = ui.painter_at(rect);
+    let img_rect = egui::Rect::from_two_pos(to_screen([0.0, 0.0]), to_screen([w_px, h_px]));
     match &tex {
         Some(tex) => {
             painter.image(
                 tex.id(),
-                rect,
+                img_rect,
                 egui::Rect::from_min_max(Pos2::ZERO, Pos2::new(1.0, 1.0)),
                 Color32::WHITE,
             );
         }
         None => {
-            painter.rect_filled(rect, 0.0, Color32::from_gray(30));
+            painter.rect_filled(img_rect, 0.0, Color32::from_gray(30));
         }
     }
-    let to_screen = |p: [f32; 2]| rect.min + Vec2::new(p[0] * scale, p[1] * scale);
-    let (tracked, predicted) = points;
-    if let (Some((pts, vis)), Some(pred)) = (&tracked, &predicted)
+    // Dots grow a little with the zoom so they stay readable.
+    let r = 2.0 * app.state.zoom.sqrt();
+    let monitored = pts.replanned.as_ref().or(pts.predicted.as_ref());
+    if let (Some((tracked, vis)), Some(pred)) = (&pts.tracked, monitored)
         && layers.residuals
     {
-        for ((p, o), v) in pred.iter().zip(pts).zip(vis) {
+        for ((p, o), v) in pred.iter().zip(tracked).zip(vis) {
             if *v {
                 painter.line_segment([to_screen(*p), to_screen(*o)], Stroke::new(1.0, RESIDUAL));
             }
         }
     }
-    if let Some((pts, vis)) = &tracked {
-        for (p, v) in pts.iter().zip(vis) {
+    if let Some((tracked, vis)) = &pts.tracked {
+        for (p, v) in tracked.iter().zip(vis) {
             if *v && layers.tracked {
-                painter.circle_filled(to_screen(*p), 2.0, TRACKED);
+                painter.circle_filled(to_screen(*p), r, TRACKED);
             } else if !*v && layers.hidden {
-                painter.circle_stroke(to_screen(*p), 2.5, Stroke::new(1.0, HIDDEN));
+                painter.circle_stroke(to_screen(*p), r + 0.5, Stroke::new(1.0, HIDDEN));
             }
         }
     }
-    if let Some(pred) = &predicted
-        && layers.predicted
-    {
-        for p in pred {
-            painter.circle_filled(to_screen(*p), 2.0, PREDICTED);
+    for (points, on, color) in [
+        (&pts.predicted, layers.predicted, PREDICTED),
+        (&pts.replanned, layers.replanned, REPLANNED),
+    ] {
+        if let Some(points) = points
+            && on
+        {
+            for p in points {
+                painter.circle_filled(to_screen(*p), r, color);
+            }
         }
+    }
+    if app.state.zoom > 1.0 {
+        painter.text(
+            rect.left_top() + Vec2::new(6.0, 6.0),
+            egui::Align2::LEFT_TOP,
+            format!("zoom {:.1}x (double-click to fit)", app.state.zoom),
+            egui::FontId::proportional(12.0),
+            Color32::WHITE,
+        );
     }
 }
 
 impl ViewerApp {
+    /// Steps at which the current episode's run replanned.
+    pub fn current_replans(&self) -> Vec<usize> {
+        self.current()
+            .and_then(|e| e.prediction.as_ref())
+            .map(|p| p.monitor.replans.iter().map(|r| r.step).collect())
+            .unwrap_or_default()
+    }
     fn current_frames(&self) -> usize {
         self.current().map_or(0, |e| e.episode.len())
     }

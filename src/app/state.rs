@@ -14,8 +14,10 @@ pub struct Layers {
     pub tracked: bool,
     /// Tracked points the tracker marks hidden (grey rings).
     pub hidden: bool,
-    /// Points the plan predicts (orange dots).
+    /// Points the first plan predicts (orange dots).
     pub predicted: bool,
+    /// After a replan, the points of the plan followed now (magenta dots).
+    pub replanned: bool,
     /// A line from each predicted point to its tracked point (red).
     pub residuals: bool,
 }
@@ -26,6 +28,7 @@ impl Default for Layers {
             tracked: true,
             hidden: true,
             predicted: true,
+            replanned: true,
             residuals: true,
         }
     }
@@ -37,6 +40,7 @@ pub enum Layer {
     Tracked,
     Hidden,
     Predicted,
+    Replanned,
     Residuals,
 }
 
@@ -46,6 +50,7 @@ impl Layers {
             Layer::Tracked => &mut self.tracked,
             Layer::Hidden => &mut self.hidden,
             Layer::Predicted => &mut self.predicted,
+            Layer::Replanned => &mut self.replanned,
             Layer::Residuals => &mut self.residuals,
         }
     }
@@ -65,6 +70,11 @@ pub struct UiState {
     pub speed: f32,
     /// Joint shown in the joint plot.
     pub joint: usize,
+    /// Frame view magnification (1: the frame fits the panel).
+    pub zoom: f32,
+    /// Image point (pixels) at the centre of the frame view; `None`: the
+    /// image centre.
+    pub view_center_px: Option<[f32; 2]>,
 }
 
 impl Default for UiState {
@@ -77,6 +87,8 @@ impl Default for UiState {
             playing: false,
             speed: 1.0,
             joint: 0,
+            zoom: 1.0,
+            view_center_px: None,
         }
     }
 }

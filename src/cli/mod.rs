@@ -1,10 +1,33 @@
 //! The closed-loop commands of the command line: `train-reactive`, `eval`
 //! (closed-loop runs in the simulator, with a Markdown/CSV/PNG report) and
-//! `tune` (threshold sweeps). Kept apart from `main.rs` so each file stays
-//! about one thing.
+//! `tune` (threshold sweeps); exports, rollouts and the demo in their own
+//! modules. Kept apart from `main.rs` so each file stays about one thing.
 
+pub mod demo;
 pub mod export;
+pub mod rerun_log;
 pub mod rollout;
+
+/// Episode `index` of a recording, or an error naming the file and how many
+/// episodes it has.
+pub fn read_episode_with(
+    path: &Path,
+    index: usize,
+    cfg: &recording::ReadConfig,
+) -> Result<recording::Episode> {
+    let rec = recording::read_recording(path, cfg)?;
+    let count = rec.episodes.len();
+    rec.episodes.into_iter().nth(index).with_context(|| {
+        format!(
+            "{}: episode {index} does not exist (the file has {count})",
+            path.display()
+        )
+    })
+}
+
+pub fn read_episode(path: &Path, index: usize) -> Result<recording::Episode> {
+    read_episode_with(path, index, &recording::ReadConfig::default())
+}
 
 use std::path::{Path, PathBuf};
 

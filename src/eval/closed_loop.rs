@@ -14,9 +14,10 @@ use serde::{Deserialize, Serialize};
 use crate::model::reactive::ReactivePolicy;
 use crate::monitor::{Monitor, MonitorConfig, MonitorInput, MonitorTrace, PlanSource};
 use crate::plan::Planner;
+use crate::recording::Episode;
 use crate::sim::tasks::TaskKind;
 use crate::sim::world::{D_Q, JOINT_NAMES};
-use crate::sim::{Env, ExpertPolicy, Observation, Perturbation, SimConfig};
+use crate::sim::{Env, ExpertPolicy, Observation, Perturbation, Recorder, SimConfig};
 
 use super::open_loop::{is_arm_joint, rms_jerk};
 
@@ -110,6 +111,10 @@ pub trait Policy {
     fn take_trace(&mut self) -> Option<MonitorTrace> {
         None
     }
+    /// The monitor trace so far, for monitored policies.
+    fn trace(&self) -> Option<&MonitorTrace> {
+        None
+    }
     /// Forget the last episode.
     fn reset(&mut self);
 }
@@ -191,6 +196,9 @@ impl<S: PlanSource + ?Sized> Policy for MonitoredRunner<'_, S> {
     }
     fn take_trace(&mut self) -> Option<MonitorTrace> {
         self.monitor.take().map(Monitor::into_trace)
+    }
+    fn trace(&self) -> Option<&MonitorTrace> {
+        self.monitor.as_ref().map(Monitor::trace)
     }
     fn reset(&mut self) {
         self.monitor = None;
@@ -331,16 +339,7 @@ pub fn run_episodes(
             let started = Instant::now();
             let cmd = policy.act(&env, &obs)?;
             policy_secs += started.elapsed().as_secs_f64();
-            if cmd.len() != D_Q || cmd.iter().any(|v| !v.is_finite()) {
-                return Err(ClosedLoopError::Policy {
-                    policy: policy.name(),
-                    reason: format!(
-                        "episode {index} step {}: command of {} values (finite, {D_Q} expected)",
-                        obs.step,
-                        cmd.len()
-                    ),
-                });
-            }
+            check_command(&policy.name(), index, obs.step, &cmd)?;
             commands.extend_from_slice(&cmd);
             env.act(&cmd);
         }
@@ -359,6 +358,60 @@ pub fn run_episodes(
         progress(index + 1);
     }
     Ok(out)
+}
+
+/// A closed-loop episode kept whole: the episode as a recording holds it (its
+/// commands are the policy's) and, for monitored policies, the monitor trace.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedRun {
+    pub episode: Episode,
+    pub trace: Option<MonitorTrace>,
+}
+
+/// Runs `policy` on episode `index` of `cfg` and records everything (frames
+/// too when `cfg.render`). `on_step` is called after every step with the
+/// recorder, the environment and the trace so far, e.g. to show the run live.
+pub fn record_run(
+    policy: &mut dyn Policy,
+    cfg: &SimConfig,
+    index: usize,
+    mut on_step: impl FnMut(&Recorder, &Env, Option<&MonitorTrace>),
+) -> Result<RecordedRun, ClosedLoopError> {
+    cfg.validate()?;
+    policy.reset();
+    let mut env = Env::new(cfg, index);
+    let mut rec = Recorder::new(cfg, index);
+    while !env.done() {
+        let obs = env.observe();
+        rec.observe(&env, &obs)?;
+        let cmd = policy.act(&env, &obs)?;
+        check_command(&policy.name(), index, obs.step, &cmd)?;
+        rec.command(&cmd);
+        env.act(&cmd);
+        on_step(&rec, &env, policy.trace());
+    }
+    Ok(RecordedRun {
+        episode: rec.finish(&env),
+        trace: policy.take_trace(),
+    })
+}
+
+fn check_command(
+    policy: &str,
+    index: usize,
+    step: usize,
+    cmd: &[f64],
+) -> Result<(), ClosedLoopError> {
+    if cmd.len() != D_Q || cmd.iter().any(|v| !v.is_finite()) {
+        return Err(ClosedLoopError::Policy {
+            policy: policy.into(),
+            reason: format!(
+                "episode {index} step {step}: command of {} values (finite, {D_Q} expected)",
+                cmd.len()
+            ),
+        });
+    }
+    Ok(())
 }
 
 /// Figures of one policy on one task and scenario.

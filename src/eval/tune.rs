@@ -49,13 +49,25 @@ pub fn replay_recorded<S: PlanSource + ?Sized>(
     config: &MonitorConfig,
     ep: &Episode,
 ) -> Result<MonitorTrace, crate::monitor::MonitorError> {
+    let mut cfg = config.clone();
+    cfg.replan = false;
+    cfg.replan_on_goal_change = false;
+    replay_monitor(source, &cfg, ep)
+}
+
+/// The monitor run over a recorded episode with `config` as given: with
+/// replanning on, it shows what the monitor would have replanned to (the
+/// recording's own commands are what was executed). Plans cover the episode.
+pub fn replay_monitor<S: PlanSource + ?Sized>(
+    source: &S,
+    config: &MonitorConfig,
+    ep: &Episode,
+) -> Result<MonitorTrace, crate::monitor::MonitorError> {
     let tracks = ep.tracks.as_ref().ok_or_else(|| {
         crate::monitor::MonitorError::Input("episode has no tracked points".into())
     })?;
     let goal: Vec<f64> = ep.meta.goal.clone().unwrap_or_default();
     let mut cfg = config.clone();
-    cfg.replan = false;
-    cfg.replan_on_goal_change = false;
     cfg.horizon = ep.len();
     let mut monitor: Option<Monitor<S>> = None;
     for t in 0..ep.len() {

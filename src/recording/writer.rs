@@ -59,8 +59,11 @@ fn add<W: Write + Seek>(
 /// points) in the annotations, the monitor's state per step on its own topic.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Overlay {
-    /// Predicted points per step (pixels).
+    /// Predicted points of the first plan per step (pixels).
     pub predicted_px: Vec<Vec<[f32; 2]>>,
+    /// After a replan, the points of the plan followed at each step (`None`
+    /// while the first plan is followed); residual lines then start here.
+    pub replanned_px: Vec<Option<Vec<[f32; 2]>>>,
     /// The monitor per step: error (`None`: nothing to compare), visible
     /// points, whether the trigger rule fired.
     pub monitor: Vec<(Option<f64>, u32, bool)>,
@@ -74,6 +77,12 @@ const PREDICTED_COLOR: Color = Color {
     r: 1.0,
     g: 0.59,
     b: 0.12,
+    a: 1.0,
+};
+const REPLANNED_COLOR: Color = Color {
+    r: 0.86,
+    g: 0.27,
+    b: 0.86,
     a: 1.0,
 };
 const RESIDUAL_COLOR: Color = Color {
@@ -409,8 +418,27 @@ fn write_to<W: Write + Seek>(
                         fill_color: PREDICTED_COLOR,
                         thickness: 2.0,
                     });
+                    let replanned = overlay
+                        .and_then(|o| o.replanned_px.get(t))
+                        .and_then(Option::as_ref);
+                    if let Some(re) = replanned {
+                        ann.points.push(PointsAnnotation {
+                            stamp_ns: stamp,
+                            kind: PointsAnnotation::POINTS,
+                            points_px: re
+                                .iter()
+                                .map(|p| [f64::from(p[0]), f64::from(p[1])])
+                                .collect(),
+                            outline_color: REPLANNED_COLOR,
+                            outline_colors: Vec::new(),
+                            fill_color: REPLANNED_COLOR,
+                            thickness: 2.0,
+                        });
+                    }
+                    // Residuals from the plan the monitor compares with.
+                    let monitored = replanned.unwrap_or(pred);
                     let mut lines = Vec::new();
-                    for ((p, o), &v) in pred.iter().zip(pts).zip(vis) {
+                    for ((p, o), &v) in monitored.iter().zip(pts).zip(vis) {
                         if v {
                             lines.push([f64::from(p[0]), f64::from(p[1])]);
                             lines.push([f64::from(o[0]), f64::from(o[1])]);

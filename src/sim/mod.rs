@@ -238,73 +238,155 @@ fn moved_goal(task: TaskKind, world: &World, rng: &mut Rng) -> Option<Vec<f64>> 
     }
 }
 
-/// Runs one episode with the scripted expert and records it.
-pub fn generate_episode(cfg: &SimConfig, index: usize) -> Result<Episode, SimError> {
-    let mut env = Env::new(cfg, index);
-    let mut expert = ExpertPolicy::new(cfg.task);
-    let start = cfg.episode_start_ns(index);
-    let dt_ns = (DT_SECS * 1e9).round() as u64;
-    let mut stamps = Vec::with_capacity(cfg.steps);
-    let mut q = Series::new(D_Q);
-    let mut a = Series::new(D_Q);
-    let mut frames = Vec::with_capacity(if cfg.render { cfg.steps } else { 0 });
-    let mut tracks = Tracks {
-        n_points: cfg.n_points,
-        points_px: Vec::new(),
-        visible: Vec::new(),
-    };
-    while !env.done() {
-        let t = env.step_index();
-        let obs = env.observe();
-        stamps.push(start + t as u64 * dt_ns);
-        q.push(&obs.q);
-        tracks.points_px.extend_from_slice(&obs.points_px);
-        tracks.visible.extend_from_slice(&obs.visible);
-        if cfg.render {
+/// Records an episode as it runs: the measured joints, commands, tracks and
+/// (when the configuration renders) camera frames of every step. Generation
+/// with the expert and closed-loop runs of learned policies share it, so both
+/// write the same kind of episode.
+pub struct Recorder {
+    index: usize,
+    render: bool,
+    split: Split,
+    seed: u64,
+    start_ns: u64,
+    dt_ns: u64,
+    stamps_ns: Vec<u64>,
+    q: Series,
+    a: Series,
+    frames: Vec<Frame>,
+    tracks: Tracks,
+}
+
+impl Recorder {
+    /// A recorder for episode `index` of `cfg` (its split and start time).
+    pub fn new(cfg: &SimConfig, index: usize) -> Self {
+        let split = if index >= cfg.episodes - cfg.test_episodes().min(cfg.episodes) {
+            Split::Test
+        } else {
+            Split::Train
+        };
+        Self {
+            index,
+            render: cfg.render,
+            split,
+            seed: cfg.seed,
+            start_ns: cfg.episode_start_ns(index),
+            dt_ns: (DT_SECS * 1e9).round() as u64,
+            stamps_ns: Vec::with_capacity(cfg.steps),
+            q: Series::new(D_Q),
+            a: Series::new(D_Q),
+            frames: Vec::with_capacity(if cfg.render { cfg.steps } else { 0 }),
+            tracks: Tracks {
+                n_points: cfg.n_points,
+                points_px: Vec::new(),
+                visible: Vec::new(),
+            },
+        }
+    }
+
+    /// Records what was observed at this step (and the frame, when rendering).
+    pub fn observe(&mut self, env: &Env, obs: &Observation) -> Result<(), SimError> {
+        let t = obs.step;
+        self.stamps_ns.push(self.start_ns + t as u64 * self.dt_ns);
+        self.q.push(&obs.q);
+        self.tracks.points_px.extend_from_slice(&obs.points_px);
+        self.tracks.visible.extend_from_slice(&obs.visible);
+        if self.render {
             let rgb = env.render(obs.blackout);
             let cam = env.camera();
             let png = camera::encode_png(&rgb, cam.width_px, cam.height_px).map_err(|e| {
                 SimError::Encode {
-                    episode: index,
+                    episode: self.index,
                     step: t,
                     reason: e.to_string(),
                 }
             })?;
-            frames.push(Frame {
+            self.frames.push(Frame {
                 format: ImageFormat::Png,
                 data: png,
             });
         }
-        let cmd = expert.act(&env, &obs);
-        a.push(&cmd);
-        env.act(&cmd);
+        Ok(())
     }
 
-    let split = if index >= cfg.episodes - cfg.test_episodes().min(cfg.episodes) {
-        Split::Test
-    } else {
-        Split::Train
-    };
-    Ok(Episode {
-        meta: EpisodeMeta {
-            task: cfg.task.name().into(),
+    /// Records the command given at this step.
+    pub fn command(&mut self, cmd: &[f64]) {
+        self.a.push(cmd);
+    }
+
+    /// Steps recorded with their command.
+    pub fn len(&self) -> usize {
+        self.a.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The episode so far (every step that has its command), e.g. to show a run
+    /// while it is going.
+    pub fn snapshot(&self, env: &Env) -> Episode {
+        let n = self.len();
+        let n_pts = self.tracks.n_points;
+        Episode {
+            meta: self.meta(env),
+            stamps_ns: self.stamps_ns[..n].to_vec(),
+            q: Series {
+                dim: D_Q,
+                data: self.q.data[..n * D_Q].to_vec(),
+            },
+            a: self.a.clone(),
+            frames: self.frames[..n.min(self.frames.len())].to_vec(),
+            tracks: Some(Tracks {
+                n_points: n_pts,
+                points_px: self.tracks.points_px[..n * n_pts].to_vec(),
+                visible: self.tracks.visible[..n * n_pts].to_vec(),
+            }),
+            features: None,
+        }
+    }
+
+    fn meta(&self, env: &Env) -> EpisodeMeta {
+        EpisodeMeta {
+            task: env.task().name().into(),
             robot: ROBOT_NAME.into(),
             joints: joint_specs(),
             dt_secs: DT_SECS,
             camera: Some(env.camera().clone()),
             goal: env.instance().goal.clone(),
-            split,
-            seed: cfg.seed,
+            split: self.split,
+            seed: self.seed,
             success: env.success(),
             events: env.events().to_vec(),
-        },
-        stamps_ns: stamps,
-        q,
-        a,
-        frames,
-        tracks: Some(tracks),
-        features: None,
-    })
+        }
+    }
+
+    /// The whole episode, once `env` is done.
+    pub fn finish(self, env: &Env) -> Episode {
+        Episode {
+            meta: self.meta(env),
+            stamps_ns: self.stamps_ns,
+            q: self.q,
+            a: self.a,
+            frames: self.frames,
+            tracks: Some(self.tracks),
+            features: None,
+        }
+    }
+}
+
+/// Runs one episode with the scripted expert and records it.
+pub fn generate_episode(cfg: &SimConfig, index: usize) -> Result<Episode, SimError> {
+    let mut env = Env::new(cfg, index);
+    let mut expert = ExpertPolicy::new(cfg.task);
+    let mut rec = Recorder::new(cfg, index);
+    while !env.done() {
+        let obs = env.observe();
+        rec.observe(&env, &obs)?;
+        let cmd = expert.act(&env, &obs);
+        rec.command(&cmd);
+        env.act(&cmd);
+    }
+    Ok(rec.finish(&env))
 }
 
 /// Generates every episode of `cfg`, calling `progress` after each one.

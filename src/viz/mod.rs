@@ -10,6 +10,7 @@ pub const TRACKED_RGB: [u8; 3] = [60, 200, 90];
 pub const HIDDEN_RGB: [u8; 3] = [150, 150, 150];
 pub const PREDICTED_RGB: [u8; 3] = [255, 150, 30];
 pub const RESIDUAL_RGB: [u8; 3] = [230, 60, 60];
+pub const REPLANNED_RGB: [u8; 3] = [220, 70, 220];
 const THRESHOLD_RGB: [u8; 3] = [255, 150, 30];
 const ERROR_RGB: [u8; 3] = [90, 140, 255];
 
@@ -28,6 +29,9 @@ pub struct FrameOverlay<'a> {
     pub tracked_px: &'a [[f32; 2]],
     pub visible: &'a [bool],
     pub predicted_px: Option<&'a [[f32; 2]]>,
+    /// After a replan, the points of the plan followed now (magenta); the
+    /// residuals then run from these.
+    pub replanned_px: Option<&'a [[f32; 2]]>,
     /// The monitor error of every step (drawn up to `step`), with the threshold.
     pub errors: Option<(&'a [Option<f64>], f64)>,
     pub step: usize,
@@ -83,7 +87,7 @@ fn draw_points(pix: &mut Pixmap, o: &FrameOverlay<'_>) {
         line_cap: LineCap::Round,
         ..Stroke::default()
     };
-    if let Some(pred) = o.predicted_px {
+    if let Some(pred) = o.replanned_px.or(o.predicted_px) {
         let mut pb = PathBuilder::new();
         for ((p, t), &v) in pred.iter().zip(o.tracked_px).zip(o.visible) {
             if v {
@@ -122,15 +126,20 @@ fn draw_points(pix: &mut Pixmap, o: &FrameOverlay<'_>) {
             }
         }
     }
-    for p in o.predicted_px.unwrap_or(&[]) {
-        if let Some(c) = PathBuilder::from_circle(p[0], p[1], 1.5) {
-            pix.fill_path(
-                &c,
-                &paint(PREDICTED_RGB, 255),
-                tiny_skia::FillRule::Winding,
-                Transform::identity(),
-                None,
-            );
+    for (points, rgb) in [
+        (o.predicted_px, PREDICTED_RGB),
+        (o.replanned_px, REPLANNED_RGB),
+    ] {
+        for p in points.unwrap_or(&[]) {
+            if let Some(c) = PathBuilder::from_circle(p[0], p[1], 1.5) {
+                pix.fill_path(
+                    &c,
+                    &paint(rgb, 255),
+                    tiny_skia::FillRule::Winding,
+                    Transform::identity(),
+                    None,
+                );
+            }
         }
     }
 }

@@ -1,0 +1,197 @@
+//! One episode and the monitor's trace over it, logged with the Rerun SDK:
+//! the camera frame, tracked, predicted and replanned points, the monitor
+//! error with its threshold, perturbation and replan events, and per joint the
+//! plan against the executed command and the measured joint, on `step` and
+//! `time` timelines, with a blueprint that lays it out. `kubm rollout` (a run
+//! in the simulator or a replayed recording), `kubm export --format rrd` and
+//! `kubm demo` share it.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+
+use kubm::monitor::MonitorTrace;
+use kubm::plan::Planner;
+use kubm::recording::Episode;
+
+const GREEN: [u8; 4] = [60, 200, 90, 255];
+const GREY: [u8; 4] = [150, 150, 150, 255];
+const ORANGE: [u8; 4] = [255, 150, 30, 255];
+const MAGENTA: [u8; 4] = [220, 70, 220, 255];
+
+/// Where the log goes.
+pub enum Sink<'a> {
+    File(&'a Path),
+    Viewer,
+}
+
+/// Opens a recording stream to a file or a (spawned) viewer.
+pub fn open(sink: &Sink<'_>) -> Result<rerun::RecordingStream> {
+    let builder = rerun::RecordingStreamBuilder::new("kubm_rollout");
+    match sink {
+        Sink::File(path) => builder
+            .save(path)
+            .with_context(|| format!("{}: cannot create the .rrd file", path.display())),
+        Sink::Viewer => builder
+            .spawn()
+            .context("cannot start or reach a Rerun viewer (pip install rerun-sdk==0.36.3)"),
+    }
+}
+
+/// Logs `ep` with `trace` to `sink` and flushes.
+pub fn write(sink: &Sink<'_>, planner: &Planner, ep: &Episode, trace: &MonitorTrace) -> Result<()> {
+    let rec = open(sink)?;
+    log_episode(&rec, planner, ep, trace)?;
+    rec.flush_blocking()
+        .map_err(|e| anyhow::anyhow!("flushing the Rerun stream: {e}"))
+}
+
+fn points(pts: &[[f32; 2]], colors: impl IntoIterator<Item = [u8; 4]>) -> rerun::Points2D {
+    rerun::Points2D::new(pts.iter().map(|p| (p[0], p[1])))
+        .with_colors(
+            colors
+                .into_iter()
+                .map(|c| rerun::Color::from_unmultiplied_rgba(c[0], c[1], c[2], c[3])),
+        )
+        .with_radii([1.2f32])
+}
+
+/// Logs every step of `ep` with the monitor's view of it.
+pub fn log_episode(
+    rec: &rerun::RecordingStream,
+    planner: &Planner,
+    ep: &Episode,
+    trace: &MonitorTrace,
+) -> Result<()> {
+    use rerun::blueprint::{
+        Blueprint, BlueprintActivation, Horizontal, Spatial2DView, TimeSeriesView, Vertical,
+    };
+    let blueprint = Blueprint::new(Horizontal::new([
+        Spatial2DView::new("camera").with_origin("camera").into(),
+        Vertical::new([
+            TimeSeriesView::new("monitor").with_origin("monitor").into(),
+            TimeSeriesView::new("joints").with_origin("joints").into(),
+        ])
+        .into(),
+    ]));
+    blueprint.send(
+        rec,
+        BlueprintActivation {
+            make_active: true,
+            make_default: true,
+        },
+    )?;
+    rec.log_static(
+        "monitor/threshold",
+        &rerun::SeriesLines::new().with_colors([rerun::Color::from_rgb(255, 150, 30)]),
+    )?;
+    rec.log_static(
+        "monitor/error",
+        &rerun::SeriesLines::new().with_colors([rerun::Color::from_rgb(90, 140, 255)]),
+    )?;
+    let names: Vec<&str> = ep.meta.joints.iter().map(|j| j.name.as_str()).collect();
+    let dt = ep.meta.dt_secs;
+    for t in 0..ep.len() {
+        rec.set_time_sequence("step", t as i64);
+        rec.set_duration_secs("time", t as f64 * dt);
+        if let Some(frame) = ep.frames.get(t) {
+            let media = match frame.format {
+                kubm::recording::ImageFormat::Png => rerun::MediaType::PNG,
+                kubm::recording::ImageFormat::Jpeg => rerun::MediaType::JPEG,
+            };
+            rec.log(
+                "camera/image",
+                &rerun::EncodedImage::new(frame.data.clone()).with_media_type(media),
+            )?;
+        }
+        if let Some(tracks) = &ep.tracks {
+            let colors = tracks
+                .visible_at(t)
+                .iter()
+                .map(|&v| if v { GREEN } else { GREY });
+            rec.log("camera/tracked", &points(tracks.points_at(t), colors))?;
+        }
+        if let Some(ts) = trace.steps.get(t)
+            && let Some(p) = trace.plans.iter().find(|p| p.id == ts.plan_id)
+            && p.plan.horizon > 0
+        {
+            let i = ts.plan_index.min(p.plan.horizon - 1);
+            if let Some(pred) = planner.decode_points(p.plan.feature(i)) {
+                let (entity, color) = if ts.plan_id == 0 {
+                    ("camera/predicted", ORANGE)
+                } else {
+                    ("camera/replanned", MAGENTA)
+                };
+                rec.log(
+                    entity,
+                    &points(&pred, std::iter::repeat_n(color, pred.len())),
+                )?;
+                if ts.plan_id > 0 {
+                    rec.log("camera/predicted", &rerun::Clear::flat())?;
+                }
+            }
+            for (j, name) in names.iter().enumerate() {
+                if let Some(&v) = p.plan.action(i).get(j) {
+                    rec.log(
+                        format!("joints/{name}/plan"),
+                        &rerun::Scalars::single(f64::from(v)),
+                    )?;
+                }
+            }
+        }
+        if let Some(ts) = trace.steps.get(t) {
+            if let Some(e) = ts.error {
+                rec.log("monitor/error", &rerun::Scalars::single(e))?;
+            }
+            rec.log(
+                "monitor/threshold",
+                &rerun::Scalars::single(trace.config.rule.threshold),
+            )?;
+            rec.log(
+                "monitor/visible_points",
+                &rerun::Scalars::single(ts.visible as f64),
+            )?;
+        }
+        for (j, name) in names.iter().enumerate() {
+            rec.log(
+                format!("joints/{name}/executed"),
+                &rerun::Scalars::single(ep.a.row(t)[j]),
+            )?;
+            rec.log(
+                format!("joints/{name}/measured"),
+                &rerun::Scalars::single(ep.q.row(t)[j]),
+            )?;
+        }
+        for e in ep.meta.events.iter().filter(|e| e.step == t) {
+            rec.log(
+                "events",
+                &rerun::TextLog::new(format!("step {t}: {}", e.kind.name()))
+                    .with_level(rerun::TextLogLevel::WARN),
+            )?;
+        }
+        for r in trace.replans.iter().filter(|r| r.step == t) {
+            rec.log(
+                "events",
+                &rerun::TextLog::new(format!(
+                    "step {t}: replan ({:?}, error {}, threshold {:.2}) plan {} -> {}, splice index {}",
+                    r.reason,
+                    r.error.map_or_else(|| "-".into(), |e| format!("{e:.2}")),
+                    r.threshold,
+                    r.old_plan,
+                    r.new_plan,
+                    r.splice_index
+                ))
+                .with_level(rerun::TextLogLevel::INFO),
+            )?;
+        }
+    }
+    rec.log(
+        "events",
+        &rerun::TextLog::new(if ep.meta.success {
+            "episode succeeded"
+        } else {
+            "episode failed"
+        }),
+    )?;
+    Ok(())
+}
