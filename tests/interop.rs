@@ -321,7 +321,7 @@ fn probe_video(mp4: &Path) -> serde_json::Value {
             "stream=codec_name,width,height,nb_read_frames",
         ])
         .args(["-of", "json"])
-        .arg(&mp4)
+        .arg(mp4)
         .output()
         .expect("ffprobe runs (Debian package ffmpeg; ./check.sh installs it)");
     assert!(
