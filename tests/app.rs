@@ -189,3 +189,262 @@ fn export_button_writes_an_annotated_recording() {
     assert_eq!(rec.episodes[0].len(), 100);
     h.get_by_label_contains("exported ");
 }
+
+#[test]
+fn runs_a_simulation_from_the_app_and_shows_it_as_it_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let session = load_session(&[sample()], Some(&model), &MonitorConfig::default()).unwrap();
+    let mut state = UiState::default();
+    state.sim.task = "relocate".into();
+    state.sim.steps = 20;
+    state.sim.at = 5;
+    state.sim.realtime = true;
+    // Low enough that the monitor replans during the run.
+    state.rule.threshold = 0.5;
+    let mut h = harness(ViewerApp::with_session(state, Some(session)));
+    h.run();
+    h.get_by_label("run").click();
+    h.step();
+    assert!(h.state().is_simulating());
+    // Paced at 20 Hz, the run takes about 1 s; watch it grow.
+    let mut seen = Vec::new();
+    for _ in 0..400 {
+        h.step();
+        if let Some(e) = h.state().session().unwrap().episodes.get(2) {
+            seen.push(e.episode.len());
+        }
+        if !h.state().is_simulating() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    assert!(!h.state().is_simulating(), "the run did not finish in 4 s");
+    h.run();
+    assert!(
+        seen.iter().any(|&n| n > 0 && n < 20),
+        "no partial episode seen: {seen:?}"
+    );
+    let app = h.state();
+    let session = app.session().unwrap();
+    assert_eq!(
+        session.episodes.len(),
+        3,
+        "the run joins the loaded episodes"
+    );
+    let run = &session.episodes[2];
+    assert_eq!(run.episode.len(), 20);
+    let pred = run.prediction.as_ref().unwrap();
+    assert!(pred.closed_loop);
+    assert!(!pred.monitor.replans.is_empty(), "no replan at 0.5 px");
+    // After the first replan the followed plan's points are there to draw.
+    let first = pred.monitor.replans[0].step;
+    assert!(pred.replanned_px[first + 1].is_some());
+    assert!(pred.replanned_px[..=first].iter().all(Option::is_none));
+    // The run is selected and the view followed it to its last frame.
+    assert_eq!(app.state.episode, 2);
+    assert_eq!(app.state.frame, 19);
+    assert_eq!(
+        app.current_replans(),
+        pred.monitor
+            .replans
+            .iter()
+            .map(|r| r.step)
+            .collect::<Vec<_>>()
+    );
+    let status = app.simulation_status().unwrap().to_string();
+    assert!(status.starts_with("run finished"), "{status}");
+    h.get_by_label_contains("run, ");
+    h.get_by_label_contains("replanned at [");
+}
+
+#[test]
+fn a_run_needs_a_model() {
+    let session = load_session(&[sample()], None, &MonitorConfig::default()).unwrap();
+    let mut h = harness(ViewerApp::with_session(UiState::default(), Some(session)));
+    h.get_by_label("run").click();
+    h.run();
+    assert!(!h.state().is_simulating());
+    h.get_by_label("a run needs a model: open a model folder");
+}
+
+#[derive(Debug)]
+struct Dropped(PathBuf);
+
+impl egui::DroppedFile for Dropped {
+    fn path(&self) -> &std::path::Path {
+        &self.0
+    }
+    fn bytes(&self) -> Result<Vec<u8>, String> {
+        std::fs::read(&self.0).map_err(|e| e.to_string())
+    }
+}
+
+#[test]
+fn opens_from_the_file_dialog_and_by_drag_and_drop() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let copy = dir.path().join("dropped.mcap");
+    std::fs::copy(sample(), &copy).unwrap();
+    let mut h = harness(ViewerApp::with_session(UiState::default(), None));
+    h.get_by_label_contains("drop .mcap files");
+
+    // The dialog: type the recording's path and open it.
+    h.get_by_label("open...").click();
+    h.run();
+    assert!(h.state().file_dialog().is_some());
+    h.get_by_role(egui::accesskit::Role::TextInput)
+        .set_text_value_accesskit(&format!("{}", sample().display()));
+    h.run();
+    h.get_by_label("open path").click();
+    h.step();
+    wait_loaded(&mut h);
+    assert!(
+        h.state().file_dialog().is_none(),
+        "the dialog closes on open"
+    );
+    assert_eq!(h.state().session().unwrap().episodes.len(), 2);
+    assert!(h.state().session().unwrap().model.is_none());
+
+    // Drop a model folder and a second recording on the window.
+    h.input_mut()
+        .dropped_files
+        .push(std::sync::Arc::new(Dropped(model.clone())));
+    h.input_mut()
+        .dropped_files
+        .push(std::sync::Arc::new(Dropped(copy.clone())));
+    h.step();
+    wait_loaded(&mut h);
+    let (files, model_dir) = h.state().opened();
+    assert_eq!(files, [sample(), copy.clone()]);
+    assert_eq!(model_dir, Some(model.as_path()));
+    let session = h.state().session().unwrap();
+    assert_eq!(session.episodes.len(), 4);
+    assert!(session.model.is_some());
+    assert!(session.episodes.iter().all(|e| e.prediction.is_some()));
+
+    // Anything else is refused with its name.
+    h.input_mut()
+        .dropped_files
+        .push(std::sync::Arc::new(Dropped(dir.path().join("train.toml"))));
+    h.step();
+    h.run();
+    let err = h.state().load_error().unwrap().to_string();
+    assert!(err.contains("train.toml"), "{err}");
+}
+
+#[test]
+fn file_dialog_lists_models_folders_and_recordings() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    std::fs::copy(sample(), dir.path().join("a.mcap")).unwrap();
+    std::fs::create_dir(dir.path().join("sub")).unwrap();
+    let mut d = kubm::app::browse::FileDialog::new(dir.path().to_path_buf());
+    let kinds: Vec<_> = d
+        .entries()
+        .iter()
+        .map(|e| {
+            (
+                e.path.file_name().unwrap().to_string_lossy().to_string(),
+                e.kind,
+            )
+        })
+        .collect();
+    use kubm::app::browse::EntryKind;
+    assert_eq!(
+        kinds,
+        [
+            ("model".to_string(), EntryKind::Model),
+            ("sub".to_string(), EntryKind::Folder),
+            ("a.mcap".to_string(), EntryKind::Recording),
+        ]
+    );
+    assert_eq!(model.file_name().unwrap(), "model");
+    // Drawn in a real egui pass, clicking a folder enters it.
+    let mut h = Harness::builder().build_ui_state(
+        |ui, d: &mut kubm::app::browse::FileDialog| {
+            d.ui(ui);
+        },
+        d.clone(),
+    );
+    h.run();
+    h.get_by_label("sub/").click();
+    h.run();
+    assert_eq!(h.state().dir(), dir.path().join("sub"));
+    d = h.state().clone();
+    assert!(d.entries().is_empty());
+}
+
+#[test]
+fn zoom_pan_and_compare_thresholds() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let session = load_session(&[sample()], Some(&model), &MonitorConfig::default()).unwrap();
+    let errors = session.episodes[0]
+        .prediction
+        .as_ref()
+        .unwrap()
+        .trace
+        .errors
+        .clone();
+    let mut h = harness(ViewerApp::with_session(UiState::default(), Some(session)));
+    h.run();
+
+    // Scrolling over the frame view zooms about the pointer.
+    let centre = h.ctx.viewport_rect().center();
+    h.hover_at(centre);
+    h.run();
+    h.event(egui::Event::MouseWheel {
+        unit: egui::MouseWheelUnit::Point,
+        delta: egui::vec2(0.0, 120.0),
+        phase: egui::TouchPhase::Move,
+        modifiers: egui::Modifiers::NONE,
+        source: egui::MouseWheelSource::Wheel,
+    });
+    h.run();
+    let zoom = h.state().state.zoom;
+    assert!(zoom > 1.0, "zoom {zoom}");
+
+    // Zoom keeps the image point under the pointer in place; pan moves the centre.
+    let app = h.state_mut();
+    app.push(Command::ResetView);
+    app.apply_commands();
+    assert_eq!(app.view_center(), [80.0, 80.0]);
+    app.push(Command::Zoom {
+        factor: 2.0,
+        about_px: [40.0, 40.0],
+    });
+    app.apply_commands();
+    assert_eq!(app.state.zoom, 2.0);
+    assert_eq!(app.view_center(), [60.0, 60.0]);
+    app.push(Command::Pan([10.0, -5.0]));
+    app.apply_commands();
+    assert_eq!(app.view_center(), [50.0, 65.0]);
+    app.push(Command::Zoom {
+        factor: 1000.0,
+        about_px: [0.0, 0.0],
+    });
+    app.apply_commands();
+    assert_eq!(app.state.zoom, kubm::app::ZOOM_RANGE.1, "clamped");
+    app.push(Command::ResetView);
+    app.apply_commands();
+    assert_eq!((app.state.zoom, app.state.view_center_px), (1.0, None));
+
+    // A second threshold: its triggers follow the same trace and rule.
+    let values: Vec<f64> = errors.iter().flatten().copied().collect();
+    let mid = values.iter().copied().fold(0.0, f64::max) / 2.0;
+    app.push(Command::SetCompareThreshold(Some(mid)));
+    app.apply_commands();
+    let rule_b = kubm::monitor::TriggerRule {
+        threshold: mid,
+        ..app.state.rule
+    };
+    let expect = triggers(&errors, &rule_b).len();
+    assert_eq!(app.compare_triggers().unwrap().len(), expect);
+    assert!(app.compare_summary().is_some());
+    h.run();
+    h.get_by_label_contains(&format!("B: {expect} triggers"));
+    h.state_mut().push(Command::SetCompareThreshold(None));
+    h.state_mut().apply_commands();
+    assert!(h.state().compare_triggers().is_none());
+}

@@ -10,7 +10,9 @@
 //! the commands are applied once per frame. Loading runs on a named
 //! background thread that wakes the UI when done.
 
+pub mod browse;
 pub mod data;
+pub mod live;
 mod panels;
 pub mod state;
 
@@ -21,7 +23,7 @@ use std::sync::mpsc::{Receiver, channel};
 use crate::eval::tune::{ErrorTrace, SweepPoint, sweep};
 use crate::monitor::{MonitorConfig, triggers};
 pub use data::{Session, ViewEpisode};
-pub use state::{Layer, Layers, UiState};
+pub use state::{Layer, Layers, SimSettings, UiState};
 
 /// Something the user asked for; applied once per frame.
 #[derive(Debug, Clone, PartialEq)]
@@ -45,6 +47,16 @@ pub enum Command {
     Pan([f32; 2]),
     /// Fit the frame to the panel again.
     ResetView,
+    /// Open recordings (`.mcap`) and a model folder, added to what is loaded.
+    Open(Vec<PathBuf>),
+    /// Show or hide the file dialog.
+    ToggleFileDialog,
+    /// Run the model in the simulator with the Simulate panel's settings.
+    RunSimulation,
+    /// Stop the running simulation after its current step.
+    StopSimulation,
+    /// Compare with a second threshold (`None`: no comparison).
+    SetCompareThreshold(Option<f64>),
 }
 
 /// Frame view magnification limits.
@@ -105,6 +117,11 @@ impl TextureCache {
     fn len(&self) -> usize {
         self.map.len()
     }
+
+    fn clear(&mut self) {
+        self.map.clear();
+        self.order.clear();
+    }
 }
 
 /// The viewer.
@@ -119,6 +136,13 @@ pub struct ViewerApp {
     summary: Option<(crate::monitor::TriggerRule, Option<Summary>)>,
     export: Option<Receiver<Result<PathBuf, String>>>,
     export_status: Option<String>,
+    /// What the session was loaded from.
+    opened: Vec<PathBuf>,
+    model_dir: Option<PathBuf>,
+    dialog: Option<browse::FileDialog>,
+    live: Option<live::LiveRun>,
+    live_status: Option<String>,
+    summary_compare: Option<(crate::monitor::TriggerRule, Option<Summary>)>,
 }
 
 impl ViewerApp {
@@ -129,22 +153,170 @@ impl ViewerApp {
         files: Vec<PathBuf>,
         model: Option<PathBuf>,
     ) -> Self {
+        let mut app = Self::with_session(state, None);
+        app.opened = files;
+        app.model_dir = model;
+        app.start_loading(Some(ctx));
+        app
+    }
+
+    /// (Re)loads every opened recording with the model on a background thread.
+    fn start_loading(&mut self, ctx: Option<&egui::Context>) {
         let (tx, rx) = channel();
-        let ctx = ctx.clone();
+        let ctx = ctx.cloned();
         let monitor = MonitorConfig::default();
+        let files = self.opened.clone();
+        let model = self.model_dir.clone();
         let spawned = std::thread::Builder::new()
             .name("kubm-load".into())
             .spawn(move || {
                 let result = data::load_session(&files, model.as_deref(), &monitor);
                 let _ = tx.send(result);
-                ctx.request_repaint();
+                if let Some(ctx) = ctx {
+                    ctx.request_repaint();
+                }
             });
-        let mut app = Self::with_session(state, None);
         match spawned {
-            Ok(_) => app.loading = Some(rx),
-            Err(e) => app.load_error = Some(format!("cannot start the loader thread: {e}")),
+            Ok(_) => {
+                self.loading = Some(rx);
+                self.load_error = None;
+            }
+            Err(e) => self.load_error = Some(format!("cannot start the loader thread: {e}")),
         }
-        app
+    }
+
+    /// Adds recordings and (at most one) model folder and reloads.
+    fn open(&mut self, paths: Vec<PathBuf>, ctx: Option<&egui::Context>) {
+        let mut rejected = Vec::new();
+        for p in paths {
+            match browse::classify(&p) {
+                Some(browse::EntryKind::Model) => self.model_dir = Some(p),
+                Some(browse::EntryKind::Recording) => {
+                    if !self.opened.contains(&p) {
+                        self.opened.push(p);
+                    }
+                }
+                _ => rejected.push(p.display().to_string()),
+            }
+        }
+        if !rejected.is_empty() {
+            self.load_error = Some(format!(
+                "not a .mcap recording or a model folder (with model.json): {}",
+                rejected.join(", ")
+            ));
+            return;
+        }
+        self.start_loading(ctx);
+    }
+
+    /// The recordings and model folder the session comes from.
+    pub fn opened(&self) -> (&[PathBuf], Option<&std::path::Path>) {
+        (&self.opened, self.model_dir.as_deref())
+    }
+
+    pub fn file_dialog(&self) -> Option<&browse::FileDialog> {
+        self.dialog.as_ref()
+    }
+
+    pub fn is_simulating(&self) -> bool {
+        self.live.is_some()
+    }
+
+    /// What the last simulation run did, once it finished (or why it failed).
+    pub fn simulation_status(&self) -> Option<&str> {
+        self.live_status.as_deref()
+    }
+
+    fn start_simulation(&mut self, ctx: Option<&egui::Context>) {
+        if self.live.is_some() {
+            return;
+        }
+        let Some(model) = self.session.as_ref().and_then(|s| s.model.as_ref()) else {
+            self.live_status = Some("a run needs a model: open a model folder".into());
+            return;
+        };
+        let monitor = MonitorConfig {
+            rule: self.state.rule,
+            ..MonitorConfig::default()
+        };
+        match live::start(
+            model.planner.clone(),
+            monitor,
+            &self.state.sim,
+            ctx.cloned(),
+        ) {
+            Ok(run) => {
+                self.live = Some(run);
+                self.live_status = None;
+            }
+            Err(e) => self.live_status = Some(e),
+        }
+    }
+
+    /// Takes what the run thread sent: the newest state of the run replaces
+    /// its episode, and the view follows it.
+    fn poll_live(&mut self) {
+        let Some(mut run) = self.live.take() else {
+            return;
+        };
+        let mut latest = None;
+        let mut done = None;
+        loop {
+            match run.rx.try_recv() {
+                Ok(live::LiveUpdate::Step(v)) => latest = Some(v),
+                Ok(live::LiveUpdate::Done(r)) => {
+                    done = Some(r);
+                    break;
+                }
+                Err(std::sync::mpsc::TryRecvError::Empty) => break,
+                Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                    done = Some(Err("the simulation thread stopped".into()));
+                    break;
+                }
+            }
+        }
+        let finished = done.is_some();
+        match done {
+            Some(Ok(v)) => {
+                self.live_status = Some(format!(
+                    "run finished: {} after {} steps, {} replans",
+                    if v.episode.meta.success {
+                        "success"
+                    } else {
+                        "failure"
+                    },
+                    v.episode.len(),
+                    v.prediction.as_ref().map_or(0, |p| p.monitor.replans.len())
+                ));
+                latest = Some(v);
+            }
+            Some(Err(e)) => self.live_status = Some(format!("run failed: {e}")),
+            None => {}
+        }
+        if let Some(v) = latest {
+            let session = self.session.get_or_insert_with(Session::default);
+            let i = match run.index {
+                Some(i) if i < session.episodes.len() => {
+                    session.episodes[i] = v;
+                    i
+                }
+                _ => {
+                    session.episodes.push(v);
+                    // A new run: show it.
+                    self.state.episode = session.episodes.len() - 1;
+                    session.episodes.len() - 1
+                }
+            };
+            run.index = Some(i);
+            if self.state.episode == i {
+                self.state.frame = self.frame_count().saturating_sub(1);
+            }
+            self.summary = None;
+            self.summary_compare = None;
+        }
+        if !finished {
+            self.live = Some(run);
+        }
     }
 
     /// A viewer on an already loaded session (or none).
@@ -160,6 +332,12 @@ impl ViewerApp {
             summary: None,
             export: None,
             export_status: None,
+            opened: Vec::new(),
+            model_dir: None,
+            dialog: None,
+            live: None,
+            live_status: None,
+            summary_compare: None,
         }
     }
 
@@ -281,10 +459,58 @@ impl ViewerApp {
         s
     }
 
+    /// The comparison rule: the current rule at the second threshold.
+    pub fn compare_rule(&self) -> Option<crate::monitor::TriggerRule> {
+        self.state
+            .compare_threshold
+            .map(|threshold| crate::monitor::TriggerRule {
+                threshold,
+                ..self.state.rule
+            })
+    }
+
+    /// Trigger steps of the current episode at the comparison rule.
+    pub fn compare_triggers(&self) -> Option<Vec<usize>> {
+        let rule = self.compare_rule()?;
+        self.current()
+            .and_then(|e| e.prediction.as_ref())
+            .map(|p| triggers(&p.trace.errors, &rule))
+    }
+
+    /// [`Self::summary`] at the comparison rule.
+    pub fn compare_summary(&mut self) -> Option<Summary> {
+        let rule = self.compare_rule()?;
+        if let Some((r, s)) = &self.summary_compare
+            && *r == rule
+        {
+            return *s;
+        }
+        let s = self
+            .session
+            .as_ref()
+            .and_then(|session| compute_summary(session, &rule));
+        self.summary_compare = Some((rule, s));
+        s
+    }
+
     fn poll_loader(&mut self) {
         let Some(rx) = &self.loading else { return };
         match rx.try_recv() {
-            Ok(Ok(session)) => {
+            Ok(Ok(mut session)) => {
+                // Closed-loop runs made in the app stay.
+                if let Some(old) = self.session.take() {
+                    let live = self.live.as_ref().and_then(|r| r.index);
+                    for (i, e) in old.episodes.into_iter().enumerate() {
+                        let run = e.prediction.as_ref().is_some_and(|p| p.closed_loop);
+                        if run && Some(i) != live {
+                            session.episodes.push(e);
+                        }
+                    }
+                    if let Some(run) = &mut self.live {
+                        run.index = None;
+                    }
+                }
+                self.textures.clear();
                 self.state.episode = self
                     .state
                     .episode
@@ -296,6 +522,7 @@ impl ViewerApp {
                 self.state.frame = self.state.frame.min(frames.saturating_sub(1));
                 self.session = Some(session);
                 self.summary = None;
+                self.summary_compare = None;
                 self.loading = None;
             }
             Ok(Err(e)) => {
@@ -372,6 +599,24 @@ impl ViewerApp {
                     self.state.zoom = 1.0;
                     self.state.view_center_px = None;
                 }
+                Command::Open(paths) => self.open(paths, ctx),
+                Command::ToggleFileDialog => {
+                    self.dialog = match self.dialog.take() {
+                        Some(_) => None,
+                        None => Some(browse::FileDialog::new(
+                            std::env::current_dir().unwrap_or_else(|_| PathBuf::from(".")),
+                        )),
+                    }
+                }
+                Command::RunSimulation => self.start_simulation(ctx),
+                Command::StopSimulation => {
+                    if let Some(run) = &self.live {
+                        run.stop();
+                    }
+                }
+                Command::SetCompareThreshold(t) => {
+                    self.state.compare_threshold = t.filter(|v| v.is_finite()).map(|v| v.max(0.0))
+                }
             }
         }
     }
@@ -444,6 +689,18 @@ impl ViewerApp {
             self.push(Command::TogglePlay);
         }
         self.poll_export();
+        self.poll_live();
+        let dropped: Vec<PathBuf> = ctx.input(|i| {
+            i.raw
+                .dropped_files
+                .iter()
+                .map(|f| f.path().to_path_buf())
+                .filter(|p| !p.as_os_str().is_empty())
+                .collect()
+        });
+        if !dropped.is_empty() {
+            self.push(Command::Open(dropped));
+        }
         panels::show(self, ui);
         self.apply_commands_in(Some(&ctx));
         self.advance_playback(&ctx);

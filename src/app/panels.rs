@@ -18,9 +18,12 @@ pub const PREDICTED: Color32 = Color32::from_rgb(255, 150, 30);
 pub const RESIDUAL: Color32 = Color32::from_rgb(230, 60, 60);
 pub const REPLANNED: Color32 = Color32::from_rgb(220, 70, 220);
 pub const EVENT: Color32 = Color32::from_rgb(150, 80, 200);
+/// The comparison threshold and its triggers.
+pub const COMPARE: Color32 = Color32::from_rgb(60, 200, 230);
 
 pub fn show(app: &mut ViewerApp, ui: &mut egui::Ui) {
     egui::Panel::top("status").show(ui, |ui| status_bar(app, ui));
+    file_dialog(app, ui);
     egui::Panel::left("episodes")
         .default_size(230.0)
         .show(ui, |ui| episode_browser(app, ui));
@@ -76,6 +79,45 @@ fn status_bar(app: &mut ViewerApp, ui: &mut egui::Ui) {
     });
     ui.horizontal(|ui| {
         if ui
+            .button("open...")
+            .on_hover_text("recordings (.mcap) and model folders; or drop them on the window")
+            .clicked()
+        {
+            app.push(Command::ToggleFileDialog);
+        }
+        let mut compare = app.state.compare_threshold.is_some();
+        if ui
+            .checkbox(&mut compare, egui::RichText::new("compare threshold").color(COMPARE))
+            .changed()
+        {
+            let t = compare.then_some(app.state.rule.threshold * 1.5);
+            app.push(Command::SetCompareThreshold(t));
+        }
+        if let Some(mut b) = app.state.compare_threshold {
+            let slider = egui::Slider::new(&mut b, 0.0..=60.0)
+                .text("B (px)")
+                .clamping(egui::SliderClamping::Never);
+            if ui.add(slider).changed() {
+                app.push(Command::SetCompareThreshold(Some(b)));
+            }
+            let n = app.compare_triggers().map_or(0, |t| t.len());
+            let summary = app.compare_summary().map_or_else(
+                || "-".into(),
+                |s| {
+                    format!(
+                        "ratio {:.0} %, false {:.2} / ep, delay {}",
+                        100.0 * s.point.trigger_ratio,
+                        s.point.false_triggers_per_episode,
+                        s.point
+                            .mean_delay_steps
+                            .map_or_else(|| "-".into(), |d| format!("{d:.1}"))
+                    )
+                },
+            );
+            ui.colored_label(COMPARE, format!("B: {n} triggers; all episodes: {summary}"));
+        }
+        ui.separator();
+        if ui
             .add_enabled(!app.is_exporting(), egui::Button::new("export MCAP"))
             .on_hover_text("the current episode with predicted points, residuals and the monitor, next to its recording")
             .clicked()
@@ -96,30 +138,113 @@ fn status_bar(app: &mut ViewerApp, ui: &mut egui::Ui) {
     }
 }
 
+fn file_dialog(app: &mut ViewerApp, ui: &mut egui::Ui) {
+    let mut open = app.dialog.is_some();
+    let mut picked = None;
+    if let Some(d) = &mut app.dialog {
+        egui::Window::new("Open a recording or model folder")
+            .open(&mut open)
+            .default_width(480.0)
+            .show(ui.ctx(), |ui| {
+                ui.label(format!("in {}", d.dir().display()));
+                picked = d.ui(ui);
+            });
+    }
+    if let Some(p) = picked {
+        app.push(Command::Open(vec![p]));
+        app.push(Command::ToggleFileDialog);
+    } else if !open && app.dialog.is_some() {
+        app.push(Command::ToggleFileDialog);
+    }
+}
+
+fn simulate_panel(app: &mut ViewerApp, ui: &mut egui::Ui) {
+    ui.label("Simulate (model + monitor + replanning)");
+    let sim = &mut app.state.sim;
+    egui::ComboBox::from_label("task")
+        .selected_text(sim.task.clone())
+        .show_ui(ui, |ui| {
+            for t in ["relocate", "reorient", "open"] {
+                ui.selectable_value(&mut sim.task, t.to_string(), t);
+            }
+        });
+    egui::ComboBox::from_label("scenario")
+        .selected_text(sim.scenario.clone())
+        .show_ui(ui, |ui| {
+            for t in ["nominal", "perturb", "perturb-goal", "blackout"] {
+                ui.selectable_value(&mut sim.scenario, t.to_string(), t);
+            }
+        });
+    ui.horizontal(|ui| {
+        let l = ui.label("seed");
+        ui.add(egui::DragValue::new(&mut sim.seed))
+            .labelled_by(l.id);
+        let l = ui.label("event at step");
+        ui.add(egui::DragValue::new(&mut sim.at).range(0..=1000))
+            .labelled_by(l.id);
+    });
+    ui.checkbox(&mut sim.realtime, "real time (20 Hz)");
+    ui.horizontal(|ui| {
+        if app.is_simulating() {
+            ui.spinner();
+            if ui.button("stop").clicked() {
+                app.push(Command::StopSimulation);
+            }
+        } else if ui
+            .button("run")
+            .on_hover_text("a closed-loop episode of the loaded model at the current threshold")
+            .clicked()
+        {
+            app.push(Command::RunSimulation);
+        }
+    });
+    if let Some(s) = app.simulation_status() {
+        ui.label(s);
+    }
+}
+
 fn episode_browser(app: &mut ViewerApp, ui: &mut egui::Ui) {
     ui.heading("Episodes");
     let rule = app.state.rule;
+    let compare = app.compare_rule();
     let selected = app.state.episode;
     let mut clicked = None;
     if let Some(session) = app.session() {
-        egui::ScrollArea::vertical().show(ui, |ui| {
-            for (i, e) in session.episodes.iter().enumerate() {
-                let trig = e.prediction.as_ref().map_or_else(
-                    || "-".into(),
-                    |p| triggers(&p.trace.errors, &rule).len().to_string(),
-                );
-                let text = format!(
-                    "{}  {}  {} steps  triggers {}",
-                    e.label(),
-                    if e.episode.meta.success { "ok" } else { "fail" },
-                    e.episode.len(),
-                    trig
-                );
-                if ui.selectable_label(i == selected, text).clicked() {
-                    clicked = Some(i);
+        egui::ScrollArea::vertical()
+            .max_height(300.0)
+            .show(ui, |ui| {
+                for (i, e) in session.episodes.iter().enumerate() {
+                    let trig = e.prediction.as_ref().map_or_else(
+                        || "-".into(),
+                        |p| {
+                            let a = triggers(&p.trace.errors, &rule).len();
+                            match &compare {
+                                Some(b) => {
+                                    format!("{a} / B {}", triggers(&p.trace.errors, b).len())
+                                }
+                                None => a.to_string(),
+                            }
+                        },
+                    );
+                    let run = e
+                        .prediction
+                        .as_ref()
+                        .filter(|p| p.closed_loop)
+                        .map_or_else(String::new, |p| {
+                            format!("  run, {} replans", p.monitor.replans.len())
+                        });
+                    let text = format!(
+                        "{}  {}  {} steps  triggers {}{run}",
+                        e.label(),
+                        if e.episode.meta.success { "ok" } else { "fail" },
+                        e.episode.len(),
+                        trig
+                    );
+                    if ui.selectable_label(i == selected, text).clicked() {
+                        clicked = Some(i);
+                    }
                 }
-            }
-        });
+            });
     }
     if let Some(i) = clicked {
         app.push(Command::SelectEpisode(i));
@@ -152,6 +277,8 @@ fn episode_browser(app: &mut ViewerApp, ui: &mut egui::Ui) {
             app.push(Command::ToggleLayer(layer));
         }
     }
+    ui.separator();
+    simulate_panel(app, ui);
 }
 
 fn timeline(app: &mut ViewerApp, ui: &mut egui::Ui) {
@@ -238,6 +365,8 @@ fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
     let frame = app.state.frame as f64;
     let threshold = app.state.rule.threshold;
     let trig = app.current_triggers();
+    let compare = app.state.compare_threshold;
+    let trig_b = app.compare_triggers().unwrap_or_default();
     let mut new_threshold = None;
     let mut joint_pick = None;
     let Some(ep) = app.current() else {
@@ -281,6 +410,18 @@ fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
                         }
                     }
                     p.hline(HLine::new("threshold", threshold).color(PREDICTED));
+                    if let (Some(b), Some(pred)) = (compare, &ep.prediction) {
+                        p.hline(HLine::new("threshold B", b).color(COMPARE));
+                        let marks: Vec<[f64; 2]> = trig_b
+                            .iter()
+                            .filter_map(|&t| pred.trace.errors[t].map(|v| [t as f64, v]))
+                            .collect();
+                        p.points(
+                            Points::new("triggers B", PlotPoints::from(marks))
+                                .radius(3.0)
+                                .color(COMPARE),
+                        );
+                    }
                     p.vline(VLine::new("frame", frame).color(HIDDEN));
                     if p.response().dragged() {
                         p.pointer_coordinate().map(|c| c.y)

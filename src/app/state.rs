@@ -56,6 +56,35 @@ impl Layers {
     }
 }
 
+/// The closed-loop run the app starts (the Simulate panel).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct SimSettings {
+    /// relocate, reorient or open.
+    pub task: String,
+    pub seed: u64,
+    /// nominal, perturb, perturb-goal or blackout.
+    pub scenario: String,
+    /// Step of the perturbation or blackout.
+    pub at: usize,
+    pub steps: usize,
+    /// Pace the run at the control rate (off: as fast as it computes).
+    pub realtime: bool,
+}
+
+impl Default for SimSettings {
+    fn default() -> Self {
+        Self {
+            task: "open".into(),
+            seed: 1000,
+            scenario: "perturb".into(),
+            at: 15,
+            steps: 100,
+            realtime: true,
+        }
+    }
+}
+
 /// Everything the user set.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -75,6 +104,9 @@ pub struct UiState {
     /// Image point (pixels) at the centre of the frame view; `None`: the
     /// image centre.
     pub view_center_px: Option<[f32; 2]>,
+    /// A second threshold to compare with (same debounce and cooldown).
+    pub compare_threshold: Option<f64>,
+    pub sim: SimSettings,
 }
 
 impl Default for UiState {
@@ -89,6 +121,8 @@ impl Default for UiState {
             joint: 0,
             zoom: 1.0,
             view_center_px: None,
+            compare_threshold: None,
+            sim: SimSettings::default(),
         }
     }
 }

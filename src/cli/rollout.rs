@@ -136,5 +136,5 @@ pub fn simulate(
     cfg.render = true;
     cfg.validate()?;
     let mut policy = MonitoredRunner::new("kubm + replan", planner, monitor);
-    Ok(record_run(&mut policy, &cfg, 0, |_, _, _| {})?)
+    Ok(record_run(&mut policy, &cfg, 0, |_, _, _| true)?)
 }

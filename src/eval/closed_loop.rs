@@ -370,12 +370,13 @@ pub struct RecordedRun {
 
 /// Runs `policy` on episode `index` of `cfg` and records everything (frames
 /// too when `cfg.render`). `on_step` is called after every step with the
-/// recorder, the environment and the trace so far, e.g. to show the run live.
+/// recorder, the environment and the trace so far, e.g. to show the run live;
+/// when it returns `false` the run stops there and the steps so far are kept.
 pub fn record_run(
     policy: &mut dyn Policy,
     cfg: &SimConfig,
     index: usize,
-    mut on_step: impl FnMut(&Recorder, &Env, Option<&MonitorTrace>),
+    mut on_step: impl FnMut(&Recorder, &Env, Option<&MonitorTrace>) -> bool,
 ) -> Result<RecordedRun, ClosedLoopError> {
     cfg.validate()?;
     policy.reset();
@@ -388,7 +389,9 @@ pub fn record_run(
         check_command(&policy.name(), index, obs.step, &cmd)?;
         rec.command(&cmd);
         env.act(&cmd);
-        on_step(&rec, &env, policy.trace());
+        if !on_step(&rec, &env, policy.trace()) {
+            break;
+        }
     }
     Ok(RecordedRun {
         episode: rec.finish(&env),
