@@ -428,3 +428,78 @@ fn fuzz_regressions_give_errors() {
     }
     assert!(n > 0);
 }
+
+#[test]
+fn indexed_open_reads_the_same_episodes_as_the_whole_file_reader() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut files: Vec<std::path::PathBuf> = ["relocate", "reorient", "open"]
+        .iter()
+        .map(|t| Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("recordings/{t}_sample.mcap")))
+        .collect();
+    let mut eps = common::small_episodes(TaskKind::Relocate, 5, 12);
+    eps[2].meta.events.clear();
+    let written = dir.path().join("five.mcap");
+    write_recording(&written, &eps, &TopicMap::default(), &no_info()).unwrap();
+    files.push(written);
+    for f in &files {
+        let whole = read_recording(f, &ReadConfig::default()).unwrap();
+        let mut idx = IndexedRecording::open(f, &ReadConfig::default())
+            .unwrap()
+            .expect("our files carry indexes");
+        assert_eq!(idx.len(), whole.episodes.len());
+        assert_eq!(idx.info, whole.info);
+        // Any order: each episode reads only its own chunks.
+        let got: Vec<Episode> = (0..idx.len())
+            .rev()
+            .map(|i| idx.episode(i).unwrap())
+            .rev()
+            .collect();
+        assert_same_episodes(&got, &whole.episodes);
+        let e = idx.episode(idx.len()).unwrap_err().to_string();
+        assert!(e.contains("does not exist"), "{e}");
+    }
+}
+
+#[test]
+fn indexed_open_of_damaged_files_errs_or_falls_back_and_never_panics() {
+    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/relocate_sample.mcap");
+    let bytes = std::fs::read(&sample).unwrap();
+    let cfg = ReadConfig::default();
+    // No footer: not indexed.
+    let cut = std::io::Cursor::new(bytes[..bytes.len() / 2].to_vec());
+    assert!(
+        IndexedRecording::from_reader(cut, &sample, &cfg)
+            .unwrap()
+            .is_none()
+    );
+    // Bytes of the summary and footer flipped one at a time (and a spread of
+    // bytes in the data): an error or episodes, never a panic.
+    let summary_from = bytes.len().saturating_sub(6000);
+    let mut outcomes = [0usize; 3];
+    let positions: Vec<usize> = (summary_from..bytes.len())
+        .step_by(7)
+        .chain(bytes.len() - 64..bytes.len())
+        .chain((0..summary_from).step_by(4999))
+        .collect();
+    for &i in &positions {
+        let mut b = bytes.clone();
+        b[i] ^= 0xA5;
+        match IndexedRecording::from_reader(std::io::Cursor::new(b), &sample, &cfg) {
+            Ok(Some(mut r)) => {
+                outcomes[0] += 1;
+                if let Ok(ep) = r.episode(i % r.len()) {
+                    assert!(ep.validate().is_ok());
+                }
+            }
+            Ok(None) => outcomes[1] += 1,
+            Err(e) => {
+                outcomes[2] += 1;
+                assert!(e.to_string().contains("relocate_sample.mcap"), "{e}");
+            }
+        }
+    }
+    assert!(
+        outcomes[2] > 0,
+        "some damage must be reported: {outcomes:?}"
+    );
+}

@@ -11,9 +11,10 @@ use crate::model::{ModelMeta, load_model};
 use crate::monitor::{MonitorConfig, MonitorTrace};
 use crate::monitor::{TriggerRule, triggers};
 use crate::plan::{Plan, Planner};
-use crate::recording::{Episode, Overlay, ReadConfig, read_recording};
+use crate::recording::{Episode, IndexedRecording, Overlay, ReadConfig, read_recording};
 
 /// A trained model, ready for planning and monitoring.
+#[derive(Clone)]
 pub struct ViewModel {
     pub dir: PathBuf,
     pub meta: ModelMeta,
@@ -162,42 +163,95 @@ pub fn predict_with(
     EpisodePrediction::from_trace(&model.planner, trace, ep, false)
 }
 
-/// Reads recordings and a model, computing every episode's prediction.
-/// Problems with single episodes become warnings; an unreadable file or model
-/// is an error.
-pub fn load_session(
+/// What the loader reports, in order: the model (once), each episode as it
+/// is read and planned, then the end.
+pub enum LoadEvent {
+    Model(Option<ViewModel>),
+    Episode(ViewEpisode),
+    /// Problems with single episodes (one line each).
+    Warning(String),
+}
+
+/// Reads recordings and a model, calling `on_event` with the model and then
+/// with each episode and its prediction as soon as it is ready; recordings
+/// with indexes are opened without reading them whole, so the first episode
+/// of a large file arrives in milliseconds. Stops early when `on_event`
+/// returns `false`. Problems with single episodes become warnings; an
+/// unreadable file or model is an error.
+pub fn load_progressively(
     files: &[PathBuf],
     model_dir: Option<&Path>,
     monitor: &MonitorConfig,
-) -> Result<Session, String> {
+    mut on_event: impl FnMut(LoadEvent) -> bool,
+) -> Result<(), String> {
     let model = model_dir.map(load_view_model).transpose()?;
-    let mut session = Session {
-        model,
-        ..Session::default()
-    };
+    // The model goes to the caller; planning here uses a copy.
+    let planner_view = model.clone();
+    if !on_event(LoadEvent::Model(model)) {
+        return Ok(());
+    }
     for f in files {
-        let rec = read_recording(f, &ReadConfig::default()).map_err(|e| e.to_string())?;
-        for (index, episode) in rec.episodes.into_iter().enumerate() {
-            let prediction = match &session.model {
+        let mut emit = |index: usize, episode: Episode| -> bool {
+            let prediction = match &planner_view {
                 Some(m) => match predict(m, monitor, &episode) {
                     Ok(p) => Some(p),
                     Err(e) => {
-                        session
-                            .warnings
-                            .push(format!("{}:{index}: no prediction: {e}", f.display()));
+                        if !on_event(LoadEvent::Warning(format!(
+                            "{}:{index}: no prediction: {e}",
+                            f.display()
+                        ))) {
+                            return false;
+                        }
                         None
                     }
                 },
                 None => None,
             };
-            session.episodes.push(ViewEpisode {
+            on_event(LoadEvent::Episode(ViewEpisode {
                 file: f.clone(),
                 index,
                 episode,
                 prediction,
-            });
+            }))
+        };
+        match IndexedRecording::open(f, &ReadConfig::default()).map_err(|e| e.to_string())? {
+            Some(mut rec) => {
+                for index in 0..rec.len() {
+                    let episode = rec.episode(index).map_err(|e| e.to_string())?;
+                    if !emit(index, episode) {
+                        return Ok(());
+                    }
+                }
+            }
+            None => {
+                let rec = read_recording(f, &ReadConfig::default()).map_err(|e| e.to_string())?;
+                for (index, episode) in rec.episodes.into_iter().enumerate() {
+                    if !emit(index, episode) {
+                        return Ok(());
+                    }
+                }
+            }
         }
     }
+    Ok(())
+}
+
+/// Reads recordings and a model, computing every episode's prediction (all
+/// of [`load_progressively`] at once).
+pub fn load_session(
+    files: &[PathBuf],
+    model_dir: Option<&Path>,
+    monitor: &MonitorConfig,
+) -> Result<Session, String> {
+    let mut session = Session::default();
+    load_progressively(files, model_dir, monitor, |ev| {
+        match ev {
+            LoadEvent::Model(m) => session.model = m,
+            LoadEvent::Episode(e) => session.episodes.push(e),
+            LoadEvent::Warning(w) => session.warnings.push(w),
+        }
+        true
+    })?;
     Ok(session)
 }
 

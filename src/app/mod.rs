@@ -62,6 +62,12 @@ pub enum Command {
 /// Frame view magnification limits.
 pub const ZOOM_RANGE: (f32, f32) = (1.0, 16.0);
 
+/// What the loader thread sends.
+enum LoaderMsg {
+    Event(Box<data::LoadEvent>),
+    Done(Result<(), String>),
+}
+
 /// Trigger figures over every loaded episode at the current rule.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Summary {
@@ -128,7 +134,7 @@ impl TextureCache {
 pub struct ViewerApp {
     pub state: UiState,
     session: Option<Session>,
-    loading: Option<Receiver<Result<Session, String>>>,
+    loading: Option<Receiver<LoaderMsg>>,
     load_error: Option<String>,
     commands: Vec<Command>,
     textures: TextureCache,
@@ -170,11 +176,19 @@ impl ViewerApp {
         let spawned = std::thread::Builder::new()
             .name("kubm-load".into())
             .spawn(move || {
-                let result = data::load_session(&files, model.as_deref(), &monitor);
-                let _ = tx.send(result);
-                if let Some(ctx) = ctx {
-                    ctx.request_repaint();
-                }
+                let wake = || {
+                    if let Some(ctx) = &ctx {
+                        ctx.request_repaint();
+                    }
+                };
+                let result = data::load_progressively(&files, model.as_deref(), &monitor, |ev| {
+                    let sent = tx.send(LoaderMsg::Event(Box::new(ev))).is_ok();
+                    wake();
+                    // Stop when the viewer is gone.
+                    sent
+                });
+                let _ = tx.send(LoaderMsg::Done(result));
+                wake();
             });
         match spawned {
             Ok(_) => {
@@ -494,47 +508,76 @@ impl ViewerApp {
     }
 
     fn poll_loader(&mut self) {
-        let Some(rx) = &self.loading else { return };
-        match rx.try_recv() {
-            Ok(Ok(mut session)) => {
-                // Closed-loop runs made in the app stay.
-                if let Some(old) = self.session.take() {
-                    let live = self.live.as_ref().and_then(|r| r.index);
-                    for (i, e) in old.episodes.into_iter().enumerate() {
-                        let run = e.prediction.as_ref().is_some_and(|p| p.closed_loop);
-                        if run && Some(i) != live {
-                            session.episodes.push(e);
-                        }
-                    }
-                    if let Some(run) = &mut self.live {
-                        run.index = None;
-                    }
+        let Some(rx) = self.loading.take() else {
+            return;
+        };
+        let mut finished = false;
+        loop {
+            match rx.try_recv().map(|m| match m {
+                LoaderMsg::Event(ev) => Ok(*ev),
+                LoaderMsg::Done(r) => Err(r),
+            }) {
+                Ok(Ok(data::LoadEvent::Model(model))) => self.begin_session(model),
+                Ok(Ok(data::LoadEvent::Episode(e))) => {
+                    self.session
+                        .get_or_insert_with(Session::default)
+                        .episodes
+                        .push(e);
+                    self.summary = None;
+                    self.summary_compare = None;
                 }
-                self.textures.clear();
-                self.state.episode = self
-                    .state
-                    .episode
-                    .min(session.episodes.len().saturating_sub(1));
-                let frames = session
-                    .episodes
-                    .get(self.state.episode)
-                    .map_or(0, |e| e.episode.len());
-                self.state.frame = self.state.frame.min(frames.saturating_sub(1));
-                self.session = Some(session);
-                self.summary = None;
-                self.summary_compare = None;
-                self.loading = None;
-            }
-            Ok(Err(e)) => {
-                self.load_error = Some(e);
-                self.loading = None;
-            }
-            Err(std::sync::mpsc::TryRecvError::Empty) => {}
-            Err(std::sync::mpsc::TryRecvError::Disconnected) => {
-                self.load_error = Some("the loader stopped without an answer".into());
-                self.loading = None;
+                Ok(Ok(data::LoadEvent::Warning(w))) => self
+                    .session
+                    .get_or_insert_with(Session::default)
+                    .warnings
+                    .push(w),
+                Ok(Err(result)) => {
+                    if let Err(e) = result {
+                        self.load_error = Some(e);
+                    }
+                    finished = true;
+                    break;
+                }
+                Err(std::sync::mpsc::TryRecvError::Empty) => break,
+                Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                    self.load_error = Some("the loader stopped without an answer".into());
+                    finished = true;
+                    break;
+                }
             }
         }
+        if finished {
+            let n = self.session.as_ref().map_or(0, |s| s.episodes.len());
+            self.state.episode = self.state.episode.min(n.saturating_sub(1));
+            self.state.frame = self.state.frame.min(self.frame_count().saturating_sub(1));
+        } else {
+            self.loading = Some(rx);
+        }
+    }
+
+    /// A new session for the loader to fill: the closed-loop runs made in
+    /// the app stay (the running one is re-added by its next update).
+    fn begin_session(&mut self, model: Option<data::ViewModel>) {
+        let mut session = Session {
+            model,
+            ..Session::default()
+        };
+        if let Some(old) = self.session.take() {
+            let live = self.live.as_ref().and_then(|r| r.index);
+            for (i, e) in old.episodes.into_iter().enumerate() {
+                let run = e.prediction.as_ref().is_some_and(|p| p.closed_loop);
+                if run && Some(i) != live {
+                    session.episodes.push(e);
+                }
+            }
+            if let Some(run) = &mut self.live {
+                run.index = None;
+            }
+        }
+        self.textures.clear();
+        self.session = Some(session);
+        self.summary = None;
+        self.summary_compare = None;
     }
 
     fn frame_count(&self) -> usize {

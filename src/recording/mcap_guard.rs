@@ -75,7 +75,8 @@ impl Cursor<'_> {
 }
 
 /// Checks the length fields of a record kubm parses (header, schema, channel,
-/// message, metadata, chunk). Other records are not parsed and pass unchecked.
+/// message, metadata, chunk, and the chunk and metadata indexes of the
+/// summary). Other records are not parsed and pass unchecked.
 pub fn check_record(opcode: u8, body: &[u8]) -> Result<(), String> {
     let what = match opcode {
         op::HEADER => "header",
@@ -84,6 +85,8 @@ pub fn check_record(opcode: u8, body: &[u8]) -> Result<(), String> {
         op::MESSAGE => "message",
         op::METADATA => "metadata",
         op::CHUNK => "chunk",
+        op::CHUNK_INDEX => "chunk index",
+        op::METADATA_INDEX => "metadata index",
         _ => return Ok(()),
     };
     let mut c = Cursor { body, pos: 0, what };
@@ -113,6 +116,17 @@ pub fn check_record(opcode: u8, body: &[u8]) -> Result<(), String> {
             c.fixed(8 + 8 + 8 + 4, "chunk header")?;
             c.bytes32("compression")?;
             c.bytes64("records")?;
+        }
+        op::CHUNK_INDEX => {
+            c.fixed(8 + 8 + 8 + 8, "chunk index header")?;
+            c.bytes32("message_index_offsets")?;
+            c.fixed(8, "message_index_length")?;
+            c.bytes32("compression")?;
+            c.fixed(8 + 8, "sizes")?;
+        }
+        op::METADATA_INDEX => {
+            c.fixed(8 + 8, "offset, length")?;
+            c.bytes32("name")?;
         }
         _ => {}
     }

@@ -3,6 +3,7 @@
 
 mod cdr;
 mod episode;
+pub mod indexed;
 mod mcap_guard;
 pub mod msgs;
 pub mod npy;
@@ -19,6 +20,7 @@ pub use episode::{
     CameraSpec, Episode, EpisodeEvent, EpisodeMeta, EventKind, Frame, ImageFormat, InvalidEpisode,
     JointSpec, Series, Split, Tracks,
 };
+pub use indexed::IndexedRecording;
 pub use reader::{Recording, TopicSummary, read_recording, read_recording_bytes};
 pub use topics::{ForeignEpisode, ReadConfig, TopicMap};
 pub use writer::{

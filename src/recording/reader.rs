@@ -15,7 +15,7 @@ use super::mcap_guard;
 
 use super::episode::*;
 use super::msgs::*;
-use super::{META_EPISODE, META_RECORDING, ReadConfig, RecordingError};
+use super::{META_EPISODE, META_RECORDING, ReadConfig, RecordingError, TopicMap};
 
 /// One topic of a recording: its schema and how many messages it holds.
 #[derive(Debug, Clone, PartialEq)]
@@ -42,7 +42,7 @@ pub const MAX_CHUNK_BYTES: u64 = 256 << 20;
 
 /// Drives the sans-io MCAP reader over `bytes`, handing each raw record to `f`
 /// after its length fields are checked (see `mcap_guard`).
-fn for_each_record(
+pub(super) fn for_each_record(
     bytes: &[u8],
     path: &Path,
     options: LinearReaderOptions,
@@ -279,18 +279,63 @@ pub fn read_recording_bytes(
     })?;
 
     // Pass 2: messages, checked against their schemas and decoded.
-    let mut q_stream = Stream::<JointState>::new(&topics.joint_states);
-    let mut a_stream = Stream::<JointState>::new(&topics.joint_commands);
-    let mut img_stream = Stream::<CompressedImage>::new(&topics.image);
-    let mut info_stream = Stream::<CameraInfo>::new(&topics.camera_info);
-    let mut trk_stream = Stream::<TrackedPoints>::new(&topics.tracks);
-    let mut feat_stream = Stream::<FeatureVector>::new(&topics.features);
-    let mut summary: BTreeMap<String, TopicSummary> = BTreeMap::new();
-    let mut checked: BTreeMap<u16, ()> = BTreeMap::new();
+    let mut c = Collector::new(path, topics);
+    for_each_message(bytes, path, |msg| c.take(&msg))?;
+    c.sort();
+    c.require_joints()?;
+    let streams = c.streams();
+    let native = !episode_records.is_empty();
+    let mut episodes = Vec::new();
+    if native {
+        for (i, rec) in episode_records.iter().enumerate() {
+            episodes.push(streams.native_episode(i, rec)?);
+        }
+    } else {
+        episodes.push(streams.foreign_episode(cfg)?);
+    }
+    Ok(Recording {
+        path: path.to_path_buf(),
+        episodes,
+        topics: c.summary.into_values().collect(),
+        native,
+        info,
+    })
+}
 
-    for_each_message(bytes, path, |msg| {
+/// Every message of the streams we read, decoded and checked against its
+/// schema, with a per-topic count.
+pub(super) struct Collector<'p> {
+    path: &'p Path,
+    q: Stream<JointState>,
+    a: Stream<JointState>,
+    img: Stream<CompressedImage>,
+    info: Stream<CameraInfo>,
+    trk: Stream<TrackedPoints>,
+    feat: Stream<FeatureVector>,
+    summary: BTreeMap<String, TopicSummary>,
+    checked: BTreeMap<u16, ()>,
+}
+
+impl<'p> Collector<'p> {
+    pub(super) fn new(path: &'p Path, topics: &TopicMap) -> Self {
+        Self {
+            path,
+            q: Stream::new(&topics.joint_states),
+            a: Stream::new(&topics.joint_commands),
+            img: Stream::new(&topics.image),
+            info: Stream::new(&topics.camera_info),
+            trk: Stream::new(&topics.tracks),
+            feat: Stream::new(&topics.features),
+            summary: BTreeMap::new(),
+            checked: BTreeMap::new(),
+        }
+    }
+
+    pub(super) fn take(&mut self, msg: &mcap::Message<'_>) -> Result<(), RecordingError> {
+        let path = self.path;
         let ch = &msg.channel;
-        let entry = summary
+        let entry = self
+            .summary
             .entry(ch.topic.clone())
             .or_insert_with(|| TopicSummary {
                 topic: ch.topic.clone(),
@@ -310,8 +355,9 @@ pub fn read_recording_bytes(
             log_time_ns: msg.log_time,
             reason,
         };
+        let checked = &mut self.checked;
         macro_rules! take {
-            ($stream:ident, $ty:ty) => {{
+            ($stream:expr, $ty:ty) => {{
                 if checked.insert(ch.id, ()).is_none() {
                     check_schema(path, ch, <$ty>::NAME, &<$ty>::schema_text())?;
                 }
@@ -321,69 +367,61 @@ pub fn read_recording_bytes(
                     .push((stamp_or(m.header.stamp_ns, msg.log_time), m));
             }};
         }
-        if topic == q_stream.topic && q_stream.enabled() {
-            take!(q_stream, JointState)
-        } else if topic == a_stream.topic && a_stream.enabled() {
-            take!(a_stream, JointState)
-        } else if topic == img_stream.topic && img_stream.enabled() {
-            take!(img_stream, CompressedImage)
-        } else if topic == info_stream.topic && info_stream.enabled() {
-            take!(info_stream, CameraInfo)
-        } else if topic == trk_stream.topic && trk_stream.enabled() {
-            take!(trk_stream, TrackedPoints)
-        } else if topic == feat_stream.topic && feat_stream.enabled() {
-            take!(feat_stream, FeatureVector)
+        if topic == self.q.topic && self.q.enabled() {
+            take!(self.q, JointState)
+        } else if topic == self.a.topic && self.a.enabled() {
+            take!(self.a, JointState)
+        } else if topic == self.img.topic && self.img.enabled() {
+            take!(self.img, CompressedImage)
+        } else if topic == self.info.topic && self.info.enabled() {
+            take!(self.info, CameraInfo)
+        } else if topic == self.trk.topic && self.trk.enabled() {
+            take!(self.trk, TrackedPoints)
+        } else if topic == self.feat.topic && self.feat.enabled() {
+            take!(self.feat, FeatureVector)
         }
         Ok(())
-    })?;
-    q_stream.sort();
-    a_stream.sort();
-    img_stream.sort();
-    info_stream.sort();
-    trk_stream.sort();
-    feat_stream.sort();
-
-    for (s, role) in [
-        (&q_stream, "measured joint states"),
-        (&a_stream, "commanded joint targets"),
-    ] {
-        if s.items.is_empty() {
-            return Err(RecordingError::MissingTopic {
-                path: path.to_path_buf(),
-                topic: s.topic.clone(),
-                role,
-            });
-        }
     }
 
-    let streams = Streams {
-        path,
-        q: &q_stream,
-        a: &a_stream,
-        img: &img_stream,
-        info: &info_stream,
-        trk: &trk_stream,
-        feat: &feat_stream,
-    };
-    let native = !episode_records.is_empty();
-    let mut episodes = Vec::new();
-    if native {
-        for (i, rec) in episode_records.iter().enumerate() {
-            episodes.push(streams.native_episode(i, rec)?);
-        }
-    } else {
-        episodes.push(streams.foreign_episode(cfg)?);
+    pub(super) fn sort(&mut self) {
+        self.q.sort();
+        self.a.sort();
+        self.img.sort();
+        self.info.sort();
+        self.trk.sort();
+        self.feat.sort();
     }
-    Ok(Recording {
-        path: path.to_path_buf(),
-        episodes,
-        topics: summary.into_values().collect(),
-        native,
-        info,
-    })
+
+    pub(super) fn require_joints(&self) -> Result<(), RecordingError> {
+        for (s, role) in [
+            (&self.q, "measured joint states"),
+            (&self.a, "commanded joint targets"),
+        ] {
+            if s.items.is_empty() {
+                return Err(RecordingError::MissingTopic {
+                    path: self.path.to_path_buf(),
+                    topic: s.topic.clone(),
+                    role,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    pub(super) fn streams(&self) -> Streams<'_> {
+        Streams {
+            path: self.path,
+            q: &self.q,
+            a: &self.a,
+            img: &self.img,
+            info: &self.info,
+            trk: &self.trk,
+            feat: &self.feat,
+        }
+    }
 }
 
-struct Streams<'a> {
+pub(super) struct Streams<'a> {
     path: &'a Path,
     q: &'a Stream<JointState>,
     a: &'a Stream<JointState>,
@@ -561,7 +599,7 @@ impl Streams<'_> {
     }
 
     /// An episode we wrote: every stream has exactly one message per step.
-    fn native_episode(
+    pub(super) fn native_episode(
         &self,
         index: usize,
         rec: &BTreeMap<String, String>,
