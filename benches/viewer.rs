@@ -95,11 +95,13 @@ fn session() -> Session {
                 closed_loop: true,
             }),
             episode,
+            compare: None,
         });
     }
     Session {
         episodes,
         model: None,
+        compare_model: None,
         warnings: Vec::new(),
     }
 }

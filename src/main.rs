@@ -120,6 +120,10 @@ struct ViewArgs {
     /// K-UBM model folder: predicted points, monitor error and plans.
     #[arg(long)]
     model: Option<PathBuf>,
+    /// A second model folder shown beside the first (side B: its points,
+    /// error trace, triggers and plan).
+    #[arg(long, requires = "model")]
+    compare_model: Option<PathBuf>,
     /// Episode to show first (index over all opened files).
     #[arg(long)]
     episode: Option<usize>,
@@ -342,9 +346,8 @@ fn main() -> ExitCode {
         Command::Export(a) => cli::export::export(a, quiet),
         Command::Rollout(a) => cli::rollout::rollout(a, quiet),
         Command::Demo(a) => cli::demo::demo(a, quiet),
-        Command::View(a) => {
-            kubm::app::run(a.files, a.model, a.episode, a.frame).map_err(anyhow::Error::msg)
-        }
+        Command::View(a) => kubm::app::run(a.files, a.model, a.compare_model, a.episode, a.frame)
+            .map_err(anyhow::Error::msg),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

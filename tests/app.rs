@@ -448,3 +448,83 @@ fn zoom_pan_and_compare_thresholds() {
     h.state_mut().apply_commands();
     assert!(h.state().compare_triggers().is_none());
 }
+
+/// The viewer rendered by wgpu (on this machine Mesa's software Vulkan or
+/// OpenGL) and compared with the committed picture
+/// `tests/snapshots/viewer_relocate_sample.png`; `UPDATE_SNAPSHOTS=1` writes it anew.
+#[test]
+fn rendered_snapshot_of_the_viewer() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let session = load_session(&[sample()], Some(&model), &MonitorConfig::default()).unwrap();
+    let state = UiState {
+        episode: 1,
+        frame: 40,
+        ..UiState::default()
+    };
+    let mut h = Harness::builder()
+        .with_size(egui::Vec2::new(1280.0, 800.0))
+        .wgpu()
+        .build_ui_state(
+            |ui, app: &mut ViewerApp| app.show(ui),
+            ViewerApp::with_session(state, Some(session)),
+        );
+    h.run();
+    h.snapshot("viewer_relocate_sample");
+}
+
+#[test]
+fn compares_two_models_on_the_same_episode() {
+    let (da, db) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let (a, b) = (common::tiny_model(da.path()), common::tiny_model(db.path()));
+    // The second model differs: more K-UBM epochs from the same start.
+    common::ok(&[
+        "train",
+        "--config",
+        s(&db.path().join("train.toml")),
+        "--data",
+        s(&sample()),
+        "--out",
+        s(&b),
+        "--epochs",
+        "6",
+        "--ae-epochs",
+        "3",
+    ]);
+    let session = kubm::app::data::load_session_compare(
+        &[sample()],
+        Some(&a),
+        Some(&b),
+        &MonitorConfig::default(),
+    )
+    .unwrap();
+    assert!(session.compare_model.is_some());
+    let ep = &session.episodes[1];
+    let (pa, pb) = (
+        ep.prediction.as_ref().unwrap(),
+        ep.compare.as_ref().unwrap(),
+    );
+    assert_ne!(
+        pa.trace.errors, pb.trace.errors,
+        "the two models predict differently"
+    );
+    let errors_b = pb.trace.errors.clone();
+    let state = UiState {
+        episode: 1,
+        frame: 30,
+        ..UiState::default()
+    };
+    let mut h = harness(ViewerApp::with_session(state, Some(session)));
+    h.run();
+    let app = h.state();
+    let rule = app.compare_rule().expect("a second model makes side B");
+    assert_eq!(rule.threshold, app.state.rule.threshold);
+    let expect = triggers(&errors_b, &rule).len();
+    assert_eq!(app.compare_triggers().unwrap().len(), expect);
+    h.get_by_label_contains(&format!("B (comparison model): {expect} triggers"));
+    h.get_by_label("comparison model points");
+    // Scrubbing moves both: one frame for the whole view.
+    h.key_press(egui::Key::ArrowRight);
+    h.run();
+    assert_eq!(h.state().state.frame, 31);
+}

@@ -98,6 +98,8 @@ pub struct ViewEpisode {
     pub index: usize,
     pub episode: Episode,
     pub prediction: Option<EpisodePrediction>,
+    /// The comparison model's view of the same episode.
+    pub compare: Option<EpisodePrediction>,
 }
 
 impl ViewEpisode {
@@ -115,6 +117,8 @@ impl ViewEpisode {
 pub struct Session {
     pub episodes: Vec<ViewEpisode>,
     pub model: Option<ViewModel>,
+    /// A second model shown beside the first.
+    pub compare_model: Option<ViewModel>,
     /// Problems met while loading (one line each), shown in the app.
     pub warnings: Vec<String>,
 }
@@ -163,11 +167,18 @@ pub fn predict_with(
     EpisodePrediction::from_trace(&model.planner, trace, ep, false)
 }
 
+/// The models of a session.
+pub struct LoadedModels {
+    pub model: Option<ViewModel>,
+    pub compare: Option<ViewModel>,
+}
+
 /// What the loader reports, in order: the model (once), each episode as it
 /// is read and planned, then the end.
 pub enum LoadEvent {
-    Model(Option<ViewModel>),
-    Episode(ViewEpisode),
+    /// The model and the comparison model.
+    Models(Box<LoadedModels>),
+    Episode(Box<ViewEpisode>),
     /// Problems with single episodes (one line each).
     Warning(String),
 }
@@ -181,13 +192,16 @@ pub enum LoadEvent {
 pub fn load_progressively(
     files: &[PathBuf],
     model_dir: Option<&Path>,
+    compare_dir: Option<&Path>,
     monitor: &MonitorConfig,
     mut on_event: impl FnMut(LoadEvent) -> bool,
 ) -> Result<(), String> {
     let model = model_dir.map(load_view_model).transpose()?;
-    // The model goes to the caller; planning here uses a copy.
+    let compare = compare_dir.map(load_view_model).transpose()?;
+    // The models go to the caller; planning here uses copies.
     let planner_view = model.clone();
-    if !on_event(LoadEvent::Model(model)) {
+    let compare_view = compare.clone();
+    if !on_event(LoadEvent::Models(Box::new(LoadedModels { model, compare }))) {
         return Ok(());
     }
     for f in files {
@@ -207,12 +221,29 @@ pub fn load_progressively(
                 },
                 None => None,
             };
-            on_event(LoadEvent::Episode(ViewEpisode {
+            // The comparison model's problems are its own warnings too.
+            let compare = match &compare_view {
+                Some(m) => match predict(m, monitor, &episode) {
+                    Ok(p) => Some(p),
+                    Err(e) => {
+                        if !on_event(LoadEvent::Warning(format!(
+                            "{}:{index}: no prediction of the comparison model: {e}",
+                            f.display()
+                        ))) {
+                            return false;
+                        }
+                        None
+                    }
+                },
+                None => None,
+            };
+            on_event(LoadEvent::Episode(Box::new(ViewEpisode {
                 file: f.clone(),
                 index,
                 episode,
                 prediction,
-            }))
+                compare,
+            })))
         };
         match IndexedRecording::open(f, &ReadConfig::default()).map_err(|e| e.to_string())? {
             Some(mut rec) => {
@@ -243,11 +274,24 @@ pub fn load_session(
     model_dir: Option<&Path>,
     monitor: &MonitorConfig,
 ) -> Result<Session, String> {
+    load_session_compare(files, model_dir, None, monitor)
+}
+
+/// [`load_session`] with a second model to compare with.
+pub fn load_session_compare(
+    files: &[PathBuf],
+    model_dir: Option<&Path>,
+    compare_dir: Option<&Path>,
+    monitor: &MonitorConfig,
+) -> Result<Session, String> {
     let mut session = Session::default();
-    load_progressively(files, model_dir, monitor, |ev| {
+    load_progressively(files, model_dir, compare_dir, monitor, |ev| {
         match ev {
-            LoadEvent::Model(m) => session.model = m,
-            LoadEvent::Episode(e) => session.episodes.push(e),
+            LoadEvent::Models(m) => {
+                session.model = m.model;
+                session.compare_model = m.compare;
+            }
+            LoadEvent::Episode(e) => session.episodes.push(*e),
             LoadEvent::Warning(w) => session.warnings.push(w),
         }
         true

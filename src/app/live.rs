@@ -91,6 +91,7 @@ pub fn start(
                     index: 0,
                     episode,
                     prediction: Some(prediction),
+                    compare: None,
                 })
             };
             let mut policy = MonitoredRunner::new("kubm + replan", &planner, monitor);

@@ -64,7 +64,7 @@ pub const ZOOM_RANGE: (f32, f32) = (1.0, 16.0);
 
 /// What the loader thread sends.
 enum LoaderMsg {
-    Event(Box<data::LoadEvent>),
+    Event(data::LoadEvent),
     Done(Result<(), String>),
 }
 
@@ -145,6 +145,7 @@ pub struct ViewerApp {
     /// What the session was loaded from.
     opened: Vec<PathBuf>,
     model_dir: Option<PathBuf>,
+    compare_model_dir: Option<PathBuf>,
     dialog: Option<browse::FileDialog>,
     live: Option<live::LiveRun>,
     live_status: Option<String>,
@@ -159,9 +160,21 @@ impl ViewerApp {
         files: Vec<PathBuf>,
         model: Option<PathBuf>,
     ) -> Self {
+        Self::new_compare(ctx, state, files, model, None)
+    }
+
+    /// As [`Self::new`], with a second model to compare with.
+    pub fn new_compare(
+        ctx: &egui::Context,
+        state: UiState,
+        files: Vec<PathBuf>,
+        model: Option<PathBuf>,
+        compare_model: Option<PathBuf>,
+    ) -> Self {
         let mut app = Self::with_session(state, None);
         app.opened = files;
         app.model_dir = model;
+        app.compare_model_dir = compare_model;
         app.start_loading(Some(ctx));
         app
     }
@@ -173,6 +186,7 @@ impl ViewerApp {
         let monitor = MonitorConfig::default();
         let files = self.opened.clone();
         let model = self.model_dir.clone();
+        let compare = self.compare_model_dir.clone();
         let spawned = std::thread::Builder::new()
             .name("kubm-load".into())
             .spawn(move || {
@@ -181,12 +195,18 @@ impl ViewerApp {
                         ctx.request_repaint();
                     }
                 };
-                let result = data::load_progressively(&files, model.as_deref(), &monitor, |ev| {
-                    let sent = tx.send(LoaderMsg::Event(Box::new(ev))).is_ok();
-                    wake();
-                    // Stop when the viewer is gone.
-                    sent
-                });
+                let result = data::load_progressively(
+                    &files,
+                    model.as_deref(),
+                    compare.as_deref(),
+                    &monitor,
+                    |ev| {
+                        let sent = tx.send(LoaderMsg::Event(ev)).is_ok();
+                        wake();
+                        // Stop when the viewer is gone.
+                        sent
+                    },
+                );
                 let _ = tx.send(LoaderMsg::Done(result));
                 wake();
             });
@@ -348,6 +368,7 @@ impl ViewerApp {
             export_status: None,
             opened: Vec::new(),
             model_dir: None,
+            compare_model_dir: None,
             dialog: None,
             live: None,
             live_status: None,
@@ -473,21 +494,38 @@ impl ViewerApp {
         s
     }
 
-    /// The comparison rule: the current rule at the second threshold.
+    /// The comparison rule B: the current rule at the second threshold (or at
+    /// the current threshold when only a second model is compared).
     pub fn compare_rule(&self) -> Option<crate::monitor::TriggerRule> {
-        self.state
-            .compare_threshold
-            .map(|threshold| crate::monitor::TriggerRule {
-                threshold,
-                ..self.state.rule
-            })
+        let has_model = self
+            .session
+            .as_ref()
+            .is_some_and(|s| s.compare_model.is_some());
+        if self.state.compare_threshold.is_none() && !has_model {
+            return None;
+        }
+        Some(crate::monitor::TriggerRule {
+            threshold: self
+                .state
+                .compare_threshold
+                .unwrap_or(self.state.rule.threshold),
+            ..self.state.rule
+        })
     }
 
-    /// Trigger steps of the current episode at the comparison rule.
+    /// Whether a second model is loaded.
+    pub fn has_compare_model(&self) -> bool {
+        self.session
+            .as_ref()
+            .is_some_and(|s| s.compare_model.is_some())
+    }
+
+    /// Trigger steps of the current episode at the comparison rule B, on the
+    /// comparison model's trace when one is loaded.
     pub fn compare_triggers(&self) -> Option<Vec<usize>> {
         let rule = self.compare_rule()?;
         self.current()
-            .and_then(|e| e.prediction.as_ref())
+            .and_then(|e| compare_prediction(e, self.has_compare_model()))
             .map(|p| triggers(&p.trace.errors, &rule))
     }
 
@@ -502,7 +540,7 @@ impl ViewerApp {
         let s = self
             .session
             .as_ref()
-            .and_then(|session| compute_summary(session, &rule));
+            .and_then(|session| compute_summary_of(session, &rule, true));
         self.summary_compare = Some((rule, s));
         s
     }
@@ -514,15 +552,21 @@ impl ViewerApp {
         let mut finished = false;
         loop {
             match rx.try_recv().map(|m| match m {
-                LoaderMsg::Event(ev) => Ok(*ev),
+                LoaderMsg::Event(ev) => Ok(ev),
                 LoaderMsg::Done(r) => Err(r),
             }) {
-                Ok(Ok(data::LoadEvent::Model(model))) => self.begin_session(model),
+                Ok(Ok(data::LoadEvent::Models(m))) => {
+                    let data::LoadedModels { model, compare } = *m;
+                    self.begin_session(model);
+                    if let Some(s) = &mut self.session {
+                        s.compare_model = compare;
+                    }
+                }
                 Ok(Ok(data::LoadEvent::Episode(e))) => {
                     self.session
                         .get_or_insert_with(Session::default)
                         .episodes
-                        .push(e);
+                        .push(*e);
                     self.summary = None;
                     self.summary_compare = None;
                 }
@@ -760,11 +804,36 @@ impl eframe::App for ViewerApp {
     }
 }
 
+/// The prediction side B shows: the comparison model's, or with none loaded
+/// the model's own (a second threshold on the same trace).
+fn compare_prediction(e: &ViewEpisode, compare_model: bool) -> Option<&data::EpisodePrediction> {
+    if compare_model {
+        e.compare.as_ref()
+    } else {
+        e.prediction.as_ref()
+    }
+}
+
 /// Splits the loaded episodes into nominal and perturbed traces and scores the rule.
 fn compute_summary(session: &Session, rule: &crate::monitor::TriggerRule) -> Option<Summary> {
+    compute_summary_of(session, rule, false)
+}
+
+/// As [`compute_summary`], on side B's traces when `b`.
+fn compute_summary_of(
+    session: &Session,
+    rule: &crate::monitor::TriggerRule,
+    b: bool,
+) -> Option<Summary> {
     let (mut nominal, mut perturbed): (Vec<ErrorTrace>, Vec<ErrorTrace>) = (Vec::new(), Vec::new());
+    let compare_model = b && session.compare_model.is_some();
     for e in &session.episodes {
-        if let Some(p) = &e.prediction {
+        let p = if b {
+            compare_prediction(e, compare_model)
+        } else {
+            e.prediction.as_ref()
+        };
+        if let Some(p) = p {
             if p.trace.event_step.is_some() {
                 perturbed.push(p.trace.clone());
             } else {
@@ -833,6 +902,7 @@ fn open_window(
 pub fn run(
     files: Vec<PathBuf>,
     model: Option<PathBuf>,
+    compare_model: Option<PathBuf>,
     episode: Option<usize>,
     frame: Option<usize>,
 ) -> Result<(), String> {
@@ -842,7 +912,7 @@ pub fn run(
             state.episode = e;
         }
         state.frame = frame.unwrap_or(0);
-        ViewerApp::new(ctx, state, files, model)
+        ViewerApp::new_compare(ctx, state, files, model, compare_model)
     })
 }
 

@@ -100,6 +100,8 @@ fn status_bar(app: &mut ViewerApp, ui: &mut egui::Ui) {
             if ui.add(slider).changed() {
                 app.push(Command::SetCompareThreshold(Some(b)));
             }
+        }
+        if app.compare_rule().is_some() {
             let n = app.compare_triggers().map_or(0, |t| t.len());
             let summary = app.compare_summary().map_or_else(
                 || "-".into(),
@@ -114,7 +116,15 @@ fn status_bar(app: &mut ViewerApp, ui: &mut egui::Ui) {
                     )
                 },
             );
-            ui.colored_label(COMPARE, format!("B: {n} triggers; all episodes: {summary}"));
+            let side = if app.has_compare_model() {
+                "B (comparison model)"
+            } else {
+                "B"
+            };
+            ui.colored_label(
+                COMPARE,
+                format!("{side}: {n} triggers; all episodes: {summary}"),
+            );
         }
         ui.separator();
         if ui
@@ -268,6 +278,12 @@ fn episode_browser(app: &mut ViewerApp, ui: &mut egui::Ui) {
             REPLANNED,
         ),
         (Layer::Residuals, layers.residuals, "residuals", RESIDUAL),
+        (
+            Layer::Compare,
+            layers.compare,
+            "comparison model points",
+            COMPARE,
+        ),
     ] {
         let mut v = on;
         if ui
@@ -365,7 +381,7 @@ fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
     let frame = app.state.frame as f64;
     let threshold = app.state.rule.threshold;
     let trig = app.current_triggers();
-    let compare = app.state.compare_threshold;
+    let compare = app.compare_rule().map(|r| r.threshold);
     let trig_b = app.compare_triggers().unwrap_or_default();
     let mut new_threshold = None;
     let mut joint_pick = None;
@@ -410,7 +426,22 @@ fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
                         }
                     }
                     p.hline(HLine::new("threshold", threshold).color(PREDICTED));
-                    if let (Some(b), Some(pred)) = (compare, &ep.prediction) {
+                    if let Some(b) = &ep.compare {
+                        let pts: Vec<[f64; 2]> = b
+                            .trace
+                            .errors
+                            .iter()
+                            .enumerate()
+                            .filter_map(|(t, e)| e.map(|v| [t as f64, v]))
+                            .collect();
+                        p.line(Line::new("error B", PlotPoints::from(pts)).color(COMPARE));
+                    }
+                    let b_pred = if ep.compare.is_some() {
+                        ep.compare.as_ref()
+                    } else {
+                        ep.prediction.as_ref()
+                    };
+                    if let (Some(b), Some(pred)) = (compare, b_pred) {
                         p.hline(HLine::new("threshold B", b).color(COMPARE));
                         let marks: Vec<[f64; 2]> = trig_b
                             .iter()
@@ -480,6 +511,14 @@ fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
                             })
                             .collect();
                         p.line(Line::new("plan", PlotPoints::from(plan)).color(PREDICTED));
+                        if let Some(b) = &ep.compare {
+                            let plan: Vec<[f64; 2]> = (0..b.plan.horizon)
+                                .filter_map(|t| {
+                                    Some([t as f64, f64::from(*b.plan.action(t).get(j)?)])
+                                })
+                                .collect();
+                            p.line(Line::new("plan B", PlotPoints::from(plan)).color(COMPARE));
+                        }
                         // Each later plan from the step it was made at, entered at its splice index.
                         for r in pred.monitor.plans.iter().skip(1) {
                             let pts: Vec<[f64; 2]> = (r.splice_index..r.plan.horizon)
@@ -538,6 +577,8 @@ struct FramePoints {
     tracked: Option<(Vec<[f32; 2]>, Vec<bool>)>,
     predicted: Option<Vec<[f32; 2]>>,
     replanned: Option<Vec<[f32; 2]>>,
+    /// The comparison model's points (of the plan it follows).
+    compare: Option<Vec<[f32; 2]>>,
 }
 
 fn frame_view(app: &mut ViewerApp, ui: &mut egui::Ui) {
@@ -572,6 +613,10 @@ fn frame_view(app: &mut ViewerApp, ui: &mut egui::Ui) {
                 .prediction
                 .as_ref()
                 .and_then(|p| p.replanned_px.get(t).cloned().flatten()),
+            compare: ep
+                .compare
+                .as_ref()
+                .and_then(|p| p.monitored_px(t).map(<[_]>::to_vec)),
         };
         (app.textures.get(&ctx, ep, key), pts)
     };
@@ -644,6 +689,7 @@ fn frame_view(app: &mut ViewerApp, ui: &mut egui::Ui) {
     for (points, on, color) in [
         (&pts.predicted, layers.predicted, PREDICTED),
         (&pts.replanned, layers.replanned, REPLANNED),
+        (&pts.compare, layers.compare, COMPARE),
     ] {
         if let Some(points) = points
             && on

@@ -20,6 +20,8 @@ pub struct Layers {
     pub replanned: bool,
     /// A line from each predicted point to its tracked point (red).
     pub residuals: bool,
+    /// The comparison model's points (cyan).
+    pub compare: bool,
 }
 
 impl Default for Layers {
@@ -30,6 +32,7 @@ impl Default for Layers {
             predicted: true,
             replanned: true,
             residuals: true,
+            compare: true,
         }
     }
 }
@@ -42,6 +45,7 @@ pub enum Layer {
     Predicted,
     Replanned,
     Residuals,
+    Compare,
 }
 
 impl Layers {
@@ -52,6 +56,7 @@ impl Layers {
             Layer::Predicted => &mut self.predicted,
             Layer::Replanned => &mut self.replanned,
             Layer::Residuals => &mut self.residuals,
+            Layer::Compare => &mut self.compare,
         }
     }
 }

@@ -180,8 +180,10 @@ pub fn demo(a: DemoArgs, quiet: bool) -> Result<()> {
             index: 0,
             episode: ep,
             prediction: Some(pred),
+            compare: None,
         }],
         model: Some(model),
+        compare_model: None,
         warnings: Vec::new(),
     };
     let state = kubm::app::UiState {
