@@ -32,7 +32,8 @@ fn large_recording() -> PathBuf {
             .expect("encode")
             .len() as u64
             / base.len() as u64;
-    let n = (TARGET_BYTES / per_episode + 1) as usize;
+    // A little over the target: per-episode sizes vary with the scene.
+    let n = (TARGET_BYTES / per_episode * 102 / 100 + 1) as usize;
     // Copies of the 20 scenes, each shifted to its own time slot.
     let slot_ns = 100 * 50_000_000 + 1_000_000_000;
     let episodes: Vec<_> = (0..n)

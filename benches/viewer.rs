@@ -118,7 +118,7 @@ fn bench_viewer(c: &mut Criterion) {
     h.step();
     // One egui pass plus tessellation of everything it painted (what a frame
     // costs on the CPU before the GPU draws the meshes).
-    c.bench_function("viewer_frame_640px_512_points_3_plots", |b| {
+    c.bench_function("viewer_frame_640px_768_points_3_plots", |b| {
         b.iter(|| {
             h.step();
             let out = h.output();

@@ -5,6 +5,7 @@
 //! its left; `sim` produces recordings, `rng` serves everyone.
 
 pub mod app;
+pub mod bridge;
 pub mod eval;
 pub mod features;
 pub mod model;
