@@ -32,6 +32,9 @@ enum Command {
         after_help = "Examples:\n  cargo run --release -- demo\n  kubm demo --task relocate --seed 1003 --threshold 12\n  kubm demo --no-window --out /tmp/demo"
     )]
     Demo(cli::demo::DemoArgs),
+    /// The hardware bridge: a reference bridge around the simulator, and streaming plans to a bridge.
+    #[command(subcommand)]
+    Bridge(cli::bridge::BridgeCommand),
     /// Built-in planar dexterous tasks: generate demonstrations.
     #[command(subcommand)]
     Sim(SimCommand),
@@ -346,6 +349,7 @@ fn main() -> ExitCode {
         Command::Export(a) => cli::export::export(a, quiet),
         Command::Rollout(a) => cli::rollout::rollout(a, quiet),
         Command::Demo(a) => cli::demo::demo(a, quiet),
+        Command::Bridge(c) => cli::bridge::bridge(c, quiet),
         Command::View(a) => kubm::app::run(a.files, a.model, a.compare_model, a.episode, a.frame)
             .map_err(anyhow::Error::msg),
     };

@@ -2,6 +2,8 @@
 //! with its name and the step and joint, and the clamp policy reports every
 //! change it makes and leaves a plan inside every limit.
 
+mod common;
+
 use kubm::bridge::safety::*;
 
 fn limits() -> Vec<JointLimits> {
@@ -144,4 +146,411 @@ fn clamping_reports_every_change_and_ends_inside_the_limits() {
         let v = (c.positions[2 * t] - c.positions[2 * (t - 1)]) / 0.05;
         assert!(v.abs() <= 2.0 + 1e-9, "step {t}: speed {v}");
     }
+}
+
+// ---- The protocol on loopback: the reference bridge in-process, raw clients.
+
+use kubm::bridge::proto::{self, bridge_message, client_message};
+use kubm::bridge::server::{SimBridge, SimBridgeConfig};
+use kubm::sim::tasks::TaskKind;
+use kubm::sim::world::JOINT_NAMES;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+
+async fn start_bridge(cfg: SimBridgeConfig) -> String {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    tokio::spawn(
+        tonic::transport::Server::builder()
+            .add_service(proto::bridge_server::BridgeServer::new(SimBridge::new(cfg)))
+            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
+    );
+    format!("http://{addr}")
+}
+
+fn hello(token: &str, joints: Vec<String>) -> proto::ClientMessage {
+    proto::ClientMessage {
+        kind: Some(client_message::Kind::Hello(proto::Hello {
+            protocol_version: kubm::bridge::PROTOCOL_VERSION,
+            token: token.into(),
+            joint_names: joints,
+            plan_rate_hz: 0.0,
+            heartbeat_period_secs: 0.1,
+            client: "test".into(),
+        })),
+    }
+}
+
+fn joints() -> Vec<String> {
+    JOINT_NAMES.iter().map(|s| s.to_string()).collect()
+}
+
+async fn open_session(
+    endpoint: &str,
+    first: proto::ClientMessage,
+) -> (
+    mpsc::Sender<proto::ClientMessage>,
+    tonic::Streaming<proto::BridgeMessage>,
+) {
+    let mut client = proto::bridge_client::BridgeClient::connect(endpoint.to_string())
+        .await
+        .unwrap();
+    let (tx, rx) = mpsc::channel(64);
+    tx.send(first).await.unwrap();
+    let inbound = client
+        .session(ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    (tx, inbound)
+}
+
+async fn next_kind(
+    inbound: &mut tonic::Streaming<proto::BridgeMessage>,
+) -> Option<bridge_message::Kind> {
+    tokio::time::timeout(std::time::Duration::from_secs(3), inbound.message())
+        .await
+        .expect("the bridge answers within 3 s")
+        .ok()
+        .flatten()
+        .and_then(|m| m.kind)
+}
+
+/// The next status (skipping tracked points), and refusals seen on the way.
+async fn next_status(
+    inbound: &mut tonic::Streaming<proto::BridgeMessage>,
+    refusals: &mut Vec<proto::Refusal>,
+) -> proto::Status {
+    loop {
+        match next_kind(inbound).await {
+            Some(bridge_message::Kind::Status(s)) => return s,
+            Some(bridge_message::Kind::Refusal(r)) => refusals.push(r),
+            Some(_) => {}
+            None => panic!("the session ended"),
+        }
+    }
+}
+
+fn plan_msg(plan_id: u64, sequence: u64, positions: Vec<f64>) -> proto::ClientMessage {
+    proto::ClientMessage {
+        kind: Some(client_message::Kind::Plan(proto::PlanSegment {
+            plan_id,
+            sequence,
+            start: Some(proto::plan_segment::Start::StartOnReceipt(true)),
+            dt_secs: 0.05,
+            steps: (positions.len() / JOINT_NAMES.len()) as u32,
+            positions,
+            velocities: Vec::new(),
+            valid_until_ns: 0,
+            splice_index: 0,
+        })),
+    }
+}
+
+fn heartbeat(seq: u64) -> proto::ClientMessage {
+    proto::ClientMessage {
+        kind: Some(client_message::Kind::Heartbeat(proto::Heartbeat {
+            sequence: seq,
+            client_time_ns: 0,
+        })),
+    }
+}
+
+/// `steps` rows holding `q`.
+fn hold_plan(q: &[f64], steps: usize) -> Vec<f64> {
+    (0..steps).flat_map(|_| q.iter().copied()).collect()
+}
+
+#[tokio::test]
+async fn hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_reason() {
+    let endpoint = start_bridge(SimBridgeConfig::new(TaskKind::Open, "secret")).await;
+    let mut reversed = joints();
+    reversed.reverse();
+    let mut old = hello("secret", joints());
+    if let Some(client_message::Kind::Hello(h)) = &mut old.kind {
+        h.protocol_version = 0;
+    }
+    for (msg, expect) in [
+        (hello("guess", joints()), "wrong token"),
+        (hello("secret", reversed), "joint order"),
+        (old, "protocol version 0"),
+    ] {
+        let (_tx, mut inbound) = open_session(&endpoint, msg).await;
+        match next_kind(&mut inbound).await {
+            Some(bridge_message::Kind::Refusal(r)) => {
+                assert_eq!(r.rule, "hello");
+                assert!(r.reason.contains(expect), "{}", r.reason);
+            }
+            other => panic!("expected a refusal, got {other:?}"),
+        }
+        assert!(next_kind(&mut inbound).await.is_none(), "the session ends");
+    }
+}
+
+#[tokio::test]
+async fn nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves() {
+    let endpoint = start_bridge(SimBridgeConfig::new(TaskKind::Open, "secret")).await;
+    let (tx, mut inbound) = open_session(&endpoint, hello("secret", joints())).await;
+    let Some(bridge_message::Kind::Robot(robot)) = next_kind(&mut inbound).await else {
+        panic!("no robot description");
+    };
+    assert_eq!(robot.joints.len(), JOINT_NAMES.len());
+    let mut refusals = Vec::new();
+    let s = next_status(&mut inbound, &mut refusals).await;
+    let q0 = s.position.clone();
+    let held = s.command.clone();
+    // NaN.
+    let mut p = hold_plan(&q0, 10);
+    p[13] = f64::NAN;
+    tx.send(plan_msg(1, 1, p)).await.unwrap();
+    // Beyond a position limit.
+    let mut p = hold_plan(&q0, 10);
+    for t in 5..10 {
+        p[t * JOINT_NAMES.len()] = robot.joints[0].position_max + 1.0;
+    }
+    tx.send(plan_msg(2, 2, p)).await.unwrap();
+    // Too fast for the speed limit.
+    let mut p = hold_plan(&q0, 10);
+    p[5 * JOINT_NAMES.len() + 3] += 0.5;
+    tx.send(plan_msg(3, 3, p)).await.unwrap();
+    // Out of order.
+    tx.send(plan_msg(4, 2, hold_plan(&q0, 10))).await.unwrap();
+    for _ in 0..6 {
+        tx.send(heartbeat(1)).await.unwrap();
+        let s = next_status(&mut inbound, &mut refusals).await;
+        // Nothing was executed: the command stays the hold position.
+        assert_ne!(s.mode, proto::Mode::Executing as i32);
+        assert_eq!(s.command, held, "the command changed");
+    }
+    let rules: Vec<&str> = refusals.iter().map(|r| r.rule.as_str()).collect();
+    assert_eq!(
+        rules,
+        ["finite", "position", "velocity", "sequence"],
+        "{refusals:?}"
+    );
+    assert!(
+        refusals[0].reason.contains("step 1 joint left_j2"),
+        "{}",
+        refusals[0].reason
+    );
+}
+
+#[tokio::test]
+async fn the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches() {
+    let endpoint = start_bridge(SimBridgeConfig::new(TaskKind::Open, "secret")).await;
+    let (tx, mut inbound) = open_session(&endpoint, hello("secret", joints())).await;
+    let _ = next_kind(&mut inbound).await;
+    let mut refusals = Vec::new();
+    let s = next_status(&mut inbound, &mut refusals).await;
+    // A slow plan: the base moves 0.1 over 2 s.
+    let q0 = s.position.clone();
+    let p: Vec<f64> = (0..40)
+        .flat_map(|t| {
+            let mut q = q0.clone();
+            q[0] += 0.1 * t as f64 / 39.0;
+            q
+        })
+        .collect();
+    tx.send(plan_msg(1, 1, p)).await.unwrap();
+    let mut executing = false;
+    let mut held = None;
+    // No heartbeats from here: within 0.3 s (6 ticks) and some slack it holds.
+    for _ in 0..20 {
+        let s = next_status(&mut inbound, &mut refusals).await;
+        executing |=
+            s.mode == proto::Mode::Executing as i32 || s.mode == proto::Mode::Ramping as i32;
+        if s.mode == proto::Mode::Holding as i32 {
+            held = Some(s);
+            break;
+        }
+    }
+    assert!(executing, "the plan ran");
+    let held = held.expect("the watchdog held");
+    assert!(
+        held.hold_reason.contains("watchdog"),
+        "{}",
+        held.hold_reason
+    );
+    // Stop latches: a plan is refused until the stop is cleared.
+    let stop = proto::ClientMessage {
+        kind: Some(client_message::Kind::Stop(proto::Stop {
+            reason: "test".into(),
+        })),
+    };
+    tx.send(stop).await.unwrap();
+    let s = next_status(&mut inbound, &mut refusals).await;
+    assert_eq!(s.mode, proto::Mode::Stopped as i32);
+    assert!(s.estop);
+    tx.send(plan_msg(2, 2, hold_plan(&s.position, 10)))
+        .await
+        .unwrap();
+    let s = next_status(&mut inbound, &mut refusals).await;
+    let s = if refusals.is_empty() {
+        next_status(&mut inbound, &mut refusals).await
+    } else {
+        s
+    };
+    assert_eq!(s.mode, proto::Mode::Stopped as i32);
+    assert_eq!(refusals.last().map(|r| r.rule.as_str()), Some("stopped"));
+    let clear = proto::ClientMessage {
+        kind: Some(client_message::Kind::ClearStop(proto::ClearStop {})),
+    };
+    tx.send(clear).await.unwrap();
+    let s = next_status(&mut inbound, &mut refusals).await;
+    assert_eq!(s.mode, proto::Mode::Holding as i32);
+    // The client goes away: the session ends and the bridge takes a new one.
+    drop(tx);
+    drop(inbound);
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    let (_tx, mut again) = open_session(&endpoint, hello("secret", joints())).await;
+    assert!(matches!(
+        next_kind(&mut again).await,
+        Some(bridge_message::Kind::Robot(_))
+    ));
+}
+
+// ---- The two commands end to end, as processes.
+
+fn serve(args: &[&str]) -> (std::process::Child, String) {
+    use std::io::BufRead;
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_kubm"))
+        .args([
+            "bridge",
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--token",
+            "secret",
+        ])
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line
+        .strip_prefix("listening on ")
+        .and_then(|l| l.split_whitespace().next())
+        .unwrap_or_else(|| panic!("no address in {line:?}"))
+        .to_string();
+    (child, format!("http://{addr}"))
+}
+
+#[test]
+fn stream_a_model_to_the_simulated_bridge_replan_and_record() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let (mut bridge, endpoint) = serve(&[
+        "--sim",
+        "relocate",
+        "--scenario",
+        "perturb",
+        "--at",
+        "15",
+        "--steps",
+        "60",
+    ]);
+    let rec = dir.path().join("bridge.mcap");
+    let out = common::ok(&[
+        "bridge",
+        "stream",
+        "--model",
+        common::s(&model),
+        "--endpoint",
+        &endpoint,
+        "--token",
+        "secret",
+        "--threshold",
+        "0.5",
+        "--record",
+        common::s(&rec),
+    ]);
+    bridge.kill().unwrap();
+    let _ = bridge.wait();
+    assert!(out.contains("0 refusals"), "{out}");
+    let replans: usize = out
+        .split(" replans)")
+        .next()
+        .and_then(|m| m.rsplit('(').next())
+        .and_then(|n| n.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no replan count in {out}"));
+    assert!(replans > 0, "{out}");
+    // The recording reads back: measured joints, the commands the bridge
+    // gave (inside every limit), tracked points, the log.
+    let r = kubm::recording::read_recording(&rec, &Default::default()).unwrap();
+    let ep = &r.episodes[0];
+    assert!(ep.len() >= 55, "{} steps", ep.len());
+    assert!(ep.tracks.is_some());
+    let limits = kubm::bridge::server::sim_limits();
+    for t in 0..ep.len() {
+        for (k, l) in limits.iter().enumerate() {
+            let c = ep.a.row(t)[k];
+            assert!(c >= l.position_min && c <= l.position_max);
+            if t > 0 {
+                let v = (c - ep.a.row(t - 1)[k]).abs() / 0.05;
+                assert!(v <= l.velocity_max + 1e-6, "step {t} joint {k}: {v}");
+            }
+        }
+    }
+    let log: serde_json::Value = serde_json::from_str(&r.info["bridge_log"]).unwrap();
+    assert_eq!(log["replans"].as_array().unwrap().len(), replans);
+}
+
+#[test]
+fn a_wrong_token_or_a_dead_bridge_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let (mut bridge, endpoint) = serve(&["--sim", "relocate"]);
+    let err = common::fails(&[
+        "bridge",
+        "stream",
+        "--model",
+        common::s(&model),
+        "--endpoint",
+        &endpoint,
+        "--token",
+        "guess",
+    ]);
+    assert!(
+        err.contains("the bridge refused (hello): wrong token"),
+        "{err}"
+    );
+    // The bridge dies mid-stream: the client says so and fails.
+    let endpoint2 = endpoint.clone();
+    let model2 = model.clone();
+    let client = std::thread::spawn(move || {
+        common::kubm(&[
+            "bridge",
+            "stream",
+            "--model",
+            common::s(&model2),
+            "--endpoint",
+            &endpoint2,
+            "--token",
+            "secret",
+        ])
+    });
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    bridge.kill().unwrap();
+    let _ = bridge.wait();
+    let out = client.join().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("the bridge went away"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    // Nothing listening at all.
+    let err = common::fails(&[
+        "bridge",
+        "stream",
+        "--model",
+        common::s(&model),
+        "--endpoint",
+        &endpoint,
+        "--token",
+        "secret",
+    ]);
+    assert!(err.contains("cannot reach the bridge at"), "{err}");
 }

@@ -1,6 +1,18 @@
 //! Streaming joint plans to a robot's hardware bridge. The wire protocol is
 //! `proto/kubm/bridge/v1/bridge.proto` (gRPC, one bidirectional stream per
-//! session); this module holds the pieces both ends share, starting with the
-//! safety rules every plan passes before it is sent and again at the bridge.
+//! session): the safety rules both ends apply, the streaming client, and the
+//! reference bridge that wraps the simulator.
 
+pub mod client;
 pub mod safety;
+pub mod server;
+
+/// The protocol's messages and gRPC client and server, generated from the
+/// schema at build time.
+#[allow(clippy::all, clippy::pedantic, missing_docs)]
+pub mod proto {
+    tonic::include_proto!("kubm.bridge.v1");
+}
+
+/// The protocol version this build speaks.
+pub const PROTOCOL_VERSION: u32 = 1;

@@ -3,6 +3,7 @@
 //! `tune` (threshold sweeps); exports, rollouts and the demo in their own
 //! modules. Kept apart from `main.rs` so each file stays about one thing.
 
+pub mod bridge;
 pub mod demo;
 pub mod export;
 pub mod rerun_log;

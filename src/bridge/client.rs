@@ -1,0 +1,407 @@
+//! The streaming side (`kubm bridge stream`): connect to a bridge, introduce
+//! the model's joints, plan from the first measured state and tracked points,
+//! send the plan after the same safety rules the bridge applies, watch the
+//! tracked points with the monitor while the bridge executes, and send the
+//! new plan when the monitor replans. Heartbeats keep the bridge's watchdog
+//! quiet; a stop request (Ctrl-C in the CLI) sends Stop. Everything that came
+//! back is kept as an episode (measured joints, the commands the bridge gave,
+//! tracked points) with the monitor trace, refusals, clamps and holds.
+
+use std::time::Duration;
+
+use tokio::sync::{mpsc, watch};
+use tokio_stream::wrappers::ReceiverStream;
+
+use super::PROTOCOL_VERSION;
+use super::proto::{self, bridge_message, client_message};
+use super::safety::{self, JointLimits, PlanInput, SafetyConfig};
+use crate::monitor::{Monitor, MonitorConfig, MonitorInput, MonitorTrace};
+use crate::plan::{Plan, Planner};
+use crate::recording::{Episode, EpisodeMeta, JointSpec, Series, Split, Tracks};
+
+/// How to stream.
+#[derive(Debug, Clone)]
+pub struct StreamConfig {
+    /// e.g. `http://127.0.0.1:50051`.
+    pub endpoint: String,
+    pub token: String,
+    /// The model's joint order (sent in the hello; must equal the bridge's).
+    pub joint_names: Vec<String>,
+    pub task: String,
+    pub monitor: MonitorConfig,
+    pub safety: SafetyConfig,
+    pub heartbeat_secs: f64,
+    /// Give up when the bridge says nothing for this long.
+    pub silence_secs: f64,
+    /// Stop after this many status messages at most.
+    pub max_ticks: u64,
+}
+
+/// Why streaming failed.
+#[derive(Debug, thiserror::Error)]
+pub enum BridgeError {
+    #[error("cannot reach the bridge at {endpoint}: {reason}")]
+    Connect { endpoint: String, reason: String },
+    #[error("the bridge refused ({rule}): {reason}")]
+    Refused { rule: String, reason: String },
+    #[error("the plan failed the local safety check: {0}")]
+    Unsafe(#[from] safety::Refusal),
+    #[error("the bridge broke the protocol: {0}")]
+    Protocol(String),
+    #[error("the bridge went away: {0}")]
+    Closed(String),
+    #[error(transparent)]
+    Monitor(#[from] crate::monitor::MonitorError),
+}
+
+/// Everything a session did.
+#[derive(Debug, Clone)]
+pub struct StreamReport {
+    pub episode: Episode,
+    pub trace: Option<MonitorTrace>,
+    pub refusals: Vec<proto::Refusal>,
+    pub clamps: Vec<proto::Clamp>,
+    /// Tick and reason of every change to holding or stopped.
+    pub holds: Vec<(u64, String)>,
+    /// Plans sent: (plan id, sequence, tick).
+    pub plans_sent: Vec<(u64, u64, u64)>,
+    pub interrupted: bool,
+}
+
+fn limits_of(robot: &proto::RobotDescription) -> Vec<JointLimits> {
+    robot
+        .joints
+        .iter()
+        .map(|j| JointLimits {
+            name: j.name.clone(),
+            position_min: j.position_min,
+            position_max: j.position_max,
+            velocity_max: j.velocity_max,
+            acceleration_max: j.acceleration_max,
+            jerk_max: j.jerk_max,
+        })
+        .collect()
+}
+
+/// A plan's joint positions from step `from` on, row-major.
+fn positions_from(plan: &Plan, from: usize) -> Vec<f64> {
+    (from..plan.horizon)
+        .flat_map(|t| plan.action(t).iter().map(|&v| f64::from(v)))
+        .collect()
+}
+
+/// Streams `planner`'s plans to the bridge until its plan ends, the bridge
+/// holds for good, or `stop` turns true.
+pub async fn stream(
+    planner: &Planner,
+    cfg: &StreamConfig,
+    mut stop: watch::Receiver<bool>,
+) -> Result<StreamReport, BridgeError> {
+    let connect_err = |reason: String| BridgeError::Connect {
+        endpoint: cfg.endpoint.clone(),
+        reason,
+    };
+    let mut client = proto::bridge_client::BridgeClient::connect(cfg.endpoint.clone())
+        .await
+        .map_err(|e| connect_err(e.to_string()))?;
+    let (tx, rx) = mpsc::channel::<proto::ClientMessage>(256);
+    let msg = |kind| proto::ClientMessage { kind: Some(kind) };
+    let closed = |_| BridgeError::Closed("the session stream closed".into());
+    tx.send(msg(client_message::Kind::Hello(proto::Hello {
+        protocol_version: PROTOCOL_VERSION,
+        token: cfg.token.clone(),
+        joint_names: cfg.joint_names.clone(),
+        plan_rate_hz: 0.0,
+        heartbeat_period_secs: cfg.heartbeat_secs,
+        client: format!("kubm {}", env!("CARGO_PKG_VERSION")),
+    })))
+    .await
+    .map_err(closed)?;
+    let mut inbound = client
+        .session(ReceiverStream::new(rx))
+        .await
+        .map_err(|e| connect_err(e.message().to_string()))?
+        .into_inner();
+    let silence = Duration::from_secs_f64(cfg.silence_secs);
+    let robot = match next_message(&mut inbound, silence).await? {
+        Some(bridge_message::Kind::Robot(r)) => r,
+        Some(bridge_message::Kind::Refusal(r)) => {
+            return Err(BridgeError::Refused {
+                rule: r.rule,
+                reason: r.reason,
+            });
+        }
+        None => return Err(BridgeError::Closed("the bridge closed the session".into())),
+        Some(_) => {
+            return Err(BridgeError::Protocol(
+                "the first message was not the robot description".into(),
+            ));
+        }
+    };
+    let limits = limits_of(&robot);
+    let names: Vec<String> = limits.iter().map(|l| l.name.clone()).collect();
+    if names != cfg.joint_names {
+        return Err(BridgeError::Protocol(format!(
+            "the robot's joints {names:?} differ from the model's {:?}",
+            cfg.joint_names
+        )));
+    }
+    let d_q = names.len();
+    let control_dt = 1.0 / robot.control_rate_hz.max(1e-3);
+
+    // Heartbeats on their own task until the session ends.
+    let hb_tx = tx.clone();
+    let period = Duration::from_secs_f64(cfg.heartbeat_secs.max(0.01));
+    let heartbeat = tokio::spawn(async move {
+        let mut seq = 0u64;
+        loop {
+            tokio::time::sleep(period).await;
+            seq += 1;
+            let m = proto::ClientMessage {
+                kind: Some(client_message::Kind::Heartbeat(proto::Heartbeat {
+                    sequence: seq,
+                    client_time_ns: 0,
+                })),
+            };
+            if hb_tx.send(m).await.is_err() {
+                return;
+            }
+        }
+    });
+
+    let mut report = StreamReport {
+        episode: Episode {
+            meta: EpisodeMeta {
+                task: cfg.task.clone(),
+                robot: robot.robot.clone(),
+                joints: limits
+                    .iter()
+                    .map(|l| JointSpec {
+                        name: l.name.clone(),
+                        lower: Some(l.position_min),
+                        upper: Some(l.position_max),
+                    })
+                    .collect(),
+                dt_secs: control_dt,
+                camera: None,
+                goal: None,
+                split: Split::Test,
+                seed: 0,
+                success: false,
+                events: Vec::new(),
+            },
+            stamps_ns: Vec::new(),
+            q: Series::new(d_q),
+            a: Series::new(d_q),
+            frames: Vec::new(),
+            tracks: None,
+            features: None,
+        },
+        trace: None,
+        refusals: Vec::new(),
+        clamps: Vec::new(),
+        holds: Vec::new(),
+        plans_sent: Vec::new(),
+        interrupted: false,
+    };
+    let mut tracks = Tracks::default();
+    let mut monitor: Option<Monitor<Planner>> = None;
+    let mut last_status: Option<proto::Status> = None;
+    let mut sequence = 0u64;
+    let mut replans_sent = 0usize;
+    let mut step = 0usize;
+    let mut last_mode = proto::Mode::Unspecified;
+    let result = loop {
+        let m = tokio::select! {
+            m = next_message(&mut inbound, silence) => m,
+            _ = stop.changed() => {
+                report.interrupted = true;
+                let _ = tx
+                    .send(msg(client_message::Kind::Stop(proto::Stop {
+                        reason: "interrupted".into(),
+                    })))
+                    .await;
+                break Ok(());
+            }
+        };
+        let m = match m {
+            Ok(Some(m)) => m,
+            Ok(None) => break Err(BridgeError::Closed("the bridge closed the session".into())),
+            Err(e) => break Err(e),
+        };
+        match m {
+            bridge_message::Kind::Robot(_) => {
+                break Err(BridgeError::Protocol("a second robot description".into()));
+            }
+            bridge_message::Kind::Refusal(r) => {
+                let first = r.plan_id == 0 && replans_sent == 0;
+                report.refusals.push(r.clone());
+                if first {
+                    break Err(BridgeError::Refused {
+                        rule: r.rule,
+                        reason: r.reason,
+                    });
+                }
+            }
+            bridge_message::Kind::Status(s) => {
+                let mode = proto::Mode::try_from(s.mode).unwrap_or(proto::Mode::Unspecified);
+                if mode != last_mode && matches!(mode, proto::Mode::Holding | proto::Mode::Stopped)
+                {
+                    report.holds.push((s.tick, s.hold_reason.clone()));
+                }
+                last_mode = mode;
+                report.clamps.extend(s.clamps.iter().cloned());
+                report.episode.meta.success = s.task_success;
+                if report.episode.meta.goal.is_none() && !s.goal.is_empty() {
+                    report.episode.meta.goal = Some(s.goal.clone());
+                }
+                last_status = Some(s);
+            }
+            bridge_message::Kind::Points(p) => {
+                let Some(s) = &last_status else { continue };
+                if s.position.len() != d_q || s.command.len() != d_q {
+                    break Err(BridgeError::Protocol(format!(
+                        "status of {} positions and {} commands for {d_q} joints",
+                        s.position.len(),
+                        s.command.len()
+                    )));
+                }
+                let points: Vec<[f32; 2]> =
+                    p.x_px.iter().zip(&p.y_px).map(|(&x, &y)| [x, y]).collect();
+                if points.len() != p.visible.len() {
+                    break Err(BridgeError::Protocol(
+                        "tracked points and visibility differ in length".into(),
+                    ));
+                }
+                // Record the step.
+                let stamp = s
+                    .bridge_time_ns
+                    .max(0)
+                    .max(report.episode.stamps_ns.last().map_or(0, |&l| l as i64 + 1))
+                    as u64;
+                report.episode.stamps_ns.push(stamp);
+                report.episode.q.push(&s.position);
+                report.episode.a.push(&s.command);
+                if tracks.n_points == 0 {
+                    tracks.n_points = points.len();
+                }
+                if points.len() == tracks.n_points {
+                    tracks.points_px.extend_from_slice(&points);
+                    tracks.visible.extend_from_slice(&p.visible);
+                }
+                let mode = proto::Mode::try_from(s.mode).unwrap_or(proto::Mode::Unspecified);
+                let input = MonitorInput {
+                    step,
+                    q: &s.position,
+                    points_px: &points,
+                    visible: &p.visible,
+                    feature: None,
+                    goal: &s.goal,
+                };
+                match monitor.as_mut() {
+                    None => {
+                        // The first plan, from the first measured state.
+                        let m = Monitor::start(planner, cfg.monitor.clone(), &input)?;
+                        let plan = m.current_plan().clone();
+                        let positions = positions_from(&plan, 0);
+                        safety::check_plan(
+                            &limits,
+                            &cfg.safety,
+                            &PlanInput {
+                                positions: &positions,
+                                dt_secs: control_dt,
+                                valid_until_ns: None,
+                                now_ns: 0,
+                                measured: Some((&s.position, 0.0)),
+                            },
+                        )?;
+                        sequence += 1;
+                        send_plan(&tx, 0, sequence, &plan, 0, control_dt).await?;
+                        report.plans_sent.push((0, sequence, s.tick));
+                        monitor = Some(m);
+                    }
+                    Some(m) if mode == proto::Mode::Executing => {
+                        m.step(&input)?;
+                        step += 1;
+                        let replans = &m.trace().replans;
+                        if replans.len() > replans_sent {
+                            replans_sent = replans.len();
+                            if let Some(r) = m.trace().plans.last() {
+                                sequence += 1;
+                                send_plan(
+                                    &tx,
+                                    r.id as u64,
+                                    sequence,
+                                    &r.plan,
+                                    r.splice_index,
+                                    control_dt,
+                                )
+                                .await?;
+                                report.plans_sent.push((r.id as u64, sequence, s.tick));
+                            }
+                        }
+                    }
+                    Some(_) => {}
+                }
+                let finished = mode == proto::Mode::Holding
+                    && (s.hold_reason.contains("finished") || s.hold_reason.contains("over"));
+                if finished || s.tick >= cfg.max_ticks {
+                    let _ = tx
+                        .send(msg(client_message::Kind::Stop(proto::Stop {
+                            reason: "done".into(),
+                        })))
+                        .await;
+                    break Ok(());
+                }
+            }
+        }
+    };
+    heartbeat.abort();
+    report.trace = monitor.map(Monitor::into_trace);
+    if tracks.steps() == report.episode.len() && tracks.n_points > 0 {
+        report.episode.tracks = Some(tracks);
+    }
+    result.map(|()| report)
+}
+
+/// The next message of the session, or an error after `silence` without one.
+async fn next_message(
+    inbound: &mut tonic::Streaming<proto::BridgeMessage>,
+    silence: Duration,
+) -> Result<Option<bridge_message::Kind>, BridgeError> {
+    match tokio::time::timeout(silence, inbound.message()).await {
+        Err(_) => Err(BridgeError::Closed(format!(
+            "nothing from the bridge for {:.1} s",
+            silence.as_secs_f64()
+        ))),
+        Ok(Err(e)) => Err(BridgeError::Closed(e.message().to_string())),
+        Ok(Ok(m)) => Ok(m.and_then(|m| m.kind)),
+    }
+}
+
+async fn send_plan(
+    tx: &mpsc::Sender<proto::ClientMessage>,
+    plan_id: u64,
+    sequence: u64,
+    plan: &Plan,
+    from: usize,
+    dt_secs: f64,
+) -> Result<(), BridgeError> {
+    let positions = positions_from(plan, from);
+    let steps = plan.horizon.saturating_sub(from) as u32;
+    tx.send(proto::ClientMessage {
+        kind: Some(client_message::Kind::Plan(proto::PlanSegment {
+            plan_id,
+            sequence,
+            start: Some(proto::plan_segment::Start::StartOnReceipt(true)),
+            dt_secs,
+            steps,
+            positions,
+            velocities: Vec::new(),
+            valid_until_ns: 0,
+            splice_index: 0,
+        })),
+    })
+    .await
+    .map_err(|_| BridgeError::Closed("the session stream closed".into()))
+}

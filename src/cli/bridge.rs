@@ -1,0 +1,240 @@
+//! `kubm bridge serve` (the reference bridge around the simulator) and
+//! `kubm bridge stream` (plans from a model to a bridge, with the monitor and
+//! replanning), each on its own tokio runtime.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Subcommand};
+
+use kubm::bridge::client::{StreamConfig, stream};
+use kubm::bridge::proto::bridge_server::BridgeServer;
+use kubm::bridge::safety::{SafetyConfig, ViolationPolicy};
+use kubm::bridge::server::{SimBridge, SimBridgeConfig};
+use kubm::eval::closed_loop::Scenario;
+use kubm::monitor::MonitorConfig;
+use kubm::plan::Planner;
+use kubm::sim::tasks::TaskKind;
+
+#[derive(Subcommand)]
+pub enum BridgeCommand {
+    /// A reference bridge: the built-in simulator as the robot, behind the full protocol.
+    #[command(
+        after_help = "Examples:\n  kubm bridge serve --sim open --listen 127.0.0.1:50051 --token secret\n  \
+                      kubm bridge serve --sim relocate --scenario perturb --at 15 --token secret --clamp"
+    )]
+    Serve(ServeArgs),
+    /// Stream a model's plans to a bridge, monitor the tracked points, replan.
+    #[command(
+        after_help = "Examples:\n  kubm bridge stream --model models/open/kubm --endpoint http://127.0.0.1:50051 --token secret --record run.mcap"
+    )]
+    Stream(StreamArgs),
+}
+
+#[derive(Args)]
+pub struct ServeArgs {
+    /// Built-in task the simulated robot does: relocate, reorient or open.
+    #[arg(long)]
+    sim: String,
+    /// Address to listen on (port 0: any free port; the address is printed).
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    listen: String,
+    /// Shared secret clients must present (or KUBM_BRIDGE_TOKEN).
+    #[arg(long, env = "KUBM_BRIDGE_TOKEN")]
+    token: String,
+    /// nominal, perturb, perturb-goal or blackout.
+    #[arg(long, default_value = "nominal")]
+    scenario: String,
+    #[arg(long, default_value_t = 15)]
+    at: usize,
+    #[arg(long, default_value_t = 1000)]
+    seed: u64,
+    #[arg(long, default_value_t = 100)]
+    steps: usize,
+    /// Hold when nothing comes from the client for this long (seconds).
+    #[arg(long, default_value_t = 0.3)]
+    watchdog_secs: f64,
+    /// Clamp plans that break a limit (where clamping can fix it) instead of refusing them.
+    #[arg(long)]
+    clamp: bool,
+}
+
+#[derive(Args)]
+pub struct StreamArgs {
+    /// K-UBM model folder.
+    #[arg(long)]
+    model: PathBuf,
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    endpoint: String,
+    /// Shared secret of the bridge (or KUBM_BRIDGE_TOKEN).
+    #[arg(long, env = "KUBM_BRIDGE_TOKEN")]
+    token: String,
+    /// Write what came back (joints, commands, tracks; replans, refusals,
+    /// clamps and holds in the metadata) as a recording `kubm view` opens.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Replan threshold (px).
+    #[arg(long)]
+    threshold: Option<f64>,
+    /// Stop after this many control ticks at most.
+    #[arg(long, default_value_t = 300)]
+    max_ticks: u64,
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")
+}
+
+pub fn bridge(cmd: BridgeCommand, quiet: bool) -> Result<()> {
+    match cmd {
+        BridgeCommand::Serve(a) => serve(a, quiet),
+        BridgeCommand::Stream(a) => stream_cmd(a, quiet),
+    }
+}
+
+fn serve(a: ServeArgs, quiet: bool) -> Result<()> {
+    use std::io::Write;
+    let task = TaskKind::from_name(&a.sim)
+        .with_context(|| format!("--sim: `{}`; expected relocate, reorient or open", a.sim))?;
+    let scenario = Scenario::parse(&a.scenario, a.at).with_context(|| {
+        format!(
+            "--scenario: `{}`; expected nominal, perturb, perturb-goal or blackout",
+            a.scenario
+        )
+    })?;
+    if a.token.is_empty() {
+        bail!("--token: an empty token would let any client in");
+    }
+    let cfg = SimBridgeConfig {
+        scenario,
+        seed: a.seed,
+        steps: a.steps,
+        watchdog_secs: a.watchdog_secs,
+        safety: SafetyConfig {
+            policy: if a.clamp {
+                ViolationPolicy::Clamp
+            } else {
+                ViolationPolicy::Refuse
+            },
+            ..SafetyConfig::default()
+        },
+        ..SimBridgeConfig::new(task, a.token)
+    };
+    runtime()?.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(&a.listen)
+            .await
+            .with_context(|| format!("--listen {}: cannot bind", a.listen))?;
+        let addr = listener.local_addr()?;
+        if !quiet {
+            println!(
+                "listening on {addr} ({} simulator, {})",
+                task.name(),
+                scenario.name()
+            );
+            std::io::stdout().flush()?;
+        }
+        tonic::transport::Server::builder()
+            .add_service(BridgeServer::new(SimBridge::new(cfg)))
+            .serve_with_incoming_shutdown(
+                tokio_stream::wrappers::TcpListenerStream::new(listener),
+                async {
+                    let _ = tokio::signal::ctrl_c().await;
+                },
+            )
+            .await
+            .context("the bridge server stopped")
+    })
+}
+
+fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
+    let loaded = kubm::model::load_model(&a.model)?;
+    let planner = Planner::from_model(&loaded)?;
+    let mut monitor = MonitorConfig::default();
+    if let Some(t) = a.threshold {
+        monitor.rule.threshold = t;
+    }
+    let cfg = StreamConfig {
+        endpoint: a.endpoint.clone(),
+        token: a.token.clone(),
+        joint_names: loaded.meta.joint_names.clone(),
+        task: loaded.meta.task.clone(),
+        monitor,
+        safety: SafetyConfig::default(),
+        heartbeat_secs: 0.1,
+        silence_secs: 2.0,
+        max_ticks: a.max_ticks,
+    };
+    let report = runtime()?.block_on(async {
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        tokio::spawn(async move {
+            if tokio::signal::ctrl_c().await.is_ok() {
+                let _ = stop_tx.send(true);
+            }
+        });
+        stream(&planner, &cfg, stop_rx).await
+    })?;
+    let replans = report.trace.as_ref().map_or(0, |t| t.replans.len());
+    if let Some(path) = &a.record {
+        let log = serde_json::json!({
+            "endpoint": a.endpoint,
+            "model": a.model.display().to_string(),
+            "plans_sent": report.plans_sent,
+            "replans": report.trace.as_ref().map(|t| &t.replans),
+            "refusals": report.refusals.iter().map(|r| serde_json::json!({
+                "plan_id": r.plan_id, "sequence": r.sequence, "rule": r.rule, "reason": r.reason,
+            })).collect::<Vec<_>>(),
+            "clamps": report.clamps.iter().map(|c| serde_json::json!({
+                "plan_id": c.plan_id, "step": c.step, "joint": c.joint, "rule": c.rule,
+                "requested": c.requested, "applied": c.applied,
+            })).collect::<Vec<_>>(),
+            "holds": report.holds,
+        });
+        let info = std::collections::BTreeMap::from([
+            ("bridge_log".to_string(), log.to_string()),
+            (
+                "command".to_string(),
+                std::env::args().collect::<Vec<_>>().join(" "),
+            ),
+        ]);
+        kubm::recording::write_recording(
+            path,
+            std::slice::from_ref(&report.episode),
+            &kubm::recording::TopicMap::default(),
+            &info,
+        )?;
+    }
+    if !quiet {
+        for r in &report.refusals {
+            println!("refused plan {} ({}): {}", r.plan_id, r.rule, r.reason);
+        }
+        for (tick, why) in &report.holds {
+            println!("tick {tick}: {why}");
+        }
+        println!(
+            "{} ticks: task {}, {} plans sent ({replans} replans), {} refusals, {} clamps{}{}",
+            report.episode.len(),
+            if report.episode.meta.success {
+                "succeeded"
+            } else {
+                "not done"
+            },
+            report.plans_sent.len(),
+            report.refusals.len(),
+            report.clamps.len(),
+            if report.interrupted {
+                "; interrupted: stop sent"
+            } else {
+                ""
+            },
+            a.record
+                .as_ref()
+                .map(|p| format!("; recorded {}", p.display()))
+                .unwrap_or_default()
+        );
+    }
+    Ok(())
+}
