@@ -497,6 +497,8 @@ fn stream_a_model_to_the_simulated_bridge_replan_and_record() {
     }
     let log: serde_json::Value = serde_json::from_str(&r.info["bridge_log"]).unwrap();
     assert_eq!(log["replans"].as_array().unwrap().len(), replans);
+    // At least one replan went over the bridge (more than the first plan sent).
+    assert!(log["plans_sent"].as_array().unwrap().len() > 1, "{log}");
 }
 
 #[test]

@@ -327,17 +327,41 @@ pub async fn stream(
                         if replans.len() > replans_sent {
                             replans_sent = replans.len();
                             if let Some(r) = m.trace().plans.last() {
-                                sequence += 1;
-                                send_plan(
-                                    &tx,
-                                    r.id as u64,
-                                    sequence,
-                                    &r.plan,
-                                    r.splice_index,
-                                    control_dt,
-                                )
-                                .await?;
-                                report.plans_sent.push((r.id as u64, sequence, s.tick));
+                                // The same rules as the bridge, before sending.
+                                let positions = positions_from(&r.plan, r.splice_index);
+                                let checked = safety::check_plan(
+                                    &limits,
+                                    &cfg.safety,
+                                    &PlanInput {
+                                        positions: &positions,
+                                        dt_secs: control_dt,
+                                        valid_until_ns: None,
+                                        now_ns: 0,
+                                        measured: Some((&s.position, 0.0)),
+                                    },
+                                );
+                                match checked {
+                                    Ok(_) => {
+                                        sequence += 1;
+                                        send_plan(
+                                            &tx,
+                                            r.id as u64,
+                                            sequence,
+                                            &r.plan,
+                                            r.splice_index,
+                                            control_dt,
+                                        )
+                                        .await?;
+                                        report.plans_sent.push((r.id as u64, sequence, s.tick));
+                                    }
+                                    // Not sent; the bridge keeps the plan it has.
+                                    Err(e) => report.refusals.push(proto::Refusal {
+                                        plan_id: r.id as u64,
+                                        sequence: 0,
+                                        rule: format!("local {}", e.rule.name()),
+                                        reason: e.reason,
+                                    }),
+                                }
                             }
                         }
                     }
