@@ -401,20 +401,9 @@ fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
                 .allow_scroll(false)
                 .show(ui, |p| {
                     if let Some(pred) = &ep.prediction {
-                        let pts: Vec<[f64; 2]> = pred
-                            .trace
-                            .errors
-                            .iter()
-                            .enumerate()
-                            .filter_map(|(t, e)| e.map(|v| [t as f64, v]))
-                            .collect();
-                        p.line(Line::new("error", PlotPoints::from(pts)));
-                        let marks: Vec<[f64; 2]> = trig
-                            .iter()
-                            .filter_map(|&t| pred.trace.errors[t].map(|v| [t as f64, v]))
-                            .collect();
+                        p.line(Line::new("error", error_points(&pred.trace.errors)));
                         p.points(
-                            Points::new("triggers", PlotPoints::from(marks))
+                            Points::new("triggers", trigger_marks(&pred.trace.errors, &trig))
                                 .radius(4.0)
                                 .color(RESIDUAL),
                         );
@@ -427,14 +416,7 @@ fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
                     }
                     p.hline(HLine::new("threshold", threshold).color(PREDICTED));
                     if let Some(b) = &ep.compare {
-                        let pts: Vec<[f64; 2]> = b
-                            .trace
-                            .errors
-                            .iter()
-                            .enumerate()
-                            .filter_map(|(t, e)| e.map(|v| [t as f64, v]))
-                            .collect();
-                        p.line(Line::new("error B", PlotPoints::from(pts)).color(COMPARE));
+                        p.line(Line::new("error B", error_points(&b.trace.errors)).color(COMPARE));
                     }
                     let b_pred = if ep.compare.is_some() {
                         ep.compare.as_ref()
@@ -443,12 +425,8 @@ fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
                     };
                     if let (Some(b), Some(pred)) = (compare, b_pred) {
                         p.hline(HLine::new("threshold B", b).color(COMPARE));
-                        let marks: Vec<[f64; 2]> = trig_b
-                            .iter()
-                            .filter_map(|&t| pred.trace.errors[t].map(|v| [t as f64, v]))
-                            .collect();
                         p.points(
-                            Points::new("triggers B", PlotPoints::from(marks))
+                            Points::new("triggers B", trigger_marks(&pred.trace.errors, &trig_b))
                                 .radius(3.0)
                                 .color(COMPARE),
                         );
@@ -565,6 +543,25 @@ fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
     if let Some(j) = joint_pick {
         app.push(Command::SetJoint(j));
     }
+}
+
+/// The error trace as plot points (steps without a value left out).
+fn error_points(errors: &[Option<f64>]) -> PlotPoints<'static> {
+    let pts: Vec<[f64; 2]> = errors
+        .iter()
+        .enumerate()
+        .filter_map(|(t, e)| e.map(|v| [t as f64, v]))
+        .collect();
+    PlotPoints::from(pts)
+}
+
+/// Markers at the trigger steps, on the error curve.
+fn trigger_marks(errors: &[Option<f64>], steps: &[usize]) -> PlotPoints<'static> {
+    let pts: Vec<[f64; 2]> = steps
+        .iter()
+        .filter_map(|&t| errors.get(t).copied().flatten().map(|v| [t as f64, v]))
+        .collect();
+    PlotPoints::from(pts)
 }
 
 fn app_model_eigs(_ep: &super::ViewEpisode, app: &ViewerApp) -> Option<Vec<[f64; 2]>> {

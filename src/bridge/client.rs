@@ -304,17 +304,7 @@ pub async fn stream(
                         let m = Monitor::start(planner, cfg.monitor.clone(), &input)?;
                         let plan = m.current_plan().clone();
                         let positions = positions_from(&plan, 0);
-                        safety::check_plan(
-                            &limits,
-                            &cfg.safety,
-                            &PlanInput {
-                                positions: &positions,
-                                dt_secs: control_dt,
-                                valid_until_ns: None,
-                                now_ns: 0,
-                                measured: Some((&s.position, 0.0)),
-                            },
-                        )?;
+                        check_local(&limits, &cfg.safety, &positions, control_dt, &s.position)?;
                         sequence += 1;
                         send_plan(&tx, 0, sequence, &plan, 0, control_dt).await?;
                         report.plans_sent.push((0, sequence, s.tick));
@@ -329,18 +319,13 @@ pub async fn stream(
                             if let Some(r) = m.trace().plans.last() {
                                 // The same rules as the bridge, before sending.
                                 let positions = positions_from(&r.plan, r.splice_index);
-                                let checked = safety::check_plan(
+                                match check_local(
                                     &limits,
                                     &cfg.safety,
-                                    &PlanInput {
-                                        positions: &positions,
-                                        dt_secs: control_dt,
-                                        valid_until_ns: None,
-                                        now_ns: 0,
-                                        measured: Some((&s.position, 0.0)),
-                                    },
-                                );
-                                match checked {
+                                    &positions,
+                                    control_dt,
+                                    &s.position,
+                                ) {
                                     Ok(_) => {
                                         sequence += 1;
                                         send_plan(
@@ -386,6 +371,27 @@ pub async fn stream(
         report.episode.tracks = Some(tracks);
     }
     result.map(|()| report)
+}
+
+/// The bridge's rules on a plan before it is sent, from the measured joints.
+fn check_local(
+    limits: &[JointLimits],
+    cfg: &SafetyConfig,
+    positions: &[f64],
+    dt_secs: f64,
+    measured: &[f64],
+) -> Result<safety::Checked, safety::Refusal> {
+    safety::check_plan(
+        limits,
+        cfg,
+        &PlanInput {
+            positions,
+            dt_secs,
+            valid_until_ns: None,
+            now_ns: 0,
+            measured: Some((measured, 0.0)),
+        },
+    )
 }
 
 /// The next message of the session, or an error after `silence` without one.
