@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Installs what the tests need (Python MCAP packages; Debian's ffmpeg), then runs
+# Installs what the tests need (Python MCAP packages and the rerun CLI; Debian's
+# ffmpeg and Mesa's software Vulkan), then runs
 # every check: formatting, clippy with warnings as errors, and all tests (unit,
 # integration, the viewer driven by egui_kittest, and the interoperability checks
 # against the official Python MCAP reader and writer and ffprobe).
@@ -20,15 +21,22 @@ pip_install() {
 pip_install -r tests/interop/requirements.txt 2>/dev/null ||
   pip_install --break-system-packages -r tests/interop/requirements.txt
 
-echo "== system packages for the export tests (ffmpeg: encoding and ffprobe)"
-if ! command -v ffmpeg >/dev/null || ! command -v ffprobe >/dev/null; then
+echo "== system packages: ffmpeg (video export, ffprobe), Mesa's software Vulkan (the rendered snapshot test)"
+missing=()
+command -v ffmpeg >/dev/null && command -v ffprobe >/dev/null || missing+=(ffmpeg)
+if command -v dpkg-query >/dev/null; then
+  for pkg in mesa-vulkan-drivers libvulkan1; do
+    dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")
+  done
+fi
+if [ "${#missing[@]}" -gt 0 ]; then
   sudo=""
   [ "$(id -u)" -eq 0 ] || sudo="sudo"
   if command -v apt-get >/dev/null; then
-    $sudo apt-get install -y --no-install-recommends ffmpeg >/dev/null ||
-      { $sudo apt-get update >/dev/null && $sudo apt-get install -y --no-install-recommends ffmpeg >/dev/null; }
+    $sudo apt-get install -y --no-install-recommends "${missing[@]}" >/dev/null ||
+      { $sudo apt-get update >/dev/null && $sudo apt-get install -y --no-install-recommends "${missing[@]}" >/dev/null; }
   else
-    echo "ffmpeg is missing and there is no apt-get: install ffmpeg, then run again" >&2
+    echo "missing ${missing[*]} and there is no apt-get: install them, then run again" >&2
     exit 1
   fi
 fi
