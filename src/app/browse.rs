@@ -15,7 +15,7 @@ pub struct Entry {
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum EntryKind {
-    /// A folder with a trained model (`model.json` or `kodex.json`).
+    /// A folder with a trained K-UBM (`model.json`).
     Model,
     Folder,
     Recording,
@@ -24,10 +24,7 @@ pub enum EntryKind {
 /// What a path is to the viewer.
 pub fn classify(path: &Path) -> Option<EntryKind> {
     if path.is_dir() {
-        let model = ["model.json", "kodex.json"]
-            .iter()
-            .any(|f| path.join(f).is_file());
-        Some(if model {
+        Some(if path.join("model.json").is_file() {
             EntryKind::Model
         } else {
             EntryKind::Folder
