@@ -11,10 +11,8 @@ use kubm::bridge::client::{StreamConfig, stream};
 use kubm::bridge::proto::bridge_server::BridgeServer;
 use kubm::bridge::safety::{SafetyConfig, ViolationPolicy};
 use kubm::bridge::server::{SimBridge, SimBridgeConfig};
-use kubm::eval::closed_loop::Scenario;
 use kubm::monitor::MonitorConfig;
 use kubm::plan::Planner;
-use kubm::sim::tasks::TaskKind;
 
 #[derive(Subcommand)]
 pub enum BridgeCommand {
@@ -98,14 +96,8 @@ pub fn bridge(cmd: BridgeCommand, quiet: bool) -> Result<()> {
 
 fn serve(a: ServeArgs, quiet: bool) -> Result<()> {
     use std::io::Write;
-    let task = TaskKind::from_name(&a.sim)
-        .with_context(|| format!("--sim: `{}`; expected relocate, reorient or open", a.sim))?;
-    let scenario = Scenario::parse(&a.scenario, a.at).with_context(|| {
-        format!(
-            "--scenario: `{}`; expected nominal, perturb, perturb-goal or blackout",
-            a.scenario
-        )
-    })?;
+    let task = super::parse_task("--sim", &a.sim)?;
+    let scenario = super::parse_scenario(&a.scenario, a.at)?;
     if a.token.is_empty() {
         bail!("--token: an empty token would let any client in");
     }

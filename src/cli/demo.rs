@@ -10,7 +10,6 @@ use anyhow::{Context, Result};
 use clap::Args;
 
 use kubm::app::data::{EpisodePrediction, Session, ViewEpisode, load_view_model};
-use kubm::eval::closed_loop::Scenario;
 use kubm::monitor::MonitorConfig;
 use kubm::sim::tasks::TaskKind;
 
@@ -121,14 +120,8 @@ fn cached_model(a: &DemoArgs, task: TaskKind, quiet: bool) -> Result<PathBuf> {
 }
 
 pub fn demo(a: DemoArgs, quiet: bool) -> Result<()> {
-    let task = TaskKind::from_name(&a.task)
-        .with_context(|| format!("--task: `{}`; expected open, relocate or reorient", a.task))?;
-    let scenario = Scenario::parse(&a.scenario, a.at).with_context(|| {
-        format!(
-            "--scenario: `{}`; expected nominal, perturb, perturb-goal or blackout",
-            a.scenario
-        )
-    })?;
+    let task = super::parse_task("--task", &a.task)?;
+    let scenario = super::parse_scenario(&a.scenario, a.at)?;
     let model_dir = cached_model(&a, task, quiet)?;
     let model = load_view_model(&model_dir).map_err(anyhow::Error::msg)?;
     let mut monitor = MonitorConfig::default();

@@ -9,6 +9,19 @@ pub mod export;
 pub mod rerun_log;
 pub mod rollout;
 
+/// A `--scenario` value at event step `at`, or an error naming the flag.
+pub fn parse_scenario(name: &str, at: usize) -> Result<Scenario> {
+    Scenario::parse(name.trim(), at).with_context(|| {
+        format!("--scenario: `{name}`; expected nominal, perturb, perturb-goal or blackout")
+    })
+}
+
+/// A built-in task named by `flag`, or an error naming it.
+pub fn parse_task(flag: &str, name: &str) -> Result<TaskKind> {
+    TaskKind::from_name(name.trim())
+        .with_context(|| format!("{flag}: `{name}`; expected relocate, reorient or open"))
+}
+
 /// Episode `index` of a recording, or an error naming the file and how many
 /// episodes it has.
 pub fn read_episode_with(
@@ -266,11 +279,7 @@ pub fn closed_loop_eval(a: ClosedLoopArgs, quiet: bool) -> Result<()> {
     let scenarios: Vec<Scenario> = a
         .scenario
         .split(',')
-        .map(|s| {
-            Scenario::parse(s.trim(), a.at).with_context(|| {
-                format!("--scenario: `{s}`; expected nominal, perturb, perturb-goal or blackout")
-            })
-        })
+        .map(|s| parse_scenario(s, a.at))
         .collect::<Result<_>>()?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("{}", a.out.display()))?;
     let started = std::time::Instant::now();

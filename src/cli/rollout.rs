@@ -84,15 +84,8 @@ pub fn rollout(a: RolloutArgs, quiet: bool) -> Result<()> {
         }
         None => {
             let task_name = a.task.clone().unwrap_or_else(|| loaded.meta.task.clone());
-            let task = TaskKind::from_name(&task_name).with_context(|| {
-                format!("--task: `{task_name}`; expected relocate, reorient or open")
-            })?;
-            let scenario = Scenario::parse(&a.scenario, a.at).with_context(|| {
-                format!(
-                    "--scenario: `{}`; expected nominal, perturb, perturb-goal or blackout",
-                    a.scenario
-                )
-            })?;
+            let task = super::parse_task("--task", &task_name)?;
+            let scenario = super::parse_scenario(&a.scenario, a.at)?;
             let run = simulate(&planner, monitor, task, scenario, a.seed, a.steps)?;
             (
                 run,
