@@ -556,3 +556,38 @@ fn a_wrong_token_or_a_dead_bridge_is_a_clear_error() {
     ]);
     assert!(err.contains("cannot reach the bridge at"), "{err}");
 }
+
+#[tokio::test]
+async fn a_plan_delivered_after_its_valid_until_is_refused_as_expired() {
+    let endpoint = start_bridge(SimBridgeConfig::new(TaskKind::Open, "secret")).await;
+    let (tx, mut inbound) = open_session(&endpoint, hello("secret", joints())).await;
+    let _ = next_kind(&mut inbound).await;
+    let mut refusals = Vec::new();
+    let s = next_status(&mut inbound, &mut refusals).await;
+    // Valid until 50 ms before the bridge's last status: it arrives too late.
+    let mut late = plan_msg(1, 1, hold_plan(&s.position, 10));
+    if let Some(client_message::Kind::Plan(p)) = &mut late.kind {
+        p.valid_until_ns = s.bridge_time_ns - 50_000_000;
+    }
+    tx.send(late).await.unwrap();
+    // One valid a second ahead runs.
+    let mut fresh = plan_msg(2, 2, hold_plan(&s.position, 10));
+    if let Some(client_message::Kind::Plan(p)) = &mut fresh.kind {
+        p.valid_until_ns = s.bridge_time_ns + 1_000_000_000;
+    }
+    tx.send(fresh).await.unwrap();
+    let mut ran = false;
+    for _ in 0..6 {
+        tx.send(heartbeat(1)).await.unwrap();
+        let s = next_status(&mut inbound, &mut refusals).await;
+        ran |= s.executing_plan_id == 2;
+    }
+    assert_eq!(refusals.len(), 1, "{refusals:?}");
+    assert_eq!(refusals[0].rule, "expired");
+    assert!(
+        refusals[0].reason.contains("s late"),
+        "{}",
+        refusals[0].reason
+    );
+    assert!(ran, "the plan within its time ran");
+}
