@@ -26,11 +26,18 @@ fn harness(app: ViewerApp) -> Harness<'static, ViewerApp> {
     h
 }
 
-#[test]
-fn browse_scrub_tune_and_toggle() {
+/// The relocate sample loaded with a tiny model trained on it (the folder
+/// holding the model lives as long as the returned guard).
+fn sample_session() -> (tempfile::TempDir, kubm::app::Session) {
     let dir = tempfile::tempdir().unwrap();
     let model = common::tiny_model(dir.path());
     let session = load_session(&[sample()], Some(&model), &MonitorConfig::default()).unwrap();
+    (dir, session)
+}
+
+#[test]
+fn browse_scrub_tune_and_toggle() {
+    let (_dir, session) = sample_session();
     assert_eq!(session.episodes.len(), 2);
     assert!(session.episodes.iter().all(|e| e.prediction.is_some()));
     let errors = session.episodes[1]
@@ -192,9 +199,7 @@ fn export_button_writes_an_annotated_recording() {
 
 #[test]
 fn runs_a_simulation_from_the_app_and_shows_it_as_it_runs() {
-    let dir = tempfile::tempdir().unwrap();
-    let model = common::tiny_model(dir.path());
-    let session = load_session(&[sample()], Some(&model), &MonitorConfig::default()).unwrap();
+    let (_dir, session) = sample_session();
     let mut state = UiState::default();
     state.sim.task = "relocate".into();
     state.sim.steps = 20;
@@ -377,9 +382,7 @@ fn file_dialog_lists_models_folders_and_recordings() {
 
 #[test]
 fn zoom_pan_and_compare_thresholds() {
-    let dir = tempfile::tempdir().unwrap();
-    let model = common::tiny_model(dir.path());
-    let session = load_session(&[sample()], Some(&model), &MonitorConfig::default()).unwrap();
+    let (_dir, session) = sample_session();
     let errors = session.episodes[0]
         .prediction
         .as_ref()
@@ -454,9 +457,7 @@ fn zoom_pan_and_compare_thresholds() {
 /// `tests/snapshots/viewer_relocate_sample.png`; `UPDATE_SNAPSHOTS=1` writes it anew.
 #[test]
 fn rendered_snapshot_of_the_viewer() {
-    let dir = tempfile::tempdir().unwrap();
-    let model = common::tiny_model(dir.path());
-    let session = load_session(&[sample()], Some(&model), &MonitorConfig::default()).unwrap();
+    let (_dir, session) = sample_session();
     let state = UiState {
         episode: 1,
         frame: 40,

@@ -454,20 +454,9 @@ fn stream_a_model_to_the_simulated_bridge_replan_and_record() {
         "60",
     ]);
     let rec = dir.path().join("bridge.mcap");
-    let out = common::ok(&[
-        "bridge",
-        "stream",
-        "--model",
-        common::s(&model),
-        "--endpoint",
-        &endpoint,
-        "--token",
-        "secret",
-        "--threshold",
-        "0.5",
-        "--record",
-        common::s(&rec),
-    ]);
+    let mut args = stream_args(&model, &endpoint, "secret");
+    args.extend(["--threshold", "0.5", "--record", common::s(&rec)]);
+    let out = common::ok(&args);
     bridge.kill().unwrap();
     let _ = bridge.wait();
     assert!(out.contains("0 refusals"), "{out}");
@@ -501,21 +490,26 @@ fn stream_a_model_to_the_simulated_bridge_replan_and_record() {
     assert!(log["plans_sent"].as_array().unwrap().len() > 1, "{log}");
 }
 
+/// `kubm bridge stream` with a model, endpoint and token.
+fn stream_args<'a>(model: &'a std::path::Path, endpoint: &'a str, token: &'a str) -> Vec<&'a str> {
+    vec![
+        "bridge",
+        "stream",
+        "--model",
+        common::s(model),
+        "--endpoint",
+        endpoint,
+        "--token",
+        token,
+    ]
+}
+
 #[test]
 fn a_wrong_token_or_a_dead_bridge_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap();
     let model = common::tiny_model(dir.path());
     let (mut bridge, endpoint) = serve(&["--sim", "relocate"]);
-    let err = common::fails(&[
-        "bridge",
-        "stream",
-        "--model",
-        common::s(&model),
-        "--endpoint",
-        &endpoint,
-        "--token",
-        "guess",
-    ]);
+    let err = common::fails(&stream_args(&model, &endpoint, "guess"));
     assert!(
         err.contains("the bridge refused (hello): wrong token"),
         "{err}"
@@ -523,18 +517,8 @@ fn a_wrong_token_or_a_dead_bridge_is_a_clear_error() {
     // The bridge dies mid-stream: the client says so and fails.
     let endpoint2 = endpoint.clone();
     let model2 = model.clone();
-    let client = std::thread::spawn(move || {
-        common::kubm(&[
-            "bridge",
-            "stream",
-            "--model",
-            common::s(&model2),
-            "--endpoint",
-            &endpoint2,
-            "--token",
-            "secret",
-        ])
-    });
+    let client =
+        std::thread::spawn(move || common::kubm(&stream_args(&model2, &endpoint2, "secret")));
     std::thread::sleep(std::time::Duration::from_millis(1500));
     bridge.kill().unwrap();
     let _ = bridge.wait();
@@ -544,16 +528,7 @@ fn a_wrong_token_or_a_dead_bridge_is_a_clear_error() {
     assert!(err.contains("the bridge went away"), "{err}");
     assert!(!err.contains("panicked"), "{err}");
     // Nothing listening at all.
-    let err = common::fails(&[
-        "bridge",
-        "stream",
-        "--model",
-        common::s(&model),
-        "--endpoint",
-        &endpoint,
-        "--token",
-        "secret",
-    ]);
+    let err = common::fails(&stream_args(&model, &endpoint, "secret"));
     assert!(err.contains("cannot reach the bridge at"), "{err}");
 }
 

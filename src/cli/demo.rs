@@ -18,15 +18,8 @@ pub struct DemoArgs {
     /// Built-in task: open (the door; the default), relocate or reorient.
     #[arg(long, default_value = "open")]
     task: String,
-    /// Scene seed of the closed-loop run (the demonstrations use seed 0).
-    #[arg(long, default_value_t = 1000)]
-    seed: u64,
-    /// nominal, perturb, perturb-goal or blackout.
-    #[arg(long, default_value = "perturb")]
-    scenario: String,
-    /// Step of the perturbation or blackout.
-    #[arg(long, default_value_t = 15)]
-    at: usize,
+    #[command(flatten)]
+    run: super::rollout::RunArgs,
     /// Replan threshold (px; default: the monitor's default).
     #[arg(long)]
     threshold: Option<f64>,
@@ -121,15 +114,21 @@ fn cached_model(a: &DemoArgs, task: TaskKind, quiet: bool) -> Result<PathBuf> {
 
 pub fn demo(a: DemoArgs, quiet: bool) -> Result<()> {
     let task = super::parse_task("--task", &a.task)?;
-    let scenario = super::parse_scenario(&a.scenario, a.at)?;
+    let scenario = a.run.scenario()?;
     let model_dir = cached_model(&a, task, quiet)?;
     let model = load_view_model(&model_dir).map_err(anyhow::Error::msg)?;
     let mut monitor = MonitorConfig::default();
     if let Some(t) = a.threshold {
         monitor.rule.threshold = t;
     }
-    let run =
-        super::rollout::simulate(&model.planner, monitor.clone(), task, scenario, a.seed, 100)?;
+    let run = super::rollout::simulate(
+        &model.planner,
+        monitor.clone(),
+        task,
+        scenario,
+        a.run.seed,
+        100,
+    )?;
     let trace = run.trace.context("the monitored policy kept no trace")?;
     let ep = run.episode;
     if !quiet {
@@ -137,7 +136,7 @@ pub fn demo(a: DemoArgs, quiet: bool) -> Result<()> {
             "{} / {} seed {}: {} with {} replans (threshold {:.1} px)",
             task.name(),
             scenario.name(),
-            a.seed,
+            a.run.seed,
             if ep.meta.success {
                 "success"
             } else {

@@ -15,6 +15,26 @@ use kubm::sim::tasks::TaskKind;
 
 use super::rerun_log::{self, Sink};
 
+/// The scene of a closed-loop run in the simulator.
+#[derive(Args)]
+pub struct RunArgs {
+    /// Scene seed (episode 0 of this seed; the demonstrations use seed 0).
+    #[arg(long, default_value_t = 1000)]
+    pub seed: u64,
+    /// nominal, perturb, perturb-goal or blackout.
+    #[arg(long, default_value = "perturb")]
+    pub scenario: String,
+    /// Step of the perturbation or blackout.
+    #[arg(long, default_value_t = 15)]
+    pub at: usize,
+}
+
+impl RunArgs {
+    pub fn scenario(&self) -> Result<Scenario> {
+        super::parse_scenario(&self.scenario, self.at)
+    }
+}
+
 #[derive(Args)]
 pub struct RolloutArgs {
     /// K-UBM model folder.
@@ -23,15 +43,8 @@ pub struct RolloutArgs {
     /// Built-in task (default: the model's task).
     #[arg(long)]
     task: Option<String>,
-    /// Scene seed (episode 0 of this seed).
-    #[arg(long, default_value_t = 1000)]
-    seed: u64,
-    /// nominal, perturb, perturb-goal or blackout.
-    #[arg(long, default_value = "perturb")]
-    scenario: String,
-    /// Step of the perturbation or blackout.
-    #[arg(long, default_value_t = 15)]
-    at: usize,
+    #[command(flatten)]
+    run: RunArgs,
     #[arg(long, default_value_t = 100)]
     steps: usize,
     /// Replan threshold (px).
@@ -85,11 +98,11 @@ pub fn rollout(a: RolloutArgs, quiet: bool) -> Result<()> {
         None => {
             let task_name = a.task.clone().unwrap_or_else(|| loaded.meta.task.clone());
             let task = super::parse_task("--task", &task_name)?;
-            let scenario = super::parse_scenario(&a.scenario, a.at)?;
-            let run = simulate(&planner, monitor, task, scenario, a.seed, a.steps)?;
+            let scenario = a.run.scenario()?;
+            let run = simulate(&planner, monitor, task, scenario, a.run.seed, a.steps)?;
             (
                 run,
-                format!("{} / {} seed {}", task.name(), scenario.name(), a.seed),
+                format!("{} / {} seed {}", task.name(), scenario.name(), a.run.seed),
             )
         }
     };
