@@ -151,7 +151,7 @@ fn clamping_reports_every_change_and_ends_inside_the_limits() {
 // ---- The protocol on loopback: the reference bridge in-process, raw clients.
 
 use kubm::bridge::proto::{self, bridge_message, client_message};
-use kubm::bridge::server::{SimBridge, SimBridgeConfig};
+use kubm::bridge::server::SimBridgeConfig;
 use kubm::sim::tasks::TaskKind;
 use kubm::sim::world::JOINT_NAMES;
 use tokio::sync::mpsc;
@@ -160,11 +160,11 @@ use tokio_stream::wrappers::ReceiverStream;
 async fn start_bridge(cfg: SimBridgeConfig) -> String {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
-    tokio::spawn(
-        tonic::transport::Server::builder()
-            .add_service(proto::bridge_server::BridgeServer::new(SimBridge::new(cfg)))
-            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
-    );
+    tokio::spawn(kubm::bridge::server::serve(
+        listener,
+        cfg,
+        std::future::pending(),
+    ));
     format!("http://{addr}")
 }
 

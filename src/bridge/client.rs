@@ -7,7 +7,7 @@
 //! back is kept as an episode (measured joints, the commands the bridge gave,
 //! tracked points) with the monitor trace, refusals, clamps and holds.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
@@ -65,7 +65,50 @@ pub struct StreamReport {
     pub holds: Vec<(u64, String)>,
     /// Plans sent: (plan id, sequence, tick).
     pub plans_sent: Vec<(u64, u64, u64)>,
-    pub interrupted: bool,
+    /// Per plan sent: seconds from sending it to the first status that
+    /// reports it ramping or executing.
+    pub plan_latency_secs: Vec<(u64, f64)>,
+    /// Heartbeat round trips (seconds), from the bridge's acknowledgements.
+    pub heartbeat_rtt_secs: Vec<f64>,
+    pub end: SessionEnd,
+}
+
+/// How a session ended.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SessionEnd {
+    /// The bridge ran the plan to its end.
+    PlanFinished,
+    /// The bridge's task is over.
+    TaskOver,
+    /// The tick budget ran out (Stop sent).
+    MaxTicks,
+    /// Stopped on request (Ctrl-C; Stop sent).
+    Interrupted,
+    /// The bridge held or stopped on its own (watchdog, fault, e-stop): the
+    /// session ends and the robot stays held.
+    Held {
+        cause: proto::HoldCause,
+        reason: String,
+    },
+}
+
+impl SessionEnd {
+    /// Whether the session did what it was started for (or was stopped on purpose).
+    pub fn is_clean(&self) -> bool {
+        !matches!(self, SessionEnd::Held { .. })
+    }
+}
+
+impl std::fmt::Display for SessionEnd {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SessionEnd::PlanFinished => write!(f, "the plan finished"),
+            SessionEnd::TaskOver => write!(f, "the bridge's task is over"),
+            SessionEnd::MaxTicks => write!(f, "the tick limit was reached; stop sent"),
+            SessionEnd::Interrupted => write!(f, "interrupted; stop sent"),
+            SessionEnd::Held { reason, .. } => write!(f, "the bridge held: {reason}"),
+        }
+    }
 }
 
 fn limits_of(robot: &proto::RobotDescription) -> Vec<JointLimits> {
@@ -149,7 +192,9 @@ pub async fn stream(
     let d_q = names.len();
     let control_dt = 1.0 / robot.control_rate_hz.max(1e-3);
 
-    // Heartbeats on their own task until the session ends.
+    // Heartbeats on their own task until the session ends, stamped on a
+    // clock local to this session (the acknowledgement echoes the stamp).
+    let origin = Instant::now();
     let hb_tx = tx.clone();
     let period = Duration::from_secs_f64(cfg.heartbeat_secs.max(0.01));
     let heartbeat = tokio::spawn(async move {
@@ -160,7 +205,7 @@ pub async fn stream(
             let m = proto::ClientMessage {
                 kind: Some(client_message::Kind::Heartbeat(proto::Heartbeat {
                     sequence: seq,
-                    client_time_ns: 0,
+                    client_time_ns: origin.elapsed().as_nanos() as i64,
                 })),
             };
             if hb_tx.send(m).await.is_err() {
@@ -202,8 +247,12 @@ pub async fn stream(
         clamps: Vec::new(),
         holds: Vec::new(),
         plans_sent: Vec::new(),
-        interrupted: false,
+        plan_latency_secs: Vec::new(),
+        heartbeat_rtt_secs: Vec::new(),
+        end: SessionEnd::PlanFinished,
     };
+    // Plans sent and not yet seen running: (plan id, when sent).
+    let mut pending: Vec<(u64, Instant)> = Vec::new();
     let mut tracks = Tracks::default();
     let mut monitor: Option<Monitor<Planner>> = None;
     let mut last_status: Option<proto::Status> = None;
@@ -215,7 +264,7 @@ pub async fn stream(
         let m = tokio::select! {
             m = next_message(&mut inbound, silence) => m,
             _ = stop.changed() => {
-                report.interrupted = true;
+                report.end = SessionEnd::Interrupted;
                 let _ = tx
                     .send(msg(client_message::Kind::Stop(proto::Stop {
                         reason: "interrupted".into(),
@@ -243,11 +292,26 @@ pub async fn stream(
                     });
                 }
             }
+            bridge_message::Kind::HeartbeatAck(a) => {
+                let rtt_ns = origin.elapsed().as_nanos() as i64 - a.client_time_ns;
+                report.heartbeat_rtt_secs.push(rtt_ns as f64 * 1e-9);
+            }
             bridge_message::Kind::Status(s) => {
                 let mode = proto::Mode::try_from(s.mode).unwrap_or(proto::Mode::Unspecified);
                 if mode != last_mode && matches!(mode, proto::Mode::Holding | proto::Mode::Stopped)
                 {
                     report.holds.push((s.tick, s.hold_reason.clone()));
+                }
+                if matches!(mode, proto::Mode::Ramping | proto::Mode::Executing) {
+                    pending.retain(|&(id, sent)| {
+                        let running = id == s.executing_plan_id;
+                        if running {
+                            report
+                                .plan_latency_secs
+                                .push((id, sent.elapsed().as_secs_f64()));
+                        }
+                        !running
+                    });
                 }
                 last_mode = mode;
                 report.clamps.extend(s.clamps.iter().cloned());
@@ -307,6 +371,7 @@ pub async fn stream(
                         check_local(&limits, &cfg.safety, &positions, control_dt, &s.position)?;
                         sequence += 1;
                         send_plan(&tx, 0, sequence, &plan, 0, control_dt).await?;
+                        pending.push((0, Instant::now()));
                         report.plans_sent.push((0, sequence, s.tick));
                         monitor = Some(m);
                     }
@@ -337,6 +402,7 @@ pub async fn stream(
                                             control_dt,
                                         )
                                         .await?;
+                                        pending.push((r.id as u64, Instant::now()));
                                         report.plans_sent.push((r.id as u64, sequence, s.tick));
                                     }
                                     // Not sent; the bridge keeps the plan it has.
@@ -352,12 +418,32 @@ pub async fn stream(
                     }
                     Some(_) => {}
                 }
-                let finished = mode == proto::Mode::Holding
-                    && (s.hold_reason.contains("finished") || s.hold_reason.contains("over"));
-                if finished || s.tick >= cfg.max_ticks {
+                if monitor.is_some() && matches!(mode, proto::Mode::Holding | proto::Mode::Stopped)
+                {
+                    let cause = proto::HoldCause::try_from(s.hold_cause)
+                        .unwrap_or(proto::HoldCause::Unspecified);
+                    report.end = match cause {
+                        proto::HoldCause::PlanFinished => SessionEnd::PlanFinished,
+                        proto::HoldCause::TaskOver => SessionEnd::TaskOver,
+                        _ => SessionEnd::Held {
+                            cause,
+                            reason: s.hold_reason.clone(),
+                        },
+                    };
+                    if report.end.is_clean() {
+                        let _ = tx
+                            .send(msg(client_message::Kind::Stop(proto::Stop {
+                                reason: "done".into(),
+                            })))
+                            .await;
+                    }
+                    break Ok(());
+                }
+                if s.tick >= cfg.max_ticks {
+                    report.end = SessionEnd::MaxTicks;
                     let _ = tx
                         .send(msg(client_message::Kind::Stop(proto::Stop {
-                            reason: "done".into(),
+                            reason: "tick limit".into(),
                         })))
                         .await;
                     break Ok(());
@@ -371,6 +457,17 @@ pub async fn stream(
         report.episode.tracks = Some(tracks);
     }
     result.map(|()| report)
+}
+
+/// The `q`-quantile (0..=1) of `values` by nearest rank; `None` when empty.
+pub fn quantile(values: &[f64], q: f64) -> Option<f64> {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let rank = (q.clamp(0.0, 1.0) * v.len() as f64).ceil() as usize;
+    Some(v[rank.saturating_sub(1).min(v.len() - 1)])
 }
 
 /// The bridge's rules on a plan before it is sent, from the measured joints.

@@ -87,6 +87,22 @@ impl SimBridge {
     }
 }
 
+/// Serves the reference bridge on `listener` until `shutdown` resolves.
+pub async fn serve(
+    listener: tokio::net::TcpListener,
+    cfg: SimBridgeConfig,
+    shutdown: impl std::future::Future<Output = ()> + Send,
+) -> Result<(), tonic::transport::Error> {
+    tonic::transport::Server::builder()
+        .add_service(proto::bridge_server::BridgeServer::new(SimBridge::new(cfg)))
+        .serve_with_incoming_shutdown(
+            // Small messages go out at once (no Nagle delay).
+            tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
+            shutdown,
+        )
+        .await
+}
+
 type Outbound = Pin<Box<dyn Stream<Item = Result<proto::BridgeMessage, Status>> + Send>>;
 
 #[tonic::async_trait]
@@ -230,11 +246,25 @@ async fn run_session(
         return;
     }
     // Messages from the client arrive on their own task.
+    // Heartbeats are acknowledged right away, for the client's link latency.
     let (in_tx, mut in_rx) = mpsc::channel::<Option<proto::ClientMessage>>(1024);
+    let ack_tx = tx.clone();
     tokio::spawn(async move {
         loop {
             match inbound.message().await {
                 Ok(Some(m)) => {
+                    if let Some(client_message::Kind::Heartbeat(h)) = &m.kind {
+                        let ack = proto::BridgeMessage {
+                            kind: Some(bridge_message::Kind::HeartbeatAck(proto::HeartbeatAck {
+                                sequence: h.sequence,
+                                client_time_ns: h.client_time_ns,
+                                bridge_time_ns: now_ns(),
+                            })),
+                        };
+                        if ack_tx.send(Ok(ack)).await.is_err() {
+                            return;
+                        }
+                    }
                     if in_tx.send(Some(m)).await.is_err() {
                         return;
                     }
@@ -254,6 +284,7 @@ async fn run_session(
     let mut obs = env.observe();
     let mut mode = Mode::Idle;
     let mut hold_reason = String::new();
+    let mut hold_cause = proto::HoldCause::Unspecified;
     let mut hold_at: Vec<f64> = obs.q.to_vec();
     let mut last_cmd: Vec<f64> = obs.q.to_vec();
     let mut last_q: Vec<f64> = obs.q.to_vec();
@@ -283,12 +314,14 @@ async fn run_session(
                     mode = Mode::Stopped;
                     hold_at = obs.q.to_vec();
                     hold_reason = format!("stopped by the client: {}", s.reason);
+                    hold_cause = proto::HoldCause::Stop;
                     active = None;
                 }
                 Some(client_message::Kind::ClearStop(_)) => {
                     if mode == Mode::Stopped {
                         mode = Mode::Holding;
                         hold_reason = "stop cleared; holding".into();
+                        hold_cause = proto::HoldCause::Requested;
                     }
                 }
                 Some(client_message::Kind::Hold(_)) => {
@@ -296,6 +329,7 @@ async fn run_session(
                         mode = Mode::Holding;
                         hold_at = obs.q.to_vec();
                         hold_reason = "hold requested".into();
+                        hold_cause = proto::HoldCause::Requested;
                         active = None;
                     }
                 }
@@ -383,6 +417,7 @@ async fn run_session(
                             });
                             mode = Mode::Executing;
                             hold_reason.clear();
+                            hold_cause = proto::HoldCause::Unspecified;
                         }
                         Err(r) => {
                             send(refusal(p.plan_id, p.sequence, r.rule.name(), r.reason)).await;
@@ -394,11 +429,13 @@ async fn run_session(
         if client_gone && mode != Mode::Stopped {
             mode = Mode::Holding;
             hold_reason = "the client went away; holding".into();
+            hold_cause = proto::HoldCause::ClientGone;
             hold_at = obs.q.to_vec();
             active = None;
         }
         if mode == Mode::Executing && last_heard.elapsed().as_secs_f64() > cfg.watchdog_secs {
             mode = Mode::Holding;
+            hold_cause = proto::HoldCause::Watchdog;
             hold_reason = format!(
                 "watchdog: nothing from the client for {:.2} s",
                 last_heard.elapsed().as_secs_f64()
@@ -436,6 +473,7 @@ async fn run_session(
                     if pos >= (a.steps - 1) as f64 {
                         mode = Mode::Holding;
                         hold_reason = format!("plan {} finished; holding", a.id);
+                        hold_cause = proto::HoldCause::PlanFinished;
                         hold_at = row(a, a.steps - 1);
                     }
                     out
@@ -461,6 +499,7 @@ async fn run_session(
         } else if mode == Mode::Executing {
             mode = Mode::Holding;
             hold_reason = "the episode is over; holding".into();
+            hold_cause = proto::HoldCause::TaskOver;
         }
         last_cmd = cmd.clone();
         let velocity: Vec<f64> = obs
@@ -489,6 +528,7 @@ async fn run_session(
             faults: Vec::new(),
             estop: mode == Mode::Stopped,
             hold_reason: hold_reason.clone(),
+            hold_cause: hold_cause as i32,
             goal: obs.goal.clone().unwrap_or_default(),
             task_success: env.success(),
             command: cmd,

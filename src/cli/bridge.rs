@@ -7,10 +7,9 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 
-use kubm::bridge::client::{StreamConfig, stream};
-use kubm::bridge::proto::bridge_server::BridgeServer;
+use kubm::bridge::client::{StreamConfig, quantile, stream};
 use kubm::bridge::safety::{SafetyConfig, ViolationPolicy};
-use kubm::bridge::server::{SimBridge, SimBridgeConfig};
+use kubm::bridge::server::SimBridgeConfig;
 use kubm::monitor::MonitorConfig;
 use kubm::plan::Planner;
 
@@ -129,16 +128,11 @@ fn serve(a: ServeArgs, quiet: bool) -> Result<()> {
             );
             std::io::stdout().flush()?;
         }
-        tonic::transport::Server::builder()
-            .add_service(BridgeServer::new(SimBridge::new(cfg)))
-            .serve_with_incoming_shutdown(
-                tokio_stream::wrappers::TcpListenerStream::new(listener),
-                async {
-                    let _ = tokio::signal::ctrl_c().await;
-                },
-            )
-            .await
-            .context("the bridge server stopped")
+        kubm::bridge::server::serve(listener, cfg, async {
+            let _ = tokio::signal::ctrl_c().await;
+        })
+        .await
+        .context("the bridge server stopped")
     })
 }
 
@@ -170,11 +164,20 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
         stream(&planner, &cfg, stop_rx).await
     })?;
     let replans = report.trace.as_ref().map_or(0, |t| t.replans.len());
+    let replan_latency: Vec<f64> = report
+        .plan_latency_secs
+        .iter()
+        .filter(|(id, _)| *id != 0)
+        .map(|&(_, s)| s)
+        .collect();
     if let Some(path) = &a.record {
         let log = serde_json::json!({
             "endpoint": a.endpoint,
             "model": a.model.display().to_string(),
+            "end": report.end.to_string(),
             "plans_sent": report.plans_sent,
+            "plan_latency_secs": report.plan_latency_secs,
+            "heartbeat_rtt_secs": report.heartbeat_rtt_secs,
             "replans": report.trace.as_ref().map(|t| &t.replans),
             "refusals": report.refusals.iter().map(|r| serde_json::json!({
                 "plan_id": r.plan_id, "sequence": r.sequence, "rule": r.rule, "reason": r.reason,
@@ -206,8 +209,17 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
         for (tick, why) in &report.holds {
             println!("tick {tick}: {why}");
         }
+        let ms = |v: Option<f64>| v.map_or("-".to_string(), |s| format!("{:.1}", s * 1e3));
         println!(
-            "{} ticks: task {}, {} plans sent ({replans} replans), {} refusals, {} clamps{}{}",
+            "heartbeat round trip: p50 {} ms, p99 {} ms ({} acks); replan to executing: median {} ms, max {} ms",
+            ms(quantile(&report.heartbeat_rtt_secs, 0.5)),
+            ms(quantile(&report.heartbeat_rtt_secs, 0.99)),
+            report.heartbeat_rtt_secs.len(),
+            ms(quantile(&replan_latency, 0.5)),
+            ms(quantile(&replan_latency, 1.0)),
+        );
+        println!(
+            "{} ticks: task {}, {} plans sent ({replans} replans), {} refusals, {} clamps; {}{}",
             report.episode.len(),
             if report.episode.meta.success {
                 "succeeded"
@@ -217,16 +229,15 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
             report.plans_sent.len(),
             report.refusals.len(),
             report.clamps.len(),
-            if report.interrupted {
-                "; interrupted: stop sent"
-            } else {
-                ""
-            },
+            report.end,
             a.record
                 .as_ref()
                 .map(|p| format!("; recorded {}", p.display()))
                 .unwrap_or_default()
         );
+    }
+    if !report.end.is_clean() {
+        bail!("{}; the session ended with the robot held", report.end);
     }
     Ok(())
 }
