@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Installs what the tests need (Python MCAP packages and the rerun CLI; Debian's
+# Installs what the tests need (Python MCAP packages and the rerun CLI, grpcio
+# for the Python example bridge; Debian's
 # ffmpeg and Mesa's software Vulkan), then runs
 # every check: formatting, clippy with warnings as errors, and all tests (unit,
 # integration, the viewer driven by egui_kittest, and the interoperability checks
@@ -18,8 +19,9 @@ pip_install() {
 }
 # A distribution's own python may refuse user installs (PEP 668); the packages
 # are only needed by these tests, so install them for it anyway.
-pip_install -r tests/interop/requirements.txt 2>/dev/null ||
-  pip_install --break-system-packages -r tests/interop/requirements.txt
+requirements=(-r tests/interop/requirements.txt -r examples/bridge_python/requirements.txt)
+pip_install "${requirements[@]}" 2>/dev/null ||
+  pip_install --break-system-packages "${requirements[@]}"
 
 echo "== system packages: ffmpeg (video export, ffprobe), Mesa's software Vulkan (the rendered snapshot test)"
 missing=()

@@ -1,6 +1,10 @@
-//! The safety rules plans pass before they reach a robot: every rule refuses
-//! with its name and the step and joint, and the clamp policy reports every
-//! change it makes and leaves a plan inside every limit.
+//! The hardware bridge. The safety rules plans pass before they reach a
+//! robot: every rule refuses with its name and the step and joint, and the
+//! clamp policy reports every change it makes and leaves a plan inside every
+//! limit. The protocol on loopback, the same checks against both bridges (the
+//! reference one around the simulator and the Python example in its dry
+//! run): hellos, refused plans, the watchdog, the stop latch, expiry. And
+//! `kubm bridge stream` end to end against each.
 
 mod common;
 
@@ -168,6 +172,67 @@ async fn start_bridge(cfg: SimBridgeConfig) -> String {
     format!("http://{addr}")
 }
 
+/// The Python example bridge (dry run of the simulated open-door robot) as a
+/// process; killed when dropped.
+struct PyBridge {
+    child: std::process::Child,
+    endpoint: String,
+    _dir: tempfile::TempDir,
+}
+
+impl Drop for PyBridge {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn python_bridge(task: TaskKind, extra: &[&str]) -> PyBridge {
+    let dir = tempfile::tempdir().unwrap();
+    let robot = dir.path().join("robot.json");
+    let file = kubm::bridge::server::describe_sim(&SimBridgeConfig::new(task, ""));
+    std::fs::write(&robot, serde_json::to_string(&file).unwrap()).unwrap();
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/examples/bridge_python/bridge.py"
+    );
+    let mut cmd = std::process::Command::new("python3");
+    cmd.args([script, "--dry-run", "--robot", common::s(&robot)])
+        .args(["--listen", "127.0.0.1:0", "--token", "secret"])
+        .args(extra);
+    let (child, endpoint) = spawn_listening(cmd);
+    PyBridge {
+        child,
+        endpoint,
+        _dir: dir,
+    }
+}
+
+/// Starts a bridge process and reads the address from its first line
+/// (`listening on ADDR ...`).
+fn spawn_listening(mut cmd: std::process::Command) -> (std::process::Child, String) {
+    use std::io::BufRead;
+    let mut child = cmd
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let Some(addr) = line
+        .strip_prefix("listening on ")
+        .and_then(|l| l.split_whitespace().next())
+    else {
+        let _ = child.kill();
+        let mut err = String::new();
+        let _ = std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut err);
+        panic!("no address in {line:?}: {err}");
+    };
+    (child, format!("http://{addr}"))
+}
+
 fn hello(token: &str, joints: Vec<String>) -> proto::ClientMessage {
     proto::ClientMessage {
         kind: Some(client_message::Kind::Hello(proto::Hello {
@@ -264,6 +329,20 @@ fn hold_plan(q: &[f64], steps: usize) -> Vec<f64> {
 #[tokio::test]
 async fn hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_reason() {
     let endpoint = start_bridge(SimBridgeConfig::new(TaskKind::Open, "secret")).await;
+    hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_reason_at(&endpoint).await;
+}
+
+#[tokio::test]
+async fn python_hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_reason() {
+    let py = python_bridge(TaskKind::Open, &[]);
+    hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_reason_at(&py.endpoint)
+        .await;
+}
+
+async fn hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_reason_at(
+    endpoint: &str,
+) {
+    let endpoint = endpoint.to_string();
     let mut reversed = joints();
     reversed.reverse();
     let mut old = hello("secret", joints());
@@ -290,6 +369,17 @@ async fn hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_rea
 #[tokio::test]
 async fn nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves() {
     let endpoint = start_bridge(SimBridgeConfig::new(TaskKind::Open, "secret")).await;
+    nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves_at(&endpoint).await;
+}
+
+#[tokio::test]
+async fn python_nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves() {
+    let py = python_bridge(TaskKind::Open, &[]);
+    nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves_at(&py.endpoint).await;
+}
+
+async fn nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves_at(endpoint: &str) {
+    let endpoint = endpoint.to_string();
     let (tx, mut inbound) = open_session(&endpoint, hello("secret", joints())).await;
     let Some(bridge_message::Kind::Robot(robot)) = next_kind(&mut inbound).await else {
         panic!("no robot description");
@@ -338,6 +428,17 @@ async fn nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves()
 #[tokio::test]
 async fn the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches() {
     let endpoint = start_bridge(SimBridgeConfig::new(TaskKind::Open, "secret")).await;
+    the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches_at(&endpoint).await;
+}
+
+#[tokio::test]
+async fn python_the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches() {
+    let py = python_bridge(TaskKind::Open, &[]);
+    the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches_at(&py.endpoint).await;
+}
+
+async fn the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches_at(endpoint: &str) {
+    let endpoint = endpoint.to_string();
     let (tx, mut inbound) = open_session(&endpoint, hello("secret", joints())).await;
     let _ = next_kind(&mut inbound).await;
     let mut refusals = Vec::new();
@@ -412,31 +513,17 @@ async fn the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches() {
 // ---- The two commands end to end, as processes.
 
 fn serve(args: &[&str]) -> (std::process::Child, String) {
-    use std::io::BufRead;
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_kubm"))
-        .args([
-            "bridge",
-            "serve",
-            "--listen",
-            "127.0.0.1:0",
-            "--token",
-            "secret",
-        ])
-        .args(args)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    std::io::BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let addr = line
-        .strip_prefix("listening on ")
-        .and_then(|l| l.split_whitespace().next())
-        .unwrap_or_else(|| panic!("no address in {line:?}"))
-        .to_string();
-    (child, format!("http://{addr}"))
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_kubm"));
+    cmd.args([
+        "bridge",
+        "serve",
+        "--listen",
+        "127.0.0.1:0",
+        "--token",
+        "secret",
+    ])
+    .args(args);
+    spawn_listening(cmd)
 }
 
 #[test]
@@ -473,6 +560,16 @@ fn stream_a_model_to_the_simulated_bridge_replan_and_record() {
     let ep = &r.episodes[0];
     assert!(ep.len() >= 55, "{} steps", ep.len());
     assert!(ep.tracks.is_some());
+    assert_commands_within_limits(ep);
+    let log: serde_json::Value = serde_json::from_str(&r.info["bridge_log"]).unwrap();
+    assert_eq!(log["replans"].as_array().unwrap().len(), replans);
+    // At least one replan went over the bridge (more than the first plan sent).
+    assert!(log["plans_sent"].as_array().unwrap().len() > 1, "{log}");
+}
+
+/// The commands in a recording from the bridge stay inside the position
+/// limits and the speed limit.
+fn assert_commands_within_limits(ep: &kubm::recording::Episode) {
     let limits = kubm::bridge::server::sim_limits();
     for t in 0..ep.len() {
         for (k, l) in limits.iter().enumerate() {
@@ -484,10 +581,45 @@ fn stream_a_model_to_the_simulated_bridge_replan_and_record() {
             }
         }
     }
+}
+
+#[test]
+fn stream_a_model_to_the_python_bridge_in_its_dry_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let py = python_bridge(TaskKind::Relocate, &[]);
+    let err = common::fails(&stream_args(&model, &py.endpoint, "guess"));
+    assert!(
+        err.contains("the bridge refused (hello): wrong token"),
+        "{err}"
+    );
+    let rec = dir.path().join("py.mcap");
+    let mut args = stream_args(&model, &py.endpoint, "secret");
+    args.extend(["--max-ticks", "40", "--record", common::s(&rec)]);
+    let out = common::ok(&args);
+    assert!(
+        out.contains("the tick limit was reached") || out.contains("the plan finished"),
+        "{out}"
+    );
+    let r = kubm::recording::read_recording(&rec, &Default::default()).unwrap();
+    let ep = &r.episodes[0];
+    assert!(ep.len() >= 10, "{} steps", ep.len());
+    assert!(
+        ep.tracks.is_some(),
+        "the dry run's tracked points came back"
+    );
+    assert_commands_within_limits(ep);
+    // The hand moved along the plan (the dry run measures what it commands).
+    let moved = (0..ep.q.dim)
+        .map(|k| (ep.q.row(ep.len() - 1)[k] - ep.q.row(0)[k]).abs())
+        .fold(0.0, f64::max);
+    assert!(moved > 1e-3, "the hand did not move ({moved})");
     let log: serde_json::Value = serde_json::from_str(&r.info["bridge_log"]).unwrap();
-    assert_eq!(log["replans"].as_array().unwrap().len(), replans);
-    // At least one replan went over the bridge (more than the first plan sent).
-    assert!(log["plans_sent"].as_array().unwrap().len() > 1, "{log}");
+    assert!(!log["plans_sent"].as_array().unwrap().is_empty(), "{log}");
+    assert!(
+        !log["heartbeat_rtt_secs"].as_array().unwrap().is_empty(),
+        "the Python bridge acknowledged heartbeats: {log}"
+    );
 }
 
 /// `kubm bridge stream` with a model, endpoint and token.
@@ -535,6 +667,17 @@ fn a_wrong_token_or_a_dead_bridge_is_a_clear_error() {
 #[tokio::test]
 async fn a_plan_delivered_after_its_valid_until_is_refused_as_expired() {
     let endpoint = start_bridge(SimBridgeConfig::new(TaskKind::Open, "secret")).await;
+    a_plan_delivered_after_its_valid_until_is_refused_as_expired_at(&endpoint).await;
+}
+
+#[tokio::test]
+async fn python_a_plan_delivered_after_its_valid_until_is_refused_as_expired() {
+    let py = python_bridge(TaskKind::Open, &[]);
+    a_plan_delivered_after_its_valid_until_is_refused_as_expired_at(&py.endpoint).await;
+}
+
+async fn a_plan_delivered_after_its_valid_until_is_refused_as_expired_at(endpoint: &str) {
+    let endpoint = endpoint.to_string();
     let (tx, mut inbound) = open_session(&endpoint, hello("secret", joints())).await;
     let _ = next_kind(&mut inbound).await;
     let mut refusals = Vec::new();

@@ -72,6 +72,36 @@ pub fn sim_limits() -> Vec<JointLimits> {
         .collect()
 }
 
+/// The simulated robot as a bridge written elsewhere presents it (the
+/// Python example's dry run reads this as JSON): its description and limits,
+/// where it starts, and the tracked points of its first camera frame.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RobotFile {
+    pub robot: String,
+    pub control_rate_hz: f64,
+    pub joints: Vec<JointLimits>,
+    pub initial_position: Vec<f64>,
+    pub goal: Vec<f64>,
+    pub points_px: Vec<[f32; 2]>,
+    pub visible: Vec<bool>,
+}
+
+/// The robot file of the simulator the way `cfg` sets it up.
+pub fn describe_sim(cfg: &SimBridgeConfig) -> RobotFile {
+    let mut sim_cfg = cfg.scenario.sim_config(cfg.task, 1, cfg.seed, cfg.steps);
+    sim_cfg.render = false;
+    let obs = Env::new(&sim_cfg, 0).observe();
+    RobotFile {
+        robot: crate::sim::ROBOT_NAME.into(),
+        control_rate_hz: 1.0 / crate::sim::DT_SECS,
+        joints: sim_limits(),
+        initial_position: obs.q.to_vec(),
+        goal: obs.goal.unwrap_or_default(),
+        points_px: obs.points_px,
+        visible: obs.visible,
+    }
+}
+
 /// The gRPC service.
 pub struct SimBridge {
     cfg: SimBridgeConfig,
@@ -113,10 +143,17 @@ impl proto::bridge_server::Bridge for SimBridge {
         &self,
         request: Request<Streaming<proto::ClientMessage>>,
     ) -> Result<Response<Self::SessionStream>, Status> {
-        if self.busy.swap(true, Ordering::SeqCst) {
-            return Err(Status::resource_exhausted(
-                "the bridge is in a session with another client",
-            ));
+        // A session that just ended lets go within a control tick; a new
+        // client waits up to a second for that before it is turned away.
+        let mut waited = Duration::ZERO;
+        while self.busy.swap(true, Ordering::SeqCst) {
+            if waited >= Duration::from_secs(1) {
+                return Err(Status::resource_exhausted(
+                    "the bridge is in a session with another client",
+                ));
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+            waited += Duration::from_millis(10);
         }
         let (tx, rx) = mpsc::channel(1024);
         let cfg = self.cfg.clone();

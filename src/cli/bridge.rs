@@ -26,19 +26,18 @@ pub enum BridgeCommand {
         after_help = "Examples:\n  kubm bridge stream --model models/open/kubm --endpoint http://127.0.0.1:50051 --token secret --record run.mcap"
     )]
     Stream(StreamArgs),
+    /// Write the simulated robot (limits, start state, first tracked points) as JSON,
+    /// for a bridge written elsewhere to present (examples/bridge_python --dry-run).
+    #[command(after_help = "Examples:\n  kubm bridge describe --sim open --out robot.json")]
+    Describe(DescribeArgs),
 }
 
+/// The simulated robot: which task and scene.
 #[derive(Args)]
-pub struct ServeArgs {
+pub struct SimArgs {
     /// Built-in task the simulated robot does: relocate, reorient or open.
     #[arg(long)]
     sim: String,
-    /// Address to listen on (port 0: any free port; the address is printed).
-    #[arg(long, default_value = "127.0.0.1:50051")]
-    listen: String,
-    /// Shared secret clients must present (or KUBM_BRIDGE_TOKEN).
-    #[arg(long, env = "KUBM_BRIDGE_TOKEN")]
-    token: String,
     /// nominal, perturb, perturb-goal or blackout.
     #[arg(long, default_value = "nominal")]
     scenario: String,
@@ -48,12 +47,45 @@ pub struct ServeArgs {
     seed: u64,
     #[arg(long, default_value_t = 100)]
     steps: usize,
+}
+
+impl SimArgs {
+    fn config(&self, token: String) -> Result<SimBridgeConfig> {
+        let task = super::parse_task("--sim", &self.sim)?;
+        Ok(SimBridgeConfig {
+            scenario: super::parse_scenario(&self.scenario, self.at)?,
+            seed: self.seed,
+            steps: self.steps,
+            ..SimBridgeConfig::new(task, token)
+        })
+    }
+}
+
+#[derive(Args)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    sim: SimArgs,
+    /// Address to listen on (port 0: any free port; the address is printed).
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    listen: String,
+    /// Shared secret clients must present (or KUBM_BRIDGE_TOKEN).
+    #[arg(long, env = "KUBM_BRIDGE_TOKEN")]
+    token: String,
     /// Hold when nothing comes from the client for this long (seconds).
     #[arg(long, default_value_t = 0.3)]
     watchdog_secs: f64,
     /// Clamp plans that break a limit (where clamping can fix it) instead of refusing them.
     #[arg(long)]
     clamp: bool,
+}
+
+#[derive(Args)]
+pub struct DescribeArgs {
+    #[command(flatten)]
+    sim: SimArgs,
+    /// JSON file to write.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -90,20 +122,29 @@ pub fn bridge(cmd: BridgeCommand, quiet: bool) -> Result<()> {
     match cmd {
         BridgeCommand::Serve(a) => serve(a, quiet),
         BridgeCommand::Stream(a) => stream_cmd(a, quiet),
+        BridgeCommand::Describe(a) => {
+            let file = kubm::bridge::server::describe_sim(&a.sim.config(String::new())?);
+            let json = serde_json::to_string_pretty(&file)?;
+            super::write_atomic(&a.out, &json)?;
+            if !quiet {
+                println!(
+                    "wrote {} ({} joints, {} tracked points)",
+                    a.out.display(),
+                    file.joints.len(),
+                    file.points_px.len()
+                );
+            }
+            Ok(())
+        }
     }
 }
 
 fn serve(a: ServeArgs, quiet: bool) -> Result<()> {
     use std::io::Write;
-    let task = super::parse_task("--sim", &a.sim)?;
-    let scenario = super::parse_scenario(&a.scenario, a.at)?;
     if a.token.is_empty() {
         bail!("--token: an empty token would let any client in");
     }
     let cfg = SimBridgeConfig {
-        scenario,
-        seed: a.seed,
-        steps: a.steps,
         watchdog_secs: a.watchdog_secs,
         safety: SafetyConfig {
             policy: if a.clamp {
@@ -113,8 +154,9 @@ fn serve(a: ServeArgs, quiet: bool) -> Result<()> {
             },
             ..SafetyConfig::default()
         },
-        ..SimBridgeConfig::new(task, a.token)
+        ..a.sim.config(a.token.clone())?
     };
+    let (task, scenario) = (cfg.task, cfg.scenario);
     runtime()?.block_on(async move {
         let listener = tokio::net::TcpListener::bind(&a.listen)
             .await

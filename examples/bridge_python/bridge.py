@@ -1,0 +1,477 @@
+#!/usr/bin/env python3
+"""A minimal kubm hardware bridge in Python (grpcio).
+
+It speaks protocol v1 of proto/kubm/bridge/v1/bridge.proto, the same as
+`kubm bridge serve`, and applies the same rules to every plan before anything
+moves: the hello (token, protocol version, joint order), sequence numbers,
+finite values, position, velocity, acceleration and jerk limits along the
+plan, the largest first step from the measured joints, plan expiry; then at
+every control tick a slow ramp to a new plan's first point, a watchdog that
+holds when the client goes quiet, a stop that latches until cleared, and a
+last clamp of every command into the limits and the speed limit.
+
+The robot is a `RobotDriver`. `--dry-run` uses `DryRunRobot`, which takes the
+commands as the measured state and reports fixed tracked points from a robot
+file (`kubm bridge describe --sim TASK --out robot.json`). For a real robot,
+implement `RobotDriver` around your driver and pass `--driver module:Class`.
+
+    python3 bridge.py --dry-run --robot robot.json --token secret --listen 127.0.0.1:50051
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import os
+import queue
+import sys
+import tempfile
+import threading
+import time
+from concurrent import futures
+
+import grpc
+
+PROTOCOL_VERSION = 1
+HERE = os.path.dirname(os.path.abspath(__file__))
+DEFAULT_PROTO_ROOT = os.path.normpath(os.path.join(HERE, "..", "..", "proto"))
+
+
+def load_protocol(proto_root: str):
+    """Generates the message and service modules from the schema (grpc_tools)."""
+    from grpc_tools import protoc
+
+    out = tempfile.mkdtemp(prefix="kubm-bridge-proto-")
+    schema = os.path.join(proto_root, "kubm", "bridge", "v1", "bridge.proto")
+    if not os.path.isfile(schema):
+        raise SystemExit(f"--proto {proto_root}: no kubm/bridge/v1/bridge.proto under it")
+    wkt = os.path.join(os.path.dirname(protoc.__file__), "_proto")
+    rc = protoc.main(
+        ["protoc", f"-I{proto_root}", f"-I{wkt}", f"--python_out={out}", f"--grpc_python_out={out}", schema]
+    )
+    if rc != 0:
+        raise SystemExit(f"{schema}: protoc failed ({rc})")
+    sys.path.insert(0, out)
+    pb = importlib.import_module("kubm.bridge.v1.bridge_pb2")
+    rpc = importlib.import_module("kubm.bridge.v1.bridge_pb2_grpc")
+    return pb, rpc
+
+
+# ---- The robot.
+
+
+class RobotDriver:
+    """What the bridge needs of a robot. Call your robot's driver here."""
+
+    def description(self) -> dict:
+        """{"robot": name, "control_rate_hz": f, "joints": [{"name", "position_min",
+        "position_max", "velocity_max", "acceleration_max", "jerk_max"}, ...]}"""
+        raise NotImplementedError
+
+    def read_state(self) -> tuple[list[float], list[float], int]:
+        """Measured joint positions, velocities and their time (ns, bridge clock)."""
+        raise NotImplementedError
+
+    def command(self, position: list[float]) -> None:
+        """Sends one joint position target to the low-level controller."""
+        raise NotImplementedError
+
+    def tracked_points(self):
+        """(x_px, y_px, visible) from the camera pipeline, or None without one."""
+        return None
+
+    def goal(self) -> list[float]:
+        return []
+
+    def estop(self) -> bool:
+        """Whether the robot's own emergency stop is pressed."""
+        return False
+
+
+class DryRunRobot(RobotDriver):
+    """No hardware: the commanded position becomes the measured one."""
+
+    def __init__(self, robot_file: str):
+        try:
+            with open(robot_file, encoding="utf-8") as f:
+                self.file = json.load(f)
+        except (OSError, ValueError) as e:
+            raise SystemExit(f"--robot {robot_file}: {e}")
+        for key in ("robot", "control_rate_hz", "joints", "initial_position"):
+            if key not in self.file:
+                raise SystemExit(f"--robot {robot_file}: no `{key}` field")
+        if len(self.file["initial_position"]) != len(self.file["joints"]):
+            raise SystemExit(f"--robot {robot_file}: initial_position and joints differ in length")
+        self.q = [float(v) for v in self.file["initial_position"]]
+        self.qd = [0.0] * len(self.q)
+        self.stamp_ns = time.time_ns()
+
+    def description(self) -> dict:
+        return self.file
+
+    def read_state(self):
+        return list(self.q), list(self.qd), self.stamp_ns
+
+    def command(self, position):
+        now = time.time_ns()
+        dt = max((now - self.stamp_ns) * 1e-9, 1e-6)
+        self.qd = [(p - q) / dt for p, q in zip(position, self.q)]
+        self.q = list(position)
+        self.stamp_ns = now
+
+    def tracked_points(self):
+        pts = self.file.get("points_px") or []
+        vis = self.file.get("visible") or [True] * len(pts)
+        return [p[0] for p in pts], [p[1] for p in pts], vis
+
+    def goal(self):
+        return self.file.get("goal") or []
+
+
+# ---- The rules (the same as src/bridge/safety.rs, refuse policy).
+
+
+class Refused(Exception):
+    def __init__(self, rule: str, reason: str):
+        super().__init__(reason)
+        self.rule, self.reason = rule, reason
+
+
+def check_plan(limits, positions, dt, measured, max_step, valid_until_ns, now_ns):
+    """Raises Refused with the first rule the plan breaks."""
+    j = len(limits)
+    if j == 0 or not positions or len(positions) % j:
+        raise Refused("shape", f"{len(positions)} positions do not form rows of {j} joints")
+    if not (math.isfinite(dt) and dt > 0):
+        raise Refused("shape", f"dt {dt} s: expected a positive number")
+    steps = len(positions) // j
+    for i, v in enumerate(positions):
+        if not math.isfinite(v):
+            raise Refused("finite", f"step {i // j} joint {limits[i % j]['name']}: {v}")
+    if valid_until_ns and now_ns > valid_until_ns:
+        late = (now_ns - valid_until_ns) * 1e-9
+        raise Refused("expired", f"valid until {valid_until_ns} ns, now {now_ns} ns ({late:.3} s late)")
+    if len(measured) != j:
+        raise Refused("shape", f"measured state has {len(measured)} joints, the robot {j}")
+    if max_step is not None:
+        for k, lim in enumerate(limits):
+            d = abs(positions[k] - measured[k])
+            if d > max_step:
+                raise Refused(
+                    "first_step",
+                    f"joint {lim['name']}: first point {positions[k]:.4f} is {d:.4f} "
+                    f"from the measured {measured[k]:.4f} (at most {max_step})",
+                )
+    x = lambda t, k: positions[t * j + k]  # noqa: E731
+    for t in range(steps):
+        for k, lim in enumerate(limits):
+            v = x(t, k)
+            if v < lim["position_min"] or v > lim["position_max"]:
+                raise Refused(
+                    "position",
+                    f"step {t} joint {lim['name']}: {v:.4f} outside [{lim['position_min']}, {lim['position_max']}]",
+                )
+    tol = 1 + 1e-9
+    for k, lim in enumerate(limits):
+        v_prev = None
+        for t in range(1, steps):
+            v = (x(t, k) - x(t - 1, k)) / dt
+            if abs(v) > lim["velocity_max"] * tol:
+                raise Refused("velocity", f"step {t} joint {lim['name']}: speed {abs(v):.4f} > {lim['velocity_max']}")
+            if v_prev is not None and abs((v - v_prev) / dt) > lim["acceleration_max"] * tol:
+                a = abs((v - v_prev) / dt)
+                raise Refused(
+                    "acceleration", f"step {t} joint {lim['name']}: acceleration {a:.4f} > {lim['acceleration_max']}"
+                )
+            v_prev = v
+        for t in range(3, steps):
+            jerk = (x(t, k) - 3 * x(t - 1, k) + 3 * x(t - 2, k) - x(t - 3, k)) / dt**3
+            if abs(jerk) > lim["jerk_max"] * tol:
+                raise Refused("jerk", f"step {t} joint {lim['name']}: jerk {abs(jerk):.4f} > {lim['jerk_max']}")
+
+
+# ---- The bridge.
+
+
+class Bridge:
+    def __init__(self, pb, robot: RobotDriver, token: str, watchdog_secs: float, max_step: float | None):
+        self.pb, self.robot, self.token = pb, robot, token
+        self.watchdog_secs, self.max_step = watchdog_secs, max_step
+        self.busy = threading.Lock()
+        desc = robot.description()
+        self.limits = desc["joints"]
+        self.names = [j["name"] for j in self.limits]
+        self.control_dt = 1.0 / float(desc["control_rate_hz"])
+        self.robot_name = desc["robot"]
+
+    def msg(self, **kind):
+        return self.pb.BridgeMessage(**kind)
+
+    def refusal(self, plan_id, sequence, rule, reason):
+        return self.msg(refusal=self.pb.Refusal(plan_id=plan_id, sequence=sequence, rule=rule, reason=reason))
+
+    def check_hello(self, h) -> str | None:
+        if h.protocol_version != PROTOCOL_VERSION:
+            return (
+                f"protocol version {h.protocol_version} is not spoken here "
+                f"(the bridge speaks {PROTOCOL_VERSION})"
+            )
+        if h.token != self.token:
+            return "wrong token"
+        if list(h.joint_names) != self.names:
+            return f"joint order {list(h.joint_names)} differs from the robot's {self.names}"
+        return None
+
+    def Session(self, request_iterator, context):
+        # A session that just ended lets go within a control tick; a new
+        # client waits up to a second for that before it is turned away.
+        if not self.busy.acquire(timeout=1.0):
+            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, "the bridge is in a session with another client")
+        try:
+            yield from self.session(request_iterator, context)
+        finally:
+            self.busy.release()
+
+    def session(self, requests, context):
+        pb = self.pb
+        try:
+            first = next(requests)
+        except StopIteration:
+            return
+        if first.WhichOneof("kind") != "hello":
+            yield self.refusal(0, 0, "hello", "the first message must be a hello")
+            return
+        why = self.check_hello(first.hello)
+        if why:
+            yield self.refusal(0, 0, "hello", why)
+            return
+        yield self.msg(
+            robot=pb.RobotDescription(
+                protocol_version=PROTOCOL_VERSION,
+                robot=self.robot_name,
+                joints=[pb.JointLimits(**{k: lim[k] for k in pb.JointLimits.DESCRIPTOR.fields_by_name}) for lim in self.limits],
+                control_rate_hz=1.0 / self.control_dt,
+            )
+        )
+        # Client messages arrive on their own thread; heartbeats are
+        # acknowledged at once, everything else waits for the next tick.
+        inbox: queue.Queue = queue.Queue()
+        outbox: queue.Queue = queue.Queue()
+
+        def read():
+            try:
+                for m in requests:
+                    if m.WhichOneof("kind") == "heartbeat":
+                        ack = pb.HeartbeatAck(
+                            sequence=m.heartbeat.sequence,
+                            client_time_ns=m.heartbeat.client_time_ns,
+                            bridge_time_ns=time.time_ns(),
+                        )
+                        outbox.put(self.msg(heartbeat_ack=ack))
+                    inbox.put(m)
+            except grpc.RpcError:
+                pass
+            inbox.put(None)
+
+        threading.Thread(target=read, daemon=True).start()
+        yield from self.control_loop(inbox, outbox, context)
+
+    def control_loop(self, inbox, outbox, context):
+        pb, j, dt = self.pb, len(self.limits), self.control_dt
+        q, _, _ = self.robot.read_state()
+        mode, cause, reason = pb.MODE_IDLE, pb.HOLD_CAUSE_UNSPECIFIED, ""
+        hold_at, last_cmd = list(q), list(q)
+        plan = None  # dict(id, rows, dt, ticks, ramp_ticks, ramp_from)
+        last_seq = None
+        last_heard = time.monotonic()
+        client_gone = False
+        tick = 0
+        next_tick = time.monotonic() + dt
+
+        def hold(new_mode, new_cause, why, at):
+            nonlocal mode, cause, reason, hold_at, plan
+            mode, cause, reason, hold_at, plan = new_mode, new_cause, why, list(at), None
+
+        while context.is_active():
+            # Acknowledgements go out as they come, until the tick is due.
+            while True:
+                wait = next_tick - time.monotonic()
+                if wait <= 0:
+                    break
+                try:
+                    yield outbox.get(timeout=wait)
+                except queue.Empty:
+                    break
+            next_tick += dt
+            q, qd, stamp_ns = self.robot.read_state()
+            refusals = []
+            while not client_gone:
+                try:
+                    m = inbox.get_nowait()
+                except queue.Empty:
+                    break
+                if m is None:
+                    client_gone = True
+                    break
+                last_heard = time.monotonic()
+                kind = m.WhichOneof("kind")
+                if kind == "hello":
+                    refusals.append(self.refusal(0, 0, "hello", "a session has one hello"))
+                elif kind == "stop":
+                    hold(pb.MODE_STOPPED, pb.HOLD_CAUSE_STOP, f"stopped by the client: {m.stop.reason}", q)
+                elif kind == "clear_stop" and mode == pb.MODE_STOPPED:
+                    hold(pb.MODE_HOLDING, pb.HOLD_CAUSE_REQUESTED, "stop cleared; holding", hold_at)
+                elif kind == "hold" and mode != pb.MODE_STOPPED:
+                    hold(pb.MODE_HOLDING, pb.HOLD_CAUSE_REQUESTED, "hold requested", q)
+                elif kind == "plan":
+                    p = m.plan
+                    if mode == pb.MODE_STOPPED:
+                        refusals.append(
+                            self.refusal(p.plan_id, p.sequence, "stopped", "the bridge is stopped; clear the stop first")
+                        )
+                        continue
+                    if last_seq is not None and p.sequence <= last_seq:
+                        refusals.append(
+                            self.refusal(
+                                p.plan_id,
+                                p.sequence,
+                                "sequence",
+                                f"sequence {p.sequence} after {last_seq}: out of order or repeated",
+                            )
+                        )
+                        continue
+                    last_seq = p.sequence
+                    entered = min(p.splice_index, max(p.steps, 1) - 1)
+                    positions = list(p.positions)[entered * j :] if entered else list(p.positions)
+                    try:
+                        check_plan(
+                            self.limits, positions, p.dt_secs, q, self.max_step, p.valid_until_ns, time.time_ns()
+                        )
+                    except Refused as r:
+                        refusals.append(self.refusal(p.plan_id, p.sequence, r.rule, r.reason))
+                        continue
+                    rows = [positions[t * j : (t + 1) * j] for t in range(len(positions) // j)]
+                    # A first plan (or one after a hold) starts with a ramp at
+                    # a quarter of the speed limit.
+                    ramp = 0
+                    if mode != pb.MODE_EXECUTING:
+                        ramp = max(
+                            math.ceil(abs(rows[0][k] - last_cmd[k]) / (0.25 * lim["velocity_max"] * dt))
+                            for k, lim in enumerate(self.limits)
+                        )
+                    plan = dict(id=p.plan_id, rows=rows, dt=p.dt_secs, ticks=0, ramp=ramp, ramp_from=list(last_cmd))
+                    mode, cause, reason = pb.MODE_EXECUTING, pb.HOLD_CAUSE_UNSPECIFIED, ""
+            if client_gone and mode != pb.MODE_STOPPED:
+                hold(pb.MODE_HOLDING, pb.HOLD_CAUSE_CLIENT_GONE, "the client went away; holding", q)
+            quiet = time.monotonic() - last_heard
+            if mode == pb.MODE_EXECUTING and quiet > self.watchdog_secs:
+                hold(pb.MODE_HOLDING, pb.HOLD_CAUSE_WATCHDOG, f"watchdog: nothing from the client for {quiet:.2f} s", q)
+            if self.robot.estop() and mode != pb.MODE_STOPPED:
+                hold(pb.MODE_STOPPED, pb.HOLD_CAUSE_FAULT, "the robot's e-stop is pressed", q)
+            # This tick's target.
+            ramping, index, plan_id = False, 0, plan["id"] if plan else 0
+            target = hold_at
+            if plan is not None and mode == pb.MODE_EXECUTING:
+                rows = plan["rows"]
+                if plan["ticks"] < plan["ramp"]:
+                    ramping = True
+                    plan["ticks"] += 1
+                    s = plan["ticks"] / plan["ramp"]
+                    target = [f + (r - f) * s for f, r in zip(plan["ramp_from"], rows[0])]
+                else:
+                    pos = (plan["ticks"] - plan["ramp"]) * dt / plan["dt"]
+                    plan["ticks"] += 1
+                    i0 = min(int(pos), len(rows) - 1)
+                    i1 = min(i0 + 1, len(rows) - 1)
+                    f = min(max(pos - i0, 0.0), 1.0)
+                    index = i0
+                    target = [a + (b - a) * f for a, b in zip(rows[i0], rows[i1])]
+                    if pos >= len(rows) - 1:
+                        hold(pb.MODE_HOLDING, pb.HOLD_CAUSE_PLAN_FINISHED, f"plan {plan_id} finished; holding", rows[-1])
+            # The last line: inside the limits and the speed limit from the
+            # last command, whatever happened above.
+            cmd = []
+            for t, prev, lim in zip(target, last_cmd, self.limits):
+                step = lim["velocity_max"] * dt
+                v = min(max(t, prev - step), prev + step)
+                cmd.append(min(max(v, lim["position_min"]), lim["position_max"]))
+            self.robot.command(cmd)
+            last_cmd = cmd
+            q, qd, stamp_ns = self.robot.read_state()
+            tick += 1
+            for r in refusals:
+                yield r
+            yield self.msg(
+                status=pb.Status(
+                    bridge_time_ns=time.time_ns(),
+                    mode=pb.MODE_RAMPING if ramping else mode,
+                    executing_plan_id=plan_id,
+                    executing_index=index,
+                    position=q,
+                    velocity=qd,
+                    measured_time_ns=stamp_ns,
+                    estop=mode == pb.MODE_STOPPED,
+                    hold_reason=reason,
+                    hold_cause=cause,
+                    goal=self.robot.goal(),
+                    command=cmd,
+                    tick=tick,
+                )
+            )
+            pts = self.robot.tracked_points()
+            if pts is not None:
+                x, y, vis = pts
+                yield self.msg(points=pb.TrackedPoints(stamp_ns=time.time_ns(), x_px=x, y_px=y, visible=vis))
+            if client_gone:
+                return
+
+
+def make_driver(args) -> RobotDriver:
+    if args.dry_run:
+        if not args.robot:
+            raise SystemExit("--dry-run needs --robot FILE.json (kubm bridge describe --sim TASK --out FILE.json)")
+        return DryRunRobot(args.robot)
+    if not args.driver:
+        raise SystemExit("no robot: pass --dry-run, or --driver module:Class (a RobotDriver for your robot)")
+    module, _, cls = args.driver.partition(":")
+    try:
+        return getattr(importlib.import_module(module), cls)()
+    except (ImportError, AttributeError) as e:
+        raise SystemExit(f"--driver {args.driver}: {e}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--listen", default="127.0.0.1:50051", help="address (port 0: any free port; printed)")
+    ap.add_argument("--token", default=os.environ.get("KUBM_BRIDGE_TOKEN"), help="shared secret (or KUBM_BRIDGE_TOKEN)")
+    ap.add_argument("--dry-run", action="store_true", help="no hardware: commands become the measured state")
+    ap.add_argument("--robot", help="robot file for --dry-run (kubm bridge describe)")
+    ap.add_argument("--driver", help="module:Class of a RobotDriver for a real robot")
+    ap.add_argument("--watchdog-secs", type=float, default=0.3, help="hold when the client is quiet this long")
+    ap.add_argument("--max-step", type=float, default=0.2, help="largest first step from the measured joints")
+    ap.add_argument("--proto", default=DEFAULT_PROTO_ROOT, help="folder holding kubm/bridge/v1/bridge.proto")
+    args = ap.parse_args(argv)
+    if not args.token:
+        raise SystemExit("--token: an empty token would let any client in")
+    pb, rpc = load_protocol(args.proto)
+    robot = make_driver(args)
+    bridge = Bridge(pb, robot, args.token, args.watchdog_secs, args.max_step)
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
+    rpc.add_BridgeServicer_to_server(bridge, server)
+    port = server.add_insecure_port(args.listen)
+    if port == 0:
+        raise SystemExit(f"--listen {args.listen}: cannot bind")
+    server.start()
+    host = args.listen.rsplit(":", 1)[0]
+    print(f"listening on {host}:{port} ({bridge.robot_name}, {'dry run' if args.dry_run else args.driver})", flush=True)
+    try:
+        server.wait_for_termination()
+    except KeyboardInterrupt:
+        server.stop(grace=0.5)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
