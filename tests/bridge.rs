@@ -510,6 +510,67 @@ async fn the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches_at(endpo
     ));
 }
 
+#[tokio::test]
+async fn after_a_dropped_segment_a_plan_that_assumed_it_is_refused() {
+    let endpoint = start_bridge(SimBridgeConfig::new(TaskKind::Open, "secret")).await;
+    after_a_dropped_segment_a_plan_that_assumed_it_is_refused_at(&endpoint).await;
+}
+
+#[tokio::test]
+async fn python_after_a_dropped_segment_a_plan_that_assumed_it_is_refused() {
+    let py = python_bridge(TaskKind::Open, &[]);
+    after_a_dropped_segment_a_plan_that_assumed_it_is_refused_at(&py.endpoint).await;
+}
+
+/// Plan 1 runs; plan 2 (sequence 2) is lost on the way; plan 3 continues
+/// from where plan 2 would have taken the hand. The bridge refuses plan 3
+/// (its first point is far from the measured joints) and plan 1 goes on.
+async fn after_a_dropped_segment_a_plan_that_assumed_it_is_refused_at(endpoint: &str) {
+    let (tx, mut inbound) = open_session(endpoint, hello("secret", joints())).await;
+    let _ = next_kind(&mut inbound).await;
+    let mut refusals = Vec::new();
+    let s = next_status(&mut inbound, &mut refusals).await;
+    let q0 = s.position.clone();
+    let yaw = |to: f64, steps: usize| -> Vec<f64> {
+        (0..steps)
+            .flat_map(|t| {
+                let mut q = q0.clone();
+                q[2] += to * t as f64 / (steps - 1) as f64;
+                q
+            })
+            .collect()
+    };
+    tx.send(plan_msg(1, 1, yaw(0.1, 40))).await.unwrap();
+    for _ in 0..4 {
+        tx.send(heartbeat(1)).await.unwrap();
+        next_status(&mut inbound, &mut refusals).await;
+    }
+    // Plan 2 would have turned the base by 0.35; plan 3 starts there.
+    let from_plan_2: Vec<f64> = yaw(0.35, 20).split_off(19 * JOINT_NAMES.len());
+    tx.send(plan_msg(3, 3, hold_plan(&from_plan_2, 10)))
+        .await
+        .unwrap();
+    let mut still_plan_1 = 0;
+    for _ in 0..4 {
+        tx.send(heartbeat(2)).await.unwrap();
+        let s = next_status(&mut inbound, &mut refusals).await;
+        if s.executing_plan_id == 1 {
+            still_plan_1 += 1;
+        }
+    }
+    assert_eq!(refusals.len(), 1, "{refusals:?}");
+    assert_eq!(
+        (refusals[0].sequence, refusals[0].rule.as_str()),
+        (3, "first_step")
+    );
+    assert!(
+        refusals[0].reason.contains("base_yaw"),
+        "{}",
+        refusals[0].reason
+    );
+    assert_eq!(still_plan_1, 4, "plan 1 kept running");
+}
+
 // ---- The two commands end to end, as processes.
 
 fn serve(args: &[&str]) -> (std::process::Child, String) {
@@ -708,4 +769,160 @@ async fn a_plan_delivered_after_its_valid_until_is_refused_as_expired_at(endpoin
         refusals[0].reason
     );
     assert!(ran, "the plan within its time ran");
+}
+
+// ---- Faults on the link: a proxy between the client and the bridge.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// A TCP proxy on loopback that delays every chunk by `delay` each way and,
+/// while `stall` is set, holds back what the client sends (a link that
+/// drops packets until it recovers; TCP delivers them late, in a burst).
+struct Link {
+    endpoint: String,
+    stall: Arc<AtomicBool>,
+}
+
+async fn link(to: &str, delay: std::time::Duration) -> Link {
+    let to = to.trim_start_matches("http://").to_string();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let endpoint = format!("http://{}", listener.local_addr().unwrap());
+    let stall = Arc::new(AtomicBool::new(false));
+    let stall2 = stall.clone();
+    tokio::spawn(async move {
+        while let Ok((inbound, _)) = listener.accept().await {
+            let Ok(outbound) = tokio::net::TcpStream::connect(&to).await else {
+                continue;
+            };
+            let _ = (inbound.set_nodelay(true), outbound.set_nodelay(true));
+            let (ir, iw) = inbound.into_split();
+            let (or, ow) = outbound.into_split();
+            tokio::spawn(pipe(ir, ow, delay, Some(stall2.clone())));
+            tokio::spawn(pipe(or, iw, delay, None));
+        }
+    });
+    Link { endpoint, stall }
+}
+
+async fn pipe(
+    mut from: tokio::net::tcp::OwnedReadHalf,
+    mut to: tokio::net::tcp::OwnedWriteHalf,
+    delay: std::time::Duration,
+    stall: Option<Arc<AtomicBool>>,
+) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let (tx, mut rx) = mpsc::unbounded_channel::<(tokio::time::Instant, Vec<u8>)>();
+    tokio::spawn(async move {
+        while let Some((at, bytes)) = rx.recv().await {
+            tokio::time::sleep_until(at).await;
+            while stall.as_ref().is_some_and(|s| s.load(Ordering::SeqCst)) {
+                tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+            }
+            if to.write_all(&bytes).await.is_err() {
+                return;
+            }
+        }
+    });
+    let mut buf = vec![0u8; 64 * 1024];
+    while let Ok(n) = from.read(&mut buf).await {
+        if n == 0
+            || tx
+                .send((tokio::time::Instant::now() + delay, buf[..n].to_vec()))
+                .is_err()
+        {
+            return;
+        }
+    }
+}
+
+/// `kubm bridge stream` off the test's runtime; its output.
+async fn stream_process(args: Vec<String>) -> std::process::Output {
+    tokio::task::spawn_blocking(move || {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        common::kubm(&args)
+    })
+    .await
+    .unwrap()
+}
+
+fn owned(args: &[&str]) -> Vec<String> {
+    args.iter().map(|s| s.to_string()).collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_slow_link_delays_everything_and_nothing_breaks_a_limit() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let mut cfg = SimBridgeConfig::new(TaskKind::Relocate, "secret");
+    cfg.steps = 40;
+    let bridge = start_bridge(cfg).await;
+    // 120 ms each way: a round trip of 0.24 s, under the 0.3 s watchdog.
+    let slow = link(&bridge, std::time::Duration::from_millis(120)).await;
+    let rec = dir.path().join("slow.mcap");
+    let mut args = stream_args(&model, &slow.endpoint, "secret");
+    args.extend(["--record", common::s(&rec)]);
+    let out = stream_process(owned(&args)).await;
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r = kubm::recording::read_recording(&rec, &Default::default()).unwrap();
+    let ep = &r.episodes[0];
+    assert_commands_within_limits(ep);
+    let log: serde_json::Value = serde_json::from_str(&r.info["bridge_log"]).unwrap();
+    let rtt: Vec<f64> = log["heartbeat_rtt_secs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|v| v.as_f64())
+        .collect();
+    assert!(!rtt.is_empty());
+    // The delay shows in the measured round trips.
+    assert!(rtt.iter().all(|&s| s >= 0.24), "{rtt:?}");
+    let first_plan = log["plan_latency_secs"][0][1].as_f64().unwrap();
+    assert!(
+        first_plan >= 0.12,
+        "the first plan ran {first_plan} s after sending"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stalled_link_trips_the_watchdog_and_the_client_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let mut cfg = SimBridgeConfig::new(TaskKind::Relocate, "secret");
+    cfg.steps = 200;
+    let bridge = start_bridge(cfg).await;
+    let link = link(&bridge, std::time::Duration::ZERO).await;
+    let rec = dir.path().join("stall.mcap");
+    let mut args = stream_args(&model, &link.endpoint, "secret");
+    args.extend(["--record", common::s(&rec), "--max-ticks", "150"]);
+    let client = tokio::spawn(stream_process(owned(&args)));
+    // Mid-plan, the client's messages stop getting through for 0.8 s.
+    tokio::time::sleep(std::time::Duration::from_millis(1500)).await;
+    link.stall.store(true, Ordering::SeqCst);
+    tokio::time::sleep(std::time::Duration::from_millis(800)).await;
+    link.stall.store(false, Ordering::SeqCst);
+    let out = client.await.unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(
+        err.contains("the bridge held: watchdog: nothing from the client for"),
+        "{err}"
+    );
+    assert!(err.contains("the robot held"), "{err}");
+    // The session up to the hold was recorded, inside every limit.
+    let r = kubm::recording::read_recording(&rec, &Default::default()).unwrap();
+    let ep = &r.episodes[0];
+    assert_commands_within_limits(ep);
+    let log: serde_json::Value = serde_json::from_str(&r.info["bridge_log"]).unwrap();
+    assert!(log["end"].as_str().unwrap().contains("watchdog"), "{log}");
+    // The hold came during the stall: after 1.5 s (30 ticks) of the session.
+    let holds = log["holds"].as_array().unwrap();
+    let tick = holds.last().and_then(|h| h[0].as_u64()).unwrap();
+    assert!(tick > 25, "held at tick {tick}: {log}");
 }
