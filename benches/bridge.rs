@@ -260,6 +260,7 @@ fn main() {
         tokio::spawn(kubm::bridge::server::serve(
             listener,
             cfg,
+            None,
             std::future::pending(),
         ));
         println!(

@@ -62,6 +62,7 @@ fn session() -> Session {
                 old_plan: 0,
                 new_plan: 1,
                 splice_index: 2,
+                rejected: false,
             }],
             plans: vec![
                 PlanRecord {

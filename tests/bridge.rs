@@ -3,8 +3,10 @@
 //! clamp policy reports every change it makes and leaves a plan inside every
 //! limit. The protocol on loopback, the same checks against both bridges (the
 //! reference one around the simulator and the Python example in its dry
-//! run): hellos, refused plans, the watchdog, the stop latch, expiry. And
-//! `kubm bridge stream` end to end against each.
+//! run): hellos, refused plans, the watchdog, the stop latch, expiry, a lost
+//! segment. `kubm bridge stream` end to end against each (recorded to MCAP
+//! and logged live to Rerun), over TLS, and through a link that delays or
+//! stalls.
 
 mod common;
 
@@ -167,6 +169,7 @@ async fn start_bridge(cfg: SimBridgeConfig) -> String {
     tokio::spawn(kubm::bridge::server::serve(
         listener,
         cfg,
+        None,
         std::future::pending(),
     ));
     format!("http://{addr}")
@@ -602,8 +605,10 @@ fn stream_a_model_to_the_simulated_bridge_replan_and_record() {
         "60",
     ]);
     let rec = dir.path().join("bridge.mcap");
+    let rrd = dir.path().join("bridge.rrd");
     let mut args = stream_args(&model, &endpoint, "secret");
     args.extend(["--threshold", "0.5", "--record", common::s(&rec)]);
+    args.extend(["--save-rrd", common::s(&rrd)]);
     let out = common::ok(&args);
     bridge.kill().unwrap();
     let _ = bridge.wait();
@@ -626,6 +631,19 @@ fn stream_a_model_to_the_simulated_bridge_replan_and_record() {
     assert_eq!(log["replans"].as_array().unwrap().len(), replans);
     // At least one replan went over the bridge (more than the first plan sent).
     assert!(log["plans_sent"].as_array().unwrap().len() > 1, "{log}");
+    // The live Rerun log reads back with the rerun CLI.
+    let printed = common::verified_rrd(&rrd);
+    for entity in [
+        "/camera/tracked",
+        "/camera/predicted",
+        "/camera/replanned",
+        "/monitor/error",
+        "/joints/base_x/measured",
+        "/bridge/mode",
+        "/events",
+    ] {
+        assert!(printed.contains(entity), "{entity} missing");
+    }
 }
 
 /// The commands in a recording from the bridge stay inside the position
@@ -681,6 +699,56 @@ fn stream_a_model_to_the_python_bridge_in_its_dry_run() {
         !log["heartbeat_rtt_secs"].as_array().unwrap().is_empty(),
         "the Python bridge acknowledged heartbeats: {log}"
     );
+}
+
+fn tls_fixture(name: &str) -> String {
+    format!("{}/tests/fixtures/tls/{name}", env!("CARGO_MANIFEST_DIR"))
+}
+
+#[test]
+fn over_tls_the_client_checks_the_bridges_certificate() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let (cert, key) = (tls_fixture("bridge.pem"), tls_fixture("bridge.key"));
+    let (ca, other_ca) = (tls_fixture("ca.pem"), tls_fixture("other_ca.pem"));
+    let (mut bridge, endpoint) =
+        serve(&["--sim", "relocate", "--tls-cert", &cert, "--tls-key", &key]);
+    let https = endpoint.replace("http://", "https://");
+    let py = python_bridge(
+        TaskKind::Relocate,
+        &["--tls-cert", &cert, "--tls-key", &key],
+    );
+    let py_https = py.endpoint.replace("http://", "https://");
+    for endpoint in [&https, &py_https] {
+        let mut args = stream_args(&model, endpoint, "secret");
+        args.extend([
+            "--tls-ca",
+            &ca,
+            "--tls-domain",
+            "localhost",
+            "--max-ticks",
+            "10",
+        ]);
+        let out = common::ok(&args);
+        assert!(out.contains("the tick limit was reached"), "{out}");
+        // A certificate from a CA the client does not trust: no session.
+        let mut args = stream_args(&model, endpoint, "secret");
+        args.extend(["--tls-ca", &other_ca, "--tls-domain", "localhost"]);
+        let err = common::fails(&args);
+        assert!(err.contains("cannot reach the bridge at https://"), "{err}");
+        assert!(err.contains("certificate"), "{err}");
+    }
+    // https without a CA, and a CA for plain http: refused before connecting.
+    let err = common::fails(&stream_args(&model, &https, "secret"));
+    assert!(err.contains("pass --tls-ca FILE"), "{err}");
+    let mut args = stream_args(&model, &endpoint, "secret");
+    args.extend(["--tls-ca", &ca]);
+    assert!(common::fails(&args).contains("is not https://"));
+    // Plain text to a TLS bridge gets nowhere, with an error, not a hang.
+    let err = common::fails(&stream_args(&model, &endpoint, "secret"));
+    assert!(err.contains("the bridge"), "{err}");
+    bridge.kill().unwrap();
+    let _ = bridge.wait();
 }
 
 /// `kubm bridge stream` with a model, endpoint and token.

@@ -336,28 +336,6 @@ fn probe_video(mp4: &Path) -> serde_json::Value {
     st
 }
 
-/// Runs the `rerun` CLI; returns stdout and stderr.
-fn rerun(args: &[&str]) -> String {
-    let out = Command::new("rerun")
-        .args(args)
-        .output()
-        .expect("the rerun CLI runs (pip install rerun-sdk==0.36.3; ./check.sh installs it)");
-    assert!(
-        out.status.success(),
-        "rerun {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr)
-}
-
-/// Checks an .rrd with `rerun rrd verify` and returns `rerun rrd print`.
-fn verified_rrd(rrd: &Path) -> String {
-    let rrd = rrd.to_str().unwrap();
-    let verify = rerun(&["rrd", "verify", rrd]);
-    assert!(verify.contains("verified without error"), "{verify}");
-    rerun(&["rrd", "print", rrd])
-}
-
 #[test]
 fn rollout_rrd_verifies_with_the_rerun_cli() {
     let dir = tempfile::tempdir().unwrap();
@@ -382,7 +360,7 @@ fn rollout_rrd_verifies_with_the_rerun_cli() {
         &s(&rrd),
     ]);
     assert!(msg.contains("relocate / perturb seed 3"), "{msg}");
-    let printed = verified_rrd(&rrd);
+    let printed = common::verified_rrd(&rrd);
     for entity in [
         "/camera/image",
         "/camera/tracked",
@@ -429,7 +407,7 @@ fn recorded_episodes_go_to_rerun_with_the_replans() {
         .and_then(|n| n.trim().parse().ok())
         .unwrap_or_else(|| panic!("no replan count in {msg}"));
     assert!(replans > 0, "{msg}");
-    let printed = verified_rrd(&replay);
+    let printed = common::verified_rrd(&replay);
     for entity in [
         "/camera/image",
         "/camera/tracked",
@@ -456,7 +434,7 @@ fn recorded_episodes_go_to_rerun_with_the_replans() {
         &s(&exported),
     ]);
     assert!(msg.contains("100 steps, 0 replans"), "{msg}");
-    let printed = verified_rrd(&exported);
+    let printed = common::verified_rrd(&exported);
     assert!(printed.contains("/camera/predicted"));
     assert!(!printed.contains("/camera/replanned"));
     // Bad input names the file.
@@ -523,7 +501,7 @@ fn demo_without_a_display_writes_mcap_mp4_and_rrd_and_caches_the_model() {
         1,
         "the perturbation is recorded"
     );
-    let printed = verified_rrd(&out.join("rollout.rrd"));
+    let printed = common::verified_rrd(&out.join("rollout.rrd"));
     assert!(printed.contains("/camera/predicted"));
     probe_video(&out.join("rollout.mp4"));
     // A second run uses the cached model.

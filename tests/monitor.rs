@@ -278,6 +278,54 @@ fn monitor_replans_when_the_object_moves_and_not_in_the_dark() {
 }
 
 #[test]
+fn a_rejected_replan_goes_back_to_the_plan_that_runs() {
+    let cfg = MonitorConfig {
+        rule: rule(5.0, 1, 3),
+        horizon: 50,
+        min_visible: 2,
+        ..MonitorConfig::default()
+    };
+    static START: [[f32; 2]; 4] = [[10.0, 10.0]; 4];
+    static MOVED: [[f32; 2]; 4] = [[30.0, 10.0]; 4];
+    let input = |t: usize| MonitorInput {
+        step: t,
+        q: &[0.0, 0.0],
+        points_px: if t < 5 { &START } else { &MOVED },
+        visible: &[true; 4],
+        feature: None,
+        goal: &[],
+    };
+    let mut m = Monitor::start(&Toy, cfg, &input(0)).unwrap();
+    assert!(!m.reject_last_replan(), "nothing to undo yet");
+    for t in 0..5 {
+        m.step(&input(t)).unwrap();
+    }
+    // The object moves at step 5: a replan, which a safety check refuses.
+    m.step(&input(5)).unwrap();
+    assert_eq!(m.trace().replans.len(), 1);
+    let before = m.trace().plans[0].plan.clone();
+    assert!(m.reject_last_replan());
+    assert!(!m.reject_last_replan(), "only the last replan, once");
+    assert_eq!(m.current_plan(), &before);
+    // The next steps follow (and compare against) plan 0 again, and the
+    // monitor triggers again after its cooldown.
+    let cmd = m.step(&input(6)).unwrap();
+    assert!((cmd[0] - 0.07).abs() < 1e-6, "{cmd:?}");
+    for t in 7..12 {
+        m.step(&input(t)).unwrap();
+    }
+    let tr = m.into_trace();
+    assert!(tr.replans[0].rejected);
+    assert_eq!(tr.steps[6].plan_id, 0);
+    assert!(tr.steps[6].error.unwrap() > 19.0);
+    assert!(
+        tr.replans.len() >= 2 && !tr.replans[1].rejected,
+        "{:?}",
+        tr.replans
+    );
+}
+
+#[test]
 fn goal_change_replans_at_once() {
     let cfg = MonitorConfig {
         horizon: 20,

@@ -16,6 +16,7 @@ file (`kubm bridge describe --sim TASK --out robot.json`). For a real robot,
 implement `RobotDriver` around your driver and pass `--driver module:Class`.
 
     python3 bridge.py --dry-run --robot robot.json --token secret --listen 127.0.0.1:50051
+    python3 bridge.py ... --tls-cert bridge.pem --tls-key bridge.key   # over TLS
 """
 
 from __future__ import annotations
@@ -452,6 +453,8 @@ def main(argv=None) -> int:
     ap.add_argument("--watchdog-secs", type=float, default=0.3, help="hold when the client is quiet this long")
     ap.add_argument("--max-step", type=float, default=0.2, help="largest first step from the measured joints")
     ap.add_argument("--proto", default=DEFAULT_PROTO_ROOT, help="folder holding kubm/bridge/v1/bridge.proto")
+    ap.add_argument("--tls-cert", help="serve over TLS with this certificate chain (PEM; with --tls-key)")
+    ap.add_argument("--tls-key", help="the certificate's private key (PEM)")
     args = ap.parse_args(argv)
     if not args.token:
         raise SystemExit("--token: an empty token would let any client in")
@@ -460,12 +463,23 @@ def main(argv=None) -> int:
     bridge = Bridge(pb, robot, args.token, args.watchdog_secs, args.max_step)
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
     rpc.add_BridgeServicer_to_server(bridge, server)
-    port = server.add_insecure_port(args.listen)
+    if bool(args.tls_cert) != bool(args.tls_key):
+        raise SystemExit("--tls-cert and --tls-key go together")
+    if args.tls_cert:
+        try:
+            with open(args.tls_key, "rb") as k, open(args.tls_cert, "rb") as c:
+                creds = grpc.ssl_server_credentials([(k.read(), c.read())])
+        except OSError as e:
+            raise SystemExit(f"--tls-cert/--tls-key: {e}")
+        port = server.add_secure_port(args.listen, creds)
+    else:
+        port = server.add_insecure_port(args.listen)
     if port == 0:
         raise SystemExit(f"--listen {args.listen}: cannot bind")
     server.start()
     host = args.listen.rsplit(":", 1)[0]
-    print(f"listening on {host}:{port} ({bridge.robot_name}, {'dry run' if args.dry_run else args.driver})", flush=True)
+    mode = "dry run" if args.dry_run else args.driver
+    print(f"listening on {host}:{port} ({bridge.robot_name}, {mode}{', TLS' if args.tls_cert else ''})", flush=True)
     try:
         server.wait_for_termination()
     except KeyboardInterrupt:

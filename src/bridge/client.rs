@@ -35,6 +35,17 @@ pub struct StreamConfig {
     pub silence_secs: f64,
     /// Stop after this many status messages at most.
     pub max_ticks: u64,
+    /// TLS to the bridge (an `https://` endpoint).
+    pub tls: Option<ClientTls>,
+}
+
+/// How to check the bridge's certificate.
+#[derive(Debug, Clone)]
+pub struct ClientTls {
+    /// The CA that signed the bridge's certificate, PEM.
+    pub ca_pem: Vec<u8>,
+    /// The name the certificate must be for (default: the endpoint's host).
+    pub domain: Option<String>,
 }
 
 /// Why streaming failed.
@@ -133,20 +144,61 @@ fn positions_from(plan: &Plan, from: usize) -> Vec<f64> {
         .collect()
 }
 
+/// What a session does, as it happens (for live views such as Rerun).
+#[derive(Debug, Clone, Copy)]
+pub enum StreamEvent<'a> {
+    /// A status and its tracked points became step `episode.len() - 1`.
+    /// `monitored`: the monitor looked at this step (its trace's last step).
+    Step {
+        episode: &'a Episode,
+        trace: Option<&'a MonitorTrace>,
+        monitored: bool,
+        status: &'a proto::Status,
+        points_px: &'a [[f32; 2]],
+        visible: &'a [bool],
+    },
+    /// A plan went to the bridge.
+    PlanSent {
+        plan_id: u64,
+        sequence: u64,
+        tick: u64,
+    },
+    /// The bridge refused a plan, or the local check held one back.
+    Refused(&'a proto::Refusal),
+    /// The bridge started holding or stopped.
+    Held { tick: u64, reason: &'a str },
+}
+
 /// Streams `planner`'s plans to the bridge until its plan ends, the bridge
-/// holds for good, or `stop` turns true.
+/// holds for good, or `stop` turns true; `observe` sees each event as it
+/// happens.
 pub async fn stream(
     planner: &Planner,
     cfg: &StreamConfig,
     mut stop: watch::Receiver<bool>,
+    observe: &mut dyn FnMut(StreamEvent<'_>),
 ) -> Result<StreamReport, BridgeError> {
     let connect_err = |reason: String| BridgeError::Connect {
         endpoint: cfg.endpoint.clone(),
         reason,
     };
-    let mut client = proto::bridge_client::BridgeClient::connect(cfg.endpoint.clone())
+    let mut endpoint = tonic::transport::Endpoint::from_shared(cfg.endpoint.clone())
+        .map_err(|e| connect_err(error_chain(&e)))?;
+    if let Some(t) = &cfg.tls {
+        let mut tls = tonic::transport::ClientTlsConfig::new()
+            .ca_certificate(tonic::transport::Certificate::from_pem(&t.ca_pem));
+        if let Some(d) = &t.domain {
+            tls = tls.domain_name(d.clone());
+        }
+        endpoint = endpoint
+            .tls_config(tls)
+            .map_err(|e| connect_err(error_chain(&e)))?;
+    }
+    let channel = endpoint
+        .connect()
         .await
-        .map_err(|e| connect_err(e.to_string()))?;
+        .map_err(|e| connect_err(error_chain(&e)))?;
+    let mut client = proto::bridge_client::BridgeClient::new(channel);
     let (tx, rx) = mpsc::channel::<proto::ClientMessage>(256);
     let msg = |kind| proto::ClientMessage { kind: Some(kind) };
     let closed = |_| BridgeError::Closed("the session stream closed".into());
@@ -284,6 +336,7 @@ pub async fn stream(
             }
             bridge_message::Kind::Refusal(r) => {
                 let first = r.plan_id == 0 && replans_sent == 0;
+                observe(StreamEvent::Refused(&r));
                 report.refusals.push(r.clone());
                 if first {
                     break Err(BridgeError::Refused {
@@ -300,6 +353,10 @@ pub async fn stream(
                 let mode = proto::Mode::try_from(s.mode).unwrap_or(proto::Mode::Unspecified);
                 if mode != last_mode && matches!(mode, proto::Mode::Holding | proto::Mode::Stopped)
                 {
+                    observe(StreamEvent::Held {
+                        tick: s.tick,
+                        reason: &s.hold_reason,
+                    });
                     report.holds.push((s.tick, s.hold_reason.clone()));
                 }
                 if matches!(mode, proto::Mode::Ramping | proto::Mode::Executing) {
@@ -362,6 +419,7 @@ pub async fn stream(
                     feature: None,
                     goal: &s.goal,
                 };
+                let mut monitored = false;
                 match monitor.as_mut() {
                     None => {
                         // The first plan, from the first measured state.
@@ -373,17 +431,28 @@ pub async fn stream(
                         send_plan(&tx, 0, sequence, &plan, 0, control_dt).await?;
                         pending.push((0, Instant::now()));
                         report.plans_sent.push((0, sequence, s.tick));
+                        observe(StreamEvent::PlanSent {
+                            plan_id: 0,
+                            sequence,
+                            tick: s.tick,
+                        });
                         monitor = Some(m);
                     }
                     Some(m) if mode == proto::Mode::Executing => {
                         m.step(&input)?;
                         step += 1;
+                        monitored = true;
                         let replans = &m.trace().replans;
                         if replans.len() > replans_sent {
                             replans_sent = replans.len();
-                            if let Some(r) = m.trace().plans.last() {
+                            let last = m
+                                .trace()
+                                .plans
+                                .last()
+                                .map(|r| (r.id as u64, r.splice_index, r.plan.clone()));
+                            if let Some((id, splice_index, plan)) = last {
                                 // The same rules as the bridge, before sending.
-                                let positions = positions_from(&r.plan, r.splice_index);
+                                let positions = positions_from(&plan, splice_index);
                                 match check_local(
                                     &limits,
                                     &cfg.safety,
@@ -395,29 +464,48 @@ pub async fn stream(
                                         sequence += 1;
                                         send_plan(
                                             &tx,
-                                            r.id as u64,
+                                            id,
                                             sequence,
-                                            &r.plan,
-                                            r.splice_index,
+                                            &plan,
+                                            splice_index,
                                             control_dt,
                                         )
                                         .await?;
-                                        pending.push((r.id as u64, Instant::now()));
-                                        report.plans_sent.push((r.id as u64, sequence, s.tick));
+                                        pending.push((id, Instant::now()));
+                                        report.plans_sent.push((id, sequence, s.tick));
+                                        observe(StreamEvent::PlanSent {
+                                            plan_id: id,
+                                            sequence,
+                                            tick: s.tick,
+                                        });
                                     }
-                                    // Not sent; the bridge keeps the plan it has.
-                                    Err(e) => report.refusals.push(proto::Refusal {
-                                        plan_id: r.id as u64,
-                                        sequence: 0,
-                                        rule: format!("local {}", e.rule.name()),
-                                        reason: e.reason,
-                                    }),
+                                    // Not sent; the bridge keeps the plan it
+                                    // has, and the monitor goes back to it.
+                                    Err(e) => {
+                                        m.reject_last_replan();
+                                        let refusal = proto::Refusal {
+                                            plan_id: id,
+                                            sequence: 0,
+                                            rule: format!("local {}", e.rule.name()),
+                                            reason: e.reason,
+                                        };
+                                        observe(StreamEvent::Refused(&refusal));
+                                        report.refusals.push(refusal);
+                                    }
                                 }
                             }
                         }
                     }
                     Some(_) => {}
                 }
+                observe(StreamEvent::Step {
+                    episode: &report.episode,
+                    trace: monitor.as_ref().map(Monitor::trace),
+                    monitored,
+                    status: s,
+                    points_px: &points,
+                    visible: &p.visible,
+                });
                 if monitor.is_some() && matches!(mode, proto::Mode::Holding | proto::Mode::Stopped)
                 {
                     let cause = proto::HoldCause::try_from(s.hold_cause)
@@ -457,6 +545,22 @@ pub async fn stream(
         report.episode.tracks = Some(tracks);
     }
     result.map(|()| report)
+}
+
+/// An error and its causes, `: `-separated (transport errors say little on
+/// their own: the cause is in the source chain).
+fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut out = e.to_string();
+    let mut source = e.source();
+    while let Some(cause) = source {
+        let text = cause.to_string();
+        if !out.contains(&text) {
+            out.push_str(": ");
+            out.push_str(&text);
+        }
+        source = cause.source();
+    }
+    out
 }
 
 /// The `q`-quantile (0..=1) of `values` by nearest rank; `None` when empty.

@@ -117,13 +117,28 @@ impl SimBridge {
     }
 }
 
-/// Serves the reference bridge on `listener` until `shutdown` resolves.
+/// A bridge's TLS identity: its certificate chain and private key, PEM.
+#[derive(Debug, Clone)]
+pub struct ServerTls {
+    pub cert_pem: Vec<u8>,
+    pub key_pem: Vec<u8>,
+}
+
+/// Serves the reference bridge on `listener` until `shutdown` resolves,
+/// over TLS when `tls` is given.
 pub async fn serve(
     listener: tokio::net::TcpListener,
     cfg: SimBridgeConfig,
+    tls: Option<&ServerTls>,
     shutdown: impl std::future::Future<Output = ()> + Send,
 ) -> Result<(), tonic::transport::Error> {
-    tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(t) = tls {
+        let identity = tonic::transport::Identity::from_pem(&t.cert_pem, &t.key_pem);
+        builder =
+            builder.tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))?;
+    }
+    builder
         .add_service(proto::bridge_server::BridgeServer::new(SimBridge::new(cfg)))
         .serve_with_incoming_shutdown(
             // Small messages go out at once (no Nagle delay).

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 
-use kubm::bridge::client::{StreamConfig, quantile, stream};
+use kubm::bridge::client::{ClientTls, StreamConfig, StreamEvent, quantile, stream};
 use kubm::bridge::safety::{SafetyConfig, ViolationPolicy};
 use kubm::bridge::server::SimBridgeConfig;
 use kubm::monitor::MonitorConfig;
@@ -77,6 +77,12 @@ pub struct ServeArgs {
     /// Clamp plans that break a limit (where clamping can fix it) instead of refusing them.
     #[arg(long)]
     clamp: bool,
+    /// Serve over TLS with this certificate chain (PEM; with --tls-key).
+    #[arg(long, requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// The certificate's private key (PEM).
+    #[arg(long, requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -108,6 +114,30 @@ pub struct StreamArgs {
     /// Stop after this many control ticks at most.
     #[arg(long, default_value_t = 300)]
     max_ticks: u64,
+    /// Connect over TLS, trusting this CA for the bridge's certificate (PEM;
+    /// the endpoint is then https://).
+    #[arg(long)]
+    tls_ca: Option<PathBuf>,
+    /// The name the bridge's certificate must be for (default: the endpoint's host).
+    #[arg(long, requires = "tls_ca")]
+    tls_domain: Option<String>,
+    /// Log the session to Rerun as it runs, into this .rrd file.
+    #[arg(long, conflicts_with = "rerun")]
+    save_rrd: Option<PathBuf>,
+    /// Log the session to a Rerun viewer as it runs (spawned if none is running).
+    #[arg(long)]
+    rerun: bool,
+}
+
+fn read_pem(flag: &str, path: &std::path::Path) -> Result<Vec<u8>> {
+    let pem = std::fs::read(path).with_context(|| format!("{flag} {}", path.display()))?;
+    if !pem.windows(11).any(|w| w == b"-----BEGIN ") {
+        bail!(
+            "{flag} {}: expected a PEM file (-----BEGIN ...)",
+            path.display()
+        );
+    }
+    Ok(pem)
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
@@ -157,6 +187,13 @@ fn serve(a: ServeArgs, quiet: bool) -> Result<()> {
         ..a.sim.config(a.token.clone())?
     };
     let (task, scenario) = (cfg.task, cfg.scenario);
+    let tls = match (&a.tls_cert, &a.tls_key) {
+        (Some(cert), Some(key)) => Some(kubm::bridge::server::ServerTls {
+            cert_pem: read_pem("--tls-cert", cert)?,
+            key_pem: read_pem("--tls-key", key)?,
+        }),
+        _ => None,
+    };
     runtime()?.block_on(async move {
         let listener = tokio::net::TcpListener::bind(&a.listen)
             .await
@@ -164,13 +201,14 @@ fn serve(a: ServeArgs, quiet: bool) -> Result<()> {
         let addr = listener.local_addr()?;
         if !quiet {
             println!(
-                "listening on {addr} ({} simulator, {})",
+                "listening on {addr} ({} simulator, {}{})",
                 task.name(),
-                scenario.name()
+                scenario.name(),
+                if tls.is_some() { ", TLS" } else { "" }
             );
             std::io::stdout().flush()?;
         }
-        kubm::bridge::server::serve(listener, cfg, async {
+        kubm::bridge::server::serve(listener, cfg, tls.as_ref(), async {
             let _ = tokio::signal::ctrl_c().await;
         })
         .await
@@ -185,7 +223,21 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
     if let Some(t) = a.threshold {
         monitor.rule.threshold = t;
     }
+    let https = a.endpoint.starts_with("https://");
+    let tls = match &a.tls_ca {
+        Some(ca) if https => Some(ClientTls {
+            ca_pem: read_pem("--tls-ca", ca)?,
+            domain: a.tls_domain.clone(),
+        }),
+        Some(_) => bail!("--tls-ca: the endpoint {} is not https://", a.endpoint),
+        None if https => bail!(
+            "--endpoint {}: pass --tls-ca FILE (the CA that signed the bridge's certificate)",
+            a.endpoint
+        ),
+        None => None,
+    };
     let cfg = StreamConfig {
+        tls,
         endpoint: a.endpoint.clone(),
         token: a.token.clone(),
         joint_names: loaded.meta.joint_names.clone(),
@@ -196,6 +248,18 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
         silence_secs: 2.0,
         max_ticks: a.max_ticks,
     };
+    let sink = match (&a.save_rrd, a.rerun) {
+        (Some(path), _) => Some(super::rerun_log::Sink::File(path)),
+        (None, true) => Some(super::rerun_log::Sink::Viewer),
+        (None, false) => None,
+    };
+    let mut live = LiveLog {
+        rec: sink
+            .as_ref()
+            .map(|s| super::rerun_log::open("kubm_bridge", s))
+            .transpose()?,
+        failed: None,
+    };
     let report = runtime()?.block_on(async {
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {
@@ -203,8 +267,15 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
                 let _ = stop_tx.send(true);
             }
         });
-        stream(&planner, &cfg, stop_rx).await
+        stream(&planner, &cfg, stop_rx, &mut |e| live.observe(&planner, e)).await
     })?;
+    if let Some(e) = live.failed.take() {
+        eprintln!("warning: Rerun logging stopped: {e:#}");
+    }
+    if let Some(rec) = live.rec.take() {
+        rec.flush_blocking()
+            .map_err(|e| anyhow::anyhow!("flushing the Rerun stream: {e}"))?;
+    }
     let replans = report.trace.as_ref().map_or(0, |t| t.replans.len());
     let replan_latency: Vec<f64> = report
         .plan_latency_secs
@@ -282,4 +353,70 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
         bail!("{}; the session ended with the robot held", report.end);
     }
     Ok(())
+}
+
+/// The session in Rerun as it runs: each step as it arrives (tracked and
+/// predicted points, monitor error, joints), and plans sent, refusals and
+/// holds as events. A logging failure stops the logging, not the session.
+struct LiveLog {
+    rec: Option<rerun::RecordingStream>,
+    failed: Option<anyhow::Error>,
+}
+
+impl LiveLog {
+    fn observe(&mut self, planner: &Planner, event: StreamEvent<'_>) {
+        let Some(rec) = &self.rec else { return };
+        if let Err(e) = Self::log(rec, planner, event) {
+            self.failed = Some(e);
+            self.rec = None;
+        }
+    }
+
+    fn log(rec: &rerun::RecordingStream, planner: &Planner, event: StreamEvent<'_>) -> Result<()> {
+        use super::rerun_log;
+        let text = |level, msg: String| -> Result<()> {
+            rec.log("events", &rerun::TextLog::new(msg).with_level(level))?;
+            Ok(())
+        };
+        match event {
+            StreamEvent::Step {
+                episode,
+                trace,
+                monitored,
+                status,
+                points_px,
+                visible,
+            } => {
+                let t = episode.len().saturating_sub(1);
+                if t == 0 {
+                    rerun_log::log_layout(rec)?;
+                }
+                let monitor = trace
+                    .filter(|_| monitored)
+                    .and_then(|tr| tr.steps.last().map(|ts| (tr, ts)));
+                rerun_log::log_step(rec, planner, episode, t, monitor)?;
+                rerun_log::log_tracked(rec, points_px, visible)?;
+                rec.log(
+                    "bridge/mode",
+                    &rerun::Scalars::single(f64::from(status.mode)),
+                )?;
+            }
+            StreamEvent::PlanSent {
+                plan_id,
+                sequence,
+                tick,
+            } => text(
+                rerun::TextLogLevel::INFO,
+                format!("tick {tick}: plan {plan_id} sent (sequence {sequence})"),
+            )?,
+            StreamEvent::Refused(r) => text(
+                rerun::TextLogLevel::WARN,
+                format!("plan {} refused ({}): {}", r.plan_id, r.rule, r.reason),
+            )?,
+            StreamEvent::Held { tick, reason } => {
+                text(rerun::TextLogLevel::WARN, format!("tick {tick}: {reason}"))?
+            }
+        }
+        Ok(())
+    }
 }

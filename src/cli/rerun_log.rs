@@ -25,9 +25,10 @@ pub enum Sink<'a> {
     Viewer,
 }
 
-/// Opens a recording stream to a file or a (spawned) viewer.
-pub fn open(sink: &Sink<'_>) -> Result<rerun::RecordingStream> {
-    let builder = rerun::RecordingStreamBuilder::new("kubm_rollout");
+/// Opens a recording stream of application `app_id` to a file or a
+/// (spawned) viewer.
+pub fn open(app_id: &'static str, sink: &Sink<'_>) -> Result<rerun::RecordingStream> {
+    let builder = rerun::RecordingStreamBuilder::new(app_id);
     match sink {
         Sink::File(path) => builder
             .save(path)
@@ -40,7 +41,7 @@ pub fn open(sink: &Sink<'_>) -> Result<rerun::RecordingStream> {
 
 /// Logs `ep` with `trace` to `sink` and flushes.
 pub fn write(sink: &Sink<'_>, planner: &Planner, ep: &Episode, trace: &MonitorTrace) -> Result<()> {
-    let rec = open(sink)?;
+    let rec = open("kubm_rollout", sink)?;
     log_episode(&rec, planner, ep, trace)?;
     rec.flush_blocking()
         .map_err(|e| anyhow::anyhow!("flushing the Rerun stream: {e}"))
@@ -56,13 +57,19 @@ fn points(pts: &[[f32; 2]], colors: impl IntoIterator<Item = [u8; 4]>) -> rerun:
         .with_radii([1.2f32])
 }
 
-/// Logs every step of `ep` with the monitor's view of it.
-pub fn log_episode(
+/// Tracked points, green where visible and grey where not.
+pub fn log_tracked(
     rec: &rerun::RecordingStream,
-    planner: &Planner,
-    ep: &Episode,
-    trace: &MonitorTrace,
+    points_px: &[[f32; 2]],
+    visible: &[bool],
 ) -> Result<()> {
+    let colors = visible.iter().map(|&v| if v { GREEN } else { GREY });
+    rec.log("camera/tracked", &points(points_px, colors))?;
+    Ok(())
+}
+
+/// The layout (camera; monitor and joints over time) and the series styles.
+pub fn log_layout(rec: &rerun::RecordingStream) -> Result<()> {
     use rerun::blueprint::{
         Blueprint, BlueprintActivation, Horizontal, Spatial2DView, TimeSeriesView, Vertical,
     };
@@ -89,86 +96,113 @@ pub fn log_episode(
         "monitor/error",
         &rerun::SeriesLines::new().with_colors([rerun::Color::from_rgb(90, 140, 255)]),
     )?;
+    Ok(())
+}
+
+/// Logs step `t` of `ep`: the camera frame, tracked points, and where the
+/// monitor looked at it (`monitor`: its trace and step), what the plan
+/// followed predicted and the monitor error; the joints, the events.
+pub fn log_step(
+    rec: &rerun::RecordingStream,
+    planner: &Planner,
+    ep: &Episode,
+    t: usize,
+    monitor: Option<(&MonitorTrace, &kubm::monitor::TraceStep)>,
+) -> Result<()> {
     let names: Vec<&str> = ep.meta.joints.iter().map(|j| j.name.as_str()).collect();
     let dt = ep.meta.dt_secs;
-    for t in 0..ep.len() {
-        rec.set_time_sequence("step", t as i64);
-        rec.set_duration_secs("time", t as f64 * dt);
-        if let Some(frame) = ep.frames.get(t) {
-            let media = match frame.format {
-                kubm::recording::ImageFormat::Png => rerun::MediaType::PNG,
-                kubm::recording::ImageFormat::Jpeg => rerun::MediaType::JPEG,
+    rec.set_time_sequence("step", t as i64);
+    rec.set_duration_secs("time", t as f64 * dt);
+    if let Some(frame) = ep.frames.get(t) {
+        let media = match frame.format {
+            kubm::recording::ImageFormat::Png => rerun::MediaType::PNG,
+            kubm::recording::ImageFormat::Jpeg => rerun::MediaType::JPEG,
+        };
+        rec.log(
+            "camera/image",
+            &rerun::EncodedImage::new(frame.data.clone()).with_media_type(media),
+        )?;
+    }
+    if let Some(tracks) = &ep.tracks {
+        log_tracked(rec, tracks.points_at(t), tracks.visible_at(t))?;
+    }
+    if let Some((trace, ts)) = monitor
+        && let Some(p) = trace.plans.iter().find(|p| p.id == ts.plan_id)
+        && p.plan.horizon > 0
+    {
+        let i = ts.plan_index.min(p.plan.horizon - 1);
+        if let Some(pred) = planner.decode_points(p.plan.feature(i)) {
+            let (entity, color) = if ts.plan_id == 0 {
+                ("camera/predicted", ORANGE)
+            } else {
+                ("camera/replanned", MAGENTA)
             };
             rec.log(
-                "camera/image",
-                &rerun::EncodedImage::new(frame.data.clone()).with_media_type(media),
+                entity,
+                &points(&pred, std::iter::repeat_n(color, pred.len())),
             )?;
-        }
-        if let Some(tracks) = &ep.tracks {
-            let colors = tracks
-                .visible_at(t)
-                .iter()
-                .map(|&v| if v { GREEN } else { GREY });
-            rec.log("camera/tracked", &points(tracks.points_at(t), colors))?;
-        }
-        if let Some(ts) = trace.steps.get(t)
-            && let Some(p) = trace.plans.iter().find(|p| p.id == ts.plan_id)
-            && p.plan.horizon > 0
-        {
-            let i = ts.plan_index.min(p.plan.horizon - 1);
-            if let Some(pred) = planner.decode_points(p.plan.feature(i)) {
-                let (entity, color) = if ts.plan_id == 0 {
-                    ("camera/predicted", ORANGE)
-                } else {
-                    ("camera/replanned", MAGENTA)
-                };
-                rec.log(
-                    entity,
-                    &points(&pred, std::iter::repeat_n(color, pred.len())),
-                )?;
-                if ts.plan_id > 0 {
-                    rec.log("camera/predicted", &rerun::Clear::flat())?;
-                }
+            if ts.plan_id > 0 {
+                rec.log("camera/predicted", &rerun::Clear::flat())?;
             }
-            for (j, name) in names.iter().enumerate() {
-                if let Some(&v) = p.plan.action(i).get(j) {
-                    rec.log(
-                        format!("joints/{name}/plan"),
-                        &rerun::Scalars::single(f64::from(v)),
-                    )?;
-                }
-            }
-        }
-        if let Some(ts) = trace.steps.get(t) {
-            if let Some(e) = ts.error {
-                rec.log("monitor/error", &rerun::Scalars::single(e))?;
-            }
-            rec.log(
-                "monitor/threshold",
-                &rerun::Scalars::single(trace.config.rule.threshold),
-            )?;
-            rec.log(
-                "monitor/visible_points",
-                &rerun::Scalars::single(ts.visible as f64),
-            )?;
         }
         for (j, name) in names.iter().enumerate() {
-            rec.log(
-                format!("joints/{name}/executed"),
-                &rerun::Scalars::single(ep.a.row(t)[j]),
-            )?;
-            rec.log(
-                format!("joints/{name}/measured"),
-                &rerun::Scalars::single(ep.q.row(t)[j]),
-            )?;
+            if let Some(&v) = p.plan.action(i).get(j) {
+                rec.log(
+                    format!("joints/{name}/plan"),
+                    &rerun::Scalars::single(f64::from(v)),
+                )?;
+            }
         }
-        for e in ep.meta.events.iter().filter(|e| e.step == t) {
-            rec.log(
-                "events",
-                &rerun::TextLog::new(format!("step {t}: {}", e.kind.name()))
-                    .with_level(rerun::TextLogLevel::WARN),
-            )?;
+    }
+    if let Some((trace, ts)) = monitor {
+        if let Some(e) = ts.error {
+            rec.log("monitor/error", &rerun::Scalars::single(e))?;
         }
+        rec.log(
+            "monitor/threshold",
+            &rerun::Scalars::single(trace.config.rule.threshold),
+        )?;
+        rec.log(
+            "monitor/visible_points",
+            &rerun::Scalars::single(ts.visible as f64),
+        )?;
+    }
+    for (j, name) in names.iter().enumerate() {
+        rec.log(
+            format!("joints/{name}/executed"),
+            &rerun::Scalars::single(ep.a.row(t)[j]),
+        )?;
+        rec.log(
+            format!("joints/{name}/measured"),
+            &rerun::Scalars::single(ep.q.row(t)[j]),
+        )?;
+    }
+    for e in ep.meta.events.iter().filter(|e| e.step == t) {
+        rec.log(
+            "events",
+            &rerun::TextLog::new(format!("step {t}: {}", e.kind.name()))
+                .with_level(rerun::TextLogLevel::WARN),
+        )?;
+    }
+    Ok(())
+}
+
+/// Logs every step of `ep` with the monitor's view of it.
+pub fn log_episode(
+    rec: &rerun::RecordingStream,
+    planner: &Planner,
+    ep: &Episode,
+    trace: &MonitorTrace,
+) -> Result<()> {
+    log_layout(rec)?;
+    for t in 0..ep.len() {
+        log_step(
+            rec,
+            planner,
+            ep,
+            t,
+            trace.steps.get(t).map(|ts| (trace, ts)),
+        )?;
         for r in trace.replans.iter().filter(|r| r.step == t) {
             rec.log(
                 "events",

@@ -117,6 +117,10 @@ pub struct Replan {
     pub new_plan: usize,
     /// Index of the new plan entered at `step`.
     pub splice_index: usize,
+    /// The new plan was not used (a safety check held it back) and the old
+    /// one went on.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub rejected: bool,
 }
 
 /// One plan made during the episode.
@@ -190,6 +194,8 @@ pub struct Monitor<'a, S: PlanSource + ?Sized> {
     follower: Follower,
     goal: Vec<f64>,
     trace: MonitorTrace,
+    /// The follower and goal before the last replan, to go back to.
+    before_replan: Option<(Follower, Vec<f64>)>,
 }
 
 impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
@@ -205,6 +211,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         Ok(Self {
             source,
             trigger: TriggerState::default(),
+            before_replan: None,
             follower,
             goal: input.goal.to_vec(),
             trace: MonitorTrace {
@@ -233,8 +240,25 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         self.follower.plan()
     }
 
+    /// Goes back to the plan followed before the last replan, when the new
+    /// plan cannot be used (a safety check held it back): the monitor then
+    /// compares against what actually runs. The replan stays in the trace,
+    /// marked rejected. False when there is no replan to undo.
+    pub fn reject_last_replan(&mut self) -> bool {
+        let Some((follower, goal)) = self.before_replan.take() else {
+            return false;
+        };
+        self.follower = follower;
+        self.goal = goal;
+        if let Some(r) = self.trace.replans.last_mut() {
+            r.rejected = true;
+        }
+        true
+    }
+
     /// One control step: compare, maybe replan, and return the joint command.
     pub fn step(&mut self, input: &MonitorInput) -> Result<Vec<f64>, MonitorError> {
+        self.before_replan = None;
         let cfg = &self.trace.config;
         let index = self.follower.index_at(input.step);
         let plan = self.follower.plan();
@@ -319,11 +343,13 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             old_plan: self.follower.plan_id(),
             new_plan: new_id,
             splice_index,
+            rejected: false,
         };
         let splice = cfg.splice.clone();
         if reason == ReplanReason::GoalChanged {
             self.trigger.restart(&cfg.rule);
         }
+        self.before_replan = Some((self.follower.clone(), self.goal.clone()));
         self.goal = input.goal.to_vec();
         self.follower
             .switch(plan.clone(), new_id, input.step, splice_index, &splice);

@@ -155,3 +155,25 @@ pub fn tiny_model(dir: &Path) -> std::path::PathBuf {
     ]);
     out
 }
+
+/// Runs the `rerun` CLI; returns stdout and stderr.
+pub fn rerun(args: &[&str]) -> String {
+    let out = Command::new("rerun")
+        .args(args)
+        .output()
+        .expect("the rerun CLI runs (pip install rerun-sdk==0.36.3; ./check.sh installs it)");
+    assert!(
+        out.status.success(),
+        "rerun {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr)
+}
+
+/// Checks an .rrd with `rerun rrd verify` and returns `rerun rrd print`.
+pub fn verified_rrd(rrd: &Path) -> String {
+    let rrd = rrd.to_str().unwrap();
+    let verify = rerun(&["rrd", "verify", rrd]);
+    assert!(verify.contains("verified without error"), "{verify}");
+    rerun(&["rrd", "print", rrd])
+}
