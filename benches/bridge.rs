@@ -4,6 +4,7 @@
 //!    the reference bridge (`kubm bridge serve`, in-process, its 20 Hz
 //!    simulator loop running), each acknowledged by the bridge on arrival;
 //!    round trip per message (p50, p99, max) and how many were lost.
+//!    The same over TLS (the test certificates in tests/fixtures/tls).
 //! 2. The reference: the same 1 kHz of 24-byte frames echoed over a plain
 //!    TCP socket on loopback (no HTTP/2, no protobuf), the floor of any
 //!    protocol on this machine.
@@ -50,15 +51,25 @@ fn msg(kind: client_message::Kind) -> proto::ClientMessage {
     proto::ClientMessage { kind: Some(kind) }
 }
 
+fn fixture(name: &str) -> Vec<u8> {
+    let path = format!("{}/tests/fixtures/tls/{name}", env!("CARGO_MANIFEST_DIR"));
+    std::fs::read(&path).unwrap_or_else(|e| panic!("{path}: {e}"))
+}
+
 async fn session(
     endpoint: &str,
 ) -> (
     mpsc::Sender<proto::ClientMessage>,
     tonic::Streaming<proto::BridgeMessage>,
 ) {
-    let mut client = proto::bridge_client::BridgeClient::connect(endpoint.to_string())
-        .await
-        .expect("connect");
+    let mut ep = tonic::transport::Endpoint::from_shared(endpoint.to_string()).expect("endpoint");
+    if endpoint.starts_with("https://") {
+        let tls = tonic::transport::ClientTlsConfig::new()
+            .ca_certificate(tonic::transport::Certificate::from_pem(fixture("ca.pem")))
+            .domain_name("localhost");
+        ep = ep.tls_config(tls).expect("tls");
+    }
+    let mut client = proto::bridge_client::BridgeClient::new(ep.connect().await.expect("connect"));
     let (tx, rx) = mpsc::channel(4096);
     tx.send(msg(client_message::Kind::Hello(proto::Hello {
         protocol_version: kubm::bridge::PROTOCOL_VERSION,
@@ -271,13 +282,39 @@ fn main() {
             "{:<28} {:>7} {:>7} {:>7} {:>9} {:>9} {:>9}",
             "link", "sent", "echoed", "lost", "p50", "p99", "max"
         );
+        let tls_listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
+        let tls_endpoint = format!("https://{}", tls_listener.local_addr().expect("addr"));
+        let mut tls_cfg = SimBridgeConfig::new(TaskKind::Open, "bench");
+        tls_cfg.steps = 100_000;
+        let identity = kubm::bridge::server::ServerTls {
+            cert_pem: fixture("bridge.pem"),
+            key_pem: fixture("bridge.key"),
+        };
+        tokio::spawn(async move {
+            kubm::bridge::server::serve(
+                tls_listener,
+                tls_cfg,
+                Some(&identity),
+                std::future::pending(),
+            )
+            .await
+        });
         let grpc = heartbeats(&endpoint, secs).await;
         grpc.row("bridge gRPC heartbeat/ack");
+        tokio::time::sleep(Duration::from_millis(400)).await;
+        let tls = heartbeats(&tls_endpoint, secs).await;
+        tls.row("the same over TLS");
         tokio::time::sleep(Duration::from_millis(400)).await;
         let tcp = tcp_echo(secs).await;
         tcp.row("plain TCP echo (reference)");
         let p99 = |r: &Run| quantile(&r.rtt_secs, 0.99).unwrap_or(f64::NAN);
-        println!("p99 ratio gRPC / TCP: {:.2}", p99(&grpc) / p99(&tcp));
+        println!(
+            "p99 ratio gRPC / TCP: {:.2}; TLS / TCP: {:.2}",
+            p99(&grpc) / p99(&tcp),
+            p99(&tls) / p99(&tcp)
+        );
         tokio::time::sleep(Duration::from_millis(400)).await;
         let plans = if benching { 50 } else { 3 };
         let lat = replan_latency(&endpoint, plans).await;
@@ -290,5 +327,6 @@ fn main() {
             ms(1.0)
         );
         assert_eq!(grpc.sent, grpc.rtt_secs.len(), "heartbeats were lost");
+        assert_eq!(tls.sent, tls.rtt_secs.len(), "heartbeats were lost over TLS");
     });
 }

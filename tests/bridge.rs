@@ -154,6 +154,105 @@ fn clamping_reports_every_change_and_ends_inside_the_limits() {
     }
 }
 
+/// Whatever plan comes in, the checker never panics, and a plan it passes
+/// (refuse or clamp policy) keeps every limit it checks: positions, speed,
+/// acceleration and jerk along the plan, and the first step from the
+/// measured joints. 20 000 random plans: smooth ones near the limits, noisy
+/// ones, odd shapes, non-finite values and odd time steps.
+#[test]
+fn no_plan_that_passes_breaks_a_limit() {
+    let lim = limits();
+    let mut state = 0x9E37_79B9_7F4A_7C15u64;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let (mut passed, mut clamped) = (0, 0);
+    for k in 0..20_000 {
+        let steps = 1 + (next() * 30.0) as usize;
+        let amp = next() * 1.5;
+        let noise = if k % 3 == 0 { next() * 0.2 } else { 0.0 };
+        let mut p: Vec<f64> = (0..steps * 2)
+            .map(|i| amp * ((i / 2) as f64 * 0.2).sin() * 0.3 + noise * (next() - 0.5))
+            .collect();
+        if k % 97 == 0 {
+            p.push(0.0); // not whole rows
+        }
+        if k % 89 == 0 {
+            p[0] = [f64::NAN, f64::INFINITY, f64::NEG_INFINITY][k % 3];
+        }
+        let dt_secs = match k % 50 {
+            0 => 0.0,
+            1 => -0.05,
+            2 => f64::NAN,
+            _ => 0.01 + next() * 0.1,
+        };
+        let measured = [next() * 0.4 - 0.2, next() * 0.4 - 0.2];
+        let cfg = SafetyConfig {
+            policy: if k % 2 == 0 {
+                ViolationPolicy::Refuse
+            } else {
+                ViolationPolicy::Clamp
+            },
+            ..SafetyConfig::default()
+        };
+        let plan = PlanInput {
+            positions: &p,
+            dt_secs,
+            valid_until_ns: None,
+            now_ns: 0,
+            measured: Some((&measured, 0.0)),
+        };
+        let Ok(checked) = check_plan(&lim, &cfg, &plan) else {
+            continue;
+        };
+        passed += 1;
+        clamped += usize::from(!checked.clamps.is_empty());
+        let x = &checked.positions;
+        assert_eq!(x.len(), steps * 2);
+        let tol = 1.0 + 1e-6;
+        for (j, l) in lim.iter().enumerate() {
+            let at = |t: usize| x[t * 2 + j];
+            assert!(
+                (at(0) - measured[j]).abs() <= 0.2 + 1e-12,
+                "plan {k}: first step"
+            );
+            let mut v_prev = None;
+            for t in 0..steps {
+                assert!(at(t).is_finite() && at(t) >= l.position_min && at(t) <= l.position_max);
+                if t > 0 {
+                    let v = (at(t) - at(t - 1)) / dt_secs;
+                    assert!(
+                        v.abs() <= l.velocity_max * tol,
+                        "plan {k} step {t}: speed {v}"
+                    );
+                    if let Some(vp) = v_prev {
+                        let a: f64 = (v - vp) / dt_secs;
+                        assert!(
+                            a.abs() <= l.acceleration_max * tol,
+                            "plan {k} step {t}: acc {a}"
+                        );
+                    }
+                    v_prev = Some(v);
+                }
+                if t >= 3 {
+                    let jerk =
+                        (at(t) - 3.0 * at(t - 1) + 3.0 * at(t - 2) - at(t - 3)) / dt_secs.powi(3);
+                    assert!(
+                        jerk.abs() <= l.jerk_max * tol,
+                        "plan {k} step {t}: jerk {jerk}"
+                    );
+                }
+            }
+        }
+    }
+    // Both outcomes were exercised.
+    assert!(passed > 1000 && passed < 19_000, "{passed} passed");
+    assert!(clamped > 100, "{clamped} clamped");
+}
+
 // ---- The protocol on loopback: the reference bridge in-process, raw clients.
 
 use kubm::bridge::proto::{self, bridge_message, client_message};
@@ -415,6 +514,8 @@ async fn nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves_a
         assert_ne!(s.mode, proto::Mode::Executing as i32);
         assert_eq!(s.command, held, "the command changed");
     }
+    // Refusals made in one control tick may come in any order.
+    refusals.sort_by_key(|r| r.plan_id);
     let rules: Vec<&str> = refusals.iter().map(|r| r.rule.as_str()).collect();
     assert_eq!(
         rules,
@@ -572,6 +673,84 @@ async fn after_a_dropped_segment_a_plan_that_assumed_it_is_refused_at(endpoint: 
         refusals[0].reason
     );
     assert_eq!(still_plan_1, 4, "plan 1 kept running");
+}
+
+#[tokio::test]
+async fn a_plan_waits_for_its_start_time_and_a_past_one_is_refused() {
+    let endpoint = start_bridge(SimBridgeConfig::new(TaskKind::Open, "secret")).await;
+    a_plan_waits_for_its_start_time_and_a_past_one_is_refused_at(&endpoint).await;
+}
+
+#[tokio::test]
+async fn python_a_plan_waits_for_its_start_time_and_a_past_one_is_refused() {
+    let py = python_bridge(TaskKind::Open, &[]);
+    a_plan_waits_for_its_start_time_and_a_past_one_is_refused_at(&py.endpoint).await;
+}
+
+fn start_at(mut m: proto::ClientMessage, t_ns: i64) -> proto::ClientMessage {
+    if let Some(client_message::Kind::Plan(p)) = &mut m.kind {
+        p.start = Some(proto::plan_segment::Start::StartTimeNs(t_ns));
+    }
+    m
+}
+
+async fn a_plan_waits_for_its_start_time_and_a_past_one_is_refused_at(endpoint: &str) {
+    let (tx, mut inbound) = open_session(endpoint, hello("secret", joints())).await;
+    let _ = next_kind(&mut inbound).await;
+    let mut refusals = Vec::new();
+    let s = next_status(&mut inbound, &mut refusals).await;
+    let q = s.position.clone();
+    // Its 10 steps of 50 ms ended half a second ago.
+    let past = start_at(
+        plan_msg(1, 1, hold_plan(&q, 10)),
+        s.bridge_time_ns - 1_000_000_000,
+    );
+    tx.send(past).await.unwrap();
+    // Says 5 steps, carries 10.
+    let mut wrong = plan_msg(2, 2, hold_plan(&q, 10));
+    if let Some(client_message::Kind::Plan(p)) = &mut wrong.kind {
+        p.steps = 5;
+    }
+    tx.send(wrong).await.unwrap();
+    // Starts 0.6 s from now.
+    let start = s.bridge_time_ns + 600_000_000;
+    tx.send(start_at(plan_msg(3, 3, hold_plan(&q, 40)), start))
+        .await
+        .unwrap();
+    let mut ran_at = None;
+    for _ in 0..30 {
+        tx.send(heartbeat(1)).await.unwrap();
+        let s = next_status(&mut inbound, &mut refusals).await;
+        let running =
+            s.mode == proto::Mode::Executing as i32 || s.mode == proto::Mode::Ramping as i32;
+        if running && s.executing_plan_id == 3 {
+            ran_at = Some(s.bridge_time_ns);
+            break;
+        }
+        assert_ne!(s.mode, proto::Mode::Executing as i32, "nothing else runs");
+    }
+    let ran_at = ran_at.expect("plan 3 started");
+    assert!(
+        ran_at >= start,
+        "started {} ms early",
+        (start - ran_at) / 1_000_000
+    );
+    assert!(
+        ran_at < start + 200_000_000,
+        "started {} ms late",
+        (ran_at - start) / 1_000_000
+    );
+    refusals.sort_by_key(|r| r.plan_id);
+    let rules: Vec<(u64, &str)> = refusals
+        .iter()
+        .map(|r| (r.plan_id, r.rule.as_str()))
+        .collect();
+    assert_eq!(rules, [(1, "expired"), (2, "shape")], "{refusals:?}");
+    assert!(
+        refusals[0].reason.contains("steps late"),
+        "{}",
+        refusals[0].reason
+    );
 }
 
 // ---- The two commands end to end, as processes.

@@ -285,6 +285,7 @@ class Bridge:
         mode, cause, reason = pb.MODE_IDLE, pb.HOLD_CAUSE_UNSPECIFIED, ""
         hold_at, last_cmd = list(q), list(q)
         plan = None  # dict(id, rows, dt, ticks, ramp_ticks, ramp_from)
+        scheduled = None  # a plan segment to start at a later bridge time
         last_seq = None
         last_heard = time.monotonic()
         client_gone = False
@@ -292,8 +293,8 @@ class Bridge:
         next_tick = time.monotonic() + dt
 
         def hold(new_mode, new_cause, why, at):
-            nonlocal mode, cause, reason, hold_at, plan
-            mode, cause, reason, hold_at, plan = new_mode, new_cause, why, list(at), None
+            nonlocal mode, cause, reason, hold_at, plan, scheduled
+            mode, cause, reason, hold_at, plan, scheduled = new_mode, new_cause, why, list(at), None, None
 
         while context.is_active():
             # Acknowledgements go out as they come, until the tick is due.
@@ -308,6 +309,7 @@ class Bridge:
             next_tick += dt
             q, qd, stamp_ns = self.robot.read_state()
             refusals = []
+            due = []
             while not client_gone:
                 try:
                     m = inbox.get_nowait()
@@ -322,10 +324,12 @@ class Bridge:
                     refusals.append(self.refusal(0, 0, "hello", "a session has one hello"))
                 elif kind == "stop":
                     hold(pb.MODE_STOPPED, pb.HOLD_CAUSE_STOP, f"stopped by the client: {m.stop.reason}", q)
+                    due.clear()
                 elif kind == "clear_stop" and mode == pb.MODE_STOPPED:
                     hold(pb.MODE_HOLDING, pb.HOLD_CAUSE_REQUESTED, "stop cleared; holding", hold_at)
                 elif kind == "hold" and mode != pb.MODE_STOPPED:
                     hold(pb.MODE_HOLDING, pb.HOLD_CAUSE_REQUESTED, "hold requested", q)
+                    due.clear()
                 elif kind == "plan":
                     p = m.plan
                     if mode == pb.MODE_STOPPED:
@@ -344,26 +348,48 @@ class Bridge:
                         )
                         continue
                     last_seq = p.sequence
-                    entered = min(p.splice_index, max(p.steps, 1) - 1)
-                    positions = list(p.positions)[entered * j :] if entered else list(p.positions)
-                    try:
-                        check_plan(
-                            self.limits, positions, p.dt_secs, q, self.max_step, p.valid_until_ns, time.time_ns()
-                        )
-                    except Refused as r:
-                        refusals.append(self.refusal(p.plan_id, p.sequence, r.rule, r.reason))
+                    if p.steps * j != len(p.positions) or (p.velocities and len(p.velocities) != len(p.positions)):
+                        why = f"{p.steps} steps with {len(p.positions)} positions and {len(p.velocities)} velocities for {j} joints"
+                        refusals.append(self.refusal(p.plan_id, p.sequence, "shape", why))
                         continue
-                    rows = [positions[t * j : (t + 1) * j] for t in range(len(positions) // j)]
-                    # A first plan (or one after a hold) starts with a ramp at
-                    # a quarter of the speed limit.
-                    ramp = 0
-                    if mode != pb.MODE_EXECUTING:
-                        ramp = max(
-                            math.ceil(abs(rows[0][k] - last_cmd[k]) / (0.25 * lim["velocity_max"] * dt))
-                            for k, lim in enumerate(self.limits)
-                        )
-                    plan = dict(id=p.plan_id, rows=rows, dt=p.dt_secs, ticks=0, ramp=ramp, ramp_from=list(last_cmd))
-                    mode, cause, reason = pb.MODE_EXECUTING, pb.HOLD_CAUSE_UNSPECIFIED, ""
+                    if p.WhichOneof("start") == "start_time_ns" and p.start_time_ns > time.time_ns():
+                        scheduled = p  # waits; a newer plan replaces it
+                    else:
+                        scheduled = None
+                        due.append(p)
+            if scheduled is not None and scheduled.start_time_ns <= time.time_ns():
+                due.append(scheduled)
+                scheduled = None
+            for p in due:
+                # A plan that started in the past is entered where it is
+                # now (or at its splice index, if that is later).
+                late = 0
+                if p.WhichOneof("start") == "start_time_ns" and math.isfinite(p.dt_secs) and p.dt_secs > 0:
+                    late = int(max(time.time_ns() - p.start_time_ns, 0) * 1e-9 / p.dt_secs)
+                if late >= p.steps:
+                    why = f"its {p.steps} steps of {p.dt_secs} s ended before it arrived ({late} steps late)"
+                    refusals.append(self.refusal(p.plan_id, p.sequence, "expired", why))
+                    continue
+                entered = min(max(p.splice_index, late), max(p.steps, 1) - 1)
+                positions = list(p.positions)[entered * j :] if entered else list(p.positions)
+                try:
+                    check_plan(
+                        self.limits, positions, p.dt_secs, q, self.max_step, p.valid_until_ns, time.time_ns()
+                    )
+                except Refused as r:
+                    refusals.append(self.refusal(p.plan_id, p.sequence, r.rule, r.reason))
+                    continue
+                rows = [positions[t * j : (t + 1) * j] for t in range(len(positions) // j)]
+                # A first plan (or one after a hold) starts with a ramp at
+                # a quarter of the speed limit.
+                ramp = 0
+                if mode != pb.MODE_EXECUTING:
+                    ramp = max(
+                        math.ceil(abs(rows[0][k] - last_cmd[k]) / (0.25 * lim["velocity_max"] * dt))
+                        for k, lim in enumerate(self.limits)
+                    )
+                plan = dict(id=p.plan_id, rows=rows, dt=p.dt_secs, ticks=0, ramp=ramp, ramp_from=list(last_cmd))
+                mode, cause, reason = pb.MODE_EXECUTING, pb.HOLD_CAUSE_UNSPECIFIED, ""
             if client_gone and mode != pb.MODE_STOPPED:
                 hold(pb.MODE_HOLDING, pb.HOLD_CAUSE_CLIENT_GONE, "the client went away; holding", q)
             quiet = time.monotonic() - last_heard

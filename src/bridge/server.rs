@@ -348,6 +348,9 @@ async fn run_session(
     interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut tick: u64 = 0;
     let mut clamps_out: Vec<proto::Clamp> = Vec::new();
+    // A plan to start at a later bridge time, and the plans to take this tick.
+    let mut scheduled: Option<proto::PlanSegment> = None;
+    let mut due: Vec<proto::PlanSegment> = Vec::new();
     loop {
         interval.tick().await;
         // Everything the client sent since the last tick.
@@ -368,6 +371,8 @@ async fn run_session(
                     hold_reason = format!("stopped by the client: {}", s.reason);
                     hold_cause = proto::HoldCause::Stop;
                     active = None;
+                    scheduled = None;
+                    due.clear();
                 }
                 Some(client_message::Kind::ClearStop(_)) => {
                     if mode == Mode::Stopped {
@@ -383,6 +388,8 @@ async fn run_session(
                         hold_reason = "hold requested".into();
                         hold_cause = proto::HoldCause::Requested;
                         active = None;
+                        scheduled = None;
+                        due.clear();
                     }
                 }
                 Some(client_message::Kind::Plan(p)) => {
@@ -411,70 +418,132 @@ async fn run_session(
                         continue;
                     }
                     last_sequence = Some(p.sequence);
-                    let input = PlanInput {
-                        positions: &p.positions,
-                        dt_secs: p.dt_secs,
-                        valid_until_ns: (p.valid_until_ns != 0).then_some(p.valid_until_ns),
-                        now_ns: now_ns(),
-                        measured: Some((&obs.q, 0.0)),
-                    };
-                    // The first-step rule applies to where the plan is entered.
-                    let entered = (p.splice_index as usize).min(p.steps.saturating_sub(1) as usize);
-                    let shifted: Vec<f64>;
-                    let input = if entered > 0 && p.positions.len() >= (entered + 1) * D_Q {
-                        shifted = p.positions[entered * D_Q..].to_vec();
-                        PlanInput {
-                            positions: &shifted,
-                            ..input
+                    let rows = p.positions.len() / D_Q;
+                    if p.steps as usize != rows
+                        || !p.positions.len().is_multiple_of(D_Q)
+                        || (!p.velocities.is_empty() && p.velocities.len() != p.positions.len())
+                    {
+                        send(refusal(
+                            p.plan_id,
+                            p.sequence,
+                            "shape",
+                            format!(
+                                "{} steps with {} positions and {} velocities for {D_Q} joints",
+                                p.steps,
+                                p.positions.len(),
+                                p.velocities.len()
+                            ),
+                        ))
+                        .await;
+                        continue;
+                    }
+                    match p.start {
+                        // Later: it waits (a newer plan replaces it).
+                        Some(proto::plan_segment::Start::StartTimeNs(t)) if t > now_ns() => {
+                            scheduled = Some(p);
                         }
-                    } else {
-                        input
-                    };
-                    match safety::check_plan(&limits, &cfg.safety, &input) {
-                        Ok(checked) => {
-                            for c in &checked.clamps {
-                                clamps_out.push(proto::Clamp {
-                                    plan_id: p.plan_id,
-                                    step: (c.step + entered) as u32,
-                                    joint: c.joint.clone(),
-                                    rule: c.rule.name().into(),
-                                    requested: c.requested,
-                                    applied: c.applied,
-                                });
-                            }
-                            let steps = checked.positions.len() / D_Q;
-                            // A first plan (or one after a hold) starts with a
-                            // ramp at a quarter of the speed limit.
-                            let ramp_ticks = if mode == Mode::Executing {
-                                0
-                            } else {
-                                limits
-                                    .iter()
-                                    .enumerate()
-                                    .map(|(k, l)| {
-                                        let d = (checked.positions[k] - last_cmd[k]).abs();
-                                        (d / (0.25 * l.velocity_max * control_dt)).ceil() as usize
-                                    })
-                                    .max()
-                                    .unwrap_or(0)
-                            };
-                            active = Some(Active {
-                                id: p.plan_id,
-                                positions: checked.positions,
-                                steps,
-                                dt_secs: p.dt_secs,
-                                ticks: 0,
-                                ramp_ticks,
-                                ramp_from: last_cmd.clone(),
-                            });
-                            mode = Mode::Executing;
-                            hold_reason.clear();
-                            hold_cause = proto::HoldCause::Unspecified;
-                        }
-                        Err(r) => {
-                            send(refusal(p.plan_id, p.sequence, r.rule.name(), r.reason)).await;
+                        _ => {
+                            scheduled = None;
+                            due.push(p);
                         }
                     }
+                }
+            }
+        }
+        if let Some(p) = scheduled.take_if(|p| {
+            matches!(p.start, Some(proto::plan_segment::Start::StartTimeNs(t)) if t <= now_ns())
+        }) {
+            due.push(p);
+        }
+        for p in std::mem::take(&mut due) {
+            // A plan that started in the past is entered where it is
+            // now (or at its splice index, if that is later).
+            let now = now_ns();
+            let late_steps = match p.start {
+                Some(proto::plan_segment::Start::StartTimeNs(t))
+                    if p.dt_secs.is_finite() && p.dt_secs > 0.0 =>
+                {
+                    ((now - t).max(0) as f64 * 1e-9 / p.dt_secs).floor() as usize
+                }
+                _ => 0,
+            };
+            if late_steps >= p.steps as usize {
+                send(refusal(
+                    p.plan_id,
+                    p.sequence,
+                    "expired",
+                    format!(
+                        "its {} steps of {} s ended before it arrived ({} steps late)",
+                        p.steps, p.dt_secs, late_steps
+                    ),
+                ))
+                .await;
+                continue;
+            }
+            let input = PlanInput {
+                positions: &p.positions,
+                dt_secs: p.dt_secs,
+                valid_until_ns: (p.valid_until_ns != 0).then_some(p.valid_until_ns),
+                now_ns: now,
+                measured: Some((&obs.q, 0.0)),
+            };
+            // The first-step rule applies to where the plan is entered.
+            let entered = (p.splice_index as usize)
+                .max(late_steps)
+                .min(p.steps.saturating_sub(1) as usize);
+            let shifted: Vec<f64>;
+            let input = if entered > 0 && p.positions.len() >= (entered + 1) * D_Q {
+                shifted = p.positions[entered * D_Q..].to_vec();
+                PlanInput {
+                    positions: &shifted,
+                    ..input
+                }
+            } else {
+                input
+            };
+            match safety::check_plan(&limits, &cfg.safety, &input) {
+                Ok(checked) => {
+                    for c in &checked.clamps {
+                        clamps_out.push(proto::Clamp {
+                            plan_id: p.plan_id,
+                            step: (c.step + entered) as u32,
+                            joint: c.joint.clone(),
+                            rule: c.rule.name().into(),
+                            requested: c.requested,
+                            applied: c.applied,
+                        });
+                    }
+                    let steps = checked.positions.len() / D_Q;
+                    // A first plan (or one after a hold) starts with a
+                    // ramp at a quarter of the speed limit.
+                    let ramp_ticks = if mode == Mode::Executing {
+                        0
+                    } else {
+                        limits
+                            .iter()
+                            .enumerate()
+                            .map(|(k, l)| {
+                                let d = (checked.positions[k] - last_cmd[k]).abs();
+                                (d / (0.25 * l.velocity_max * control_dt)).ceil() as usize
+                            })
+                            .max()
+                            .unwrap_or(0)
+                    };
+                    active = Some(Active {
+                        id: p.plan_id,
+                        positions: checked.positions,
+                        steps,
+                        dt_secs: p.dt_secs,
+                        ticks: 0,
+                        ramp_ticks,
+                        ramp_from: last_cmd.clone(),
+                    });
+                    mode = Mode::Executing;
+                    hold_reason.clear();
+                    hold_cause = proto::HoldCause::Unspecified;
+                }
+                Err(r) => {
+                    send(refusal(p.plan_id, p.sequence, r.rule.name(), r.reason)).await;
                 }
             }
         }
