@@ -103,6 +103,11 @@ class DryRunRobot(RobotDriver):
         for key in ("robot", "control_rate_hz", "joints", "initial_position"):
             if key not in self.file:
                 raise SystemExit(f"--robot {robot_file}: no `{key}` field")
+        keys = ("name", "position_min", "position_max", "velocity_max", "acceleration_max", "jerk_max")
+        for k, joint in enumerate(self.file["joints"]):
+            missing = [key for key in keys if key not in joint]
+            if missing:
+                raise SystemExit(f"--robot {robot_file}: joints[{k}] has no {', '.join(missing)}")
         if len(self.file["initial_position"]) != len(self.file["joints"]):
             raise SystemExit(f"--robot {robot_file}: initial_position and joints differ in length")
         self.q = [float(v) for v in self.file["initial_position"]]
@@ -237,25 +242,6 @@ class Bridge:
 
     def session(self, requests, context):
         pb = self.pb
-        try:
-            first = next(requests)
-        except StopIteration:
-            return
-        if first.WhichOneof("kind") != "hello":
-            yield self.refusal(0, 0, "hello", "the first message must be a hello")
-            return
-        why = self.check_hello(first.hello)
-        if why:
-            yield self.refusal(0, 0, "hello", why)
-            return
-        yield self.msg(
-            robot=pb.RobotDescription(
-                protocol_version=PROTOCOL_VERSION,
-                robot=self.robot_name,
-                joints=[pb.JointLimits(**{k: lim[k] for k in pb.JointLimits.DESCRIPTOR.fields_by_name}) for lim in self.limits],
-                control_rate_hz=1.0 / self.control_dt,
-            )
-        )
         # Client messages arrive on their own thread; heartbeats are
         # acknowledged at once, everything else waits for the next tick.
         inbox: queue.Queue = queue.Queue()
@@ -277,6 +263,29 @@ class Bridge:
             inbox.put(None)
 
         threading.Thread(target=read, daemon=True).start()
+        # The hello, within 5 s.
+        try:
+            first = inbox.get(timeout=5.0)
+        except queue.Empty:
+            return
+        if first is None:
+            return
+        if first.WhichOneof("kind") != "hello":
+            yield self.refusal(0, 0, "hello", "the first message must be a hello")
+            return
+        why = self.check_hello(first.hello)
+        if why:
+            yield self.refusal(0, 0, "hello", why)
+            return
+        fields = pb.JointLimits.DESCRIPTOR.fields_by_name
+        yield self.msg(
+            robot=pb.RobotDescription(
+                protocol_version=PROTOCOL_VERSION,
+                robot=self.robot_name,
+                joints=[pb.JointLimits(**{k: lim[k] for k in fields}) for lim in self.limits],
+                control_rate_hz=1.0 / self.control_dt,
+            )
+        )
         yield from self.control_loop(inbox, outbox, context)
 
     def control_loop(self, inbox, outbox, context):

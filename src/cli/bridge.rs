@@ -18,12 +18,14 @@ pub enum BridgeCommand {
     /// A reference bridge: the built-in simulator as the robot, behind the full protocol.
     #[command(
         after_help = "Examples:\n  kubm bridge serve --sim open --listen 127.0.0.1:50051 --token secret\n  \
-                      kubm bridge serve --sim relocate --scenario perturb --at 15 --token secret --clamp"
+                      kubm bridge serve --sim relocate --scenario perturb --at 15 --token secret --clamp\n  \
+                      kubm bridge serve --sim open --token secret --tls-cert bridge.pem --tls-key bridge.key"
     )]
     Serve(ServeArgs),
     /// Stream a model's plans to a bridge, monitor the tracked points, replan.
     #[command(
-        after_help = "Examples:\n  kubm bridge stream --model models/open/kubm --endpoint http://127.0.0.1:50051 --token secret --record run.mcap"
+        after_help = "Examples:\n  kubm bridge stream --model models/open/kubm --endpoint http://127.0.0.1:50051 --token secret --record run.mcap --save-rrd run.rrd\n  \
+                      kubm bridge stream --model models/open/kubm --endpoint https://robot-pc:50051 --token secret --tls-ca ca.pem --rerun"
     )]
     Stream(StreamArgs),
     /// Write the simulated robot (limits, start state, first tracked points) as JSON,
