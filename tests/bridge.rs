@@ -930,6 +930,37 @@ fn over_tls_the_client_checks_the_bridges_certificate() {
     let _ = bridge.wait();
 }
 
+#[test]
+fn ctrl_c_sends_stop_and_ends_cleanly() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let (mut bridge, endpoint) = serve(&["--sim", "relocate", "--steps", "200"]);
+    let mut args = stream_args(&model, &endpoint, "secret");
+    args.extend(["--max-ticks", "150"]);
+    let client = std::process::Command::new(env!("CARGO_BIN_EXE_kubm"))
+        .args(&args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(2000));
+    let sent = std::process::Command::new("kill")
+        .args(["-INT", &client.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(sent.success());
+    let out = client.wait_with_output().unwrap();
+    bridge.kill().unwrap();
+    let _ = bridge.wait();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("interrupted; stop sent"), "{stdout}");
+}
+
 /// `kubm bridge stream` with a model, endpoint and token.
 fn stream_args<'a>(model: &'a std::path::Path, endpoint: &'a str, token: &'a str) -> Vec<&'a str> {
     vec![

@@ -307,7 +307,7 @@ pub async fn stream(
     let mut pending: Vec<(u64, Instant)> = Vec::new();
     let mut tracks = Tracks::default();
     let mut monitor: Option<Monitor<Planner>> = None;
-    let mut last_status: Option<proto::Status> = None;
+    let mut last_status: Option<(proto::Status, Instant)> = None;
     let mut sequence = 0u64;
     let mut replans_sent = 0usize;
     let mut step = 0usize;
@@ -376,10 +376,13 @@ pub async fn stream(
                 if report.episode.meta.goal.is_none() && !s.goal.is_empty() {
                     report.episode.meta.goal = Some(s.goal.clone());
                 }
-                last_status = Some(s);
+                last_status = Some((s, Instant::now()));
             }
             bridge_message::Kind::Points(p) => {
-                let Some(s) = &last_status else { continue };
+                let Some((s, status_at)) = &last_status else {
+                    continue;
+                };
+                let status_at = *status_at;
                 if s.position.len() != d_q || s.command.len() != d_q {
                     break Err(BridgeError::Protocol(format!(
                         "status of {} positions and {} commands for {d_q} joints",
@@ -426,7 +429,13 @@ pub async fn stream(
                         let m = Monitor::start(planner, cfg.monitor.clone(), &input)?;
                         let plan = m.current_plan().clone();
                         let positions = positions_from(&plan, 0);
-                        check_local(&limits, &cfg.safety, &positions, control_dt, &s.position)?;
+                        check_local(
+                            &limits,
+                            &cfg.safety,
+                            &positions,
+                            control_dt,
+                            (&s.position, status_at),
+                        )?;
                         sequence += 1;
                         send_plan(&tx, 0, sequence, &plan, 0, control_dt).await?;
                         pending.push((0, Instant::now()));
@@ -458,7 +467,7 @@ pub async fn stream(
                                     &cfg.safety,
                                     &positions,
                                     control_dt,
-                                    &s.position,
+                                    (&s.position, status_at),
                                 ) {
                                     Ok(_) => {
                                         sequence += 1;
@@ -574,13 +583,14 @@ pub fn quantile(values: &[f64], q: f64) -> Option<f64> {
     Some(v[rank.saturating_sub(1).min(v.len() - 1)])
 }
 
-/// The bridge's rules on a plan before it is sent, from the measured joints.
+/// The bridge's rules on a plan before it is sent, from the measured joints
+/// and when they arrived.
 fn check_local(
     limits: &[JointLimits],
     cfg: &SafetyConfig,
     positions: &[f64],
     dt_secs: f64,
-    measured: &[f64],
+    (measured, received): (&[f64], Instant),
 ) -> Result<safety::Checked, safety::Refusal> {
     safety::check_plan(
         limits,
@@ -590,7 +600,9 @@ fn check_local(
             dt_secs,
             valid_until_ns: None,
             now_ns: 0,
-            measured: Some((measured, 0.0)),
+            // The state is as old as the time since it arrived (planning
+            // from it takes some of that).
+            measured: Some((measured, received.elapsed().as_secs_f64())),
         },
     )
 }
