@@ -753,6 +753,78 @@ async fn a_plan_waits_for_its_start_time_and_a_past_one_is_refused_at(endpoint: 
     );
 }
 
+#[tokio::test]
+async fn a_stop_stays_latched_across_sessions_until_cleared() {
+    let endpoint = start_bridge(SimBridgeConfig::new(TaskKind::Open, "secret")).await;
+    a_stop_stays_latched_across_sessions_until_cleared_at(&endpoint).await;
+}
+
+#[tokio::test]
+async fn python_a_stop_stays_latched_across_sessions_until_cleared() {
+    let py = python_bridge(TaskKind::Open, &[]);
+    a_stop_stays_latched_across_sessions_until_cleared_at(&py.endpoint).await;
+}
+
+async fn a_stop_stays_latched_across_sessions_until_cleared_at(endpoint: &str) {
+    let stop = proto::ClientMessage {
+        kind: Some(client_message::Kind::Stop(proto::Stop {
+            reason: "operator".into(),
+        })),
+    };
+    {
+        let (tx, mut inbound) = open_session(endpoint, hello("secret", joints())).await;
+        let _ = next_kind(&mut inbound).await;
+        tx.send(stop).await.unwrap();
+        let mut refusals = Vec::new();
+        let mut s = next_status(&mut inbound, &mut refusals).await;
+        if s.mode != proto::Mode::Stopped as i32 {
+            s = next_status(&mut inbound, &mut refusals).await;
+        }
+        assert_eq!(s.mode, proto::Mode::Stopped as i32);
+    }
+    // A new session (the first client went away) starts stopped.
+    let (tx, mut inbound) = open_session(endpoint, hello("secret", joints())).await;
+    assert!(matches!(
+        next_kind(&mut inbound).await,
+        Some(bridge_message::Kind::Robot(_))
+    ));
+    let mut refusals = Vec::new();
+    let s = next_status(&mut inbound, &mut refusals).await;
+    assert_eq!(s.mode, proto::Mode::Stopped as i32);
+    assert!(s.estop);
+    assert!(
+        s.hold_reason.contains("operator") && s.hold_reason.contains("latched"),
+        "{}",
+        s.hold_reason
+    );
+    tx.send(plan_msg(1, 1, hold_plan(&s.position, 10)))
+        .await
+        .unwrap();
+    for _ in 0..2 {
+        tx.send(heartbeat(1)).await.unwrap();
+        let s = next_status(&mut inbound, &mut refusals).await;
+        assert_eq!(s.mode, proto::Mode::Stopped as i32);
+    }
+    assert_eq!(
+        refusals.iter().map(|r| r.rule.as_str()).collect::<Vec<_>>(),
+        ["stopped"]
+    );
+    let clear = proto::ClientMessage {
+        kind: Some(client_message::Kind::ClearStop(proto::ClearStop {})),
+    };
+    tx.send(clear).await.unwrap();
+    tx.send(plan_msg(2, 2, hold_plan(&s.position, 10)))
+        .await
+        .unwrap();
+    let mut ran = false;
+    for _ in 0..4 {
+        tx.send(heartbeat(2)).await.unwrap();
+        let s = next_status(&mut inbound, &mut refusals).await;
+        ran |= s.executing_plan_id == 2 && s.mode != proto::Mode::Stopped as i32;
+    }
+    assert!(ran, "after ClearStop the plan runs: {refusals:?}");
+}
+
 // ---- The two commands end to end, as processes.
 
 fn serve(args: &[&str]) -> (std::process::Child, String) {
@@ -950,15 +1022,33 @@ fn ctrl_c_sends_stop_and_ends_cleanly() {
         .unwrap();
     assert!(sent.success());
     let out = client.wait_with_output().unwrap();
-    bridge.kill().unwrap();
-    let _ = bridge.wait();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),
         "{stdout}{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    assert!(stdout.contains("interrupted; stop sent"), "{stdout}");
+    assert!(
+        stdout.contains("interrupted; the bridge stopped"),
+        "{stdout}"
+    );
+    // The stop stays latched at the bridge: the next session is refused
+    // until the operator clears it.
+    let err = common::fails(&stream_args(&model, &endpoint, "secret"));
+    assert!(
+        err.contains("the bridge is stopped: stopped by the client: interrupted"),
+        "{err}"
+    );
+    assert!(err.contains("--clear-stop"), "{err}");
+    let mut args = stream_args(&model, &endpoint, "secret");
+    args.extend(["--clear-stop", "--max-ticks", "10"]);
+    let out = common::ok(&args);
+    assert!(
+        out.contains("the tick limit was reached; the bridge holds"),
+        "{out}"
+    );
+    bridge.kill().unwrap();
+    let _ = bridge.wait();
 }
 
 /// `kubm bridge stream` with a model, endpoint and token.

@@ -206,6 +206,8 @@ class Bridge:
         self.pb, self.robot, self.token = pb, robot, token
         self.watchdog_secs, self.max_step = watchdog_secs, max_step
         self.busy = threading.Lock()
+        # A stop outlives the session that sent it: the reason, until cleared.
+        self.latched = None
         desc = robot.description()
         self.limits = desc["joints"]
         self.names = [j["name"] for j in self.limits]
@@ -292,6 +294,8 @@ class Bridge:
         pb, j, dt = self.pb, len(self.limits), self.control_dt
         q, _, _ = self.robot.read_state()
         mode, cause, reason = pb.MODE_IDLE, pb.HOLD_CAUSE_UNSPECIFIED, ""
+        if self.latched:
+            mode, cause, reason = pb.MODE_STOPPED, pb.HOLD_CAUSE_STOP, f"{self.latched} (latched; clear the stop to move)"
         hold_at, last_cmd = list(q), list(q)
         plan = None  # dict(id, rows, dt, ticks, ramp_ticks, ramp_from)
         scheduled = None  # a plan segment to start at a later bridge time
@@ -333,8 +337,10 @@ class Bridge:
                     refusals.append(self.refusal(0, 0, "hello", "a session has one hello"))
                 elif kind == "stop":
                     hold(pb.MODE_STOPPED, pb.HOLD_CAUSE_STOP, f"stopped by the client: {m.stop.reason}", q)
+                    self.latched = reason
                     due.clear()
                 elif kind == "clear_stop" and mode == pb.MODE_STOPPED:
+                    self.latched = None
                     hold(pb.MODE_HOLDING, pb.HOLD_CAUSE_REQUESTED, "stop cleared; holding", hold_at)
                 elif kind == "hold" and mode != pb.MODE_STOPPED:
                     hold(pb.MODE_HOLDING, pb.HOLD_CAUSE_REQUESTED, "hold requested", q)

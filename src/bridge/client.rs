@@ -37,6 +37,8 @@ pub struct StreamConfig {
     pub max_ticks: u64,
     /// TLS to the bridge (an `https://` endpoint).
     pub tls: Option<ClientTls>,
+    /// Clear a latched stop after the hello (the operator says it is safe).
+    pub clear_stop: bool,
 }
 
 /// How to check the bridge's certificate.
@@ -57,6 +59,9 @@ pub enum BridgeError {
     Refused { rule: String, reason: String },
     #[error("the plan failed the local safety check: {0}")]
     Unsafe(#[from] safety::Refusal),
+    /// The bridge was stopped (latched) when the session began.
+    #[error("the bridge is stopped: {0}")]
+    Stopped(String),
     #[error("the bridge broke the protocol: {0}")]
     Protocol(String),
     #[error("the bridge went away: {0}")]
@@ -91,10 +96,12 @@ pub enum SessionEnd {
     PlanFinished,
     /// The bridge's task is over.
     TaskOver,
-    /// The tick budget ran out (Stop sent).
-    MaxTicks,
-    /// Stopped on request (Ctrl-C; Stop sent).
-    Interrupted,
+    /// The tick budget ran out (Hold sent); `confirmed`: a status reported
+    /// the bridge holding within a second.
+    MaxTicks { confirmed: bool },
+    /// Stopped on request (Ctrl-C; Stop sent); `confirmed`: a status
+    /// reported the bridge stopped within a second.
+    Interrupted { confirmed: bool },
     /// The bridge held or stopped on its own (watchdog, fault, e-stop): the
     /// session ends and the robot stays held.
     Held {
@@ -115,8 +122,19 @@ impl std::fmt::Display for SessionEnd {
         match self {
             SessionEnd::PlanFinished => write!(f, "the plan finished"),
             SessionEnd::TaskOver => write!(f, "the bridge's task is over"),
-            SessionEnd::MaxTicks => write!(f, "the tick limit was reached; stop sent"),
-            SessionEnd::Interrupted => write!(f, "interrupted; stop sent"),
+            SessionEnd::MaxTicks { confirmed: true } => {
+                write!(f, "the tick limit was reached; the bridge holds")
+            }
+            SessionEnd::MaxTicks { confirmed: false } => write!(
+                f,
+                "the tick limit was reached; hold sent, not confirmed by the bridge"
+            ),
+            SessionEnd::Interrupted { confirmed: true } => {
+                write!(f, "interrupted; the bridge stopped")
+            }
+            SessionEnd::Interrupted { confirmed: false } => {
+                write!(f, "interrupted; stop sent, not confirmed by the bridge")
+            }
             SessionEnd::Held { reason, .. } => write!(f, "the bridge held: {reason}"),
         }
     }
@@ -241,6 +259,11 @@ pub async fn stream(
             cfg.joint_names
         )));
     }
+    if cfg.clear_stop {
+        tx.send(msg(client_message::Kind::ClearStop(proto::ClearStop {})))
+            .await
+            .map_err(closed)?;
+    }
     let d_q = names.len();
     let control_dt = 1.0 / robot.control_rate_hz.max(1e-3);
 
@@ -316,12 +339,13 @@ pub async fn stream(
         let m = tokio::select! {
             m = next_message(&mut inbound, silence) => m,
             _ = stop.changed() => {
-                report.end = SessionEnd::Interrupted;
                 let _ = tx
                     .send(msg(client_message::Kind::Stop(proto::Stop {
                         reason: "interrupted".into(),
                     })))
                     .await;
+                let confirmed = confirm_mode(&mut inbound, proto::Mode::Stopped).await;
+                report.end = SessionEnd::Interrupted { confirmed };
                 break Ok(());
             }
         };
@@ -424,6 +448,13 @@ pub async fn stream(
                 };
                 let mut monitored = false;
                 match monitor.as_mut() {
+                    // A latched stop: nothing is planned until it is cleared
+                    // (with clear_stop, the bridge clears it in a tick).
+                    None if mode == proto::Mode::Stopped => {
+                        if !cfg.clear_stop {
+                            break Err(BridgeError::Stopped(s.hold_reason.clone()));
+                        }
+                    }
                     None => {
                         // The first plan, from the first measured state.
                         let m = Monitor::start(planner, cfg.monitor.clone(), &input)?;
@@ -515,8 +546,11 @@ pub async fn stream(
                     points_px: &points,
                     visible: &p.visible,
                 });
-                if monitor.is_some() && matches!(mode, proto::Mode::Holding | proto::Mode::Stopped)
-                {
+                // Once our plan has run, a hold ends the session; a stop
+                // does at any time after planning.
+                let ran = !report.plan_latency_secs.is_empty();
+                let stopped = monitor.is_some() && mode == proto::Mode::Stopped;
+                if stopped || (ran && mode == proto::Mode::Holding) {
                     let cause = proto::HoldCause::try_from(s.hold_cause)
                         .unwrap_or(proto::HoldCause::Unspecified);
                     report.end = match cause {
@@ -527,22 +561,20 @@ pub async fn stream(
                             reason: s.hold_reason.clone(),
                         },
                     };
+                    // Done: the bridge holds (a Stop would latch).
                     if report.end.is_clean() {
                         let _ = tx
-                            .send(msg(client_message::Kind::Stop(proto::Stop {
-                                reason: "done".into(),
-                            })))
+                            .send(msg(client_message::Kind::Hold(proto::Hold {})))
                             .await;
                     }
                     break Ok(());
                 }
                 if s.tick >= cfg.max_ticks {
-                    report.end = SessionEnd::MaxTicks;
                     let _ = tx
-                        .send(msg(client_message::Kind::Stop(proto::Stop {
-                            reason: "tick limit".into(),
-                        })))
+                        .send(msg(client_message::Kind::Hold(proto::Hold {})))
                         .await;
+                    let confirmed = confirm_mode(&mut inbound, proto::Mode::Holding).await;
+                    report.end = SessionEnd::MaxTicks { confirmed };
                     break Ok(());
                 }
             }
@@ -605,6 +637,22 @@ fn check_local(
             measured: Some((measured, received.elapsed().as_secs_f64())),
         },
     )
+}
+
+/// Waits up to a second for a status in `mode` (after a Stop or Hold).
+async fn confirm_mode(
+    inbound: &mut tonic::Streaming<proto::BridgeMessage>,
+    mode: proto::Mode,
+) -> bool {
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(1);
+    loop {
+        let left = deadline.saturating_duration_since(tokio::time::Instant::now());
+        match next_message(inbound, left).await {
+            Ok(Some(bridge_message::Kind::Status(s))) if s.mode == mode as i32 => return true,
+            Ok(Some(_)) => {}
+            _ => return false,
+        }
+    }
 }
 
 /// The next message of the session, or an error after `silence` without one.

@@ -106,6 +106,18 @@ pub fn describe_sim(cfg: &SimBridgeConfig) -> RobotFile {
 pub struct SimBridge {
     cfg: SimBridgeConfig,
     busy: Arc<AtomicBool>,
+    /// A stop outlives the session that sent it: the reason, until cleared.
+    latched: Latch,
+}
+
+type Latch = Arc<std::sync::Mutex<Option<String>>>;
+
+fn latch_get(l: &Latch) -> Option<String> {
+    l.lock().unwrap_or_else(|e| e.into_inner()).clone()
+}
+
+fn latch_set(l: &Latch, v: Option<String>) {
+    *l.lock().unwrap_or_else(|e| e.into_inner()) = v;
 }
 
 impl SimBridge {
@@ -113,6 +125,7 @@ impl SimBridge {
         Self {
             cfg,
             busy: Arc::new(AtomicBool::new(false)),
+            latched: Arc::default(),
         }
     }
 }
@@ -173,9 +186,10 @@ impl proto::bridge_server::Bridge for SimBridge {
         let (tx, rx) = mpsc::channel(1024);
         let cfg = self.cfg.clone();
         let busy = self.busy.clone();
+        let latched = self.latched.clone();
         let inbound = request.into_inner();
         tokio::spawn(async move {
-            run_session(cfg, inbound, tx).await;
+            run_session(cfg, inbound, tx, latched).await;
             busy.store(false, Ordering::SeqCst);
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
@@ -245,6 +259,7 @@ async fn run_session(
     cfg: SimBridgeConfig,
     mut inbound: Streaming<proto::ClientMessage>,
     tx: mpsc::Sender<Result<proto::BridgeMessage, Status>>,
+    latched: Latch,
 ) {
     let send = |m: proto::BridgeMessage| {
         let tx = tx.clone();
@@ -337,6 +352,11 @@ async fn run_session(
     let mut mode = Mode::Idle;
     let mut hold_reason = String::new();
     let mut hold_cause = proto::HoldCause::Unspecified;
+    if let Some(why) = latch_get(&latched) {
+        mode = Mode::Stopped;
+        hold_reason = format!("{why} (latched; clear the stop to move)");
+        hold_cause = proto::HoldCause::Stop;
+    }
     let mut hold_at: Vec<f64> = obs.q.to_vec();
     let mut last_cmd: Vec<f64> = obs.q.to_vec();
     let mut last_q: Vec<f64> = obs.q.to_vec();
@@ -370,11 +390,13 @@ async fn run_session(
                     hold_at = obs.q.to_vec();
                     hold_reason = format!("stopped by the client: {}", s.reason);
                     hold_cause = proto::HoldCause::Stop;
+                    latch_set(&latched, Some(hold_reason.clone()));
                     active = None;
                     scheduled = None;
                     due.clear();
                 }
                 Some(client_message::Kind::ClearStop(_)) => {
+                    latch_set(&latched, None);
                     if mode == Mode::Stopped {
                         mode = Mode::Holding;
                         hold_reason = "stop cleared; holding".into();

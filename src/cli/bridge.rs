@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 
-use kubm::bridge::client::{ClientTls, StreamConfig, StreamEvent, quantile, stream};
+use kubm::bridge::client::{BridgeError, ClientTls, StreamConfig, StreamEvent, quantile, stream};
 use kubm::bridge::safety::{SafetyConfig, ViolationPolicy};
 use kubm::bridge::server::SimBridgeConfig;
 use kubm::monitor::MonitorConfig;
@@ -123,6 +123,10 @@ pub struct StreamArgs {
     /// The name the bridge's certificate must be for (default: the endpoint's host).
     #[arg(long, requires = "tls_ca")]
     tls_domain: Option<String>,
+    /// Clear a stop latched at the bridge (by Ctrl-C or another client) before
+    /// planning: say so only when it is safe for the robot to move.
+    #[arg(long)]
+    clear_stop: bool,
     /// Log the session to Rerun as it runs, into this .rrd file.
     #[arg(long, conflicts_with = "rerun")]
     save_rrd: Option<PathBuf>,
@@ -240,6 +244,7 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
     };
     let cfg = StreamConfig {
         tls,
+        clear_stop: a.clear_stop,
         endpoint: a.endpoint.clone(),
         token: a.token.clone(),
         joint_names: loaded.meta.joint_names.clone(),
@@ -262,15 +267,29 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
             .transpose()?,
         failed: None,
     };
-    let report = runtime()?.block_on(async {
-        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-        tokio::spawn(async move {
-            if tokio::signal::ctrl_c().await.is_ok() {
-                let _ = stop_tx.send(true);
+    let report = runtime()?
+        .block_on(async {
+            let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+            tokio::spawn(async move {
+                if tokio::signal::ctrl_c().await.is_ok() {
+                    let _ = stop_tx.send(true);
+                }
+            });
+            stream(&planner, &cfg, stop_rx, &mut |e| live.observe(&planner, e)).await
+        })
+        .map_err(|e| match &e {
+            BridgeError::Stopped(_) => {
+                anyhow::anyhow!(
+                    "{e}; once it is safe for the robot to move, stream with --clear-stop"
+                )
             }
-        });
-        stream(&planner, &cfg, stop_rx, &mut |e| live.observe(&planner, e)).await
-    })?;
+            BridgeError::Refused { rule, .. } if rule == "stopped" => {
+                anyhow::anyhow!(
+                    "{e}; once it is safe for the robot to move, stream with --clear-stop"
+                )
+            }
+            _ => e.into(),
+        })?;
     if let Some(e) = live.failed.take() {
         eprintln!("warning: Rerun logging stopped: {e:#}");
     }
