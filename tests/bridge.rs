@@ -274,22 +274,29 @@ async fn start_bridge(cfg: SimBridgeConfig) -> String {
     format!("http://{addr}")
 }
 
-/// The Python example bridge (dry run of the simulated open-door robot) as a
-/// process; killed when dropped.
-struct PyBridge {
+/// A bridge process (`kubm bridge serve` or the Python example), killed when
+/// dropped, also when a test fails.
+struct BridgeProcess {
     child: std::process::Child,
     endpoint: String,
-    _dir: tempfile::TempDir,
+    _dir: Option<tempfile::TempDir>,
 }
 
-impl Drop for PyBridge {
-    fn drop(&mut self) {
+impl BridgeProcess {
+    fn kill(&mut self) {
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
 }
 
-fn python_bridge(task: TaskKind, extra: &[&str]) -> PyBridge {
+impl Drop for BridgeProcess {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+/// The Python example bridge in its dry run of the simulated `task` robot.
+fn python_bridge(task: TaskKind, extra: &[&str]) -> BridgeProcess {
     let dir = tempfile::tempdir().unwrap();
     let robot = dir.path().join("robot.json");
     let file = kubm::bridge::server::describe_sim(&SimBridgeConfig::new(task, ""));
@@ -303,10 +310,10 @@ fn python_bridge(task: TaskKind, extra: &[&str]) -> PyBridge {
         .args(["--listen", "127.0.0.1:0", "--token", "secret"])
         .args(extra);
     let (child, endpoint) = spawn_listening(cmd);
-    PyBridge {
+    BridgeProcess {
         child,
         endpoint,
-        _dir: dir,
+        _dir: Some(dir),
     }
 }
 
@@ -827,7 +834,7 @@ async fn a_stop_stays_latched_across_sessions_until_cleared_at(endpoint: &str) {
 
 // ---- The two commands end to end, as processes.
 
-fn serve(args: &[&str]) -> (std::process::Child, String) {
+fn serve(args: &[&str]) -> BridgeProcess {
     let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_kubm"));
     cmd.args([
         "bridge",
@@ -838,14 +845,19 @@ fn serve(args: &[&str]) -> (std::process::Child, String) {
         "secret",
     ])
     .args(args);
-    spawn_listening(cmd)
+    let (child, endpoint) = spawn_listening(cmd);
+    BridgeProcess {
+        child,
+        endpoint,
+        _dir: None,
+    }
 }
 
 #[test]
 fn stream_a_model_to_the_simulated_bridge_replan_and_record() {
     let dir = tempfile::tempdir().unwrap();
     let model = common::tiny_model(dir.path());
-    let (mut bridge, endpoint) = serve(&[
+    let mut bridge = serve(&[
         "--sim",
         "relocate",
         "--scenario",
@@ -855,14 +867,14 @@ fn stream_a_model_to_the_simulated_bridge_replan_and_record() {
         "--steps",
         "60",
     ]);
+    let endpoint = bridge.endpoint.clone();
     let rec = dir.path().join("bridge.mcap");
     let rrd = dir.path().join("bridge.rrd");
     let mut args = stream_args(&model, &endpoint, "secret");
     args.extend(["--threshold", "0.5", "--record", common::s(&rec)]);
     args.extend(["--save-rrd", common::s(&rrd)]);
     let out = common::ok(&args);
-    bridge.kill().unwrap();
-    let _ = bridge.wait();
+    bridge.kill();
     assert!(out.contains("0 refusals"), "{out}");
     let replans: usize = out
         .split(" replans)")
@@ -962,8 +974,8 @@ fn over_tls_the_client_checks_the_bridges_certificate() {
     let model = common::tiny_model(dir.path());
     let (cert, key) = (tls_fixture("bridge.pem"), tls_fixture("bridge.key"));
     let (ca, other_ca) = (tls_fixture("ca.pem"), tls_fixture("other_ca.pem"));
-    let (mut bridge, endpoint) =
-        serve(&["--sim", "relocate", "--tls-cert", &cert, "--tls-key", &key]);
+    let bridge = serve(&["--sim", "relocate", "--tls-cert", &cert, "--tls-key", &key]);
+    let endpoint = bridge.endpoint.clone();
     let https = endpoint.replace("http://", "https://");
     let py = python_bridge(
         TaskKind::Relocate,
@@ -998,15 +1010,14 @@ fn over_tls_the_client_checks_the_bridges_certificate() {
     // Plain text to a TLS bridge gets nowhere, with an error, not a hang.
     let err = common::fails(&stream_args(&model, &endpoint, "secret"));
     assert!(err.contains("the bridge"), "{err}");
-    bridge.kill().unwrap();
-    let _ = bridge.wait();
 }
 
 #[test]
 fn ctrl_c_sends_stop_and_ends_cleanly() {
     let dir = tempfile::tempdir().unwrap();
     let model = common::tiny_model(dir.path());
-    let (mut bridge, endpoint) = serve(&["--sim", "relocate", "--steps", "200"]);
+    let mut bridge = serve(&["--sim", "relocate", "--steps", "200"]);
+    let endpoint = bridge.endpoint.clone();
     let mut args = stream_args(&model, &endpoint, "secret");
     args.extend(["--max-ticks", "150"]);
     let client = std::process::Command::new(env!("CARGO_BIN_EXE_kubm"))
@@ -1047,8 +1058,7 @@ fn ctrl_c_sends_stop_and_ends_cleanly() {
         out.contains("the tick limit was reached; the bridge holds"),
         "{out}"
     );
-    bridge.kill().unwrap();
-    let _ = bridge.wait();
+    bridge.kill();
 }
 
 /// `kubm bridge stream` with a model, endpoint and token.
@@ -1069,7 +1079,8 @@ fn stream_args<'a>(model: &'a std::path::Path, endpoint: &'a str, token: &'a str
 fn a_wrong_token_or_a_dead_bridge_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap();
     let model = common::tiny_model(dir.path());
-    let (mut bridge, endpoint) = serve(&["--sim", "relocate"]);
+    let mut bridge = serve(&["--sim", "relocate"]);
+    let endpoint = bridge.endpoint.clone();
     let err = common::fails(&stream_args(&model, &endpoint, "guess"));
     assert!(
         err.contains("the bridge refused (hello): wrong token"),
@@ -1081,8 +1092,7 @@ fn a_wrong_token_or_a_dead_bridge_is_a_clear_error() {
     let client =
         std::thread::spawn(move || common::kubm(&stream_args(&model2, &endpoint2, "secret")));
     std::thread::sleep(std::time::Duration::from_millis(1500));
-    bridge.kill().unwrap();
-    let _ = bridge.wait();
+    bridge.kill();
     let out = client.join().unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
