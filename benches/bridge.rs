@@ -247,6 +247,22 @@ async fn replan_latency(endpoint: &str, plans: u64) -> Vec<f64> {
     out
 }
 
+/// The reference bridge in-process (over TLS with `tls`); its endpoint.
+async fn start_bridge(tls: Option<kubm::bridge::server::ServerTls>) -> String {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
+    let addr = listener.local_addr().expect("addr");
+    let mut cfg = SimBridgeConfig::new(TaskKind::Open, "bench");
+    // Long enough that the simulated episode outlasts the runs.
+    cfg.steps = 100_000;
+    let scheme = if tls.is_some() { "https" } else { "http" };
+    tokio::spawn(async move {
+        kubm::bridge::server::serve(listener, cfg, tls.as_ref(), std::future::pending()).await
+    });
+    format!("{scheme}://{addr}")
+}
+
 fn main() {
     // `cargo bench` passes `--bench`; `cargo test --benches` does not, and
     // then a short run checks that the bench works.
@@ -261,19 +277,12 @@ fn main() {
         .build()
         .expect("runtime");
     rt.block_on(async {
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-            .await
-            .expect("bind");
-        let endpoint = format!("http://{}", listener.local_addr().expect("addr"));
-        let mut cfg = SimBridgeConfig::new(TaskKind::Open, "bench");
-        // Long enough that the simulated episode outlasts the runs.
-        cfg.steps = 100_000;
-        tokio::spawn(kubm::bridge::server::serve(
-            listener,
-            cfg,
-            None,
-            std::future::pending(),
-        ));
+        let endpoint = start_bridge(None).await;
+        let tls_endpoint = start_bridge(Some(kubm::bridge::server::ServerTls {
+            cert_pem: fixture("bridge.pem"),
+            key_pem: fixture("bridge.key"),
+        }))
+        .await;
         println!(
             "{:.0} Hz for {secs} s on loopback; round trip in ms",
             RATE_HZ
@@ -282,25 +291,6 @@ fn main() {
             "{:<28} {:>7} {:>7} {:>7} {:>9} {:>9} {:>9}",
             "link", "sent", "echoed", "lost", "p50", "p99", "max"
         );
-        let tls_listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-            .await
-            .expect("bind");
-        let tls_endpoint = format!("https://{}", tls_listener.local_addr().expect("addr"));
-        let mut tls_cfg = SimBridgeConfig::new(TaskKind::Open, "bench");
-        tls_cfg.steps = 100_000;
-        let identity = kubm::bridge::server::ServerTls {
-            cert_pem: fixture("bridge.pem"),
-            key_pem: fixture("bridge.key"),
-        };
-        tokio::spawn(async move {
-            kubm::bridge::server::serve(
-                tls_listener,
-                tls_cfg,
-                Some(&identity),
-                std::future::pending(),
-            )
-            .await
-        });
         let grpc = heartbeats(&endpoint, secs).await;
         grpc.row("bridge gRPC heartbeat/ack");
         tokio::time::sleep(Duration::from_millis(400)).await;
