@@ -319,7 +319,9 @@ class Bridge:
                     yield outbox.get(timeout=wait)
                 except queue.Empty:
                     break
-            next_tick += dt
+            # A late tick delays the next ones (no burst to catch up).
+            now = time.monotonic()
+            next_tick = next_tick + dt if next_tick + dt > now else now + dt
             q, qd, stamp_ns = self.robot.read_state()
             refusals = []
             due = []
