@@ -832,6 +832,41 @@ async fn a_stop_stays_latched_across_sessions_until_cleared_at(endpoint: &str) {
     assert!(ran, "after ClearStop the plan runs: {refusals:?}");
 }
 
+/// The expert's joint commands of a demonstration, sent as one plan to the
+/// simulated robot of the same scene, do the task: the bridge ramps,
+/// interpolates and checks without spoiling a good plan.
+#[tokio::test]
+async fn an_experts_joints_sent_as_one_plan_open_the_door() {
+    let demo_cfg =
+        kubm::eval::closed_loop::Scenario::Nominal.sim_config(TaskKind::Open, 1, 1000, 100);
+    let demo = kubm::sim::generate_episode(&demo_cfg, 0).unwrap();
+    assert!(demo.meta.success, "the expert opens the door");
+    let mut cfg = SimBridgeConfig::new(TaskKind::Open, "secret");
+    // Room for the ramp to the first point.
+    cfg.steps = 130;
+    let endpoint = start_bridge(cfg).await;
+    let (tx, mut inbound) = open_session(&endpoint, hello("secret", joints())).await;
+    let _ = next_kind(&mut inbound).await;
+    let mut refusals = Vec::new();
+    next_status(&mut inbound, &mut refusals).await;
+    let positions: Vec<f64> = (0..demo.len())
+        .flat_map(|t| demo.a.row(t).to_vec())
+        .collect();
+    tx.send(plan_msg(1, 1, positions)).await.unwrap();
+    let mut done = None;
+    for _ in 0..140 {
+        tx.send(heartbeat(1)).await.unwrap();
+        let s = next_status(&mut inbound, &mut refusals).await;
+        if s.task_success || s.mode == proto::Mode::Holding as i32 {
+            done = Some(s);
+            break;
+        }
+    }
+    assert!(refusals.is_empty(), "{refusals:?}");
+    let s = done.expect("the plan ended");
+    assert!(s.task_success, "the door is open: {}", s.hold_reason);
+}
+
 // ---- The two commands end to end, as processes.
 
 fn serve(args: &[&str]) -> BridgeProcess {
