@@ -435,23 +435,32 @@ fn hold_plan(q: &[f64], steps: usize) -> Vec<f64> {
     (0..steps).flat_map(|_| q.iter().copied()).collect()
 }
 
-#[tokio::test]
-async fn hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_reason() {
-    let endpoint = start_bridge(SimBridgeConfig::new(TaskKind::Open, "secret")).await;
-    hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_reason_at(&endpoint).await;
+/// Runs the protocol check `$name(endpoint)` as two tests: `$name::reference`
+/// against the reference bridge in-process and `$name::python` against the
+/// Python bridge's dry run, both with the simulated open-door robot.
+macro_rules! on_both_bridges {
+    ($name:ident) => {
+        mod $name {
+            #[tokio::test]
+            async fn reference() {
+                let cfg = super::SimBridgeConfig::new(super::TaskKind::Open, "secret");
+                super::$name(&super::start_bridge(cfg).await).await;
+            }
+
+            #[tokio::test]
+            async fn python() {
+                let py = super::python_bridge(super::TaskKind::Open, &[]);
+                super::$name(&py.endpoint).await;
+            }
+        }
+    };
 }
 
-#[tokio::test]
-async fn python_hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_reason() {
-    let py = python_bridge(TaskKind::Open, &[]);
-    hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_reason_at(&py.endpoint)
-        .await;
-}
+on_both_bridges!(hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_reason);
 
-async fn hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_reason_at(
+async fn hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_reason(
     endpoint: &str,
 ) {
-    let endpoint = endpoint.to_string();
     let mut reversed = joints();
     reversed.reverse();
     let mut old = hello("secret", joints());
@@ -463,7 +472,7 @@ async fn hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_rea
         (hello("secret", reversed), "joint order"),
         (old, "protocol version 0"),
     ] {
-        let (_tx, mut inbound) = open_session(&endpoint, msg).await;
+        let (_tx, mut inbound) = open_session(endpoint, msg).await;
         match next_kind(&mut inbound).await {
             Some(bridge_message::Kind::Refusal(r)) => {
                 assert_eq!(r.rule, "hello");
@@ -475,21 +484,10 @@ async fn hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_rea
     }
 }
 
-#[tokio::test]
-async fn nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves() {
-    let endpoint = start_bridge(SimBridgeConfig::new(TaskKind::Open, "secret")).await;
-    nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves_at(&endpoint).await;
-}
+on_both_bridges!(nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves);
 
-#[tokio::test]
-async fn python_nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves() {
-    let py = python_bridge(TaskKind::Open, &[]);
-    nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves_at(&py.endpoint).await;
-}
-
-async fn nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves_at(endpoint: &str) {
-    let endpoint = endpoint.to_string();
-    let (tx, mut inbound) = open_session(&endpoint, hello("secret", joints())).await;
+async fn nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves(endpoint: &str) {
+    let (tx, mut inbound) = open_session(endpoint, hello("secret", joints())).await;
     let Some(bridge_message::Kind::Robot(robot)) = next_kind(&mut inbound).await else {
         panic!("no robot description");
     };
@@ -536,21 +534,10 @@ async fn nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves_a
     );
 }
 
-#[tokio::test]
-async fn the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches() {
-    let endpoint = start_bridge(SimBridgeConfig::new(TaskKind::Open, "secret")).await;
-    the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches_at(&endpoint).await;
-}
+on_both_bridges!(the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches);
 
-#[tokio::test]
-async fn python_the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches() {
-    let py = python_bridge(TaskKind::Open, &[]);
-    the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches_at(&py.endpoint).await;
-}
-
-async fn the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches_at(endpoint: &str) {
-    let endpoint = endpoint.to_string();
-    let (tx, mut inbound) = open_session(&endpoint, hello("secret", joints())).await;
+async fn the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches(endpoint: &str) {
+    let (tx, mut inbound) = open_session(endpoint, hello("secret", joints())).await;
     let _ = next_kind(&mut inbound).await;
     let mut refusals = Vec::new();
     let s = next_status(&mut inbound, &mut refusals).await;
@@ -614,29 +601,19 @@ async fn the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches_at(endpo
     drop(tx);
     drop(inbound);
     tokio::time::sleep(std::time::Duration::from_millis(300)).await;
-    let (_tx, mut again) = open_session(&endpoint, hello("secret", joints())).await;
+    let (_tx, mut again) = open_session(endpoint, hello("secret", joints())).await;
     assert!(matches!(
         next_kind(&mut again).await,
         Some(bridge_message::Kind::Robot(_))
     ));
 }
 
-#[tokio::test]
-async fn after_a_dropped_segment_a_plan_that_assumed_it_is_refused() {
-    let endpoint = start_bridge(SimBridgeConfig::new(TaskKind::Open, "secret")).await;
-    after_a_dropped_segment_a_plan_that_assumed_it_is_refused_at(&endpoint).await;
-}
-
-#[tokio::test]
-async fn python_after_a_dropped_segment_a_plan_that_assumed_it_is_refused() {
-    let py = python_bridge(TaskKind::Open, &[]);
-    after_a_dropped_segment_a_plan_that_assumed_it_is_refused_at(&py.endpoint).await;
-}
+on_both_bridges!(after_a_dropped_segment_a_plan_that_assumed_it_is_refused);
 
 /// Plan 1 runs; plan 2 (sequence 2) is lost on the way; plan 3 continues
 /// from where plan 2 would have taken the hand. The bridge refuses plan 3
 /// (its first point is far from the measured joints) and plan 1 goes on.
-async fn after_a_dropped_segment_a_plan_that_assumed_it_is_refused_at(endpoint: &str) {
+async fn after_a_dropped_segment_a_plan_that_assumed_it_is_refused(endpoint: &str) {
     let (tx, mut inbound) = open_session(endpoint, hello("secret", joints())).await;
     let _ = next_kind(&mut inbound).await;
     let mut refusals = Vec::new();
@@ -682,17 +659,7 @@ async fn after_a_dropped_segment_a_plan_that_assumed_it_is_refused_at(endpoint: 
     assert_eq!(still_plan_1, 4, "plan 1 kept running");
 }
 
-#[tokio::test]
-async fn a_plan_waits_for_its_start_time_and_a_past_one_is_refused() {
-    let endpoint = start_bridge(SimBridgeConfig::new(TaskKind::Open, "secret")).await;
-    a_plan_waits_for_its_start_time_and_a_past_one_is_refused_at(&endpoint).await;
-}
-
-#[tokio::test]
-async fn python_a_plan_waits_for_its_start_time_and_a_past_one_is_refused() {
-    let py = python_bridge(TaskKind::Open, &[]);
-    a_plan_waits_for_its_start_time_and_a_past_one_is_refused_at(&py.endpoint).await;
-}
+on_both_bridges!(a_plan_waits_for_its_start_time_and_a_past_one_is_refused);
 
 fn start_at(mut m: proto::ClientMessage, t_ns: i64) -> proto::ClientMessage {
     if let Some(client_message::Kind::Plan(p)) = &mut m.kind {
@@ -701,7 +668,7 @@ fn start_at(mut m: proto::ClientMessage, t_ns: i64) -> proto::ClientMessage {
     m
 }
 
-async fn a_plan_waits_for_its_start_time_and_a_past_one_is_refused_at(endpoint: &str) {
+async fn a_plan_waits_for_its_start_time_and_a_past_one_is_refused(endpoint: &str) {
     let (tx, mut inbound) = open_session(endpoint, hello("secret", joints())).await;
     let _ = next_kind(&mut inbound).await;
     let mut refusals = Vec::new();
@@ -760,19 +727,9 @@ async fn a_plan_waits_for_its_start_time_and_a_past_one_is_refused_at(endpoint: 
     );
 }
 
-#[tokio::test]
-async fn a_stop_stays_latched_across_sessions_until_cleared() {
-    let endpoint = start_bridge(SimBridgeConfig::new(TaskKind::Open, "secret")).await;
-    a_stop_stays_latched_across_sessions_until_cleared_at(&endpoint).await;
-}
+on_both_bridges!(a_stop_stays_latched_across_sessions_until_cleared);
 
-#[tokio::test]
-async fn python_a_stop_stays_latched_across_sessions_until_cleared() {
-    let py = python_bridge(TaskKind::Open, &[]);
-    a_stop_stays_latched_across_sessions_until_cleared_at(&py.endpoint).await;
-}
-
-async fn a_stop_stays_latched_across_sessions_until_cleared_at(endpoint: &str) {
+async fn a_stop_stays_latched_across_sessions_until_cleared(endpoint: &str) {
     let stop = proto::ClientMessage {
         kind: Some(client_message::Kind::Stop(proto::Stop {
             reason: "operator".into(),
@@ -911,12 +868,7 @@ fn stream_a_model_to_the_simulated_bridge_replan_and_record() {
     let out = common::ok(&args);
     bridge.kill();
     assert!(out.contains("0 refusals"), "{out}");
-    let replans: usize = out
-        .split(" replans)")
-        .next()
-        .and_then(|m| m.rsplit('(').next())
-        .and_then(|n| n.trim().parse().ok())
-        .unwrap_or_else(|| panic!("no replan count in {out}"));
+    let replans = common::replan_count(&out);
     assert!(replans > 0, "{out}");
     // The recording reads back: measured joints, the commands the bridge
     // gave (inside every limit), tracked points, the log.
@@ -1138,21 +1090,10 @@ fn a_wrong_token_or_a_dead_bridge_is_a_clear_error() {
     assert!(err.contains("cannot reach the bridge at"), "{err}");
 }
 
-#[tokio::test]
-async fn a_plan_delivered_after_its_valid_until_is_refused_as_expired() {
-    let endpoint = start_bridge(SimBridgeConfig::new(TaskKind::Open, "secret")).await;
-    a_plan_delivered_after_its_valid_until_is_refused_as_expired_at(&endpoint).await;
-}
+on_both_bridges!(a_plan_delivered_after_its_valid_until_is_refused_as_expired);
 
-#[tokio::test]
-async fn python_a_plan_delivered_after_its_valid_until_is_refused_as_expired() {
-    let py = python_bridge(TaskKind::Open, &[]);
-    a_plan_delivered_after_its_valid_until_is_refused_as_expired_at(&py.endpoint).await;
-}
-
-async fn a_plan_delivered_after_its_valid_until_is_refused_as_expired_at(endpoint: &str) {
-    let endpoint = endpoint.to_string();
-    let (tx, mut inbound) = open_session(&endpoint, hello("secret", joints())).await;
+async fn a_plan_delivered_after_its_valid_until_is_refused_as_expired(endpoint: &str) {
+    let (tx, mut inbound) = open_session(endpoint, hello("secret", joints())).await;
     let _ = next_kind(&mut inbound).await;
     let mut refusals = Vec::new();
     let s = next_status(&mut inbound, &mut refusals).await;

@@ -400,12 +400,7 @@ fn recorded_episodes_go_to_rerun_with_the_replans() {
         &s(&replay),
     ]);
     assert!(msg.contains("episode 1 (replayed)"), "{msg}");
-    let replans: usize = msg
-        .split(" replans")
-        .next()
-        .and_then(|m| m.rsplit('(').next())
-        .and_then(|n| n.trim().parse().ok())
-        .unwrap_or_else(|| panic!("no replan count in {msg}"));
+    let replans = common::replan_count(&msg);
     assert!(replans > 0, "{msg}");
     let printed = common::verified_rrd(&replay);
     for entity in [

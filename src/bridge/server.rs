@@ -52,6 +52,17 @@ impl SimBridgeConfig {
             watchdog_secs: 0.3,
         }
     }
+
+    /// The simulated robot's scene: one episode of the task and scenario
+    /// (without rendering: the bridge sends tracked points, not frames).
+    fn env(&self) -> Env {
+        Env::new(
+            &self
+                .scenario
+                .sim_config(self.task, 1, self.seed, self.steps),
+            0,
+        )
+    }
 }
 
 /// The limits the simulated hand reports: its position limits, 4 units/s
@@ -88,9 +99,7 @@ pub struct RobotFile {
 
 /// The robot file of the simulator the way `cfg` sets it up.
 pub fn describe_sim(cfg: &SimBridgeConfig) -> RobotFile {
-    let mut sim_cfg = cfg.scenario.sim_config(cfg.task, 1, cfg.seed, cfg.steps);
-    sim_cfg.render = false;
-    let obs = Env::new(&sim_cfg, 0).observe();
+    let obs = cfg.env().observe();
     RobotFile {
         robot: crate::sim::ROBOT_NAME.into(),
         control_rate_hz: 1.0 / crate::sim::DT_SECS,
@@ -345,9 +354,7 @@ async fn run_session(
         }
     });
 
-    let mut sim_cfg = cfg.scenario.sim_config(cfg.task, 1, cfg.seed, cfg.steps);
-    sim_cfg.render = false;
-    let mut env = Env::new(&sim_cfg, 0);
+    let mut env = cfg.env();
     let mut obs = env.observe();
     let mut mode = Mode::Idle;
     let mut hold_reason = String::new();

@@ -177,3 +177,12 @@ pub fn verified_rrd(rrd: &Path) -> String {
     assert!(verify.contains("verified without error"), "{verify}");
     rerun(&["rrd", "print", rrd])
 }
+
+/// The replan count a command printed as `(N replans)`.
+pub fn replan_count(out: &str) -> usize {
+    out.split(" replans")
+        .next()
+        .and_then(|m| m.rsplit('(').next())
+        .and_then(|n| n.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no replan count in {out}"))
+}
