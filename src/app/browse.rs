@@ -24,11 +24,13 @@ pub enum EntryKind {
 /// What a path is to the viewer.
 pub fn classify(path: &Path) -> Option<EntryKind> {
     if path.is_dir() {
-        Some(if path.join("model.json").is_file() {
-            EntryKind::Model
-        } else {
-            EntryKind::Folder
-        })
+        Some(
+            if crate::model::ModelKind::detect(path) == Some(crate::model::ModelKind::Kubm) {
+                EntryKind::Model
+            } else {
+                EntryKind::Folder
+            },
+        )
     } else if path
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("mcap"))

@@ -6,8 +6,9 @@
 //!
 //! Shape: [`UiState`] is what the user chose (serde-persisted); [`ViewerApp`]
 //! holds it plus runtime handles (the loaded session, the loader thread, the
-//! texture cache). Panels are functions of the state that push [`Command`]s;
-//! the commands are applied once per frame. Loading runs on a named
+//! texture cache). Panels push [`Command`]s for what changes the view (form
+//! fields that only hold a setting are edited in place); the commands are
+//! applied once per frame. Loading runs on a named
 //! background thread that wakes the UI when done.
 
 pub mod browse;
@@ -861,9 +862,7 @@ fn compute_summary_of(
 }
 
 fn check_display() -> Result<(), String> {
-    let has_display =
-        std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
-    if has_display {
+    if crate::viz::display_available() {
         Ok(())
     } else {
         Err(

@@ -1,5 +1,8 @@
-//! The viewer's panels. Each reads the app's state and session and pushes
-//! [`Command`]s; none changes the state directly.
+//! The viewer's panels. Each reads the app's state and session and pushes a
+//! [`Command`] for anything that changes what is shown or what runs (episode,
+//! frame, threshold, layers, loading, a simulation); form fields that only
+//! hold a setting (the simulate panel's task and seed, the playback speed,
+//! the file dialog's own input) are edited in place by their widgets.
 //!
 //! Colours in the frame view: tracked visible points green, tracked hidden
 //! points as grey rings, the first plan's predicted points orange, after a
@@ -12,14 +15,17 @@ use egui_plot::{HLine, Line, Plot, PlotPoints, Points, VLine};
 use super::{Command, Layer, ViewerApp};
 use crate::monitor::triggers;
 
-pub const TRACKED: Color32 = Color32::from_rgb(60, 200, 90);
-pub const HIDDEN: Color32 = Color32::from_rgb(150, 150, 150);
-pub const PREDICTED: Color32 = Color32::from_rgb(255, 150, 30);
-pub const RESIDUAL: Color32 = Color32::from_rgb(230, 60, 60);
-pub const REPLANNED: Color32 = Color32::from_rgb(220, 70, 220);
-pub const EVENT: Color32 = Color32::from_rgb(150, 80, 200);
+const fn color(c: crate::palette::Rgb) -> Color32 {
+    Color32::from_rgb(c[0], c[1], c[2])
+}
+pub const TRACKED: Color32 = color(crate::palette::TRACKED);
+pub const HIDDEN: Color32 = color(crate::palette::HIDDEN);
+pub const PREDICTED: Color32 = color(crate::palette::PREDICTED);
+pub const RESIDUAL: Color32 = color(crate::palette::RESIDUAL);
+pub const REPLANNED: Color32 = color(crate::palette::REPLANNED);
+pub const EVENT: Color32 = color(crate::palette::EVENT);
 /// The comparison threshold and its triggers.
-pub const COMPARE: Color32 = Color32::from_rgb(60, 200, 230);
+pub const COMPARE: Color32 = color(crate::palette::COMPARE);
 
 pub fn show(app: &mut ViewerApp, ui: &mut egui::Ui) {
     egui::Panel::top("status").show(ui, |ui| status_bar(app, ui));
@@ -378,11 +384,6 @@ fn event_bar(app: &mut ViewerApp, ui: &mut egui::Ui, n: usize) {
 }
 
 fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
-    let frame = app.state.frame as f64;
-    let threshold = app.state.rule.threshold;
-    let trig = app.current_triggers();
-    let compare = app.compare_rule().map(|r| r.threshold);
-    let trig_b = app.compare_triggers().unwrap_or_default();
     let mut new_threshold = None;
     let mut joint_pick = None;
     let Some(ep) = app.current() else {
@@ -390,152 +391,9 @@ fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
     };
     let width = ui.available_width() / 3.0 - 8.0;
     ui.horizontal(|ui| {
-        // Monitor error with the threshold (drag in the plot to move it).
-        ui.vertical(|ui| {
-            ui.label("monitor error (centroid, px); drag to set the threshold");
-            let resp = Plot::new("error_plot")
-                .width(width)
-                .height(180.0)
-                .allow_drag(false)
-                .allow_zoom(false)
-                .allow_scroll(false)
-                .show(ui, |p| {
-                    if let Some(pred) = &ep.prediction {
-                        p.line(Line::new("error", error_points(&pred.trace.errors)));
-                        p.points(
-                            Points::new("triggers", trigger_marks(&pred.trace.errors, &trig))
-                                .radius(4.0)
-                                .color(RESIDUAL),
-                        );
-                        if let Some(ev) = pred.trace.event_step {
-                            p.vline(VLine::new("perturbation", ev as f64).color(EVENT));
-                        }
-                        for r in &pred.monitor.replans {
-                            p.vline(VLine::new("replans", r.step as f64).color(REPLANNED));
-                        }
-                    }
-                    p.hline(HLine::new("threshold", threshold).color(PREDICTED));
-                    if let Some(b) = &ep.compare {
-                        p.line(Line::new("error B", error_points(&b.trace.errors)).color(COMPARE));
-                    }
-                    let b_pred = if ep.compare.is_some() {
-                        ep.compare.as_ref()
-                    } else {
-                        ep.prediction.as_ref()
-                    };
-                    if let (Some(b), Some(pred)) = (compare, b_pred) {
-                        p.hline(HLine::new("threshold B", b).color(COMPARE));
-                        p.points(
-                            Points::new("triggers B", trigger_marks(&pred.trace.errors, &trig_b))
-                                .radius(3.0)
-                                .color(COMPARE),
-                        );
-                    }
-                    p.vline(VLine::new("frame", frame).color(HIDDEN));
-                    if p.response().dragged() {
-                        p.pointer_coordinate().map(|c| c.y)
-                    } else {
-                        None
-                    }
-                });
-            new_threshold = resp.inner;
-        });
-        // Joint plan vs demonstration.
-        ui.vertical(|ui| {
-            let names: Vec<String> = ep
-                .episode
-                .meta
-                .joints
-                .iter()
-                .map(|j| j.name.clone())
-                .collect();
-            let j = app.state.joint.min(names.len().saturating_sub(1));
-            ui.horizontal(|ui| {
-                let mut pick = j;
-                let executed = ep.prediction.as_ref().is_some_and(|p| p.closed_loop);
-                egui::ComboBox::from_label(if executed {
-                    "plan (orange), replans (magenta) vs executed (green)"
-                } else {
-                    "plan (orange), replans (magenta) vs demonstration (green)"
-                })
-                .selected_text(names.get(j).map_or("", String::as_str))
-                .show_ui(ui, |ui| {
-                    for (k, n) in names.iter().enumerate() {
-                        ui.selectable_value(&mut pick, k, n);
-                    }
-                });
-                if pick != j {
-                    joint_pick = Some(pick);
-                }
-            });
-            Plot::new("joint_plot")
-                .width(width)
-                .height(180.0)
-                .show(ui, |p| {
-                    let demo: Vec<[f64; 2]> = (0..ep.episode.len())
-                        .map(|t| [t as f64, ep.episode.a.row(t)[j]])
-                        .collect();
-                    let executed = ep.prediction.as_ref().is_some_and(|p| p.closed_loop);
-                    let name = if executed {
-                        "executed"
-                    } else {
-                        "demonstration"
-                    };
-                    p.line(Line::new(name, PlotPoints::from(demo)).color(TRACKED));
-                    if let Some(pred) = &ep.prediction {
-                        let plan: Vec<[f64; 2]> = (0..pred.plan.horizon)
-                            .filter_map(|t| {
-                                Some([t as f64, f64::from(*pred.plan.action(t).get(j)?)])
-                            })
-                            .collect();
-                        p.line(Line::new("plan", PlotPoints::from(plan)).color(PREDICTED));
-                        if let Some(b) = &ep.compare {
-                            let plan: Vec<[f64; 2]> = (0..b.plan.horizon)
-                                .filter_map(|t| {
-                                    Some([t as f64, f64::from(*b.plan.action(t).get(j)?)])
-                                })
-                                .collect();
-                            p.line(Line::new("plan B", PlotPoints::from(plan)).color(COMPARE));
-                        }
-                        // Each later plan from the step it was made at, entered at its splice index.
-                        for r in pred.monitor.plans.iter().skip(1) {
-                            let pts: Vec<[f64; 2]> = (r.splice_index..r.plan.horizon)
-                                .filter_map(|i| {
-                                    let t = r.step + i - r.splice_index;
-                                    Some([t as f64, f64::from(*r.plan.action(i).get(j)?)])
-                                })
-                                .take_while(|pt| pt[0] < ep.episode.len() as f64)
-                                .collect();
-                            p.line(Line::new("replans", PlotPoints::from(pts)).color(REPLANNED));
-                        }
-                    }
-                    p.vline(VLine::new("frame", frame).color(HIDDEN));
-                });
-        });
-        // Spectrum of K against the unit circle.
-        ui.vertical(|ui| {
-            ui.label("eigenvalues of K and the unit circle");
-            Plot::new("spectrum_plot")
-                .width(width)
-                .height(180.0)
-                .data_aspect(1.0)
-                .show(ui, |p| {
-                    let circle: Vec<[f64; 2]> = (0..=128)
-                        .map(|i| {
-                            let a = i as f64 / 128.0 * std::f64::consts::TAU;
-                            [a.cos(), a.sin()]
-                        })
-                        .collect();
-                    p.line(Line::new("unit circle", PlotPoints::from(circle)).color(HIDDEN));
-                    if let Some(m) = &app_model_eigs(ep, app) {
-                        p.points(
-                            Points::new("eigenvalues", PlotPoints::from(m.clone()))
-                                .radius(2.5)
-                                .color(PREDICTED),
-                        );
-                    }
-                });
-        });
+        ui.vertical(|ui| new_threshold = error_plot(app, ep, ui, width));
+        ui.vertical(|ui| joint_pick = joint_plot(app, ep, ui, width));
+        ui.vertical(|ui| spectrum_plot(app, ep, ui, width));
     });
     if let Some(t) = new_threshold {
         app.push(Command::SetThreshold(t));
@@ -543,6 +401,171 @@ fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
     if let Some(j) = joint_pick {
         app.push(Command::SetJoint(j));
     }
+}
+
+/// Monitor error with the threshold (drag in the plot to move it); the
+/// threshold dragged to, if any.
+fn error_plot(
+    app: &ViewerApp,
+    ep: &super::ViewEpisode,
+    ui: &mut egui::Ui,
+    width: f32,
+) -> Option<f64> {
+    let frame = app.state.frame as f64;
+    let threshold = app.state.rule.threshold;
+    let trig = app.current_triggers();
+    let compare = app.compare_rule().map(|r| r.threshold);
+    let trig_b = app.compare_triggers().unwrap_or_default();
+    ui.label("monitor error (centroid, px); drag to set the threshold");
+    let resp = Plot::new("error_plot")
+        .width(width)
+        .height(180.0)
+        .allow_drag(false)
+        .allow_zoom(false)
+        .allow_scroll(false)
+        .show(ui, |p| {
+            if let Some(pred) = &ep.prediction {
+                p.line(Line::new("error", error_points(&pred.trace.errors)));
+                p.points(
+                    Points::new("triggers", trigger_marks(&pred.trace.errors, &trig))
+                        .radius(4.0)
+                        .color(RESIDUAL),
+                );
+                if let Some(ev) = pred.trace.event_step {
+                    p.vline(VLine::new("perturbation", ev as f64).color(EVENT));
+                }
+                for r in &pred.monitor.replans {
+                    p.vline(VLine::new("replans", r.step as f64).color(REPLANNED));
+                }
+            }
+            p.hline(HLine::new("threshold", threshold).color(PREDICTED));
+            if let Some(b) = &ep.compare {
+                p.line(Line::new("error B", error_points(&b.trace.errors)).color(COMPARE));
+            }
+            let b_pred = if ep.compare.is_some() {
+                ep.compare.as_ref()
+            } else {
+                ep.prediction.as_ref()
+            };
+            if let (Some(b), Some(pred)) = (compare, b_pred) {
+                p.hline(HLine::new("threshold B", b).color(COMPARE));
+                p.points(
+                    Points::new("triggers B", trigger_marks(&pred.trace.errors, &trig_b))
+                        .radius(3.0)
+                        .color(COMPARE),
+                );
+            }
+            p.vline(VLine::new("frame", frame).color(HIDDEN));
+            if p.response().dragged() {
+                p.pointer_coordinate().map(|c| c.y)
+            } else {
+                None
+            }
+        });
+    resp.inner
+}
+
+/// A joint's plan, replans and comparison plan against the demonstration
+/// (or what was executed); the joint picked, if it changed.
+fn joint_plot(
+    app: &ViewerApp,
+    ep: &super::ViewEpisode,
+    ui: &mut egui::Ui,
+    width: f32,
+) -> Option<usize> {
+    let frame = app.state.frame as f64;
+    let names: Vec<String> = ep
+        .episode
+        .meta
+        .joints
+        .iter()
+        .map(|j| j.name.clone())
+        .collect();
+    let j = app.state.joint.min(names.len().saturating_sub(1));
+    let mut joint_pick = None;
+    ui.horizontal(|ui| {
+        let mut pick = j;
+        let executed = ep.prediction.as_ref().is_some_and(|p| p.closed_loop);
+        egui::ComboBox::from_label(if executed {
+            "plan (orange), replans (magenta) vs executed (green)"
+        } else {
+            "plan (orange), replans (magenta) vs demonstration (green)"
+        })
+        .selected_text(names.get(j).map_or("", String::as_str))
+        .show_ui(ui, |ui| {
+            for (k, n) in names.iter().enumerate() {
+                ui.selectable_value(&mut pick, k, n);
+            }
+        });
+        if pick != j {
+            joint_pick = Some(pick);
+        }
+    });
+    Plot::new("joint_plot")
+        .width(width)
+        .height(180.0)
+        .show(ui, |p| {
+            let demo: Vec<[f64; 2]> = (0..ep.episode.len())
+                .map(|t| [t as f64, ep.episode.a.row(t)[j]])
+                .collect();
+            let executed = ep.prediction.as_ref().is_some_and(|p| p.closed_loop);
+            let name = if executed {
+                "executed"
+            } else {
+                "demonstration"
+            };
+            p.line(Line::new(name, PlotPoints::from(demo)).color(TRACKED));
+            if let Some(pred) = &ep.prediction {
+                let plan: Vec<[f64; 2]> = (0..pred.plan.horizon)
+                    .filter_map(|t| Some([t as f64, f64::from(*pred.plan.action(t).get(j)?)]))
+                    .collect();
+                p.line(Line::new("plan", PlotPoints::from(plan)).color(PREDICTED));
+                if let Some(b) = &ep.compare {
+                    let plan: Vec<[f64; 2]> = (0..b.plan.horizon)
+                        .filter_map(|t| Some([t as f64, f64::from(*b.plan.action(t).get(j)?)]))
+                        .collect();
+                    p.line(Line::new("plan B", PlotPoints::from(plan)).color(COMPARE));
+                }
+                // Each later plan from the step it was made at, entered at its splice index.
+                for r in pred.monitor.plans.iter().skip(1) {
+                    let pts: Vec<[f64; 2]> = (r.splice_index..r.plan.horizon)
+                        .filter_map(|i| {
+                            let t = r.step + i - r.splice_index;
+                            Some([t as f64, f64::from(*r.plan.action(i).get(j)?)])
+                        })
+                        .take_while(|pt| pt[0] < ep.episode.len() as f64)
+                        .collect();
+                    p.line(Line::new("replans", PlotPoints::from(pts)).color(REPLANNED));
+                }
+            }
+            p.vline(VLine::new("frame", frame).color(HIDDEN));
+        });
+    joint_pick
+}
+
+/// The spectrum of K against the unit circle.
+fn spectrum_plot(app: &ViewerApp, ep: &super::ViewEpisode, ui: &mut egui::Ui, width: f32) {
+    ui.label("eigenvalues of K and the unit circle");
+    Plot::new("spectrum_plot")
+        .width(width)
+        .height(180.0)
+        .data_aspect(1.0)
+        .show(ui, |p| {
+            let circle: Vec<[f64; 2]> = (0..=128)
+                .map(|i| {
+                    let a = i as f64 / 128.0 * std::f64::consts::TAU;
+                    [a.cos(), a.sin()]
+                })
+                .collect();
+            p.line(Line::new("unit circle", PlotPoints::from(circle)).color(HIDDEN));
+            if let Some(m) = &app_model_eigs(ep, app) {
+                p.points(
+                    Points::new("eigenvalues", PlotPoints::from(m.clone()))
+                        .radius(2.5)
+                        .color(PREDICTED),
+                );
+            }
+        });
 }
 
 /// The error trace as plot points (steps without a value left out).

@@ -14,10 +14,11 @@ use tokio_stream::wrappers::ReceiverStream;
 
 use super::PROTOCOL_VERSION;
 use super::proto::{self, bridge_message, client_message};
-use super::safety::{self, JointLimits, PlanInput, SafetyConfig};
-use crate::monitor::{Monitor, MonitorConfig, MonitorInput, MonitorTrace};
-use crate::plan::{Plan, Planner};
-use crate::recording::{Episode, EpisodeMeta, JointSpec, Series, Split, Tracks};
+use super::safety::{self, SafetyConfig};
+use super::streaming::{Next, StreamCore, hold};
+use crate::monitor::{MonitorConfig, MonitorTrace};
+use crate::plan::Planner;
+use crate::recording::Episode;
 
 /// How to stream.
 #[derive(Debug, Clone)]
@@ -140,28 +141,6 @@ impl std::fmt::Display for SessionEnd {
     }
 }
 
-fn limits_of(robot: &proto::RobotDescription) -> Vec<JointLimits> {
-    robot
-        .joints
-        .iter()
-        .map(|j| JointLimits {
-            name: j.name.clone(),
-            position_min: j.position_min,
-            position_max: j.position_max,
-            velocity_max: j.velocity_max,
-            acceleration_max: j.acceleration_max,
-            jerk_max: j.jerk_max,
-        })
-        .collect()
-}
-
-/// A plan's joint positions from step `from` on, row-major.
-fn positions_from(plan: &Plan, from: usize) -> Vec<f64> {
-    (from..plan.horizon)
-        .flat_map(|t| plan.action(t).iter().map(|&v| f64::from(v)))
-        .collect()
-}
-
 /// What a session does, as it happens (for live views such as Rerun).
 #[derive(Debug, Clone, Copy)]
 pub enum StreamEvent<'a> {
@@ -189,13 +168,96 @@ pub enum StreamEvent<'a> {
 
 /// Streams `planner`'s plans to the bridge until its plan ends, the bridge
 /// holds for good, or `stop` turns true; `observe` sees each event as it
-/// happens.
+/// happens. The session's logic is [`StreamCore`]; this moves its messages.
 pub async fn stream(
     planner: &Planner,
     cfg: &StreamConfig,
     mut stop: watch::Receiver<bool>,
     observe: &mut dyn FnMut(StreamEvent<'_>),
 ) -> Result<StreamReport, BridgeError> {
+    let (tx, mut inbound) = connect(cfg).await?;
+    let silence = Duration::from_secs_f64(cfg.silence_secs);
+    let robot = match next_message(&mut inbound, silence).await? {
+        Some(bridge_message::Kind::Robot(r)) => r,
+        Some(bridge_message::Kind::Refusal(r)) => {
+            return Err(BridgeError::Refused {
+                rule: r.rule,
+                reason: r.reason,
+            });
+        }
+        None => return Err(BridgeError::Closed("the bridge closed the session".into())),
+        Some(_) => {
+            return Err(BridgeError::Protocol(
+                "the first message was not the robot description".into(),
+            ));
+        }
+    };
+    let mut core = StreamCore::new(planner, cfg, &robot)?;
+    if cfg.clear_stop {
+        send_all(
+            &tx,
+            [message(client_message::Kind::ClearStop(
+                proto::ClearStop {},
+            ))],
+        )
+        .await?;
+    }
+    // Heartbeats on their own task until the session ends, stamped on a
+    // clock local to this session (the acknowledgement echoes the stamp).
+    let origin = Instant::now();
+    let heartbeat = spawn_heartbeats(tx.clone(), origin, cfg.heartbeat_secs);
+    let result = loop {
+        let m = tokio::select! {
+            m = next_message(&mut inbound, silence) => m,
+            _ = stop.changed() => {
+                let stop = proto::Stop { reason: "interrupted".into() };
+                let _ = tx.send(message(client_message::Kind::Stop(stop))).await;
+                let confirmed = confirm_mode(&mut inbound, proto::Mode::Stopped).await;
+                break Ok(SessionEnd::Interrupted { confirmed });
+            }
+        };
+        let m = match m {
+            Ok(Some(m)) => m,
+            Ok(None) => break Err(BridgeError::Closed("the bridge closed the session".into())),
+            Err(e) => break Err(e),
+        };
+        match core.on_message(m, origin.elapsed().as_secs_f64(), observe) {
+            Ok(Next::Continue(out)) => {
+                if let Err(e) = send_all(&tx, out).await {
+                    break Err(e);
+                }
+            }
+            Ok(Next::Finish(out, end)) => {
+                let _ = send_all(&tx, out).await;
+                break Ok(end);
+            }
+            Ok(Next::HoldAndConfirm(out)) => {
+                let _ = send_all(&tx, out.into_iter().chain([hold()])).await;
+                let confirmed = confirm_mode(&mut inbound, proto::Mode::Holding).await;
+                break Ok(SessionEnd::MaxTicks { confirmed });
+            }
+            Err(e) => break Err(e),
+        }
+    };
+    heartbeat.abort();
+    result.map(|end| core.finish(end))
+}
+
+fn message(kind: client_message::Kind) -> proto::ClientMessage {
+    proto::ClientMessage { kind: Some(kind) }
+}
+
+/// Opens the session: connects (over TLS when configured) and sends the
+/// hello; returns the outgoing queue and the incoming stream.
+async fn connect(
+    cfg: &StreamConfig,
+) -> Result<
+    (
+        mpsc::Sender<proto::ClientMessage>,
+        tonic::Streaming<proto::BridgeMessage>,
+    ),
+    BridgeError,
+> {
     let connect_err = |reason: String| BridgeError::Connect {
         endpoint: cfg.endpoint.clone(),
         reason,
@@ -218,374 +280,55 @@ pub async fn stream(
         .map_err(|e| connect_err(error_chain(&e)))?;
     let mut client = proto::bridge_client::BridgeClient::new(channel);
     let (tx, rx) = mpsc::channel::<proto::ClientMessage>(256);
-    let msg = |kind| proto::ClientMessage { kind: Some(kind) };
-    let closed = |_| BridgeError::Closed("the session stream closed".into());
-    tx.send(msg(client_message::Kind::Hello(proto::Hello {
+    let hello = proto::Hello {
         protocol_version: PROTOCOL_VERSION,
         token: cfg.token.clone(),
         joint_names: cfg.joint_names.clone(),
         plan_rate_hz: 0.0,
         heartbeat_period_secs: cfg.heartbeat_secs,
         client: format!("kubm {}", env!("CARGO_PKG_VERSION")),
-    })))
-    .await
-    .map_err(closed)?;
-    let mut inbound = client
+    };
+    send_all(&tx, [message(client_message::Kind::Hello(hello))]).await?;
+    let inbound = client
         .session(ReceiverStream::new(rx))
         .await
         .map_err(|e| connect_err(e.message().to_string()))?
         .into_inner();
-    let silence = Duration::from_secs_f64(cfg.silence_secs);
-    let robot = match next_message(&mut inbound, silence).await? {
-        Some(bridge_message::Kind::Robot(r)) => r,
-        Some(bridge_message::Kind::Refusal(r)) => {
-            return Err(BridgeError::Refused {
-                rule: r.rule,
-                reason: r.reason,
-            });
-        }
-        None => return Err(BridgeError::Closed("the bridge closed the session".into())),
-        Some(_) => {
-            return Err(BridgeError::Protocol(
-                "the first message was not the robot description".into(),
-            ));
-        }
-    };
-    let limits = limits_of(&robot);
-    let names: Vec<String> = limits.iter().map(|l| l.name.clone()).collect();
-    if names != cfg.joint_names {
-        return Err(BridgeError::Protocol(format!(
-            "the robot's joints {names:?} differ from the model's {:?}",
-            cfg.joint_names
-        )));
-    }
-    if cfg.clear_stop {
-        tx.send(msg(client_message::Kind::ClearStop(proto::ClearStop {})))
-            .await
-            .map_err(closed)?;
-    }
-    let d_q = names.len();
-    let control_dt = 1.0 / robot.control_rate_hz.max(1e-3);
+    Ok((tx, inbound))
+}
 
-    // Heartbeats on their own task until the session ends, stamped on a
-    // clock local to this session (the acknowledgement echoes the stamp).
-    let origin = Instant::now();
-    let hb_tx = tx.clone();
-    let period = Duration::from_secs_f64(cfg.heartbeat_secs.max(0.01));
-    let heartbeat = tokio::spawn(async move {
+fn spawn_heartbeats(
+    tx: mpsc::Sender<proto::ClientMessage>,
+    origin: Instant,
+    period_secs: f64,
+) -> tokio::task::JoinHandle<()> {
+    let period = Duration::from_secs_f64(period_secs.max(0.01));
+    tokio::spawn(async move {
         let mut seq = 0u64;
         loop {
             tokio::time::sleep(period).await;
             seq += 1;
-            let m = proto::ClientMessage {
-                kind: Some(client_message::Kind::Heartbeat(proto::Heartbeat {
-                    sequence: seq,
-                    client_time_ns: origin.elapsed().as_nanos() as i64,
-                })),
-            };
-            if hb_tx.send(m).await.is_err() {
+            let m = message(client_message::Kind::Heartbeat(proto::Heartbeat {
+                sequence: seq,
+                client_time_ns: origin.elapsed().as_nanos() as i64,
+            }));
+            if tx.send(m).await.is_err() {
                 return;
             }
         }
-    });
+    })
+}
 
-    let mut report = StreamReport {
-        episode: Episode {
-            meta: EpisodeMeta {
-                task: cfg.task.clone(),
-                robot: robot.robot.clone(),
-                joints: limits
-                    .iter()
-                    .map(|l| JointSpec {
-                        name: l.name.clone(),
-                        lower: Some(l.position_min),
-                        upper: Some(l.position_max),
-                    })
-                    .collect(),
-                dt_secs: control_dt,
-                camera: None,
-                goal: None,
-                split: Split::Test,
-                seed: 0,
-                success: false,
-                events: Vec::new(),
-            },
-            stamps_ns: Vec::new(),
-            q: Series::new(d_q),
-            a: Series::new(d_q),
-            frames: Vec::new(),
-            tracks: None,
-            features: None,
-        },
-        trace: None,
-        refusals: Vec::new(),
-        clamps: Vec::new(),
-        holds: Vec::new(),
-        plans_sent: Vec::new(),
-        plan_latency_secs: Vec::new(),
-        heartbeat_rtt_secs: Vec::new(),
-        end: SessionEnd::PlanFinished,
-    };
-    // Plans sent and not yet seen running: (plan id, when sent).
-    let mut pending: Vec<(u64, Instant)> = Vec::new();
-    let mut tracks = Tracks::default();
-    let mut monitor: Option<Monitor<Planner>> = None;
-    let mut last_status: Option<(proto::Status, Instant)> = None;
-    let mut sequence = 0u64;
-    let mut replans_sent = 0usize;
-    let mut step = 0usize;
-    let mut last_mode = proto::Mode::Unspecified;
-    let result = loop {
-        let m = tokio::select! {
-            m = next_message(&mut inbound, silence) => m,
-            _ = stop.changed() => {
-                let _ = tx
-                    .send(msg(client_message::Kind::Stop(proto::Stop {
-                        reason: "interrupted".into(),
-                    })))
-                    .await;
-                let confirmed = confirm_mode(&mut inbound, proto::Mode::Stopped).await;
-                report.end = SessionEnd::Interrupted { confirmed };
-                break Ok(());
-            }
-        };
-        let m = match m {
-            Ok(Some(m)) => m,
-            Ok(None) => break Err(BridgeError::Closed("the bridge closed the session".into())),
-            Err(e) => break Err(e),
-        };
-        match m {
-            bridge_message::Kind::Robot(_) => {
-                break Err(BridgeError::Protocol("a second robot description".into()));
-            }
-            bridge_message::Kind::Refusal(r) => {
-                let first = r.plan_id == 0 && replans_sent == 0;
-                observe(StreamEvent::Refused(&r));
-                report.refusals.push(r.clone());
-                if first {
-                    break Err(BridgeError::Refused {
-                        rule: r.rule,
-                        reason: r.reason,
-                    });
-                }
-            }
-            bridge_message::Kind::HeartbeatAck(a) => {
-                let rtt_ns = origin.elapsed().as_nanos() as i64 - a.client_time_ns;
-                report.heartbeat_rtt_secs.push(rtt_ns as f64 * 1e-9);
-            }
-            bridge_message::Kind::Status(s) => {
-                let mode = proto::Mode::try_from(s.mode).unwrap_or(proto::Mode::Unspecified);
-                if mode != last_mode && matches!(mode, proto::Mode::Holding | proto::Mode::Stopped)
-                {
-                    observe(StreamEvent::Held {
-                        tick: s.tick,
-                        reason: &s.hold_reason,
-                    });
-                    report.holds.push((s.tick, s.hold_reason.clone()));
-                }
-                if matches!(mode, proto::Mode::Ramping | proto::Mode::Executing) {
-                    pending.retain(|&(id, sent)| {
-                        let running = id == s.executing_plan_id;
-                        if running {
-                            report
-                                .plan_latency_secs
-                                .push((id, sent.elapsed().as_secs_f64()));
-                        }
-                        !running
-                    });
-                }
-                last_mode = mode;
-                report.clamps.extend(s.clamps.iter().cloned());
-                report.episode.meta.success = s.task_success;
-                if report.episode.meta.goal.is_none() && !s.goal.is_empty() {
-                    report.episode.meta.goal = Some(s.goal.clone());
-                }
-                last_status = Some((s, Instant::now()));
-            }
-            bridge_message::Kind::Points(p) => {
-                let Some((s, status_at)) = &last_status else {
-                    continue;
-                };
-                let status_at = *status_at;
-                if s.position.len() != d_q || s.command.len() != d_q {
-                    break Err(BridgeError::Protocol(format!(
-                        "status of {} positions and {} commands for {d_q} joints",
-                        s.position.len(),
-                        s.command.len()
-                    )));
-                }
-                let points: Vec<[f32; 2]> =
-                    p.x_px.iter().zip(&p.y_px).map(|(&x, &y)| [x, y]).collect();
-                if points.len() != p.visible.len() {
-                    break Err(BridgeError::Protocol(
-                        "tracked points and visibility differ in length".into(),
-                    ));
-                }
-                // Record the step.
-                let stamp = s
-                    .bridge_time_ns
-                    .max(0)
-                    .max(report.episode.stamps_ns.last().map_or(0, |&l| l as i64 + 1))
-                    as u64;
-                report.episode.stamps_ns.push(stamp);
-                report.episode.q.push(&s.position);
-                report.episode.a.push(&s.command);
-                if tracks.n_points == 0 {
-                    tracks.n_points = points.len();
-                }
-                if points.len() == tracks.n_points {
-                    tracks.points_px.extend_from_slice(&points);
-                    tracks.visible.extend_from_slice(&p.visible);
-                }
-                let mode = proto::Mode::try_from(s.mode).unwrap_or(proto::Mode::Unspecified);
-                let input = MonitorInput {
-                    step,
-                    q: &s.position,
-                    points_px: &points,
-                    visible: &p.visible,
-                    feature: None,
-                    goal: &s.goal,
-                };
-                let mut monitored = false;
-                match monitor.as_mut() {
-                    // A latched stop: nothing is planned until it is cleared
-                    // (with clear_stop, the bridge clears it in a tick).
-                    None if mode == proto::Mode::Stopped => {
-                        if !cfg.clear_stop {
-                            break Err(BridgeError::Stopped(s.hold_reason.clone()));
-                        }
-                    }
-                    None => {
-                        // The first plan, from the first measured state.
-                        let m = Monitor::start(planner, cfg.monitor.clone(), &input)?;
-                        let plan = m.current_plan().clone();
-                        let positions = positions_from(&plan, 0);
-                        check_local(
-                            &limits,
-                            &cfg.safety,
-                            &positions,
-                            control_dt,
-                            (&s.position, status_at),
-                        )?;
-                        sequence += 1;
-                        send_plan(&tx, 0, sequence, &plan, 0, control_dt).await?;
-                        pending.push((0, Instant::now()));
-                        report.plans_sent.push((0, sequence, s.tick));
-                        observe(StreamEvent::PlanSent {
-                            plan_id: 0,
-                            sequence,
-                            tick: s.tick,
-                        });
-                        monitor = Some(m);
-                    }
-                    Some(m) if mode == proto::Mode::Executing => {
-                        m.step(&input)?;
-                        step += 1;
-                        monitored = true;
-                        let replans = &m.trace().replans;
-                        if replans.len() > replans_sent {
-                            replans_sent = replans.len();
-                            let last = m
-                                .trace()
-                                .plans
-                                .last()
-                                .map(|r| (r.id as u64, r.splice_index, r.plan.clone()));
-                            if let Some((id, splice_index, plan)) = last {
-                                // The same rules as the bridge, before sending.
-                                let positions = positions_from(&plan, splice_index);
-                                match check_local(
-                                    &limits,
-                                    &cfg.safety,
-                                    &positions,
-                                    control_dt,
-                                    (&s.position, status_at),
-                                ) {
-                                    Ok(_) => {
-                                        sequence += 1;
-                                        send_plan(
-                                            &tx,
-                                            id,
-                                            sequence,
-                                            &plan,
-                                            splice_index,
-                                            control_dt,
-                                        )
-                                        .await?;
-                                        pending.push((id, Instant::now()));
-                                        report.plans_sent.push((id, sequence, s.tick));
-                                        observe(StreamEvent::PlanSent {
-                                            plan_id: id,
-                                            sequence,
-                                            tick: s.tick,
-                                        });
-                                    }
-                                    // Not sent; the bridge keeps the plan it
-                                    // has, and the monitor goes back to it.
-                                    Err(e) => {
-                                        m.reject_last_replan();
-                                        let refusal = proto::Refusal {
-                                            plan_id: id,
-                                            sequence: 0,
-                                            rule: format!("local {}", e.rule.name()),
-                                            reason: e.reason,
-                                        };
-                                        observe(StreamEvent::Refused(&refusal));
-                                        report.refusals.push(refusal);
-                                    }
-                                }
-                            }
-                        }
-                    }
-                    Some(_) => {}
-                }
-                observe(StreamEvent::Step {
-                    episode: &report.episode,
-                    trace: monitor.as_ref().map(Monitor::trace),
-                    monitored,
-                    status: s,
-                    points_px: &points,
-                    visible: &p.visible,
-                });
-                // Once our plan has run, a hold ends the session; a stop
-                // does at any time after planning.
-                let ran = !report.plan_latency_secs.is_empty();
-                let stopped = monitor.is_some() && mode == proto::Mode::Stopped;
-                if stopped || (ran && mode == proto::Mode::Holding) {
-                    let cause = proto::HoldCause::try_from(s.hold_cause)
-                        .unwrap_or(proto::HoldCause::Unspecified);
-                    report.end = match cause {
-                        proto::HoldCause::PlanFinished => SessionEnd::PlanFinished,
-                        proto::HoldCause::TaskOver => SessionEnd::TaskOver,
-                        _ => SessionEnd::Held {
-                            cause,
-                            reason: s.hold_reason.clone(),
-                        },
-                    };
-                    // Done: the bridge holds (a Stop would latch).
-                    if report.end.is_clean() {
-                        let _ = tx
-                            .send(msg(client_message::Kind::Hold(proto::Hold {})))
-                            .await;
-                    }
-                    break Ok(());
-                }
-                if s.tick >= cfg.max_ticks {
-                    let _ = tx
-                        .send(msg(client_message::Kind::Hold(proto::Hold {})))
-                        .await;
-                    let confirmed = confirm_mode(&mut inbound, proto::Mode::Holding).await;
-                    report.end = SessionEnd::MaxTicks { confirmed };
-                    break Ok(());
-                }
-            }
-        }
-    };
-    heartbeat.abort();
-    report.trace = monitor.map(Monitor::into_trace);
-    if tracks.steps() == report.episode.len() && tracks.n_points > 0 {
-        report.episode.tracks = Some(tracks);
+async fn send_all(
+    tx: &mpsc::Sender<proto::ClientMessage>,
+    messages: impl IntoIterator<Item = proto::ClientMessage>,
+) -> Result<(), BridgeError> {
+    for m in messages {
+        tx.send(m)
+            .await
+            .map_err(|_| BridgeError::Closed("the session stream closed".into()))?;
     }
-    result.map(|()| report)
+    Ok(())
 }
 
 /// An error and its causes, `: `-separated (transport errors say little on
@@ -613,30 +356,6 @@ pub fn quantile(values: &[f64], q: f64) -> Option<f64> {
     v.sort_by(f64::total_cmp);
     let rank = (q.clamp(0.0, 1.0) * v.len() as f64).ceil() as usize;
     Some(v[rank.saturating_sub(1).min(v.len() - 1)])
-}
-
-/// The bridge's rules on a plan before it is sent, from the measured joints
-/// and when they arrived.
-fn check_local(
-    limits: &[JointLimits],
-    cfg: &SafetyConfig,
-    positions: &[f64],
-    dt_secs: f64,
-    (measured, received): (&[f64], Instant),
-) -> Result<safety::Checked, safety::Refusal> {
-    safety::check_plan(
-        limits,
-        cfg,
-        &PlanInput {
-            positions,
-            dt_secs,
-            valid_until_ns: None,
-            now_ns: 0,
-            // The state is as old as the time since it arrived (planning
-            // from it takes some of that).
-            measured: Some((measured, received.elapsed().as_secs_f64())),
-        },
-    )
 }
 
 /// Waits up to a second for a status in `mode` (after a Stop or Hold).
@@ -668,31 +387,4 @@ async fn next_message(
         Ok(Err(e)) => Err(BridgeError::Closed(e.message().to_string())),
         Ok(Ok(m)) => Ok(m.and_then(|m| m.kind)),
     }
-}
-
-async fn send_plan(
-    tx: &mpsc::Sender<proto::ClientMessage>,
-    plan_id: u64,
-    sequence: u64,
-    plan: &Plan,
-    from: usize,
-    dt_secs: f64,
-) -> Result<(), BridgeError> {
-    let positions = positions_from(plan, from);
-    let steps = plan.horizon.saturating_sub(from) as u32;
-    tx.send(proto::ClientMessage {
-        kind: Some(client_message::Kind::Plan(proto::PlanSegment {
-            plan_id,
-            sequence,
-            start: Some(proto::plan_segment::Start::StartOnReceipt(true)),
-            dt_secs,
-            steps,
-            positions,
-            velocities: Vec::new(),
-            valid_until_ns: 0,
-            splice_index: 0,
-        })),
-    })
-    .await
-    .map_err(|_| BridgeError::Closed("the session stream closed".into()))
 }

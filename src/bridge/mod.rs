@@ -6,6 +6,8 @@
 pub mod client;
 pub mod safety;
 pub mod server;
+pub mod session;
+pub mod streaming;
 
 /// The protocol's messages and gRPC client and server, generated from the
 /// schema at build time.

@@ -133,6 +133,28 @@ pub fn check_plan(
     cfg: &SafetyConfig,
     plan: &PlanInput<'_>,
 ) -> Result<Checked, Refusal> {
+    check_input(limits, cfg, plan)?;
+    let j = limits.len();
+    let steps = plan.positions.len() / j;
+    let mut p = plan.positions.to_vec();
+    let mut clamps = Vec::new();
+    let clamp_mode = cfg.policy == ViolationPolicy::Clamp;
+    clamp_positions(limits, &mut p, steps, clamp_mode, &mut clamps)?;
+    limit_motion(limits, &mut p, steps, plan.dt_secs, clamp_mode, &mut clamps)?;
+    check_jerk(limits, &p, steps, plan.dt_secs)?;
+    Ok(Checked {
+        positions: p,
+        clamps,
+    })
+}
+
+/// Shape, finite values, expiry, and the measured state: fresh, and close
+/// to the plan's first point.
+fn check_input(
+    limits: &[JointLimits],
+    cfg: &SafetyConfig,
+    plan: &PlanInput<'_>,
+) -> Result<(), Refusal> {
     let j = limits.len();
     if j == 0 || plan.positions.is_empty() || !plan.positions.len().is_multiple_of(j) {
         return Err(refuse(
@@ -149,8 +171,6 @@ pub fn check_plan(
             format!("dt {} s: expected a positive number", plan.dt_secs),
         ));
     }
-    let steps = plan.positions.len() / j;
-    let dt = plan.dt_secs;
     if let Some((i, v)) = plan
         .positions
         .iter()
@@ -210,10 +230,18 @@ pub fn check_plan(
             "no measured state to check the first point against".into(),
         ));
     }
-    let mut p = plan.positions.to_vec();
-    let mut clamps = Vec::new();
-    let clamp_mode = cfg.policy == ViolationPolicy::Clamp;
-    // Positions.
+    Ok(())
+}
+
+/// Positions within the limits (clamped, or refused).
+fn clamp_positions(
+    limits: &[JointLimits],
+    p: &mut [f64],
+    steps: usize,
+    clamp_mode: bool,
+    clamps: &mut Vec<Clamp>,
+) -> Result<(), Refusal> {
+    let j = limits.len();
     for t in 0..steps {
         for (k, l) in limits.iter().enumerate() {
             let v = p[t * j + k];
@@ -239,9 +267,21 @@ pub fn check_plan(
             }
         }
     }
-    // Velocity and acceleration, joint by joint along the plan. With the
-    // clamp policy the motion is rate-limited: each step's velocity is held
-    // within the speed limit and within the acceleration limit of the last.
+    Ok(())
+}
+
+/// Velocity and acceleration, joint by joint along the plan. With the clamp
+/// policy the motion is rate-limited: each step's velocity is held within
+/// the speed limit and within the acceleration limit of the last.
+fn limit_motion(
+    limits: &[JointLimits],
+    p: &mut [f64],
+    steps: usize,
+    dt: f64,
+    clamp_mode: bool,
+    clamps: &mut Vec<Clamp>,
+) -> Result<(), Refusal> {
+    let j = limits.len();
     for (k, l) in limits.iter().enumerate() {
         let mut v_prev: Option<f64> = None;
         for t in 1..steps {
@@ -289,7 +329,12 @@ pub fn check_plan(
             v_prev = Some(v);
         }
     }
-    // Jerk: checked on the (possibly clamped) plan; never clamped.
+    Ok(())
+}
+
+/// Jerk: checked on the (possibly clamped) plan; never clamped.
+fn check_jerk(limits: &[JointLimits], p: &[f64], steps: usize, dt: f64) -> Result<(), Refusal> {
+    let j = limits.len();
     for (k, l) in limits.iter().enumerate() {
         for t in 3..steps {
             let x = |s: usize| p[s * j + k];
@@ -307,8 +352,5 @@ pub fn check_plan(
             }
         }
     }
-    Ok(Checked {
-        positions: p,
-        clamps,
-    })
+    Ok(())
 }

@@ -18,13 +18,13 @@ use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
-use super::PROTOCOL_VERSION;
 use super::proto::{self, bridge_message, client_message};
-use super::safety::{self, JointLimits, PlanInput, SafetyConfig};
-use crate::eval::closed_loop::Scenario;
+use super::safety::{JointLimits, SafetyConfig};
+use super::session::{self, BridgeCore, CoreConfig, Now, Robot, RobotState};
 use crate::sim::Env;
+use crate::sim::Scenario;
 use crate::sim::tasks::TaskKind;
-use crate::sim::world::{D_Q, JOINT_LIMITS, JOINT_NAMES};
+use crate::sim::world::{JOINT_LIMITS, JOINT_NAMES};
 
 /// How the reference bridge runs.
 #[derive(Debug, Clone)]
@@ -211,120 +211,98 @@ fn now_ns() -> i64 {
         .map_or(0, |d| d.as_nanos() as i64)
 }
 
-fn refusal(plan_id: u64, sequence: u64, rule: &str, reason: String) -> proto::BridgeMessage {
-    proto::BridgeMessage {
-        kind: Some(bridge_message::Kind::Refusal(proto::Refusal {
-            plan_id,
-            sequence,
-            rule: rule.into(),
-            reason,
-        })),
+/// The simulator as the bridge's robot.
+pub struct SimRobot {
+    env: Env,
+    limits: Vec<JointLimits>,
+}
+
+impl SimRobot {
+    pub fn new(cfg: &SimBridgeConfig) -> Self {
+        Self {
+            env: cfg.env(),
+            limits: sim_limits(),
+        }
     }
 }
 
-/// Checks a hello against the bridge; the reason it is refused, if it is.
+impl Robot for SimRobot {
+    fn name(&self) -> &str {
+        crate::sim::ROBOT_NAME
+    }
+    fn limits(&self) -> &[JointLimits] {
+        &self.limits
+    }
+    fn control_dt_secs(&self) -> f64 {
+        crate::sim::DT_SECS
+    }
+    fn observe(&mut self) -> RobotState {
+        let obs = self.env.observe();
+        RobotState {
+            position: obs.q.to_vec(),
+            goal: obs.goal,
+            points_px: obs.points_px,
+            visible: obs.visible,
+        }
+    }
+    fn act(&mut self, command: &[f64]) {
+        self.env.act(command);
+    }
+    fn done(&self) -> bool {
+        self.env.done()
+    }
+    fn success(&self) -> bool {
+        self.env.success()
+    }
+}
+
+/// Checks a hello against the simulated robot; the reason it is refused, if it is.
 pub fn check_hello(hello: &proto::Hello, token: &str) -> Result<(), String> {
-    if hello.protocol_version != PROTOCOL_VERSION {
-        return Err(format!(
-            "protocol version {} is not spoken here (the bridge speaks {PROTOCOL_VERSION})",
-            hello.protocol_version
-        ));
-    }
-    if hello.token != token {
-        return Err("wrong token".into());
-    }
-    let ours: Vec<&str> = JOINT_NAMES.to_vec();
-    if hello.joint_names != ours {
-        return Err(format!(
-            "joint order {:?} differs from the robot's {:?}",
-            hello.joint_names, ours
-        ));
-    }
-    Ok(())
+    session::check_hello(hello, token, &sim_limits())
 }
 
-/// A plan the bridge accepted (from the point it is entered at).
-struct Active {
-    id: u64,
-    positions: Vec<f64>,
-    steps: usize,
-    dt_secs: f64,
-    /// Control ticks since it was accepted.
-    ticks: usize,
-    /// Ticks of the ramp from `ramp_from` to the first point (0: none).
-    ramp_ticks: usize,
-    ramp_from: Vec<f64>,
+/// The session's clock: wall time and time since the session began.
+struct Clock(Instant);
+
+impl Clock {
+    fn now(&self) -> Now {
+        Now {
+            wall_ns: now_ns(),
+            monotonic_secs: self.0.elapsed().as_secs_f64(),
+        }
+    }
 }
 
-#[derive(Clone, Copy, PartialEq, Eq)]
-enum Mode {
-    Idle,
-    Executing,
-    Holding,
-    Stopped,
-}
-
-async fn run_session(
-    cfg: SimBridgeConfig,
-    mut inbound: Streaming<proto::ClientMessage>,
-    tx: mpsc::Sender<Result<proto::BridgeMessage, Status>>,
-    latched: Latch,
-) {
-    let send = |m: proto::BridgeMessage| {
-        let tx = tx.clone();
-        async move { tx.send(Ok(m)).await.is_ok() }
-    };
-    // The hello, within 5 s.
+/// The hello, within 5 s; `None` when the session ends before it (a
+/// refusal has then been sent).
+async fn read_hello(
+    inbound: &mut Streaming<proto::ClientMessage>,
+    tx: &mpsc::Sender<Result<proto::BridgeMessage, Status>>,
+    token: &str,
+) -> Option<proto::Hello> {
     let first = tokio::time::timeout(Duration::from_secs(5), inbound.message()).await;
-    let hello = match first {
+    let refused = match first {
         Ok(Ok(Some(proto::ClientMessage {
             kind: Some(client_message::Kind::Hello(h)),
-        }))) => h,
-        Ok(Ok(Some(_))) => {
-            send(refusal(
-                0,
-                0,
-                "hello",
-                "the first message must be a hello".into(),
-            ))
-            .await;
-            return;
-        }
-        _ => return,
+        }))) => match check_hello(&h, token) {
+            Ok(()) => return Some(h),
+            Err(reason) => reason,
+        },
+        Ok(Ok(Some(_))) => "the first message must be a hello".into(),
+        _ => return None,
     };
-    if let Err(reason) = check_hello(&hello, &cfg.token) {
-        send(refusal(0, 0, "hello", reason)).await;
-        return;
-    }
-    let limits = sim_limits();
-    let control_dt = crate::sim::DT_SECS;
-    let robot = proto::RobotDescription {
-        protocol_version: PROTOCOL_VERSION,
-        robot: crate::sim::ROBOT_NAME.into(),
-        joints: limits
-            .iter()
-            .map(|l| proto::JointLimits {
-                name: l.name.clone(),
-                position_min: l.position_min,
-                position_max: l.position_max,
-                velocity_max: l.velocity_max,
-                acceleration_max: l.acceleration_max,
-                jerk_max: l.jerk_max,
-            })
-            .collect(),
-        control_rate_hz: 1.0 / control_dt,
-    };
-    if !send(proto::BridgeMessage {
-        kind: Some(bridge_message::Kind::Robot(robot)),
-    })
-    .await
-    {
-        return;
-    }
-    // Messages from the client arrive on their own task.
-    // Heartbeats are acknowledged right away, for the client's link latency.
-    let (in_tx, mut in_rx) = mpsc::channel::<Option<proto::ClientMessage>>(1024);
-    let ack_tx = tx.clone();
+    let _ = tx.send(Ok(session::refusal(0, 0, "hello", refused))).await;
+    None
+}
+
+/// Forwards the client's messages to the session loop; heartbeats are
+/// acknowledged right away, for the client's link latency. `None` when the
+/// client closed or went away.
+fn spawn_reader(
+    mut inbound: Streaming<proto::ClientMessage>,
+    ack_tx: mpsc::Sender<Result<proto::BridgeMessage, Status>>,
+) -> mpsc::Receiver<Option<proto::ClientMessage>> {
+    let (in_tx, in_rx) = mpsc::channel::<Option<proto::ClientMessage>>(1024);
     tokio::spawn(async move {
         loop {
             match inbound.message().await {
@@ -345,7 +323,6 @@ async fn run_session(
                         return;
                     }
                 }
-                // The client closed or went away.
                 _ => {
                     let _ = in_tx.send(None).await;
                     return;
@@ -353,352 +330,58 @@ async fn run_session(
             }
         }
     });
+    in_rx
+}
 
-    let mut env = cfg.env();
-    let mut obs = env.observe();
-    let mut mode = Mode::Idle;
-    let mut hold_reason = String::new();
-    let mut hold_cause = proto::HoldCause::Unspecified;
-    if let Some(why) = latch_get(&latched) {
-        mode = Mode::Stopped;
-        hold_reason = format!("{why} (latched; clear the stop to move)");
-        hold_cause = proto::HoldCause::Stop;
+/// One session: the hello, the robot description, then a control tick at
+/// the robot's rate with everything the client sent since the last one.
+async fn run_session(
+    cfg: SimBridgeConfig,
+    mut inbound: Streaming<proto::ClientMessage>,
+    tx: mpsc::Sender<Result<proto::BridgeMessage, Status>>,
+    latched: Latch,
+) {
+    if read_hello(&mut inbound, &tx, &cfg.token).await.is_none() {
+        return;
     }
-    let mut hold_at: Vec<f64> = obs.q.to_vec();
-    let mut last_cmd: Vec<f64> = obs.q.to_vec();
-    let mut last_q: Vec<f64> = obs.q.to_vec();
-    let mut active: Option<Active> = None;
-    let mut last_sequence: Option<u64> = None;
-    let mut last_heard = Instant::now();
-    let mut client_gone = false;
-    let mut interval = tokio::time::interval(Duration::from_secs_f64(control_dt));
+    let mut robot = SimRobot::new(&cfg);
+    let robot_msg = proto::BridgeMessage {
+        kind: Some(bridge_message::Kind::Robot(session::describe(&robot))),
+    };
+    if tx.send(Ok(robot_msg)).await.is_err() {
+        return;
+    }
+    let mut in_rx = spawn_reader(inbound, tx.clone());
+    let clock = Clock(Instant::now());
+    let core_cfg = CoreConfig {
+        token: cfg.token.clone(),
+        safety: cfg.safety.clone(),
+        watchdog_secs: cfg.watchdog_secs,
+    };
+    let mut state = BridgeCore::new(core_cfg, &mut robot, latch_get(&latched), clock.now());
+    let mut interval = tokio::time::interval(Duration::from_secs_f64(robot.control_dt_secs()));
     interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let mut tick: u64 = 0;
-    let mut clamps_out: Vec<proto::Clamp> = Vec::new();
-    // A plan to start at a later bridge time, and the plans to take this tick.
-    let mut scheduled: Option<proto::PlanSegment> = None;
-    let mut due: Vec<proto::PlanSegment> = Vec::new();
     loop {
         interval.tick().await;
         // Everything the client sent since the last tick.
+        let mut out = Vec::new();
         while let Ok(m) = in_rx.try_recv() {
-            let Some(m) = m else {
-                client_gone = true;
-                break;
-            };
-            last_heard = Instant::now();
-            match m.kind {
-                Some(client_message::Kind::Heartbeat(_)) | None => {}
-                Some(client_message::Kind::Hello(_)) => {
-                    send(refusal(0, 0, "hello", "a session has one hello".into())).await;
-                }
-                Some(client_message::Kind::Stop(s)) => {
-                    mode = Mode::Stopped;
-                    hold_at = obs.q.to_vec();
-                    hold_reason = format!("stopped by the client: {}", s.reason);
-                    hold_cause = proto::HoldCause::Stop;
-                    latch_set(&latched, Some(hold_reason.clone()));
-                    active = None;
-                    scheduled = None;
-                    due.clear();
-                }
-                Some(client_message::Kind::ClearStop(_)) => {
-                    latch_set(&latched, None);
-                    if mode == Mode::Stopped {
-                        mode = Mode::Holding;
-                        hold_reason = "stop cleared; holding".into();
-                        hold_cause = proto::HoldCause::Requested;
-                    }
-                }
-                Some(client_message::Kind::Hold(_)) => {
-                    if mode != Mode::Stopped {
-                        mode = Mode::Holding;
-                        hold_at = obs.q.to_vec();
-                        hold_reason = "hold requested".into();
-                        hold_cause = proto::HoldCause::Requested;
-                        active = None;
-                        scheduled = None;
-                        due.clear();
-                    }
-                }
-                Some(client_message::Kind::Plan(p)) => {
-                    if mode == Mode::Stopped {
-                        send(refusal(
-                            p.plan_id,
-                            p.sequence,
-                            "stopped",
-                            "the bridge is stopped; clear the stop first".into(),
-                        ))
-                        .await;
-                        continue;
-                    }
-                    if last_sequence.is_some_and(|s| p.sequence <= s) {
-                        send(refusal(
-                            p.plan_id,
-                            p.sequence,
-                            "sequence",
-                            format!(
-                                "sequence {} after {}: out of order or repeated",
-                                p.sequence,
-                                last_sequence.unwrap_or(0)
-                            ),
-                        ))
-                        .await;
-                        continue;
-                    }
-                    last_sequence = Some(p.sequence);
-                    let rows = p.positions.len() / D_Q;
-                    if p.steps as usize != rows
-                        || !p.positions.len().is_multiple_of(D_Q)
-                        || (!p.velocities.is_empty() && p.velocities.len() != p.positions.len())
-                    {
-                        send(refusal(
-                            p.plan_id,
-                            p.sequence,
-                            "shape",
-                            format!(
-                                "{} steps with {} positions and {} velocities for {D_Q} joints",
-                                p.steps,
-                                p.positions.len(),
-                                p.velocities.len()
-                            ),
-                        ))
-                        .await;
-                        continue;
-                    }
-                    match p.start {
-                        // Later: it waits (a newer plan replaces it).
-                        Some(proto::plan_segment::Start::StartTimeNs(t)) if t > now_ns() => {
-                            scheduled = Some(p);
-                        }
-                        _ => {
-                            scheduled = None;
-                            due.push(p);
-                        }
-                    }
+            match m {
+                Some(m) => out.extend(state.on_message(m, clock.now())),
+                None => {
+                    state.client_gone();
+                    break;
                 }
             }
         }
-        if let Some(p) = scheduled.take_if(|p| {
-            matches!(p.start, Some(proto::plan_segment::Start::StartTimeNs(t)) if t <= now_ns())
-        }) {
-            due.push(p);
-        }
-        for p in std::mem::take(&mut due) {
-            // A plan that started in the past is entered where it is
-            // now (or at its splice index, if that is later).
-            let now = now_ns();
-            let late_steps = match p.start {
-                Some(proto::plan_segment::Start::StartTimeNs(t))
-                    if p.dt_secs.is_finite() && p.dt_secs > 0.0 =>
-                {
-                    ((now - t).max(0) as f64 * 1e-9 / p.dt_secs).floor() as usize
-                }
-                _ => 0,
-            };
-            if late_steps >= p.steps as usize {
-                send(refusal(
-                    p.plan_id,
-                    p.sequence,
-                    "expired",
-                    format!(
-                        "its {} steps of {} s ended before it arrived ({} steps late)",
-                        p.steps, p.dt_secs, late_steps
-                    ),
-                ))
-                .await;
-                continue;
-            }
-            let input = PlanInput {
-                positions: &p.positions,
-                dt_secs: p.dt_secs,
-                valid_until_ns: (p.valid_until_ns != 0).then_some(p.valid_until_ns),
-                now_ns: now,
-                measured: Some((&obs.q, 0.0)),
-            };
-            // The first-step rule applies to where the plan is entered.
-            let entered = (p.splice_index as usize)
-                .max(late_steps)
-                .min(p.steps.saturating_sub(1) as usize);
-            let shifted: Vec<f64>;
-            let input = if entered > 0 && p.positions.len() >= (entered + 1) * D_Q {
-                shifted = p.positions[entered * D_Q..].to_vec();
-                PlanInput {
-                    positions: &shifted,
-                    ..input
-                }
-            } else {
-                input
-            };
-            match safety::check_plan(&limits, &cfg.safety, &input) {
-                Ok(checked) => {
-                    for c in &checked.clamps {
-                        clamps_out.push(proto::Clamp {
-                            plan_id: p.plan_id,
-                            step: (c.step + entered) as u32,
-                            joint: c.joint.clone(),
-                            rule: c.rule.name().into(),
-                            requested: c.requested,
-                            applied: c.applied,
-                        });
-                    }
-                    let steps = checked.positions.len() / D_Q;
-                    // A first plan (or one after a hold) starts with a
-                    // ramp at a quarter of the speed limit.
-                    let ramp_ticks = if mode == Mode::Executing {
-                        0
-                    } else {
-                        limits
-                            .iter()
-                            .enumerate()
-                            .map(|(k, l)| {
-                                let d = (checked.positions[k] - last_cmd[k]).abs();
-                                (d / (0.25 * l.velocity_max * control_dt)).ceil() as usize
-                            })
-                            .max()
-                            .unwrap_or(0)
-                    };
-                    active = Some(Active {
-                        id: p.plan_id,
-                        positions: checked.positions,
-                        steps,
-                        dt_secs: p.dt_secs,
-                        ticks: 0,
-                        ramp_ticks,
-                        ramp_from: last_cmd.clone(),
-                    });
-                    mode = Mode::Executing;
-                    hold_reason.clear();
-                    hold_cause = proto::HoldCause::Unspecified;
-                }
-                Err(r) => {
-                    send(refusal(p.plan_id, p.sequence, r.rule.name(), r.reason)).await;
-                }
+        out.extend(state.tick(&mut robot, clock.now()));
+        latch_set(&latched, state.latched().map(str::to_string));
+        for m in out {
+            if tx.send(Ok(m)).await.is_err() {
+                return;
             }
         }
-        if client_gone && mode != Mode::Stopped {
-            mode = Mode::Holding;
-            hold_reason = "the client went away; holding".into();
-            hold_cause = proto::HoldCause::ClientGone;
-            hold_at = obs.q.to_vec();
-            active = None;
-        }
-        if mode == Mode::Executing && last_heard.elapsed().as_secs_f64() > cfg.watchdog_secs {
-            mode = Mode::Holding;
-            hold_cause = proto::HoldCause::Watchdog;
-            hold_reason = format!(
-                "watchdog: nothing from the client for {:.2} s",
-                last_heard.elapsed().as_secs_f64()
-            );
-            hold_at = obs.q.to_vec();
-            active = None;
-        }
-        // The target this tick: the accepted plan advanced one control
-        // period per tick (interpolated when its dt differs), after a ramp at
-        // a quarter of the speed limit to its first point.
-        let mut ramping = false;
-        let mut index = 0usize;
-        let target: Vec<f64> = match (&mut active, mode) {
-            (Some(a), Mode::Executing) => {
-                let row = |a: &Active, i: usize| a.positions[i * D_Q..(i + 1) * D_Q].to_vec();
-                if a.ramp_ticks > 0 && a.ticks < a.ramp_ticks {
-                    ramping = true;
-                    a.ticks += 1;
-                    let s = a.ticks as f64 / a.ramp_ticks as f64;
-                    a.ramp_from
-                        .iter()
-                        .zip(row(a, 0))
-                        .map(|(f, p)| f + (p - f) * s)
-                        .collect()
-                } else {
-                    let done = a.ticks - a.ramp_ticks;
-                    a.ticks += 1;
-                    let pos = done as f64 * control_dt / a.dt_secs;
-                    let i0 = (pos.floor() as usize).min(a.steps - 1);
-                    let i1 = (i0 + 1).min(a.steps - 1);
-                    let f = (pos - i0 as f64).clamp(0.0, 1.0);
-                    index = i0;
-                    let (r0, r1) = (row(a, i0), row(a, i1));
-                    let out = r0.iter().zip(&r1).map(|(x, y)| x + (y - x) * f).collect();
-                    if pos >= (a.steps - 1) as f64 {
-                        mode = Mode::Holding;
-                        hold_reason = format!("plan {} finished; holding", a.id);
-                        hold_cause = proto::HoldCause::PlanFinished;
-                        hold_at = row(a, a.steps - 1);
-                    }
-                    out
-                }
-            }
-            _ => hold_at.clone(),
-        };
-        // Last line of defence: within the limits and the speed limit from
-        // the last command, whatever happened above.
-        let cmd: Vec<f64> = target
-            .iter()
-            .zip(&last_cmd)
-            .zip(&limits)
-            .map(|((t, prev), l)| {
-                let step = l.velocity_max * control_dt;
-                t.clamp(prev - step, prev + step)
-                    .clamp(l.position_min, l.position_max)
-            })
-            .collect();
-        if !env.done() {
-            env.act(&cmd);
-            obs = env.observe();
-        } else if mode == Mode::Executing {
-            mode = Mode::Holding;
-            hold_reason = "the episode is over; holding".into();
-            hold_cause = proto::HoldCause::TaskOver;
-        }
-        last_cmd = cmd.clone();
-        let velocity: Vec<f64> = obs
-            .q
-            .iter()
-            .zip(&last_q)
-            .map(|(a, b)| (a - b) / control_dt)
-            .collect();
-        last_q = obs.q.to_vec();
-        tick += 1;
-        let status = proto::Status {
-            bridge_time_ns: now_ns(),
-            mode: match (mode, ramping) {
-                (Mode::Executing, true) => proto::Mode::Ramping,
-                (Mode::Executing, false) => proto::Mode::Executing,
-                (Mode::Idle, _) => proto::Mode::Idle,
-                (Mode::Holding, _) => proto::Mode::Holding,
-                (Mode::Stopped, _) => proto::Mode::Stopped,
-            } as i32,
-            executing_plan_id: active.as_ref().map_or(0, |a| a.id),
-            executing_index: index as u32,
-            position: obs.q.to_vec(),
-            velocity,
-            measured_time_ns: now_ns(),
-            clamps: std::mem::take(&mut clamps_out),
-            faults: Vec::new(),
-            estop: mode == Mode::Stopped,
-            hold_reason: hold_reason.clone(),
-            hold_cause: hold_cause as i32,
-            goal: obs.goal.clone().unwrap_or_default(),
-            task_success: env.success(),
-            command: cmd,
-            tick,
-        };
-        let points = proto::TrackedPoints {
-            stamp_ns: now_ns(),
-            x_px: obs.points_px.iter().map(|p| p[0]).collect(),
-            y_px: obs.points_px.iter().map(|p| p[1]).collect(),
-            visible: obs.visible.clone(),
-        };
-        let ok = send(proto::BridgeMessage {
-            kind: Some(bridge_message::Kind::Status(status)),
-        })
-        .await
-            && send(proto::BridgeMessage {
-                kind: Some(bridge_message::Kind::Points(points)),
-            })
-            .await;
-        if !ok || client_gone {
+        if state.is_over() {
             return;
         }
     }

@@ -12,6 +12,10 @@ use kubm::bridge::safety::{SafetyConfig, ViolationPolicy};
 use kubm::bridge::server::SimBridgeConfig;
 use kubm::monitor::MonitorConfig;
 use kubm::plan::Planner;
+use kubm::sim::tasks::TaskKind;
+use kubm::viz::rerun_log;
+
+use super::common::{ScenarioArg, TaskArg, command_line, write_text};
 
 #[derive(Subcommand)]
 pub enum BridgeCommand {
@@ -37,12 +41,11 @@ pub enum BridgeCommand {
 /// The simulated robot: which task and scene.
 #[derive(Args)]
 pub struct SimArgs {
-    /// Built-in task the simulated robot does: relocate, reorient or open.
-    #[arg(long)]
-    sim: String,
-    /// nominal, perturb, perturb-goal or blackout.
-    #[arg(long, default_value = "nominal")]
-    scenario: String,
+    /// Built-in task the simulated robot does.
+    #[arg(long, value_enum)]
+    sim: TaskArg,
+    #[arg(long, value_enum, default_value = "nominal")]
+    scenario: ScenarioArg,
     #[arg(long, default_value_t = 15)]
     at: usize,
     #[arg(long, default_value_t = 1000)]
@@ -52,14 +55,13 @@ pub struct SimArgs {
 }
 
 impl SimArgs {
-    fn config(&self, token: String) -> Result<SimBridgeConfig> {
-        let task = super::parse_task("--sim", &self.sim)?;
-        Ok(SimBridgeConfig {
-            scenario: super::parse_scenario(&self.scenario, self.at)?,
+    fn config(&self, token: String) -> SimBridgeConfig {
+        SimBridgeConfig {
+            scenario: self.scenario.at(self.at),
             seed: self.seed,
             steps: self.steps,
-            ..SimBridgeConfig::new(task, token)
-        })
+            ..SimBridgeConfig::new(TaskKind::from(self.sim), token)
+        }
     }
 }
 
@@ -154,14 +156,14 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
         .context("cannot start the async runtime")
 }
 
-pub fn bridge(cmd: BridgeCommand, quiet: bool) -> Result<()> {
+pub fn run(cmd: BridgeCommand, quiet: bool) -> Result<()> {
     match cmd {
         BridgeCommand::Serve(a) => serve(a, quiet),
         BridgeCommand::Stream(a) => stream_cmd(a, quiet),
         BridgeCommand::Describe(a) => {
-            let file = kubm::bridge::server::describe_sim(&a.sim.config(String::new())?);
+            let file = kubm::bridge::server::describe_sim(&a.sim.config(String::new()));
             let json = serde_json::to_string_pretty(&file)?;
-            super::write_atomic(&a.out, &json)?;
+            write_text(&a.out, &json)?;
             if !quiet {
                 println!(
                     "wrote {} ({} joints, {} tracked points)",
@@ -190,7 +192,7 @@ fn serve(a: ServeArgs, quiet: bool) -> Result<()> {
             },
             ..SafetyConfig::default()
         },
-        ..a.sim.config(a.token.clone())?
+        ..a.sim.config(a.token.clone())
     };
     let (task, scenario) = (cfg.task, cfg.scenario);
     let tls = match (&a.tls_cert, &a.tls_key) {
@@ -256,14 +258,14 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
         max_ticks: a.max_ticks,
     };
     let sink = match (&a.save_rrd, a.rerun) {
-        (Some(path), _) => Some(super::rerun_log::Sink::File(path)),
-        (None, true) => Some(super::rerun_log::Sink::Viewer),
+        (Some(path), _) => Some(rerun_log::Sink::File(path)),
+        (None, true) => Some(rerun_log::Sink::Viewer),
         (None, false) => None,
     };
     let mut live = LiveLog {
         rec: sink
             .as_ref()
-            .map(|s| super::rerun_log::open("kubm_bridge", s))
+            .map(|s| rerun_log::open("kubm_bridge", s))
             .transpose()?,
         failed: None,
     };
@@ -324,10 +326,7 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
         });
         let info = std::collections::BTreeMap::from([
             ("bridge_log".to_string(), log.to_string()),
-            (
-                "command".to_string(),
-                std::env::args().collect::<Vec<_>>().join(" "),
-            ),
+            ("command".to_string(), command_line()),
         ]);
         kubm::recording::write_recording(
             path,
@@ -394,7 +393,6 @@ impl LiveLog {
     }
 
     fn log(rec: &rerun::RecordingStream, planner: &Planner, event: StreamEvent<'_>) -> Result<()> {
-        use super::rerun_log;
         let text = |level, msg: String| -> Result<()> {
             rec.log("events", &rerun::TextLog::new(msg).with_level(level))?;
             Ok(())

@@ -9,15 +9,19 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use clap::Args;
 
-use kubm::app::data::{EpisodePrediction, Session, ViewEpisode, load_view_model};
+use kubm::eval::prediction::{EpisodePrediction, load_view_model};
 use kubm::monitor::MonitorConfig;
 use kubm::sim::tasks::TaskKind;
+use kubm::viz::export::{FrameFormat, write_frames, write_mcap};
+use kubm::viz::rerun_log::{self, Sink};
+
+use super::common::{TaskArg, command_line, progress};
 
 #[derive(Args)]
 pub struct DemoArgs {
     /// Built-in task: open (the door; the default), relocate or reorient.
-    #[arg(long, default_value = "open")]
-    task: String,
+    #[arg(long, value_enum, default_value = "open")]
+    task: TaskArg,
     #[command(flatten)]
     run: super::rollout::RunArgs,
     /// Replan threshold (px; default: the monitor's default).
@@ -77,7 +81,7 @@ fn cached_model(a: &DemoArgs, task: TaskKind, quiet: bool) -> Result<PathBuf> {
     cfg.seed = 0;
     cfg.test_fraction = 0.2;
     cfg.validate()?;
-    let pb = crate::progress(cfg.episodes as u64, quiet, "demonstrations");
+    let pb = progress(cfg.episodes as u64, quiet, "demonstrations");
     let episodes = kubm::sim::generate(&cfg, |_| pb.inc(1))?;
     pb.finish_and_clear();
     let data = dir.join("demos.mcap");
@@ -105,7 +109,7 @@ fn cached_model(a: &DemoArgs, task: TaskKind, quiet: bool) -> Result<PathBuf> {
     let mut train = kubm::model::TrainConfig::default();
     train.flow_ae.epochs = 100;
     train.kubm.epochs = a.epochs;
-    let summary = crate::train_and_save(&episodes, &[data], &train, &model, quiet)?;
+    let summary = super::train::train_and_save(&episodes, &[data], &train, &model, quiet)?;
     if !quiet {
         eprintln!("{summary}");
     }
@@ -113,8 +117,8 @@ fn cached_model(a: &DemoArgs, task: TaskKind, quiet: bool) -> Result<PathBuf> {
 }
 
 pub fn demo(a: DemoArgs, quiet: bool) -> Result<()> {
-    let task = super::parse_task("--task", &a.task)?;
-    let scenario = a.run.scenario()?;
+    let task = TaskKind::from(a.task);
+    let scenario = a.run.scenario();
     let model_dir = cached_model(&a, task, quiet)?;
     let model = load_view_model(&model_dir).map_err(anyhow::Error::msg)?;
     let mut monitor = MonitorConfig::default();
@@ -155,23 +159,34 @@ pub fn demo(a: DemoArgs, quiet: bool) -> Result<()> {
             println!("{what}: {}", path.display());
         }
     }
-    let has_display =
-        std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
     if a.no_window {
         return Ok(());
     }
-    if !has_display {
+    if !kubm::viz::display_available() {
         println!(
             "no display (DISPLAY is not set), so the viewer does not open; the files above hold the run (or run under xvfb-run)"
         );
         return Ok(());
     }
+    open_viewer(&a.out, ep, pred, model, &monitor, first_replan)
+}
+
+/// Opens the viewer on the run, a few steps after the first replan.
+fn open_viewer(
+    out: &Path,
+    episode: kubm::recording::Episode,
+    prediction: EpisodePrediction,
+    model: kubm::eval::prediction::ViewModel,
+    monitor: &MonitorConfig,
+    first_replan: Option<usize>,
+) -> Result<()> {
+    use kubm::app::data::{Session, ViewEpisode};
     let session = Session {
         episodes: vec![ViewEpisode {
-            file: a.out.join("rollout.mcap"),
+            file: out.join("rollout.mcap"),
             index: 0,
-            episode: ep,
-            prediction: Some(pred),
+            episode,
+            prediction: Some(prediction),
             compare: None,
         }],
         model: Some(model),
@@ -202,29 +217,15 @@ fn write_outputs(
     let info = std::collections::BTreeMap::from([
         ("model".to_string(), model_dir.display().to_string()),
         ("threshold".to_string(), monitor.rule.threshold.to_string()),
-        (
-            "command".to_string(),
-            std::env::args().collect::<Vec<_>>().join(" "),
-        ),
+        ("command".to_string(), command_line()),
     ]);
-    super::export::write_mcap(&mcap, ep, pred, &monitor.rule, &info)?;
+    write_mcap(&mcap, ep, pred, &monitor.rule, &info)?;
     written.push(("annotated MCAP (Foxglove, kubm view)", mcap));
     let rrd = out.join("rollout.rrd");
-    super::rerun_log::write(
-        &super::rerun_log::Sink::File(&rrd),
-        planner,
-        ep,
-        &pred.monitor,
-    )?;
+    rerun_log::write(&Sink::File(&rrd), planner, ep, &pred.monitor)?;
     written.push(("Rerun recording (rerun FILE)", rrd));
     let mp4 = out.join("rollout.mp4");
-    match super::export::write_frames(
-        &mp4,
-        super::export::FrameFormat::Mp4,
-        ep,
-        pred,
-        &monitor.rule,
-    ) {
+    match write_frames(&mp4, FrameFormat::Mp4, ep, pred, &monitor.rule) {
         Ok(_) => written.push(("video with overlays (H.264)", mp4)),
         Err(e) => eprintln!("no video: {e:#}"),
     }

@@ -1,19 +1,22 @@
 //! `kubm rollout`: one closed-loop episode of K-UBM with the monitor and
 //! replanning in the simulator, or the monitor replayed over a recorded
-//! episode, sent to Rerun (a viewer, or an `.rrd` file); see [`super::rerun_log`].
+//! episode, sent to Rerun (a viewer, or an `.rrd` file); see [`kubm::viz::rerun_log`].
 
 use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
 
-use kubm::eval::closed_loop::{MonitoredRunner, RecordedRun, Scenario, record_run};
+use kubm::eval::closed_loop::{MonitoredRunner, RecordedRun, record_run};
 use kubm::eval::tune::replay_monitor;
 use kubm::monitor::MonitorConfig;
 use kubm::plan::Planner;
+use kubm::recording::ReadConfig;
+use kubm::sim::Scenario;
 use kubm::sim::tasks::TaskKind;
+use kubm::viz::rerun_log::{self, Sink};
 
-use super::rerun_log::{self, Sink};
+use super::common::{ScenarioArg, TaskArg, read_episode};
 
 /// The scene of a closed-loop run in the simulator.
 #[derive(Args)]
@@ -21,17 +24,16 @@ pub struct RunArgs {
     /// Scene seed (episode 0 of this seed; the demonstrations use seed 0).
     #[arg(long, default_value_t = 1000)]
     pub seed: u64,
-    /// nominal, perturb, perturb-goal or blackout.
-    #[arg(long, default_value = "perturb")]
-    pub scenario: String,
+    #[arg(long, value_enum, default_value = "perturb")]
+    pub scenario: ScenarioArg,
     /// Step of the perturbation or blackout.
     #[arg(long, default_value_t = 15)]
     pub at: usize,
 }
 
 impl RunArgs {
-    pub fn scenario(&self) -> Result<Scenario> {
-        super::parse_scenario(&self.scenario, self.at)
+    pub fn scenario(&self) -> Scenario {
+        self.scenario.at(self.at)
     }
 }
 
@@ -41,8 +43,8 @@ pub struct RolloutArgs {
     #[arg(long)]
     model: PathBuf,
     /// Built-in task (default: the model's task).
-    #[arg(long)]
-    task: Option<String>,
+    #[arg(long, value_enum)]
+    task: Option<TaskArg>,
     #[command(flatten)]
     run: RunArgs,
     #[arg(long, default_value_t = 100)]
@@ -83,7 +85,7 @@ pub fn rollout(a: RolloutArgs, quiet: bool) -> Result<()> {
     };
     let (run, what) = match &a.data {
         Some(data) => {
-            let ep = super::read_episode(data, a.episode)?;
+            let ep = read_episode(data, a.episode, &ReadConfig::default())?;
             let trace = replay_monitor(&planner, &monitor, &ep)
                 .with_context(|| format!("{} episode {}", data.display(), a.episode))?;
             let what = format!("{} episode {} (replayed)", data.display(), a.episode);
@@ -96,9 +98,17 @@ pub fn rollout(a: RolloutArgs, quiet: bool) -> Result<()> {
             )
         }
         None => {
-            let task_name = a.task.clone().unwrap_or_else(|| loaded.meta.task.clone());
-            let task = super::parse_task("--task", &task_name)?;
-            let scenario = a.run.scenario()?;
+            let task = match a.task {
+                Some(t) => TaskKind::from(t),
+                None => TaskKind::from_name(&loaded.meta.task).with_context(|| {
+                    format!(
+                        "{}: the model's task `{}` is not a built-in task; name one with --task",
+                        a.model.display(),
+                        loaded.meta.task
+                    )
+                })?,
+            };
+            let scenario = a.run.scenario();
             let run = simulate(&planner, monitor, task, scenario, a.run.seed, a.steps)?;
             (
                 run,

@@ -3,5 +3,6 @@
 pub mod closed_loop;
 pub mod open_loop;
 pub mod plot;
+pub mod prediction;
 pub mod report;
 pub mod tune;

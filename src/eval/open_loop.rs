@@ -235,7 +235,11 @@ impl OpenLoopModel for KodexModel {
         self.meta.dt_secs
     }
     fn plan_episode(&self, ep: &Episode) -> Result<Plan, ModelError> {
-        Ok(self.kodex.plan(&self.initial_state(ep)?, ep.len()))
+        Ok(crate::plan::kodex::plan(
+            &self.kodex,
+            &self.initial_state(ep)?,
+            ep.len(),
+        ))
     }
     fn observed_feature(&self, ep: &Episode, t: usize) -> Option<Vec<f32>> {
         let mut f = kodex_feature(self.flow.as_ref(), ep, t).ok()?;
@@ -351,7 +355,7 @@ impl crate::monitor::PlanSource for KodexModel {
                 .chain(goal.iter().copied())
                 .map(|v| v * self.meta.scale),
         );
-        self.kodex.plan(&x, horizon)
+        crate::plan::kodex::plan(&self.kodex, &x, horizon)
     }
     fn predicted_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>> {
         self.flow

@@ -101,9 +101,7 @@ fn render_png(
             .write_image(&rgb, w, h, image::ExtendedColorType::Rgb8)
             .map_err(|e| err(e.to_string()))?;
     }
-    let tmp = path.with_extension("png.tmp");
-    std::fs::write(&tmp, &png).map_err(|e| err(e.to_string()))?;
-    std::fs::rename(&tmp, path).map_err(|e| err(e.to_string()))
+    crate::files::write_atomic(path, &png).map_err(|e| err(e.to_string()))
 }
 
 /// Draws flow-point RMSE and feature cosine similarity against the trajectory

@@ -114,3 +114,169 @@ pub fn scores_markdown(scores: &[PolicyScore]) -> String {
     }
     md
 }
+
+/// The open-loop report (`kubm eval-open-loop`) as text: the table printed
+/// to the terminal and the files written beside it.
+pub struct OpenLoopText {
+    /// The terminal table: per episode, then the curves, spectrum and jerk split.
+    pub table: String,
+    pub episodes_csv: String,
+    pub curves_csv: String,
+    pub eigenvalues_csv: String,
+}
+
+/// Formats an open-loop report.
+pub fn open_loop_text(report: &super::open_loop::OpenLoopReport) -> OpenLoopText {
+    use super::open_loop::PERCENTILES;
+    use std::fmt::Write;
+    let mut table = String::new();
+    let _ = writeln!(
+        table,
+        "{:>4} {:>5} {:>11} {:>13} {:>13} {:>13} {:>13} {:>10} {:>10}",
+        "ep",
+        "steps",
+        "action_rmse",
+        "jerk_arm_plan",
+        "jerk_arm_demo",
+        "jerk_hand_plan",
+        "jerk_hand_demo",
+        "pts_px@50",
+        "pts_px@100"
+    );
+    let mut episodes_csv = String::from(
+        "episode,steps,action_rmse,plan_jerk_arm,demo_jerk_arm,plan_jerk_hand,demo_jerk_hand\n",
+    );
+    for e in &report.episodes {
+        let pt = |i: usize| {
+            e.point_rmse_px
+                .get(i)
+                .map_or("-".to_string(), |v| format!("{v:.2}"))
+        };
+        let _ = writeln!(
+            table,
+            "{:>4} {:>5} {:>11.4} {:>13.1} {:>13.1} {:>13.1} {:>13.1} {:>10} {:>10}",
+            e.index,
+            e.steps,
+            e.action_rmse,
+            e.plan_jerk_arm,
+            e.demo_jerk_arm,
+            e.plan_jerk_hand,
+            e.demo_jerk_hand,
+            pt(5),
+            pt(10)
+        );
+        let _ = writeln!(
+            episodes_csv,
+            "{},{},{},{},{},{},{}",
+            e.index,
+            e.steps,
+            e.action_rmse,
+            e.plan_jerk_arm,
+            e.demo_jerk_arm,
+            e.plan_jerk_hand,
+            e.demo_jerk_hand
+        );
+    }
+    let _ = writeln!(
+        table,
+        "mean action RMSE: {:.4} over {} episodes",
+        report.mean_action_rmse,
+        report.episodes.len()
+    );
+    let mut curves_csv = String::from("percentile,point_rmse_px,feature_cosine\n");
+    let _ = writeln!(
+        table,
+        "{:>10} {:>14} {:>14}",
+        "percentile", "point_rmse_px", "feature_cos"
+    );
+    for (i, p) in PERCENTILES.iter().enumerate() {
+        let r = report.mean_point_rmse_px.get(i).copied();
+        let c = report.mean_feature_cosine.get(i).copied();
+        let f = |v: Option<f64>, d: usize| v.map_or("-".to_string(), |v| format!("{v:.d$}"));
+        let _ = writeln!(table, "{:>9}% {:>14} {:>14}", p, f(r, 2), f(c, 4));
+        let _ = writeln!(
+            curves_csv,
+            "{p},{},{}",
+            r.map(|v| v.to_string()).unwrap_or_default(),
+            c.map(|v| v.to_string()).unwrap_or_default()
+        );
+    }
+    let top: Vec<String> = report
+        .eigenvalues
+        .iter()
+        .take(6)
+        .map(|(re, im)| format!("{re:.4}{im:+.4}i"))
+        .collect();
+    let _ = writeln!(
+        table,
+        "spectral radius {:.5}; largest eigenvalues {}",
+        report.spectral_radius,
+        top.join(", ")
+    );
+    let _ = writeln!(
+        table,
+        "jerk split: arm/base joints {:?}, the rest hand",
+        report.arm_joints
+    );
+    let mut eigenvalues_csv = String::from("re,im,modulus\n");
+    for (re, im) in &report.eigenvalues {
+        let _ = writeln!(eigenvalues_csv, "{re},{im},{}", re.hypot(*im));
+    }
+    OpenLoopText {
+        table,
+        episodes_csv,
+        curves_csv,
+        eigenvalues_csv,
+    }
+}
+
+/// A plan as CSV: per step the planned commands and, where the episode has
+/// them, the demonstrated ones; with the RMSE of plan vs demonstration and
+/// the number of steps compared.
+pub fn plan_csv(
+    plan: &crate::plan::Plan,
+    joint_names: &[String],
+    episode: &crate::recording::Episode,
+    horizon: usize,
+) -> (String, Option<(f64, usize)>) {
+    use std::fmt::Write;
+    let mut csv = String::from("step");
+    for j in joint_names {
+        let _ = write!(csv, ",plan_{j}");
+    }
+    for j in joint_names {
+        let _ = write!(csv, ",demo_{j}");
+    }
+    csv.push('\n');
+    let mut sq = 0.0;
+    let mut count = 0usize;
+    for t in 0..horizon {
+        let _ = write!(csv, "{}", t + 1);
+        for v in plan.action(t) {
+            let _ = write!(csv, ",{v}");
+        }
+        // Plan step t + 1 is the demo's command a_t (the model starts from a_{-1} = q_0).
+        if t < episode.len() {
+            for (p, d) in plan.action(t).iter().zip(episode.a.row(t)) {
+                let _ = write!(csv, ",{d}");
+                sq += (f64::from(*p) - d).powi(2);
+                count += 1;
+            }
+        }
+        csv.push('\n');
+    }
+    let rmse = (count > 0).then(|| ((sq / count as f64).sqrt(), count / joint_names.len().max(1)));
+    (csv, rmse)
+}
+
+/// Predicted object points as CSV: step, point, x_px, y_px.
+pub fn points_csv(points: &[Vec<[f32; 2]>]) -> String {
+    use std::fmt::Write;
+    let mut csv = String::from("step,point,x_px,y_px\n");
+    for (t, pts) in points.iter().enumerate() {
+        for (k, p) in pts.iter().enumerate() {
+            let _ = writeln!(csv, "{},{k},{},{}", t + 1, p[0], p[1]);
+        }
+    }
+    csv
+}

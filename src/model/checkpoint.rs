@@ -4,7 +4,6 @@
 //! temporary file and renamed into place.
 
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
@@ -54,31 +53,89 @@ pub struct ModelMeta {
     pub final_val_loss: Option<f64>,
 }
 
-pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ModelError + '_ {
+/// What kind of model a folder holds, told by the file that describes it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ModelKind {
+    /// `model.json`: a K-UBM (with its flow autoencoder).
+    Kubm,
+    /// `kodex.json`: the KODex baseline.
+    Kodex,
+    /// `reactive.json`: the reactive baseline.
+    Reactive,
+}
+
+impl ModelKind {
+    /// The kind of model in `dir`, or `None` when it holds none.
+    pub fn detect(dir: &Path) -> Option<Self> {
+        [
+            (Self::Kubm, MODEL_JSON),
+            (Self::Kodex, super::kodex::KODEX_JSON),
+            (Self::Reactive, super::reactive::REACTIVE_JSON),
+        ]
+        .into_iter()
+        .find(|(_, file)| dir.join(file).is_file())
+        .map(|(kind, _)| kind)
+    }
+}
+
+/// Where a model came from, for its `model.json`: the recordings it was
+/// trained on and the command that trained it.
+#[derive(Debug, Clone, Default)]
+pub struct Provenance {
+    pub trained_on: Vec<String>,
+    pub command: String,
+}
+
+impl ModelMeta {
+    /// The metadata of a freshly trained model: dimensions and scale from
+    /// the outcome, joints, camera, task and rate from the first training
+    /// episode, the config and where it came from.
+    pub fn new(
+        outcome: &TrainOutcome,
+        cfg: &TrainConfig,
+        first: &crate::recording::EpisodeMeta,
+        provenance: Provenance,
+    ) -> Self {
+        let d_xi = outcome.d_q + outcome.d_feat + outcome.d_goal;
+        let last = outcome.log.last();
+        Self {
+            format: MODEL_FORMAT,
+            kubm_version: env!("CARGO_PKG_VERSION").into(),
+            seed: cfg.seed,
+            features: cfg.features,
+            kubm: cfg.kubm.clone(),
+            flow_ae: (cfg.features == FeatureSource::Flow).then(|| cfg.flow_ae.clone()),
+            d_q: outcome.d_q,
+            d_feat: outcome.d_feat,
+            d_goal: outcome.d_goal,
+            d_xi,
+            d_z: cfg.kubm.d_z(d_xi),
+            scale: outcome.scale,
+            image_width_px: first.camera.as_ref().map(|c| c.width_px),
+            image_height_px: first.camera.as_ref().map(|c| c.height_px),
+            joint_names: first.joints.iter().map(|j| j.name.clone()).collect(),
+            task: first.task.clone(),
+            dt_secs: first.dt_secs,
+            trained_on: provenance.trained_on,
+            command: provenance.command,
+            epochs_done: outcome.log.len(),
+            final_train_loss: last.map(|e| e.train_loss),
+            final_val_loss: last.and_then(|e| e.val_loss),
+        }
+    }
+}
+
+pub(crate) fn io_err(path: &Path) -> impl Fn(std::io::Error) -> ModelError + '_ {
     move |source| ModelError::Io {
         path: path.to_path_buf(),
         cause: source,
     }
 }
 
-/// Writes `bytes` to `dir/name` through a temporary file.
-fn write_atomic(
-    dir: &Path,
-    name: &str,
-    write: impl FnOnce(&Path) -> Result<(), ModelError>,
-) -> Result<(), ModelError> {
-    let path = dir.join(name);
-    let tmp = dir.join(format!(".{name}.tmp"));
-    write(&tmp)?;
-    std::fs::rename(&tmp, &path).map_err(io_err(&path))
-}
-
+/// Writes `dir/name` whole or not at all (see [`crate::files`]).
 pub(crate) fn write_text(dir: &Path, name: &str, text: &str) -> Result<(), ModelError> {
-    write_atomic(dir, name, |tmp| {
-        let mut f = std::fs::File::create(tmp).map_err(io_err(tmp))?;
-        f.write_all(text.as_bytes()).map_err(io_err(tmp))?;
-        f.sync_all().map_err(io_err(tmp))
-    })
+    let path = dir.join(name);
+    crate::files::write_atomic(&path, text.as_bytes()).map_err(io_err(&path))
 }
 
 pub(crate) fn write_tensors(
@@ -95,12 +152,24 @@ pub(crate) fn write_tensors(
         .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
         .collect();
     drop(data);
-    write_atomic(dir, name, |tmp| {
-        candle_core::safetensors::save(&tensors, tmp).map_err(|e| ModelError::Checkpoint {
-            path: tmp.to_path_buf(),
-            reason: e.to_string(),
-        })
-    })
+    write_safetensors(&dir.join(name), &tensors)
+}
+
+/// Writes named tensors as safetensors, whole or not at all.
+pub(crate) fn write_safetensors(
+    path: &Path,
+    tensors: &HashMap<String, Tensor>,
+) -> Result<(), ModelError> {
+    crate::files::write_atomic_path(
+        path,
+        |tmp| {
+            candle_core::safetensors::save(tensors, tmp).map_err(|e| ModelError::Checkpoint {
+                path: path.to_path_buf(),
+                reason: e.to_string(),
+            })
+        },
+        io_err(path),
+    )
 }
 
 /// Saves a trained model into `dir` (created if needed).

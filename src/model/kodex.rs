@@ -14,7 +14,6 @@ use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 
 use super::ModelError;
-use crate::plan::Plan;
 
 /// Which polynomial basis to lift with.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -152,39 +151,6 @@ impl Kodex {
     pub fn dim(&self) -> usize {
         self.variant.dim(self.n_h, self.n_o)
     }
-
-    /// Plans `horizon` steps from `[x_h, x_o]` (x_o already scaled); actions are
-    /// `x_h`, features `x_o / scale`.
-    pub fn plan(&self, x0: &[f64], horizon: usize) -> Plan {
-        let mut psi = Vec::new();
-        self.variant.lift(
-            &x0[..self.n_h],
-            &x0[self.n_h..self.n_h + self.n_o],
-            &mut psi,
-        );
-        let mut z = DVector::from_vec(psi);
-        let mut nz = DVector::zeros(z.len());
-        let mut plan = Plan {
-            horizon,
-            d_q: self.n_h,
-            d_feat: self.n_o,
-            ..Plan::default()
-        };
-        let o = 2 * self.n_h;
-        for _ in 0..horizon {
-            nz.gemv(1.0, &self.k, &z, 0.0);
-            std::mem::swap(&mut z, &mut nz);
-            plan.actions
-                .extend(z.iter().take(self.n_h).map(|&v| v as f32));
-            plan.features.extend(
-                z.iter()
-                    .skip(o)
-                    .take(self.n_o)
-                    .map(|&v| (v / self.scale) as f32),
-            );
-        }
-        plan
-    }
 }
 
 /// What a KODex model folder's `kodex.json` holds.
@@ -232,20 +198,13 @@ pub fn save_kodex(
         (d, d),
         &candle_core::Device::Cpu,
     )?;
-    let tmp = dir.join(format!(".{KODEX_WEIGHTS}.tmp"));
     let map = std::collections::HashMap::from([("koopman.weight".to_string(), k)]);
-    candle_core::safetensors::save(&map, &tmp).map_err(|e| ModelError::Checkpoint {
-        path: tmp.clone(),
-        reason: e.to_string(),
-    })?;
-    std::fs::rename(&tmp, dir.join(KODEX_WEIGHTS)).map_err(io(&tmp))?;
+    super::checkpoint::write_safetensors(&dir.join(KODEX_WEIGHTS), &map)?;
     let json = serde_json::to_string_pretty(meta).map_err(|e| ModelError::Checkpoint {
         path: dir.join(KODEX_JSON),
         reason: e.to_string(),
     })?;
-    let tmp = dir.join(format!(".{KODEX_JSON}.tmp"));
-    std::fs::write(&tmp, json).map_err(io(&tmp))?;
-    std::fs::rename(&tmp, dir.join(KODEX_JSON)).map_err(io(&tmp))
+    super::checkpoint::write_text(dir, KODEX_JSON, &json)
 }
 
 /// Loads a KODex model folder, checking K's shape against the lift.

@@ -9,7 +9,7 @@ pub mod kubm;
 pub mod reactive;
 pub mod train;
 
-pub use checkpoint::{LoadedModel, ModelMeta, load_model, save_model};
+pub use checkpoint::{LoadedModel, ModelKind, ModelMeta, Provenance, load_model, save_model};
 pub use dataset::{DemoSet, FeatureSource};
 pub use kubm::{Kubm, KubmConfig};
 pub use train::{KubmEpoch, TrainConfig, TrainEvent, TrainOutcome, train};

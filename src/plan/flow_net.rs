@@ -4,10 +4,6 @@
 //! stride 2, pad 1), ReLU. Weight layouts are PyTorch's (Conv `[out, in, kh, kw]`,
 //! ConvTranspose `[in, out, kh, kw]`).
 
-use std::collections::HashMap;
-
-use candle_core::Tensor;
-
 use crate::features::flow::{
     FLOW_FEATURE_DIM, GRID_LEN, GRID_SIDE, grid_from_points, points_from_grid,
 };
@@ -29,25 +25,23 @@ pub struct FlowNet {
     d2_b: Vec<f32>,
 }
 
-fn values(t: &HashMap<String, Tensor>, name: &str) -> Result<Vec<f32>, ModelError> {
-    let v = t
-        .get(name)
-        .ok_or_else(|| ModelError::Data(format!("flow autoencoder: missing tensor `{name}`")))?;
-    Ok(v.flatten_all()?.to_vec1::<f32>()?)
-}
-
 impl FlowNet {
-    pub fn from_tensors(t: &HashMap<String, Tensor>, hidden: usize) -> Result<Self, ModelError> {
+    /// The network from its weights, row-major f32 in PyTorch's layouts,
+    /// read by name (`encoder.0.weight`, ...) through `values`.
+    pub fn from_values(
+        mut values: impl FnMut(&str) -> Result<Vec<f32>, ModelError>,
+        hidden: usize,
+    ) -> Result<Self, ModelError> {
         Ok(Self {
             h: hidden,
-            e0_w: values(t, "encoder.0.weight")?,
-            e0_b: values(t, "encoder.0.bias")?,
-            e2_w: values(t, "encoder.2.weight")?,
-            e2_b: values(t, "encoder.2.bias")?,
-            d0_w: values(t, "decoder.0.weight")?,
-            d0_b: values(t, "decoder.0.bias")?,
-            d2_w: values(t, "decoder.2.weight")?,
-            d2_b: values(t, "decoder.2.bias")?,
+            e0_w: values("encoder.0.weight")?,
+            e0_b: values("encoder.0.bias")?,
+            e2_w: values("encoder.2.weight")?,
+            e2_b: values("encoder.2.bias")?,
+            d0_w: values("decoder.0.weight")?,
+            d0_b: values("decoder.0.bias")?,
+            d2_w: values("decoder.2.weight")?,
+            d2_b: values("decoder.2.bias")?,
         })
     }
 

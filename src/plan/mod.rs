@@ -5,7 +5,9 @@
 //! training framework; the rollout allocates nothing per step.
 
 pub mod flow_net;
+pub mod kodex;
 pub mod mlp;
+pub mod reactive;
 pub mod spectral;
 
 use nalgebra::{DMatrix, DVector};
@@ -70,7 +72,9 @@ impl Planner {
         )?;
         let k = DMatrix::from_row_slice(meta.d_z, meta.d_z, &m.values(KOOPMAN_NAME)?);
         let flow = match (&m.flow_ae, &meta.flow_ae) {
-            (Some(t), Some(cfg)) => Some(FlowNet::from_tensors(t, cfg.hidden_channels)?),
+            (Some(_), Some(cfg)) => {
+                Some(FlowNet::from_values(|n| m.values(n), cfg.hidden_channels)?)
+            }
             _ => None,
         };
         let image_px = match (meta.image_width_px, meta.image_height_px) {

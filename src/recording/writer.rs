@@ -18,7 +18,10 @@ pub const CAMERA_FRAME: &str = "camera";
 /// Frame id of the robot base in joint messages.
 pub const BASE_FRAME: &str = "base";
 
-/// Colour of visible tracked points in the annotation overlay (green).
+/// Colour of visible tracked points in the annotation overlay (green). The
+/// tracks' colours are part of every recording's bytes, so they keep their
+/// encoded values (close to [`crate::palette::TRACKED`] and `HIDDEN`) and
+/// recordings stay reproducible byte for byte.
 pub const TRACK_VISIBLE_COLOR: Color = Color {
     r: 0.1,
     g: 0.9,
@@ -73,24 +76,11 @@ pub struct Overlay {
 /// Topic of the monitor's state in annotated recordings.
 pub const MONITOR_TOPIC: &str = "/kubm/monitor";
 
-const PREDICTED_COLOR: Color = Color {
-    r: 1.0,
-    g: 0.59,
-    b: 0.12,
-    a: 1.0,
-};
-const REPLANNED_COLOR: Color = Color {
-    r: 0.86,
-    g: 0.27,
-    b: 0.86,
-    a: 1.0,
-};
-const RESIDUAL_COLOR: Color = Color {
-    r: 0.9,
-    g: 0.24,
-    b: 0.24,
-    a: 0.8,
-};
+/// An overlay colour of the palette as Foxglove's `Color`.
+fn palette_color(c: crate::palette::Rgb, alpha: f64) -> Color {
+    let [r, g, b, a] = crate::palette::unit(c, alpha);
+    Color { r, g, b, a }
+}
 
 /// Encodes episodes as an MCAP file in memory.
 pub fn encode_recording(
@@ -134,35 +124,19 @@ pub fn write_recording_annotated(
         path: path.to_path_buf(),
         cause: source,
     };
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p,
-        _ => Path::new("."),
-    };
-    let mut tmp = tempfile::Builder::new()
-        .prefix(".kubm-")
-        .suffix(".mcap.tmp")
-        .tempfile_in(dir)
-        .map_err(io_err)?;
-    {
-        let mut buffered = std::io::BufWriter::with_capacity(1 << 20, tmp.as_file_mut());
-        write_to(&mut buffered, episodes, overlays, topics, info, path)?;
-        buffered.flush().map_err(io_err)?;
+    // The encoder's own errors travel out through the I/O error's payload.
+    let mut failed: Option<RecordingError> = None;
+    let written = crate::files::write_atomic_with(path, |w| {
+        write_to(w, episodes, overlays, topics, info, path).map_err(|e| {
+            failed = Some(e);
+            std::io::Error::other("encoding failed")
+        })
+    });
+    match (written, failed) {
+        (_, Some(e)) => Err(e),
+        (Err(e), None) => Err(io_err(e)),
+        (Ok(()), None) => Ok(()),
     }
-    // Temporary files are private (0600); give the recording ordinary permissions,
-    // or those of the file it replaces.
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        let mode = std::fs::metadata(path)
-            .map(|m| m.permissions().mode())
-            .unwrap_or(0o644);
-        tmp.as_file()
-            .set_permissions(std::fs::Permissions::from_mode(mode))
-            .map_err(io_err)?;
-    }
-    tmp.as_file().sync_all().map_err(io_err)?;
-    tmp.persist(path).map_err(|e| io_err(e.error))?;
-    Ok(())
 }
 
 fn write_to<W: Write + Seek>(
@@ -173,32 +147,7 @@ fn write_to<W: Write + Seek>(
     info: &BTreeMap<String, String>,
     path: &Path,
 ) -> Result<(), RecordingError> {
-    if episodes.is_empty() {
-        return Err(RecordingError::Encode {
-            path: path.to_path_buf(),
-            what: "the recording".into(),
-            reason: "no episodes to write".into(),
-        });
-    }
-    for (i, ep) in episodes.iter().enumerate() {
-        ep.validate().map_err(|e| RecordingError::Invalid {
-            path: path.to_path_buf(),
-            episode: i,
-            cause: e,
-        })?;
-        if i > 0 && episodes[i - 1].stamps_ns.last() >= ep.stamps_ns.first() {
-            return Err(RecordingError::Invalid {
-                path: path.to_path_buf(),
-                episode: i,
-                cause: super::episode::InvalidEpisode {
-                    field: "stamps[0]".into(),
-                    expected:
-                        "a time after the previous episode's last step (episodes must not overlap)"
-                            .into(),
-                },
-            });
-        }
-    }
+    check_episodes(episodes, path)?;
     let mcap_err = |source| RecordingError::Mcap {
         path: path.to_path_buf(),
         cause: source,
@@ -210,64 +159,7 @@ fn write_to<W: Write + Seek>(
         .compression_level(3)
         .chunk_size(Some(4 << 20));
     let mut w = opts.create(out).map_err(mcap_err)?;
-    let ch = Channels {
-        joint_states: add(
-            &mut w,
-            &topics.joint_states,
-            JointState::NAME,
-            JointState::schema_text(),
-        )
-        .map_err(mcap_err)?,
-        joint_commands: add(
-            &mut w,
-            &topics.joint_commands,
-            JointState::NAME,
-            JointState::schema_text(),
-        )
-        .map_err(mcap_err)?,
-        image: add(
-            &mut w,
-            &topics.image,
-            CompressedImage::NAME,
-            CompressedImage::schema_text(),
-        )
-        .map_err(mcap_err)?,
-        camera_info: add(
-            &mut w,
-            &topics.camera_info,
-            CameraInfo::NAME,
-            CameraInfo::schema_text(),
-        )
-        .map_err(mcap_err)?,
-        tracks: add(
-            &mut w,
-            &topics.tracks,
-            TrackedPoints::NAME,
-            TrackedPoints::schema_text(),
-        )
-        .map_err(mcap_err)?,
-        annotations: add(
-            &mut w,
-            &topics.annotations,
-            ImageAnnotations::NAME,
-            ImageAnnotations::schema_text(),
-        )
-        .map_err(mcap_err)?,
-        features: add(
-            &mut w,
-            &topics.features,
-            FeatureVector::NAME,
-            FeatureVector::schema_text(),
-        )
-        .map_err(mcap_err)?,
-        events: add(
-            &mut w,
-            &topics.events,
-            EpisodeEventMsg::NAME,
-            EpisodeEventMsg::schema_text(),
-        )
-        .map_err(mcap_err)?,
-    };
+    let ch = add_channels(&mut w, topics).map_err(mcap_err)?;
 
     // The monitor channel exists only in annotated recordings.
     let monitor_channel = if overlays.iter().any(Option::is_some) {
@@ -312,25 +204,8 @@ fn write_to<W: Write + Seek>(
 
     for (index, ep) in episodes.iter().enumerate() {
         let overlay = overlays.get(index).and_then(Option::as_ref);
-        let meta_json = serde_json::to_string(&ep.meta).map_err(|e| RecordingError::Encode {
-            path: path.to_path_buf(),
-            what: "episode metadata".into(),
-            reason: e.to_string(),
-        })?;
-        let mut m = BTreeMap::new();
-        m.insert("index".to_string(), index.to_string());
-        m.insert("start_ns".to_string(), ep.stamps_ns[0].to_string());
-        m.insert("end_ns".to_string(), ep.stamps_ns[ep.len() - 1].to_string());
-        m.insert("steps".to_string(), ep.len().to_string());
-        m.insert("task".to_string(), ep.meta.task.clone());
-        m.insert("split".to_string(), ep.meta.split.to_string());
-        m.insert("success".to_string(), ep.meta.success.to_string());
-        m.insert("meta_json".to_string(), meta_json);
-        w.write_metadata(&Metadata {
-            name: META_EPISODE.into(),
-            metadata: m,
-        })
-        .map_err(mcap_err)?;
+        w.write_metadata(&episode_metadata(ep, index, path)?)
+            .map_err(mcap_err)?;
 
         let names: Vec<String> = ep.meta.joints.iter().map(|j| j.name.clone()).collect();
         let camera_info = ep.meta.camera.as_ref().map(|c| CameraInfo {
@@ -382,78 +257,7 @@ fn write_to<W: Write + Seek>(
                     visible: vis.to_vec(),
                 };
                 put(&mut w, ch.tracks, stamp, &msg.encode()).map_err(mcap_err)?;
-                let mut ann = ImageAnnotations {
-                    points: vec![PointsAnnotation {
-                        stamp_ns: stamp,
-                        kind: PointsAnnotation::POINTS,
-                        points_px: pts
-                            .iter()
-                            .map(|p| [f64::from(p[0]), f64::from(p[1])])
-                            .collect(),
-                        outline_color: TRACK_VISIBLE_COLOR,
-                        outline_colors: vis
-                            .iter()
-                            .map(|&v| {
-                                if v {
-                                    TRACK_VISIBLE_COLOR
-                                } else {
-                                    TRACK_HIDDEN_COLOR
-                                }
-                            })
-                            .collect(),
-                        fill_color: TRACK_VISIBLE_COLOR,
-                        thickness: 2.0,
-                    }],
-                };
-                if let Some(pred) = overlay.and_then(|o| o.predicted_px.get(t)) {
-                    ann.points.push(PointsAnnotation {
-                        stamp_ns: stamp,
-                        kind: PointsAnnotation::POINTS,
-                        points_px: pred
-                            .iter()
-                            .map(|p| [f64::from(p[0]), f64::from(p[1])])
-                            .collect(),
-                        outline_color: PREDICTED_COLOR,
-                        outline_colors: Vec::new(),
-                        fill_color: PREDICTED_COLOR,
-                        thickness: 2.0,
-                    });
-                    let replanned = overlay
-                        .and_then(|o| o.replanned_px.get(t))
-                        .and_then(Option::as_ref);
-                    if let Some(re) = replanned {
-                        ann.points.push(PointsAnnotation {
-                            stamp_ns: stamp,
-                            kind: PointsAnnotation::POINTS,
-                            points_px: re
-                                .iter()
-                                .map(|p| [f64::from(p[0]), f64::from(p[1])])
-                                .collect(),
-                            outline_color: REPLANNED_COLOR,
-                            outline_colors: Vec::new(),
-                            fill_color: REPLANNED_COLOR,
-                            thickness: 2.0,
-                        });
-                    }
-                    // Residuals from the plan the monitor compares with.
-                    let monitored = replanned.unwrap_or(pred);
-                    let mut lines = Vec::new();
-                    for ((p, o), &v) in monitored.iter().zip(pts).zip(vis) {
-                        if v {
-                            lines.push([f64::from(p[0]), f64::from(p[1])]);
-                            lines.push([f64::from(o[0]), f64::from(o[1])]);
-                        }
-                    }
-                    ann.points.push(PointsAnnotation {
-                        stamp_ns: stamp,
-                        kind: PointsAnnotation::LINE_LIST,
-                        points_px: lines,
-                        outline_color: RESIDUAL_COLOR,
-                        outline_colors: Vec::new(),
-                        fill_color: RESIDUAL_COLOR,
-                        thickness: 1.0,
-                    });
-                }
+                let ann = annotations(stamp, pts, vis, overlay, t);
                 put(&mut w, ch.annotations, stamp, &ann.encode()).map_err(mcap_err)?;
             }
             if let (Some(o), Some(id)) = (overlay, monitor_channel)
@@ -489,6 +293,200 @@ fn write_to<W: Write + Seek>(
     }
     w.finish().map_err(mcap_err)?;
     Ok(())
+}
+
+/// Every episode valid, and no two overlapping in time.
+fn check_episodes(episodes: &[Episode], path: &Path) -> Result<(), RecordingError> {
+    if episodes.is_empty() {
+        return Err(RecordingError::Encode {
+            path: path.to_path_buf(),
+            what: "the recording".into(),
+            reason: "no episodes to write".into(),
+        });
+    }
+    for (i, ep) in episodes.iter().enumerate() {
+        ep.validate().map_err(|e| RecordingError::Invalid {
+            path: path.to_path_buf(),
+            episode: i,
+            cause: e,
+        })?;
+        if i > 0 && episodes[i - 1].stamps_ns.last() >= ep.stamps_ns.first() {
+            return Err(RecordingError::Invalid {
+                path: path.to_path_buf(),
+                episode: i,
+                cause: super::episode::InvalidEpisode {
+                    field: "stamps[0]".into(),
+                    expected:
+                        "a time after the previous episode's last step (episodes must not overlap)"
+                            .into(),
+                },
+            });
+        }
+    }
+    Ok(())
+}
+
+/// The channels of a recording, in the order they are written.
+fn add_channels<W: Write + Seek>(
+    w: &mut mcap::Writer<W>,
+    topics: &TopicMap,
+) -> Result<Channels, mcap::McapError> {
+    Ok(Channels {
+        joint_states: add(
+            w,
+            &topics.joint_states,
+            JointState::NAME,
+            JointState::schema_text(),
+        )?,
+        joint_commands: add(
+            w,
+            &topics.joint_commands,
+            JointState::NAME,
+            JointState::schema_text(),
+        )?,
+        image: add(
+            w,
+            &topics.image,
+            CompressedImage::NAME,
+            CompressedImage::schema_text(),
+        )?,
+        camera_info: add(
+            w,
+            &topics.camera_info,
+            CameraInfo::NAME,
+            CameraInfo::schema_text(),
+        )?,
+        tracks: add(
+            w,
+            &topics.tracks,
+            TrackedPoints::NAME,
+            TrackedPoints::schema_text(),
+        )?,
+        annotations: add(
+            w,
+            &topics.annotations,
+            ImageAnnotations::NAME,
+            ImageAnnotations::schema_text(),
+        )?,
+        features: add(
+            w,
+            &topics.features,
+            FeatureVector::NAME,
+            FeatureVector::schema_text(),
+        )?,
+        events: add(
+            w,
+            &topics.events,
+            EpisodeEventMsg::NAME,
+            EpisodeEventMsg::schema_text(),
+        )?,
+    })
+}
+
+/// The image annotations of step `t`: the tracked points, and with an
+/// overlay the predicted and replanned points and the residuals.
+fn annotations(
+    stamp: u64,
+    pts: &[[f32; 2]],
+    vis: &[bool],
+    overlay: Option<&Overlay>,
+    t: usize,
+) -> ImageAnnotations {
+    let mut ann = ImageAnnotations {
+        points: vec![PointsAnnotation {
+            stamp_ns: stamp,
+            kind: PointsAnnotation::POINTS,
+            points_px: pts
+                .iter()
+                .map(|p| [f64::from(p[0]), f64::from(p[1])])
+                .collect(),
+            outline_color: TRACK_VISIBLE_COLOR,
+            outline_colors: vis
+                .iter()
+                .map(|&v| {
+                    if v {
+                        TRACK_VISIBLE_COLOR
+                    } else {
+                        TRACK_HIDDEN_COLOR
+                    }
+                })
+                .collect(),
+            fill_color: TRACK_VISIBLE_COLOR,
+            thickness: 2.0,
+        }],
+    };
+    if let Some(pred) = overlay.and_then(|o| o.predicted_px.get(t)) {
+        ann.points.push(PointsAnnotation {
+            stamp_ns: stamp,
+            kind: PointsAnnotation::POINTS,
+            points_px: pred
+                .iter()
+                .map(|p| [f64::from(p[0]), f64::from(p[1])])
+                .collect(),
+            outline_color: palette_color(crate::palette::PREDICTED, 1.0),
+            outline_colors: Vec::new(),
+            fill_color: palette_color(crate::palette::PREDICTED, 1.0),
+            thickness: 2.0,
+        });
+        let replanned = overlay
+            .and_then(|o| o.replanned_px.get(t))
+            .and_then(Option::as_ref);
+        if let Some(re) = replanned {
+            ann.points.push(PointsAnnotation {
+                stamp_ns: stamp,
+                kind: PointsAnnotation::POINTS,
+                points_px: re
+                    .iter()
+                    .map(|p| [f64::from(p[0]), f64::from(p[1])])
+                    .collect(),
+                outline_color: palette_color(crate::palette::REPLANNED, 1.0),
+                outline_colors: Vec::new(),
+                fill_color: palette_color(crate::palette::REPLANNED, 1.0),
+                thickness: 2.0,
+            });
+        }
+        // Residuals from the plan the monitor compares with.
+        let monitored = replanned.unwrap_or(pred);
+        let mut lines = Vec::new();
+        for ((p, o), &v) in monitored.iter().zip(pts).zip(vis) {
+            if v {
+                lines.push([f64::from(p[0]), f64::from(p[1])]);
+                lines.push([f64::from(o[0]), f64::from(o[1])]);
+            }
+        }
+        ann.points.push(PointsAnnotation {
+            stamp_ns: stamp,
+            kind: PointsAnnotation::LINE_LIST,
+            points_px: lines,
+            outline_color: palette_color(crate::palette::RESIDUAL, 0.8),
+            outline_colors: Vec::new(),
+            fill_color: palette_color(crate::palette::RESIDUAL, 0.8),
+            thickness: 1.0,
+        });
+    }
+    ann
+}
+
+/// The metadata record of episode `index`.
+fn episode_metadata(ep: &Episode, index: usize, path: &Path) -> Result<Metadata, RecordingError> {
+    let meta_json = serde_json::to_string(&ep.meta).map_err(|e| RecordingError::Encode {
+        path: path.to_path_buf(),
+        what: "episode metadata".into(),
+        reason: e.to_string(),
+    })?;
+    let mut m = BTreeMap::new();
+    m.insert("index".to_string(), index.to_string());
+    m.insert("start_ns".to_string(), ep.stamps_ns[0].to_string());
+    m.insert("end_ns".to_string(), ep.stamps_ns[ep.len() - 1].to_string());
+    m.insert("steps".to_string(), ep.len().to_string());
+    m.insert("task".to_string(), ep.meta.task.clone());
+    m.insert("split".to_string(), ep.meta.split.to_string());
+    m.insert("success".to_string(), ep.meta.success.to_string());
+    m.insert("meta_json".to_string(), meta_json);
+    Ok(Metadata {
+        name: META_EPISODE.into(),
+        metadata: m,
+    })
 }
 
 impl ImageFormat {

@@ -5,6 +5,7 @@
 pub mod camera;
 pub mod env;
 pub use crate::rng;
+pub mod scenario;
 pub mod tasks;
 pub mod tracker;
 pub mod world;
@@ -14,6 +15,7 @@ use crate::recording::{
 };
 use crate::rng::Rng;
 pub use env::{Env, ExpertPolicy, Observation};
+pub use scenario::Scenario;
 use tasks::TaskKind;
 use world::{D_Q, JOINT_LIMITS, JOINT_NAMES, World};
 

@@ -1,18 +1,26 @@
-//! Annotated frames for export: the camera image with the tracked points,
-//! the model's predicted points and the residuals between them burned in, and
-//! a strip under it plotting the monitor error against the threshold up to
-//! the current step. Same colours as the viewer.
+//! Showing a run outside the viewer. This module draws annotated frames: the
+//! camera image with the tracked points, the model's predicted points and the
+//! residuals between them burned in, and a strip under it plotting the
+//! monitor error against the threshold up to the current step, in the
+//! viewer's colours ([`crate::palette`]). [`export`] writes annotated MCAP,
+//! PNG folders and MP4; [`rerun_log`] (feature `rerun`) logs to Rerun.
 
 use tiny_skia::{LineCap, Paint, PathBuilder, Pixmap, Stroke, Transform};
 
-/// RGB colours of the overlays.
-pub const TRACKED_RGB: [u8; 3] = [60, 200, 90];
-pub const HIDDEN_RGB: [u8; 3] = [150, 150, 150];
-pub const PREDICTED_RGB: [u8; 3] = [255, 150, 30];
-pub const RESIDUAL_RGB: [u8; 3] = [230, 60, 60];
-pub const REPLANNED_RGB: [u8; 3] = [220, 70, 220];
-const THRESHOLD_RGB: [u8; 3] = [255, 150, 30];
-const ERROR_RGB: [u8; 3] = [90, 140, 255];
+pub mod export;
+#[cfg(feature = "rerun")]
+pub mod rerun_log;
+
+use crate::palette::{
+    ERROR as ERROR_RGB, HIDDEN as HIDDEN_RGB, PREDICTED as PREDICTED_RGB,
+    REPLANNED as REPLANNED_RGB, RESIDUAL as RESIDUAL_RGB, THRESHOLD as THRESHOLD_RGB,
+    TRACKED as TRACKED_RGB,
+};
+
+/// Whether a window can open here: an X11 or Wayland display is set.
+pub fn display_available() -> bool {
+    std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some()
+}
 
 /// Height of the plot strip, pixels.
 pub const STRIP_PX: u32 = 80;

@@ -1,0 +1,282 @@
+//! `kubm eval`: closed-loop runs in the simulator (the expert, K-UBM open
+//! loop and with replanning, KODex, the reactive baselines) over tasks and
+//! scenarios, with a Markdown report, a CSV of scores, the run's settings and
+//! plots.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+
+use kubm::eval::closed_loop::{
+    ExpertRunner, MonitoredRunner, Policy, PolicyScore, ReactiveRunner, run_episodes, score,
+};
+use kubm::eval::open_loop::KodexModel;
+use kubm::eval::{plot, report};
+use kubm::model::{ModelKind, load_model};
+use kubm::monitor::MonitorConfig;
+use kubm::plan::Planner;
+use kubm::plan::reactive::ReactivePolicy;
+use kubm::sim::Scenario;
+use kubm::sim::tasks::TaskKind;
+
+use super::common::{ScenarioArg, TaskArg, command_line, progress, write_text};
+
+/// The model folders of one task under an evaluation root:
+/// `ROOT/<task>/kubm`, `ROOT/<task>/kodex`, `ROOT/<task>/reactive*`, and the
+/// monitor settings `ROOT/<task>/monitor.toml`. A K-UBM folder given directly
+/// serves its own task.
+struct TaskModels {
+    kubm: PathBuf,
+    kodex: Option<PathBuf>,
+    reactive: Vec<PathBuf>,
+    monitor: Option<PathBuf>,
+}
+
+fn task_models(root: &Path, task: TaskKind) -> Result<TaskModels> {
+    let dir = root.join(task.name());
+    if ModelKind::detect(&dir.join("kubm")) == Some(ModelKind::Kubm) {
+        let mut reactive: Vec<PathBuf> = std::fs::read_dir(&dir)
+            .with_context(|| format!("{}: cannot list", dir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.starts_with("reactive"))
+                    && ModelKind::detect(p) == Some(ModelKind::Reactive)
+            })
+            .collect();
+        reactive.sort();
+        let kodex = dir.join("kodex");
+        let monitor = dir.join("monitor.toml");
+        return Ok(TaskModels {
+            kubm: dir.join("kubm"),
+            kodex: (ModelKind::detect(&kodex) == Some(ModelKind::Kodex)).then_some(kodex),
+            reactive,
+            monitor: monitor.is_file().then_some(monitor),
+        });
+    }
+    if ModelKind::detect(root) == Some(ModelKind::Kubm) {
+        let m = load_model(root)?;
+        if m.meta.task == task.name() {
+            return Ok(TaskModels {
+                kubm: root.to_path_buf(),
+                kodex: None,
+                reactive: Vec::new(),
+                monitor: None,
+            });
+        }
+        bail!(
+            "{}: a model of task `{}`, not `{}`",
+            root.display(),
+            m.meta.task,
+            task.name()
+        );
+    }
+    bail!(
+        "{}: no model for task `{}` (expected {}/kubm/model.json)",
+        root.display(),
+        task.name(),
+        dir.display()
+    )
+}
+
+pub fn read_monitor_config(path: &Path) -> Result<MonitorConfig> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
+    toml::from_str(&text).with_context(|| format!("{}: not a monitor config", path.display()))
+}
+
+#[derive(Args)]
+pub struct ClosedLoopArgs {
+    /// Models: ROOT/<task>/{kubm,kodex,reactive*}/ (and optional monitor.toml),
+    /// or one K-UBM folder for its own task.
+    #[arg(long)]
+    model: PathBuf,
+    /// Comma-separated tasks.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "relocate,reorient,open"
+    )]
+    tasks: Vec<TaskArg>,
+    /// Episodes per task, scenario and policy.
+    #[arg(long, default_value_t = 20)]
+    episodes: usize,
+    /// Comma-separated scenarios: nominal, perturb (object moved), perturb-goal, blackout.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "nominal,perturb,blackout"
+    )]
+    scenario: Vec<ScenarioArg>,
+    /// Step at which the perturbation or blackout starts.
+    #[arg(long, default_value_t = 15)]
+    at: usize,
+    /// Steps per episode.
+    #[arg(long, default_value_t = 100)]
+    steps: usize,
+    /// Seed of the evaluation scenes (the demonstrations used 0).
+    #[arg(long, default_value_t = 1000)]
+    seed: u64,
+    /// Replan threshold (overrides monitor.toml).
+    #[arg(long)]
+    threshold: Option<f64>,
+    /// Only K-UBM (and the expert), no baselines.
+    #[arg(long)]
+    no_baselines: bool,
+    /// Folder for report.md, scores.csv, run.json and the plots.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn eval_closed_loop(a: ClosedLoopArgs, quiet: bool) -> Result<()> {
+    let tasks: Vec<TaskKind> = a.tasks.iter().map(|&t| t.into()).collect();
+    let scenarios: Vec<Scenario> = a.scenario.iter().map(|s| s.at(a.at)).collect();
+    std::fs::create_dir_all(&a.out).with_context(|| format!("{}", a.out.display()))?;
+    let started = std::time::Instant::now();
+    let mut scores: Vec<PolicyScore> = Vec::new();
+    let mut configs = serde_json::Map::new();
+    for &task in &tasks {
+        let models = task_models(&a.model, task)?;
+        let kubm_model = load_model(&models.kubm)?;
+        let planner = Planner::from_model(&kubm_model)?;
+        let mut monitor = match &models.monitor {
+            Some(p) => read_monitor_config(p)?,
+            None => MonitorConfig::default(),
+        };
+        monitor.horizon = a.steps;
+        if let Some(t) = a.threshold {
+            monitor.rule.threshold = t;
+        }
+        let open_cfg = MonitorConfig {
+            replan: false,
+            replan_on_goal_change: false,
+            ..monitor.clone()
+        };
+        let kodex = match (&models.kodex, a.no_baselines) {
+            (Some(d), false) => Some(KodexModel::load(d)?),
+            _ => None,
+        };
+        let reactive: Vec<ReactivePolicy> = if a.no_baselines {
+            Vec::new()
+        } else {
+            models
+                .reactive
+                .iter()
+                .map(|d| ReactivePolicy::load(d).map_err(anyhow::Error::from))
+                .collect::<Result<_>>()?
+        };
+        configs.insert(
+            task.name().into(),
+            serde_json::json!({
+                "kubm": models.kubm.display().to_string(),
+                "kodex": models.kodex.as_ref().map(|p| p.display().to_string()),
+                "reactive": models.reactive.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+                "monitor": monitor,
+            }),
+        );
+        let mut policies: Vec<Box<dyn Policy + '_>> = vec![
+            Box::new(ExpertRunner::new(task)),
+            Box::new(MonitoredRunner::new(
+                "kubm open loop",
+                &planner,
+                open_cfg.clone(),
+            )),
+            Box::new(MonitoredRunner::new(
+                "kubm + replan",
+                &planner,
+                monitor.clone(),
+            )),
+        ];
+        if let Some(k) = &kodex {
+            policies.push(Box::new(MonitoredRunner::new(
+                "kodex open loop",
+                k,
+                open_cfg.clone(),
+            )));
+        }
+        for r in &reactive {
+            for ensemble in [false, true] {
+                policies.push(Box::new(ReactiveRunner::new(r, &planner, ensemble)));
+            }
+        }
+        for &sc in &scenarios {
+            for policy in policies.iter_mut() {
+                let label = format!("{} {} {}", task.name(), sc.name(), policy.name());
+                let pb = progress(a.episodes as u64, quiet, &label);
+                let runs = run_episodes(
+                    policy.as_mut(),
+                    task,
+                    sc,
+                    a.episodes,
+                    a.seed,
+                    a.steps,
+                    |i| pb.set_position(i as u64),
+                )?;
+                pb.finish_and_clear();
+                let name = policy.name();
+                if let Some(trace) = runs
+                    .first()
+                    .and_then(|r| r.trace.as_ref())
+                    .filter(|_| name == "kubm + replan")
+                {
+                    let png = a
+                        .out
+                        .join(format!("trace_{}_{}.png", task.name(), sc.name()));
+                    plot::monitor_trace_png(
+                        trace,
+                        sc.event_step(),
+                        &format!(
+                            "{} / {}: K-UBM monitor, episode 0 ({} error)",
+                            task.name(),
+                            sc.name(),
+                            trace.config.metric.name()
+                        ),
+                        &png,
+                    )?;
+                }
+                scores.push(score(&name, task, sc, &runs));
+            }
+        }
+    }
+    let md = format!(
+        "# Closed-loop evaluation\n\n{} episodes per task, scenario and policy; scenes from seed {}; \
+         perturbations and blackouts at step {} of {}; detection window {} steps.\n\n{}",
+        a.episodes,
+        a.seed,
+        a.at,
+        a.steps,
+        kubm::eval::closed_loop::DETECTION_WINDOW,
+        report::scores_markdown(&scores)
+    );
+    write_text(&a.out.join("report.md"), &md)?;
+    write_text(&a.out.join("scores.csv"), &report::scores_csv(&scores))?;
+    let run = serde_json::json!({
+        "kubm_version": env!("CARGO_PKG_VERSION"),
+        "command": command_line(),
+        "seed": a.seed,
+        "episodes": a.episodes,
+        "steps": a.steps,
+        "event_step": a.at,
+        "scenarios": scenarios,
+        "tasks": configs,
+        "scores": scores,
+        "secs": started.elapsed().as_secs_f64(),
+    });
+    write_text(
+        &a.out.join("run.json"),
+        &serde_json::to_string_pretty(&run)?,
+    )?;
+    plot::success_png(&scores, &a.out.join("success.png"))?;
+    if !quiet {
+        println!("{md}");
+        println!(
+            "wrote report.md, scores.csv, run.json and plots to {} in {:.1} s",
+            a.out.display(),
+            started.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
+}

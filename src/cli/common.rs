@@ -1,0 +1,215 @@
+//! What several commands share: the value types of their flags (clap
+//! `ValueEnum`s mapped onto the library's types), progress bars, and reading
+//! recordings and episodes named on the command line.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::ValueEnum;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use kubm::model::FeatureSource;
+use kubm::model::kodex::LiftVariant;
+use kubm::monitor::ErrorMetric;
+use kubm::recording::{self, Episode, ReadConfig, Split};
+use kubm::sim::Scenario;
+use kubm::sim::tasks::TaskKind;
+
+/// A built-in task.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum TaskArg {
+    Relocate,
+    Reorient,
+    Open,
+}
+
+impl From<TaskArg> for TaskKind {
+    fn from(t: TaskArg) -> Self {
+        match t {
+            TaskArg::Relocate => TaskKind::Relocate,
+            TaskArg::Reorient => TaskKind::Reorient,
+            TaskArg::Open => TaskKind::Open,
+        }
+    }
+}
+
+/// What happens during a closed-loop episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ScenarioArg {
+    Nominal,
+    /// The object moves once.
+    Perturb,
+    /// The goal moves once.
+    PerturbGoal,
+    /// The camera goes dark.
+    Blackout,
+}
+
+impl ScenarioArg {
+    /// The scenario with its event at step `at`.
+    pub fn at(self, at: usize) -> Scenario {
+        match self {
+            ScenarioArg::Nominal => Scenario::Nominal,
+            ScenarioArg::Perturb => Scenario::Perturb {
+                step: at,
+                goal: false,
+            },
+            ScenarioArg::PerturbGoal => Scenario::Perturb {
+                step: at,
+                goal: true,
+            },
+            ScenarioArg::Blackout => Scenario::Blackout { step: at },
+        }
+    }
+}
+
+/// Which episodes of a recording.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum SplitArg {
+    Test,
+    Train,
+    All,
+}
+
+impl SplitArg {
+    pub fn split(self) -> Option<Split> {
+        match self {
+            SplitArg::Test => Some(Split::Test),
+            SplitArg::Train => Some(Split::Train),
+            SplitArg::All => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            SplitArg::Test => "test",
+            SplitArg::Train => "train",
+            SplitArg::All => "all",
+        }
+    }
+}
+
+/// Where the visual features come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum FeaturesArg {
+    /// The flow autoencoder's features of the tracked points.
+    Flow,
+    /// Per-step feature vectors stored in the recording.
+    External,
+}
+
+impl From<FeaturesArg> for FeatureSource {
+    fn from(f: FeaturesArg) -> Self {
+        match f {
+            FeaturesArg::Flow => FeatureSource::Flow,
+            FeaturesArg::External => FeatureSource::External,
+        }
+    }
+}
+
+/// A KODex lift.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LiftArg {
+    V1,
+    V2,
+    V3,
+}
+
+impl From<LiftArg> for LiftVariant {
+    fn from(l: LiftArg) -> Self {
+        match l {
+            LiftArg::V1 => LiftVariant::V1,
+            LiftArg::V2 => LiftVariant::V2,
+            LiftArg::V3 => LiftVariant::V3,
+        }
+    }
+}
+
+/// The monitor's error metric.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum MetricArg {
+    /// Distance between the centroids of predicted and tracked points (px).
+    Centroid,
+    /// Mean distance of each visible point to its prediction (px).
+    MeanPoint,
+    /// 1 - cosine similarity of the features.
+    Cosine,
+}
+
+impl From<MetricArg> for ErrorMetric {
+    fn from(m: MetricArg) -> Self {
+        match m {
+            MetricArg::Centroid => ErrorMetric::Centroid,
+            MetricArg::MeanPoint => ErrorMetric::MeanPoint,
+            MetricArg::Cosine => ErrorMetric::Cosine,
+        }
+    }
+}
+
+/// A progress bar on stderr (hidden when quiet).
+pub fn progress(len: u64, quiet: bool, what: &str) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new(len);
+    if let Ok(style) =
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}")
+    {
+        pb.set_style(style.progress_chars("=> "));
+    }
+    pb.set_message(what.to_string());
+    pb
+}
+
+/// How to read recordings: the default topics, or a topic map (TOML) for
+/// bags recorded with other topic names.
+pub fn read_config(topic_map: Option<&Path>) -> Result<ReadConfig> {
+    Ok(match topic_map {
+        Some(p) => ReadConfig::load(p)?,
+        None => ReadConfig::default(),
+    })
+}
+
+/// Every episode of `files`, in order.
+pub fn read_all(files: &[PathBuf], cfg: &ReadConfig) -> Result<Vec<Episode>> {
+    let mut episodes = Vec::new();
+    for f in files {
+        episodes.extend(recording::read_recording(f, cfg)?.episodes);
+    }
+    Ok(episodes)
+}
+
+/// Episode `index` of a recording, or an error naming the file and how many
+/// episodes it has.
+pub fn read_episode(path: &Path, index: usize, cfg: &ReadConfig) -> Result<Episode> {
+    let rec = recording::read_recording(path, cfg)?;
+    let count = rec.episodes.len();
+    rec.episodes.into_iter().nth(index).with_context(|| {
+        format!(
+            "{}: episode {index} does not exist (the file has {count})",
+            path.display()
+        )
+    })
+}
+
+/// Parses `FILE:INDEX`.
+pub fn episode_ref(s: &str) -> Result<(PathBuf, usize)> {
+    let (file, idx) = s
+        .rsplit_once(':')
+        .with_context(|| format!("--episode `{s}`: expected FILE:INDEX"))?;
+    let idx = idx
+        .parse()
+        .with_context(|| format!("--episode `{s}`: `{idx}` is not an episode index"))?;
+    Ok((PathBuf::from(file), idx))
+}
+
+/// Writes a text output whole or not at all, naming it on failure.
+pub fn write_text(path: &Path, text: &str) -> Result<()> {
+    kubm::files::write_atomic(path, text.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// The command line as typed, for the provenance of what a command writes.
+pub fn command_line() -> String {
+    std::env::args().collect::<Vec<_>>().join(" ")
+}

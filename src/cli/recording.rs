@@ -1,0 +1,190 @@
+//! `kubm info` (what a recording holds: episodes, topics, joints, camera,
+//! success) and `kubm import-tracks` (point tracks from a tracker attached to
+//! an episode).
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+
+use kubm::recording::{self, Recording};
+
+use super::common::read_config;
+
+#[derive(Args)]
+pub struct InfoArgs {
+    /// Recordings to summarise.
+    #[arg(required = true)]
+    files: Vec<PathBuf>,
+    /// Topic map (TOML) for bags recorded with other topic names.
+    #[arg(long)]
+    topic_map: Option<PathBuf>,
+    /// Print one line per episode as well.
+    #[arg(long)]
+    episodes: bool,
+}
+
+#[derive(Args)]
+pub struct ImportArgs {
+    /// Recording to read.
+    #[arg(long)]
+    recording: PathBuf,
+    /// Topic map (TOML) for bags recorded with other topic names.
+    #[arg(long)]
+    topic_map: Option<PathBuf>,
+    /// Episode index to attach the tracks to.
+    #[arg(long, default_value_t = 0)]
+    episode: usize,
+    /// .npz with `tracks` [T, N, 2] (or [1, T, N, 2]) and `visibility` [T, N], or a .npy of tracks.
+    #[arg(long)]
+    tracks: PathBuf,
+    /// Separate .npy of visibility [T, N] (boolean or score; > 0.5 is visible).
+    #[arg(long)]
+    visibility: Option<PathBuf>,
+    /// Output MCAP file (all episodes, in kubm's layout).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn info(a: InfoArgs) -> Result<()> {
+    let cfg = read_config(a.topic_map.as_deref())?;
+    for f in &a.files {
+        let rec = recording::read_recording(f, &cfg)?;
+        print_info(&rec, a.episodes);
+    }
+    Ok(())
+}
+
+fn print_info(rec: &Recording, per_episode: bool) {
+    let size = std::fs::metadata(&rec.path).map(|m| m.len()).unwrap_or(0);
+    println!(
+        "{} ({:.2} MB, {})",
+        rec.path.display(),
+        size as f64 / 1e6,
+        if rec.native {
+            "kubm recording"
+        } else {
+            "ROS 2 bag"
+        }
+    );
+    if let Some(g) = rec.info.get("generator") {
+        println!("  made by: {g}");
+    }
+    let eps = &rec.episodes;
+    let steps: usize = eps.iter().map(|e| e.len()).sum();
+    let duration: f64 = eps.iter().map(|e| e.duration_secs()).sum();
+    println!(
+        "  episodes: {}   steps: {}   duration: {:.1} s",
+        eps.len(),
+        steps,
+        duration
+    );
+    let mut by_task: BTreeMap<&str, (usize, usize, usize, usize)> = BTreeMap::new();
+    for e in eps {
+        let entry = by_task.entry(&e.meta.task).or_default();
+        entry.0 += 1;
+        entry.1 += usize::from(e.meta.success);
+        match e.meta.split {
+            recording::Split::Train => entry.2 += 1,
+            recording::Split::Test => entry.3 += 1,
+        }
+    }
+    for (task, (n, ok, train, test)) in &by_task {
+        println!(
+            "  task {task}: {n} episodes ({train} train, {test} test), success {ok}/{n} ({:.1}%)",
+            100.0 * *ok as f64 / (*n).max(1) as f64
+        );
+    }
+    if let Some(e) = eps.first() {
+        println!(
+            "  robot: {}   dt: {:.3} s   joints ({}):",
+            e.meta.robot,
+            e.meta.dt_secs,
+            e.d_q()
+        );
+        for j in &e.meta.joints {
+            let lim = match (j.lower, j.upper) {
+                (Some(lo), Some(hi)) => format!("[{lo:.3}, {hi:.3}]"),
+                _ => "no limits".into(),
+            };
+            println!("    {:<12} {lim}", j.name);
+        }
+        if let Some(c) = &e.meta.camera {
+            println!(
+                "  camera: {}x{} px, fx {:.1} fy {:.1} cx {:.1} cy {:.1}",
+                c.width_px, c.height_px, c.fx_px, c.fy_px, c.cx_px, c.cy_px
+            );
+        }
+    }
+    println!("  topics:");
+    for t in &rec.topics {
+        println!(
+            "    {:<32} {:<36} {:>7} msgs",
+            t.topic, t.schema, t.messages
+        );
+    }
+    if per_episode {
+        println!(
+            "  {:>4} {:<9} {:<5} {:>5} {:>7} {:>7} {:>6} {:>6}  events",
+            "idx", "task", "split", "steps", "secs", "success", "frames", "points"
+        );
+        for (i, e) in eps.iter().enumerate() {
+            let events: Vec<String> = e
+                .meta
+                .events
+                .iter()
+                .map(|ev| format!("{}@{}", ev.kind.name(), ev.step))
+                .collect();
+            println!(
+                "  {:>4} {:<9} {:<5} {:>5} {:>7.2} {:>7} {:>6} {:>6}  {}",
+                i,
+                e.meta.task,
+                e.meta.split,
+                e.len(),
+                e.duration_secs(),
+                e.meta.success,
+                e.frames.len(),
+                e.tracks.as_ref().map_or(0, |t| t.n_points),
+                events.join(" ")
+            );
+        }
+    }
+}
+
+pub fn import_tracks(a: ImportArgs, quiet: bool) -> Result<()> {
+    let cfg = read_config(a.topic_map.as_deref())?;
+    let mut rec = recording::read_recording(&a.recording, &cfg)?;
+    let n = rec.episodes.len();
+    let Some(ep) = rec.episodes.get_mut(a.episode) else {
+        bail!(
+            "--episode {}: {} has {n} episodes (0 to {})",
+            a.episode,
+            a.recording.display(),
+            n.saturating_sub(1)
+        );
+    };
+    let tracks = recording::tracks::load_point_tracks(&a.tracks, a.visibility.as_deref())?;
+    let (steps, points) = (tracks.steps(), tracks.n_points);
+    recording::tracks::attach_tracks(ep, tracks, &a.tracks)?;
+    let mut info = rec.info.clone();
+    info.insert(
+        "imported_tracks".into(),
+        format!("episode {} from {}", a.episode, a.tracks.display()),
+    );
+    recording::write_recording(
+        &a.out,
+        &rec.episodes,
+        &recording::TopicMap::default(),
+        &info,
+    )
+    .with_context(|| format!("writing {}", a.out.display()))?;
+    if !quiet {
+        println!(
+            "attached {points} points x {steps} steps to episode {} and wrote {}",
+            a.episode,
+            a.out.display()
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,385 @@
+//! The training commands: `kubm train` (flow autoencoder and K-UBM),
+//! `kubm train-kodex` (the KODex baseline by least squares) and
+//! `kubm train-reactive` (the reactive action-chunking baseline).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+
+use kubm::model::kodex::{Kodex, KodexMeta, LiftVariant, save_kodex};
+use kubm::model::reactive::{
+    ReactiveConfig, ReactiveDemo, ReactiveMeta, fit_reactive, save_reactive,
+};
+use kubm::model::{
+    self, DemoSet, FeatureSource, ModelMeta, Provenance, TrainConfig, TrainEvent, load_model,
+};
+use kubm::plan::Planner;
+use kubm::recording::{self, Episode, EpisodeMeta, Series, Split};
+
+use super::common::{FeaturesArg, LiftArg, command_line, progress, read_all, read_config};
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Training config (TOML); paper defaults without one.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Recordings to learn from: train-split episodes train, test-split episodes validate.
+    #[arg(long, required = true, num_args = 1..)]
+    data: Vec<PathBuf>,
+    /// Model folder to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Topic map (TOML) for bags recorded with other topic names.
+    #[arg(long)]
+    topic_map: Option<PathBuf>,
+    /// K-UBM epochs (overrides the config).
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Flow autoencoder epochs (overrides the config).
+    #[arg(long)]
+    ae_epochs: Option<usize>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Prediction horizon H of the multi-step loss.
+    #[arg(long)]
+    horizon: Option<usize>,
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Visual features: flow (from tracked points) or external (stored in the recording).
+    #[arg(long, value_enum)]
+    features: Option<FeaturesArg>,
+}
+
+#[derive(Args)]
+pub struct KodexArgs {
+    /// Recordings to fit on (train-split episodes).
+    #[arg(long, required = true, num_args = 1..)]
+    data: Vec<PathBuf>,
+    /// Model folder to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Lift (the paper's appendix).
+    #[arg(long, value_enum, default_value = "v2")]
+    lift: LiftArg,
+    /// Ridge (Tikhonov) weight of the least squares.
+    #[arg(long, default_value_t = 1e-6)]
+    ridge: f64,
+    /// K-UBM model folder whose flow autoencoder encodes the tracked points;
+    /// without it the recordings' external features are used.
+    #[arg(long)]
+    flow_model: Option<PathBuf>,
+    /// Topic map (TOML) for bags recorded with other topic names.
+    #[arg(long)]
+    topic_map: Option<PathBuf>,
+}
+
+#[derive(Args)]
+pub struct ReactiveArgs {
+    /// Recordings to learn from (train-split episodes).
+    #[arg(long, required = true, num_args = 1..)]
+    data: Vec<PathBuf>,
+    /// K-UBM model folder whose flow autoencoder encodes the tracked points.
+    #[arg(long)]
+    flow_model: PathBuf,
+    /// Model folder to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Commands predicted per query (chunk size C).
+    #[arg(long, default_value_t = 10)]
+    chunk: usize,
+    #[arg(long, default_value_t = 300)]
+    epochs: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Topic map (TOML) for bags recorded with other topic names.
+    #[arg(long)]
+    topic_map: Option<PathBuf>,
+}
+
+pub fn train(a: TrainArgs, quiet: bool) -> Result<()> {
+    let mut cfg = match &a.config {
+        Some(p) => TrainConfig::load(p)?,
+        None => TrainConfig::default(),
+    };
+    if let Some(e) = a.epochs {
+        cfg.kubm.epochs = e;
+    }
+    if let Some(e) = a.ae_epochs {
+        cfg.flow_ae.epochs = e;
+    }
+    if let Some(s) = a.seed {
+        cfg.seed = s;
+    }
+    if let Some(h) = a.horizon {
+        cfg.kubm.horizon = h;
+    }
+    if let Some(b) = a.batch_size {
+        cfg.kubm.batch_size = b;
+    }
+    if let Some(f) = a.features {
+        cfg.features = f.into();
+    }
+    let episodes = read_all(&a.data, &read_config(a.topic_map.as_deref())?)?;
+    let summary = train_and_save(&episodes, &a.data, &cfg, &a.out, quiet)?;
+    if !quiet {
+        println!("{summary}");
+    }
+    Ok(())
+}
+
+/// Trains the flow autoencoder and K-UBM on the train-split `episodes` (the
+/// test split validates), with a progress bar, and writes the model folder.
+/// Returns a one-line summary.
+pub fn train_and_save(
+    episodes: &[Episode],
+    data: &[PathBuf],
+    cfg: &TrainConfig,
+    out: &Path,
+    quiet: bool,
+) -> Result<String> {
+    let train: Vec<&Episode> = episodes
+        .iter()
+        .filter(|e| e.meta.split == Split::Train)
+        .collect();
+    let val: Vec<&Episode> = episodes
+        .iter()
+        .filter(|e| e.meta.split == Split::Test)
+        .collect();
+    if train.is_empty() {
+        bail!(
+            "no train-split episodes in {}",
+            data.iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    let first = train[0];
+    let ae_epochs = if cfg.features == FeatureSource::Flow {
+        cfg.flow_ae.epochs
+    } else {
+        0
+    };
+    let pb = progress(
+        (ae_epochs + cfg.kubm.epochs) as u64,
+        quiet,
+        "flow autoencoder",
+    );
+    let started = std::time::Instant::now();
+    let outcome = model::train(&train, &val, cfg, |ev| match ev {
+        TrainEvent::FlowAe(e) => {
+            pb.set_message(format!("flow autoencoder: mse {:.3e}", e.loss));
+            pb.inc(1);
+        }
+        TrainEvent::Kubm(e) => {
+            let val = e
+                .val_loss
+                .map(|v| format!(" val {v:.4}"))
+                .unwrap_or_default();
+            pb.set_message(format!(
+                "K-UBM: loss {:.4}{val} rho(K) {:.4}",
+                e.train_loss, e.spectral_radius
+            ));
+            pb.inc(1);
+        }
+    })?;
+    pb.finish_and_clear();
+    let last = outcome.log.last();
+    let meta = ModelMeta::new(
+        &outcome,
+        cfg,
+        &first.meta,
+        Provenance {
+            trained_on: data.iter().map(|p| p.display().to_string()).collect(),
+            command: command_line(),
+        },
+    );
+    model::save_model(out, &outcome, &meta)?;
+    if let Some((epoch, loss)) = outcome.diverged {
+        bail!(
+            "training diverged at epoch {epoch} (loss {loss}); kept the weights of the last good epoch ({}) in {}",
+            outcome.log.len(),
+            out.display()
+        );
+    }
+    {
+        let ae = outcome
+            .flow_log
+            .last()
+            .map(|e| format!("flow autoencoder mse {:.3e}, ", e.loss))
+            .unwrap_or_default();
+        Ok(format!(
+            "trained on {} demos ({} validation) in {:.1} s: {ae}K-UBM loss {:.4}{}, spectral radius {:.4}; wrote {}",
+            train.len(),
+            val.len(),
+            started.elapsed().as_secs_f64(),
+            meta.final_train_loss.unwrap_or(f64::NAN),
+            meta.final_val_loss
+                .map(|v| format!(" (val {v:.4})"))
+                .unwrap_or_default(),
+            last.map_or(f64::NAN, |e| e.spectral_radius),
+            out.display()
+        ))
+    }
+}
+
+pub fn train_kodex(a: KodexArgs, quiet: bool) -> Result<()> {
+    let variant = LiftVariant::from(a.lift);
+    let flow = match &a.flow_model {
+        Some(dir) => Some(Planner::from_model(&load_model(dir)?)?),
+        None => None,
+    };
+    let read_cfg = read_config(a.topic_map.as_deref())?;
+    let mut episodes = Vec::new();
+    for f in &a.data {
+        for mut ep in recording::read_recording(f, &read_cfg)?.episodes {
+            if ep.meta.split == Split::Train {
+                let mut feats = Series::new(0);
+                for t in 0..ep.len() {
+                    let f = kubm::eval::open_loop::kodex_feature(flow.as_ref(), &ep, t)?;
+                    if t == 0 {
+                        feats = Series::new(f.len());
+                    }
+                    feats.push(&f.iter().map(|&x| f64::from(x)).collect::<Vec<_>>());
+                }
+                ep.features = Some(feats);
+                episodes.push(ep);
+            }
+        }
+    }
+    if episodes.is_empty() {
+        bail!("no train-split episodes in the data");
+    }
+    let refs: Vec<&Episode> = episodes.iter().collect();
+    let set = DemoSet::from_episodes(&refs, FeatureSource::External, None)?;
+    let scale = set.scale();
+    let sequences: Vec<Vec<f64>> = set
+        .demos
+        .iter()
+        .map(|d| {
+            set.behavioral_states(d, scale)
+                .iter()
+                .map(|&v| f64::from(v))
+                .collect()
+        })
+        .collect();
+    let started = std::time::Instant::now();
+    let model = Kodex::fit(&sequences, set.d_q, set.d_v(), variant, a.ridge, scale)?;
+    let pairs: usize = set.demos.iter().map(|d| d.steps - 1).sum();
+    let first = &episodes[0];
+    let meta = KodexMeta {
+        variant,
+        n_h: set.d_q,
+        n_o: set.d_v(),
+        d_feat: set.d_feat,
+        d_goal: set.d_goal,
+        scale,
+        ridge: a.ridge,
+        features: if flow.is_some() {
+            FeatureSource::Flow
+        } else {
+            FeatureSource::External
+        },
+        flow_model: a.flow_model.as_ref().map(|p| p.display().to_string()),
+        joint_names: first.meta.joints.iter().map(|j| j.name.clone()).collect(),
+        dt_secs: first.meta.dt_secs,
+        task: first.meta.task.clone(),
+        trained_on: a.data.iter().map(|p| p.display().to_string()).collect(),
+        pairs,
+    };
+    save_kodex(&a.out, &model, &meta)?;
+    if !quiet {
+        println!(
+            "fitted KODex {:?} (lift {}) on {} pairs from {} demos in {:.2} s; wrote {}",
+            variant,
+            model.dim(),
+            pairs,
+            episodes.len(),
+            started.elapsed().as_secs_f64(),
+            a.out.display()
+        );
+    }
+    Ok(())
+}
+
+pub fn train_reactive(a: ReactiveArgs, quiet: bool) -> Result<()> {
+    let flow = Planner::from_model(&load_model(&a.flow_model)?)?;
+    let read_cfg = read_config(a.topic_map.as_deref())?;
+    let mut demos = Vec::new();
+    let mut first: Option<EpisodeMeta> = None;
+    for f in &a.data {
+        for ep in recording::read_recording(f, &read_cfg)?.episodes {
+            if ep.meta.split != Split::Train {
+                continue;
+            }
+            let tracks = ep
+                .tracks
+                .as_ref()
+                .with_context(|| format!("{}: an episode has no tracked points", f.display()))?;
+            let mut feature = Vec::new();
+            for t in 0..ep.len() {
+                feature.extend(
+                    flow.flow_feature(tracks.points_at(t))
+                        .context("the flow model has no flow autoencoder")?,
+                );
+            }
+            demos.push(ReactiveDemo {
+                steps: ep.len(),
+                q: ep.q.data.iter().map(|&v| v as f32).collect(),
+                feature,
+                goal: ep.meta.goal.iter().flatten().map(|&g| g as f32).collect(),
+                actions: ep.a.data.iter().map(|&v| v as f32).collect(),
+            });
+            first.get_or_insert(ep.meta.clone());
+        }
+    }
+    let Some(first) = first else {
+        bail!("no train-split episodes in the data");
+    };
+    let cfg = ReactiveConfig {
+        chunk: a.chunk,
+        epochs: a.epochs,
+        ..ReactiveConfig::default()
+    };
+    let d_q = first.joints.len();
+    let pb = progress(a.epochs as u64, quiet, "reactive");
+    let started = std::time::Instant::now();
+    let fit = fit_reactive(&demos, d_q, flow.d_feat, &cfg, a.seed, |epoch, loss| {
+        pb.set_position(epoch as u64);
+        pb.set_message(format!("reactive loss {loss:.4}"));
+    })?;
+    pb.finish_and_clear();
+    let meta = ReactiveMeta {
+        format: 1,
+        kubm_version: env!("CARGO_PKG_VERSION").into(),
+        seed: a.seed,
+        config: cfg,
+        d_q,
+        d_feat: flow.d_feat,
+        d_goal: first.goal.as_ref().map_or(0, Vec::len),
+        input_mean: fit.input_mean.clone(),
+        input_std: fit.input_std.clone(),
+        output_std: fit.output_std.clone(),
+        flow_model: Some(a.flow_model.display().to_string()),
+        joint_names: first.joints.iter().map(|j| j.name.clone()).collect(),
+        dt_secs: first.dt_secs,
+        task: first.task.clone(),
+        trained_on: a.data.iter().map(|p| p.display().to_string()).collect(),
+        samples: fit.samples,
+        final_loss: fit.losses.last().copied().unwrap_or(f64::NAN),
+    };
+    save_reactive(&a.out, &fit, &meta)?;
+    if !quiet {
+        println!(
+            "trained reactive C={} on {} samples from {} demos in {:.1} s (final loss {:.4}); wrote {}",
+            a.chunk,
+            fit.samples,
+            demos.len(),
+            started.elapsed().as_secs_f64(),
+            meta.final_loss,
+            a.out.display()
+        );
+    }
+    Ok(())
+}

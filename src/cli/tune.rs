@@ -1,0 +1,215 @@
+//! `kubm tune`: sweeps the replan threshold and debounce over nominal and
+//! perturbed episodes (recordings, or simulated runs) and reports trigger
+//! ratio, false triggers and delay; recommends a setting and can write it as
+//! `monitor.toml` for `kubm eval`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+
+use kubm::eval::closed_loop::{MonitoredRunner, run_episodes};
+use kubm::eval::{plot, tune as sweep};
+use kubm::model::load_model;
+use kubm::monitor::{ErrorMetric, MonitorConfig};
+use kubm::plan::Planner;
+use kubm::recording;
+use kubm::sim::Scenario;
+use kubm::sim::tasks::TaskKind;
+
+use super::common::{MetricArg, read_config, write_text};
+
+#[derive(Args)]
+pub struct TuneArgs {
+    /// K-UBM model folder.
+    #[arg(long)]
+    model: PathBuf,
+    /// Recording of nominal episodes (every episode without a perturbation is used).
+    #[arg(long, requires = "perturbed")]
+    nominal: Option<PathBuf>,
+    /// Recording of perturbed episodes (each with an object_moved or goal_moved event).
+    #[arg(long, requires = "nominal")]
+    perturbed: Option<PathBuf>,
+    /// Instead of recordings: simulate this many nominal and perturbed
+    /// episodes, the model following its plan open loop under the monitor.
+    #[arg(long, conflicts_with_all = ["nominal", "perturbed"])]
+    simulate: Option<usize>,
+    /// Perturbation step of simulated episodes.
+    #[arg(long, default_value_t = 15)]
+    at: usize,
+    #[arg(long, default_value_t = 1000)]
+    seed: u64,
+    /// Error metric.
+    #[arg(long, value_enum, default_value = "centroid")]
+    metric: MetricArg,
+    /// Comma-separated debounce values to sweep.
+    #[arg(long, default_value = "1,2,3,5")]
+    debounce: String,
+    #[arg(long, default_value_t = 10)]
+    cooldown: usize,
+    /// Thresholds in the sweep.
+    #[arg(long, default_value_t = 60)]
+    thresholds: usize,
+    /// Largest acceptable false triggers per nominal episode.
+    #[arg(long, default_value_t = 0.1)]
+    max_false: f64,
+    /// Folder for sweep.csv and sweep.png.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Write the recommended monitor settings here (TOML, read by `kubm eval`).
+    #[arg(long)]
+    write_config: Option<PathBuf>,
+    /// Topic map (TOML) for bags recorded with other topic names.
+    #[arg(long)]
+    topic_map: Option<PathBuf>,
+}
+
+pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
+    let model = load_model(&a.model)?;
+    let planner = Planner::from_model(&model)?;
+    let metric = ErrorMetric::from(a.metric);
+    let debounces: Vec<usize> = a
+        .debounce
+        .split(',')
+        .map(|d| {
+            d.trim()
+                .parse::<usize>()
+                .ok()
+                .filter(|&d| d >= 1)
+                .with_context(|| format!("--debounce: `{d}`; expected whole numbers >= 1"))
+        })
+        .collect::<Result<_>>()?;
+    let cfg = MonitorConfig {
+        metric,
+        replan: false,
+        replan_on_goal_change: false,
+        ..MonitorConfig::default()
+    };
+    let (nominal, perturbed) = match (&a.nominal, &a.perturbed, a.simulate) {
+        (Some(n), Some(p), None) => {
+            let read_cfg = read_config(a.topic_map.as_deref())?;
+            let traces = |file: &Path, want_event: bool| -> Result<Vec<sweep::ErrorTrace>> {
+                let rec = recording::read_recording(file, &read_cfg)?;
+                let mut out = Vec::new();
+                for (i, ep) in rec.episodes.iter().enumerate() {
+                    let tr = sweep::recorded_trace(&planner, &cfg, ep)
+                        .with_context(|| format!("{} episode {i}", file.display()))?;
+                    if tr.event_step.is_some() == want_event {
+                        out.push(tr);
+                    }
+                }
+                if out.is_empty() {
+                    bail!(
+                        "{}: no {} episodes",
+                        file.display(),
+                        if want_event { "perturbed" } else { "nominal" }
+                    );
+                }
+                Ok(out)
+            };
+            (traces(n, false)?, traces(p, true)?)
+        }
+        (None, None, Some(n)) => {
+            let task = TaskKind::from_name(&model.meta.task).with_context(|| {
+                format!(
+                    "--simulate: the model's task `{}` is not a built-in task",
+                    model.meta.task
+                )
+            })?;
+            let sim = |sc: Scenario| -> Result<Vec<sweep::ErrorTrace>> {
+                let mut runner = MonitoredRunner::new("kubm", &planner, cfg.clone());
+                let runs = run_episodes(&mut runner, task, sc, n, a.seed, 100, |_| {})?;
+                Ok(runs
+                    .into_iter()
+                    .map(|r| sweep::ErrorTrace {
+                        errors: r.trace.map(|t| t.errors()).unwrap_or_default(),
+                        event_step: r.event_step,
+                    })
+                    .collect())
+            };
+            (
+                sim(Scenario::Nominal)?,
+                sim(Scenario::Perturb {
+                    step: a.at,
+                    goal: false,
+                })?,
+            )
+        }
+        _ => bail!("give --nominal and --perturbed recordings, or --simulate N"),
+    };
+    let all: Vec<sweep::ErrorTrace> = nominal.iter().chain(&perturbed).cloned().collect();
+    let grid = sweep::threshold_grid(&all, a.thresholds);
+    let t0 = std::time::Instant::now();
+    let points = sweep::sweep(&nominal, &perturbed, &grid, &debounces, a.cooldown);
+    let sweep_secs = t0.elapsed().as_secs_f64();
+    let chosen = sweep::recommend(&points, a.max_false);
+    if let Some(out) = &a.out {
+        std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
+        let mut csv = String::from(
+            "threshold,debounce,trigger_ratio,false_triggers_per_episode,early_triggers_per_episode,mean_delay_steps\n",
+        );
+        for p in &points {
+            csv.push_str(&format!(
+                "{},{},{},{},{},{}\n",
+                p.threshold,
+                p.debounce,
+                p.trigger_ratio,
+                p.false_triggers_per_episode,
+                p.early_triggers_per_episode,
+                p.mean_delay_steps
+                    .map(|d| d.to_string())
+                    .unwrap_or_default()
+            ));
+        }
+        write_text(&out.join("sweep.csv"), &csv)?;
+        plot::sweep_png(
+            &points,
+            chosen.as_ref(),
+            metric.unit(),
+            &format!(
+                "{}: {} nominal, {} perturbed episodes",
+                model.meta.task,
+                nominal.len(),
+                perturbed.len()
+            ),
+            &out.join("sweep.png"),
+        )?;
+    }
+    if let (Some(path), Some(c)) = (&a.write_config, &chosen) {
+        let mut m = MonitorConfig {
+            metric,
+            ..MonitorConfig::default()
+        };
+        m.rule.threshold = c.threshold;
+        m.rule.debounce = c.debounce;
+        m.rule.cooldown_steps = a.cooldown;
+        let text = toml::to_string(&m).context("monitor config to TOML")?;
+        write_text(path, &text)?;
+    }
+    if !quiet {
+        println!(
+            "swept {} thresholds x {} debounce values over {} nominal and {} perturbed episodes in {:.3} ms",
+            grid.len(),
+            debounces.len(),
+            nominal.len(),
+            perturbed.len(),
+            sweep_secs * 1e3
+        );
+        match &chosen {
+            Some(c) => println!(
+                "recommended: threshold {:.3} {} with debounce {}: trigger ratio {:.0} %, {:.2} false triggers per nominal episode, mean delay {} steps \
+                 (rule: highest trigger ratio with at most {} false triggers per nominal episode, then shortest delay)",
+                c.threshold,
+                metric.unit(),
+                c.debounce,
+                100.0 * c.trigger_ratio,
+                c.false_triggers_per_episode,
+                c.mean_delay_steps
+                    .map_or_else(|| "-".into(), |d| format!("{d:.1}")),
+                a.max_false
+            ),
+            None => println!("no errors to sweep (no visible points in any episode)"),
+        }
+    }
+    Ok(())
+}

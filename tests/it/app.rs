@@ -1,0 +1,531 @@
+//! The visual debugger driven by `egui_kittest`: load a sample recording and
+//! a model, pick an episode, scrub, move the threshold and check the trigger
+//! count follows the stored trace, toggle layers, and load in the background.
+
+use crate::common;
+
+use std::path::PathBuf;
+
+use egui_kittest::Harness;
+use egui_kittest::kittest::Queryable;
+use kubm::app::data::load_session;
+use kubm::app::{Command, Layer, UiState, ViewerApp};
+use kubm::monitor::{MonitorConfig, triggers};
+
+use crate::common::s;
+
+fn sample() -> PathBuf {
+    common::sample_recording()
+}
+
+fn harness(app: ViewerApp) -> Harness<'static, ViewerApp> {
+    let mut h = Harness::builder()
+        .with_size(egui::Vec2::new(1280.0, 800.0))
+        .build_ui_state(|ui, app: &mut ViewerApp| app.show(ui), app);
+    h.step();
+    h
+}
+
+/// The relocate sample loaded with a tiny model trained on it (the folder
+/// holding the model lives as long as the returned guard).
+fn sample_session() -> (tempfile::TempDir, kubm::app::Session) {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let session = load_session(&[sample()], Some(&model), &MonitorConfig::default()).unwrap();
+    (dir, session)
+}
+
+#[test]
+fn browse_scrub_tune_and_toggle() {
+    let (_dir, session) = sample_session();
+    assert_eq!(session.episodes.len(), 2);
+    assert!(session.episodes.iter().all(|e| e.prediction.is_some()));
+    let errors = session.episodes[1]
+        .prediction
+        .as_ref()
+        .unwrap()
+        .trace
+        .errors
+        .clone();
+    let mut h = harness(ViewerApp::with_session(UiState::default(), Some(session)));
+    h.run();
+
+    // The browser lists both episodes; pick the second.
+    h.get_by_label_contains("relocate_sample.mcap:0").click();
+    h.get_by_label_contains("relocate_sample.mcap:1").click();
+    h.run();
+    assert_eq!(h.state().state.episode, 1);
+
+    // Scrub: arrow keys step the frame, the step buttons too.
+    for _ in 0..3 {
+        h.key_press(egui::Key::ArrowRight);
+        h.run();
+    }
+    assert_eq!(h.state().state.frame, 3);
+    h.get_by_label("<").click();
+    h.run();
+    assert_eq!(h.state().state.frame, 2);
+
+    // Moving the threshold changes the trigger count exactly as the stored trace says.
+    let values: Vec<f64> = errors.iter().flatten().copied().collect();
+    let max = values.iter().copied().fold(0.0, f64::max);
+    let low = 0.0;
+    let high = max + 1.0;
+    for threshold in [high, low] {
+        h.get_by_role_and_label(egui::accesskit::Role::SpinButton, "threshold (px)")
+            .set_value_accesskit(threshold);
+        h.run();
+        let rule = h.state().state.rule;
+        assert!(
+            (rule.threshold - threshold).abs() < 1e-9,
+            "{}",
+            rule.threshold
+        );
+        let expect = triggers(&errors, &rule).len();
+        assert_eq!(h.state().current_triggers().len(), expect);
+        h.get_by_label_contains(&format!("triggers in episode: {expect}"));
+    }
+    assert!(
+        !h.state().current_triggers().is_empty(),
+        "a zero threshold triggers on this trace"
+    );
+    h.get_by_label_contains("all episodes: trigger ratio");
+
+    // Layers toggle.
+    assert!(h.state().state.layers.predicted);
+    h.get_by_label("predicted points").click();
+    h.run();
+    assert!(!h.state().state.layers.predicted);
+
+    // Frames are decoded on demand into the bounded cache.
+    assert!(h.state().cached_frames() >= 1);
+
+    // Commands applied directly behave the same.
+    let app = h.state_mut();
+    app.push(Command::ToggleLayer(Layer::Predicted));
+    app.push(Command::SetFrame(10_000));
+    app.apply_commands();
+    assert!(app.state.layers.predicted);
+    assert_eq!(app.state.frame, 99, "clamped to the last frame");
+}
+
+/// Steps the harness until the background loader has answered (at most 4 s).
+fn wait_loaded(h: &mut Harness<'static, ViewerApp>) {
+    for _ in 0..200 {
+        if !h.state().is_loading() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        h.step();
+    }
+    assert!(
+        !h.state().is_loading(),
+        "the loader did not answer within 4 s"
+    );
+    h.run();
+}
+
+#[test]
+fn loads_in_the_background_and_reports_errors() {
+    let ctx = egui::Context::default();
+    let app = ViewerApp::new(&ctx, UiState::default(), vec![sample()], None);
+    let mut h = harness(app);
+    wait_loaded(&mut h);
+    assert_eq!(h.state().session().unwrap().episodes.len(), 2);
+    h.get_by_label("no model predictions loaded");
+
+    let missing = PathBuf::from("/nonexistent/file.mcap");
+    let app = ViewerApp::new(&ctx, UiState::default(), vec![missing], None);
+    let mut h = harness(app);
+    wait_loaded(&mut h);
+    let err = h.state().load_error().unwrap().to_string();
+    assert!(err.contains("/nonexistent/file.mcap"), "{err}");
+    h.get_by_label_contains("error: ");
+}
+
+#[test]
+fn without_a_display_view_says_so() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_kubm"))
+        .args(["view", s(&sample())])
+        .env_remove("DISPLAY")
+        .env_remove("WAYLAND_DISPLAY")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no display"), "{err}");
+}
+
+#[test]
+fn export_button_writes_an_annotated_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let copy = dir.path().join("demo.mcap");
+    std::fs::copy(sample(), &copy).unwrap();
+    let session = load_session(
+        std::slice::from_ref(&copy),
+        Some(&model),
+        &MonitorConfig::default(),
+    )
+    .unwrap();
+    let state = UiState {
+        episode: 1,
+        ..UiState::default()
+    };
+    let mut h = harness(ViewerApp::with_session(state, Some(session)));
+    h.run();
+    h.get_by_label("export MCAP").click();
+    h.step();
+    for _ in 0..200 {
+        if !h.state().is_exporting() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        h.step();
+    }
+    h.run();
+    let status = h.state().export_status().unwrap().to_string();
+    let out = dir.path().join("demo.ep1.annotated.mcap");
+    assert!(
+        status.contains("exported") && status.contains("demo.ep1.annotated.mcap"),
+        "{status}"
+    );
+    let rec =
+        kubm::recording::read_recording(&out, &kubm::recording::ReadConfig::default()).unwrap();
+    assert_eq!(rec.episodes.len(), 1);
+    assert_eq!(rec.episodes[0].len(), 100);
+    h.get_by_label_contains("exported ");
+}
+
+#[test]
+fn runs_a_simulation_from_the_app_and_shows_it_as_it_runs() {
+    let (_dir, session) = sample_session();
+    let mut state = UiState::default();
+    state.sim.task = "relocate".into();
+    state.sim.steps = 20;
+    state.sim.at = 5;
+    state.sim.realtime = true;
+    // Low enough that the monitor replans during the run.
+    state.rule.threshold = 0.5;
+    let mut h = harness(ViewerApp::with_session(state, Some(session)));
+    h.run();
+    h.get_by_label("run").click();
+    h.step();
+    assert!(h.state().is_simulating());
+    // Paced at 20 Hz, the run takes about 1 s; watch it grow.
+    let mut seen = Vec::new();
+    for _ in 0..400 {
+        h.step();
+        if let Some(e) = h.state().session().unwrap().episodes.get(2) {
+            seen.push(e.episode.len());
+        }
+        if !h.state().is_simulating() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    assert!(!h.state().is_simulating(), "the run did not finish in 4 s");
+    h.run();
+    assert!(
+        seen.iter().any(|&n| n > 0 && n < 20),
+        "no partial episode seen: {seen:?}"
+    );
+    let app = h.state();
+    let session = app.session().unwrap();
+    assert_eq!(
+        session.episodes.len(),
+        3,
+        "the run joins the loaded episodes"
+    );
+    let run = &session.episodes[2];
+    assert_eq!(run.episode.len(), 20);
+    let pred = run.prediction.as_ref().unwrap();
+    assert!(pred.closed_loop);
+    assert!(!pred.monitor.replans.is_empty(), "no replan at 0.5 px");
+    // After the first replan the followed plan's points are there to draw.
+    let first = pred.monitor.replans[0].step;
+    assert!(pred.replanned_px[first + 1].is_some());
+    assert!(pred.replanned_px[..=first].iter().all(Option::is_none));
+    // The run is selected and the view followed it to its last frame.
+    assert_eq!(app.state.episode, 2);
+    assert_eq!(app.state.frame, 19);
+    assert_eq!(
+        app.current_replans(),
+        pred.monitor
+            .replans
+            .iter()
+            .map(|r| r.step)
+            .collect::<Vec<_>>()
+    );
+    let status = app.simulation_status().unwrap().to_string();
+    assert!(status.starts_with("run finished"), "{status}");
+    h.get_by_label_contains("run, ");
+    h.get_by_label_contains("replanned at [");
+}
+
+#[test]
+fn a_run_needs_a_model() {
+    let session = load_session(&[sample()], None, &MonitorConfig::default()).unwrap();
+    let mut h = harness(ViewerApp::with_session(UiState::default(), Some(session)));
+    h.get_by_label("run").click();
+    h.run();
+    assert!(!h.state().is_simulating());
+    h.get_by_label("a run needs a model: open a model folder");
+}
+
+#[derive(Debug)]
+struct Dropped(PathBuf);
+
+impl egui::DroppedFile for Dropped {
+    fn path(&self) -> &std::path::Path {
+        &self.0
+    }
+    fn bytes(&self) -> Result<Vec<u8>, String> {
+        std::fs::read(&self.0).map_err(|e| e.to_string())
+    }
+}
+
+#[test]
+fn opens_from_the_file_dialog_and_by_drag_and_drop() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let copy = dir.path().join("dropped.mcap");
+    std::fs::copy(sample(), &copy).unwrap();
+    let mut h = harness(ViewerApp::with_session(UiState::default(), None));
+    h.get_by_label_contains("drop .mcap files");
+
+    // The dialog: type the recording's path and open it.
+    h.get_by_label("open...").click();
+    h.run();
+    assert!(h.state().file_dialog().is_some());
+    h.get_by_role(egui::accesskit::Role::TextInput)
+        .set_text_value_accesskit(&format!("{}", sample().display()));
+    h.run();
+    h.get_by_label("open path").click();
+    h.step();
+    wait_loaded(&mut h);
+    assert!(
+        h.state().file_dialog().is_none(),
+        "the dialog closes on open"
+    );
+    assert_eq!(h.state().session().unwrap().episodes.len(), 2);
+    assert!(h.state().session().unwrap().model.is_none());
+
+    // Drop a model folder and a second recording on the window.
+    h.input_mut()
+        .dropped_files
+        .push(std::sync::Arc::new(Dropped(model.clone())));
+    h.input_mut()
+        .dropped_files
+        .push(std::sync::Arc::new(Dropped(copy.clone())));
+    h.step();
+    wait_loaded(&mut h);
+    let (files, model_dir) = h.state().opened();
+    assert_eq!(files, [sample(), copy.clone()]);
+    assert_eq!(model_dir, Some(model.as_path()));
+    let session = h.state().session().unwrap();
+    assert_eq!(session.episodes.len(), 4);
+    assert!(session.model.is_some());
+    assert!(session.episodes.iter().all(|e| e.prediction.is_some()));
+
+    // Anything else is refused with its name.
+    h.input_mut()
+        .dropped_files
+        .push(std::sync::Arc::new(Dropped(dir.path().join("train.toml"))));
+    h.step();
+    h.run();
+    let err = h.state().load_error().unwrap().to_string();
+    assert!(err.contains("train.toml"), "{err}");
+}
+
+#[test]
+fn file_dialog_lists_models_folders_and_recordings() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    std::fs::copy(sample(), dir.path().join("a.mcap")).unwrap();
+    std::fs::create_dir(dir.path().join("sub")).unwrap();
+    let mut d = kubm::app::browse::FileDialog::new(dir.path().to_path_buf());
+    let kinds: Vec<_> = d
+        .entries()
+        .iter()
+        .map(|e| {
+            (
+                e.path.file_name().unwrap().to_string_lossy().to_string(),
+                e.kind,
+            )
+        })
+        .collect();
+    use kubm::app::browse::EntryKind;
+    assert_eq!(
+        kinds,
+        [
+            ("model".to_string(), EntryKind::Model),
+            ("sub".to_string(), EntryKind::Folder),
+            ("a.mcap".to_string(), EntryKind::Recording),
+        ]
+    );
+    assert_eq!(model.file_name().unwrap(), "model");
+    // Drawn in a real egui pass, clicking a folder enters it.
+    let mut h = Harness::builder().build_ui_state(
+        |ui, d: &mut kubm::app::browse::FileDialog| {
+            d.ui(ui);
+        },
+        d.clone(),
+    );
+    h.run();
+    h.get_by_label("sub/").click();
+    h.run();
+    assert_eq!(h.state().dir(), dir.path().join("sub"));
+    d = h.state().clone();
+    assert!(d.entries().is_empty());
+}
+
+#[test]
+fn zoom_pan_and_compare_thresholds() {
+    let (_dir, session) = sample_session();
+    let errors = session.episodes[0]
+        .prediction
+        .as_ref()
+        .unwrap()
+        .trace
+        .errors
+        .clone();
+    let mut h = harness(ViewerApp::with_session(UiState::default(), Some(session)));
+    h.run();
+
+    // Scrolling over the frame view zooms about the pointer.
+    let centre = h.ctx.viewport_rect().center();
+    h.hover_at(centre);
+    h.run();
+    h.event(egui::Event::MouseWheel {
+        unit: egui::MouseWheelUnit::Point,
+        delta: egui::vec2(0.0, 120.0),
+        phase: egui::TouchPhase::Move,
+        modifiers: egui::Modifiers::NONE,
+        source: egui::MouseWheelSource::Wheel,
+    });
+    h.run();
+    let zoom = h.state().state.zoom;
+    assert!(zoom > 1.0, "zoom {zoom}");
+
+    // Zoom keeps the image point under the pointer in place; pan moves the centre.
+    let app = h.state_mut();
+    app.push(Command::ResetView);
+    app.apply_commands();
+    assert_eq!(app.view_center(), [80.0, 80.0]);
+    app.push(Command::Zoom {
+        factor: 2.0,
+        about_px: [40.0, 40.0],
+    });
+    app.apply_commands();
+    assert_eq!(app.state.zoom, 2.0);
+    assert_eq!(app.view_center(), [60.0, 60.0]);
+    app.push(Command::Pan([10.0, -5.0]));
+    app.apply_commands();
+    assert_eq!(app.view_center(), [50.0, 65.0]);
+    app.push(Command::Zoom {
+        factor: 1000.0,
+        about_px: [0.0, 0.0],
+    });
+    app.apply_commands();
+    assert_eq!(app.state.zoom, kubm::app::ZOOM_RANGE.1, "clamped");
+    app.push(Command::ResetView);
+    app.apply_commands();
+    assert_eq!((app.state.zoom, app.state.view_center_px), (1.0, None));
+
+    // A second threshold: its triggers follow the same trace and rule.
+    let values: Vec<f64> = errors.iter().flatten().copied().collect();
+    let mid = values.iter().copied().fold(0.0, f64::max) / 2.0;
+    app.push(Command::SetCompareThreshold(Some(mid)));
+    app.apply_commands();
+    let rule_b = kubm::monitor::TriggerRule {
+        threshold: mid,
+        ..app.state.rule
+    };
+    let expect = triggers(&errors, &rule_b).len();
+    assert_eq!(app.compare_triggers().unwrap().len(), expect);
+    assert!(app.compare_summary().is_some());
+    h.run();
+    h.get_by_label_contains(&format!("B: {expect} triggers"));
+    h.state_mut().push(Command::SetCompareThreshold(None));
+    h.state_mut().apply_commands();
+    assert!(h.state().compare_triggers().is_none());
+}
+
+/// The viewer rendered by wgpu (on this machine Mesa's software Vulkan or
+/// OpenGL) and compared with the committed picture
+/// `tests/snapshots/viewer_relocate_sample.png`; `UPDATE_SNAPSHOTS=1` writes it anew.
+#[test]
+fn rendered_snapshot_of_the_viewer() {
+    let (_dir, session) = sample_session();
+    let state = UiState {
+        episode: 1,
+        frame: 40,
+        ..UiState::default()
+    };
+    let mut h = Harness::builder()
+        .with_size(egui::Vec2::new(1280.0, 800.0))
+        .wgpu()
+        .build_ui_state(
+            |ui, app: &mut ViewerApp| app.show(ui),
+            ViewerApp::with_session(state, Some(session)),
+        );
+    h.run();
+    h.snapshot("viewer_relocate_sample");
+}
+
+#[test]
+fn compares_two_models_on_the_same_episode() {
+    let (da, db) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let (a, b) = (common::tiny_model(da.path()), common::tiny_model(db.path()));
+    // The second model differs: more K-UBM epochs from the same start.
+    common::ok(&[
+        "train",
+        "--config",
+        s(&db.path().join("train.toml")),
+        "--data",
+        s(&sample()),
+        "--out",
+        s(&b),
+        "--epochs",
+        "6",
+        "--ae-epochs",
+        "3",
+    ]);
+    let session = kubm::app::data::load_session_compare(
+        &[sample()],
+        Some(&a),
+        Some(&b),
+        &MonitorConfig::default(),
+    )
+    .unwrap();
+    assert!(session.compare_model.is_some());
+    let ep = &session.episodes[1];
+    let (pa, pb) = (
+        ep.prediction.as_ref().unwrap(),
+        ep.compare.as_ref().unwrap(),
+    );
+    assert_ne!(
+        pa.trace.errors, pb.trace.errors,
+        "the two models predict differently"
+    );
+    let errors_b = pb.trace.errors.clone();
+    let state = UiState {
+        episode: 1,
+        frame: 30,
+        ..UiState::default()
+    };
+    let mut h = harness(ViewerApp::with_session(state, Some(session)));
+    h.run();
+    let app = h.state();
+    let rule = app.compare_rule().expect("a second model makes side B");
+    assert_eq!(rule.threshold, app.state.rule.threshold);
+    let expect = triggers(&errors_b, &rule).len();
+    assert_eq!(app.compare_triggers().unwrap().len(), expect);
+    h.get_by_label_contains(&format!("B (comparison model): {expect} triggers"));
+    h.get_by_label("comparison model points");
+    // Scrubbing moves both: one frame for the whole view.
+    h.key_press(egui::Key::ArrowRight);
+    h.run();
+    assert_eq!(h.state().state.frame, 31);
+}

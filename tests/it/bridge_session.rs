@@ -1,0 +1,600 @@
+//! The bridge's session rules without sockets or clocks: `BridgeCore` driven
+//! message by message and tick by tick against a fake two-joint robot that
+//! goes exactly where it is commanded, with the time given by the test.
+
+use kubm::bridge::PROTOCOL_VERSION;
+use kubm::bridge::proto::{self, bridge_message, client_message};
+use kubm::bridge::safety::{JointLimits, SafetyConfig};
+use kubm::bridge::session::{BridgeCore, CoreConfig, Now, Robot, RobotState, check_hello};
+
+const DT: f64 = 0.05;
+
+/// Two joints in [-1, 1], 1 unit/s: a command moves the joint there at once.
+struct FakeRobot {
+    limits: Vec<JointLimits>,
+    q: Vec<f64>,
+    steps_left: usize,
+    acted: Vec<Vec<f64>>,
+}
+
+impl FakeRobot {
+    fn new() -> Self {
+        let joint = |name: &str| JointLimits {
+            name: name.into(),
+            position_min: -1.0,
+            position_max: 1.0,
+            velocity_max: 1.0,
+            acceleration_max: f64::INFINITY,
+            jerk_max: f64::INFINITY,
+        };
+        Self {
+            limits: vec![joint("a"), joint("b")],
+            q: vec![0.0, 0.0],
+            steps_left: 1000,
+            acted: Vec::new(),
+        }
+    }
+}
+
+impl Robot for FakeRobot {
+    fn name(&self) -> &str {
+        "fake"
+    }
+    fn limits(&self) -> &[JointLimits] {
+        &self.limits
+    }
+    fn control_dt_secs(&self) -> f64 {
+        DT
+    }
+    fn observe(&mut self) -> RobotState {
+        RobotState {
+            position: self.q.clone(),
+            goal: None,
+            points_px: vec![[1.0, 2.0]],
+            visible: vec![true],
+        }
+    }
+    fn act(&mut self, command: &[f64]) {
+        self.q = command.to_vec();
+        self.acted.push(command.to_vec());
+        self.steps_left = self.steps_left.saturating_sub(1);
+    }
+    fn done(&self) -> bool {
+        self.steps_left == 0
+    }
+    fn success(&self) -> bool {
+        false
+    }
+}
+
+/// Tick `k` of the session: 50 ms apart, wall clock starting at 1 s.
+fn at(k: usize) -> Now {
+    Now {
+        wall_ns: 1_000_000_000 + (k as f64 * DT * 1e9) as i64,
+        monotonic_secs: k as f64 * DT,
+    }
+}
+
+fn config() -> CoreConfig {
+    CoreConfig {
+        token: "secret".into(),
+        safety: SafetyConfig::default(),
+        watchdog_secs: 0.3,
+    }
+}
+
+fn msg(kind: client_message::Kind) -> proto::ClientMessage {
+    proto::ClientMessage { kind: Some(kind) }
+}
+
+/// A plan from the robot's start, moving both joints by `per_step` a step.
+fn plan(id: u64, sequence: u64, steps: usize, per_step: f64) -> proto::PlanSegment {
+    proto::PlanSegment {
+        plan_id: id,
+        sequence,
+        start: Some(proto::plan_segment::Start::StartOnReceipt(true)),
+        dt_secs: DT,
+        steps: steps as u32,
+        positions: (0..steps)
+            .flat_map(|t| [t as f64 * per_step, t as f64 * per_step])
+            .collect(),
+        velocities: Vec::new(),
+        valid_until_ns: 0,
+        splice_index: 0,
+    }
+}
+
+fn status(out: &[proto::BridgeMessage]) -> &proto::Status {
+    out.iter()
+        .find_map(|m| match &m.kind {
+            Some(bridge_message::Kind::Status(s)) => Some(s),
+            _ => None,
+        })
+        .expect("a tick reports a status")
+}
+
+fn refusals(out: &[proto::BridgeMessage]) -> Vec<&proto::Refusal> {
+    out.iter()
+        .filter_map(|m| match &m.kind {
+            Some(bridge_message::Kind::Refusal(r)) => Some(r),
+            _ => None,
+        })
+        .collect()
+}
+
+fn mode(s: &proto::Status) -> proto::Mode {
+    proto::Mode::try_from(s.mode).unwrap()
+}
+
+fn cause(s: &proto::Status) -> proto::HoldCause {
+    proto::HoldCause::try_from(s.hold_cause).unwrap()
+}
+
+#[test]
+fn hello_rules() {
+    let robot = FakeRobot::new();
+    let hello = |version, token: &str, joints: &[&str]| proto::Hello {
+        protocol_version: version,
+        token: token.into(),
+        joint_names: joints.iter().map(|j| j.to_string()).collect(),
+        ..Default::default()
+    };
+    assert!(
+        check_hello(
+            &hello(PROTOCOL_VERSION, "secret", &["a", "b"]),
+            "secret",
+            &robot.limits
+        )
+        .is_ok()
+    );
+    let err = check_hello(
+        &hello(PROTOCOL_VERSION + 1, "secret", &["a", "b"]),
+        "secret",
+        &robot.limits,
+    );
+    assert!(err.unwrap_err().contains("protocol version"));
+    let err = check_hello(
+        &hello(PROTOCOL_VERSION, "guess", &["a", "b"]),
+        "secret",
+        &robot.limits,
+    );
+    assert_eq!(err.unwrap_err(), "wrong token");
+    let err = check_hello(
+        &hello(PROTOCOL_VERSION, "secret", &["b", "a"]),
+        "secret",
+        &robot.limits,
+    );
+    assert!(err.unwrap_err().contains("joint order"));
+}
+
+#[test]
+fn a_first_plan_ramps_then_runs_to_its_end_and_holds() {
+    let mut robot = FakeRobot::new();
+    let mut core = BridgeCore::new(config(), &mut robot, None, at(0));
+    let out = core.tick(&mut robot, at(1));
+    assert_eq!(mode(status(&out)), proto::Mode::Idle);
+    // Starts 0.1 away from the measured joints: a ramp at a quarter of the
+    // speed limit (0.0125 per tick) takes 8 ticks.
+    let mut p = plan(7, 1, 10, 0.02);
+    for v in p.positions.iter_mut() {
+        *v += 0.1;
+    }
+    assert!(
+        core.on_message(msg(client_message::Kind::Plan(p)), at(1))
+            .is_empty()
+    );
+    let mut ramping = 0;
+    let mut k = 2;
+    loop {
+        core.on_message(
+            msg(client_message::Kind::Heartbeat(Default::default())),
+            at(k),
+        );
+        let out = core.tick(&mut robot, at(k));
+        let s = status(&out);
+        match mode(s) {
+            proto::Mode::Ramping => ramping += 1,
+            proto::Mode::Executing => assert_eq!(s.executing_plan_id, 7),
+            proto::Mode::Holding => {
+                assert_eq!(cause(s), proto::HoldCause::PlanFinished);
+                break;
+            }
+            other => panic!("tick {k}: {other:?}"),
+        }
+        k += 1;
+        assert!(k < 100, "the plan never finished");
+    }
+    assert_eq!(ramping, (0.1f64 / (0.25 * 1.0 * DT)).ceil() as usize);
+    // It holds at the plan's last point, and stays there.
+    let last = 0.1 + 9.0 * 0.02;
+    assert!((robot.q[0] - last).abs() < 1e-9, "{:?}", robot.q);
+    let out = core.tick(&mut robot, at(k + 1));
+    assert!((status(&out).command[0] - last).abs() < 1e-9);
+}
+
+#[test]
+fn the_watchdog_holds_a_silent_client_but_not_a_talking_one() {
+    for talking in [true, false] {
+        let mut robot = FakeRobot::new();
+        let mut core = BridgeCore::new(config(), &mut robot, None, at(0));
+        core.on_message(
+            msg(client_message::Kind::Plan(plan(1, 1, 60, 0.001))),
+            at(0),
+        );
+        let mut held_at = None;
+        for k in 1..40 {
+            if talking {
+                core.on_message(
+                    msg(client_message::Kind::Heartbeat(Default::default())),
+                    at(k),
+                );
+            }
+            let out = core.tick(&mut robot, at(k));
+            if mode(status(&out)) == proto::Mode::Holding {
+                assert_eq!(cause(status(&out)), proto::HoldCause::Watchdog);
+                held_at = Some(k);
+                break;
+            }
+        }
+        if talking {
+            assert_eq!(held_at, None);
+        } else {
+            // The first tick with more than 0.3 s of silence holds.
+            assert_eq!(held_at, (1..).find(|&k| at(k).monotonic_secs > 0.3));
+        }
+    }
+}
+
+#[test]
+fn a_nan_watchdog_holds_at_once() {
+    let mut robot = FakeRobot::new();
+    let cfg = CoreConfig {
+        watchdog_secs: f64::NAN,
+        ..config()
+    };
+    let mut core = BridgeCore::new(cfg, &mut robot, None, at(0));
+    core.on_message(
+        msg(client_message::Kind::Plan(plan(1, 1, 20, 0.001))),
+        at(1),
+    );
+    let out = core.tick(&mut robot, at(1));
+    assert_eq!(cause(status(&out)), proto::HoldCause::Watchdog);
+}
+
+#[test]
+fn sequence_numbers_must_grow_and_shapes_must_match() {
+    let mut robot = FakeRobot::new();
+    let mut core = BridgeCore::new(config(), &mut robot, None, at(0));
+    assert!(
+        core.on_message(msg(client_message::Kind::Plan(plan(1, 5, 10, 0.0))), at(0))
+            .is_empty()
+    );
+    for sequence in [5, 4] {
+        let out = core.on_message(
+            msg(client_message::Kind::Plan(plan(2, sequence, 10, 0.0))),
+            at(0),
+        );
+        assert_eq!(refusals(&out)[0].rule, "sequence", "{out:?}");
+    }
+    let mut bad = plan(3, 6, 10, 0.0);
+    bad.steps = 9;
+    let out = core.on_message(msg(client_message::Kind::Plan(bad)), at(0));
+    assert_eq!(refusals(&out)[0].rule, "shape");
+    let mut bad = plan(4, 7, 10, 0.0);
+    bad.velocities = vec![0.0; 3];
+    let out = core.on_message(msg(client_message::Kind::Plan(bad)), at(0));
+    assert_eq!(refusals(&out)[0].rule, "shape");
+}
+
+#[test]
+fn plans_that_start_later_wait_and_plans_already_over_expire() {
+    let mut robot = FakeRobot::new();
+    let mut core = BridgeCore::new(config(), &mut robot, None, at(0));
+    // Starts at tick 5.
+    let mut later = plan(1, 1, 20, 0.0);
+    later.start = Some(proto::plan_segment::Start::StartTimeNs(at(5).wall_ns));
+    core.on_message(msg(client_message::Kind::Plan(later)), at(1));
+    for k in 1..5 {
+        core.on_message(
+            msg(client_message::Kind::Heartbeat(Default::default())),
+            at(k),
+        );
+        assert_eq!(
+            mode(status(&core.tick(&mut robot, at(k)))),
+            proto::Mode::Idle
+        );
+    }
+    let out = core.tick(&mut robot, at(5));
+    assert_ne!(mode(status(&out)), proto::Mode::Idle);
+    // 10 steps of 50 ms that started 1 s ago are over.
+    let mut over = plan(2, 2, 10, 0.0);
+    over.start = Some(proto::plan_segment::Start::StartTimeNs(
+        at(6).wall_ns - 1_000_000_000,
+    ));
+    core.on_message(msg(client_message::Kind::Plan(over)), at(6));
+    let out = core.tick(&mut robot, at(6));
+    assert_eq!(refusals(&out)[0].rule, "expired", "{out:?}");
+    // So is one that claims to have started at the beginning of time.
+    let mut ancient = plan(3, 3, 10, 0.0);
+    ancient.start = Some(proto::plan_segment::Start::StartTimeNs(i64::MIN));
+    core.on_message(msg(client_message::Kind::Plan(ancient)), at(7));
+    let out = core.tick(&mut robot, at(7));
+    assert_eq!(refusals(&out)[0].rule, "expired", "{out:?}");
+}
+
+#[test]
+fn a_stop_latches_across_sessions_until_cleared() {
+    let mut robot = FakeRobot::new();
+    let mut core = BridgeCore::new(config(), &mut robot, None, at(0));
+    core.on_message(
+        msg(client_message::Kind::Plan(plan(1, 1, 40, 0.001))),
+        at(0),
+    );
+    core.tick(&mut robot, at(1));
+    let stop = proto::Stop {
+        reason: "operator".into(),
+    };
+    core.on_message(msg(client_message::Kind::Stop(stop)), at(2));
+    let out = core.tick(&mut robot, at(2));
+    assert_eq!(mode(status(&out)), proto::Mode::Stopped);
+    assert!(status(&out).estop);
+    let latched = core.latched().map(str::to_string);
+    assert!(latched.as_deref().unwrap().contains("operator"));
+    // Plans are refused while stopped.
+    let out = core.on_message(msg(client_message::Kind::Plan(plan(2, 2, 10, 0.0))), at(3));
+    assert_eq!(refusals(&out)[0].rule, "stopped");
+
+    // The next session starts stopped; a hold does not clear it.
+    let mut core = BridgeCore::new(config(), &mut robot, latched, at(0));
+    core.on_message(msg(client_message::Kind::Hold(proto::Hold {})), at(1));
+    let out = core.tick(&mut robot, at(1));
+    assert_eq!(mode(status(&out)), proto::Mode::Stopped);
+    assert!(status(&out).hold_reason.contains("latched"));
+    core.on_message(
+        msg(client_message::Kind::ClearStop(proto::ClearStop {})),
+        at(2),
+    );
+    assert_eq!(core.latched(), None);
+    let out = core.tick(&mut robot, at(2));
+    assert_eq!(mode(status(&out)), proto::Mode::Holding);
+    let out = core.on_message(msg(client_message::Kind::Plan(plan(3, 1, 10, 0.0))), at(3));
+    assert!(refusals(&out).is_empty());
+}
+
+#[test]
+fn commands_stay_within_limits_and_the_speed_limit_whatever_the_plan() {
+    let mut robot = FakeRobot::new();
+    let cfg = CoreConfig {
+        safety: SafetyConfig {
+            policy: kubm::bridge::safety::ViolationPolicy::Clamp,
+            max_step_from_measured: None,
+            ..SafetyConfig::default()
+        },
+        ..config()
+    };
+    let mut core = BridgeCore::new(cfg, &mut robot, None, at(0));
+    // Far outside the limits, and far too fast.
+    let out = core.on_message(msg(client_message::Kind::Plan(plan(1, 1, 30, 0.5))), at(0));
+    assert!(refusals(&out).is_empty(), "{out:?}");
+    let mut last = vec![0.0, 0.0];
+    for k in 1..60 {
+        core.on_message(
+            msg(client_message::Kind::Heartbeat(Default::default())),
+            at(k),
+        );
+        let out = core.tick(&mut robot, at(k));
+        let cmd = &status(&out).command;
+        for (c, l) in cmd.iter().zip(&last) {
+            assert!((-1.0..=1.0).contains(c), "tick {k}: {cmd:?}");
+            assert!(
+                (c - l).abs() <= 1.0 * DT + 1e-12,
+                "tick {k}: {cmd:?} after {last:?}"
+            );
+        }
+        last = cmd.clone();
+    }
+}
+
+#[test]
+fn the_client_leaving_holds_and_ends_the_session() {
+    let mut robot = FakeRobot::new();
+    let mut core = BridgeCore::new(config(), &mut robot, None, at(0));
+    core.on_message(
+        msg(client_message::Kind::Plan(plan(1, 1, 40, 0.001))),
+        at(0),
+    );
+    core.tick(&mut robot, at(1));
+    assert!(!core.is_over());
+    core.client_gone();
+    let out = core.tick(&mut robot, at(2));
+    assert_eq!(cause(status(&out)), proto::HoldCause::ClientGone);
+    assert!(core.is_over());
+}
+
+#[test]
+fn a_robot_whose_task_is_over_takes_no_more_commands() {
+    let mut robot = FakeRobot::new();
+    robot.steps_left = 3;
+    let mut core = BridgeCore::new(config(), &mut robot, None, at(0));
+    core.on_message(
+        msg(client_message::Kind::Plan(plan(1, 1, 40, 0.001))),
+        at(0),
+    );
+    let mut causes = Vec::new();
+    for k in 1..6 {
+        core.on_message(
+            msg(client_message::Kind::Heartbeat(Default::default())),
+            at(k),
+        );
+        causes.push(cause(status(&core.tick(&mut robot, at(k)))));
+    }
+    assert_eq!(robot.acted.len(), 3);
+    assert_eq!(causes[3], proto::HoldCause::TaskOver, "{causes:?}");
+}
+
+mod streaming {
+    //! The streaming client's session without sockets: `StreamCore` fed the
+    //! bridge's messages for the relocate sample's robot.
+
+    use kubm::bridge::client::{BridgeError, SessionEnd, StreamConfig};
+    use kubm::bridge::proto::{self, bridge_message, client_message};
+    use kubm::bridge::safety::SafetyConfig;
+    use kubm::bridge::server::{SimBridgeConfig, describe_sim, sim_limits};
+    use kubm::bridge::streaming::{Next, StreamCore};
+    use kubm::monitor::MonitorConfig;
+    use kubm::plan::Planner;
+    use kubm::sim::tasks::TaskKind;
+
+    fn robot() -> proto::RobotDescription {
+        proto::RobotDescription {
+            protocol_version: kubm::bridge::PROTOCOL_VERSION,
+            robot: "sim".into(),
+            joints: sim_limits()
+                .iter()
+                .map(|l| proto::JointLimits {
+                    name: l.name.clone(),
+                    position_min: l.position_min,
+                    position_max: l.position_max,
+                    velocity_max: l.velocity_max,
+                    acceleration_max: l.acceleration_max,
+                    jerk_max: l.jerk_max,
+                })
+                .collect(),
+            control_rate_hz: 20.0,
+        }
+    }
+
+    fn config(planner_joints: Vec<String>) -> StreamConfig {
+        StreamConfig {
+            endpoint: "http://unused".into(),
+            token: "t".into(),
+            joint_names: planner_joints,
+            task: "relocate".into(),
+            monitor: MonitorConfig::default(),
+            safety: SafetyConfig::default(),
+            heartbeat_secs: 0.1,
+            silence_secs: 2.0,
+            max_ticks: 3,
+            tls: None,
+            clear_stop: false,
+        }
+    }
+
+    /// The status and points of the simulated relocate robot at its start.
+    fn step(mode: proto::Mode, tick: u64) -> (bridge_message::Kind, bridge_message::Kind) {
+        let file = describe_sim(&SimBridgeConfig::new(TaskKind::Relocate, ""));
+        let status = proto::Status {
+            mode: mode as i32,
+            position: file.initial_position.clone(),
+            command: file.initial_position.clone(),
+            goal: file.goal.clone(),
+            tick,
+            bridge_time_ns: tick as i64 * 50_000_000,
+            hold_reason: if mode == proto::Mode::Stopped {
+                "stopped by the client: earlier".into()
+            } else {
+                String::new()
+            },
+            ..Default::default()
+        };
+        let points = proto::TrackedPoints {
+            x_px: file.points_px.iter().map(|p| p[0]).collect(),
+            y_px: file.points_px.iter().map(|p| p[1]).collect(),
+            visible: file.visible.clone(),
+            ..Default::default()
+        };
+        (
+            bridge_message::Kind::Status(status),
+            bridge_message::Kind::Points(points),
+        )
+    }
+
+    fn planner() -> (tempfile::TempDir, Planner) {
+        let dir = tempfile::tempdir().unwrap();
+        let model = kubm::model::load_model(&crate::common::tiny_model(dir.path())).unwrap();
+        let planner = Planner::from_model(&model).unwrap();
+        (dir, planner)
+    }
+
+    #[test]
+    fn plans_from_the_first_measured_state_then_holds_at_the_tick_budget() {
+        let (_dir, planner) = planner();
+        let names: Vec<String> = sim_limits().iter().map(|l| l.name.clone()).collect();
+        let cfg = config(names.clone());
+        let mut core = StreamCore::new(&planner, &cfg, &robot()).unwrap();
+        let mut events = 0;
+        let mut observe = |_: kubm::bridge::client::StreamEvent<'_>| events += 1;
+        let (status, points) = step(proto::Mode::Idle, 1);
+        assert_eq!(
+            core.on_message(status, 0.0, &mut observe).unwrap(),
+            Next::Continue(Vec::new())
+        );
+        // The first points after a status: the first plan goes out, checked.
+        let Next::Continue(sent) = core.on_message(points, 0.01, &mut observe).unwrap() else {
+            panic!("the first step ends nothing");
+        };
+        let [
+            proto::ClientMessage {
+                kind: Some(client_message::Kind::Plan(plan)),
+            },
+        ] = sent.as_slice()
+        else {
+            panic!("one plan: {sent:?}");
+        };
+        assert_eq!((plan.plan_id, plan.sequence), (0, 1));
+        assert_eq!(plan.positions.len(), plan.steps as usize * names.len());
+        // At the tick budget the session asks to hold and confirm.
+        let (status, points) = step(proto::Mode::Executing, 3);
+        core.on_message(status, 0.1, &mut observe).unwrap();
+        let next = core.on_message(points, 0.11, &mut observe).unwrap();
+        assert!(matches!(next, Next::HoldAndConfirm(_)), "{next:?}");
+        assert!(events >= 3);
+        let report = core.finish(SessionEnd::MaxTicks { confirmed: true });
+        assert_eq!(report.episode.len(), 2);
+        assert_eq!(report.plans_sent.len(), 1);
+        // Ramping or executing plan 0 was seen 0.09 s after it was sent.
+        assert_eq!(report.plan_latency_secs.len(), 1);
+    }
+
+    #[test]
+    fn refuses_another_robot_a_latched_stop_and_malformed_statuses() {
+        let (_dir, planner) = planner();
+        let names: Vec<String> = sim_limits().iter().map(|l| l.name.clone()).collect();
+        let mut wrong = names.clone();
+        wrong.swap(0, 1);
+        let cfg = config(wrong);
+        assert!(matches!(
+            StreamCore::new(&planner, &cfg, &robot()),
+            Err(BridgeError::Protocol(_))
+        ));
+
+        let cfg = config(names);
+        let mut core = StreamCore::new(&planner, &cfg, &robot()).unwrap();
+        let (status, points) = step(proto::Mode::Stopped, 1);
+        core.on_message(status, 0.0, &mut |_| {}).unwrap();
+        let err = core.on_message(points, 0.0, &mut |_| {}).unwrap_err();
+        assert!(matches!(err, BridgeError::Stopped(_)), "{err}");
+
+        let mut core = StreamCore::new(&planner, &cfg, &robot()).unwrap();
+        let (mut status, points) = step(proto::Mode::Idle, 1);
+        if let bridge_message::Kind::Status(s) = &mut status {
+            s.position.pop();
+        }
+        core.on_message(status, 0.0, &mut |_| {}).unwrap();
+        let err = core.on_message(points, 0.0, &mut |_| {}).unwrap_err();
+        assert!(err.to_string().contains("positions"), "{err}");
+    }
+
+    #[test]
+    fn a_first_plan_that_fails_the_local_check_is_not_sent() {
+        let (_dir, planner) = planner();
+        let names: Vec<String> = sim_limits().iter().map(|l| l.name.clone()).collect();
+        let cfg = config(names);
+        let mut core = StreamCore::new(&planner, &cfg, &robot()).unwrap();
+        let (status, points) = step(proto::Mode::Idle, 1);
+        core.on_message(status, 0.0, &mut |_| {}).unwrap();
+        // The status arrived a second ago: too old to plan from.
+        let err = core.on_message(points, 1.0, &mut |_| {}).unwrap_err();
+        assert!(matches!(err, BridgeError::Unsafe(_)), "{err}");
+    }
+}

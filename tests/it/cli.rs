@@ -1,0 +1,557 @@
+//! The `kubm` command line, run as a user would: generate, summarise, import
+//! tracks, and fail clearly on bad input.
+
+use std::path::{Path, PathBuf};
+
+use crate::common::{fails, kubm, ok, s};
+
+fn npy(shape: &[usize], descr: &str, body: Vec<u8>) -> Vec<u8> {
+    kubm::recording::npy::encode_npy(descr, shape, &body)
+}
+
+fn tracks_npy(t: usize, n: usize) -> Vec<u8> {
+    let body = (0..t * n * 2)
+        .flat_map(|i| (10.0 + (i % 97) as f32 * 0.5).to_le_bytes())
+        .collect();
+    npy(&[1, t, n, 2], "<f4", body)
+}
+
+#[test]
+fn generate_then_info() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("open.mcap");
+    let msg = ok(&[
+        "sim",
+        "generate",
+        "--task",
+        "open",
+        "--episodes",
+        "3",
+        "--steps",
+        "40",
+        "--test-fraction",
+        "0.34",
+        "--image-size",
+        "96",
+        "--out",
+        s(&out),
+    ]);
+    assert!(msg.contains("wrote 3 episodes of open"), "{msg}");
+    let info = ok(&["info", s(&out), "--episodes"]);
+    for needle in [
+        "episodes: 3",
+        "steps: 120",
+        "task open: 3 episodes (2 train, 1 test)",
+        "base_yaw",
+        "right_j3",
+        "camera: 96x96 px",
+        "/kubm/joint_commands",
+        "sensor_msgs/msg/CompressedImage",
+        "kubm_msgs/msg/TrackedPoints",
+        "made by: kubm sim generate --task open --episodes 3",
+    ] {
+        assert!(info.contains(needle), "`{needle}` missing from:\n{info}");
+    }
+    assert!(
+        ok(&[
+            "--quiet",
+            "sim",
+            "generate",
+            "--task",
+            "relocate",
+            "--episodes",
+            "1",
+            "--steps",
+            "5",
+            "--out",
+            s(&out)
+        ])
+        .is_empty()
+    );
+}
+
+#[test]
+fn bad_input_fails_with_a_clear_message() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("missing.mcap");
+    let err = fails(&["info", s(&missing)]);
+    assert!(err.contains("missing.mcap"), "{err}");
+
+    let junk = dir.path().join("junk.mcap");
+    std::fs::write(&junk, b"this is not an mcap file at all").unwrap();
+    let err = fails(&["info", s(&junk)]);
+    assert!(err.contains("junk.mcap") && err.contains("MCAP"), "{err}");
+
+    let err = fails(&["sim", "generate", "--task", "juggle", "--out", s(&junk)]);
+    assert!(err.contains("juggle") && err.contains("relocate"), "{err}");
+    let err = fails(&[
+        "sim",
+        "generate",
+        "--task",
+        "open",
+        "--perturb",
+        "goal@3",
+        "--out",
+        s(&junk),
+    ]);
+    assert!(err.contains("no goal"), "{err}");
+    // Nothing was written over the junk file.
+    assert_eq!(
+        std::fs::read(&junk).unwrap(),
+        b"this is not an mcap file at all"
+    );
+}
+
+#[test]
+fn import_tracks_attaches_and_checks_shapes() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("rec.mcap");
+    ok(&[
+        "sim",
+        "generate",
+        "--task",
+        "reorient",
+        "--episodes",
+        "2",
+        "--steps",
+        "12",
+        "--image-size",
+        "64",
+        "--out",
+        s(&rec),
+    ]);
+
+    let tracks = dir.path().join("tracks.npy");
+    std::fs::write(&tracks, tracks_npy(12, 32)).unwrap();
+    let vis = dir.path().join("visibility.npy");
+    std::fs::write(
+        &vis,
+        npy(
+            &[12, 32],
+            "|b1",
+            (0..12 * 32).map(|i| u8::from(i % 3 != 0)).collect(),
+        ),
+    )
+    .unwrap();
+    let out = dir.path().join("out.mcap");
+    let msg = ok(&[
+        "import-tracks",
+        "--recording",
+        s(&rec),
+        "--episode",
+        "1",
+        "--tracks",
+        s(&tracks),
+        "--visibility",
+        s(&vis),
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        msg.contains("attached 32 points x 12 steps to episode 1"),
+        "{msg}"
+    );
+    let info = ok(&["info", s(&out), "--episodes"]);
+    let lines: Vec<&str> = info.lines().filter(|l| l.contains("reorient  ")).collect();
+    assert_eq!(lines.len(), 2, "{info}");
+    assert!(
+        lines[0].trim_end().ends_with("256"),
+        "episode 0 keeps its 256 points: {}",
+        lines[0]
+    );
+    assert!(
+        lines[1].contains(" 32"),
+        "episode 1 has the imported 32 points: {}",
+        lines[1]
+    );
+
+    // Wrong number of steps.
+    let short = dir.path().join("short.npy");
+    std::fs::write(&short, tracks_npy(11, 32)).unwrap();
+    let err = fails(&[
+        "import-tracks",
+        "--recording",
+        s(&rec),
+        "--tracks",
+        s(&short),
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        err.contains("short.npy") && err.contains("11 steps") && err.contains("12 steps"),
+        "{err}"
+    );
+    // Wrong shape.
+    let bad = dir.path().join("bad.npy");
+    std::fs::write(&bad, npy(&[12, 32, 3], "<f4", vec![0; 12 * 32 * 3 * 4])).unwrap();
+    let err = fails(&[
+        "import-tracks",
+        "--recording",
+        s(&rec),
+        "--tracks",
+        s(&bad),
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        err.contains("bad.npy") && err.contains("[T, N, 2]") && err.contains("[12, 32, 3]"),
+        "{err}"
+    );
+    // Visibility that does not match.
+    let err = fails(&[
+        "import-tracks",
+        "--recording",
+        s(&rec),
+        "--tracks",
+        s(&tracks),
+        "--visibility",
+        s(&short),
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        err.contains("short.npy") && err.contains("visibility"),
+        "{err}"
+    );
+    // NaN in the tracks.
+    let mut body: Vec<u8> = (0..12 * 32 * 2)
+        .flat_map(|_| 1.0f32.to_le_bytes())
+        .collect();
+    body[40..44].copy_from_slice(&f32::NAN.to_le_bytes());
+    let nan = dir.path().join("nan.npy");
+    std::fs::write(&nan, npy(&[12, 32, 2], "<f4", body)).unwrap();
+    let err = fails(&[
+        "import-tracks",
+        "--recording",
+        s(&rec),
+        "--tracks",
+        s(&nan),
+        "--out",
+        s(&out),
+    ]);
+    assert!(err.contains("nan.npy") && err.contains("finite"), "{err}");
+    // Episode out of range.
+    let err = fails(&[
+        "import-tracks",
+        "--recording",
+        s(&rec),
+        "--episode",
+        "7",
+        "--tracks",
+        s(&tracks),
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        err.contains("--episode 7") && err.contains("2 episodes"),
+        "{err}"
+    );
+}
+
+#[test]
+fn help_has_examples() {
+    for cmd in [
+        &["sim", "generate", "--help"][..],
+        &["info", "--help"],
+        &["import-tracks", "--help"],
+    ] {
+        let h = ok(cmd);
+        assert!(h.contains("Examples:"), "{cmd:?}: {h}");
+    }
+}
+
+fn samples() -> Vec<PathBuf> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings");
+    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .collect();
+    v.sort();
+    v
+}
+
+/// The committed samples record the command that made them; running it again
+/// must give the same bytes.
+#[test]
+fn committed_samples_regenerate_byte_for_byte() {
+    let files = samples();
+    assert_eq!(files.len(), 3, "one sample per task in recordings/");
+    let dir = tempfile::tempdir().unwrap();
+    for f in files {
+        let rec = kubm::recording::read_recording(&f, &Default::default()).unwrap();
+        let cmd = rec
+            .info
+            .get("generator")
+            .expect("generator recorded")
+            .clone();
+        let args: Vec<&str> = cmd.split_whitespace().collect();
+        assert_eq!(&args[..3], ["kubm", "sim", "generate"]);
+        let out = dir.path().join(f.file_name().unwrap());
+        let mut full: Vec<&str> = args[1..].to_vec();
+        full.extend(["--quiet", "--out", s(&out)]);
+        ok(&full);
+        let a = std::fs::read(&f).unwrap();
+        let b = std::fs::read(&out).unwrap();
+        assert!(
+            a == b,
+            "{} does not regenerate byte for byte ({} vs {} bytes)",
+            f.display(),
+            a.len(),
+            b.len()
+        );
+    }
+}
+
+/// A small recording (no frames) and a small model trained on it.
+struct Setup {
+    task: &'static str,
+    episodes: &'static str,
+    steps: &'static str,
+    test_fraction: &'static str,
+}
+
+impl Setup {
+    /// Returns the recording, the model folder and what `kubm train` printed.
+    fn train(&self, dir: &Path, toml: &str, extra: &[&str]) -> (PathBuf, PathBuf, String) {
+        let rec = dir.join(format!("{}.mcap", self.task));
+        let generate = [
+            "sim",
+            "generate",
+            "--task",
+            self.task,
+            "--episodes",
+            self.episodes,
+            "--steps",
+            self.steps,
+        ];
+        ok(&[
+            &generate[..],
+            &[
+                "--no-frames",
+                "--test-fraction",
+                self.test_fraction,
+                "--out",
+                s(&rec),
+            ],
+        ]
+        .concat());
+        let cfg = dir.join("train.toml");
+        std::fs::write(&cfg, toml).unwrap();
+        let model = dir.join("model");
+        let train = [
+            "train",
+            "--config",
+            s(&cfg),
+            "--data",
+            s(&rec),
+            "--out",
+            s(&model),
+        ];
+        let msg = ok(&[&train[..], extra].concat());
+        (rec, model, msg)
+    }
+}
+
+#[test]
+fn train_then_plan() {
+    let dir = tempfile::tempdir().unwrap();
+    let setup = Setup {
+        task: "open",
+        episodes: "4",
+        steps: "30",
+        test_fraction: "0.25",
+    };
+    let toml = "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\n";
+    let extra = [
+        "--epochs",
+        "3",
+        "--ae-epochs",
+        "3",
+        "--horizon",
+        "5",
+        "--seed",
+        "2",
+    ];
+    let (rec, model, msg) = setup.train(dir.path(), toml, &extra);
+    assert!(msg.contains("trained on 3 demos (1 validation)"), "{msg}");
+    for f in [
+        "model.json",
+        "kubm.safetensors",
+        "flow_ae.safetensors",
+        "train_log.csv",
+        "flow_ae_log.csv",
+    ] {
+        assert!(model.join(f).exists(), "{f} missing");
+    }
+    let log = std::fs::read_to_string(model.join("train_log.csv")).unwrap();
+    assert_eq!(log.lines().count(), 4, "header + 3 epochs:\n{log}");
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(model.join("model.json")).unwrap()).unwrap();
+    assert_eq!(meta["seed"], 2);
+    assert_eq!(meta["kubm"]["horizon"], 5);
+    assert_eq!(meta["d_z"], 9 + 128 + 16);
+
+    let out = kubm(&[
+        "plan",
+        "--model",
+        s(&model),
+        "--episode",
+        &format!("{}:3", s(&rec)),
+        "--horizon",
+        "40",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let csv = String::from_utf8(out.stdout).unwrap();
+    assert_eq!(csv.lines().count(), 41);
+    assert!(csv.starts_with("step,plan_base_x,"));
+    let points = dir.path().join("points.csv");
+    ok(&[
+        "plan",
+        "--model",
+        s(&model),
+        "--episode",
+        &format!("{}:3", s(&rec)),
+        "--horizon",
+        "5",
+        "--points-out",
+        s(&points),
+        "--out",
+        s(&dir.path().join("p.csv")),
+    ]);
+    let pts = std::fs::read_to_string(&points).unwrap();
+    assert_eq!(pts.lines().count(), 1 + 5 * 256);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("action RMSE"));
+
+    // The KODex baseline on the same data, with the K-UBM's flow features.
+    let kodex = dir.path().join("kodex");
+    let msg = ok(&[
+        "train-kodex",
+        "--data",
+        s(&rec),
+        "--flow-model",
+        s(&model),
+        "--lift",
+        "v1",
+        "--out",
+        s(&kodex),
+    ]);
+    assert!(
+        msg.contains("fitted KODex V1") && msg.contains("90 pairs from 3 demos"),
+        "{msg}"
+    );
+    let csv = ok(&[
+        "plan",
+        "--model",
+        s(&kodex),
+        "--episode",
+        &format!("{}:0", s(&rec)),
+        "--horizon",
+        "12",
+    ]);
+    assert_eq!(csv.lines().count(), 13);
+    let report = ok(&["eval-open-loop", "--model", s(&kodex), "--data", s(&rec)]);
+    assert!(
+        report.contains("mean action RMSE") && report.contains("over 1 episodes"),
+        "{report}"
+    );
+    let err = fails(&[
+        "train-kodex",
+        "--data",
+        s(&rec),
+        "--lift",
+        "v9",
+        "--out",
+        s(&kodex),
+    ]);
+    assert!(err.contains("v9"), "{err}");
+
+    let err = fails(&[
+        "plan",
+        "--model",
+        s(&dir.path().join("nope")),
+        "--episode",
+        &format!("{}:0", s(&rec)),
+    ]);
+    assert!(err.contains("nope") && err.contains("model.json"), "{err}");
+    let err = fails(&[
+        "plan",
+        "--model",
+        s(&model),
+        "--episode",
+        "just_a_file.mcap",
+    ]);
+    assert!(err.contains("FILE:INDEX"), "{err}");
+    let err = fails(&[
+        "train",
+        "--data",
+        s(&rec),
+        "--out",
+        s(&model),
+        "--features",
+        "pixels",
+    ]);
+    assert!(err.contains("pixels"), "{err}");
+}
+
+#[test]
+fn eval_open_loop_reports_and_writes_csv() {
+    let dir = tempfile::tempdir().unwrap();
+    let setup = Setup {
+        task: "relocate",
+        episodes: "3",
+        steps: "24",
+        test_fraction: "0.34",
+    };
+    let toml = "[kubm]\nhidden = [16]\nlift_dim = 8\nhorizon = 4\n[flow_ae]\nbatch_size = 16\n";
+    let (rec, model, _) = setup.train(dir.path(), toml, &["--epochs", "2", "--ae-epochs", "2"]);
+    let out = dir.path().join("eval");
+    let report = ok(&[
+        "eval-open-loop",
+        "--model",
+        s(&model),
+        "--data",
+        s(&rec),
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        report.contains("mean action RMSE") && report.contains("over 1 episodes"),
+        "{report}"
+    );
+    assert!(
+        report.contains("spectral radius") && report.contains("100%"),
+        "{report}"
+    );
+    let png = image::open(out.join("curves.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (1000, 420));
+    let curves = std::fs::read_to_string(out.join("curves.csv")).unwrap();
+    assert_eq!(curves.lines().count(), 12);
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(
+        json["episodes"][0]["point_rmse_px"]
+            .as_array()
+            .unwrap()
+            .len(),
+        11
+    );
+    assert_eq!(
+        json["eigenvalues"].as_array().unwrap().len(),
+        9 + 128 + 2 + 8
+    );
+    let err = fails(&[
+        "eval-open-loop",
+        "--model",
+        s(&model),
+        "--data",
+        s(&rec),
+        "--split",
+        "val",
+    ]);
+    assert!(err.contains("val"), "{err}");
+}

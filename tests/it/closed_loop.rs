@@ -1,0 +1,274 @@
+//! Closed-loop runs end to end through the command line, one smoke test per
+//! built-in task: train tiny models (K-UBM, KODex, reactive), tune the
+//! threshold on recordings and on simulated episodes, run `kubm eval` on every
+//! scenario and check what it wrote.
+
+use std::path::Path;
+
+use crate::common::{fails, ok, s};
+use kubm::eval::closed_loop::{ExpertRunner, Scenario, run_episodes, score};
+use kubm::sim::tasks::TaskKind;
+
+fn png_size(path: &Path) -> (u32, u32) {
+    let img = image::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    (img.width(), img.height())
+}
+
+fn smoke(task: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("models");
+    let m = root.join(task);
+    let data = dir.path().join("demos.mcap");
+    let gen_args = |out: &Path, extra: &[&str]| {
+        let mut a = vec![
+            "sim",
+            "generate",
+            "--task",
+            task,
+            "--episodes",
+            "4",
+            "--steps",
+            "40",
+            "--no-frames",
+            "--test-fraction",
+            "0.25",
+            "--out",
+        ];
+        a.push(s(out));
+        a.extend_from_slice(extra);
+        a.iter().map(|x| x.to_string()).collect::<Vec<_>>()
+    };
+    let g = gen_args(&data, &[]);
+    ok(&g.iter().map(String::as_str).collect::<Vec<_>>());
+    let cfg = dir.path().join("train.toml");
+    std::fs::write(
+        &cfg,
+        "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\n",
+    )
+    .unwrap();
+    let kubm_dir = m.join("kubm");
+    ok(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--data",
+        s(&data),
+        "--out",
+        s(&kubm_dir),
+        "--epochs",
+        "3",
+        "--ae-epochs",
+        "3",
+        "--horizon",
+        "5",
+        "--quiet",
+    ]);
+    ok(&[
+        "train-kodex",
+        "--data",
+        s(&data),
+        "--flow-model",
+        s(&kubm_dir),
+        "--lift",
+        "v2",
+        "--out",
+        s(&m.join("kodex")),
+        "--quiet",
+    ]);
+    let msg = ok(&[
+        "train-reactive",
+        "--data",
+        s(&data),
+        "--flow-model",
+        s(&kubm_dir),
+        "--chunk",
+        "5",
+        "--epochs",
+        "3",
+        "--out",
+        s(&m.join("reactive-c5")),
+    ]);
+    assert!(
+        msg.contains("trained reactive C=5 on 120 samples from 3 demos"),
+        "{msg}"
+    );
+
+    // Tuning on recordings: nominal and perturbed files.
+    let nominal = dir.path().join("nominal.mcap");
+    let perturbed = dir.path().join("perturbed.mcap");
+    let g = gen_args(&nominal, &[]);
+    ok(&g.iter().map(String::as_str).collect::<Vec<_>>());
+    let g = gen_args(&perturbed, &["--perturb", "object@10"]);
+    ok(&g.iter().map(String::as_str).collect::<Vec<_>>());
+    let tune_dir = dir.path().join("tune");
+    let msg = ok(&[
+        "tune",
+        "--model",
+        s(&kubm_dir),
+        "--nominal",
+        s(&nominal),
+        "--perturbed",
+        s(&perturbed),
+        "--out",
+        s(&tune_dir),
+        "--write-config",
+        s(&m.join("monitor.toml")),
+    ]);
+    assert!(
+        msg.contains("over 4 nominal and 4 perturbed episodes"),
+        "{msg}"
+    );
+    assert!(msg.contains("recommended: threshold"), "{msg}");
+    let csv = std::fs::read_to_string(tune_dir.join("sweep.csv")).unwrap();
+    assert!(csv.lines().count() > 4, "{csv}");
+    assert_eq!(png_size(&tune_dir.join("sweep.png")), (1000, 420));
+    let monitor = std::fs::read_to_string(m.join("monitor.toml")).unwrap();
+    assert!(
+        monitor.contains("threshold") && monitor.contains("debounce"),
+        "{monitor}"
+    );
+    // And on freshly simulated episodes.
+    let msg = ok(&[
+        "tune",
+        "--model",
+        s(&kubm_dir),
+        "--simulate",
+        "2",
+        "--at",
+        "10",
+    ]);
+    assert!(
+        msg.contains("over 2 nominal and 2 perturbed episodes"),
+        "{msg}"
+    );
+
+    let out = dir.path().join("eval");
+    let msg = ok(&[
+        "eval",
+        "--model",
+        s(&root),
+        "--tasks",
+        task,
+        "--episodes",
+        "2",
+        "--steps",
+        "40",
+        "--at",
+        "10",
+        "--scenario",
+        "nominal,perturb,blackout",
+        "--out",
+        s(&out),
+    ]);
+    assert!(msg.contains("### Scenario: perturb"), "{msg}");
+    let csv = std::fs::read_to_string(out.join("scores.csv")).unwrap();
+    // expert, kubm open loop, kubm + replan, kodex open loop, reactive with and
+    // without ensembling; three scenarios.
+    let rows: Vec<&str> = csv.lines().skip(1).collect();
+    assert_eq!(rows.len(), 3 * 6, "{csv}");
+    for policy in [
+        "expert",
+        "kubm open loop",
+        "kubm + replan",
+        "kodex open loop",
+        "reactive C=5",
+        "reactive C=5 +ens",
+    ] {
+        assert!(
+            rows.iter().any(|r| r.split(',').nth(2) == Some(policy)),
+            "{policy} missing:\n{csv}"
+        );
+    }
+    for r in rows.iter().filter(|r| r.contains(",blackout,kubm")) {
+        assert_eq!(r.split(',').nth(8), Some("0"), "a dark step triggered: {r}");
+    }
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("| kubm + replan |"), "{md}");
+    let run_json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    assert_eq!(run_json["seed"], 1000);
+    assert_eq!(run_json["event_step"], 10);
+    assert!(run_json["tasks"][task]["monitor"]["rule"]["threshold"].is_number());
+    assert_eq!(png_size(&out.join("success.png")).1, 460);
+    for sc in ["nominal", "perturb", "blackout"] {
+        let p = out.join(format!("trace_{task}_{sc}.png"));
+        assert_eq!(png_size(&p), (900, 380));
+    }
+}
+
+#[test]
+fn relocate_runs_closed_loop() {
+    smoke("relocate");
+}
+
+#[test]
+fn reorient_runs_closed_loop() {
+    smoke("reorient");
+}
+
+#[test]
+fn open_runs_closed_loop() {
+    smoke("open");
+}
+
+#[test]
+fn expert_succeeds_closed_loop_and_scores_are_sane() {
+    let task = TaskKind::Open;
+    let sc = Scenario::Perturb {
+        step: 15,
+        goal: false,
+    };
+    let mut expert = ExpertRunner::new(task);
+    let runs = run_episodes(&mut expert, task, sc, 4, 7, 100, |_| {}).unwrap();
+    let s = score("expert", task, sc, &runs);
+    assert_eq!(s.episodes, 4);
+    assert_eq!(s.success_rate, 1.0);
+    assert!(s.trigger_ratio.is_none(), "the expert has no monitor");
+    assert!(s.jerk_arm > 0.0 && s.jerk_hand > 0.0);
+    assert_eq!(runs[0].commands.len(), 100 * 9);
+    assert_eq!(runs[0].event_step, Some(15));
+}
+
+#[test]
+fn bad_eval_and_tune_input_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let err = fails(&[
+        "eval",
+        "--model",
+        s(dir.path()),
+        "--tasks",
+        "open",
+        "--out",
+        s(&dir.path().join("o")),
+    ]);
+    assert!(err.contains("no model for task `open`"), "{err}");
+    let err = fails(&[
+        "eval",
+        "--model",
+        s(dir.path()),
+        "--tasks",
+        "fly",
+        "--out",
+        s(dir.path()),
+    ]);
+    // clap names the flag, the value and the possible values.
+    assert!(
+        err.contains("--tasks") && err.contains("'fly'") && err.contains("relocate"),
+        "{err}"
+    );
+    let err = fails(&[
+        "eval",
+        "--model",
+        s(dir.path()),
+        "--scenario",
+        "storm",
+        "--out",
+        s(dir.path()),
+    ]);
+    assert!(
+        err.contains("--scenario") && err.contains("'storm'") && err.contains("blackout"),
+        "{err}"
+    );
+    let err = fails(&["tune", "--model", s(dir.path()), "--simulate", "2"]);
+    assert!(err.contains("model.json"), "{err}");
+}

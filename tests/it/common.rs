@@ -1,0 +1,187 @@
+//! Helpers shared by the integration tests.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::{Command, Output};
+
+use kubm::recording::{Episode, Series};
+use kubm::sim::{self, SimConfig, tasks::TaskKind};
+
+/// A few short simulated episodes with frames and tracks.
+pub fn small_episodes(task: TaskKind, n: usize, steps: usize) -> Vec<Episode> {
+    let mut cfg = SimConfig::new(task);
+    cfg.episodes = n;
+    cfg.steps = steps;
+    cfg.image_px = 64;
+    cfg.n_points = 16;
+    cfg.test_fraction = 0.5;
+    sim::generate(&cfg, |_| {}).expect("sim generates")
+}
+
+/// Adds a deterministic external feature stream to an episode.
+pub fn with_features(mut ep: Episode, dim: usize) -> Episode {
+    let mut f = Series::new(dim);
+    for t in 0..ep.len() {
+        let row: Vec<f64> = (0..dim)
+            .map(|k| (t * dim + k) as f64 * 0.25 - 3.0)
+            .collect();
+        f.push(&row);
+    }
+    ep.features = Some(f);
+    ep
+}
+
+/// Copies an MCAP file message by message through `edit`, which may change or
+/// drop messages (return None). Schemas, channels and metadata are kept.
+pub fn rewrite(
+    input: &[u8],
+    mut edit: impl FnMut(&str, u32, Vec<u8>) -> Option<Vec<u8>>,
+) -> Vec<u8> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    {
+        let mut w = mcap::WriteOptions::new()
+            .profile("ros2")
+            .create(&mut out)
+            .unwrap();
+        for rec in mcap::read::LinearReader::new(input).unwrap() {
+            if let mcap::records::Record::Metadata(m) = rec.unwrap() {
+                w.write_metadata(&m).unwrap();
+            }
+        }
+        let mut ids: BTreeMap<String, u16> = BTreeMap::new();
+        for msg in mcap::MessageStream::new(input).unwrap() {
+            let msg = msg.unwrap();
+            let ch = &msg.channel;
+            let id = match ids.get(&ch.topic) {
+                Some(&id) => id,
+                None => {
+                    let s = ch.schema.as_ref().unwrap();
+                    let sid = w.add_schema(&s.name, &s.encoding, &s.data).unwrap();
+                    let id = w
+                        .add_channel(sid, &ch.topic, &ch.message_encoding, &ch.metadata)
+                        .unwrap();
+                    ids.insert(ch.topic.clone(), id);
+                    id
+                }
+            };
+            if let Some(data) = edit(&ch.topic, msg.sequence, msg.data.into_owned()) {
+                let header = mcap::records::MessageHeader {
+                    channel_id: id,
+                    sequence: msg.sequence,
+                    log_time: msg.log_time,
+                    publish_time: msg.publish_time,
+                };
+                w.write_to_known_channel(&header, &data).unwrap();
+            }
+        }
+        w.finish().unwrap();
+    }
+    out.into_inner()
+}
+
+pub fn files_in(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    v.sort();
+    v
+}
+
+/// Runs the `kubm` binary.
+pub fn kubm(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_kubm"))
+        .args(args)
+        .output()
+        .expect("runs kubm")
+}
+
+/// Runs `kubm`, expecting success; returns its stdout.
+pub fn ok(args: &[&str]) -> String {
+    let out = kubm(args);
+    assert!(
+        out.status.success(),
+        "kubm {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// Runs `kubm`, expecting a clean failure (no panic); returns its stderr.
+pub fn fails(args: &[&str]) -> String {
+    let out = kubm(args);
+    assert!(!out.status.success(), "kubm {args:?} should fail");
+    let err = String::from_utf8(out.stderr).unwrap();
+    assert!(!err.contains("panicked"), "kubm {args:?} panicked: {err}");
+    err
+}
+
+/// A path as a command-line argument.
+pub fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// The relocate sample recording in the repository.
+pub fn sample_recording() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/relocate_sample.mcap")
+}
+
+/// A tiny K-UBM trained in a few seconds on the relocate sample, in `dir/model`.
+pub fn tiny_model(dir: &Path) -> std::path::PathBuf {
+    let cfg = dir.join("train.toml");
+    std::fs::write(
+        &cfg,
+        "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\n",
+    )
+    .unwrap();
+    let out = dir.join("model");
+    let sample = sample_recording();
+    ok(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--data",
+        s(&sample),
+        "--out",
+        s(&out),
+        "--epochs",
+        "3",
+        "--ae-epochs",
+        "3",
+        "--horizon",
+        "5",
+        "--quiet",
+    ]);
+    out
+}
+
+/// Runs the `rerun` CLI; returns stdout and stderr.
+pub fn rerun(args: &[&str]) -> String {
+    let out = Command::new("rerun")
+        .args(args)
+        .output()
+        .expect("the rerun CLI runs (pip install rerun-sdk==0.36.3; ./check.sh installs it)");
+    assert!(
+        out.status.success(),
+        "rerun {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr)
+}
+
+/// Checks an .rrd with `rerun rrd verify` and returns `rerun rrd print`.
+pub fn verified_rrd(rrd: &Path) -> String {
+    let rrd = rrd.to_str().unwrap();
+    let verify = rerun(&["rrd", "verify", rrd]);
+    assert!(verify.contains("verified without error"), "{verify}");
+    rerun(&["rrd", "print", rrd])
+}
+
+/// The replan count a command printed as `(N replans)`.
+pub fn replan_count(out: &str) -> usize {
+    out.split(" replans")
+        .next()
+        .and_then(|m| m.rsplit('(').next())
+        .and_then(|n| n.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no replan count in {out}"))
+}

@@ -1,0 +1,101 @@
+//! Flow features: the point grid, the autoencoder, and its plain-Rust twin used
+//! at planning time.
+
+use crate::common;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use kubm::features::flow::{GRID_LEN, grid_from_points, points_from_grid, train_flow_ae};
+use kubm::features::{FlowAeConfig, FlowAutoencoder};
+use kubm::plan::flow_net::FlowNet;
+use kubm::sim::tasks::TaskKind;
+
+#[test]
+fn grid_order_is_row_major_and_normalised() {
+    let pts: Vec<[f32; 2]> = (0..256).map(|k| [k as f32, 2.0 * k as f32]).collect();
+    let mut g = vec![0.0; GRID_LEN];
+    grid_from_points(&pts, 160.0, 320.0, &mut g);
+    // Point 17 is row 1, column 1: index 17 in channel 0 and 256 + 17 in channel 1.
+    assert_eq!(g[17], 17.0 / 160.0);
+    assert_eq!(g[256 + 17], 34.0 / 320.0);
+    let back = points_from_grid(&g, 160.0, 320.0);
+    for (a, b) in back.iter().zip(&pts) {
+        assert!((a[0] - b[0]).abs() < 1e-4 && (a[1] - b[1]).abs() < 1e-4);
+    }
+}
+
+#[test]
+fn autoencoder_shapes_and_plain_rust_twin_agree() {
+    let cfg = FlowAeConfig::default();
+    let map = FlowAutoencoder::init(&cfg, 7).unwrap();
+    let ae = FlowAutoencoder::new(
+        &cfg,
+        VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let grids: Vec<f32> = (0..3 * GRID_LEN)
+        .map(|i| ((i * 37) % 101) as f32 / 101.0)
+        .collect();
+    let x = Tensor::from_slice(&grids, (3, 2, 16, 16), &Device::Cpu).unwrap();
+    let z = ae.encode(&x).unwrap();
+    assert_eq!(z.dims(), [3, 128]);
+    let y = ae.decode(&z).unwrap();
+    assert_eq!(y.dims(), [3, 2, 16, 16]);
+
+    let tensors: std::collections::HashMap<String, candle_core::Tensor> = map
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    let net = FlowNet::from_values(
+        |name| Ok(tensors[name].flatten_all()?.to_vec1::<f32>()?),
+        cfg.hidden_channels,
+    )
+    .unwrap();
+    let z_all = z.to_vec2::<f32>().unwrap();
+    let y_all = y.flatten_from(1).unwrap().to_vec2::<f32>().unwrap();
+    for b in 0..3 {
+        let zr = net.encode(&grids[b * GRID_LEN..(b + 1) * GRID_LEN]);
+        for (p, q) in zr.iter().zip(&z_all[b]) {
+            assert!((p - q).abs() < 1e-5, "encode: {p} vs {q}");
+        }
+        let yr = net.decode(&z_all[b]);
+        for (p, q) in yr.iter().zip(&y_all[b]) {
+            assert!((p - q).abs() < 1e-5, "decode: {p} vs {q}");
+        }
+    }
+}
+
+#[test]
+fn autoencoder_learns_simulated_tracks() {
+    let eps = common::small_episodes(TaskKind::Relocate, 3, 30);
+    // small_episodes tracks 16 points; build full 256-point frames from the sim instead.
+    let mut cfg = kubm::sim::SimConfig::new(TaskKind::Relocate);
+    cfg.episodes = 3;
+    cfg.steps = 30;
+    cfg.render = false;
+    let full = kubm::sim::generate(&cfg, |_| {}).unwrap();
+    assert_eq!(eps.len(), full.len());
+    let mut grids = Vec::new();
+    for (i, e) in full.iter().enumerate() {
+        grids.extend(kubm::model::dataset::episode_grids(e, i).unwrap());
+    }
+    let ae_cfg = FlowAeConfig {
+        epochs: 40,
+        batch_size: 16,
+        ..FlowAeConfig::default()
+    };
+    let (_, log) = train_flow_ae(&grids, &ae_cfg, 0, |_| {}).unwrap();
+    let first = log.first().unwrap().loss;
+    let last = log.last().unwrap().loss;
+    assert!(last < first / 5.0, "loss {first} -> {last}");
+    assert!(
+        (log[1].lr - 3e-3 * 0.995).abs() < 1e-12,
+        "exponential decay per epoch"
+    );
+    // Seeded: the same run gives the same losses.
+    let (_, again) = train_flow_ae(&grids, &ae_cfg, 0, |_| {}).unwrap();
+    assert_eq!(log, again);
+}

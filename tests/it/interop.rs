@@ -1,0 +1,505 @@
+//! Interoperability with the official Python MCAP stack (`mcap` and
+//! `mcap-ros2-support`): it decodes every message we write, and we read a bag
+//! it writes. `./check.sh` installs the Python packages
+//! (tests/interop/requirements.txt).
+
+use crate::common;
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::Command;
+
+use kubm::recording::{ReadConfig, TopicMap, read_recording, write_recording};
+use kubm::sim::tasks::TaskKind;
+
+fn python(script: &str, arg: &Path) -> String {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/interop")
+        .join(script);
+    let out = Command::new("python3")
+        .arg(&script)
+        .arg(arg)
+        .output()
+        .expect("python3 runs (install with ./check.sh or pip install -r tests/interop/requirements.txt)");
+    assert!(
+        out.status.success(),
+        "{} failed (are `mcap` and `mcap-ros2-support` installed? ./check.sh installs them):\n{}",
+        script.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+#[test]
+fn python_reader_decodes_every_message_we_write() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("kubm.mcap");
+    let eps = common::small_episodes(TaskKind::Relocate, 2, 10);
+    let eps: Vec<_> = eps
+        .into_iter()
+        .map(|e| common::with_features(e, 4))
+        .collect();
+    write_recording(&path, &eps, &TopicMap::default(), &BTreeMap::new()).unwrap();
+
+    let out = python("read_kubm.py", &path);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["profile"], "ros2");
+    for topic in [
+        "/kubm/joint_states",
+        "/kubm/joint_commands",
+        "/kubm/camera/image/compressed",
+        "/kubm/camera/camera_info",
+        "/kubm/camera/tracks",
+        "/kubm/camera/annotations",
+        "/kubm/features",
+    ] {
+        assert_eq!(v["counts"][topic], 20, "{topic}: {out}");
+    }
+    assert_eq!(v["message_count"], 140);
+    assert_eq!(
+        v["schemas"]["/kubm/camera/annotations"],
+        "foxglove_msgs/msg/ImageAnnotations"
+    );
+    let js = &v["first"]["/kubm/joint_states"];
+    let names: Vec<&str> = js["name"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n.as_str().unwrap())
+        .collect();
+    assert_eq!(names, kubm::sim::world::JOINT_NAMES);
+    let pos: Vec<f64> = js["position"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    assert_eq!(pos, eps[0].q.row(0));
+    let cmd: Vec<f64> = v["first"]["/kubm/joint_commands"]["position"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    assert_eq!(cmd, eps[0].a.row(0));
+    let tr = &v["first"]["/kubm/camera/tracks"];
+    assert_eq!(tr["n"], 16);
+    let x0 = tr["x_px"][0].as_f64().unwrap();
+    assert_eq!(x0 as f32, eps[0].tracks.as_ref().unwrap().points_px[0][0]);
+    assert_eq!(v["first"]["/kubm/camera/image/compressed"]["png"], true);
+    assert_eq!(v["first"]["/kubm/camera/camera_info"]["width"], 64);
+    assert_eq!(v["first"]["/kubm/camera/annotations"]["points"], 16);
+    assert_eq!(v["first"]["/kubm/camera/annotations"]["type"], 1);
+    let meta: Vec<&str> = v["metadata"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m.as_str().unwrap())
+        .collect();
+    assert_eq!(meta, ["kubm.recording", "kubm.episode", "kubm.episode"]);
+}
+
+#[test]
+fn we_read_a_bag_written_by_the_python_stack() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("robot_bag.mcap");
+    python("write_bag.py", &path);
+    let cfg_path = dir.path().join("topics.toml");
+    std::fs::write(
+        &cfg_path,
+        r#"
+[topics]
+joint_states = "/robot/joint_states"
+joint_commands = "/robot/joint_commands"
+image = "/cam/color/image/compressed"
+camera_info = "/cam/color/camera_info"
+
+[episode]
+task = "pour"
+robot = "arm3"
+split = "test"
+"#,
+    )
+    .unwrap();
+    let cfg = ReadConfig::load(&cfg_path).unwrap();
+    let rec = read_recording(&path, &cfg).unwrap();
+    assert!(!rec.native);
+    assert_eq!(rec.episodes.len(), 1);
+    let e = &rec.episodes[0];
+    assert_eq!(e.meta.task, "pour");
+    assert_eq!(e.meta.robot, "arm3");
+    assert_eq!(e.meta.split, kubm::recording::Split::Test);
+    // Steps follow the 10 Hz camera; joints (50 Hz) are sampled at the frame times.
+    assert_eq!(e.len(), 12);
+    assert!((e.meta.dt_secs - 0.1).abs() < 1e-9);
+    let names: Vec<&str> = e.meta.joints.iter().map(|j| j.name.as_str()).collect();
+    assert_eq!(names, ["shoulder", "elbow", "wrist"]);
+    for k in 0..12 {
+        let i = 5 * k; // joint message at the frame's stamp
+        assert_eq!(e.q.row(k), [0.01 * i as f64, -0.02 * i as f64, 0.5]);
+        // Commands were published in another joint order; we reorder by name.
+        assert_eq!(e.a.row(k), [0.01 * i as f64 + 0.005, -0.02 * i as f64, 0.5]);
+    }
+    let cam = e.meta.camera.as_ref().unwrap();
+    assert_eq!(
+        (cam.width_px, cam.height_px, cam.fx_px, cam.cy_px),
+        (32, 24, 40.0, 12.0)
+    );
+    let img = e.frames[3].decode_rgb().unwrap();
+    assert_eq!((img.width(), img.height()), (32, 24));
+    assert_eq!(img.get_pixel(5, 5).0, [30, 30, 30]);
+
+    // Without the topic map, the missing topic is named.
+    let err = read_recording(&path, &ReadConfig::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("robot_bag.mcap") && err.contains("/kubm/joint_states"),
+        "{err}"
+    );
+}
+
+#[test]
+fn numpy_point_tracks_import() {
+    let dir = tempfile::tempdir().unwrap();
+    let npz = dir.path().join("cotracker.npz");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/interop/make_tracks.py");
+    let out = Command::new("python3")
+        .arg(&script)
+        .arg(&npz)
+        .args(["8", "24"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let tracks = kubm::recording::tracks::load_point_tracks(&npz, None).unwrap();
+    assert_eq!((tracks.steps(), tracks.n_points), (8, 24));
+    // make_tracks.py: x = 10 + t + k, y = 20 + 2t; visible unless (t + k) % 5 == 0.
+    for t in 0..8 {
+        for k in 0..24 {
+            assert_eq!(
+                tracks.points_at(t)[k],
+                [(10 + t + k) as f32, (20 + 2 * t) as f32]
+            );
+            assert_eq!(tracks.visible_at(t)[k], (t + k) % 5 != 0);
+        }
+    }
+}
+
+#[test]
+fn annotated_export_reads_back_in_python_and_in_kubm() {
+    let dir = tempfile::tempdir().unwrap();
+    let sample = common::sample_recording();
+    let model = common::tiny_model(dir.path());
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let out = dir.path().join("annotated.mcap");
+    let msg = common::ok(&[
+        "export",
+        "--format",
+        "mcap",
+        "--model",
+        &s(&model),
+        "--data",
+        &s(&sample),
+        "--episode",
+        "1",
+        "--threshold",
+        "0",
+        "--debounce",
+        "1",
+        "--out",
+        &s(&out),
+    ]);
+    assert!(msg.contains("100 steps"), "{msg}");
+
+    let v: serde_json::Value = serde_json::from_str(&python("read_kubm.py", &out)).unwrap();
+    assert_eq!(v["counts"]["/kubm/monitor"], 100, "{v}");
+    assert_eq!(v["schemas"]["/kubm/monitor"], "kubm_msgs/msg/MonitorState");
+    assert_eq!(v["counts"]["/kubm/camera/annotations"], 100);
+    // Tracked points, predicted points, residual lines (pairs over visible points).
+    let sets = v["first"]["/kubm/camera/annotations"]["sets"]
+        .as_array()
+        .unwrap();
+    assert_eq!(sets.len(), 3, "{v}");
+    assert_eq!(
+        (sets[0][0].as_u64(), sets[0][1].as_u64()),
+        (Some(1), Some(256))
+    );
+    assert_eq!(
+        (sets[1][0].as_u64(), sets[1][1].as_u64()),
+        (Some(1), Some(256))
+    );
+    assert_eq!(sets[2][0].as_u64(), Some(4));
+    assert_eq!(sets[2][1].as_u64().unwrap() % 2, 0);
+    // Threshold 0, debounce 1, cooldown 10: triggers at 0, 11, 22, ... wherever the error is positive.
+    let triggered = v["counts"]["triggered"].as_u64().unwrap_or(0);
+    assert!((1..=10).contains(&triggered), "{v}");
+    assert_eq!(v["first"]["/kubm/monitor"]["threshold"], 0.0);
+
+    // kubm reads the annotated file like any recording.
+    let rec = read_recording(&out, &ReadConfig::default()).unwrap();
+    assert_eq!(rec.episodes.len(), 1);
+    assert_eq!(rec.episodes[0].len(), 100);
+}
+
+#[test]
+fn png_and_mp4_exports_burn_the_overlays_in() {
+    let dir = tempfile::tempdir().unwrap();
+    let sample = common::sample_recording();
+    let model = common::tiny_model(dir.path());
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let pngs = dir.path().join("frames");
+    let msg = common::ok(&[
+        "export",
+        "--format",
+        "png",
+        "--model",
+        &s(&model),
+        "--data",
+        &s(&sample),
+        "--episode",
+        "0",
+        "--out",
+        &s(&pngs),
+    ]);
+    assert!(msg.contains("wrote 100 annotated frames"), "{msg}");
+    // The predicted points are drawn in orange where the model puts them.
+    let vm = kubm::app::data::load_view_model(&model).unwrap();
+    let rec = read_recording(&sample, &ReadConfig::default()).unwrap();
+    let pred = kubm::app::data::predict(
+        &vm,
+        &kubm::monitor::MonitorConfig::default(),
+        &rec.episodes[0],
+    )
+    .unwrap();
+    let t = 30;
+    let img = image::open(pngs.join(format!("frame_{t:04}.png")))
+        .unwrap()
+        .to_rgb8();
+    assert_eq!(img.dimensions(), (160, 160 + kubm::viz::STRIP_PX));
+    let orange = pred.points_px[t]
+        .iter()
+        .filter(|p| {
+            let px = img.get_pixel(p[0].round() as u32, p[1].round() as u32).0;
+            px[0] > 200 && (110..190).contains(&px[1]) && px[2] < 90
+        })
+        .count();
+    assert!(orange > 200, "{orange} of 256 predicted points are orange");
+
+    let mp4 = dir.path().join("episode.mp4");
+    let msg = common::ok(&[
+        "export",
+        "--format",
+        "mp4",
+        "--model",
+        &s(&model),
+        "--data",
+        &s(&sample),
+        "--episode",
+        "0",
+        "--out",
+        &s(&mp4),
+    ]);
+    assert!(msg.contains("100 frames at 20 fps"), "{msg}");
+    let st = probe_video(&mp4);
+    assert_eq!(
+        (st["width"].as_u64(), st["height"].as_u64()),
+        (Some(160), Some(240))
+    );
+}
+
+/// The first video stream of `mp4` as ffprobe reports it; checks it is
+/// H.264 with 100 frames.
+fn probe_video(mp4: &Path) -> serde_json::Value {
+    let probe = Command::new("ffprobe")
+        .args(["-v", "error", "-count_frames", "-select_streams", "v:0"])
+        .args([
+            "-show_entries",
+            "stream=codec_name,width,height,nb_read_frames",
+        ])
+        .args(["-of", "json"])
+        .arg(mp4)
+        .output()
+        .expect("ffprobe runs (Debian package ffmpeg; ./check.sh installs it)");
+    assert!(
+        probe.status.success(),
+        "{}",
+        String::from_utf8_lossy(&probe.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&probe.stdout).unwrap();
+    let st = v["streams"][0].clone();
+    assert_eq!(st["codec_name"], "h264", "{v}");
+    assert_eq!(st["nb_read_frames"], "100");
+    st
+}
+
+#[test]
+fn rollout_rrd_verifies_with_the_rerun_cli() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let rrd = dir.path().join("rollout.rrd");
+    let msg = common::ok(&[
+        "rollout",
+        "--model",
+        &s(&model),
+        "--seed",
+        "3",
+        "--scenario",
+        "perturb",
+        "--at",
+        "10",
+        "--steps",
+        "30",
+        "--threshold",
+        "2",
+        "--save-rrd",
+        &s(&rrd),
+    ]);
+    assert!(msg.contains("relocate / perturb seed 3"), "{msg}");
+    let printed = common::verified_rrd(&rrd);
+    for entity in [
+        "/camera/image",
+        "/camera/tracked",
+        "/camera/predicted",
+        "/monitor/error",
+        "/monitor/threshold",
+        "/events",
+        "/joints/base_x/plan",
+        "/joints/base_x/executed",
+        "/joints/right_j3/measured",
+    ] {
+        assert!(printed.contains(entity), "{entity} missing");
+    }
+    // A blueprint store travels with the recording.
+    assert!(printed.contains("Blueprint"), "no blueprint");
+}
+
+#[test]
+fn recorded_episodes_go_to_rerun_with_the_replans() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let sample = common::sample_recording();
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    // A threshold this low makes the monitor replan over the recording.
+    let replay = dir.path().join("replay.rrd");
+    let msg = common::ok(&[
+        "rollout",
+        "--model",
+        &s(&model),
+        "--data",
+        &s(&sample),
+        "--episode",
+        "1",
+        "--threshold",
+        "0.5",
+        "--save-rrd",
+        &s(&replay),
+    ]);
+    assert!(msg.contains("episode 1 (replayed)"), "{msg}");
+    let replans = common::replan_count(&msg);
+    assert!(replans > 0, "{msg}");
+    let printed = common::verified_rrd(&replay);
+    for entity in [
+        "/camera/image",
+        "/camera/tracked",
+        "/camera/replanned",
+        "/joints/base_x/executed",
+    ] {
+        assert!(printed.contains(entity), "{entity} missing");
+    }
+    // The export writes the same kind of file; without --replan, one plan only.
+    let exported = dir.path().join("export.rrd");
+    let msg = common::ok(&[
+        "export",
+        "--format",
+        "rrd",
+        "--model",
+        &s(&model),
+        "--data",
+        &s(&sample),
+        "--episode",
+        "1",
+        "--threshold",
+        "0.5",
+        "--out",
+        &s(&exported),
+    ]);
+    assert!(msg.contains("100 steps, 0 replans"), "{msg}");
+    let printed = common::verified_rrd(&exported);
+    assert!(printed.contains("/camera/predicted"));
+    assert!(!printed.contains("/camera/replanned"));
+    // Bad input names the file.
+    let err = common::fails(&[
+        "rollout",
+        "--model",
+        &s(&model),
+        "--data",
+        &s(&sample),
+        "--episode",
+        "7",
+        "--save-rrd",
+        &s(&replay),
+    ]);
+    assert!(
+        err.contains("episode 7 does not exist (the file has 2)"),
+        "{err}"
+    );
+}
+
+#[test]
+fn demo_without_a_display_writes_mcap_mp4_and_rrd_and_caches_the_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let cache = dir.path().join("cache");
+    let run = || {
+        let o = Command::new(env!("CARGO_BIN_EXE_kubm"))
+            .args(["demo", "--demos", "4", "--epochs", "2", "--cache"])
+            .arg(&cache)
+            .arg("--out")
+            .arg(&out)
+            .env_remove("DISPLAY")
+            .env_remove("WAYLAND_DISPLAY")
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        (
+            String::from_utf8(o.stdout).unwrap(),
+            String::from_utf8(o.stderr).unwrap(),
+        )
+    };
+    let (stdout, stderr) = run();
+    assert!(
+        stderr.contains("generated 4 open demonstrations"),
+        "{stderr}"
+    );
+    assert!(stderr.contains("open / perturb seed 1000"), "{stderr}");
+    assert!(
+        stdout.contains("no display (DISPLAY is not set)"),
+        "{stdout}"
+    );
+    for name in ["rollout.mcap", "rollout.rrd", "rollout.mp4"] {
+        assert!(
+            stdout.contains(&format!("{}", out.join(name).display())),
+            "{name}: {stdout}"
+        );
+    }
+    // The run reads back as one 100-step closed-loop episode with its overlays.
+    let rec = read_recording(&out.join("rollout.mcap"), &ReadConfig::default()).unwrap();
+    assert_eq!(rec.episodes.len(), 1);
+    assert_eq!(rec.episodes[0].len(), 100);
+    assert_eq!(
+        rec.episodes[0].meta.events.len(),
+        1,
+        "the perturbation is recorded"
+    );
+    let printed = common::verified_rrd(&out.join("rollout.rrd"));
+    assert!(printed.contains("/camera/predicted"));
+    probe_video(&out.join("rollout.mp4"));
+    // A second run uses the cached model.
+    let (_, stderr) = run();
+    assert!(stderr.contains("using the cached model"), "{stderr}");
+}

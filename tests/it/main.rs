@@ -1,0 +1,19 @@
+//! kubm's integration tests, one binary with a module per area (linking the
+//! whole crate once instead of once per area).
+
+mod app;
+mod bridge;
+mod bridge_session;
+mod cli;
+mod closed_loop;
+mod common;
+mod eval;
+mod features;
+mod interop;
+mod kodex;
+mod model;
+mod monitor;
+mod parity;
+mod plan;
+mod recording;
+mod sim;

@@ -1,0 +1,494 @@
+//! K-UBM: the modified data set, the multi-step loss, the training recipe,
+//! divergence handling and checkpoints.
+
+use crate::common;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use kubm::model::dataset::DemoSet;
+use kubm::model::kubm::KOOPMAN_NAME;
+use kubm::model::train::clip_grad_norm;
+use kubm::model::{
+    FeatureSource, Kubm, KubmConfig, ModelMeta, TrainConfig, TrainOutcome, load_model, save_model,
+};
+use kubm::recording::Episode;
+use kubm::sim::tasks::TaskKind;
+
+/// Episodes with a small external feature so tests train fast.
+fn external_episodes(n: usize, steps: usize) -> Vec<Episode> {
+    common::small_episodes(TaskKind::Relocate, n, steps)
+        .into_iter()
+        .map(|mut e| {
+            let mut f = kubm::recording::Series::new(4);
+            let tr = e.tracks.clone().unwrap();
+            for t in 0..e.len() {
+                let c = tr.points_at(t).iter().fold([0.0f64; 2], |acc, p| {
+                    [acc[0] + p[0] as f64, acc[1] + p[1] as f64]
+                });
+                let n = tr.n_points as f64;
+                f.push(&[
+                    c[0] / n / 64.0,
+                    c[1] / n / 64.0,
+                    (t as f64 * 0.1).sin(),
+                    1.0,
+                ]);
+            }
+            e.features = Some(f);
+            e
+        })
+        .collect()
+}
+
+fn small_cfg() -> TrainConfig {
+    let mut cfg = TrainConfig {
+        features: FeatureSource::External,
+        ..TrainConfig::default()
+    };
+    cfg.kubm.hidden = vec![16, 16];
+    cfg.kubm.lift_dim = 8;
+    cfg.kubm.horizon = 5;
+    cfg.kubm.epochs = 8;
+    cfg.kubm.batch_size = 16;
+    cfg.kubm.lr_lift = 3e-3;
+    cfg.kubm.lr_koopman = 3e-4;
+    cfg
+}
+
+#[test]
+fn modified_data_set_prepends_q0_and_duplicates_the_first_frame() {
+    let eps = external_episodes(2, 10);
+    let refs: Vec<&Episode> = eps.iter().collect();
+    let set = DemoSet::from_episodes(&refs, FeatureSource::External, None).unwrap();
+    assert_eq!((set.d_q, set.d_feat, set.d_goal), (9, 4, 2));
+    let d = &set.demos[0];
+    assert_eq!(d.steps, 11);
+    let q0: Vec<f32> = eps[0].q.row(0).iter().map(|&x| x as f32).collect();
+    let a0: Vec<f32> = eps[0].a.row(0).iter().map(|&x| x as f32).collect();
+    assert_eq!(&d.actions[..9], &q0[..]);
+    assert_eq!(&d.actions[9..18], &a0[..]);
+    let dv = set.d_v();
+    assert_eq!(
+        d.visual[..dv],
+        d.visual[dv..2 * dv],
+        "first frame duplicated"
+    );
+    let goal: Vec<f32> = eps[0]
+        .meta
+        .goal
+        .as_ref()
+        .unwrap()
+        .iter()
+        .map(|&g| g as f32)
+        .collect();
+    assert_eq!(&d.visual[4..6], &goal[..]);
+    // Windows of H + 1 = 4 states: 11 - 3 = 8 per demo.
+    let (count, data) = set.windows(1.0, 3);
+    assert_eq!(count, 16);
+    assert_eq!(data.len(), 16 * 4 * set.d_xi());
+    // Scale: mean action norm over mean visual norm.
+    let s = set.scale();
+    let mut na = 0.0;
+    let mut nv = 0.0;
+    for d in &set.demos {
+        for t in 0..d.steps {
+            na += d.actions[t * 9..(t + 1) * 9]
+                .iter()
+                .map(|&x| (x as f64).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            nv += d.visual[t * dv..(t + 1) * dv]
+                .iter()
+                .map(|&x| (x as f64).powi(2))
+                .sum::<f64>()
+                .sqrt();
+        }
+    }
+    assert!((s - na / nv).abs() < 1e-12);
+}
+
+#[test]
+fn loss_is_the_sum_over_steps_of_squared_latent_errors() {
+    let cfg = KubmConfig {
+        hidden: vec![5],
+        lift_dim: 3,
+        identity_init: false,
+        ..KubmConfig::default()
+    };
+    let d_xi = 4;
+    let map = Kubm::init(d_xi, &cfg, 1).unwrap();
+    let model = Kubm::new(
+        d_xi,
+        &cfg,
+        VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let (b, len) = (2, 4);
+    let w: Vec<f32> = (0..b * len * d_xi)
+        .map(|i| ((i * 13) % 7) as f32 * 0.1 - 0.3)
+        .collect();
+    let windows = Tensor::from_slice(&w, (b, len, d_xi), &Device::Cpu).unwrap();
+    let loss = model
+        .loss(&windows, false)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap() as f64;
+
+    // The same by hand in f64 with nalgebra.
+    let z = model
+        .latent(&windows.reshape((b * len, d_xi)).unwrap())
+        .unwrap()
+        .to_vec2::<f32>()
+        .unwrap();
+    let k = model.koopman().to_vec2::<f32>().unwrap();
+    let d_z = d_xi + 3;
+    let km = nalgebra::DMatrix::from_fn(d_z, d_z, |i, j| k[i][j] as f64);
+    let mut expect = 0.0;
+    for w in 0..b {
+        let mut pred = nalgebra::DVector::from_fn(d_z, |i, _| z[w * len][i] as f64);
+        for l in 1..len {
+            pred = &km * pred;
+            let target = nalgebra::DVector::from_fn(d_z, |i, _| z[w * len + l][i] as f64);
+            expect += (&pred - target).norm_squared();
+        }
+    }
+    expect /= b as f64;
+    assert!(
+        (loss - expect).abs() < 1e-4 * expect.max(1.0),
+        "{loss} vs {expect}"
+    );
+}
+
+/// The loss and its gradients by plain autodiff over elementary candle ops
+/// (broadcast bias add, ReLU, the chain of products): the reference the fused
+/// operations must reproduce.
+fn autodiff_loss(
+    map: &candle_nn::VarMap,
+    cfg: &KubmConfig,
+    windows: &Tensor,
+    stop: bool,
+) -> Tensor {
+    let data = map.data().lock().unwrap();
+    let get = |n: &str| data[n].as_tensor().clone();
+    let (b, len, d) = windows.dims3().unwrap();
+    let xi = windows.reshape((b * len, d)).unwrap();
+    let mut x = xi.clone();
+    let names = cfg.layer_names();
+    for (i, name) in names.iter().enumerate() {
+        let w = get(&format!("{name}.weight"));
+        let bias = get(&format!("{name}.bias"));
+        x = x
+            .matmul(&w.t().unwrap())
+            .unwrap()
+            .broadcast_add(&bias)
+            .unwrap();
+        if i + 1 < names.len() {
+            x = x.relu().unwrap();
+        }
+    }
+    let z = Tensor::cat(&[&xi, &x], 1)
+        .unwrap()
+        .reshape((b, len, ()))
+        .unwrap();
+    let kt = get(KOOPMAN_NAME).t().unwrap();
+    let mut pred = z.narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
+    let mut total = Tensor::zeros((), DType::F32, &Device::Cpu).unwrap();
+    for l in 1..len {
+        pred = pred.matmul(&kt).unwrap();
+        let mut target = z.narrow(1, l, 1).unwrap().squeeze(1).unwrap();
+        if stop {
+            target = target.detach();
+        }
+        total = (total + pred.sub(&target).unwrap().sqr().unwrap().sum_all().unwrap()).unwrap();
+    }
+    (total / b as f64).unwrap()
+}
+
+#[test]
+fn fused_loss_and_layers_match_plain_autodiff() {
+    let cfg = KubmConfig {
+        hidden: vec![6, 5],
+        lift_dim: 3,
+        identity_init: false,
+        ..KubmConfig::default()
+    };
+    let d_xi = 4;
+    let map = Kubm::init(d_xi, &cfg, 3).unwrap();
+    let model = Kubm::new(
+        d_xi,
+        &cfg,
+        VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let (b, len) = (3, 5);
+    let w: Vec<f32> = (0..b * len * d_xi)
+        .map(|i| ((i * 17) % 11) as f32 * 0.15 - 0.7)
+        .collect();
+    let windows = Tensor::from_slice(&w, (b, len, d_xi), &Device::Cpu).unwrap();
+    for stop in [false, true] {
+        let fused = model.loss(&windows, stop).unwrap();
+        let plain = autodiff_loss(&map, &cfg, &windows, stop);
+        let (lf, lp) = (
+            fused.to_scalar::<f32>().unwrap(),
+            plain.to_scalar::<f32>().unwrap(),
+        );
+        assert!((lf - lp).abs() <= 1e-5 * lp.abs().max(1.0), "{lf} vs {lp}");
+        let (gf, gp) = (fused.backward().unwrap(), plain.backward().unwrap());
+        for var in map.all_vars() {
+            let a = gf.get(&var).expect("fused gradient").flatten_all().unwrap();
+            let e = gp
+                .get(&var)
+                .expect("autodiff gradient")
+                .flatten_all()
+                .unwrap();
+            let diff = (&a - &e)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            let scale = e
+                .abs()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                .max(1e-3);
+            assert!(
+                diff <= 1e-4 * scale,
+                "stop {stop}: gradient off by {diff} (scale {scale})"
+            );
+        }
+    }
+}
+
+#[test]
+fn koopman_starts_at_identity_unless_told_otherwise() {
+    let cfg = KubmConfig::default();
+    let map = Kubm::init(10, &cfg, 0).unwrap();
+    let k = map.data().lock().unwrap()[KOOPMAN_NAME]
+        .as_tensor()
+        .to_vec2::<f32>()
+        .unwrap();
+    assert_eq!(k.len(), 266);
+    assert!(k.iter().enumerate().all(|(i, r)| {
+        r.iter()
+            .enumerate()
+            .all(|(j, &v)| v == if i == j { 1.0 } else { 0.0 })
+    }));
+    let map = Kubm::init(
+        10,
+        &KubmConfig {
+            identity_init: false,
+            ..cfg
+        },
+        0,
+    )
+    .unwrap();
+    let k = map.data().lock().unwrap()[KOOPMAN_NAME]
+        .as_tensor()
+        .to_vec2::<f32>()
+        .unwrap();
+    assert!(k[0][0] != 1.0 && k[0][1] != 0.0);
+}
+
+#[test]
+fn gradient_clipping_bounds_the_global_norm() {
+    let v1 = candle_core::Var::new(&[3.0f32, 0.0], &Device::Cpu).unwrap();
+    let v2 = candle_core::Var::new(&[0.0f32, 4.0], &Device::Cpu).unwrap();
+    let loss = (v1.as_tensor().sqr().unwrap().sum_all().unwrap()
+        + v2.as_tensor().sqr().unwrap().sum_all().unwrap())
+    .unwrap()
+    .affine(0.5, 0.0)
+    .unwrap();
+    let mut grads = loss.backward().unwrap();
+    let vars = [v1.clone(), v2.clone()];
+    let norm = clip_grad_norm(&mut grads, &vars, 1.0).unwrap();
+    assert!((norm - 5.0).abs() < 1e-6);
+    let g1 = grads.get(&v1).unwrap().to_vec1::<f32>().unwrap();
+    let g2 = grads.get(&v2).unwrap().to_vec1::<f32>().unwrap();
+    let clipped = (g1[0].powi(2) + g2[1].powi(2)).sqrt();
+    assert!((clipped - 1.0).abs() < 1e-5, "{clipped}");
+    // Below the limit nothing changes.
+    let mut grads = loss.backward().unwrap();
+    clip_grad_norm(&mut grads, &vars, 10.0).unwrap();
+    assert_eq!(
+        grads.get(&v1).unwrap().to_vec1::<f32>().unwrap(),
+        vec![3.0, 0.0]
+    );
+}
+
+#[test]
+fn training_lowers_the_loss_and_is_reproducible() {
+    let eps = external_episodes(6, 30);
+    let train_eps: Vec<&Episode> = eps[..5].iter().collect();
+    let val_eps: Vec<&Episode> = eps[5..].iter().collect();
+    let mut cfg = small_cfg();
+    cfg.kubm.epochs = 30;
+    let mut seen = 0;
+    let out = kubm::model::train(&train_eps, &val_eps, &cfg, |_| seen += 1).unwrap();
+    assert_eq!(seen, cfg.kubm.epochs);
+    assert!(out.diverged.is_none());
+    assert_eq!(out.log.len(), cfg.kubm.epochs);
+    let first = out.log[0].train_loss;
+    let last = out.log.last().unwrap().train_loss;
+    assert!(last < 0.7 * first, "loss {first} -> {last}");
+    assert!(
+        out.log
+            .iter()
+            .all(|e| e.val_loss.is_some_and(f64::is_finite))
+    );
+    assert!(
+        out.log
+            .iter()
+            .all(|e| e.spectral_radius > 0.5 && e.spectral_radius < 1.5)
+    );
+    let again = kubm::model::train(&train_eps, &val_eps, &cfg, |_| {}).unwrap();
+    assert_eq!(
+        again.log.iter().map(|e| e.train_loss).collect::<Vec<_>>(),
+        out.log.iter().map(|e| e.train_loss).collect::<Vec<_>>()
+    );
+}
+
+#[test]
+fn divergence_stops_training_and_keeps_the_last_good_weights() {
+    let eps = external_episodes(3, 20);
+    let refs: Vec<&Episode> = eps.iter().collect();
+    let mut cfg = small_cfg();
+    cfg.kubm.lr_lift = 50.0;
+    cfg.kubm.lr_koopman = 50.0;
+    cfg.kubm.clip_grad_norm = 0.0;
+    cfg.kubm.identity_init = false;
+    cfg.kubm.epochs = 40;
+    let out = kubm::model::train(&refs, &[], &cfg, |_| {}).unwrap();
+    let (epoch, loss) = out
+        .diverged
+        .expect("a learning rate of 50 without clipping diverges");
+    assert!(
+        epoch < 40
+            && !(loss.is_finite() && loss < 1e6 * out.log.first().map_or(1.0, |e| e.train_loss))
+    );
+    assert_eq!(out.log.len(), epoch);
+    for (name, v) in out.kubm.data().lock().unwrap().iter() {
+        let vals = v
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert!(
+            vals.iter().all(|x| x.is_finite()),
+            "{name} holds non-finite weights"
+        );
+    }
+}
+
+fn meta_for(out: &TrainOutcome, cfg: &TrainConfig) -> ModelMeta {
+    let d_xi = out.d_q + out.d_feat + out.d_goal;
+    ModelMeta {
+        format: kubm::model::checkpoint::MODEL_FORMAT,
+        kubm_version: "test".into(),
+        seed: cfg.seed,
+        features: cfg.features,
+        kubm: cfg.kubm.clone(),
+        flow_ae: None,
+        d_q: out.d_q,
+        d_feat: out.d_feat,
+        d_goal: out.d_goal,
+        d_xi,
+        d_z: cfg.kubm.d_z(d_xi),
+        scale: out.scale,
+        image_width_px: Some(64),
+        image_height_px: Some(64),
+        joint_names: (0..out.d_q).map(|i| format!("j{i}")).collect(),
+        task: "relocate".into(),
+        dt_secs: 0.05,
+        trained_on: vec![],
+        command: String::new(),
+        epochs_done: out.log.len(),
+        final_train_loss: None,
+        final_val_loss: None,
+    }
+}
+
+#[test]
+fn checkpoints_round_trip_and_bad_ones_are_named() {
+    let eps = external_episodes(2, 12);
+    let refs: Vec<&Episode> = eps.iter().collect();
+    let mut cfg = small_cfg();
+    cfg.kubm.epochs = 1;
+    let out = kubm::model::train(&refs, &[], &cfg, |_| {}).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let meta = meta_for(&out, &cfg);
+    save_model(dir.path(), &out, &meta).unwrap();
+    let names = common::files_in(dir.path());
+    assert_eq!(
+        names,
+        ["kubm.safetensors", "model.json", "train_log.csv"],
+        "no temporary files left"
+    );
+    let loaded = load_model(dir.path()).unwrap();
+    assert_eq!(loaded.meta, meta);
+    let k = loaded.values(KOOPMAN_NAME).unwrap();
+    let want = out.kubm.data().lock().unwrap()[KOOPMAN_NAME]
+        .as_tensor()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert_eq!(k, want);
+
+    // A missing tensor and a wrong shape are named.
+    let path = dir.path().join("kubm.safetensors");
+    let mut tensors = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+    let lift = tensors.remove("lift.4.weight").unwrap();
+    candle_core::safetensors::save(&tensors, &path).unwrap();
+    let e = load_model(dir.path()).unwrap_err().to_string();
+    assert!(
+        e.contains("kubm.safetensors") && e.contains("missing tensor `lift.4.weight`"),
+        "{e}"
+    );
+    tensors.insert(
+        "lift.4.weight".into(),
+        lift.t().unwrap().contiguous().unwrap(),
+    );
+    candle_core::safetensors::save(&tensors, &path).unwrap();
+    let e = load_model(dir.path()).unwrap_err().to_string();
+    assert!(
+        e.contains("`lift.4.weight` has shape [16, 8], expected [8, 16]"),
+        "{e}"
+    );
+    std::fs::write(&path, b"garbage").unwrap();
+    let e = load_model(dir.path()).unwrap_err().to_string();
+    assert!(e.contains("not a readable safetensors file"), "{e}");
+}
+
+#[test]
+fn train_config_rejects_unknown_keys() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("train.toml");
+    std::fs::write(&p, "seed = 3\n[kubm]\nhorizon = 20\nlr_lfit = 0.1\n").unwrap();
+    let e = TrainConfig::load(&p).unwrap_err().to_string();
+    assert!(e.contains("train.toml") && e.contains("lr_lfit"), "{e}");
+    std::fs::write(
+        &p,
+        "seed = 3\n[kubm]\nhorizon = 20\nidentity_init = false\n[flow_ae]\nepochs = 7\n",
+    )
+    .unwrap();
+    let cfg = TrainConfig::load(&p).unwrap();
+    assert_eq!(
+        (
+            cfg.seed,
+            cfg.kubm.horizon,
+            cfg.kubm.identity_init,
+            cfg.flow_ae.epochs
+        ),
+        (3, 20, false, 7)
+    );
+    assert_eq!(
+        cfg.kubm.lr_koopman, 5e-5,
+        "unset keys keep the paper's defaults"
+    );
+}

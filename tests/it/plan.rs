@@ -1,0 +1,210 @@
+//! Planning: the runtime planner (nalgebra, no candle) reproduces the trained
+//! model's latent and rollout.
+
+use crate::common;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use kubm::model::{FeatureSource, Kubm, ModelMeta, TrainConfig, load_model, save_model};
+use kubm::plan::Planner;
+use kubm::recording::Episode;
+use kubm::sim::tasks::TaskKind;
+
+fn trained_model_dir(features: FeatureSource) -> (tempfile::TempDir, Vec<Episode>) {
+    let mut cfg = kubm::sim::SimConfig::new(TaskKind::Open);
+    cfg.episodes = 3;
+    cfg.steps = 25;
+    cfg.render = false;
+    let mut eps = kubm::sim::generate(&cfg, |_| {}).unwrap();
+    for e in &mut eps {
+        e.features = Some(common::with_features(e.clone(), 3).features.unwrap());
+    }
+    let refs: Vec<&Episode> = eps.iter().collect();
+    let mut tc = TrainConfig {
+        features,
+        ..TrainConfig::default()
+    };
+    tc.kubm.hidden = vec![16];
+    tc.kubm.lift_dim = 12;
+    tc.kubm.horizon = 4;
+    tc.kubm.epochs = 3;
+    tc.kubm.identity_init = false;
+    tc.flow_ae.epochs = 2;
+    let out = kubm::model::train(&refs, &[], &tc, |_| {}).unwrap();
+    let d_xi = out.d_q + out.d_feat + out.d_goal;
+    let meta = ModelMeta {
+        format: kubm::model::checkpoint::MODEL_FORMAT,
+        kubm_version: "test".into(),
+        seed: 0,
+        features,
+        kubm: tc.kubm.clone(),
+        flow_ae: (features == FeatureSource::Flow).then(|| tc.flow_ae.clone()),
+        d_q: out.d_q,
+        d_feat: out.d_feat,
+        d_goal: out.d_goal,
+        d_xi,
+        d_z: tc.kubm.d_z(d_xi),
+        scale: out.scale,
+        image_width_px: Some(160),
+        image_height_px: Some(160),
+        joint_names: eps[0].meta.joints.iter().map(|j| j.name.clone()).collect(),
+        task: "open".into(),
+        dt_secs: 0.05,
+        trained_on: vec![],
+        command: String::new(),
+        epochs_done: 3,
+        final_train_loss: None,
+        final_val_loss: None,
+    };
+    let dir = tempfile::tempdir().unwrap();
+    save_model(dir.path(), &out, &meta).unwrap();
+    (dir, eps)
+}
+
+#[test]
+fn planner_matches_the_candle_model() {
+    let (dir, eps) = trained_model_dir(FeatureSource::External);
+    let m = load_model(dir.path()).unwrap();
+    let planner = Planner::from_model(&m).unwrap();
+    let xi0 = kubm::plan::initial_state(&m.meta, &planner, &eps[1]).unwrap();
+    assert_eq!(xi0.len(), 9 + 3);
+    let z = planner.latent(&xi0);
+
+    // The same model through candle.
+    let vm = candle_nn::VarMap::new();
+    for (k, v) in &m.kubm {
+        kubm::features::init::insert(&vm, k, v.clone()).unwrap();
+    }
+    let model = Kubm::new(
+        m.meta.d_xi,
+        &m.meta.kubm,
+        VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
+    let xi_t = Tensor::from_slice(&xi0, (1, xi0.len()), &Device::Cpu).unwrap();
+    let zc = model
+        .latent(&xi_t)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    for (a, b) in z.iter().zip(&zc) {
+        assert!((a - b).abs() < 1e-5 * b.abs().max(1.0), "latent {a} vs {b}");
+    }
+    let horizon = 30;
+    let plan = planner.plan(&xi0, horizon);
+    assert_eq!(plan.actions.len(), horizon * 9);
+    let kt = model.koopman().t().unwrap();
+    let mut zt = model.latent(&xi_t).unwrap();
+    for t in 0..horizon {
+        zt = zt.matmul(&kt).unwrap();
+        let v = zt.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for (j, (&a, &b)) in plan.action(t).iter().zip(&v[..9]).enumerate() {
+            assert!(
+                (a - b).abs() < 1e-4 * b.abs().max(1.0),
+                "step {t} joint {j}: {a} vs {b}"
+            );
+        }
+        for (&a, &b) in plan.feature(t).iter().zip(&v[9..12]) {
+            assert!((a - b / planner.scale).abs() < 1e-4 * (b / planner.scale).abs().max(1.0));
+        }
+    }
+}
+
+#[test]
+fn flow_models_encode_and_decode_points() {
+    let (dir, eps) = trained_model_dir(FeatureSource::Flow);
+    let m = load_model(dir.path()).unwrap();
+    assert!(m.flow_ae.is_some());
+    let planner = Planner::from_model(&m).unwrap();
+    let pts = eps[0].tracks.as_ref().unwrap().points_at(0);
+    let f = planner.flow_feature(pts).unwrap();
+    assert_eq!(f.len(), 128);
+    let back = planner.decode_points(&f).unwrap();
+    assert_eq!(back.len(), 256);
+    let xi0 = kubm::plan::initial_state(&m.meta, &planner, &eps[0]).unwrap();
+    assert_eq!(xi0.len(), 9 + 128);
+    let plan = planner.plan(&xi0, 10);
+    assert!(
+        plan.actions
+            .iter()
+            .chain(&plan.features)
+            .all(|v| v.is_finite())
+    );
+    // A model without the flow weights is refused by name.
+    std::fs::remove_file(dir.path().join("flow_ae.safetensors")).unwrap();
+    let e = load_model(dir.path()).unwrap_err().to_string();
+    assert!(e.contains("flow_ae.safetensors"), "{e}");
+}
+
+#[test]
+fn rollout_into_reuses_its_buffers() {
+    let (dir, eps) = trained_model_dir(FeatureSource::External);
+    let m = load_model(dir.path()).unwrap();
+    let planner = Planner::from_model(&m).unwrap();
+    let xi0 = kubm::plan::initial_state(&m.meta, &planner, &eps[0]).unwrap();
+    let z0 = planner.latent(&xi0);
+    let mut plan = kubm::plan::Plan::default();
+    let mut scratch = planner.scratch();
+    planner.rollout_into(&z0, 50, &mut plan, &mut scratch);
+    let ptr = plan.actions.as_ptr();
+    let first = plan.clone();
+    planner.rollout_into(&z0, 50, &mut plan, &mut scratch);
+    assert_eq!(
+        plan.actions.as_ptr(),
+        ptr,
+        "no reallocation for the same horizon"
+    );
+    assert_eq!(plan, first);
+}
+
+#[test]
+fn spectral_form_agrees_with_the_rollout() {
+    let (dir, eps) = trained_model_dir(FeatureSource::External);
+    let m = load_model(dir.path()).unwrap();
+    let planner = Planner::from_model(&m).unwrap();
+    let spectral = kubm::plan::spectral::SpectralPlanner::from_planner(&planner).unwrap();
+    let xi0 = kubm::plan::initial_state(&m.meta, &planner, &eps[2]).unwrap();
+    let z0 = planner.latent(&xi0);
+    let horizon = 60;
+    let rollout = planner.plan(&xi0, horizon);
+    let batch = spectral.plan(&z0, horizon);
+    let coeffs = spectral.coefficients(&z0);
+    let mut a = vec![0.0; 9];
+    let mut f = vec![0.0; 3];
+    let mut worst = 0.0f32;
+    for t in 0..horizon {
+        spectral.at(&coeffs, t + 1, &mut a, &mut f);
+        for ((&r, &b), &d) in rollout.action(t).iter().zip(batch.action(t)).zip(&a) {
+            let tol = 1e-3 * r.abs().max(1.0);
+            worst = worst.max((r - b).abs()).max((r - d).abs());
+            assert!(
+                (r - b).abs() < tol && (r - d).abs() < tol,
+                "step {t}: rollout {r}, batch {b}, direct {d}"
+            );
+        }
+        for ((&r, &b), &d) in rollout.feature(t).iter().zip(batch.feature(t)).zip(&f) {
+            let tol = 1e-3 * r.abs().max(1.0);
+            assert!(
+                (r - b).abs() < tol && (r - d).abs() < tol,
+                "feature at step {t}: {r}, {b}, {d}"
+            );
+        }
+    }
+    assert!(worst < 1e-3, "{worst}");
+    // The spectral radius is the largest eigenvalue modulus.
+    let rho = spectral
+        .eigenvalues()
+        .iter()
+        .map(|c| c.norm())
+        .fold(0.0, f64::max);
+    let k = Tensor::from_slice(
+        planner.koopman().transpose().as_slice(),
+        (m.meta.d_z, m.meta.d_z),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let rho2 = kubm::model::train::spectral_radius(&k).unwrap();
+    assert!((rho - rho2).abs() < 1e-9, "{rho} vs {rho2}");
+}

@@ -1,0 +1,178 @@
+//! The built-in simulator: determinism, expert success rates, perturbations,
+//! camera frames and the tracker.
+
+use std::collections::BTreeMap;
+
+use kubm::recording::{EventKind, Split, TopicMap, encode_recording};
+use kubm::sim::{self, Perturbation, SimConfig, tasks::TaskKind};
+
+fn cfg(task: TaskKind, episodes: usize) -> SimConfig {
+    let mut c = SimConfig::new(task);
+    c.episodes = episodes;
+    c
+}
+
+#[test]
+fn same_seed_gives_identical_files() {
+    for task in TaskKind::ALL {
+        let mut c = cfg(task, 2);
+        c.steps = 30;
+        c.image_px = 64;
+        let a = encode_recording(
+            &sim::generate(&c, |_| {}).unwrap(),
+            &TopicMap::default(),
+            &BTreeMap::new(),
+        )
+        .unwrap();
+        let b = encode_recording(
+            &sim::generate(&c, |_| {}).unwrap(),
+            &TopicMap::default(),
+            &BTreeMap::new(),
+        )
+        .unwrap();
+        assert!(a == b, "{}: two runs with seed 0 differ", task.name());
+        c.seed = 1;
+        let other = encode_recording(
+            &sim::generate(&c, |_| {}).unwrap(),
+            &TopicMap::default(),
+            &BTreeMap::new(),
+        )
+        .unwrap();
+        assert!(
+            a != other,
+            "{}: seeds 0 and 1 gave the same file",
+            task.name()
+        );
+    }
+}
+
+/// The scripted experts must succeed on at least 90% of seeds (50 per task).
+#[test]
+fn experts_succeed_on_at_least_90_percent_of_50_seeds() {
+    for task in TaskKind::ALL {
+        let mut c = cfg(task, 50);
+        c.render = false;
+        let eps = sim::generate(&c, |_| {}).unwrap();
+        let ok = eps.iter().filter(|e| e.meta.success).count();
+        assert!(ok >= 45, "{}: expert succeeded on {ok}/50", task.name());
+    }
+}
+
+#[test]
+fn episodes_have_the_documented_shape() {
+    let mut c = cfg(TaskKind::Relocate, 4);
+    c.steps = 20;
+    c.test_fraction = 0.25;
+    let eps = sim::generate(&c, |_| {}).unwrap();
+    for (i, e) in eps.iter().enumerate() {
+        e.validate().unwrap();
+        assert_eq!(e.len(), 20);
+        assert_eq!(e.d_q(), 9);
+        assert_eq!(e.frames.len(), 20);
+        let t = e.tracks.as_ref().unwrap();
+        assert_eq!(t.n_points, 256);
+        let img = e.frames[0].decode_rgb().unwrap();
+        assert_eq!((img.width(), img.height()), (160, 160));
+        assert_eq!(
+            e.meta.split,
+            if i == 3 { Split::Test } else { Split::Train }
+        );
+        assert_eq!(e.meta.goal.as_ref().map(Vec::len), Some(2));
+        // Steps are 50 ms apart, episodes do not overlap.
+        assert!(e.stamps_ns.windows(2).all(|w| w[1] - w[0] == 50_000_000));
+        if i > 0 {
+            assert!(eps[i - 1].stamps_ns.last() < e.stamps_ns.first());
+        }
+    }
+}
+
+#[test]
+fn tracked_points_follow_the_object_and_hide_under_the_hand() {
+    let mut c = cfg(TaskKind::Relocate, 3);
+    c.noise_px = 0.0;
+    let eps = sim::generate(&c, |_| {}).unwrap();
+    let mut hidden = 0;
+    for e in &eps {
+        let t = e.tracks.as_ref().unwrap();
+        let start = centroid(t.points_at(0));
+        let end = centroid(t.points_at(e.len() - 1));
+        let moved_px = ((end[0] - start[0]).powi(2) + (end[1] - start[1]).powi(2)).sqrt();
+        // Goals are 0.06 to 0.12 m away: 19 to 38 px at 320 px/m.
+        assert!(moved_px > 12.0, "points moved only {moved_px:.1} px");
+        hidden += t.visible.iter().filter(|v| !**v).count();
+        assert!(
+            t.visible_at(0).iter().all(|&v| v),
+            "all points visible before the hand arrives"
+        );
+    }
+    assert!(hidden > 0, "the hand never hid a point");
+}
+
+fn centroid(p: &[[f32; 2]]) -> [f64; 2] {
+    let n = p.len() as f64;
+    [
+        p.iter().map(|x| f64::from(x[0])).sum::<f64>() / n,
+        p.iter().map(|x| f64::from(x[1])).sum::<f64>() / n,
+    ]
+}
+
+#[test]
+fn perturbations_are_applied_and_recorded() {
+    let mut c = cfg(TaskKind::Relocate, 2);
+    c.steps = 60;
+    c.noise_px = 0.0;
+    c.perturbations = vec![
+        Perturbation::Object { step: 10 },
+        Perturbation::Goal { step: 20 },
+        Perturbation::Blackout {
+            step: 40,
+            until: Some(45),
+        },
+    ];
+    let eps = sim::generate(&c, |_| {}).unwrap();
+    for e in &eps {
+        let kinds: Vec<&str> = e.meta.events.iter().map(|ev| ev.kind.name()).collect();
+        assert_eq!(kinds, ["object_moved", "goal_moved", "blackout"]);
+        let t = e.tracks.as_ref().unwrap();
+        // The object jumped: the centroid moves by the offset (0.03 to 0.06 m in x).
+        let before = centroid(t.points_at(9));
+        let after = centroid(t.points_at(10));
+        let jump = (after[0] - before[0]).abs();
+        assert!(jump > 8.0, "centroid jumped {jump:.1} px");
+        match &e.meta.events[0].kind {
+            EventKind::ObjectMoved { dx_m, .. } => assert!((jump - dx_m.abs() * 320.0).abs() < 2.0),
+            other => panic!("{other:?}"),
+        }
+        // Blackout: black frames, nothing visible, then back.
+        for step in 40..45 {
+            assert!(t.visible_at(step).iter().all(|v| !v));
+            let img = e.frames[step].decode_rgb().unwrap();
+            assert!(img.pixels().all(|p| p.0 == [0, 0, 0]));
+        }
+        assert!(t.visible_at(46).iter().any(|&v| v));
+    }
+}
+
+#[test]
+fn bad_configs_are_refused() {
+    let mut c = cfg(TaskKind::Open, 1);
+    c.perturbations = vec![Perturbation::Goal { step: 3 }];
+    assert!(
+        c.validate()
+            .unwrap_err()
+            .to_string()
+            .contains("has no goal")
+    );
+    let mut c = cfg(TaskKind::Relocate, 1);
+    c.perturbations = vec![Perturbation::Object { step: 100 }];
+    assert!(c.validate().unwrap_err().to_string().contains("step 100"));
+    assert!(Perturbation::parse("blackout@10..5").is_err());
+    assert!(Perturbation::parse("wind@3").is_err());
+    assert_eq!(
+        Perturbation::parse("blackout@10..20").unwrap(),
+        Perturbation::Blackout {
+            step: 10,
+            until: Some(20)
+        }
+    );
+}
