@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Installs what the tests need (Python MCAP packages and the rerun CLI, grpcio
-# for the Python example bridge; Debian's
-# ffmpeg and Mesa's software Vulkan), then runs
-# every check: formatting, clippy with warnings as errors, and all tests (unit,
-# integration, the viewer driven by egui_kittest, and the interoperability checks
-# against the official Python MCAP reader and writer and ffprobe).
+# for the Python example bridge; Debian's ffmpeg and Mesa's software Vulkan),
+# then runs every check: formatting, clippy's lints with warnings as errors, and
+# all tests (unit, integration, the viewer driven by egui_kittest, and the
+# interoperability checks against the official Python MCAP reader and writer,
+# the rerun CLI and ffprobe).
 set -euo pipefail
 cd "$(dirname "$0")"
 
@@ -43,10 +43,20 @@ if [ "${#missing[@]}" -gt 0 ]; then
   fi
 fi
 
-echo "== rustfmt and clippy"
+echo "== rustfmt"
 rustup component add rustfmt clippy >/dev/null 2>&1 || true
 cargo fmt --all -- --check
-cargo clippy --release --all-targets --locked -- -D warnings
+
+# Clippy runs as the compiler of kubm's own targets while they build for the
+# tests (what `cargo clippy` does, without its separate check build of every
+# dependency): one build, linted with warnings as errors, then tested.
+clippy_driver="$(rustc --print sysroot)/bin/clippy-driver"
+[ -x "$clippy_driver" ] || { echo "clippy-driver not found at $clippy_driver (rustup component add clippy)" >&2; exit 1; }
+export RUSTC_WORKSPACE_WRAPPER="$clippy_driver"
+export CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
+
+echo "== build every target with clippy's lints (-D warnings)"
+cargo test --release --locked --all-targets --no-run
 
 echo "== tests"
 cargo test --release --locked
