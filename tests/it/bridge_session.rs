@@ -439,29 +439,16 @@ mod streaming {
     use kubm::bridge::client::{BridgeError, SessionEnd, StreamConfig};
     use kubm::bridge::proto::{self, bridge_message, client_message};
     use kubm::bridge::safety::SafetyConfig;
-    use kubm::bridge::server::{SimBridgeConfig, describe_sim, sim_limits};
+    use kubm::bridge::server::{SimBridgeConfig, SimRobot, describe_sim, sim_limits};
     use kubm::bridge::streaming::{Next, StreamCore};
     use kubm::monitor::MonitorConfig;
     use kubm::plan::Planner;
     use kubm::sim::tasks::TaskKind;
 
+    /// The simulated relocate robot as the bridge describes it.
     fn robot() -> proto::RobotDescription {
-        proto::RobotDescription {
-            protocol_version: kubm::bridge::PROTOCOL_VERSION,
-            robot: "sim".into(),
-            joints: sim_limits()
-                .iter()
-                .map(|l| proto::JointLimits {
-                    name: l.name.clone(),
-                    position_min: l.position_min,
-                    position_max: l.position_max,
-                    velocity_max: l.velocity_max,
-                    acceleration_max: l.acceleration_max,
-                    jerk_max: l.jerk_max,
-                })
-                .collect(),
-            control_rate_hz: 20.0,
-        }
+        let sim = SimRobot::new(&SimBridgeConfig::new(TaskKind::Relocate, ""));
+        kubm::bridge::session::describe(&sim)
     }
 
     fn config(planner_joints: Vec<String>) -> StreamConfig {
