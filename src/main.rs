@@ -21,9 +21,18 @@ fn main() -> ExitCode {
     let args = Cli::parse();
     match cli::run(args.command, args.quiet) {
         Ok(()) => ExitCode::SUCCESS,
+        // Whoever read the output has stopped reading: nothing more to say.
+        Err(e) if is_closed_pipe(&e) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }
     }
+}
+
+fn is_closed_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
 }

@@ -20,6 +20,44 @@ pub struct JointLimits {
     pub jerk_max: f64,
 }
 
+/// Checks a robot's limits before anything is planned or executed against
+/// them: at least one joint, names unique, finite position limits with
+/// `min < max`, and velocity, acceleration and jerk limits above 0 (infinite
+/// means none). A NaN limit would pass every comparison, so it is refused.
+pub fn check_limits(limits: &[JointLimits]) -> Result<(), String> {
+    if limits.is_empty() {
+        return Err("the robot has no joints".into());
+    }
+    for (i, l) in limits.iter().enumerate() {
+        if limits[..i].iter().any(|o| o.name == l.name) {
+            return Err(format!("joint `{}` is named twice", l.name));
+        }
+        if !(l.position_min.is_finite()
+            && l.position_max.is_finite()
+            && l.position_min < l.position_max)
+        {
+            return Err(format!(
+                "joint `{}`: position limits [{}, {}]: expected finite numbers, min < max",
+                l.name, l.position_min, l.position_max
+            ));
+        }
+        for (what, v) in [
+            ("velocity_max", l.velocity_max),
+            ("acceleration_max", l.acceleration_max),
+            ("jerk_max", l.jerk_max),
+        ] {
+            let positive = v > 0.0;
+            if !positive {
+                return Err(format!(
+                    "joint `{}`: {what} {v}: expected a number above 0 (inf for none)",
+                    l.name
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
 /// What to do with a plan that breaks a limit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -358,7 +358,13 @@ async fn run_session(
         safety: cfg.safety.clone(),
         watchdog_secs: cfg.watchdog_secs,
     };
-    let mut state = BridgeCore::new(core_cfg, &mut robot, latch_get(&latched), clock.now());
+    let mut state = match BridgeCore::new(core_cfg, &mut robot, latch_get(&latched), clock.now()) {
+        Ok(state) => state,
+        Err(reason) => {
+            let _ = tx.send(Ok(session::refusal(0, 0, "robot", reason))).await;
+            return;
+        }
+    };
     let mut interval = tokio::time::interval(Duration::from_secs_f64(robot.control_dt_secs()));
     interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {

@@ -176,9 +176,26 @@ pub struct BridgeCore {
 
 impl BridgeCore {
     /// A session on `robot` starting at `now`; `latched` is a stop left by an
-    /// earlier session (the session then starts stopped).
-    pub fn new(cfg: CoreConfig, robot: &mut dyn Robot, latched: Option<String>, now: Now) -> Self {
+    /// earlier session (the session then starts stopped). Refused when the
+    /// robot's limits are unusable ([`safety::check_limits`]) or its
+    /// measurement does not fit them.
+    pub fn new(
+        cfg: CoreConfig,
+        robot: &mut dyn Robot,
+        latched: Option<String>,
+        now: Now,
+    ) -> Result<Self, String> {
+        safety::check_limits(robot.limits())?;
         let obs = robot.observe();
+        if obs.position.len() != robot.limits().len() || obs.position.iter().any(|v| !v.is_finite())
+        {
+            return Err(format!(
+                "the robot measures {} joint positions ({:?}) for {} joints",
+                obs.position.len(),
+                obs.position,
+                robot.limits().len()
+            ));
+        }
         let mut core = Self {
             cfg,
             limits: robot.limits().to_vec(),
@@ -206,7 +223,7 @@ impl BridgeCore {
             core.hold_cause = proto::HoldCause::Stop;
             core.latched = Some(why);
         }
-        core
+        Ok(core)
     }
 
     /// The stop latched now (kept by the bridge for the next session).

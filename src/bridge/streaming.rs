@@ -129,6 +129,8 @@ impl<'a> StreamCore<'a> {
         robot: &proto::RobotDescription,
     ) -> Result<Self, BridgeError> {
         let limits = limits_of(robot);
+        safety::check_limits(&limits)
+            .map_err(|e| BridgeError::Protocol(format!("the robot's limits: {e}")))?;
         let names: Vec<String> = limits.iter().map(|l| l.name.clone()).collect();
         if names != cfg.joint_names {
             return Err(BridgeError::Protocol(format!(

@@ -137,6 +137,12 @@ pub struct StreamArgs {
     rerun: bool,
 }
 
+/// The shortest token `kubm bridge serve` accepts.
+const MIN_TOKEN_CHARS: usize = 6;
+/// The longest watchdog `kubm bridge serve` accepts, seconds: beyond it a
+/// silent client would leave the robot moving for too long.
+const MAX_WATCHDOG_SECS: f64 = 5.0;
+
 fn read_pem(flag: &str, path: &std::path::Path) -> Result<Vec<u8>> {
     let pem = std::fs::read(path).with_context(|| format!("{flag} {}", path.display()))?;
     if !pem.windows(11).any(|w| w == b"-----BEGIN ") {
@@ -165,12 +171,12 @@ pub fn run(cmd: BridgeCommand, quiet: bool) -> Result<()> {
             let json = serde_json::to_string_pretty(&file)?;
             write_text(&a.out, &json)?;
             if !quiet {
-                println!(
+                outln!(
                     "wrote {} ({} joints, {} tracked points)",
                     a.out.display(),
                     file.joints.len(),
                     file.points_px.len()
-                );
+                )?;
             }
             Ok(())
         }
@@ -179,8 +185,20 @@ pub fn run(cmd: BridgeCommand, quiet: bool) -> Result<()> {
 
 fn serve(a: ServeArgs, quiet: bool) -> Result<()> {
     use std::io::Write;
-    if a.token.is_empty() {
-        bail!("--token: an empty token would let any client in");
+    if a.token.chars().count() < MIN_TOKEN_CHARS {
+        bail!(
+            "--token: {} characters is too short to keep clients out (at least {MIN_TOKEN_CHARS})",
+            a.token.chars().count()
+        );
+    }
+    if !(a.watchdog_secs.is_finite()
+        && a.watchdog_secs > 0.0
+        && a.watchdog_secs <= MAX_WATCHDOG_SECS)
+    {
+        bail!(
+            "--watchdog-secs {}: expected a number of seconds above 0 and at most {MAX_WATCHDOG_SECS}",
+            a.watchdog_secs
+        );
     }
     let cfg = SimBridgeConfig {
         watchdog_secs: a.watchdog_secs,
@@ -207,13 +225,18 @@ fn serve(a: ServeArgs, quiet: bool) -> Result<()> {
             .await
             .with_context(|| format!("--listen {}: cannot bind", a.listen))?;
         let addr = listener.local_addr()?;
+        if !addr.ip().is_loopback() && tls.is_none() {
+            eprintln!(
+                "warning: listening on {addr} without TLS: the token and every plan cross the network in the clear (--tls-cert/--tls-key)"
+            );
+        }
         if !quiet {
-            println!(
+            outln!(
                 "listening on {addr} ({} simulator, {}{})",
                 task.name(),
                 scenario.name(),
                 if tls.is_some() { ", TLS" } else { "" }
-            );
+            )?;
             std::io::stdout().flush()?;
         }
         kubm::bridge::server::serve(listener, cfg, tls.as_ref(), async {
@@ -227,10 +250,12 @@ fn serve(a: ServeArgs, quiet: bool) -> Result<()> {
 fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
     let loaded = kubm::model::load_model(&a.model)?;
     let planner = Planner::from_model(&loaded)?;
-    let mut monitor = MonitorConfig::default();
-    if let Some(t) = a.threshold {
-        monitor.rule.threshold = t;
-    }
+    let monitor = super::common::monitor_settings(
+        MonitorConfig::default(),
+        a.threshold,
+        None,
+        loaded.meta.d_q,
+    )?;
     let https = a.endpoint.starts_with("https://");
     let tls = match &a.tls_ca {
         Some(ca) if https => Some(ClientTls {
@@ -337,21 +362,21 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
     }
     if !quiet {
         for r in &report.refusals {
-            println!("refused plan {} ({}): {}", r.plan_id, r.rule, r.reason);
+            outln!("refused plan {} ({}): {}", r.plan_id, r.rule, r.reason)?;
         }
         for (tick, why) in &report.holds {
-            println!("tick {tick}: {why}");
+            outln!("tick {tick}: {why}")?;
         }
         let ms = |v: Option<f64>| v.map_or("-".to_string(), |s| format!("{:.1}", s * 1e3));
-        println!(
+        outln!(
             "heartbeat round trip: p50 {} ms, p99 {} ms ({} acks); replan to executing: median {} ms, max {} ms",
             ms(quantile(&report.heartbeat_rtt_secs, 0.5)),
             ms(quantile(&report.heartbeat_rtt_secs, 0.99)),
             report.heartbeat_rtt_secs.len(),
             ms(quantile(&replan_latency, 0.5)),
             ms(quantile(&replan_latency, 1.0)),
-        );
-        println!(
+        )?;
+        outln!(
             "{} ticks: task {}, {} plans sent ({replans} replans), {} refusals, {} clamps; {}{}",
             report.episode.len(),
             if report.episode.meta.success {
@@ -367,7 +392,7 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
                 .as_ref()
                 .map(|p| format!("; recorded {}", p.display()))
                 .unwrap_or_default()
-        );
+        )?;
     }
     if !report.end.is_clean() {
         bail!("{}; the session ended with the robot held", report.end);

@@ -81,9 +81,14 @@ fn task_models(root: &Path, task: TaskKind) -> Result<TaskModels> {
     )
 }
 
-pub fn read_monitor_config(path: &Path) -> Result<MonitorConfig> {
+/// Monitor settings from a `monitor.toml`, checked for a robot of `d_q` joints.
+pub fn read_monitor_config(path: &Path, d_q: usize) -> Result<MonitorConfig> {
     let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
-    toml::from_str(&text).with_context(|| format!("{}: not a monitor config", path.display()))
+    let cfg: MonitorConfig = toml::from_str(&text)
+        .with_context(|| format!("{}: not a monitor config", path.display()))?;
+    cfg.validate(d_q)
+        .with_context(|| format!("{}", path.display()))?;
+    Ok(cfg)
 }
 
 #[derive(Args)]
@@ -132,6 +137,7 @@ pub struct ClosedLoopArgs {
 }
 
 pub fn eval_closed_loop(a: ClosedLoopArgs, quiet: bool) -> Result<()> {
+    super::common::check_steps(a.steps)?;
     let tasks: Vec<TaskKind> = a.tasks.iter().map(|&t| t.into()).collect();
     let scenarios: Vec<Scenario> = a.scenario.iter().map(|s| s.at(a.at)).collect();
     std::fs::create_dir_all(&a.out).with_context(|| format!("{}", a.out.display()))?;
@@ -142,14 +148,13 @@ pub fn eval_closed_loop(a: ClosedLoopArgs, quiet: bool) -> Result<()> {
         let models = task_models(&a.model, task)?;
         let kubm_model = load_model(&models.kubm)?;
         let planner = Planner::from_model(&kubm_model)?;
-        let mut monitor = match &models.monitor {
-            Some(p) => read_monitor_config(p)?,
+        let mut base = match &models.monitor {
+            Some(p) => read_monitor_config(p, kubm_model.meta.d_q)?,
             None => MonitorConfig::default(),
         };
-        monitor.horizon = a.steps;
-        if let Some(t) = a.threshold {
-            monitor.rule.threshold = t;
-        }
+        base.horizon = a.steps;
+        let monitor =
+            super::common::monitor_settings(base, a.threshold, None, kubm_model.meta.d_q)?;
         let open_cfg = MonitorConfig {
             replan: false,
             replan_on_goal_change: false,
@@ -271,12 +276,12 @@ pub fn eval_closed_loop(a: ClosedLoopArgs, quiet: bool) -> Result<()> {
     )?;
     plot::success_png(&scores, &a.out.join("success.png"))?;
     if !quiet {
-        println!("{md}");
-        println!(
+        outln!("{md}")?;
+        outln!(
             "wrote report.md, scores.csv, run.json and plots to {} in {:.1} s",
             a.out.display(),
             started.elapsed().as_secs_f64()
-        );
+        )?;
     }
     Ok(())
 }

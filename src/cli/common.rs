@@ -213,3 +213,46 @@ pub fn write_text(path: &Path, text: &str) -> Result<()> {
 pub fn command_line() -> String {
     std::env::args().collect::<Vec<_>>().join(" ")
 }
+
+/// A command's monitor settings: `base` (the defaults or a `monitor.toml`)
+/// with the `--threshold` and `--debounce` flags over it, checked for a robot
+/// of `d_q` joints; an unusable value is refused naming its flag or key.
+pub fn monitor_settings(
+    mut base: kubm::monitor::MonitorConfig,
+    threshold: Option<f64>,
+    debounce: Option<usize>,
+    d_q: usize,
+) -> Result<kubm::monitor::MonitorConfig> {
+    if let Some(t) = threshold {
+        if !(t.is_finite() && t >= 0.0) {
+            anyhow::bail!("--threshold {t}: expected a finite number >= 0");
+        }
+        base.rule.threshold = t;
+    }
+    if let Some(d) = debounce {
+        if d == 0 {
+            anyhow::bail!("--debounce 0: expected a whole number >= 1");
+        }
+        base.rule.debounce = d;
+    }
+    base.validate(d_q)?;
+    Ok(base)
+}
+
+/// A `--steps` value: 1 to [`kubm::monitor::MAX_HORIZON`] control steps.
+pub fn check_steps(steps: usize) -> Result<()> {
+    let max = kubm::monitor::MAX_HORIZON;
+    if !(1..=max).contains(&steps) {
+        anyhow::bail!("--steps {steps}: expected 1 to {max} control steps");
+    }
+    Ok(())
+}
+
+/// Fails before any training when `dir` cannot take the model's files.
+pub fn ensure_writable(dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir)
+        .with_context(|| format!("{}: cannot create the model folder", dir.display()))?;
+    tempfile::tempfile_in(dir)
+        .with_context(|| format!("{}: cannot write into the model folder", dir.display()))?;
+    Ok(())
+}

@@ -121,10 +121,12 @@ pub fn demo(a: DemoArgs, quiet: bool) -> Result<()> {
     let scenario = a.run.scenario();
     let model_dir = cached_model(&a, task, quiet)?;
     let model = load_view_model(&model_dir).map_err(anyhow::Error::msg)?;
-    let mut monitor = MonitorConfig::default();
-    if let Some(t) = a.threshold {
-        monitor.rule.threshold = t;
-    }
+    let monitor = super::common::monitor_settings(
+        MonitorConfig::default(),
+        a.threshold,
+        None,
+        model.meta.d_q,
+    )?;
     let run = super::rollout::simulate(
         &model.planner,
         monitor.clone(),
@@ -156,16 +158,16 @@ pub fn demo(a: DemoArgs, quiet: bool) -> Result<()> {
     let written = write_outputs(&a.out, &model_dir, &model.planner, &ep, &pred, &monitor)?;
     if !quiet {
         for (what, path) in &written {
-            println!("{what}: {}", path.display());
+            outln!("{what}: {}", path.display())?;
         }
     }
     if a.no_window {
         return Ok(());
     }
     if !kubm::viz::display_available() {
-        println!(
+        outln!(
             "no display (DISPLAY is not set), so the viewer does not open; the files above hold the run (or run under xvfb-run)"
-        );
+        )?;
         return Ok(());
     }
     open_viewer(&a.out, ep, pred, model, &monitor, first_replan)

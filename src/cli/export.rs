@@ -13,7 +13,7 @@ use kubm::eval::prediction::{load_view_model, predict_with};
 use kubm::monitor::MonitorConfig;
 use kubm::viz::export::{FrameFormat, write_frames, write_mcap};
 
-use super::common::{read_config, read_episode};
+use super::common::{monitor_settings, read_config, read_episode};
 
 /// What `kubm export` writes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -61,13 +61,12 @@ pub fn export(a: ExportArgs, quiet: bool) -> Result<()> {
     let read_cfg = read_config(a.topic_map.as_deref())?;
     let ep = read_episode(&a.data, a.episode, &read_cfg)?;
     let model = load_view_model(&a.model).map_err(anyhow::Error::msg)?;
-    let mut monitor = MonitorConfig::default();
-    if let Some(t) = a.threshold {
-        monitor.rule.threshold = t;
-    }
-    if let Some(d) = a.debounce {
-        monitor.rule.debounce = d.max(1);
-    }
+    let monitor = monitor_settings(
+        MonitorConfig::default(),
+        a.threshold,
+        a.debounce,
+        model.meta.d_q,
+    )?;
     let pred = predict_with(&model, &monitor, &ep, a.replan)
         .map_err(anyhow::Error::msg)
         .with_context(|| format!("{} episode {}", a.data.display(), a.episode))?;
@@ -115,7 +114,7 @@ pub fn export(a: ExportArgs, quiet: bool) -> Result<()> {
         }
     };
     if !quiet {
-        println!("{message}");
+        outln!("{message}")?;
     }
     Ok(())
 }

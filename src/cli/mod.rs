@@ -2,6 +2,23 @@
 //! [`Command`] is the clap tree and [`run`] dispatches it. Commands parse
 //! their flags, call the library, and decide what to print.
 
+/// `println!` that returns the write's error instead of panicking, so a
+/// closed stdout (`kubm info FILE | head -1`) ends the command quietly.
+macro_rules! outln {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout(), $($arg)*)
+    }};
+}
+
+/// `print!` that returns the write's error instead of panicking.
+macro_rules! out {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        write!(std::io::stdout(), $($arg)*)
+    }};
+}
+
 pub mod bridge;
 pub mod closed_loop;
 pub mod common;
@@ -120,8 +137,8 @@ pub fn run(command: Command, quiet: bool) -> Result<()> {
         Command::Train(a) => train::train(a, quiet),
         Command::TrainKodex(a) => train::train_kodex(a, quiet),
         Command::TrainReactive(a) => train::train_reactive(a, quiet),
-        Command::Plan(a) => plan::plan(a),
-        Command::EvalOpenLoop(a) => plan::eval_open_loop(a),
+        Command::Plan(a) => plan::plan(a, quiet),
+        Command::EvalOpenLoop(a) => plan::eval_open_loop(a, quiet),
         Command::EvalClosedLoop(a) => closed_loop::eval_closed_loop(a, quiet),
         Command::Tune(a) => tune::tune(a, quiet),
         Command::Export(a) => export::export(a, quiet),

@@ -57,7 +57,7 @@ pub struct OpenLoopArgs {
     topic_map: Option<PathBuf>,
 }
 
-pub fn plan(a: PlanArgs) -> Result<()> {
+pub fn plan(a: PlanArgs, quiet: bool) -> Result<()> {
     let (file, idx) = episode_ref(&a.episode)?;
     let rec = recording::read_recording(&file, &read_config(a.topic_map.as_deref())?)?;
     let n = rec.episodes.len();
@@ -92,11 +92,13 @@ pub fn plan(a: PlanArgs) -> Result<()> {
     match &a.out {
         Some(out) => {
             write_text(out, &csv)?;
-            println!("wrote {horizon} plan steps to {}", out.display());
+            if !quiet {
+                outln!("wrote {horizon} plan steps to {}", out.display())?;
+            }
         }
-        None => print!("{csv}"),
+        None => out!("{csv}")?,
     }
-    if let Some((rmse, steps)) = rmse {
+    if let Some((rmse, steps)) = rmse.filter(|_| !quiet) {
         eprintln!(
             "action RMSE vs the demonstration over {steps} steps: {rmse:.4}; planning took {:.1} us",
             secs * 1e6
@@ -105,7 +107,7 @@ pub fn plan(a: PlanArgs) -> Result<()> {
     Ok(())
 }
 
-pub fn eval_open_loop(a: OpenLoopArgs) -> Result<()> {
+pub fn eval_open_loop(a: OpenLoopArgs, quiet: bool) -> Result<()> {
     let (model, task): (Box<dyn OpenLoopModel>, String) =
         if ModelKind::detect(&a.model) == Some(ModelKind::Kodex) {
             let m = KodexModel::load(&a.model)?;
@@ -131,7 +133,9 @@ pub fn eval_open_loop(a: OpenLoopArgs) -> Result<()> {
     }
     let report = evaluate(model.as_ref(), &chosen)?;
     let text = open_loop_text(&report);
-    print!("{}", text.table);
+    if !quiet {
+        out!("{}", text.table)?;
+    }
     if let Some(dir) = &a.out {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let json = serde_json::to_string_pretty(&report)?;
@@ -145,10 +149,12 @@ pub fn eval_open_loop(a: OpenLoopArgs) -> Result<()> {
         }
         let title = format!("{task}: open-loop plans vs {} demos", report.episodes.len());
         kubm::eval::plot::error_curves_png(&report, &title, &dir.join("curves.png"))?;
-        println!(
-            "wrote episodes.csv, curves.csv, curves.png, eigenvalues.csv and report.json to {}",
-            dir.display()
-        );
+        if !quiet {
+            outln!(
+                "wrote episodes.csv, curves.csv, curves.png, eigenvalues.csv and report.json to {}",
+                dir.display()
+            )?;
+        }
     }
     Ok(())
 }

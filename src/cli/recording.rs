@@ -51,14 +51,14 @@ pub fn info(a: InfoArgs) -> Result<()> {
     let cfg = read_config(a.topic_map.as_deref())?;
     for f in &a.files {
         let rec = recording::read_recording(f, &cfg)?;
-        print_info(&rec, a.episodes);
+        print_info(&rec, a.episodes)?;
     }
     Ok(())
 }
 
-fn print_info(rec: &Recording, per_episode: bool) {
+fn print_info(rec: &Recording, per_episode: bool) -> std::io::Result<()> {
     let size = std::fs::metadata(&rec.path).map(|m| m.len()).unwrap_or(0);
-    println!(
+    outln!(
         "{} ({:.2} MB, {})",
         rec.path.display(),
         size as f64 / 1e6,
@@ -67,19 +67,19 @@ fn print_info(rec: &Recording, per_episode: bool) {
         } else {
             "ROS 2 bag"
         }
-    );
+    )?;
     if let Some(g) = rec.info.get("generator") {
-        println!("  made by: {g}");
+        outln!("  made by: {g}")?;
     }
     let eps = &rec.episodes;
     let steps: usize = eps.iter().map(|e| e.len()).sum();
     let duration: f64 = eps.iter().map(|e| e.duration_secs()).sum();
-    println!(
+    outln!(
         "  episodes: {}   steps: {}   duration: {:.1} s",
         eps.len(),
         steps,
         duration
-    );
+    )?;
     let mut by_task: BTreeMap<&str, (usize, usize, usize, usize)> = BTreeMap::new();
     for e in eps {
         let entry = by_task.entry(&e.meta.task).or_default();
@@ -91,44 +91,58 @@ fn print_info(rec: &Recording, per_episode: bool) {
         }
     }
     for (task, (n, ok, train, test)) in &by_task {
-        println!(
+        outln!(
             "  task {task}: {n} episodes ({train} train, {test} test), success {ok}/{n} ({:.1}%)",
             100.0 * *ok as f64 / (*n).max(1) as f64
-        );
+        )?;
     }
     if let Some(e) = eps.first() {
-        println!(
+        outln!(
             "  robot: {}   dt: {:.3} s   joints ({}):",
             e.meta.robot,
             e.meta.dt_secs,
             e.d_q()
-        );
+        )?;
         for j in &e.meta.joints {
             let lim = match (j.lower, j.upper) {
                 (Some(lo), Some(hi)) => format!("[{lo:.3}, {hi:.3}]"),
                 _ => "no limits".into(),
             };
-            println!("    {:<12} {lim}", j.name);
+            outln!("    {:<12} {lim}", j.name)?;
         }
         if let Some(c) = &e.meta.camera {
-            println!(
+            outln!(
                 "  camera: {}x{} px, fx {:.1} fy {:.1} cx {:.1} cy {:.1}",
-                c.width_px, c.height_px, c.fx_px, c.fy_px, c.cx_px, c.cy_px
-            );
+                c.width_px,
+                c.height_px,
+                c.fx_px,
+                c.fy_px,
+                c.cx_px,
+                c.cy_px
+            )?;
         }
     }
-    println!("  topics:");
+    outln!("  topics:")?;
     for t in &rec.topics {
-        println!(
+        outln!(
             "    {:<32} {:<36} {:>7} msgs",
-            t.topic, t.schema, t.messages
-        );
+            t.topic,
+            t.schema,
+            t.messages
+        )?;
     }
     if per_episode {
-        println!(
+        outln!(
             "  {:>4} {:<9} {:<5} {:>5} {:>7} {:>7} {:>6} {:>6}  events",
-            "idx", "task", "split", "steps", "secs", "success", "frames", "points"
-        );
+            "idx",
+            "task",
+            "split",
+            "steps",
+            "secs",
+            "success",
+            "frames",
+            "points"
+        )?;
         for (i, e) in eps.iter().enumerate() {
             let events: Vec<String> = e
                 .meta
@@ -136,7 +150,7 @@ fn print_info(rec: &Recording, per_episode: bool) {
                 .iter()
                 .map(|ev| format!("{}@{}", ev.kind.name(), ev.step))
                 .collect();
-            println!(
+            outln!(
                 "  {:>4} {:<9} {:<5} {:>5} {:>7.2} {:>7} {:>6} {:>6}  {}",
                 i,
                 e.meta.task,
@@ -147,9 +161,10 @@ fn print_info(rec: &Recording, per_episode: bool) {
                 e.frames.len(),
                 e.tracks.as_ref().map_or(0, |t| t.n_points),
                 events.join(" ")
-            );
+            )?;
         }
     }
+    Ok(())
 }
 
 pub fn import_tracks(a: ImportArgs, quiet: bool) -> Result<()> {
@@ -180,11 +195,11 @@ pub fn import_tracks(a: ImportArgs, quiet: bool) -> Result<()> {
     )
     .with_context(|| format!("writing {}", a.out.display()))?;
     if !quiet {
-        println!(
+        outln!(
             "attached {points} points x {steps} steps to episode {} and wrote {}",
             a.episode,
             a.out.display()
-        );
+        )?;
     }
     Ok(())
 }

@@ -16,7 +16,7 @@ use kubm::sim::Scenario;
 use kubm::sim::tasks::TaskKind;
 use kubm::viz::rerun_log::{self, Sink};
 
-use super::common::{ScenarioArg, TaskArg, read_episode};
+use super::common::{ScenarioArg, TaskArg, check_steps, monitor_settings, read_episode};
 
 /// The scene of a closed-loop run in the simulator.
 #[derive(Args)]
@@ -71,13 +71,12 @@ pub struct RolloutArgs {
 pub fn rollout(a: RolloutArgs, quiet: bool) -> Result<()> {
     let loaded = kubm::model::load_model(&a.model)?;
     let planner = Planner::from_model(&loaded)?;
-    let mut monitor = MonitorConfig {
+    let base = MonitorConfig {
         horizon: a.steps,
         ..MonitorConfig::default()
     };
-    if let Some(t) = a.threshold {
-        monitor.rule.threshold = t;
-    }
+    check_steps(a.steps)?;
+    let monitor = monitor_settings(base, a.threshold, None, loaded.meta.d_q)?;
     let sink = match (&a.save_rrd, a.rerun) {
         (Some(path), _) => Sink::File(path),
         (None, true) => Sink::Viewer,
@@ -122,7 +121,7 @@ pub fn rollout(a: RolloutArgs, quiet: bool) -> Result<()> {
         .context("the monitored policy kept no trace")?;
     rerun_log::write(&sink, &planner, &run.episode, trace)?;
     if !quiet {
-        println!(
+        outln!(
             "{what}: {} ({} replans); {}",
             if run.episode.meta.success {
                 "success"
@@ -134,7 +133,7 @@ pub fn rollout(a: RolloutArgs, quiet: bool) -> Result<()> {
                 Some(p) => format!("wrote {}", p.display()),
                 None => "sent to the Rerun viewer".into(),
             }
-        );
+        )?;
     }
     Ok(())
 }

@@ -74,7 +74,7 @@ pub fn run(cmd: SimCommand, quiet: bool) -> Result<()> {
         SimCommand::Generate(a) => generate(a, quiet),
         SimCommand::Tasks => {
             for t in TaskKind::ALL {
-                println!("{:<9} {}", t.name(), t.describe());
+                outln!("{:<9} {}", t.name(), t.describe())?;
             }
             Ok(())
         }
@@ -123,7 +123,7 @@ fn generate(a: GenerateArgs, quiet: bool) -> Result<()> {
     if !quiet {
         let ok = episodes.iter().filter(|e| e.meta.success).count();
         let size = std::fs::metadata(&a.out).map(|m| m.len()).unwrap_or(0);
-        println!(
+        outln!(
             "wrote {} episodes of {} ({} succeeded, {:.1}%) to {} ({:.2} MB)",
             episodes.len(),
             task.name(),
@@ -131,16 +131,19 @@ fn generate(a: GenerateArgs, quiet: bool) -> Result<()> {
             100.0 * ok as f64 / episodes.len().max(1) as f64,
             a.out.display(),
             size as f64 / 1e6
-        );
+        )?;
     }
     Ok(())
 }
 
 fn expert_stats(episodes: usize, seed: u64, quiet: bool) -> Result<()> {
-    println!(
+    outln!(
         "{:<9} {:>8} {:>9} {:>8}",
-        "task", "episodes", "succeeded", "rate"
-    );
+        "task",
+        "episodes",
+        "succeeded",
+        "rate"
+    )?;
     for task in TaskKind::ALL {
         let mut cfg = SimConfig::new(task);
         cfg.episodes = episodes;
@@ -150,13 +153,13 @@ fn expert_stats(episodes: usize, seed: u64, quiet: bool) -> Result<()> {
         let eps = sim::generate(&cfg, |i| pb.set_position(i as u64))?;
         pb.finish_and_clear();
         let ok = eps.iter().filter(|e| e.meta.success).count();
-        println!(
+        outln!(
             "{:<9} {:>8} {:>9} {:>7.1}%",
             task.name(),
             episodes,
             ok,
             100.0 * ok as f64 / episodes.max(1) as f64
-        );
+        )?;
     }
     Ok(())
 }

@@ -17,7 +17,9 @@ use kubm::model::{
 use kubm::plan::Planner;
 use kubm::recording::{self, Episode, EpisodeMeta, Series, Split};
 
-use super::common::{FeaturesArg, LiftArg, command_line, progress, read_all, read_config};
+use super::common::{
+    FeaturesArg, LiftArg, command_line, ensure_writable, progress, read_all, read_config,
+};
 
 #[derive(Args)]
 pub struct TrainArgs {
@@ -123,7 +125,7 @@ pub fn train(a: TrainArgs, quiet: bool) -> Result<()> {
     let episodes = read_all(&a.data, &read_config(a.topic_map.as_deref())?)?;
     let summary = train_and_save(&episodes, &a.data, &cfg, &a.out, quiet)?;
     if !quiet {
-        println!("{summary}");
+        outln!("{summary}")?;
     }
     Ok(())
 }
@@ -156,6 +158,7 @@ pub fn train_and_save(
         );
     }
     let first = train[0];
+    ensure_writable(out)?;
     let ae_epochs = if cfg.features == FeatureSource::Flow {
         cfg.flow_ae.epochs
     } else {
@@ -225,6 +228,7 @@ pub fn train_and_save(
 }
 
 pub fn train_kodex(a: KodexArgs, quiet: bool) -> Result<()> {
+    ensure_writable(&a.out)?;
     let variant = LiftVariant::from(a.lift);
     let flow = match &a.flow_model {
         Some(dir) => Some(Planner::from_model(&load_model(dir)?)?),
@@ -290,7 +294,7 @@ pub fn train_kodex(a: KodexArgs, quiet: bool) -> Result<()> {
     };
     save_kodex(&a.out, &model, &meta)?;
     if !quiet {
-        println!(
+        outln!(
             "fitted KODex {:?} (lift {}) on {} pairs from {} demos in {:.2} s; wrote {}",
             variant,
             model.dim(),
@@ -298,12 +302,13 @@ pub fn train_kodex(a: KodexArgs, quiet: bool) -> Result<()> {
             episodes.len(),
             started.elapsed().as_secs_f64(),
             a.out.display()
-        );
+        )?;
     }
     Ok(())
 }
 
 pub fn train_reactive(a: ReactiveArgs, quiet: bool) -> Result<()> {
+    ensure_writable(&a.out)?;
     let flow = Planner::from_model(&load_model(&a.flow_model)?)?;
     let read_cfg = read_config(a.topic_map.as_deref())?;
     let mut demos = Vec::new();
@@ -371,7 +376,7 @@ pub fn train_reactive(a: ReactiveArgs, quiet: bool) -> Result<()> {
     };
     save_reactive(&a.out, &fit, &meta)?;
     if !quiet {
-        println!(
+        outln!(
             "trained reactive C={} on {} samples from {} demos in {:.1} s (final loss {:.4}); wrote {}",
             a.chunk,
             fit.samples,
@@ -379,7 +384,7 @@ pub fn train_reactive(a: ReactiveArgs, quiet: bool) -> Result<()> {
             started.elapsed().as_secs_f64(),
             meta.final_loss,
             a.out.display()
-        );
+        )?;
     }
     Ok(())
 }

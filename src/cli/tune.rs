@@ -65,6 +65,18 @@ pub struct TuneArgs {
 }
 
 pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
+    if !(2..=10_000).contains(&a.thresholds) {
+        bail!(
+            "--thresholds {}: expected 2 to 10000 thresholds in the sweep",
+            a.thresholds
+        );
+    }
+    if !(a.max_false.is_finite() && a.max_false >= 0.0) {
+        bail!(
+            "--max-false {}: expected a finite number of false triggers per episode >= 0",
+            a.max_false
+        );
+    }
     let model = load_model(&a.model)?;
     let planner = Planner::from_model(&model)?;
     let metric = ErrorMetric::from(a.metric);
@@ -187,16 +199,16 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         write_text(path, &text)?;
     }
     if !quiet {
-        println!(
+        outln!(
             "swept {} thresholds x {} debounce values over {} nominal and {} perturbed episodes in {:.3} ms",
             grid.len(),
             debounces.len(),
             nominal.len(),
             perturbed.len(),
             sweep_secs * 1e3
-        );
+        )?;
         match &chosen {
-            Some(c) => println!(
+            Some(c) => outln!(
                 "recommended: threshold {:.3} {} with debounce {}: trigger ratio {:.0} %, {:.2} false triggers per nominal episode, mean delay {} steps \
                  (rule: highest trigger ratio with at most {} false triggers per nominal episode, then shortest delay)",
                 c.threshold,
@@ -207,8 +219,8 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 c.mean_delay_steps
                     .map_or_else(|| "-".into(), |d| format!("{d:.1}")),
                 a.max_false
-            ),
-            None => println!("no errors to sweep (no visible points in any episode)"),
+            )?,
+            None => outln!("no errors to sweep (no visible points in any episode)")?,
         }
     }
     Ok(())

@@ -175,6 +175,7 @@ pub(crate) fn write_safetensors(
 /// Saves a trained model into `dir` (created if needed).
 pub fn save_model(dir: &Path, out: &TrainOutcome, meta: &ModelMeta) -> Result<(), ModelError> {
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+    super::manifest::clean_stale_temporaries(dir);
     write_tensors(dir, KUBM_WEIGHTS, &out.kubm)?;
     if let Some(f) = &out.flow_ae {
         write_tensors(dir, FLOW_WEIGHTS, f)?;
@@ -197,7 +198,12 @@ pub fn save_model(dir: &Path, out: &TrainOutcome, meta: &ModelMeta) -> Result<()
         path: dir.join(MODEL_JSON),
         reason: e.to_string(),
     })?;
-    write_text(dir, MODEL_JSON, &json)
+    write_text(dir, MODEL_JSON, &json)?;
+    let mut parts = vec![MODEL_JSON, KUBM_WEIGHTS];
+    if out.flow_ae.is_some() {
+        parts.push(FLOW_WEIGHTS);
+    }
+    super::manifest::write(dir, &parts)
 }
 
 /// A model folder read back: metadata and named tensors (f32).
@@ -224,6 +230,40 @@ impl LoadedModel {
     }
 }
 
+/// The values of `model.json` that planning divides by or sizes with.
+fn check_meta(meta: &ModelMeta) -> Result<(), String> {
+    if !(meta.scale.is_finite() && meta.scale > 0.0 && meta.scale <= 1e6) {
+        return Err(format!(
+            "scale {}: expected a number above 0 and at most 1e6",
+            meta.scale
+        ));
+    }
+    for (key, v) in [
+        ("image_width_px", meta.image_width_px),
+        ("image_height_px", meta.image_height_px),
+    ] {
+        if let Some(px) = v
+            && !(1..=65_536).contains(&px)
+        {
+            return Err(format!("{key} {px}: expected 1 to 65536 pixels"));
+        }
+    }
+    if !(meta.dt_secs.is_finite() && meta.dt_secs > 0.0) {
+        return Err(format!(
+            "dt_secs {}: expected a number of seconds above 0",
+            meta.dt_secs
+        ));
+    }
+    if meta.joint_names.len() != meta.d_q {
+        return Err(format!(
+            "joint_names: {} names for d_q {} joints",
+            meta.joint_names.len(),
+            meta.d_q
+        ));
+    }
+    Ok(())
+}
+
 fn load_tensors(path: &Path) -> Result<HashMap<String, Tensor>, ModelError> {
     if !path.exists() {
         return Err(ModelError::Checkpoint {
@@ -236,10 +276,32 @@ fn load_tensors(path: &Path) -> Result<HashMap<String, Tensor>, ModelError> {
             path: path.to_path_buf(),
             reason: format!("not a readable safetensors file: {e}"),
         })?;
-    map.into_iter()
-        .map(|(k, v)| Ok((k, v.to_dtype(DType::F32)?)))
-        .collect::<Result<_, candle_core::Error>>()
-        .map_err(ModelError::from)
+    let bad = |reason: String| ModelError::Checkpoint {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let mut out = HashMap::with_capacity(map.len());
+    for (name, t) in map {
+        if !matches!(
+            t.dtype(),
+            DType::F16 | DType::BF16 | DType::F32 | DType::F64
+        ) {
+            return Err(bad(format!(
+                "tensor `{name}` holds {:?}: expected floating-point weights (f32, f64, f16 or bf16)",
+                t.dtype()
+            )));
+        }
+        let t = t.to_dtype(DType::F32)?;
+        let values = t.flatten_all()?.to_vec1::<f32>()?;
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            return Err(bad(format!(
+                "tensor `{name}`: value {i} is {} (as f32): expected finite weights",
+                values[i]
+            )));
+        }
+        out.insert(name, t);
+    }
+    Ok(out)
 }
 
 fn expect_shape(
@@ -313,6 +375,19 @@ pub fn load_model(dir: &Path) -> Result<LoadedModel, ModelError> {
             reason: "inconsistent dimensions d_q, d_feat, d_goal, d_xi, d_z".into(),
         });
     }
+    check_meta(&meta).map_err(|reason| ModelError::Checkpoint {
+        path: meta_path.clone(),
+        reason,
+    })?;
+    let flow = matches!(
+        (&meta.features, &meta.flow_ae),
+        (FeatureSource::Flow, Some(_))
+    );
+    let mut parts = vec![MODEL_JSON, KUBM_WEIGHTS];
+    if flow {
+        parts.push(FLOW_WEIGHTS);
+    }
+    super::manifest::verify(dir, &parts)?;
     let kpath = dir.join(KUBM_WEIGHTS);
     let kubm = load_tensors(&kpath)?;
     for (name, shape) in kubm_shapes(&meta.kubm, meta.d_xi) {

@@ -192,6 +192,7 @@ pub fn save_kodex(
         }
     };
     std::fs::create_dir_all(dir).map_err(io(dir))?;
+    super::manifest::clean_stale_temporaries(dir);
     let d = model.dim();
     let k = candle_core::Tensor::from_slice(
         model.k.transpose().as_slice(),
@@ -204,11 +205,13 @@ pub fn save_kodex(
         path: dir.join(KODEX_JSON),
         reason: e.to_string(),
     })?;
-    super::checkpoint::write_text(dir, KODEX_JSON, &json)
+    super::checkpoint::write_text(dir, KODEX_JSON, &json)?;
+    super::manifest::write(dir, &[KODEX_JSON, KODEX_WEIGHTS])
 }
 
 /// Loads a KODex model folder, checking K's shape against the lift.
 pub fn load_kodex(dir: &std::path::Path) -> Result<(Kodex, KodexMeta), ModelError> {
+    super::manifest::verify(dir, &[KODEX_JSON, KODEX_WEIGHTS])?;
     let jp = dir.join(KODEX_JSON);
     let text = std::fs::read_to_string(&jp).map_err(|source| ModelError::Io {
         path: jp.clone(),

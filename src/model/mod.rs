@@ -6,6 +6,7 @@ pub mod dataset;
 pub mod fused;
 pub mod kodex;
 pub mod kubm;
+pub mod manifest;
 pub mod reactive;
 pub mod train;
 

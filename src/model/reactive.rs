@@ -296,10 +296,12 @@ pub fn fit_reactive(
 /// Writes `reactive.safetensors` and `reactive.json` into `dir` (atomically).
 pub fn save_reactive(dir: &Path, fit: &ReactiveFit, meta: &ReactiveMeta) -> Result<(), ModelError> {
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+    super::manifest::clean_stale_temporaries(dir);
     write_tensors(dir, REACTIVE_WEIGHTS, &fit.weights)?;
     let json = serde_json::to_string_pretty(meta).map_err(|e| ModelError::Checkpoint {
         path: dir.join(REACTIVE_JSON),
         reason: e.to_string(),
     })?;
-    write_text(dir, REACTIVE_JSON, &json)
+    write_text(dir, REACTIVE_JSON, &json)?;
+    super::manifest::write(dir, &[REACTIVE_JSON, REACTIVE_WEIGHTS])
 }

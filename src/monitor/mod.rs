@@ -83,6 +83,54 @@ impl Default for MonitorConfig {
     }
 }
 
+/// The longest plan the monitor makes, steps (a plan of `d_z` f32 per step;
+/// 100 000 steps at the paper's size is 165 MB).
+pub const MAX_HORIZON: usize = 100_000;
+
+impl MonitorConfig {
+    /// Every value usable, for a robot of `d_q` joints: a threshold that is a
+    /// number at least 0, a debounce of at least 1, a horizon from 1 to
+    /// [`MAX_HORIZON`], and a rate limit of one finite positive value or one
+    /// per joint. The error names the key as `monitor.toml` spells it.
+    pub fn validate(&self, d_q: usize) -> Result<(), MonitorError> {
+        let bad = |key: &str, value: String, expected: &str| {
+            Err(MonitorError::Config(format!(
+                "{key} = {value}: expected {expected}"
+            )))
+        };
+        let t = self.rule.threshold;
+        if !(t.is_finite() && t >= 0.0) {
+            return bad("rule.threshold", t.to_string(), "a finite number >= 0");
+        }
+        if self.rule.debounce == 0 {
+            return bad("rule.debounce", "0".into(), "a whole number >= 1");
+        }
+        if !(1..=MAX_HORIZON).contains(&self.horizon) {
+            return bad(
+                "horizon",
+                self.horizon.to_string(),
+                &format!("1 to {MAX_HORIZON} steps"),
+            );
+        }
+        let deltas = &self.splice.max_step_delta;
+        if let Some(v) = deltas.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
+            return bad(
+                "splice.max_step_delta",
+                format!("[.., {v}, ..]"),
+                "finite numbers > 0",
+            );
+        }
+        if deltas.len() > 1 && deltas.len() != d_q {
+            return bad(
+                "splice.max_step_delta",
+                format!("{} values", deltas.len()),
+                &format!("one value for every joint, or one per joint ({d_q})"),
+            );
+        }
+        Ok(())
+    }
+}
+
 /// What the monitor is given at one step.
 #[derive(Debug, Clone, Copy)]
 pub struct MonitorInput<'a> {
@@ -185,6 +233,9 @@ impl MonitorTrace {
 pub enum MonitorError {
     #[error("monitor: {0}")]
     Input(String),
+    /// A setting that would make the monitor misbehave.
+    #[error("monitor settings: {0}")]
+    Config(String),
 }
 
 /// A plan follower watched by its own predictions.
@@ -205,6 +256,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         config: MonitorConfig,
         input: &MonitorInput,
     ) -> Result<Self, MonitorError> {
+        config.validate(source.d_q())?;
         let feature = observed_feature(source, input)?;
         let plan = source.plan_from(input.q, &feature, input.goal, config.horizon);
         let follower = Follower::new(plan.clone(), 0, input.step, &config.splice);

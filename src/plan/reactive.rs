@@ -21,6 +21,7 @@ pub struct ReactivePolicy {
 impl ReactivePolicy {
     /// Loads a folder written by [`crate::model::reactive::save_reactive`], checking every shape.
     pub fn load(dir: &Path) -> Result<Self, ModelError> {
+        crate::model::manifest::verify(dir, &[REACTIVE_JSON, REACTIVE_WEIGHTS])?;
         let jp = dir.join(REACTIVE_JSON);
         let text = std::fs::read_to_string(&jp).map_err(io_err(&jp))?;
         let meta: ReactiveMeta =

@@ -170,7 +170,7 @@ fn hello_rules() {
 #[test]
 fn a_first_plan_ramps_then_runs_to_its_end_and_holds() {
     let mut robot = FakeRobot::new();
-    let mut core = BridgeCore::new(config(), &mut robot, None, at(0));
+    let mut core = BridgeCore::new(config(), &mut robot, None, at(0)).unwrap();
     let out = core.tick(&mut robot, at(1));
     assert_eq!(mode(status(&out)), proto::Mode::Idle);
     // Starts 0.1 away from the measured joints: a ramp at a quarter of the
@@ -216,7 +216,7 @@ fn a_first_plan_ramps_then_runs_to_its_end_and_holds() {
 fn the_watchdog_holds_a_silent_client_but_not_a_talking_one() {
     for talking in [true, false] {
         let mut robot = FakeRobot::new();
-        let mut core = BridgeCore::new(config(), &mut robot, None, at(0));
+        let mut core = BridgeCore::new(config(), &mut robot, None, at(0)).unwrap();
         core.on_message(
             msg(client_message::Kind::Plan(plan(1, 1, 60, 0.001))),
             at(0),
@@ -252,7 +252,7 @@ fn a_nan_watchdog_holds_at_once() {
         watchdog_secs: f64::NAN,
         ..config()
     };
-    let mut core = BridgeCore::new(cfg, &mut robot, None, at(0));
+    let mut core = BridgeCore::new(cfg, &mut robot, None, at(0)).unwrap();
     core.on_message(
         msg(client_message::Kind::Plan(plan(1, 1, 20, 0.001))),
         at(1),
@@ -264,7 +264,7 @@ fn a_nan_watchdog_holds_at_once() {
 #[test]
 fn sequence_numbers_must_grow_and_shapes_must_match() {
     let mut robot = FakeRobot::new();
-    let mut core = BridgeCore::new(config(), &mut robot, None, at(0));
+    let mut core = BridgeCore::new(config(), &mut robot, None, at(0)).unwrap();
     assert!(
         core.on_message(msg(client_message::Kind::Plan(plan(1, 5, 10, 0.0))), at(0))
             .is_empty()
@@ -289,7 +289,7 @@ fn sequence_numbers_must_grow_and_shapes_must_match() {
 #[test]
 fn plans_that_start_later_wait_and_plans_already_over_expire() {
     let mut robot = FakeRobot::new();
-    let mut core = BridgeCore::new(config(), &mut robot, None, at(0));
+    let mut core = BridgeCore::new(config(), &mut robot, None, at(0)).unwrap();
     // Starts at tick 5.
     let mut later = plan(1, 1, 20, 0.0);
     later.start = Some(proto::plan_segment::Start::StartTimeNs(at(5).wall_ns));
@@ -325,7 +325,7 @@ fn plans_that_start_later_wait_and_plans_already_over_expire() {
 #[test]
 fn a_stop_latches_across_sessions_until_cleared() {
     let mut robot = FakeRobot::new();
-    let mut core = BridgeCore::new(config(), &mut robot, None, at(0));
+    let mut core = BridgeCore::new(config(), &mut robot, None, at(0)).unwrap();
     core.on_message(
         msg(client_message::Kind::Plan(plan(1, 1, 40, 0.001))),
         at(0),
@@ -345,7 +345,7 @@ fn a_stop_latches_across_sessions_until_cleared() {
     assert_eq!(refusals(&out)[0].rule, "stopped");
 
     // The next session starts stopped; a hold does not clear it.
-    let mut core = BridgeCore::new(config(), &mut robot, latched, at(0));
+    let mut core = BridgeCore::new(config(), &mut robot, latched, at(0)).unwrap();
     core.on_message(msg(client_message::Kind::Hold(proto::Hold {})), at(1));
     let out = core.tick(&mut robot, at(1));
     assert_eq!(mode(status(&out)), proto::Mode::Stopped);
@@ -372,7 +372,7 @@ fn commands_stay_within_limits_and_the_speed_limit_whatever_the_plan() {
         },
         ..config()
     };
-    let mut core = BridgeCore::new(cfg, &mut robot, None, at(0));
+    let mut core = BridgeCore::new(cfg, &mut robot, None, at(0)).unwrap();
     // Far outside the limits, and far too fast.
     let out = core.on_message(msg(client_message::Kind::Plan(plan(1, 1, 30, 0.5))), at(0));
     assert!(refusals(&out).is_empty(), "{out:?}");
@@ -398,7 +398,7 @@ fn commands_stay_within_limits_and_the_speed_limit_whatever_the_plan() {
 #[test]
 fn the_client_leaving_holds_and_ends_the_session() {
     let mut robot = FakeRobot::new();
-    let mut core = BridgeCore::new(config(), &mut robot, None, at(0));
+    let mut core = BridgeCore::new(config(), &mut robot, None, at(0)).unwrap();
     core.on_message(
         msg(client_message::Kind::Plan(plan(1, 1, 40, 0.001))),
         at(0),
@@ -415,7 +415,7 @@ fn the_client_leaving_holds_and_ends_the_session() {
 fn a_robot_whose_task_is_over_takes_no_more_commands() {
     let mut robot = FakeRobot::new();
     robot.steps_left = 3;
-    let mut core = BridgeCore::new(config(), &mut robot, None, at(0));
+    let mut core = BridgeCore::new(config(), &mut robot, None, at(0)).unwrap();
     core.on_message(
         msg(client_message::Kind::Plan(plan(1, 1, 40, 0.001))),
         at(0),

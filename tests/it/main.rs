@@ -16,4 +16,5 @@ mod monitor;
 mod parity;
 mod plan;
 mod recording;
+mod safety_values;
 mod sim;

@@ -426,7 +426,12 @@ fn checkpoints_round_trip_and_bad_ones_are_named() {
     let names = common::files_in(dir.path());
     assert_eq!(
         names,
-        ["kubm.safetensors", "model.json", "train_log.csv"],
+        [
+            "kubm.safetensors",
+            "manifest.json",
+            "model.json",
+            "train_log.csv"
+        ],
         "no temporary files left"
     );
     let loaded = load_model(dir.path()).unwrap();
@@ -445,6 +450,14 @@ fn checkpoints_round_trip_and_bad_ones_are_named() {
     let mut tensors = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
     let lift = tensors.remove("lift.4.weight").unwrap();
     candle_core::safetensors::save(&tensors, &path).unwrap();
+    // Weights changed behind the manifest's back are not this save's.
+    let e = load_model(dir.path()).unwrap_err().to_string();
+    assert!(
+        e.contains("kubm.safetensors") && e.contains("different saves"),
+        "{e}"
+    );
+    // A folder edited by hand (no manifest): every tensor is still checked.
+    std::fs::remove_file(dir.path().join("manifest.json")).unwrap();
     let e = load_model(dir.path()).unwrap_err().to_string();
     assert!(
         e.contains("kubm.safetensors") && e.contains("missing tensor `lift.4.weight`"),

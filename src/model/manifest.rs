@@ -1,0 +1,100 @@
+//! A model folder's manifest: the size and CRC-32 of every part a save wrote
+//! (`model.json` and the weights), written last. Loading checks the parts
+//! against it, so a folder whose save was cut short (new weights beside the
+//! old metadata and scale) is refused instead of planning with a mix. Folders
+//! without a manifest (written before it existed, or by hand) load as they are.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use super::ModelError;
+use super::checkpoint::io_err;
+
+pub const MANIFEST_JSON: &str = "manifest.json";
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Manifest {
+    /// Every part, by file name.
+    parts: BTreeMap<String, Part>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Part {
+    bytes: u64,
+    crc32: u32,
+}
+
+fn part(path: &Path) -> Result<Part, ModelError> {
+    let data = std::fs::read(path).map_err(io_err(path))?;
+    Ok(Part {
+        bytes: data.len() as u64,
+        crc32: crc32fast::hash(&data),
+    })
+}
+
+/// Before a save: removes temporary files a killed save left in `dir`
+/// (`.NAME.XXXXXX.tmp`, see [`crate::files`]).
+pub fn clean_stale_temporaries(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let name = name.to_string_lossy();
+        if name.starts_with('.') && name.ends_with(".tmp") && e.path().is_file() {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+}
+
+/// After a save wrote `parts` into `dir`: records them in the manifest.
+pub fn write(dir: &Path, parts: &[&str]) -> Result<(), ModelError> {
+    let mut m = Manifest {
+        parts: BTreeMap::new(),
+    };
+    for name in parts {
+        m.parts.insert(name.to_string(), part(&dir.join(name))?);
+    }
+    let path = dir.join(MANIFEST_JSON);
+    let json = serde_json::to_string_pretty(&m).map_err(|e| ModelError::Checkpoint {
+        path: path.clone(),
+        reason: e.to_string(),
+    })?;
+    crate::files::write_atomic(&path, json.as_bytes()).map_err(io_err(&path))
+}
+
+/// Checks that `parts` of `dir` are the ones its manifest lists (when it has one).
+pub fn verify(dir: &Path, parts: &[&str]) -> Result<(), ModelError> {
+    let path = dir.join(MANIFEST_JSON);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(io_err(&path)(e)),
+    };
+    let m: Manifest = serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint {
+        path: path.clone(),
+        reason: format!("not a model manifest: {e}"),
+    })?;
+    for name in parts {
+        let want = m.parts.get(*name).ok_or_else(|| ModelError::Checkpoint {
+            path: path.clone(),
+            reason: format!("does not list `{name}`: the folder's parts come from different saves"),
+        })?;
+        let got = part(&dir.join(name))?;
+        if got != *want {
+            return Err(ModelError::Checkpoint {
+                path: dir.join(name),
+                reason: format!(
+                    "{} bytes with CRC-32 {:08x}, but {MANIFEST_JSON} lists {} bytes with {:08x}: \
+                     this part and the rest of the folder come from different saves (a save cut short?); train again",
+                    got.bytes, got.crc32, want.bytes, want.crc32
+                ),
+            });
+        }
+    }
+    Ok(())
+}

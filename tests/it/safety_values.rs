@@ -1,0 +1,370 @@
+//! Safety values that would switch themselves off (NaN, infinite, zero,
+//! negative, the wrong length) are refused before anything runs, naming the
+//! flag or key: the bridge's watchdog and token, thresholds and debounce on
+//! every command, monitor settings files, step counts, robot limits.
+
+use kubm::bridge::safety::{JointLimits, check_limits};
+use kubm::monitor::{MAX_HORIZON, MonitorConfig};
+
+use crate::common::{fails, s};
+
+#[test]
+fn monitor_settings_are_checked_key_by_key() {
+    assert!(MonitorConfig::default().validate(9).is_ok());
+    type Change = Box<dyn Fn(&mut MonitorConfig)>;
+    let cases: Vec<(Change, &str)> = vec![
+        (Box::new(|c| c.rule.threshold = f64::NAN), "rule.threshold"),
+        (
+            Box::new(|c| c.rule.threshold = f64::INFINITY),
+            "rule.threshold",
+        ),
+        (Box::new(|c| c.rule.threshold = -1.0), "rule.threshold"),
+        (Box::new(|c| c.rule.debounce = 0), "rule.debounce"),
+        (Box::new(|c| c.horizon = 0), "horizon"),
+        (Box::new(|c| c.horizon = MAX_HORIZON + 1), "horizon"),
+        (
+            Box::new(|c| c.splice.max_step_delta = vec![f64::NAN]),
+            "splice.max_step_delta",
+        ),
+        (
+            Box::new(|c| c.splice.max_step_delta = vec![0.0]),
+            "splice.max_step_delta",
+        ),
+        (
+            Box::new(|c| c.splice.max_step_delta = vec![0.01, 0.01]),
+            "splice.max_step_delta",
+        ),
+    ];
+    for (change, key) in cases {
+        let mut cfg = MonitorConfig::default();
+        change(&mut cfg);
+        let err = cfg.validate(9).unwrap_err().to_string();
+        assert!(err.contains(key), "{cfg:?}: {err}");
+    }
+    // One value per joint is fine; so is no limit at all.
+    let mut cfg = MonitorConfig::default();
+    cfg.splice.max_step_delta = vec![0.1; 9];
+    assert!(cfg.validate(9).is_ok());
+    cfg.splice.max_step_delta.clear();
+    assert!(cfg.validate(9).is_ok());
+}
+
+#[test]
+fn robot_limits_that_compare_as_nothing_are_refused() {
+    let good = JointLimits {
+        name: "a".into(),
+        position_min: -1.0,
+        position_max: 1.0,
+        velocity_max: 1.0,
+        acceleration_max: f64::INFINITY,
+        jerk_max: f64::INFINITY,
+    };
+    assert!(check_limits(std::slice::from_ref(&good)).is_ok());
+    assert!(check_limits(&[]).is_err());
+    let bad = [
+        JointLimits {
+            velocity_max: f64::NAN,
+            ..good.clone()
+        },
+        JointLimits {
+            velocity_max: 0.0,
+            ..good.clone()
+        },
+        JointLimits {
+            position_max: f64::INFINITY,
+            ..good.clone()
+        },
+        JointLimits {
+            position_min: 2.0,
+            ..good.clone()
+        },
+        JointLimits {
+            jerk_max: -1.0,
+            ..good.clone()
+        },
+    ];
+    for l in bad {
+        let err = check_limits(std::slice::from_ref(&l)).unwrap_err();
+        assert!(err.contains("joint `a`"), "{l:?}: {err}");
+    }
+    let err = check_limits(&[good.clone(), good]).unwrap_err();
+    assert!(err.contains("twice"), "{err}");
+}
+
+#[test]
+fn the_bridge_refuses_to_start_with_an_unsafe_watchdog_or_token() {
+    for (watchdog, shown) in [
+        ("nan", "NaN"),
+        ("inf", "inf"),
+        ("0", "0"),
+        ("-1", "-1"),
+        ("60", "60"),
+    ] {
+        let err = fails(&[
+            "bridge",
+            "serve",
+            "--sim",
+            "open",
+            "--listen",
+            "127.0.0.1:0",
+            "--token",
+            "secret",
+            &format!("--watchdog-secs={watchdog}"),
+        ]);
+        assert!(err.contains(&format!("--watchdog-secs {shown}")), "{err}");
+    }
+    for token in ["", "x", "abc"] {
+        let err = fails(&[
+            "bridge",
+            "serve",
+            "--sim",
+            "open",
+            "--listen",
+            "127.0.0.1:0",
+            &format!("--token={token}"),
+        ]);
+        assert!(err.contains("--token"), "{err}");
+    }
+}
+
+#[test]
+fn thresholds_debounce_and_steps_are_refused_on_every_command() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = crate::common::tiny_model(dir.path());
+    let sample = crate::common::sample_recording();
+    let out = dir.path().join("out.mcap");
+    let export = |extra: &str| {
+        fails(&[
+            "export",
+            "--model",
+            s(&model),
+            "--data",
+            s(&sample),
+            "--out",
+            s(&out),
+            extra,
+        ])
+    };
+    for (flag, shown) in [
+        ("--threshold=nan", "--threshold NaN"),
+        ("--threshold=inf", "--threshold inf"),
+        ("--threshold=-1", "--threshold -1"),
+        ("--debounce=0", "--debounce 0"),
+    ] {
+        let err = export(flag);
+        assert!(err.contains(shown), "{flag}: {err}");
+    }
+    assert!(!out.exists());
+    let rrd = dir.path().join("r.rrd");
+    let err = fails(&[
+        "rollout",
+        "--model",
+        s(&model),
+        "--steps",
+        "100000000000",
+        "--save-rrd",
+        s(&rrd),
+    ]);
+    assert!(err.contains("--steps 100000000000"), "{err}");
+    let err = fails(&[
+        "rollout",
+        "--model",
+        s(&model),
+        "--threshold=nan",
+        "--save-rrd",
+        s(&rrd),
+    ]);
+    assert!(err.contains("--threshold NaN"), "{err}");
+    assert!(!rrd.exists());
+    let err = fails(&[
+        "bridge",
+        "stream",
+        "--model",
+        s(&model),
+        "--endpoint",
+        "http://127.0.0.1:9",
+        "--token",
+        "secret",
+        "--threshold=nan",
+    ]);
+    assert!(err.contains("--threshold NaN"), "{err}");
+    for (flag, shown) in [
+        ("--thresholds=0", "--thresholds 0"),
+        ("--max-false=nan", "--max-false NaN"),
+    ] {
+        let err = fails(&["tune", "--model", s(&model), "--simulate", "2", flag]);
+        assert!(err.contains(shown), "{flag}: {err}");
+    }
+
+    // A monitor.toml beside the models: checked before any episode runs.
+    let root = dir.path().join("models");
+    std::fs::create_dir_all(root.join("relocate")).unwrap();
+    std::fs::rename(&model, root.join("relocate/kubm")).unwrap();
+    for (toml, key) in [
+        ("[rule]\nthreshold = nan\n", "rule.threshold"),
+        ("[rule]\ndebounce = 0\n", "rule.debounce"),
+        (
+            "[splice]\nmax_step_delta = [0.01, 0.01]\n",
+            "splice.max_step_delta",
+        ),
+        (
+            "[splice]\nmax_step_delta = [nan]\n",
+            "splice.max_step_delta",
+        ),
+    ] {
+        std::fs::write(root.join("relocate/monitor.toml"), toml).unwrap();
+        let err = fails(&[
+            "eval",
+            "--model",
+            s(&root),
+            "--tasks",
+            "relocate",
+            "--episodes",
+            "1",
+            "--out",
+            s(&dir.path().join("eval")),
+        ]);
+        assert!(
+            err.contains("monitor.toml") && err.contains(key),
+            "{toml}: {err}"
+        );
+    }
+    let err = fails(&[
+        "eval",
+        "--model",
+        s(&root),
+        "--tasks",
+        "relocate",
+        "--steps",
+        "0",
+        "--out",
+        s(&dir.path().join("eval")),
+    ]);
+    assert!(err.contains("--steps 0"), "{err}");
+
+    // -q is quiet for the open-loop commands too.
+    let model = root.join("relocate/kubm");
+    let csv = dir.path().join("plan.csv");
+    let episode = format!("{}:1", s(&sample));
+    for args in [
+        vec![
+            "-q",
+            "plan",
+            "--model",
+            s(&model),
+            "--episode",
+            &episode,
+            "--out",
+            s(&csv),
+        ],
+        vec![
+            "-q",
+            "eval-open-loop",
+            "--model",
+            s(&model),
+            "--data",
+            s(&sample),
+            "--split",
+            "all",
+        ],
+    ] {
+        let out = crate::common::kubm(&args);
+        assert!(
+            out.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(
+            out.stdout.is_empty() && out.stderr.is_empty(),
+            "{args:?}: {out:?}"
+        );
+    }
+    assert!(csv.is_file());
+}
+
+#[test]
+fn a_closed_stdout_ends_the_command_quietly() {
+    for args in [
+        vec!["sim", "tasks"],
+        vec![
+            "info",
+            crate::common::sample_recording().to_str().unwrap(),
+            "--episodes",
+        ],
+    ] {
+        let (reader, writer) = std::io::pipe().unwrap();
+        drop(reader);
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_kubm"))
+            .args(&args)
+            .stdout(writer)
+            .stderr(std::process::Stdio::piped())
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            out.status.success() && err.is_empty(),
+            "{args:?}: {:?} {err}",
+            out.status
+        );
+    }
+}
+
+#[test]
+fn a_model_folder_whose_parts_come_from_different_saves_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let sample = crate::common::sample_recording();
+    let cfg = dir.path().join("train.toml");
+    std::fs::write(
+        &cfg,
+        "[kubm]\nhidden = [16]\nlift_dim = 8\n[flow_ae]\nbatch_size = 32\n",
+    )
+    .unwrap();
+    let train = |out: &std::path::Path, epochs: &str| {
+        crate::common::ok(&[
+            "train",
+            "--config",
+            s(&cfg),
+            "--data",
+            s(&sample),
+            "--out",
+            s(out),
+            "--epochs",
+            epochs,
+            "--ae-epochs",
+            "2",
+            "--horizon",
+            "4",
+            "--quiet",
+        ])
+    };
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    // A temporary file a killed save left behind is cleaned up by the next save.
+    std::fs::create_dir_all(&a).unwrap();
+    let stale = a.join(".kubm.safetensors.x1y2z3.tmp");
+    std::fs::write(&stale, b"half a file").unwrap();
+    train(&a, "2");
+    train(&b, "3");
+    assert!(!stale.exists());
+    assert!(a.join("manifest.json").is_file());
+    let episode = format!("{}:1", s(&sample));
+    crate::common::ok(&["plan", "--model", s(&a), "--episode", &episode]);
+    // The new weights of a retrain that was killed before its metadata.
+    std::fs::copy(b.join("kubm.safetensors"), a.join("kubm.safetensors")).unwrap();
+    let err = fails(&["plan", "--model", s(&a), "--episode", &episode]);
+    assert!(
+        err.contains("kubm.safetensors") && err.contains("different saves"),
+        "{err}"
+    );
+
+    // Training into a folder that cannot take files fails before training.
+    let file = dir.path().join("not-a-folder");
+    std::fs::write(&file, b"").unwrap();
+    let err = fails(&[
+        "train",
+        "--data",
+        s(&sample),
+        "--out",
+        s(&file.join("model")),
+    ]);
+    assert!(err.contains("model folder"), "{err}");
+}
