@@ -66,6 +66,10 @@ pub fn plan(a: PlanArgs, quiet: bool) -> Result<()> {
         .get(idx)
         .with_context(|| format!("--episode: {} has {n} episodes", file.display()))?;
     let horizon = a.horizon.unwrap_or(ep.len());
+    let max = kubm::monitor::MAX_HORIZON;
+    if !(1..=max).contains(&horizon) {
+        bail!("--horizon {horizon}: expected 1 to {max} plan steps");
+    }
     let started = std::time::Instant::now();
     let (plan, names) = if ModelKind::detect(&a.model) == Some(ModelKind::Kodex) {
         let m = KodexModel::load(&a.model)?;

@@ -416,9 +416,14 @@ impl TrainConfig {
     /// Reads a TOML training config; unknown keys are errors.
     pub fn load(path: &Path) -> Result<Self, ModelError> {
         let text = std::fs::read_to_string(path).map_err(io_err(path))?;
-        toml::from_str(&text).map_err(|e| ModelError::Checkpoint {
+        let cfg: Self = toml::from_str(&text).map_err(|e| ModelError::Checkpoint {
             path: path.to_path_buf(),
             reason: e.to_string(),
-        })
+        })?;
+        cfg.validate().map_err(|reason| ModelError::Checkpoint {
+            path: path.to_path_buf(),
+            reason,
+        })?;
+        Ok(cfg)
     }
 }

@@ -27,6 +27,70 @@ pub struct TrainConfig {
     pub kubm: KubmConfig,
 }
 
+/// The largest layer width (hidden layers, lift output, autoencoder channels)
+/// a config may ask for: bounds what training allocates before it allocates.
+pub const MAX_WIDTH: usize = 16_384;
+
+impl TrainConfig {
+    /// Every value usable before anything is allocated or trained: at least
+    /// one epoch and one sample per batch, widths from 1 to [`MAX_WIDTH`],
+    /// learning rates finite and above 0, a decay in (0, 1], a clipping norm
+    /// finite and >= 0 (0 turns clipping off). The error names the key as
+    /// `train.toml` spells it.
+    pub fn validate(&self) -> Result<(), String> {
+        let k = &self.kubm;
+        let count = |key: &str, v: usize, max: usize| {
+            if (1..=max).contains(&v) {
+                Ok(())
+            } else {
+                Err(format!("{key} = {v}: expected 1 to {max}"))
+            }
+        };
+        let rate = |key: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(format!("{key} = {v}: expected a finite number above 0"))
+            }
+        };
+        count("kubm.epochs", k.epochs, 1_000_000)?;
+        count("kubm.batch_size", k.batch_size, 1 << 20)?;
+        count("kubm.horizon", k.horizon, 10_000)?;
+        count("kubm.lift_dim", k.lift_dim, MAX_WIDTH)?;
+        if k.hidden.len() > 16 {
+            return Err(format!(
+                "kubm.hidden: {} layers: expected at most 16",
+                k.hidden.len()
+            ));
+        }
+        for &h in &k.hidden {
+            count("kubm.hidden", h, MAX_WIDTH)?;
+        }
+        rate("kubm.lr_lift", k.lr_lift)?;
+        rate("kubm.lr_koopman", k.lr_koopman)?;
+        if !(k.clip_grad_norm.is_finite() && k.clip_grad_norm >= 0.0) {
+            return Err(format!(
+                "kubm.clip_grad_norm = {}: expected a finite number >= 0 (0 turns clipping off)",
+                k.clip_grad_norm
+            ));
+        }
+        if self.features == FeatureSource::Flow {
+            let f = &self.flow_ae;
+            count("flow_ae.epochs", f.epochs, 1_000_000)?;
+            count("flow_ae.batch_size", f.batch_size, 1 << 20)?;
+            count("flow_ae.hidden_channels", f.hidden_channels, MAX_WIDTH)?;
+            rate("flow_ae.lr", f.lr)?;
+            if !(f.lr_decay.is_finite() && f.lr_decay > 0.0 && f.lr_decay <= 1.0) {
+                return Err(format!(
+                    "flow_ae.lr_decay = {}: expected a number in (0, 1]",
+                    f.lr_decay
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// One K-UBM epoch.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct KubmEpoch {
@@ -145,12 +209,8 @@ pub fn train(
     cfg: &TrainConfig,
     mut progress: impl FnMut(TrainEvent<'_>),
 ) -> Result<TrainOutcome, ModelError> {
+    cfg.validate().map_err(ModelError::Config)?;
     let kcfg = &cfg.kubm;
-    if kcfg.horizon == 0 || kcfg.batch_size == 0 || kcfg.lift_dim == 0 {
-        return Err(ModelError::Config(
-            "kubm: horizon, batch_size and lift_dim must be positive".into(),
-        ));
-    }
     // 1. Flow autoencoder.
     let (flow_map, flow_log) = match cfg.features {
         FeatureSource::Flow => {

@@ -368,3 +368,61 @@ fn a_model_folder_whose_parts_come_from_different_saves_is_refused() {
     ]);
     assert!(err.contains("model folder"), "{err}");
 }
+
+#[test]
+fn training_configs_that_would_train_nothing_or_diverge_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let sample = crate::common::sample_recording();
+    let out = dir.path().join("model");
+    let cfg = dir.path().join("train.toml");
+    for (toml, key) in [
+        ("[kubm]\nlr_lift = nan\n", "kubm.lr_lift"),
+        ("[kubm]\nlr_koopman = inf\n", "kubm.lr_koopman"),
+        ("[kubm]\nepochs = 0\n", "kubm.epochs"),
+        ("[kubm]\nclip_grad_norm = -1.0\n", "kubm.clip_grad_norm"),
+        ("[kubm]\nhidden = [100000000]\n", "kubm.hidden"),
+        ("[kubm]\nlift_dim = 1000000000\n", "kubm.lift_dim"),
+        (
+            "[flow_ae]\nhidden_channels = 0\n",
+            "flow_ae.hidden_channels",
+        ),
+        ("[flow_ae]\nlr = nan\n", "flow_ae.lr"),
+        ("[flow_ae]\nlr_decay = 1.5\n", "flow_ae.lr_decay"),
+    ] {
+        std::fs::write(&cfg, toml).unwrap();
+        let err = fails(&[
+            "train",
+            "--config",
+            s(&cfg),
+            "--data",
+            s(&sample),
+            "--out",
+            s(&out),
+        ]);
+        assert!(
+            err.contains("train.toml") && err.contains(key),
+            "{toml}: {err}"
+        );
+    }
+    let err = fails(&[
+        "train",
+        "--data",
+        s(&sample),
+        "--out",
+        s(&out),
+        "--epochs",
+        "0",
+    ]);
+    assert!(err.contains("kubm.epochs = 0"), "{err}");
+    assert!(!out.join("model.json").exists());
+    let err = fails(&[
+        "plan",
+        "--model",
+        s(&out),
+        "--episode",
+        &format!("{}:0", s(&sample)),
+        "--horizon",
+        "100000000000",
+    ]);
+    assert!(err.contains("--horizon 100000000000"), "{err}");
+}
