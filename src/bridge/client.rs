@@ -67,6 +67,13 @@ pub enum BridgeError {
     Protocol(String),
     #[error("the bridge went away: {0}")]
     Closed(String),
+    /// The bridge went away mid-session; what the session recorded until
+    /// then (its end says why).
+    #[error("{error}")]
+    Lost {
+        error: Box<BridgeError>,
+        partial: Box<StreamReport>,
+    },
     #[error(transparent)]
     Monitor(#[from] crate::monitor::MonitorError),
 }
@@ -109,12 +116,14 @@ pub enum SessionEnd {
         cause: proto::HoldCause,
         reason: String,
     },
+    /// The bridge went away or fell silent mid-session.
+    Lost { reason: String },
 }
 
 impl SessionEnd {
     /// Whether the session did what it was started for (or was stopped on purpose).
     pub fn is_clean(&self) -> bool {
-        !matches!(self, SessionEnd::Held { .. })
+        !matches!(self, SessionEnd::Held { .. } | SessionEnd::Lost { .. })
     }
 }
 
@@ -137,6 +146,7 @@ impl std::fmt::Display for SessionEnd {
                 write!(f, "interrupted; stop sent, not confirmed by the bridge")
             }
             SessionEnd::Held { reason, .. } => write!(f, "the bridge held: {reason}"),
+            SessionEnd::Lost { reason } => write!(f, "the session was lost: {reason}"),
         }
     }
 }
@@ -240,7 +250,20 @@ pub async fn stream(
         }
     };
     heartbeat.abort();
-    result.map(|end| core.finish(end))
+    match result {
+        Ok(end) => Ok(core.finish(end)),
+        // Keep what came back before the bridge went away.
+        Err(e @ BridgeError::Closed(_)) => {
+            let end = SessionEnd::Lost {
+                reason: e.to_string(),
+            };
+            Err(BridgeError::Lost {
+                error: Box::new(e),
+                partial: Box::new(core.finish(end)),
+            })
+        }
+        Err(e) => Err(e),
+    }
 }
 
 fn message(kind: client_message::Kind) -> proto::ClientMessage {

@@ -7,7 +7,9 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 
-use kubm::bridge::client::{BridgeError, ClientTls, StreamConfig, StreamEvent, quantile, stream};
+use kubm::bridge::client::{
+    BridgeError, ClientTls, SessionEnd, StreamConfig, StreamEvent, StreamReport, quantile, stream,
+};
 use kubm::bridge::safety::{SafetyConfig, ViolationPolicy};
 use kubm::bridge::server::SimBridgeConfig;
 use kubm::monitor::MonitorConfig;
@@ -294,29 +296,34 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
             .transpose()?,
         failed: None,
     };
-    let report = runtime()?
-        .block_on(async {
-            let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-            tokio::spawn(async move {
-                if tokio::signal::ctrl_c().await.is_ok() {
-                    let _ = stop_tx.send(true);
-                }
-            });
-            stream(&planner, &cfg, stop_rx, &mut |e| live.observe(&planner, e)).await
-        })
-        .map_err(|e| match &e {
-            BridgeError::Stopped(_) => {
-                anyhow::anyhow!(
-                    "{e}; once it is safe for the robot to move, stream with --clear-stop"
-                )
+    let streamed = runtime()?.block_on(async {
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        tokio::spawn(async move {
+            if tokio::signal::ctrl_c().await.is_ok() {
+                let _ = stop_tx.send(true);
             }
-            BridgeError::Refused { rule, .. } if rule == "stopped" => {
-                anyhow::anyhow!(
-                    "{e}; once it is safe for the robot to move, stream with --clear-stop"
-                )
+        });
+        stream(&planner, &cfg, stop_rx, &mut |e| live.observe(&planner, e)).await
+    });
+    let report = match streamed {
+        Ok(report) => report,
+        // The bridge went away: keep what was recorded, then fail.
+        Err(BridgeError::Lost { error, partial }) => {
+            if let Some(path) = a.record.as_ref().filter(|_| !partial.episode.is_empty()) {
+                write_record(path, &a, &partial)?;
+                bail!(
+                    "{error}; the {} steps recorded until then are in {}",
+                    partial.episode.len(),
+                    path.display()
+                );
             }
-            _ => e.into(),
-        })?;
+            bail!("{error}");
+        }
+        Err(e) if is_stopped(&e) => {
+            bail!("{e}; once it is safe for the robot to move, stream with --clear-stop")
+        }
+        Err(e) => return Err(e.into()),
+    };
     if let Some(e) = live.failed.take() {
         eprintln!("warning: Rerun logging stopped: {e:#}");
     }
@@ -332,33 +339,7 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
         .map(|&(_, s)| s)
         .collect();
     if let Some(path) = &a.record {
-        let log = serde_json::json!({
-            "endpoint": a.endpoint,
-            "model": a.model.display().to_string(),
-            "end": report.end.to_string(),
-            "plans_sent": report.plans_sent,
-            "plan_latency_secs": report.plan_latency_secs,
-            "heartbeat_rtt_secs": report.heartbeat_rtt_secs,
-            "replans": report.trace.as_ref().map(|t| &t.replans),
-            "refusals": report.refusals.iter().map(|r| serde_json::json!({
-                "plan_id": r.plan_id, "sequence": r.sequence, "rule": r.rule, "reason": r.reason,
-            })).collect::<Vec<_>>(),
-            "clamps": report.clamps.iter().map(|c| serde_json::json!({
-                "plan_id": c.plan_id, "step": c.step, "joint": c.joint, "rule": c.rule,
-                "requested": c.requested, "applied": c.applied,
-            })).collect::<Vec<_>>(),
-            "holds": report.holds,
-        });
-        let info = std::collections::BTreeMap::from([
-            ("bridge_log".to_string(), log.to_string()),
-            ("command".to_string(), command_line()),
-        ]);
-        kubm::recording::write_recording(
-            path,
-            std::slice::from_ref(&report.episode),
-            &kubm::recording::TopicMap::default(),
-            &info,
-        )?;
+        write_record(path, &a, &report)?;
     }
     if !quiet {
         for r in &report.refusals {
@@ -397,6 +378,52 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
     if !report.end.is_clean() {
         bail!("{}; the session ended with the robot held", report.end);
     }
+    if matches!(report.end, SessionEnd::Interrupted { .. }) {
+        bail!("interrupted: {}", report.end);
+    }
+    Ok(())
+}
+
+/// The bridge was stopped (latched) when the session began.
+fn is_stopped(e: &BridgeError) -> bool {
+    match e {
+        BridgeError::Stopped(_) => true,
+        BridgeError::Refused { rule, .. } => rule == "stopped",
+        _ => false,
+    }
+}
+
+/// Writes what a session did as a recording `kubm view` opens: the episode,
+/// and the bridge log (plans, latencies, replans, refusals, clamps, holds, how
+/// it ended) in its metadata.
+fn write_record(path: &std::path::Path, a: &StreamArgs, report: &StreamReport) -> Result<()> {
+    let log = serde_json::json!({
+        "endpoint": a.endpoint,
+        "model": a.model.display().to_string(),
+        "end": report.end.to_string(),
+        "plans_sent": report.plans_sent,
+        "plan_latency_secs": report.plan_latency_secs,
+        "heartbeat_rtt_secs": report.heartbeat_rtt_secs,
+        "replans": report.trace.as_ref().map(|t| &t.replans),
+        "refusals": report.refusals.iter().map(|r| serde_json::json!({
+            "plan_id": r.plan_id, "sequence": r.sequence, "rule": r.rule, "reason": r.reason,
+        })).collect::<Vec<_>>(),
+        "clamps": report.clamps.iter().map(|c| serde_json::json!({
+            "plan_id": c.plan_id, "step": c.step, "joint": c.joint, "rule": c.rule,
+            "requested": c.requested, "applied": c.applied,
+        })).collect::<Vec<_>>(),
+        "holds": report.holds,
+    });
+    let info = std::collections::BTreeMap::from([
+        ("bridge_log".to_string(), log.to_string()),
+        ("command".to_string(), command_line()),
+    ]);
+    kubm::recording::write_recording(
+        path,
+        std::slice::from_ref(&report.episode),
+        &kubm::recording::TopicMap::default(),
+        &info,
+    )?;
     Ok(())
 }
 

@@ -1000,7 +1000,7 @@ fn over_tls_the_client_checks_the_bridges_certificate() {
 }
 
 #[test]
-fn ctrl_c_sends_stop_and_ends_cleanly() {
+fn ctrl_c_sends_stop_holds_the_robot_and_fails_saying_so() {
     let dir = tempfile::tempdir().unwrap();
     let model = common::tiny_model(dir.path());
     let mut bridge = serve(&["--sim", "relocate", "--steps", "200"]);
@@ -1021,15 +1021,14 @@ fn ctrl_c_sends_stop_and_ends_cleanly() {
     assert!(sent.success());
     let out = client.wait_with_output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    // Interrupted is not done: the exit says so, after the bridge stopped.
+    assert!(!out.status.success(), "{stdout}{stderr}");
     assert!(
         stdout.contains("interrupted; the bridge stopped"),
         "{stdout}"
     );
+    assert!(stderr.contains("interrupted"), "{stderr}");
     // The stop stays latched at the bridge: the next session is refused
     // until the operator clears it.
     let err = common::fails(&stream_args(&model, &endpoint, "secret"));
@@ -1279,4 +1278,38 @@ async fn a_stalled_link_trips_the_watchdog_and_the_client_says_so() {
     let holds = log["holds"].as_array().unwrap();
     let tick = holds.last().and_then(|h| h[0].as_u64()).unwrap();
     assert!(tick > 25, "held at tick {tick}: {log}");
+}
+
+#[test]
+fn the_recording_survives_a_bridge_that_dies_mid_session() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let mut bridge = serve(&["--sim", "relocate", "--steps", "400"]);
+    let endpoint = bridge.endpoint.clone();
+    let rec = dir.path().join("lost.mcap");
+    let mut args = stream_args(&model, &endpoint, "secret");
+    args.extend(["--max-ticks", "300", "--record", common::s(&rec)]);
+    let client = std::process::Command::new(env!("CARGO_BIN_EXE_kubm"))
+        .args(&args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(2000));
+    bridge.kill();
+    let out = client.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("the bridge went away"), "{stderr}");
+    assert!(stderr.contains("recorded until then"), "{stderr}");
+    let r = kubm::recording::read_recording(&rec, &Default::default()).unwrap();
+    assert!(r.episodes[0].len() > 5, "{} steps", r.episodes[0].len());
+    let log: serde_json::Value = serde_json::from_str(&r.info["bridge_log"]).unwrap();
+    assert!(
+        log["end"]
+            .as_str()
+            .unwrap()
+            .contains("the session was lost"),
+        "{log}"
+    );
 }
