@@ -357,6 +357,7 @@ async fn run_session(
         token: cfg.token.clone(),
         safety: cfg.safety.clone(),
         watchdog_secs: cfg.watchdog_secs,
+        idle_secs: session::SESSION_IDLE_SECS,
     };
     let mut state = match BridgeCore::new(core_cfg, &mut robot, latch_get(&latched), clock.now()) {
         Ok(state) => state,

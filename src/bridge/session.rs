@@ -58,7 +58,14 @@ pub struct CoreConfig {
     pub safety: SafetyConfig,
     /// No heartbeat or plan for this long while executing: hold position.
     pub watchdog_secs: f64,
+    /// Nothing from the client for this long, in any mode: the session ends
+    /// (the robot held), so a silent or half-open client cannot keep the
+    /// bridge's one session slot.
+    pub idle_secs: f64,
 }
+
+/// The idle limit of the reference bridge's sessions, seconds.
+pub const SESSION_IDLE_SECS: f64 = 5.0;
 
 /// A plan the bridge accepted (from the point it is entered at).
 #[derive(Debug, Clone)]
@@ -505,6 +512,16 @@ impl BridgeCore {
                 proto::HoldCause::Watchdog,
                 format!("watchdog: nothing from the client for {silent_secs:.2} s"),
             );
+        }
+        let heard_lately = silent_secs <= self.cfg.idle_secs;
+        if !heard_lately && !self.client_gone {
+            if self.mode != Mode::Stopped {
+                self.hold_here(
+                    proto::HoldCause::ClientGone,
+                    format!("nothing from the client for {silent_secs:.1} s; the session ends"),
+                );
+            }
+            self.client_gone = true;
         }
         let (target, ramping, index) = self.target();
         let control_dt = self.control_dt;

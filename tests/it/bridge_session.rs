@@ -80,6 +80,7 @@ fn config() -> CoreConfig {
         token: "secret".into(),
         safety: SafetyConfig::default(),
         watchdog_secs: 0.3,
+        idle_secs: 2.0,
     }
 }
 
@@ -409,6 +410,23 @@ fn the_client_leaving_holds_and_ends_the_session() {
     let out = core.tick(&mut robot, at(2));
     assert_eq!(cause(status(&out)), proto::HoldCause::ClientGone);
     assert!(core.is_over());
+}
+
+#[test]
+fn a_client_that_says_hello_and_then_nothing_loses_the_session() {
+    let mut robot = FakeRobot::new();
+    let mut core = BridgeCore::new(config(), &mut robot, None, at(0)).unwrap();
+    let mut over_at = None;
+    for k in 1..100 {
+        let out = core.tick(&mut robot, at(k));
+        if core.is_over() {
+            assert_eq!(cause(status(&out)), proto::HoldCause::ClientGone);
+            over_at = Some(k);
+            break;
+        }
+    }
+    // Idle for more than 2 s at 50 ms a tick.
+    assert_eq!(over_at, (1..).find(|&k| at(k).monotonic_secs > 2.0));
 }
 
 #[test]
