@@ -59,18 +59,18 @@ fn temp_beside(path: &Path) -> std::io::Result<tempfile::NamedTempFile> {
 }
 
 fn finish(tmp: tempfile::NamedTempFile, path: &Path) -> std::io::Result<()> {
-    // Temporary files are private (0600); give the output ordinary
-    // permissions, or those of the file it replaces.
+    // By path, not through the handle: a writer given the path may have
+    // replaced the file. Temporary files are private (0600); give the output
+    // ordinary permissions, or those of the file it replaces.
     #[cfg(unix)]
     {
         use std::os::unix::fs::PermissionsExt;
         let mode = std::fs::metadata(path)
             .map(|m| m.permissions().mode())
             .unwrap_or(0o644);
-        tmp.as_file()
-            .set_permissions(std::fs::Permissions::from_mode(mode))?;
+        std::fs::set_permissions(tmp.path(), std::fs::Permissions::from_mode(mode))?;
     }
-    tmp.as_file().sync_all()?;
+    std::fs::File::open(tmp.path())?.sync_all()?;
     tmp.persist(path).map_err(|e| e.error)?;
     Ok(())
 }

@@ -426,3 +426,75 @@ fn training_configs_that_would_train_nothing_or_diverge_are_refused() {
     ]);
     assert!(err.contains("--horizon 100000000000"), "{err}");
 }
+
+#[test]
+fn weights_and_metadata_planning_cannot_use_are_refused_on_load() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = crate::common::tiny_model(dir.path());
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        for part in ["model.json", "kubm.safetensors", "flow_ae.safetensors"] {
+            let mode = std::fs::metadata(model.join(part))
+                .unwrap()
+                .permissions()
+                .mode();
+            assert_eq!(mode & 0o777, 0o644, "{part}");
+        }
+    }
+    // Edited by hand: no manifest, so every value is checked on its own.
+    std::fs::remove_file(model.join("manifest.json")).unwrap();
+    let meta_path = model.join("model.json");
+    let original = std::fs::read_to_string(&meta_path).unwrap();
+    for (key, value, shown) in [
+        ("scale", serde_json::json!(1e308), "scale"),
+        ("scale", serde_json::json!(-2.0), "scale"),
+        ("image_width_px", serde_json::json!(0), "image_width_px 0"),
+        ("dt_secs", serde_json::json!(0.0), "dt_secs 0"),
+        (
+            "joint_names",
+            serde_json::json!(["only_one"]),
+            "joint_names",
+        ),
+    ] {
+        let mut meta: serde_json::Value = serde_json::from_str(&original).unwrap();
+        meta[key] = value;
+        std::fs::write(&meta_path, meta.to_string()).unwrap();
+        let err = kubm::model::load_model(&model).unwrap_err().to_string();
+        assert!(
+            err.contains("model.json") && err.contains(shown),
+            "{key}: {err}"
+        );
+    }
+    std::fs::write(&meta_path, &original).unwrap();
+    assert!(kubm::model::load_model(&model).is_ok());
+
+    // A NaN in K, and integer weights.
+    let path = model.join("kubm.safetensors");
+    let tensors = candle_core::safetensors::load(&path, &candle_core::Device::Cpu).unwrap();
+    let k = &tensors[kubm::model::kubm::KOOPMAN_NAME];
+    let mut values = k.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    values[3] = f32::NAN;
+    let mut bad = tensors.clone();
+    bad.insert(
+        kubm::model::kubm::KOOPMAN_NAME.into(),
+        candle_core::Tensor::from_vec(values, k.dims(), &candle_core::Device::Cpu).unwrap(),
+    );
+    candle_core::safetensors::save(&bad, &path).unwrap();
+    let err = kubm::model::load_model(&model).unwrap_err().to_string();
+    assert!(
+        err.contains("koopman.weight") && err.contains("finite"),
+        "{err}"
+    );
+    let mut bad = tensors.clone();
+    bad.insert(
+        kubm::model::kubm::KOOPMAN_NAME.into(),
+        k.to_dtype(candle_core::DType::I64).unwrap(),
+    );
+    candle_core::safetensors::save(&bad, &path).unwrap();
+    let err = kubm::model::load_model(&model).unwrap_err().to_string();
+    assert!(
+        err.contains("koopman.weight") && err.contains("floating-point"),
+        "{err}"
+    );
+}
