@@ -64,7 +64,9 @@ pub struct TuneArgs {
     topic_map: Option<PathBuf>,
 }
 
-pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
+/// The sweep's own settings: a grid of 2 to 10 000 thresholds and a finite
+/// false-trigger limit.
+fn check_sweep(a: &TuneArgs) -> Result<()> {
     if !(2..=10_000).contains(&a.thresholds) {
         bail!(
             "--thresholds {}: expected 2 to 10000 thresholds in the sweep",
@@ -77,6 +79,11 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             a.max_false
         );
     }
+    Ok(())
+}
+
+pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
+    check_sweep(&a)?;
     let model = load_model(&a.model)?;
     let planner = Planner::from_model(&model)?;
     let metric = ErrorMetric::from(a.metric);
