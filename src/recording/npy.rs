@@ -30,6 +30,9 @@ fn err(what: &str, reason: impl Into<String>) -> NpyError {
 
 /// Largest archive member we decompress (1 GiB).
 const MAX_MEMBER_BYTES: u64 = 1 << 30;
+/// Most values an array may hold: they are widened to f64, so this bounds
+/// what reading allocates to 1 GiB whatever the stored type.
+pub const MAX_VALUES: usize = (1 << 30) / 8;
 
 /// Parses the value of `key` out of the header dict text.
 fn dict_value<'a>(header: &'a str, key: &str) -> Option<&'a str> {
@@ -137,6 +140,14 @@ pub fn parse_npy(bytes: &[u8]) -> Result<NpyArray, NpyError> {
         .iter()
         .try_fold(1usize, |acc, &d| acc.checked_mul(d))
         .ok_or_else(|| err("shape", "too large"))?;
+    if count > MAX_VALUES {
+        return Err(err(
+            "shape",
+            format!(
+                "{shape:?} holds {count} values: more than the {MAX_VALUES} kubm reads (1 GiB as f64)"
+            ),
+        ));
+    }
     let body = &bytes[header_end..];
     if count.checked_mul(size) != Some(body.len()) {
         return Err(err(

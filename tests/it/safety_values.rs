@@ -498,3 +498,14 @@ fn weights_and_metadata_planning_cannot_use_are_refused_on_load() {
         "{err}"
     );
 }
+
+#[test]
+fn arrays_are_bounded_by_what_reading_them_allocates() {
+    use kubm::recording::npy::{MAX_VALUES, encode_npy, parse_npy};
+    // A byte per value on disk is 8 bytes in memory: the bound is on values.
+    let huge = encode_npy("|u1", &[MAX_VALUES + 1], &[]);
+    let err = parse_npy(&huge).unwrap_err().to_string();
+    assert!(err.contains("shape") && err.contains("values"), "{err}");
+    let ok = encode_npy("|u1", &[4], &[1, 2, 3, 4]);
+    assert_eq!(parse_npy(&ok).unwrap().data, vec![1.0, 2.0, 3.0, 4.0]);
+}
