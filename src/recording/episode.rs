@@ -230,6 +230,9 @@ fn check_finite(field: &str, data: &[f64], dim: usize) -> Result<(), InvalidEpis
     }
 }
 
+/// How far (in image sizes) tracked points may lie outside the image.
+pub const TRACK_MARGIN: f32 = 10.0;
+
 impl Episode {
     pub fn len(&self) -> usize {
         self.stamps_ns.len()
@@ -337,6 +340,29 @@ impl Episode {
                     ),
                     "finite pixel coordinates",
                 ));
+            }
+            // Points may leave the image, but not by more than ten image
+            // sizes: beyond that they are a tracker's garbage, not a place.
+            if let Some(c) = &self.meta.camera {
+                let (w, h) = (c.width_px as f32, c.height_px as f32);
+                let inside = |p: &[f32; 2]| {
+                    (-TRACK_MARGIN * w..=(1.0 + TRACK_MARGIN) * w).contains(&p[0])
+                        && (-TRACK_MARGIN * h..=(1.0 + TRACK_MARGIN) * h).contains(&p[1])
+                };
+                if let Some(i) = tr.points_px.iter().position(|p| !inside(p)) {
+                    let p = tr.points_px[i];
+                    return Err(invalid(
+                        format!(
+                            "tracks[step {}][point {}]",
+                            i / tr.n_points,
+                            i % tr.n_points
+                        ),
+                        format!(
+                            "a point within {TRACK_MARGIN} image sizes of the {}x{} image, found ({}, {})",
+                            c.width_px, c.height_px, p[0], p[1]
+                        ),
+                    ));
+                }
             }
         }
         if let Some(f) = &self.features {

@@ -509,3 +509,30 @@ fn arrays_are_bounded_by_what_reading_them_allocates() {
     let ok = encode_npy("|u1", &[4], &[1, 2, 3, 4]);
     assert_eq!(parse_npy(&ok).unwrap().data, vec![1.0, 2.0, 3.0, 4.0]);
 }
+
+#[test]
+fn tracked_points_far_outside_the_image_are_refused() {
+    let rec = kubm::recording::read_recording(
+        &crate::common::sample_recording(),
+        &kubm::recording::ReadConfig::default(),
+    )
+    .unwrap();
+    let mut ep = rec.episodes[0].clone();
+    assert!(ep.validate().is_ok());
+    let tracks = ep.tracks.as_mut().unwrap();
+    let n = tracks.n_points;
+    tracks.points_px[2 * n + 5] = [1e32, 3.0];
+    let err = ep.validate().unwrap_err().to_string();
+    assert!(
+        err.contains("tracks[step 2][point 5]") && err.contains("image sizes"),
+        "{err}"
+    );
+    // Writing such an episode is refused, and nothing is left behind.
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("bad.mcap");
+    assert!(
+        kubm::recording::write_recording(&out, &[ep], &Default::default(), &Default::default())
+            .is_err()
+    );
+    assert!(std::fs::read_dir(dir.path()).unwrap().next().is_none());
+}
