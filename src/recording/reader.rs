@@ -532,6 +532,26 @@ impl Streams<'_> {
                     format!("image format `{}`: expected png or jpeg", m.format),
                 )
             })?;
+        // The bytes must be what the message says they are: a frame that
+        // is not a PNG or JPEG would only fail later, far from its file.
+        if ImageFormat::sniff(&m.data) != Some(format) {
+            let head: Vec<String> = m.data.iter().take(8).map(|b| format!("{b:02x}")).collect();
+            return Err(self.msg_err(
+                &self.img.topic,
+                stamp,
+                format!(
+                    "image data of {} bytes starting {} is not {}: expected {} bytes",
+                    m.data.len(),
+                    if head.is_empty() {
+                        "(empty)".into()
+                    } else {
+                        head.join(" ")
+                    },
+                    format.as_str(),
+                    format.as_str()
+                ),
+            ));
+        }
         Ok(Frame {
             format,
             data: m.data.clone(),

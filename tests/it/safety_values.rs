@@ -536,3 +536,24 @@ fn tracked_points_far_outside_the_image_are_refused() {
     );
     assert!(std::fs::read_dir(dir.path()).unwrap().next().is_none());
 }
+
+#[test]
+fn camera_frames_that_are_not_png_or_jpeg_are_refused_naming_the_file() {
+    let rec = kubm::recording::read_recording(
+        &crate::common::sample_recording(),
+        &kubm::recording::ReadConfig::default(),
+    )
+    .unwrap();
+    let mut ep = rec.episodes[0].clone();
+    assert!(!ep.frames.is_empty());
+    ep.frames[3].data = b"GIF89a, not what the message says".to_vec();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("frames.mcap");
+    kubm::recording::write_recording(&path, &[ep], &Default::default(), &Default::default())
+        .unwrap();
+    let err = fails(&["info", s(&path)]);
+    assert!(
+        err.contains("frames.mcap") && err.contains("is not png") && err.contains("image"),
+        "{err}"
+    );
+}
