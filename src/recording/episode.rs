@@ -260,19 +260,23 @@ impl Episode {
         if d == 0 {
             return Err(invalid("meta.joints", "at least one joint"));
         }
-        if !(self.meta.dt_secs.is_finite() && self.meta.dt_secs > 0.0) {
-            return Err(invalid(
-                "meta.dt_secs",
-                format!("a positive period, found {}", self.meta.dt_secs),
-            ));
-        }
+        // Times first: a period derived from repeated times is a symptom.
         if self.stamps_ns[0] == 0 {
             return Err(invalid("stamps[0]", "a non-zero time"));
         }
         if let Some(i) = self.stamps_ns.windows(2).position(|w| w[1] <= w[0]) {
+            let (before, at) = (self.stamps_ns[i], self.stamps_ns[i + 1]);
+            let what = if at == before {
+                format!("strictly increasing times, found {at} ns twice (duplicate messages?)")
+            } else {
+                format!("strictly increasing times, found {at} ns after {before} ns")
+            };
+            return Err(invalid(format!("stamps[{}]", i + 1), what));
+        }
+        if !(self.meta.dt_secs.is_finite() && self.meta.dt_secs > 0.0) {
             return Err(invalid(
-                format!("stamps[{}]", i + 1),
-                "strictly increasing times",
+                "meta.dt_secs",
+                format!("a positive period, found {}", self.meta.dt_secs),
             ));
         }
         for (name, s) in [("q", &self.q), ("a", &self.a)] {

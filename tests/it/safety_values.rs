@@ -557,3 +557,21 @@ fn camera_frames_that_are_not_png_or_jpeg_are_refused_naming_the_file() {
         "{err}"
     );
 }
+
+#[test]
+fn repeated_times_are_reported_as_repeated_times() {
+    let rec = kubm::recording::read_recording(
+        &crate::common::sample_recording(),
+        &kubm::recording::ReadConfig::default(),
+    )
+    .unwrap();
+    let mut ep = rec.episodes[0].clone();
+    ep.stamps_ns[7] = ep.stamps_ns[6];
+    // What a reader derives from such times: no period at all.
+    ep.meta.dt_secs = 0.0;
+    let err = ep.validate().unwrap_err().to_string();
+    assert!(
+        err.contains("stamps[7]") && err.contains("twice") && !err.contains("dt_secs"),
+        "{err}"
+    );
+}
