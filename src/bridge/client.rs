@@ -15,7 +15,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use super::PROTOCOL_VERSION;
 use super::proto::{self, bridge_message, client_message};
 use super::safety::{self, SafetyConfig};
-use super::streaming::{Next, StreamCore, hold};
+use super::streaming::{Next, StreamCore, hold, message};
 use crate::monitor::{MonitorConfig, MonitorTrace};
 use crate::plan::Planner;
 use crate::recording::Episode;
@@ -264,10 +264,6 @@ pub async fn stream(
         }
         Err(e) => Err(e),
     }
-}
-
-fn message(kind: client_message::Kind) -> proto::ClientMessage {
-    proto::ClientMessage { kind: Some(kind) }
 }
 
 /// Opens the session: connects (over TLS when configured) and sends the

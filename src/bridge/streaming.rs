@@ -24,7 +24,8 @@ pub enum Next {
     HoldAndConfirm(Vec<proto::ClientMessage>),
 }
 
-fn message(kind: client_message::Kind) -> proto::ClientMessage {
+/// A client message of `kind`.
+pub fn message(kind: client_message::Kind) -> proto::ClientMessage {
     proto::ClientMessage { kind: Some(kind) }
 }
 

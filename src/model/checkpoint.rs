@@ -264,22 +264,19 @@ fn check_meta(meta: &ModelMeta) -> Result<(), String> {
     Ok(())
 }
 
-fn load_tensors(path: &Path) -> Result<HashMap<String, Tensor>, ModelError> {
-    if !path.exists() {
-        return Err(ModelError::Checkpoint {
-            path: path.to_path_buf(),
-            reason: "file not found".into(),
-        });
-    }
-    let map =
-        candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| ModelError::Checkpoint {
-            path: path.to_path_buf(),
-            reason: format!("not a readable safetensors file: {e}"),
-        })?;
+/// Named tensors from safetensors `bytes` (read from `path`), as `dtype`:
+/// floating-point weights only, and every value finite.
+pub(crate) fn tensors_from(
+    path: &Path,
+    bytes: &[u8],
+    dtype: DType,
+) -> Result<HashMap<String, Tensor>, ModelError> {
     let bad = |reason: String| ModelError::Checkpoint {
         path: path.to_path_buf(),
         reason,
     };
+    let map = candle_core::safetensors::load_buffer(bytes, &Device::Cpu)
+        .map_err(|e| bad(format!("not a readable safetensors file: {e}")))?;
     let mut out = HashMap::with_capacity(map.len());
     for (name, t) in map {
         if !matches!(
@@ -291,11 +288,11 @@ fn load_tensors(path: &Path) -> Result<HashMap<String, Tensor>, ModelError> {
                 t.dtype()
             )));
         }
-        let t = t.to_dtype(DType::F32)?;
-        let values = t.flatten_all()?.to_vec1::<f32>()?;
+        let t = t.to_dtype(dtype)?;
+        let values = t.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
         if let Some(i) = values.iter().position(|v| !v.is_finite()) {
             return Err(bad(format!(
-                "tensor `{name}`: value {i} is {} (as f32): expected finite weights",
+                "tensor `{name}`: value {i} is {} (as {dtype:?}): expected finite weights",
                 values[i]
             )));
         }
@@ -355,7 +352,8 @@ pub fn flow_shapes(cfg: &FlowAeConfig) -> Vec<(String, Vec<usize>)> {
 /// Loads a model folder, checking every tensor's presence and shape.
 pub fn load_model(dir: &Path) -> Result<LoadedModel, ModelError> {
     let meta_path = dir.join(MODEL_JSON);
-    let text = std::fs::read_to_string(&meta_path).map_err(io_err(&meta_path))?;
+    let parts = super::manifest::Parts::open(dir)?;
+    let text = parts.read_text(MODEL_JSON)?;
     let meta: ModelMeta = serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint {
         path: meta_path.clone(),
         reason: e.to_string(),
@@ -379,24 +377,15 @@ pub fn load_model(dir: &Path) -> Result<LoadedModel, ModelError> {
         path: meta_path.clone(),
         reason,
     })?;
-    let flow = matches!(
-        (&meta.features, &meta.flow_ae),
-        (FeatureSource::Flow, Some(_))
-    );
-    let mut parts = vec![MODEL_JSON, KUBM_WEIGHTS];
-    if flow {
-        parts.push(FLOW_WEIGHTS);
-    }
-    super::manifest::verify(dir, &parts)?;
     let kpath = dir.join(KUBM_WEIGHTS);
-    let kubm = load_tensors(&kpath)?;
+    let kubm = tensors_from(&kpath, &parts.read(KUBM_WEIGHTS)?, DType::F32)?;
     for (name, shape) in kubm_shapes(&meta.kubm, meta.d_xi) {
         expect_shape(&kpath, &kubm, &name, &shape)?;
     }
     let flow_ae = match (&meta.features, &meta.flow_ae) {
         (FeatureSource::Flow, Some(cfg)) => {
             let fpath = dir.join(FLOW_WEIGHTS);
-            let f = load_tensors(&fpath)?;
+            let f = tensors_from(&fpath, &parts.read(FLOW_WEIGHTS)?, DType::F32)?;
             for (name, shape) in flow_shapes(cfg) {
                 expect_shape(&fpath, &f, &name, &shape)?;
             }

@@ -211,23 +211,16 @@ pub fn save_kodex(
 
 /// Loads a KODex model folder, checking K's shape against the lift.
 pub fn load_kodex(dir: &std::path::Path) -> Result<(Kodex, KodexMeta), ModelError> {
-    super::manifest::verify(dir, &[KODEX_JSON, KODEX_WEIGHTS])?;
+    let parts = super::manifest::Parts::open(dir)?;
     let jp = dir.join(KODEX_JSON);
-    let text = std::fs::read_to_string(&jp).map_err(|source| ModelError::Io {
-        path: jp.clone(),
-        cause: source,
-    })?;
+    let text = parts.read_text(KODEX_JSON)?;
     let meta: KodexMeta = serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint {
         path: jp.clone(),
         reason: e.to_string(),
     })?;
     let wp = dir.join(KODEX_WEIGHTS);
-    let t = candle_core::safetensors::load(&wp, &candle_core::Device::Cpu).map_err(|e| {
-        ModelError::Checkpoint {
-            path: wp.clone(),
-            reason: format!("not a readable safetensors file: {e}"),
-        }
-    })?;
+    let t =
+        super::checkpoint::tensors_from(&wp, &parts.read(KODEX_WEIGHTS)?, candle_core::DType::F64)?;
     let k = t
         .get("koopman.weight")
         .ok_or_else(|| ModelError::Checkpoint {

@@ -67,27 +67,50 @@ pub fn write(dir: &Path, parts: &[&str]) -> Result<(), ModelError> {
     crate::files::write_atomic(&path, json.as_bytes()).map_err(io_err(&path))
 }
 
-/// Checks that `parts` of `dir` are the ones its manifest lists (when it has one).
-pub fn verify(dir: &Path, parts: &[&str]) -> Result<(), ModelError> {
-    let path = dir.join(MANIFEST_JSON);
-    let text = match std::fs::read_to_string(&path) {
-        Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
-        Err(e) => return Err(io_err(&path)(e)),
-    };
-    let m: Manifest = serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint {
-        path: path.clone(),
-        reason: format!("not a model manifest: {e}"),
-    })?;
-    for name in parts {
-        let want = m.parts.get(*name).ok_or_else(|| ModelError::Checkpoint {
-            path: path.clone(),
+/// A model folder being loaded: each part is read once, and checked against
+/// the manifest when the folder has one.
+pub struct Parts {
+    dir: std::path::PathBuf,
+    manifest: Option<Manifest>,
+}
+
+impl Parts {
+    pub fn open(dir: &Path) -> Result<Self, ModelError> {
+        let path = dir.join(MANIFEST_JSON);
+        let manifest = match std::fs::read_to_string(&path) {
+            Ok(text) => Some(
+                serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint {
+                    path: path.clone(),
+                    reason: format!("not a model manifest: {e}"),
+                })?,
+            ),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(e) => return Err(io_err(&path)(e)),
+        };
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            manifest,
+        })
+    }
+
+    /// The bytes of part `name`.
+    pub fn read(&self, name: &str) -> Result<Vec<u8>, ModelError> {
+        let path = self.dir.join(name);
+        let data = std::fs::read(&path).map_err(io_err(&path))?;
+        let Some(m) = &self.manifest else {
+            return Ok(data);
+        };
+        let want = m.parts.get(name).ok_or_else(|| ModelError::Checkpoint {
+            path: self.dir.join(MANIFEST_JSON),
             reason: format!("does not list `{name}`: the folder's parts come from different saves"),
         })?;
-        let got = part(&dir.join(name))?;
+        let got = Part {
+            bytes: data.len() as u64,
+            crc32: crc32fast::hash(&data),
+        };
         if got != *want {
             return Err(ModelError::Checkpoint {
-                path: dir.join(name),
+                path,
                 reason: format!(
                     "{} bytes with CRC-32 {:08x}, but {MANIFEST_JSON} lists {} bytes with {:08x}: \
                      this part and the rest of the folder come from different saves (a save cut short?); train again",
@@ -95,6 +118,14 @@ pub fn verify(dir: &Path, parts: &[&str]) -> Result<(), ModelError> {
                 ),
             });
         }
+        Ok(data)
     }
-    Ok(())
+
+    /// Part `name` as UTF-8 text.
+    pub fn read_text(&self, name: &str) -> Result<String, ModelError> {
+        String::from_utf8(self.read(name)?).map_err(|e| ModelError::Checkpoint {
+            path: self.dir.join(name),
+            reason: format!("not UTF-8 text: {e}"),
+        })
+    }
 }

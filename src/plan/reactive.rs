@@ -4,11 +4,10 @@
 
 use std::path::Path;
 
-use candle_core::{DType, Device};
+use candle_core::DType;
 
 use super::mlp::Mlp;
 use crate::model::ModelError;
-use crate::model::checkpoint::io_err;
 use crate::model::reactive::{REACTIVE_JSON, REACTIVE_WEIGHTS, ReactiveFit, ReactiveMeta};
 
 /// The policy at run time.
@@ -21,9 +20,9 @@ pub struct ReactivePolicy {
 impl ReactivePolicy {
     /// Loads a folder written by [`crate::model::reactive::save_reactive`], checking every shape.
     pub fn load(dir: &Path) -> Result<Self, ModelError> {
-        crate::model::manifest::verify(dir, &[REACTIVE_JSON, REACTIVE_WEIGHTS])?;
+        let parts = crate::model::manifest::Parts::open(dir)?;
         let jp = dir.join(REACTIVE_JSON);
-        let text = std::fs::read_to_string(&jp).map_err(io_err(&jp))?;
+        let text = parts.read_text(REACTIVE_JSON)?;
         let meta: ReactiveMeta =
             serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint {
                 path: jp.clone(),
@@ -43,12 +42,11 @@ impl ReactivePolicy {
             return Err(bad(format!("output_std: expected {} values", meta.d_q)));
         }
         let wp = dir.join(REACTIVE_WEIGHTS);
-        let tensors = candle_core::safetensors::load(&wp, &Device::Cpu).map_err(|e| {
-            ModelError::Checkpoint {
-                path: wp.clone(),
-                reason: format!("not a readable safetensors file: {e}"),
-            }
-        })?;
+        let tensors = crate::model::checkpoint::tensors_from(
+            &wp,
+            &parts.read(REACTIVE_WEIGHTS)?,
+            DType::F32,
+        )?;
         let dims = meta.config.layer_dims(d_in, d_out);
         let names = meta.config.layer_names();
         let net = Mlp::from_named(&names, &dims, |name, want| {
