@@ -128,13 +128,20 @@ pub fn sample_recording() -> std::path::PathBuf {
 
 /// A tiny K-UBM trained in a few seconds on the relocate sample, in `dir/model`.
 pub fn tiny_model(dir: &Path) -> std::path::PathBuf {
+    let out = dir.join("model");
+    train_tiny(dir, &out, 3);
+    out
+}
+
+/// Trains a tiny K-UBM (`epochs` K-UBM epochs) on the relocate sample into
+/// `out`, with its config in `dir`.
+pub fn train_tiny(dir: &Path, out: &Path, epochs: usize) {
     let cfg = dir.join("train.toml");
     std::fs::write(
         &cfg,
         "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\n",
     )
     .unwrap();
-    let out = dir.join("model");
     let sample = sample_recording();
     ok(&[
         "train",
@@ -143,16 +150,15 @@ pub fn tiny_model(dir: &Path) -> std::path::PathBuf {
         "--data",
         s(&sample),
         "--out",
-        s(&out),
+        s(out),
         "--epochs",
-        "3",
+        &epochs.to_string(),
         "--ae-epochs",
         "3",
         "--horizon",
         "5",
         "--quiet",
     ]);
-    out
 }
 
 /// Runs the `rerun` CLI; returns stdout and stderr.

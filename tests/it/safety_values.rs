@@ -313,37 +313,15 @@ fn a_closed_stdout_ends_the_command_quietly() {
 fn a_model_folder_whose_parts_come_from_different_saves_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let sample = crate::common::sample_recording();
-    let cfg = dir.path().join("train.toml");
-    std::fs::write(
-        &cfg,
-        "[kubm]\nhidden = [16]\nlift_dim = 8\n[flow_ae]\nbatch_size = 32\n",
-    )
-    .unwrap();
-    let train = |out: &std::path::Path, epochs: &str| {
-        crate::common::ok(&[
-            "train",
-            "--config",
-            s(&cfg),
-            "--data",
-            s(&sample),
-            "--out",
-            s(out),
-            "--epochs",
-            epochs,
-            "--ae-epochs",
-            "2",
-            "--horizon",
-            "4",
-            "--quiet",
-        ])
-    };
+    let train =
+        |out: &std::path::Path, epochs: usize| crate::common::train_tiny(dir.path(), out, epochs);
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     // A temporary file a killed save left behind is cleaned up by the next save.
     std::fs::create_dir_all(&a).unwrap();
     let stale = a.join(".kubm.safetensors.x1y2z3.tmp");
     std::fs::write(&stale, b"half a file").unwrap();
-    train(&a, "2");
-    train(&b, "3");
+    train(&a, 2);
+    train(&b, 3);
     assert!(!stale.exists());
     assert!(a.join("manifest.json").is_file());
     let episode = format!("{}:1", s(&sample));
