@@ -27,6 +27,7 @@ import json
 import math
 import os
 import queue
+import shutil
 import sys
 import tempfile
 import threading
@@ -55,8 +56,13 @@ def load_protocol(proto_root: str):
     if rc != 0:
         raise SystemExit(f"{schema}: protoc failed ({rc})")
     sys.path.insert(0, out)
-    pb = importlib.import_module("kubm.bridge.v1.bridge_pb2")
-    rpc = importlib.import_module("kubm.bridge.v1.bridge_pb2_grpc")
+    try:
+        pb = importlib.import_module("kubm.bridge.v1.bridge_pb2")
+        rpc = importlib.import_module("kubm.bridge.v1.bridge_pb2_grpc")
+    finally:
+        # The modules are loaded; the generated files are not needed again.
+        sys.path.remove(out)
+        shutil.rmtree(out, ignore_errors=True)
     return pb, rpc
 
 

@@ -84,11 +84,7 @@ fn task_models(root: &Path, task: TaskKind) -> Result<TaskModels> {
 /// Monitor settings from a `monitor.toml`, checked for a robot of `d_q` joints.
 pub fn read_monitor_config(path: &Path, d_q: usize) -> Result<MonitorConfig> {
     let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
-    let cfg: MonitorConfig = toml::from_str(&text)
-        .with_context(|| format!("{}: not a monitor config", path.display()))?;
-    cfg.validate(d_q)
-        .with_context(|| format!("{}", path.display()))?;
-    Ok(cfg)
+    MonitorConfig::from_toml(&text, d_q).with_context(|| format!("{}", path.display()))
 }
 
 #[derive(Args)]
@@ -97,13 +93,9 @@ pub struct ClosedLoopArgs {
     /// or one K-UBM folder for its own task.
     #[arg(long)]
     model: PathBuf,
-    /// Comma-separated tasks.
-    #[arg(
-        long,
-        value_enum,
-        value_delimiter = ',',
-        default_value = "relocate,reorient,open"
-    )]
+    /// Comma-separated tasks (default: the model's own task for one K-UBM
+    /// folder, else relocate,reorient,open).
+    #[arg(long, value_enum, value_delimiter = ',')]
     tasks: Vec<TaskArg>,
     /// Episodes per task, scenario and policy.
     #[arg(long, default_value_t = 20)]
@@ -138,7 +130,20 @@ pub struct ClosedLoopArgs {
 
 pub fn eval_closed_loop(a: ClosedLoopArgs, quiet: bool) -> Result<()> {
     super::common::check_steps(a.steps)?;
-    let tasks: Vec<TaskKind> = a.tasks.iter().map(|&t| t.into()).collect();
+    let tasks: Vec<TaskKind> = if !a.tasks.is_empty() {
+        a.tasks.iter().map(|&t| t.into()).collect()
+    } else if ModelKind::detect(&a.model) == Some(ModelKind::Kubm) {
+        let task = load_model(&a.model)?.meta.task;
+        let kind = TaskKind::from_name(&task).with_context(|| {
+            format!(
+                "{}: the model's task `{task}` is not a built-in task; name one with --tasks",
+                a.model.display()
+            )
+        })?;
+        vec![kind]
+    } else {
+        TaskKind::ALL.to_vec()
+    };
     let scenarios: Vec<Scenario> = a.scenario.iter().map(|s| s.at(a.at)).collect();
     std::fs::create_dir_all(&a.out).with_context(|| format!("{}", a.out.display()))?;
     let started = std::time::Instant::now();

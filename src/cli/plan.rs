@@ -83,6 +83,8 @@ pub fn plan(a: PlanArgs, quiet: bool) -> Result<()> {
         let planner = Planner::from_model(&model)?;
         let xi0 = kubm::plan::initial_state(&model.meta, &planner, ep)?;
         let plan = planner.plan(&xi0, horizon);
+        plan.check_finite()
+            .with_context(|| format!("{}", a.model.display()))?;
         if let Some(path) = &a.points_out {
             let points = planner
                 .plan_points(&plan)
@@ -92,6 +94,8 @@ pub fn plan(a: PlanArgs, quiet: bool) -> Result<()> {
         (plan, model.meta.joint_names)
     };
     let secs = started.elapsed().as_secs_f64();
+    plan.check_finite()
+        .with_context(|| format!("{}", a.model.display()))?;
     let (csv, rmse) = plan_csv(&plan, &names, ep, horizon);
     match &a.out {
         Some(out) => {

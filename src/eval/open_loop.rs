@@ -135,7 +135,9 @@ impl OpenLoopModel for KubmModel {
     }
     fn plan_episode(&self, ep: &Episode) -> Result<Plan, ModelError> {
         let xi0 = initial_state(&self.meta, &self.planner, ep)?;
-        Ok(self.planner.plan(&xi0, ep.len()))
+        let plan = self.planner.plan(&xi0, ep.len());
+        plan.check_finite()?;
+        Ok(plan)
     }
     fn observed_feature(&self, ep: &Episode, t: usize) -> Option<Vec<f32>> {
         match self.meta.features {
@@ -235,11 +237,9 @@ impl OpenLoopModel for KodexModel {
         self.meta.dt_secs
     }
     fn plan_episode(&self, ep: &Episode) -> Result<Plan, ModelError> {
-        Ok(crate::plan::kodex::plan(
-            &self.kodex,
-            &self.initial_state(ep)?,
-            ep.len(),
-        ))
+        let plan = crate::plan::kodex::plan(&self.kodex, &self.initial_state(ep)?, ep.len());
+        plan.check_finite()?;
+        Ok(plan)
     }
     fn observed_feature(&self, ep: &Episode, t: usize) -> Option<Vec<f32>> {
         let mut f = kodex_feature(self.flow.as_ref(), ep, t).ok()?;

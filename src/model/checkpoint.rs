@@ -231,13 +231,53 @@ impl LoadedModel {
 }
 
 /// The values of `model.json` that planning divides by or sizes with.
-fn check_meta(meta: &ModelMeta) -> Result<(), String> {
-    if !(meta.scale.is_finite() && meta.scale > 0.0 && meta.scale <= 1e6) {
+/// The largest dimension a model's description may give (joints, features,
+/// goal, lifted state): far above any model, and small enough that sums and
+/// products of dimensions cannot overflow.
+pub const MAX_DIM: usize = 1 << 20;
+
+/// Every named dimension from 0 to [`MAX_DIM`] (checked before any
+/// arithmetic on them).
+pub(crate) fn check_dims(dims: &[(&str, usize)]) -> Result<(), String> {
+    match dims.iter().find(|(_, d)| *d > MAX_DIM) {
+        Some((key, d)) => Err(format!("{key} {d}: expected at most {MAX_DIM}")),
+        None => Ok(()),
+    }
+}
+
+/// The feature scale every model kind multiplies its inputs by.
+pub(crate) fn check_scale(scale: f64) -> Result<(), String> {
+    if scale.is_finite() && scale > 0.0 && scale <= 1e6 {
+        Ok(())
+    } else {
+        Err(format!(
+            "scale {scale}: expected a number above 0 and at most 1e6"
+        ))
+    }
+}
+
+/// The control period and one name per joint, as every model kind records them.
+pub(crate) fn check_rate_and_joints(
+    dt_secs: f64,
+    joint_names: &[String],
+    d_q: usize,
+) -> Result<(), String> {
+    if !(dt_secs.is_finite() && dt_secs > 0.0) {
         return Err(format!(
-            "scale {}: expected a number above 0 and at most 1e6",
-            meta.scale
+            "dt_secs {dt_secs}: expected a number of seconds above 0"
         ));
     }
+    if joint_names.len() != d_q {
+        return Err(format!(
+            "joint_names: {} names for d_q {d_q} joints",
+            joint_names.len()
+        ));
+    }
+    Ok(())
+}
+
+fn check_meta(meta: &ModelMeta) -> Result<(), String> {
+    check_scale(meta.scale)?;
     for (key, v) in [
         ("image_width_px", meta.image_width_px),
         ("image_height_px", meta.image_height_px),
@@ -248,20 +288,7 @@ fn check_meta(meta: &ModelMeta) -> Result<(), String> {
             return Err(format!("{key} {px}: expected 1 to 65536 pixels"));
         }
     }
-    if !(meta.dt_secs.is_finite() && meta.dt_secs > 0.0) {
-        return Err(format!(
-            "dt_secs {}: expected a number of seconds above 0",
-            meta.dt_secs
-        ));
-    }
-    if meta.joint_names.len() != meta.d_q {
-        return Err(format!(
-            "joint_names: {} names for d_q {} joints",
-            meta.joint_names.len(),
-            meta.d_q
-        ));
-    }
-    Ok(())
+    check_rate_and_joints(meta.dt_secs, &meta.joint_names, meta.d_q)
 }
 
 /// Named tensors from safetensors `bytes` (read from `path`), as `dtype`:
@@ -367,6 +394,18 @@ pub fn load_model(dir: &Path) -> Result<LoadedModel, ModelError> {
             ),
         });
     }
+    check_dims(&[
+        ("d_q", meta.d_q),
+        ("d_feat", meta.d_feat),
+        ("d_goal", meta.d_goal),
+        ("d_xi", meta.d_xi),
+        ("d_z", meta.d_z),
+        ("kubm.lift_dim", meta.kubm.lift_dim),
+    ])
+    .map_err(|reason| ModelError::Checkpoint {
+        path: meta_path.clone(),
+        reason,
+    })?;
     if meta.d_xi != meta.d_q + meta.d_feat + meta.d_goal || meta.d_z != meta.kubm.d_z(meta.d_xi) {
         return Err(ModelError::Checkpoint {
             path: meta_path,
@@ -405,14 +444,19 @@ impl TrainConfig {
     /// Reads a TOML training config; unknown keys are errors.
     pub fn load(path: &Path) -> Result<Self, ModelError> {
         let text = std::fs::read_to_string(path).map_err(io_err(path))?;
-        let cfg: Self = toml::from_str(&text).map_err(|e| ModelError::Checkpoint {
-            path: path.to_path_buf(),
-            reason: e.to_string(),
-        })?;
-        cfg.validate().map_err(|reason| ModelError::Checkpoint {
-            path: path.to_path_buf(),
-            reason,
-        })?;
+        Self::from_toml(&text).map_err(|e| match e {
+            ModelError::Config(reason) => ModelError::Checkpoint {
+                path: path.to_path_buf(),
+                reason,
+            },
+            e => e,
+        })
+    }
+
+    /// Parses and checks a training config's text.
+    pub fn from_toml(text: &str) -> Result<Self, ModelError> {
+        let cfg: Self = toml::from_str(text).map_err(|e| ModelError::Config(e.to_string()))?;
+        cfg.validate().map_err(ModelError::Config)?;
         Ok(cfg)
     }
 }

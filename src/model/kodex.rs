@@ -218,6 +218,30 @@ pub fn load_kodex(dir: &std::path::Path) -> Result<(Kodex, KodexMeta), ModelErro
         path: jp.clone(),
         reason: e.to_string(),
     })?;
+    use super::checkpoint::{check_dims, check_rate_and_joints, check_scale};
+    check_dims(&[
+        ("n_h", meta.n_h),
+        ("n_o", meta.n_o),
+        ("d_feat", meta.d_feat),
+        ("d_goal", meta.d_goal),
+    ])
+    .and_then(|()| {
+        if meta.n_o == meta.d_feat + meta.d_goal {
+            Ok(())
+        } else {
+            Err(format!(
+                "n_o {}: expected d_feat + d_goal = {}",
+                meta.n_o,
+                meta.d_feat + meta.d_goal
+            ))
+        }
+    })
+    .and_then(|()| check_scale(meta.scale))
+    .and_then(|()| check_rate_and_joints(meta.dt_secs, &meta.joint_names, meta.n_h))
+    .map_err(|reason| ModelError::Checkpoint {
+        path: jp.clone(),
+        reason,
+    })?;
     let wp = dir.join(KODEX_WEIGHTS);
     let t =
         super::checkpoint::tensors_from(&wp, &parts.read(KODEX_WEIGHTS)?, candle_core::DType::F64)?;

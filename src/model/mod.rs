@@ -24,6 +24,8 @@ pub enum ModelError {
     Feature(#[from] crate::features::FeatureError),
     #[error("data: {0}")]
     Data(String),
+    #[error(transparent)]
+    NonFinitePlan(#[from] crate::plan::NonFinitePlan),
     #[error("config: {0}")]
     Config(String),
     #[error("{}: {reason}", path.display())]

@@ -92,6 +92,14 @@ impl MonitorConfig {
     /// number at least 0, a debounce of at least 1, a horizon from 1 to
     /// [`MAX_HORIZON`], and a rate limit of one finite positive value or one
     /// per joint. The error names the key as `monitor.toml` spells it.
+    /// Parses a `monitor.toml` and checks it for a robot of `d_q` joints.
+    pub fn from_toml(text: &str, d_q: usize) -> Result<Self, MonitorError> {
+        let cfg: Self = toml::from_str(text)
+            .map_err(|e| MonitorError::Config(format!("not a monitor config: {e}")))?;
+        cfg.validate(d_q)?;
+        Ok(cfg)
+    }
+
     pub fn validate(&self, d_q: usize) -> Result<(), MonitorError> {
         let bad = |key: &str, value: String, expected: &str| {
             Err(MonitorError::Config(format!(
@@ -236,6 +244,12 @@ pub enum MonitorError {
     /// A setting that would make the monitor misbehave.
     #[error("monitor settings: {0}")]
     Config(String),
+    /// A plan (the first, or a replan's) that is not finite.
+    #[error("planning at step {step}: {plan}")]
+    NonFinitePlan {
+        step: usize,
+        plan: crate::plan::NonFinitePlan,
+    },
 }
 
 /// A plan follower watched by its own predictions.
@@ -259,6 +273,11 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         config.validate(source.d_q())?;
         let feature = observed_feature(source, input)?;
         let plan = source.plan_from(input.q, &feature, input.goal, config.horizon);
+        plan.check_finite()
+            .map_err(|plan| MonitorError::NonFinitePlan {
+                step: input.step,
+                plan,
+            })?;
         let follower = Follower::new(plan.clone(), 0, input.step, &config.splice);
         Ok(Self {
             source,
@@ -363,7 +382,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             None
         };
         if let (Some(reason), Some(feature)) = (reason, observed) {
-            self.replan(input, &feature, reason, error);
+            self.replan(input, &feature, reason, error)?;
         }
         let cmd = self.follower.command(input.step);
         self.trace.commands.extend_from_slice(&cmd);
@@ -376,7 +395,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         feature: &[f32],
         reason: ReplanReason,
         error: Option<f64>,
-    ) {
+    ) -> Result<(), MonitorError> {
         let cfg = &self.trace.config;
         let joints = match self.follower.last_command() {
             Some(c) if cfg.replan_from_command => c.to_vec(),
@@ -385,6 +404,11 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         let plan = self
             .source
             .plan_from(&joints, feature, input.goal, cfg.horizon);
+        plan.check_finite()
+            .map_err(|plan| MonitorError::NonFinitePlan {
+                step: input.step,
+                plan,
+            })?;
         let splice_index = closest_index(&plan, input.q, cfg.splice.search_steps);
         let new_id = self.trace.plans.len();
         let replan = Replan {
@@ -412,6 +436,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             plan,
         });
         self.trace.replans.push(replan);
+        Ok(())
     }
 }
 

@@ -31,7 +31,44 @@ pub struct Plan {
     pub features: Vec<f32>,
 }
 
+/// A plan holding a value that is not a finite number: the model diverges
+/// over this horizon (a Koopman eigenvalue above 1 grows without bound) or its
+/// weights are bad. No such plan leaves the process.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error(
+    "the plan is not finite from plan step {step} on ({what} {index} is {value}): the model diverges over this horizon; try a shorter one, and see its spectrum"
+)]
+pub struct NonFinitePlan {
+    /// Plan step, from 1.
+    pub step: usize,
+    /// `action` or `feature`.
+    pub what: &'static str,
+    pub index: usize,
+    pub value: f32,
+}
+
 impl Plan {
+    /// The first value that is not finite, as an error.
+    pub fn check_finite(&self) -> Result<(), NonFinitePlan> {
+        let find = |values: &[f32], width: usize, what| {
+            values
+                .iter()
+                .position(|v| !v.is_finite())
+                .map(|i| NonFinitePlan {
+                    step: i / width.max(1) + 1,
+                    what,
+                    index: i % width.max(1),
+                    value: values[i],
+                })
+        };
+        match find(&self.actions, self.d_q, "action")
+            .or_else(|| find(&self.features, self.d_feat, "feature"))
+        {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+
     pub fn action(&self, t: usize) -> &[f32] {
         &self.actions[t * self.d_q..(t + 1) * self.d_q]
     }

@@ -28,11 +28,25 @@ impl ReactivePolicy {
                 path: jp.clone(),
                 reason: e.to_string(),
             })?;
-        let (d_in, d_out) = (meta.d_in(), meta.d_out());
         let bad = |reason: String| ModelError::Checkpoint {
             path: jp.clone(),
             reason,
         };
+        use crate::model::checkpoint::{check_dims, check_rate_and_joints};
+        check_dims(&[
+            ("d_q", meta.d_q),
+            ("d_feat", meta.d_feat),
+            ("d_goal", meta.d_goal),
+            ("config.chunk", meta.config.chunk),
+        ])
+        .and_then(|()| check_rate_and_joints(meta.dt_secs, &meta.joint_names, meta.d_q))
+        .map_err(bad)?;
+        if meta.config.chunk == 0 {
+            return Err(bad(
+                "config.chunk 0: expected at least 1 command per query".into()
+            ));
+        }
+        let (d_in, d_out) = (meta.d_in(), meta.d_out());
         if meta.input_mean.len() != d_in || meta.input_std.len() != d_in {
             return Err(bad(format!(
                 "input_mean/input_std: expected {d_in} values each"
@@ -41,6 +55,20 @@ impl ReactivePolicy {
         if meta.output_std.len() != meta.d_q {
             return Err(bad(format!("output_std: expected {} values", meta.d_q)));
         }
+        let finite = |key: &str, values: &[f32], positive: bool| match values
+            .iter()
+            .position(|&v| !v.is_finite() || (positive && v <= 0.0))
+        {
+            Some(i) => Err(bad(format!(
+                "{key}[{i}] {}: expected a finite number{}",
+                values[i],
+                if positive { " above 0" } else { "" }
+            ))),
+            None => Ok(()),
+        };
+        finite("input_mean", &meta.input_mean, false)?;
+        finite("input_std", &meta.input_std, true)?;
+        finite("output_std", &meta.output_std, true)?;
         let wp = dir.join(REACTIVE_WEIGHTS);
         let tensors = crate::model::checkpoint::tensors_from(
             &wp,

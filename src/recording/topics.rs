@@ -72,7 +72,12 @@ impl ReadConfig {
             path: path.to_path_buf(),
             cause: source,
         })?;
-        toml::from_str(&text).map_err(|e| super::RecordingError::Config {
+        Self::from_toml(&text, path)
+    }
+
+    /// Parses a topic map's text (`path`: where it came from, for errors).
+    pub fn from_toml(text: &str, path: &Path) -> Result<Self, super::RecordingError> {
+        toml::from_str(text).map_err(|e| super::RecordingError::Config {
             path: path.to_path_buf(),
             reason: e.to_string(),
         })

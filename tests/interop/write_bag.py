@@ -2,11 +2,13 @@
 record one: standard message types, topic names of its own choosing, joint
 states at a higher rate than the camera, and joint names in another order.
 
-Usage: python3 write_bag.py OUT.mcap
+Usage: python3 write_bag.py OUT.mcap [--repeat-stamp K]
+(--repeat-stamp K: frame K+1 carries frame K's stamp, as a camera driver that
+repeats a stamp writes it.)
 """
 
+import argparse
 import struct
-import sys
 import zlib
 
 from mcap_ros2.writer import Writer
@@ -56,7 +58,7 @@ def stamp(ns):
     return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
 
 
-def main(out):
+def main(out, repeat_stamp=None):
     t0 = 1_700_000_000_000_000_000
     frames = 12
     frame_dt = 100_000_000  # 10 Hz camera
@@ -81,7 +83,7 @@ def main(out):
                 "velocity": [], "effort": [],
             }, log_time=t, publish_time=t, sequence=i)
         for k in range(frames):
-            t = t0 + k * frame_dt
+            t = t0 + (k - 1 if repeat_stamp is not None and k == repeat_stamp + 1 else k) * frame_dt
             w.write_message("/cam/color/camera_info", info, {
                 "header": {"stamp": stamp(t), "frame_id": "cam"},
                 "height": 24, "width": 32, "distortion_model": "plumb_bob", "d": [0.0] * 5,
@@ -99,4 +101,8 @@ def main(out):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    parser = argparse.ArgumentParser()
+    parser.add_argument("out")
+    parser.add_argument("--repeat-stamp", type=int)
+    args = parser.parse_args()
+    main(args.out, args.repeat_stamp)

@@ -13,12 +13,18 @@ use kubm::recording::{ReadConfig, TopicMap, read_recording, write_recording};
 use kubm::sim::tasks::TaskKind;
 
 fn python(script: &str, arg: &Path) -> String {
+    python_with(script, arg, &[])
+}
+
+/// Runs `script ARG EXTRA...`.
+fn python_with(script: &str, arg: &Path, extra: &[&str]) -> String {
     let script = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/interop")
         .join(script);
     let out = Command::new("python3")
         .arg(&script)
         .arg(arg)
+        .args(extra)
         .output()
         .expect("python3 runs (install with ./check.sh or pip install -r tests/interop/requirements.txt)");
     assert!(
@@ -155,6 +161,19 @@ split = "test"
         .to_string();
     assert!(
         err.contains("robot_bag.mcap") && err.contains("/kubm/joint_states"),
+        "{err}"
+    );
+
+    // A camera driver that stamps two frames alike: the repeated time is
+    // reported as such, not as a bad period.
+    let repeated = dir.path().join("repeated_stamp.mcap");
+    python_with("write_bag.py", &repeated, &["--repeat-stamp", "6"]);
+    let err = read_recording(&repeated, &cfg).unwrap_err().to_string();
+    assert!(
+        err.contains("repeated_stamp.mcap")
+            && err.contains("stamps[7]")
+            && err.contains("twice")
+            && !err.contains("dt_secs"),
         "{err}"
     );
 }

@@ -505,3 +505,63 @@ fn train_config_rejects_unknown_keys() {
         "unset keys keep the paper's defaults"
     );
 }
+
+/// The fuzz seeds (`fuzz/make_seeds.py`) are models and configs that load, so
+/// the fuzzers start from the formats as they are.
+#[test]
+fn fuzz_seeds_load() {
+    const SEPARATOR: &[u8] = b"\n--kubm-part--\n";
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus");
+    let parts = |data: &[u8]| -> Vec<Vec<u8>> {
+        let mut out = Vec::new();
+        let mut rest = data;
+        while let Some(i) = rest.windows(SEPARATOR.len()).position(|w| w == SEPARATOR) {
+            out.push(rest[..i].to_vec());
+            rest = &rest[i + SEPARATOR.len()..];
+        }
+        out.push(rest.to_vec());
+        out
+    };
+    let names: [&[&str]; 3] = [
+        &[
+            "model.json",
+            "kubm.safetensors",
+            "flow_ae.safetensors",
+            "manifest.json",
+        ],
+        &["kodex.json", "kodex.safetensors", "manifest.json"],
+        &["reactive.json", "reactive.safetensors", "manifest.json"],
+    ];
+    let mut kinds = [0; 3];
+    for entry in std::fs::read_dir(root.join("load_model")).unwrap() {
+        let path = entry.unwrap().path();
+        let data = std::fs::read(&path).unwrap();
+        let kind = usize::from(data[0]) % 3;
+        let dir = tempfile::tempdir().unwrap();
+        for (name, bytes) in names[kind].iter().zip(parts(&data[1..])) {
+            std::fs::write(dir.path().join(name), bytes).unwrap();
+        }
+        let loaded = match kind {
+            0 => kubm::model::load_model(dir.path())
+                .and_then(|m| kubm::plan::Planner::from_model(&m))
+                .map(|_| ()),
+            1 => kubm::eval::open_loop::KodexModel::load(dir.path()).map(|_| ()),
+            _ => kubm::plan::reactive::ReactivePolicy::load(dir.path()).map(|_| ()),
+        };
+        assert!(loaded.is_ok(), "{}: {:?}", path.display(), loaded.err());
+        kinds[kind] += 1;
+    }
+    assert!(
+        kinds.iter().all(|&n| n >= 1),
+        "a seed of every kind: {kinds:?}"
+    );
+
+    let text = |name: &str| {
+        let data = std::fs::read(root.join("configs").join(name)).unwrap();
+        String::from_utf8(data[1..].to_vec()).unwrap()
+    };
+    kubm::model::TrainConfig::from_toml(&text("train")).unwrap();
+    kubm::monitor::MonitorConfig::from_toml(&text("monitor"), 9).unwrap();
+    kubm::recording::ReadConfig::from_toml(&text("topics"), std::path::Path::new("topics.toml"))
+        .unwrap();
+}

@@ -478,6 +478,228 @@ fn weights_and_metadata_planning_cannot_use_are_refused_on_load() {
 }
 
 #[test]
+fn a_plan_that_is_not_finite_never_leaves_the_process() {
+    // Finite weights whose Koopman matrix grows without bound: K x 4 overflows
+    // f32 within 100 steps.
+    let dir = tempfile::tempdir().unwrap();
+    let model = crate::common::tiny_model(dir.path());
+    std::fs::remove_file(model.join("manifest.json")).unwrap();
+    let path = model.join("kubm.safetensors");
+    let mut tensors = candle_core::safetensors::load(&path, &candle_core::Device::Cpu).unwrap();
+    let name = kubm::model::kubm::KOOPMAN_NAME;
+    let k = (&tensors[name] * 4.0).unwrap();
+    tensors.insert(name.into(), k);
+    candle_core::safetensors::save(&tensors, &path).unwrap();
+    assert!(
+        kubm::model::load_model(&model).is_ok(),
+        "finite weights load"
+    );
+
+    let sample = crate::common::sample_recording();
+    let episode = format!("{}:1", s(&sample));
+    let csv = dir.path().join("plan.csv");
+    let err = fails(&[
+        "plan",
+        "--model",
+        s(&model),
+        "--episode",
+        &episode,
+        "--horizon",
+        "1000",
+        "--out",
+        s(&csv),
+    ]);
+    assert!(err.contains("not finite") && err.contains("step "), "{err}");
+    assert!(!csv.exists(), "no CSV of a diverged plan is written");
+    let err = fails(&["eval-open-loop", "--model", s(&model), "--data", s(&sample)]);
+    assert!(err.contains("not finite"), "{err}");
+    let rrd = dir.path().join("replay.rrd");
+    let err = fails(&[
+        "rollout",
+        "--model",
+        s(&model),
+        "--data",
+        s(&sample),
+        "--episode",
+        "1",
+        "--save-rrd",
+        s(&rrd),
+    ]);
+    assert!(err.contains("not finite"), "{err}");
+    assert!(!rrd.exists(), "no recording of a diverged plan is written");
+
+    // The library check itself: where the first bad value is.
+    let plan = kubm::plan::Plan {
+        horizon: 3,
+        d_q: 2,
+        d_feat: 1,
+        actions: vec![0.0, 1.0, 2.0, 3.0, 4.0, f32::INFINITY],
+        features: vec![0.0; 3],
+    };
+    let e = plan.check_finite().unwrap_err();
+    assert_eq!((e.step, e.what, e.index), (3, "action", 1));
+    let plan = kubm::plan::Plan {
+        actions: vec![0.0; 6],
+        features: vec![0.0, f32::NAN, 0.0],
+        ..plan
+    };
+    let e = plan.check_finite().unwrap_err();
+    assert_eq!((e.step, e.what, e.index), (2, "feature", 0));
+}
+
+#[test]
+fn a_model_of_an_unknown_task_is_named_as_such() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = crate::common::tiny_model(dir.path());
+    std::fs::remove_file(model.join("manifest.json")).unwrap();
+    let meta_path = model.join("model.json");
+    let mut meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&meta_path).unwrap()).unwrap();
+    meta["task"] = serde_json::json!("juggle");
+    std::fs::write(&meta_path, meta.to_string()).unwrap();
+    let rrd = dir.path().join("r.rrd");
+    let err = fails(&["rollout", "--model", s(&model), "--save-rrd", s(&rrd)]);
+    assert!(
+        err.contains("model's task `juggle` is not a built-in task") && err.contains("--task"),
+        "{err}"
+    );
+    let out = dir.path().join("eval");
+    let err = fails(&[
+        "eval",
+        "--model",
+        s(&model),
+        "--episodes",
+        "1",
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        err.contains("model's task `juggle` is not a built-in task") && err.contains("--tasks"),
+        "{err}"
+    );
+}
+
+#[test]
+fn baseline_descriptions_planning_cannot_use_are_refused_on_load() {
+    let dir = tempfile::tempdir().unwrap();
+    let flow = crate::common::tiny_model(dir.path());
+    let sample = crate::common::sample_recording();
+    let kodex = dir.path().join("kodex");
+    let reactive = dir.path().join("reactive");
+    crate::common::ok(&[
+        "train-kodex",
+        "--data",
+        s(&sample),
+        "--flow-model",
+        s(&flow),
+        "--lift",
+        "v1",
+        "--out",
+        s(&kodex),
+        "-q",
+    ]);
+    crate::common::ok(&[
+        "train-reactive",
+        "--data",
+        s(&sample),
+        "--flow-model",
+        s(&flow),
+        "--chunk",
+        "2",
+        "--epochs",
+        "1",
+        "--out",
+        s(&reactive),
+        "-q",
+    ]);
+    // Edited by hand: no manifest, so each value is checked on its own.
+    for (folder, file, key, value, shown) in [
+        (&kodex, "kodex.json", "n_o", serde_json::json!(7), "n_o 7"),
+        (
+            &kodex,
+            "kodex.json",
+            "n_h",
+            serde_json::json!(u64::MAX),
+            "n_h",
+        ),
+        (
+            &kodex,
+            "kodex.json",
+            "scale",
+            serde_json::json!(0.0),
+            "scale 0",
+        ),
+        (
+            &kodex,
+            "kodex.json",
+            "dt_secs",
+            serde_json::json!(-1.0),
+            "dt_secs -1",
+        ),
+        (
+            &reactive,
+            "reactive.json",
+            "d_feat",
+            serde_json::json!(u64::MAX),
+            "d_feat",
+        ),
+        (
+            &reactive,
+            "reactive.json",
+            "joint_names",
+            serde_json::json!(["a"]),
+            "joint_names",
+        ),
+    ] {
+        std::fs::remove_file(folder.join("manifest.json")).ok();
+        let path = folder.join(file);
+        let original = std::fs::read_to_string(&path).unwrap();
+        let mut meta: serde_json::Value = serde_json::from_str(&original).unwrap();
+        meta[key] = value;
+        std::fs::write(&path, meta.to_string()).unwrap();
+        let err = fails(&[
+            "plan",
+            "--model",
+            s(folder),
+            "--episode",
+            &format!("{}:1", s(&sample)),
+        ]);
+        let err = if folder == &reactive {
+            kubm::plan::reactive::ReactivePolicy::load(folder)
+                .err()
+                .map(|e| e.to_string())
+                .unwrap_or(err)
+        } else {
+            err
+        };
+        assert!(err.contains(file) && err.contains(shown), "{key}: {err}");
+        std::fs::write(&path, original).unwrap();
+    }
+    // Standardisation that divides by zero or flips signs.
+    let path = reactive.join("reactive.json");
+    let original = std::fs::read_to_string(&path).unwrap();
+    for (key, index, value) in [
+        ("input_std", 3, 0.0),
+        ("output_std", 0, -1.0),
+        ("input_std", 5, -0.5),
+    ] {
+        let mut meta: serde_json::Value = serde_json::from_str(&original).unwrap();
+        meta[key][index] = serde_json::json!(value);
+        std::fs::write(&path, meta.to_string()).unwrap();
+        let err = kubm::plan::reactive::ReactivePolicy::load(&reactive)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(
+            err.contains("reactive.json") && err.contains(key),
+            "{key}: {err}"
+        );
+    }
+    std::fs::write(&path, original).unwrap();
+    assert!(kubm::plan::reactive::ReactivePolicy::load(&reactive).is_ok());
+}
+
+#[test]
 fn arrays_are_bounded_by_what_reading_them_allocates() {
     use kubm::recording::npy::{MAX_VALUES, encode_npy, parse_npy};
     // A byte per value on disk is 8 bytes in memory: the bound is on values.
