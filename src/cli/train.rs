@@ -188,7 +188,7 @@ pub fn train_and_save(
         }
     })?;
     pb.finish_and_clear();
-    let last = outcome.log.last();
+    let last = outcome.kept_epoch();
     let meta = ModelMeta::new(
         &outcome,
         cfg,
@@ -213,7 +213,7 @@ pub fn train_and_save(
             .map(|e| format!("flow autoencoder mse {:.3e}, ", e.loss))
             .unwrap_or_default();
         Ok(format!(
-            "trained on {} demos ({} validation) in {:.1} s: {ae}K-UBM loss {:.4}{}, spectral radius {:.4}; wrote {}",
+            "trained on {} demos ({} validation) in {:.1} s: {ae}K-UBM loss {:.4}{}, spectral radius {:.4}{}; wrote {}",
             train.len(),
             val.len(),
             started.elapsed().as_secs_f64(),
@@ -222,6 +222,13 @@ pub fn train_and_save(
                 .map(|v| format!(" (val {v:.4})"))
                 .unwrap_or_default(),
             last.map_or(f64::NAN, |e| e.spectral_radius),
+            meta.selected_epoch
+                .map(|e| format!(
+                    ", kept epoch {} of {} (lowest validation loss)",
+                    e + 1,
+                    meta.epochs_done
+                ))
+                .unwrap_or_default(),
             out.display()
         ))
     }

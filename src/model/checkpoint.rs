@@ -49,8 +49,12 @@ pub struct ModelMeta {
     pub trained_on: Vec<String>,
     pub command: String,
     pub epochs_done: usize,
+    /// Losses of the epoch whose weights were kept.
     pub final_train_loss: Option<f64>,
     pub final_val_loss: Option<f64>,
+    /// The epoch whose weights were kept, when not the last (`keep_best_val`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selected_epoch: Option<usize>,
 }
 
 /// What kind of model a folder holds, told by the file that describes it.
@@ -97,7 +101,7 @@ impl ModelMeta {
         provenance: Provenance,
     ) -> Self {
         let d_xi = outcome.d_q + outcome.d_feat + outcome.d_goal;
-        let last = outcome.log.last();
+        let last = outcome.kept_epoch();
         Self {
             format: MODEL_FORMAT,
             kubm_version: env!("CARGO_PKG_VERSION").into(),
@@ -121,6 +125,10 @@ impl ModelMeta {
             epochs_done: outcome.log.len(),
             final_train_loss: last.map(|e| e.train_loss),
             final_val_loss: last.and_then(|e| e.val_loss),
+            selected_epoch: outcome
+                .selected
+                .and_then(|i| outcome.log.get(i))
+                .map(|e| e.epoch),
         }
     }
 }

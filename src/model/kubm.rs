@@ -31,6 +31,12 @@ pub struct KubmConfig {
     pub stop_gradient_targets: bool,
     pub epochs: usize,
     pub batch_size: usize,
+    /// After every epoch, move K's eigenvalues of modulus above this onto the
+    /// circle of this radius ([`super::stable`]); 0 turns it off (the paper).
+    pub koopman_max_radius: f64,
+    /// Keep the weights of the epoch with the lowest validation loss instead
+    /// of the last epoch's (the paper keeps the last).
+    pub keep_best_val: bool,
 }
 
 impl Default for KubmConfig {
@@ -47,6 +53,8 @@ impl Default for KubmConfig {
             stop_gradient_targets: false,
             epochs: 200,
             batch_size: 128,
+            koopman_max_radius: 0.0,
+            keep_best_val: false,
         }
     }
 }

@@ -8,6 +8,7 @@ pub mod kodex;
 pub mod kubm;
 pub mod manifest;
 pub mod reactive;
+pub mod stable;
 pub mod train;
 
 pub use checkpoint::{LoadedModel, ModelKind, ModelMeta, Provenance, load_model, save_model};

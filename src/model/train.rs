@@ -68,6 +68,12 @@ impl TrainConfig {
         }
         rate("kubm.lr_lift", k.lr_lift)?;
         rate("kubm.lr_koopman", k.lr_koopman)?;
+        if !(k.koopman_max_radius.is_finite() && k.koopman_max_radius >= 0.0) {
+            return Err(format!(
+                "kubm.koopman_max_radius = {}: expected a finite number >= 0 (0 turns it off)",
+                k.koopman_max_radius
+            ));
+        }
         if !(k.clip_grad_norm.is_finite() && k.clip_grad_norm >= 0.0) {
             return Err(format!(
                 "kubm.clip_grad_norm = {}: expected a finite number >= 0 (0 turns clipping off)",
@@ -121,6 +127,9 @@ pub struct TrainOutcome {
     pub log: Vec<KubmEpoch>,
     /// Set when training stopped early: the epoch and loss that diverged.
     pub diverged: Option<(usize, f64)>,
+    /// The entry of `log` whose weights were kept, when not the last
+    /// (`keep_best_val`).
+    pub selected: Option<usize>,
 }
 
 /// Largest modulus among the eigenvalues of K.
@@ -277,7 +286,17 @@ pub fn train(
         flow_log,
         log: fit.log,
         diverged: fit.diverged,
+        selected: fit.selected,
     })
+}
+
+impl TrainOutcome {
+    /// The log entry of the epoch whose weights were kept.
+    pub fn kept_epoch(&self) -> Option<&KubmEpoch> {
+        self.selected
+            .and_then(|i| self.log.get(i))
+            .or(self.log.last())
+    }
 }
 
 /// K-UBM weights fitted on ready windows.
@@ -285,6 +304,8 @@ pub struct KubmFit {
     pub map: VarMap,
     pub log: Vec<KubmEpoch>,
     pub diverged: Option<(usize, f64)>,
+    /// The entry of `log` whose weights were kept, when not the last.
+    pub selected: Option<usize>,
 }
 
 /// Trains the lift and K on `count` windows of `horizon + 1` states
@@ -341,13 +362,15 @@ pub fn fit_kubm(
         kcfg.lr_lift
     };
     let mut opt_lift = candle_nn::AdamW::new(lift_vars, adam(kcfg.lr_lift))?;
-    let mut opt_k = candle_nn::AdamW::new(k_vars, adam(k_lr))?;
+    let mut opt_k = candle_nn::AdamW::new(k_vars.clone(), adam(k_lr))?;
 
     let mut rng = Rng::derive(seed, 0x7472_6169);
     let mut log = Vec::with_capacity(kcfg.epochs);
     let mut last_good = snapshot(&map)?;
     let mut diverged = None;
     let mut first_loss: Option<f64> = None;
+    // The lowest validation loss so far: its log entry and weights.
+    let mut best: Option<(usize, f64, HashMap<String, Tensor>)> = None;
     for epoch in 0..kcfg.epochs {
         let start = Instant::now();
         let mut sum = 0.0;
@@ -378,16 +401,56 @@ pub fn fit_kubm(
         } else {
             Some(mean_loss(&model, val_batches, kcfg.stop_gradient_targets)?)
         };
+        let mut radius = spectral_radius(model.koopman())?;
+        if kcfg.koopman_max_radius > 0.0 && radius > kcfg.koopman_max_radius {
+            radius = project_koopman(&k_vars, kcfg.koopman_max_radius)?;
+        }
         let e = KubmEpoch {
             epoch,
             train_loss,
             val_loss,
-            spectral_radius: spectral_radius(model.koopman())?,
+            spectral_radius: radius,
             secs: start.elapsed().as_secs_f64(),
         };
         on_epoch(&e);
         log.push(e);
         last_good = snapshot(&map)?;
+        if kcfg.keep_best_val
+            && let Some(v) = val_loss
+            && best.as_ref().is_none_or(|(_, b, _)| v < *b)
+        {
+            best = Some((log.len() - 1, v, last_good.clone()));
+        }
     }
-    Ok(KubmFit { map, log, diverged })
+    let selected = match best {
+        Some((i, _, weights)) if i + 1 != log.len() => {
+            restore(&map, &weights)?;
+            Some(i)
+        }
+        _ => None,
+    };
+    Ok(KubmFit {
+        map,
+        log,
+        diverged,
+        selected,
+    })
+}
+
+/// Moves K's eigenvalues outside `max_radius` onto that circle
+/// ([`super::stable::project_radius`]); returns the new spectral radius.
+fn project_koopman(k_vars: &[Var], max_radius: f64) -> Result<f64, ModelError> {
+    let k = k_vars
+        .first()
+        .ok_or_else(|| ModelError::Config("no Koopman matrix among the variables".into()))?;
+    let t = k.as_tensor();
+    let (n, _) = t.dims2()?;
+    let data = t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
+    let mat = nalgebra::DMatrix::from_row_slice(n, n, &data);
+    let (projected, _) = super::stable::project_radius(&mat, max_radius)
+        .ok_or_else(|| ModelError::Config("the Schur form of K did not converge".into()))?;
+    let values: Vec<f32> = projected.transpose().iter().map(|&v| v as f32).collect();
+    let new_k = Tensor::from_vec(values, (n, n), t.device())?.to_dtype(t.dtype())?;
+    k.set(&new_k)?;
+    spectral_radius(&new_k)
 }

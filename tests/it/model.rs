@@ -410,6 +410,7 @@ fn meta_for(out: &TrainOutcome, cfg: &TrainConfig) -> ModelMeta {
         epochs_done: out.log.len(),
         final_train_loss: None,
         final_val_loss: None,
+        selected_epoch: None,
     }
 }
 
@@ -564,4 +565,114 @@ fn fuzz_seeds_load() {
     kubm::monitor::MonitorConfig::from_toml(&text("monitor"), 9).unwrap();
     kubm::recording::ReadConfig::from_toml(&text("topics"), std::path::Path::new("topics.toml"))
         .unwrap();
+}
+
+/// Eigenvalues of `m`, sorted by modulus then angle.
+fn sorted_eigenvalues(m: &nalgebra::DMatrix<f64>) -> Vec<(f64, f64)> {
+    let mut e: Vec<(f64, f64)> = m
+        .complex_eigenvalues()
+        .iter()
+        .map(|c| (c.norm(), c.im.atan2(c.re)))
+        .collect();
+    e.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    e
+}
+
+#[test]
+fn projecting_k_moves_only_the_eigenvalues_outside_the_circle() {
+    use kubm::model::stable::project_radius;
+    use nalgebra::DMatrix;
+    let mut rng = kubm::rng::Rng::new(3);
+    for (n, spread) in [(6, 0.6), (30, 0.25), (60, 0.02)] {
+        // Near the identity (as K trains from it) plus noise: complex pairs,
+        // real eigenvalues on both sides of 1, badly conditioned eigenvectors.
+        let k = DMatrix::from_fn(n, n, |i, j| {
+            1.02 * f64::from(u8::from(i == j)) + spread * (rng.unit() - 0.5)
+        });
+        let before = sorted_eigenvalues(&k);
+        let outside = before.iter().filter(|e| e.0 > 1.0).count();
+        assert!(outside > 0, "n {n}: the test matrix has unstable modes");
+        let (p, moved) = project_radius(&k, 1.0).expect("converges");
+        assert_eq!(moved, outside, "n {n}");
+        let after = sorted_eigenvalues(&p);
+        // Moved eigenvalues land on the circle together, so they form
+        // clusters whose computed eigenvalues scatter by about sqrt(eps).
+        assert!(after.iter().all(|e| e.0 <= 1.0 + 1e-4), "n {n}: {after:?}");
+        // The eigenvalues well inside are the same ones.
+        let inside = |v: &[(f64, f64)]| -> Vec<(f64, f64)> {
+            v.iter().copied().filter(|e| e.0 < 0.999).collect()
+        };
+        let (a, b) = (inside(&before), inside(&after));
+        assert_eq!(a.len(), b.len(), "n {n}");
+        for (x, y) in a.iter().zip(&b) {
+            assert!(
+                (x.0 - y.0).abs() < 1e-7 && (x.1 - y.1).abs() < 1e-6,
+                "n {n}: {x:?} {y:?}"
+            );
+        }
+        // A stable K is left as it is.
+        let stable = &p * 0.99;
+        let (same, moved) = project_radius(&stable, 1.0).unwrap();
+        assert_eq!(moved, 0);
+        assert!((&same - &stable).amax() < 1e-9, "n {n}");
+    }
+}
+
+#[test]
+fn stable_koopman_and_best_validation_epoch_are_switches() {
+    let eps = external_episodes(6, 30);
+    let train_eps: Vec<&Episode> = eps[..5].iter().collect();
+    let val_eps: Vec<&Episode> = eps[5..].iter().collect();
+    let mut cfg = small_cfg();
+    cfg.kubm.epochs = 25;
+    cfg.kubm.identity_init = false;
+    cfg.kubm.lr_koopman = 5e-3;
+    let free = kubm::model::train(&train_eps, &val_eps, &cfg, |_| {}).unwrap();
+    assert!(
+        free.log.iter().any(|e| e.spectral_radius > 1.0),
+        "the unconstrained fit leaves the unit circle: {:?}",
+        free.log
+            .iter()
+            .map(|e| e.spectral_radius)
+            .collect::<Vec<_>>()
+    );
+    cfg.kubm.koopman_max_radius = 1.0;
+    cfg.kubm.keep_best_val = true;
+    let out = kubm::model::train(&train_eps, &val_eps, &cfg, |_| {}).unwrap();
+    // Every epoch ends inside the circle (f32 rounding aside).
+    for e in &out.log {
+        assert!(
+            e.spectral_radius <= 1.0 + 1e-4,
+            "epoch {}: {}",
+            e.epoch,
+            e.spectral_radius
+        );
+    }
+    let k = out.kubm.data().lock().unwrap()[KOOPMAN_NAME]
+        .as_tensor()
+        .clone();
+    assert!(kubm::model::train::spectral_radius(&k).unwrap() <= 1.0 + 1e-4);
+    // The kept epoch is the one with the lowest validation loss.
+    let kept = out.kept_epoch().unwrap();
+    let lowest = out
+        .log
+        .iter()
+        .map(|e| e.val_loss.unwrap())
+        .fold(f64::INFINITY, f64::min);
+    assert_eq!(kept.val_loss, Some(lowest));
+    if let Some(i) = out.selected {
+        assert!(i + 1 < out.log.len());
+    }
+    let meta = ModelMeta::new(
+        &out,
+        &cfg,
+        &train_eps[0].meta,
+        kubm::model::Provenance::default(),
+    );
+    assert_eq!(meta.final_val_loss, Some(lowest));
+    assert_eq!(meta.selected_epoch, out.selected.map(|i| out.log[i].epoch));
+    // A NaN or negative radius is refused by name.
+    cfg.kubm.koopman_max_radius = -1.0;
+    let err = cfg.validate().unwrap_err();
+    assert!(err.contains("kubm.koopman_max_radius"), "{err}");
 }

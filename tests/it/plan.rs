@@ -55,6 +55,7 @@ fn trained_model_dir(features: FeatureSource) -> (tempfile::TempDir, Vec<Episode
         epochs_done: 3,
         final_train_loss: None,
         final_val_loss: None,
+        selected_epoch: None,
     };
     let dir = tempfile::tempdir().unwrap();
     save_model(dir.path(), &out, &meta).unwrap();
