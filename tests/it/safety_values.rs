@@ -700,6 +700,37 @@ fn baseline_descriptions_planning_cannot_use_are_refused_on_load() {
 }
 
 #[test]
+fn training_into_a_folder_that_cannot_take_files_fails_before_training() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("a_file");
+    std::fs::write(&file, "not a folder").unwrap();
+    let out = file.join("model");
+    let sample = crate::common::sample_recording();
+    let started = std::time::Instant::now();
+    let train = [
+        "train",
+        "--data",
+        s(&sample),
+        "--out",
+        s(&out),
+        "--epochs",
+        "500",
+    ];
+    let kodex = ["train-kodex", "--data", s(&sample), "--out", s(&out)];
+    for args in [&train[..], &kodex[..]] {
+        let err = fails(args);
+        assert!(
+            err.contains("a_file/model") && err.contains("cannot create the model folder"),
+            "{}: {err}",
+            args[0]
+        );
+    }
+    // 500 epochs would take minutes: the refusal comes first.
+    assert!(started.elapsed().as_secs() < 60);
+    assert!(!out.exists());
+}
+
+#[test]
 fn arrays_are_bounded_by_what_reading_them_allocates() {
     use kubm::recording::npy::{MAX_VALUES, encode_npy, parse_npy};
     // A byte per value on disk is 8 bytes in memory: the bound is on values.
