@@ -53,6 +53,11 @@ pub struct TuneArgs {
     /// Largest acceptable false triggers per nominal episode.
     #[arg(long, default_value_t = 0.1)]
     max_false: f64,
+    /// With --simulate: run this many candidate rules per debounce value
+    /// closed loop with replanning (as `kubm eval` does) and recommend from
+    /// those figures; 0 keeps the plan-once sweep's recommendation.
+    #[arg(long, default_value_t = 6)]
+    verify: usize,
     /// Folder for sweep.csv and sweep.png.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -104,6 +109,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         replan_on_goal_change: false,
         ..MonitorConfig::default()
     };
+    let mut sim_task = None;
     let (nominal, perturbed) = match (&a.nominal, &a.perturbed, a.simulate) {
         (Some(n), Some(p), None) => {
             let read_cfg = read_config(a.topic_map.as_deref())?;
@@ -135,6 +141,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                     model.meta.task
                 )
             })?;
+            sim_task = Some((task, n));
             let sim = |sc: Scenario| -> Result<Vec<sweep::ErrorTrace>> {
                 let mut runner = MonitoredRunner::new("kubm", &planner, cfg.clone());
                 let runs = run_episodes(&mut runner, task, sc, n, a.seed, 100, |_| {})?;
@@ -162,6 +169,38 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     let points = sweep::sweep(&nominal, &perturbed, &grid, &debounces, a.cooldown);
     let sweep_secs = t0.elapsed().as_secs_f64();
     let chosen = sweep::recommend(&points, a.max_false);
+    // Plan-once figures propose; closed-loop runs with replanning decide.
+    let verified = match sim_task {
+        Some((task, n)) if a.verify > 0 && chosen.is_some() => {
+            let rules = sweep::candidates(&points, a.max_false, a.verify);
+            let mut live = MonitorConfig {
+                metric,
+                ..MonitorConfig::default()
+            };
+            live.rule.cooldown_steps = a.cooldown;
+            let bar = super::common::progress(rules.len() as u64, quiet, "closed-loop runs");
+            let v = sweep::verify_closed_loop(
+                &planner,
+                &live,
+                task,
+                &rules,
+                n,
+                a.seed,
+                a.at,
+                live.horizon,
+                |_| bar.inc(1),
+            )?;
+            bar.finish_and_clear();
+            Some(v)
+        }
+        _ => None,
+    };
+    let verified_choice = verified
+        .as_deref()
+        .and_then(|v| sweep::recommend_verified(v, a.max_false));
+    let rule = verified_choice
+        .map(|v| (v.threshold, v.debounce))
+        .or(chosen.map(|c| (c.threshold, c.debounce)));
     if let Some(out) = &a.out {
         std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
         let mut csv = String::from(
@@ -181,6 +220,26 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             ));
         }
         write_text(&out.join("sweep.csv"), &csv)?;
+        if let Some(v) = &verified {
+            let mut csv = String::from(
+                "threshold,debounce,trigger_ratio,false_triggers_per_episode,mean_delay_steps,nominal_success,perturbed_success\n",
+            );
+            for p in v {
+                csv.push_str(&format!(
+                    "{},{},{},{},{},{},{}\n",
+                    p.threshold,
+                    p.debounce,
+                    p.trigger_ratio,
+                    p.false_triggers_per_episode,
+                    p.mean_delay_steps
+                        .map(|d| d.to_string())
+                        .unwrap_or_default(),
+                    p.nominal_success,
+                    p.perturbed_success
+                ));
+            }
+            write_text(&out.join("closed_loop.csv"), &csv)?;
+        }
         plot::sweep_png(
             &points,
             chosen.as_ref(),
@@ -194,13 +253,13 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             &out.join("sweep.png"),
         )?;
     }
-    if let (Some(path), Some(c)) = (&a.write_config, &chosen) {
+    if let (Some(path), Some((threshold, debounce))) = (&a.write_config, rule) {
         let mut m = MonitorConfig {
             metric,
             ..MonitorConfig::default()
         };
-        m.rule.threshold = c.threshold;
-        m.rule.debounce = c.debounce;
+        m.rule.threshold = threshold;
+        m.rule.debounce = debounce;
         m.rule.cooldown_steps = a.cooldown;
         let text = toml::to_string(&m).context("monitor config to TOML")?;
         write_text(path, &text)?;
@@ -228,6 +287,26 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 a.max_false
             )?,
             None => outln!("no errors to sweep (no visible points in any episode)")?,
+        }
+        if let (Some(v), Some(n)) = (&verified, sim_task.map(|(_, n)| n)) {
+            match &verified_choice {
+                Some(c) => outln!(
+                    "closed loop with replanning ({} rules x {n} nominal and {n} perturbed episodes): threshold {:.3} {} with debounce {}: \
+                     trigger ratio {:.0} %, {:.2} false triggers per nominal episode, mean delay {} steps, success {:.0} % nominal / {:.0} % perturbed; \
+                     this rule is the recommendation",
+                    v.len(),
+                    c.threshold,
+                    metric.unit(),
+                    c.debounce,
+                    100.0 * c.trigger_ratio,
+                    c.false_triggers_per_episode,
+                    c.mean_delay_steps
+                        .map_or_else(|| "-".into(), |d| format!("{d:.1}")),
+                    100.0 * c.nominal_success,
+                    100.0 * c.perturbed_success
+                )?,
+                None => outln!("closed loop: no rule to recommend")?,
+            }
         }
     }
     Ok(())

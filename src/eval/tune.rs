@@ -8,6 +8,11 @@
 //! perturbation step (nominal episodes: the perturbed episodes' median step).
 //! Later steps are not scored: in a live run the first trigger replans, so a
 //! stored plan-once trace says nothing about what the monitor sees after it.
+//!
+//! That is why the sweep only proposes: [`verify_closed_loop`] then runs the
+//! candidate rules in the simulator with replanning, as `kubm eval` does, and
+//! scores them with the same [`score`], so the recommendation's figures are
+//! what a live run gives.
 
 use serde::Serialize;
 
@@ -16,7 +21,9 @@ use crate::monitor::{
 };
 use crate::recording::{Episode, EventKind};
 
-use super::closed_loop::DETECTION_WINDOW;
+use super::closed_loop::{ClosedLoopError, DETECTION_WINDOW, MonitoredRunner, run_episodes, score};
+use crate::sim::Scenario;
+use crate::sim::tasks::TaskKind;
 
 /// One episode's stored error trace, with the step of its perturbation.
 #[derive(Debug, Clone, PartialEq)]
@@ -218,5 +225,123 @@ pub fn recommend(points: &[SweepPoint], max_false: f64) -> Option<SweepPoint> {
                 .then(a.debounce.cmp(&b.debounce))
                 .then(a.threshold.total_cmp(&b.threshold))
         })
+        .copied()
+}
+
+/// Rules worth running closed loop: per debounce value, up to `per_debounce`
+/// thresholds of the sweep's grid, from the lowest whose plan-once false
+/// triggers are within `max_false` up to the highest, evenly spaced. Plan-once
+/// traces stop counting at the detection window, so they undercount a live
+/// run's false triggers: the candidates reach above the plan-once choice.
+pub fn candidates(points: &[SweepPoint], max_false: f64, per_debounce: usize) -> Vec<(f64, usize)> {
+    let mut debounces: Vec<usize> = points.iter().map(|p| p.debounce).collect();
+    debounces.sort_unstable();
+    debounces.dedup();
+    let mut out = Vec::new();
+    for d in debounces {
+        let mut ts: Vec<f64> = points
+            .iter()
+            .filter(|p| p.debounce == d)
+            .map(|p| p.threshold)
+            .collect();
+        ts.sort_by(f64::total_cmp);
+        let first = points
+            .iter()
+            .filter(|p| p.debounce == d && p.false_triggers_per_episode <= max_false)
+            .map(|p| p.threshold)
+            .fold(f64::INFINITY, f64::min);
+        let ts: Vec<f64> = ts.into_iter().filter(|&t| t >= first).collect();
+        let n = ts.len().min(per_debounce);
+        for i in 0..n {
+            let at = if n == 1 {
+                0
+            } else {
+                i * (ts.len() - 1) / (n - 1)
+            };
+            out.push((ts[at], d));
+        }
+    }
+    out.dedup();
+    out
+}
+
+/// A rule's figures from closed-loop runs with replanning.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct VerifiedPoint {
+    pub threshold: f64,
+    pub debounce: usize,
+    /// As `kubm eval` scores it: a trigger within the detection window after
+    /// the perturbation.
+    pub trigger_ratio: f64,
+    /// Every trigger of a nominal run.
+    pub false_triggers_per_episode: f64,
+    pub mean_delay_steps: Option<f64>,
+    pub nominal_success: f64,
+    pub perturbed_success: f64,
+}
+
+/// Runs each `(threshold, debounce)` rule on `episodes` nominal and perturbed
+/// (object moved at `at`) scenes from `seed`, replanning as `base` says, and
+/// scores the runs as `kubm eval` does. `progress` gets the rules done.
+#[allow(clippy::too_many_arguments)]
+pub fn verify_closed_loop<S: PlanSource + ?Sized>(
+    source: &S,
+    base: &MonitorConfig,
+    task: TaskKind,
+    rules: &[(f64, usize)],
+    episodes: usize,
+    seed: u64,
+    at: usize,
+    steps: usize,
+    mut progress: impl FnMut(usize),
+) -> Result<Vec<VerifiedPoint>, ClosedLoopError> {
+    let mut out = Vec::with_capacity(rules.len());
+    let perturb = Scenario::Perturb {
+        step: at,
+        goal: false,
+    };
+    for (i, &(threshold, debounce)) in rules.iter().enumerate() {
+        let mut cfg = base.clone();
+        cfg.rule.threshold = threshold;
+        cfg.rule.debounce = debounce;
+        cfg.horizon = steps;
+        let run = |scenario: Scenario| -> Result<_, ClosedLoopError> {
+            let mut runner = MonitoredRunner::new("kubm + replan", source, cfg.clone());
+            let runs = run_episodes(&mut runner, task, scenario, episodes, seed, steps, |_| {})?;
+            Ok(score("kubm + replan", task, scenario, &runs))
+        };
+        let nominal = run(Scenario::Nominal)?;
+        let perturbed = run(perturb)?;
+        out.push(VerifiedPoint {
+            threshold,
+            debounce,
+            trigger_ratio: perturbed.trigger_ratio.unwrap_or(0.0),
+            false_triggers_per_episode: nominal.false_triggers_per_episode.unwrap_or(0.0),
+            mean_delay_steps: perturbed.detection_delay_steps,
+            nominal_success: nominal.success_rate,
+            perturbed_success: perturbed.success_rate,
+        });
+        progress(i + 1);
+    }
+    Ok(out)
+}
+
+/// [`recommend`]'s rule over closed-loop figures.
+pub fn recommend_verified(points: &[VerifiedPoint], max_false: f64) -> Option<VerifiedPoint> {
+    let as_sweep: Vec<SweepPoint> = points
+        .iter()
+        .map(|v| SweepPoint {
+            threshold: v.threshold,
+            debounce: v.debounce,
+            trigger_ratio: v.trigger_ratio,
+            false_triggers_per_episode: v.false_triggers_per_episode,
+            early_triggers_per_episode: 0.0,
+            mean_delay_steps: v.mean_delay_steps,
+        })
+        .collect();
+    let chosen = recommend(&as_sweep, max_false)?;
+    points
+        .iter()
+        .find(|v| v.threshold == chosen.threshold && v.debounce == chosen.debounce)
         .copied()
 }

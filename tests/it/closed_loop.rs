@@ -272,3 +272,83 @@ fn bad_eval_and_tune_input_is_a_clear_error() {
     let err = fails(&["tune", "--model", s(dir.path()), "--simulate", "2"]);
     assert!(err.contains("model.json"), "{err}");
 }
+
+/// `kubm tune --simulate` recommends from closed-loop runs with replanning,
+/// so on the same scenes `kubm eval` measures exactly the figures tune gave.
+#[test]
+fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("models");
+    let task_dir = root.join("relocate");
+    std::fs::create_dir_all(&task_dir).unwrap();
+    crate::common::train_tiny(dir.path(), &task_dir.join("kubm"), 3);
+    let tune_out = dir.path().join("tune");
+    let monitor = task_dir.join("monitor.toml");
+    let said = ok(&[
+        "tune",
+        "--model",
+        s(&task_dir.join("kubm")),
+        "--simulate",
+        "4",
+        "--seed",
+        "2000",
+        "--debounce",
+        "1,3",
+        "--verify",
+        "2",
+        "--out",
+        s(&tune_out),
+        "--write-config",
+        s(&monitor),
+    ]);
+    assert!(said.contains("closed loop with replanning"), "{said}");
+    let cfg =
+        kubm::monitor::MonitorConfig::from_toml(&std::fs::read_to_string(&monitor).unwrap(), 9)
+            .unwrap();
+    let verified = std::fs::read_to_string(tune_out.join("closed_loop.csv")).unwrap();
+    let row: Vec<f64> = verified
+        .lines()
+        .skip(1)
+        .map(|l| {
+            l.split(',')
+                .map(|v| v.parse().unwrap_or(f64::NAN))
+                .collect::<Vec<f64>>()
+        })
+        .find(|r| r[0] == cfg.rule.threshold && r[1] as usize == cfg.rule.debounce)
+        .expect("the written rule is one of the rules run closed loop");
+    let eval_out = dir.path().join("eval");
+    ok(&[
+        "eval",
+        "--model",
+        s(&root),
+        "--tasks",
+        "relocate",
+        "--episodes",
+        "4",
+        "--seed",
+        "2000",
+        "--scenario",
+        "nominal,perturb",
+        "--no-baselines",
+        "--out",
+        s(&eval_out),
+        "-q",
+    ]);
+    let scores = std::fs::read_to_string(eval_out.join("scores.csv")).unwrap();
+    let field = |scenario: &str, column: usize| -> f64 {
+        let line = scores
+            .lines()
+            .find(|l| l.starts_with(&format!("relocate,{scenario},kubm + replan,")))
+            .unwrap();
+        line.split(',').nth(column).unwrap().parse().unwrap()
+    };
+    // scores.csv: trigger_ratio is column 5, false_triggers_per_episode 7.
+    assert!(
+        (field("perturb", 5) - row[2]).abs() < 1e-3,
+        "{scores}\n{verified}"
+    );
+    assert!(
+        (field("nominal", 7) - row[3]).abs() < 1e-3,
+        "{scores}\n{verified}"
+    );
+}
