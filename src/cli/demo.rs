@@ -107,7 +107,11 @@ fn cached_model(a: &DemoArgs, task: TaskKind, quiet: bool) -> Result<PathBuf> {
         );
     }
     let mut train = kubm::model::TrainConfig::default();
+    // Fewer epochs than the paper's 300: smaller batches and a higher rate,
+    // so that the autoencoder still beats the mean frame.
     train.flow_ae.epochs = 100;
+    train.flow_ae.batch_size = 32;
+    train.flow_ae.lr = 1e-2;
     train.kubm.epochs = a.epochs;
     let summary = super::train::train_and_save(&episodes, &[data], &train, &model, quiet)?;
     if !quiet {

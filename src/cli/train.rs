@@ -210,7 +210,19 @@ pub fn train_and_save(
         let ae = outcome
             .flow_log
             .last()
-            .map(|e| format!("flow autoencoder mse {:.3e}, ", e.loss))
+            .map(|e| {
+                let vs = outcome
+                    .flow_baseline_mse
+                    .map(|b| {
+                        if e.loss < b {
+                            format!(" ({:.1}x below the mean frame's {b:.3e})", b / e.loss)
+                        } else {
+                            format!(" (NOT below the mean frame's {b:.3e}: it did not learn)")
+                        }
+                    })
+                    .unwrap_or_default();
+                format!("flow autoencoder mse {:.3e}{vs}, ", e.loss)
+            })
             .unwrap_or_default();
         Ok(format!(
             "trained on {} demos ({} validation) in {:.1} s: {ae}K-UBM loss {:.4}{}, spectral radius {:.4}{}; wrote {}",

@@ -48,6 +48,9 @@ pub struct FlowAeConfig {
     pub lr: f64,
     /// Learning rate multiplier per epoch (exponential decay).
     pub lr_decay: f64,
+    /// Refuse a trained autoencoder whose loss is no better than replacing
+    /// every frame by the mean frame (off only for throwaway models).
+    pub must_beat_mean_frame: bool,
 }
 
 impl Default for FlowAeConfig {
@@ -58,6 +61,7 @@ impl Default for FlowAeConfig {
             batch_size: 256,
             lr: 3e-3,
             lr_decay: 0.995,
+            must_beat_mean_frame: true,
         }
     }
 }
@@ -207,6 +211,33 @@ pub fn train_flow_ae(
         opt.set_learning_rate(lr);
     }
     Ok((map, log))
+}
+
+/// The mean squared error of the plainest reconstruction: every frame replaced
+/// by the mean grid over all frames (each point at its mean position). An
+/// autoencoder that does not beat it has learnt nothing about the frames.
+pub fn mean_grid_mse(grids: &[f32]) -> f64 {
+    let n = grids.len() / GRID_LEN;
+    if n == 0 {
+        return 0.0;
+    }
+    let mut mean = vec![0.0f64; GRID_LEN];
+    for frame in grids.chunks_exact(GRID_LEN) {
+        for (m, &v) in mean.iter_mut().zip(frame) {
+            *m += f64::from(v);
+        }
+    }
+    mean.iter_mut().for_each(|m| *m /= n as f64);
+    let sq: f64 = grids
+        .chunks_exact(GRID_LEN)
+        .flat_map(|frame| {
+            frame
+                .iter()
+                .zip(&mean)
+                .map(|(&v, &m)| (f64::from(v) - m).powi(2))
+        })
+        .sum();
+    sq / grids.len() as f64
 }
 
 /// Fisher-Yates shuffle with our generator.

@@ -55,6 +55,12 @@ pub struct ModelMeta {
     /// The epoch whose weights were kept, when not the last (`keep_best_val`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub selected_epoch: Option<usize>,
+    /// The flow autoencoder's final loss, and that of reconstructing every
+    /// frame as the mean frame (the baseline it beat).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flow_ae_final_mse: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flow_ae_baseline_mse: Option<f64>,
 }
 
 /// What kind of model a folder holds, told by the file that describes it.
@@ -129,6 +135,8 @@ impl ModelMeta {
                 .selected
                 .and_then(|i| outcome.log.get(i))
                 .map(|e| e.epoch),
+            flow_ae_final_mse: outcome.flow_log.last().map(|e| e.loss),
+            flow_ae_baseline_mse: outcome.flow_baseline_mse,
         }
     }
 }

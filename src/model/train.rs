@@ -13,7 +13,9 @@ use serde::{Deserialize, Serialize};
 use super::ModelError;
 use super::dataset::{DemoSet, FeatureSource, batches};
 use super::kubm::{KOOPMAN_NAME, Kubm, KubmConfig};
-use crate::features::flow::{FlowAeConfig, FlowAeEpoch, FlowAutoencoder, GRID_LEN, train_flow_ae};
+use crate::features::flow::{
+    FlowAeConfig, FlowAeEpoch, FlowAutoencoder, GRID_LEN, mean_grid_mse, train_flow_ae,
+};
 use crate::recording::Episode;
 use crate::rng::Rng;
 
@@ -124,6 +126,9 @@ pub struct TrainOutcome {
     pub d_goal: usize,
     pub scale: f64,
     pub flow_log: Vec<FlowAeEpoch>,
+    /// The flow autoencoder's baseline: the loss of reconstructing every
+    /// frame as the mean frame (its final loss is below it).
+    pub flow_baseline_mse: Option<f64>,
     pub log: Vec<KubmEpoch>,
     /// Set when training stopped early: the epoch and loss that diverged.
     pub diverged: Option<(usize, f64)>,
@@ -220,7 +225,8 @@ pub fn train(
 ) -> Result<TrainOutcome, ModelError> {
     cfg.validate().map_err(ModelError::Config)?;
     let kcfg = &cfg.kubm;
-    // 1. Flow autoencoder.
+    // 1. Flow autoencoder, checked against the mean frame.
+    let mut flow_baseline = None;
     let (flow_map, flow_log) = match cfg.features {
         FeatureSource::Flow => {
             let mut grids = Vec::new();
@@ -231,6 +237,20 @@ pub fn train(
             let (map, log) = train_flow_ae(&grids, &cfg.flow_ae, cfg.seed, |e| {
                 progress(TrainEvent::FlowAe(e))
             })?;
+            let baseline = mean_grid_mse(&grids);
+            if let Some(last) = log.last()
+                && cfg.flow_ae.must_beat_mean_frame
+                && last.loss >= baseline
+            {
+                return Err(ModelError::Config(format!(
+                    "the flow autoencoder did not learn: its final loss {:.3e} is no better than \
+                     replacing every frame by the mean frame ({baseline:.3e}); \
+                     try more flow_ae.epochs, a smaller flow_ae.batch_size or a higher flow_ae.lr \
+                     (flow_ae.must_beat_mean_frame = false keeps it anyway)",
+                    last.loss
+                )));
+            }
+            flow_baseline = Some(baseline);
             (Some(map), log)
         }
         FeatureSource::External => (None, Vec::new()),
@@ -284,6 +304,7 @@ pub fn train(
         d_goal: train_set.d_goal,
         scale,
         flow_log,
+        flow_baseline_mse: flow_baseline,
         log: fit.log,
         diverged: fit.diverged,
         selected: fit.selected,

@@ -479,19 +479,7 @@ fn compares_two_models_on_the_same_episode() {
     let (da, db) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     let (a, b) = (common::tiny_model(da.path()), common::tiny_model(db.path()));
     // The second model differs: more K-UBM epochs from the same start.
-    common::ok(&[
-        "train",
-        "--config",
-        s(&db.path().join("train.toml")),
-        "--data",
-        s(&sample()),
-        "--out",
-        s(&b),
-        "--epochs",
-        "6",
-        "--ae-epochs",
-        "3",
-    ]);
+    common::train_tiny(db.path(), &b, 6);
     let session = kubm::app::data::load_session_compare(
         &[sample()],
         Some(&a),

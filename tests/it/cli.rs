@@ -362,7 +362,7 @@ fn train_then_plan() {
         steps: "30",
         test_fraction: "0.25",
     };
-    let toml = "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\n";
+    let toml = "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\nmust_beat_mean_frame = false\n";
     let extra = [
         "--epochs",
         "3",
@@ -507,7 +507,7 @@ fn eval_open_loop_reports_and_writes_csv() {
         steps: "24",
         test_fraction: "0.34",
     };
-    let toml = "[kubm]\nhidden = [16]\nlift_dim = 8\nhorizon = 4\n[flow_ae]\nbatch_size = 16\n";
+    let toml = "[kubm]\nhidden = [16]\nlift_dim = 8\nhorizon = 4\n[flow_ae]\nbatch_size = 16\nmust_beat_mean_frame = false\n";
     let (rec, model, _) = setup.train(dir.path(), toml, &["--epochs", "2", "--ae-epochs", "2"]);
     let out = dir.path().join("eval");
     let report = ok(&[

@@ -43,7 +43,7 @@ fn smoke(task: &str) {
     let cfg = dir.path().join("train.toml");
     std::fs::write(
         &cfg,
-        "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\n",
+        "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 32\nmust_beat_mean_frame = false\n",
     )
     .unwrap();
     let kubm_dir = m.join("kubm");

@@ -411,6 +411,8 @@ fn meta_for(out: &TrainOutcome, cfg: &TrainConfig) -> ModelMeta {
         final_train_loss: None,
         final_val_loss: None,
         selected_epoch: None,
+        flow_ae_final_mse: None,
+        flow_ae_baseline_mse: None,
     }
 }
 

@@ -30,6 +30,7 @@ fn trained_model_dir(features: FeatureSource) -> (tempfile::TempDir, Vec<Episode
     tc.kubm.epochs = 3;
     tc.kubm.identity_init = false;
     tc.flow_ae.epochs = 2;
+    tc.flow_ae.must_beat_mean_frame = false;
     let out = kubm::model::train(&refs, &[], &tc, |_| {}).unwrap();
     let d_xi = out.d_q + out.d_feat + out.d_goal;
     let meta = ModelMeta {
@@ -56,6 +57,8 @@ fn trained_model_dir(features: FeatureSource) -> (tempfile::TempDir, Vec<Episode
         final_train_loss: None,
         final_val_loss: None,
         selected_epoch: None,
+        flow_ae_final_mse: None,
+        flow_ae_baseline_mse: None,
     };
     let dir = tempfile::tempdir().unwrap();
     save_model(dir.path(), &out, &meta).unwrap();

@@ -731,6 +731,49 @@ fn training_into_a_folder_that_cannot_take_files_fails_before_training() {
 }
 
 #[test]
+fn a_flow_autoencoder_that_does_not_beat_the_mean_frame_is_not_shipped() {
+    let dir = tempfile::tempdir().unwrap();
+    let sample = crate::common::sample_recording();
+    // A learning rate that cannot move the weights: the loss stays where
+    // the initialisation put it, above the mean frame's.
+    let cfg = dir.path().join("train.toml");
+    std::fs::write(
+        &cfg,
+        "[kubm]\nhidden = [8]\nlift_dim = 4\n[flow_ae]\nlr = 1e-12\nbatch_size = 32\n",
+    )
+    .unwrap();
+    let out = dir.path().join("model");
+    let err = fails(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--data",
+        s(&sample),
+        "--out",
+        s(&out),
+        "--epochs",
+        "1",
+        "--ae-epochs",
+        "2",
+        "--quiet",
+    ]);
+    assert!(
+        err.contains("did not learn") && err.contains("mean frame"),
+        "{err}"
+    );
+    assert!(!out.join("model.json").exists(), "no model is written");
+    // A model that learnt records both figures.
+    let model = crate::common::tiny_model(dir.path());
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(model.join("model.json")).unwrap()).unwrap();
+    let (last, base) = (
+        meta["flow_ae_final_mse"].as_f64().unwrap(),
+        meta["flow_ae_baseline_mse"].as_f64().unwrap(),
+    );
+    assert!(last < base, "{last} {base}");
+}
+
+#[test]
 fn arrays_are_bounded_by_what_reading_them_allocates() {
     use kubm::recording::npy::{MAX_VALUES, encode_npy, parse_npy};
     // A byte per value on disk is 8 bytes in memory: the bound is on values.
