@@ -282,8 +282,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 c.debounce,
                 100.0 * c.trigger_ratio,
                 c.false_triggers_per_episode,
-                c.mean_delay_steps
-                    .map_or_else(|| "-".into(), |d| format!("{d:.1}")),
+                delay_text(c.mean_delay_steps),
                 a.max_false
             )?,
             None => outln!("no errors to sweep (no visible points in any episode)")?,
@@ -300,8 +299,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                     c.debounce,
                     100.0 * c.trigger_ratio,
                     c.false_triggers_per_episode,
-                    c.mean_delay_steps
-                        .map_or_else(|| "-".into(), |d| format!("{d:.1}")),
+                    delay_text(c.mean_delay_steps),
                     100.0 * c.nominal_success,
                     100.0 * c.perturbed_success
                 )?,
@@ -310,4 +308,9 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// A mean delay in steps, or `-` when nothing was detected.
+fn delay_text(steps: Option<f64>) -> String {
+    steps.map_or_else(|| "-".into(), |d| format!("{d:.1}"))
 }

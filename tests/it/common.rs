@@ -191,3 +191,13 @@ pub fn replan_count(out: &str) -> usize {
         .and_then(|n| n.trim().parse().ok())
         .unwrap_or_else(|| panic!("no replan count in {out}"))
 }
+
+/// A hand edit: sets `key` of the JSON file at `path` to `value`; returns the
+/// text it had.
+pub fn edit_json(path: &Path, key: &str, value: serde_json::Value) -> String {
+    let original = std::fs::read_to_string(path).unwrap();
+    let mut json: serde_json::Value = serde_json::from_str(&original).unwrap();
+    json[key] = value;
+    std::fs::write(path, json.to_string()).unwrap();
+    original
+}

@@ -435,9 +435,8 @@ fn weights_and_metadata_planning_cannot_use_are_refused_on_load() {
             "joint_names",
         ),
     ] {
-        let mut meta: serde_json::Value = serde_json::from_str(&original).unwrap();
-        meta[key] = value;
-        std::fs::write(&meta_path, meta.to_string()).unwrap();
+        std::fs::write(&meta_path, &original).unwrap();
+        crate::common::edit_json(&meta_path, key, value);
         let err = kubm::model::load_model(&model).unwrap_err().to_string();
         assert!(
             err.contains("model.json") && err.contains(shown),
@@ -552,11 +551,11 @@ fn a_model_of_an_unknown_task_is_named_as_such() {
     let dir = tempfile::tempdir().unwrap();
     let model = crate::common::tiny_model(dir.path());
     std::fs::remove_file(model.join("manifest.json")).unwrap();
-    let meta_path = model.join("model.json");
-    let mut meta: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&meta_path).unwrap()).unwrap();
-    meta["task"] = serde_json::json!("juggle");
-    std::fs::write(&meta_path, meta.to_string()).unwrap();
+    crate::common::edit_json(
+        &model.join("model.json"),
+        "task",
+        serde_json::json!("juggle"),
+    );
     let rrd = dir.path().join("r.rrd");
     let err = fails(&["rollout", "--model", s(&model), "--save-rrd", s(&rrd)]);
     assert!(
@@ -653,10 +652,7 @@ fn baseline_descriptions_planning_cannot_use_are_refused_on_load() {
     ] {
         std::fs::remove_file(folder.join("manifest.json")).ok();
         let path = folder.join(file);
-        let original = std::fs::read_to_string(&path).unwrap();
-        let mut meta: serde_json::Value = serde_json::from_str(&original).unwrap();
-        meta[key] = value;
-        std::fs::write(&path, meta.to_string()).unwrap();
+        let original = crate::common::edit_json(&path, key, value);
         let err = fails(&[
             "plan",
             "--model",
