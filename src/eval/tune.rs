@@ -230,7 +230,8 @@ pub fn recommend(points: &[SweepPoint], max_false: f64) -> Option<SweepPoint> {
 
 /// Rules worth running closed loop: per debounce value, up to `per_debounce`
 /// thresholds of the sweep's grid, from the lowest whose plan-once false
-/// triggers are within `max_false` up to the highest, evenly spaced. Plan-once
+/// triggers are within `max_false` up to the highest, evenly spaced (with
+/// none within it, the highest `per_debounce`). Plan-once
 /// traces stop counting at the detection window, so they undercount a live
 /// run's false triggers: the candidates reach above the plan-once choice.
 pub fn candidates(points: &[SweepPoint], max_false: f64, per_debounce: usize) -> Vec<(f64, usize)> {
@@ -250,7 +251,12 @@ pub fn candidates(points: &[SweepPoint], max_false: f64, per_debounce: usize) ->
             .filter(|p| p.debounce == d && p.false_triggers_per_episode <= max_false)
             .map(|p| p.threshold)
             .fold(f64::INFINITY, f64::min);
-        let ts: Vec<f64> = ts.into_iter().filter(|&t| t >= first).collect();
+        // Nothing within the budget plan-once: the highest thresholds.
+        let ts: Vec<f64> = if first.is_finite() {
+            ts.into_iter().filter(|&t| t >= first).collect()
+        } else {
+            ts.split_off(ts.len().saturating_sub(per_debounce))
+        };
         let n = ts.len().min(per_debounce);
         for i in 0..n {
             let at = if n == 1 {

@@ -1,7 +1,7 @@
 //! The runtime monitor: error metrics, trigger rule, plan splicing, replanning,
 //! and the threshold sweep over stored traces.
 
-use kubm::eval::tune::{ErrorTrace, recommend, sweep, threshold_grid};
+use kubm::eval::tune::{ErrorTrace, SweepPoint, candidates, recommend, sweep, threshold_grid};
 use kubm::monitor::{
     ErrorMetric, Follower, Monitor, MonitorConfig, MonitorInput, PlanSource, ReplanReason,
     SpliceConfig, StepStatus, TriggerRule, TriggerState, closest_index, cosine_error, point_errors,
@@ -422,4 +422,44 @@ fn sweep_of_a_hundred_episodes_is_fast_enough_to_measure() {
     let pts = sweep(&traces, &traces, &grid, &[1, 2, 3, 5], 10);
     assert_eq!(pts.len(), grid.len() * 4);
     assert!(pts.iter().all(|p| (0.0..=1.0).contains(&p.trigger_ratio)));
+}
+
+#[test]
+fn closed_loop_candidates_start_at_the_plan_once_budget_and_reach_the_top() {
+    let point = |threshold: f64, debounce: usize, false_rate: f64| SweepPoint {
+        threshold,
+        debounce,
+        trigger_ratio: 0.5,
+        false_triggers_per_episode: false_rate,
+        early_triggers_per_episode: 0.0,
+        mean_delay_steps: None,
+    };
+    // Debounce 1: within the budget from 5 px on; debounce 3: from 3 px on.
+    let mut points = Vec::new();
+    for t in 1..=10 {
+        let t = f64::from(t);
+        points.push(point(t, 1, if t < 5.0 { 1.0 } else { 0.05 }));
+        points.push(point(t, 3, if t < 3.0 { 1.0 } else { 0.0 }));
+    }
+    let c = candidates(&points, 0.1, 3);
+    let of = |d: usize| -> Vec<f64> { c.iter().filter(|r| r.1 == d).map(|r| r.0).collect() };
+    assert_eq!(of(1), [5.0, 7.0, 10.0]);
+    assert_eq!(of(3), [3.0, 6.0, 10.0]);
+    // Fewer thresholds above the budget than asked for: all of them, once.
+    assert_eq!(
+        candidates(&points, 0.1, 20)
+            .iter()
+            .filter(|r| r.1 == 1)
+            .count(),
+        6
+    );
+    // Nothing within the budget: the highest thresholds.
+    let c = candidates(&points, -1.0, 3);
+    assert_eq!(
+        c.iter()
+            .filter(|r| r.1 == 1)
+            .map(|r| r.0)
+            .collect::<Vec<_>>(),
+        [8.0, 9.0, 10.0]
+    );
 }
