@@ -424,7 +424,9 @@ pub fn fit_kubm(
         };
         let mut radius = spectral_radius(model.koopman())?;
         if kcfg.koopman_max_radius > 0.0 && radius > kcfg.koopman_max_radius {
-            radius = project_koopman(&k_vars, kcfg.koopman_max_radius)?;
+            radius = project_koopman(&k_vars, kcfg.koopman_max_radius).map_err(|e| {
+                ModelError::Config(format!("epoch {}: koopman_max_radius: {e}", epoch + 1))
+            })?;
         }
         let e = KubmEpoch {
             epoch,
