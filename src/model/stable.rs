@@ -8,12 +8,15 @@ use nalgebra::DMatrix;
 
 /// K with every eigenvalue of modulus above `max_radius` moved onto the
 /// circle of that radius (a real eigenvalue keeps its sign, a complex pair
-/// its angle), and how many eigenvalues moved; `None` when the Schur form did
-/// not converge.
+/// its angle), and how many eigenvalues moved; `None` when neither the Schur
+/// form nor the eigendecomposition converged.
 pub fn project_radius(k: &DMatrix<f64>, max_radius: f64) -> Option<(DMatrix<f64>, usize)> {
     let n = k.nrows();
-    let (mut q, mut t) =
-        nalgebra::linalg::Schur::try_new(k.clone(), f64::EPSILON, 10_000)?.unpack();
+    let Some(schur) = nalgebra::linalg::Schur::try_new(k.clone(), f64::EPSILON, 200 * n.max(1))
+    else {
+        return project_by_eigenvectors(k, max_radius);
+    };
+    let (mut q, mut t) = schur.unpack();
     let mut moved = 0;
     let mut i = 0;
     while i < n {
@@ -43,6 +46,36 @@ pub fn project_radius(k: &DMatrix<f64>, max_radius: f64) -> Option<(DMatrix<f64>
         i += 1;
     }
     Some((&q * t * q.transpose(), moved))
+}
+
+/// The same through the eigendecomposition `K = V L V^-1` (faer's, which
+/// converges where nalgebra's Schur iteration can cycle): each eigenvalue
+/// outside the circle is moved by a rank-one change `(l' - l) v w^H`, `w^H`
+/// its row of `V^-1`, and conjugate pairs together keep K real.
+pub fn project_by_eigenvectors(k: &DMatrix<f64>, max_radius: f64) -> Option<(DMatrix<f64>, usize)> {
+    use faer::linalg::solvers::DenseSolveCore;
+    let n = k.nrows();
+    let m = faer::Mat::<f64>::from_fn(n, n, |i, j| k[(i, j)]);
+    let evd = m.eigen().ok()?;
+    let (v, l) = (evd.U(), evd.S().column_vector());
+    let w = v.partial_piv_lu().inverse();
+    let mut out = k.clone();
+    let mut moved = 0;
+    for i in 0..n {
+        let modulus = l[i].norm();
+        if modulus <= max_radius {
+            continue;
+        }
+        let delta = l[i] * (max_radius / modulus) - l[i];
+        for a in 0..n {
+            let dv = delta * v[(a, i)];
+            for b in 0..n {
+                out[(a, b)] += (dv * w[(i, b)]).re;
+            }
+        }
+        moved += 1;
+    }
+    out.iter().all(|x| x.is_finite()).then_some((out, moved))
 }
 
 /// Rotates the 2 x 2 block of T at `i` (with real eigenvalue `lambda`) upper

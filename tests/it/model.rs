@@ -596,6 +596,14 @@ fn projecting_k_moves_only_the_eigenvalues_outside_the_circle() {
         assert!(outside > 0, "n {n}: the test matrix has unstable modes");
         let (p, moved) = project_radius(&k, 1.0).expect("converges");
         assert_eq!(moved, outside, "n {n}");
+        // The eigendecomposition route (taken when the Schur iteration does
+        // not converge) moves the same eigenvalues to the same places.
+        let (pe, moved_e) = kubm::model::stable::project_by_eigenvectors(&k, 1.0).unwrap();
+        assert_eq!(moved_e, outside, "n {n}");
+        let (a, b) = (sorted_eigenvalues(&p), sorted_eigenvalues(&pe));
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x.0 - y.0).abs() < 1e-4, "n {n}: {x:?} {y:?}");
+        }
         let after = sorted_eigenvalues(&p);
         // Moved eigenvalues land on the circle together, so they form
         // clusters whose computed eigenvalues scatter by about sqrt(eps).
