@@ -221,7 +221,15 @@ pub fn train_and_save(
                         }
                     })
                     .unwrap_or_default();
-                format!("flow autoencoder mse {:.3e}{vs}, ", e.loss)
+                // The grid holds x / W and y / H: back to pixels, per coordinate.
+                let px = match (meta.image_width_px, meta.image_height_px) {
+                    (Some(w), Some(h)) => format!(
+                        " = {:.2} px RMS",
+                        (e.loss * (f64::from(w).powi(2) + f64::from(h).powi(2)) / 2.0).sqrt()
+                    ),
+                    _ => String::new(),
+                };
+                format!("flow autoencoder mse {:.3e}{px}{vs}, ", e.loss)
             })
             .unwrap_or_default();
         Ok(format!(
