@@ -481,8 +481,7 @@ fn a_plan_that_is_not_finite_never_leaves_the_process() {
     // Finite weights whose Koopman matrix grows without bound: K x 4 overflows
     // f32 within 100 steps.
     let dir = tempfile::tempdir().unwrap();
-    let model = crate::common::tiny_model(dir.path());
-    std::fs::remove_file(model.join("manifest.json")).unwrap();
+    let model = hand_edited_tiny_model(dir.path());
     let path = model.join("kubm.safetensors");
     let mut tensors = candle_core::safetensors::load(&path, &candle_core::Device::Cpu).unwrap();
     let name = kubm::model::kubm::KOOPMAN_NAME;
@@ -549,8 +548,7 @@ fn a_plan_that_is_not_finite_never_leaves_the_process() {
 #[test]
 fn a_model_of_an_unknown_task_is_named_as_such() {
     let dir = tempfile::tempdir().unwrap();
-    let model = crate::common::tiny_model(dir.path());
-    std::fs::remove_file(model.join("manifest.json")).unwrap();
+    let model = hand_edited_tiny_model(dir.path());
     crate::common::edit_json(
         &model.join("model.json"),
         "task",
@@ -844,4 +842,12 @@ fn repeated_times_are_reported_as_repeated_times() {
         err.contains("stamps[7]") && err.contains("twice") && !err.contains("dt_secs"),
         "{err}"
     );
+}
+
+/// A tiny model about to be edited by hand: without its manifest, so each
+/// edited value meets its own check rather than the manifest's.
+fn hand_edited_tiny_model(dir: &std::path::Path) -> std::path::PathBuf {
+    let model = crate::common::tiny_model(dir);
+    std::fs::remove_file(model.join("manifest.json")).unwrap();
+    model
 }
