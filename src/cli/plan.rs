@@ -71,31 +71,31 @@ pub fn plan(a: PlanArgs, quiet: bool) -> Result<()> {
         bail!("--horizon {horizon}: expected 1 to {max} plan steps");
     }
     let started = std::time::Instant::now();
-    let (plan, names) = if ModelKind::detect(&a.model) == Some(ModelKind::Kodex) {
+    let (plan, names, planner) = if ModelKind::detect(&a.model) == Some(ModelKind::Kodex) {
         let m = KodexModel::load(&a.model)?;
         let x0 = m.initial_state(ep)?;
         (
             kubm::plan::kodex::plan(&m.kodex, &x0, horizon),
             m.meta.joint_names,
+            None,
         )
     } else {
         let model = load_model(&a.model)?;
         let planner = Planner::from_model(&model)?;
         let xi0 = kubm::plan::initial_state(&model.meta, &planner, ep)?;
         let plan = planner.plan(&xi0, horizon);
-        plan.check_finite()
-            .with_context(|| format!("{}", a.model.display()))?;
-        if let Some(path) = &a.points_out {
-            let points = planner
-                .plan_points(&plan)
-                .context("--points-out: the model has no flow autoencoder")?;
-            write_text(path, &points_csv(&points))?;
-        }
-        (plan, model.meta.joint_names)
+        (plan, model.meta.joint_names, Some(planner))
     };
     let secs = started.elapsed().as_secs_f64();
+    // Nothing is written from a plan that is not finite.
     plan.check_finite()
         .with_context(|| format!("{}", a.model.display()))?;
+    if let (Some(path), Some(planner)) = (&a.points_out, &planner) {
+        let points = planner
+            .plan_points(&plan)
+            .context("--points-out: the model has no flow autoencoder")?;
+        write_text(path, &points_csv(&points))?;
+    }
     let (csv, rmse) = plan_csv(&plan, &names, ep, horizon);
     match &a.out {
         Some(out) => {

@@ -272,12 +272,14 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
     ) -> Result<Self, MonitorError> {
         config.validate(source.d_q())?;
         let feature = observed_feature(source, input)?;
-        let plan = source.plan_from(input.q, &feature, input.goal, config.horizon);
-        plan.check_finite()
-            .map_err(|plan| MonitorError::NonFinitePlan {
-                step: input.step,
-                plan,
-            })?;
+        let plan = finite_plan(
+            source,
+            input.q,
+            &feature,
+            input.goal,
+            config.horizon,
+            input.step,
+        )?;
         let follower = Follower::new(plan.clone(), 0, input.step, &config.splice);
         Ok(Self {
             source,
@@ -401,14 +403,14 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             Some(c) if cfg.replan_from_command => c.to_vec(),
             _ => input.q.to_vec(),
         };
-        let plan = self
-            .source
-            .plan_from(&joints, feature, input.goal, cfg.horizon);
-        plan.check_finite()
-            .map_err(|plan| MonitorError::NonFinitePlan {
-                step: input.step,
-                plan,
-            })?;
+        let plan = finite_plan(
+            self.source,
+            &joints,
+            feature,
+            input.goal,
+            cfg.horizon,
+            input.step,
+        )?;
         let splice_index = closest_index(&plan, input.q, cfg.splice.search_steps);
         let new_id = self.trace.plans.len();
         let replan = Replan {
@@ -438,6 +440,22 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         self.trace.replans.push(replan);
         Ok(())
     }
+}
+
+/// A plan made at `step`, refused when it holds a value that is not finite:
+/// every plan the monitor follows, first or replanned, comes through here.
+fn finite_plan<S: PlanSource + ?Sized>(
+    source: &S,
+    q: &[f64],
+    feature: &[f32],
+    goal: &[f64],
+    horizon: usize,
+    step: usize,
+) -> Result<Plan, MonitorError> {
+    let plan = source.plan_from(q, feature, goal, horizon);
+    plan.check_finite()
+        .map_err(|plan| MonitorError::NonFinitePlan { step, plan })?;
+    Ok(plan)
 }
 
 fn observed_feature<S: PlanSource + ?Sized>(
