@@ -1,7 +1,9 @@
 //! Training speed side by side with PyTorch: the same windows (50 simulated
 //! relocate demos, flow features, d_xi 139, H 15), the same model (hidden 128,
-//! 256; lift 256), batch size, epochs and threads. Prints Rust time / PyTorch
-//! time. Needs `torch` and `safetensors` in python3 for the reference side.
+//! 256; lift 256), batch size, epochs and threads. PyTorch runs the loss in
+//! three forms (as written; batched over the horizon with fused Adam; from the
+//! powers of K in one batched product) and the ratio is Rust time over the
+//! fastest. Needs `torch` and `safetensors` in `python3` (or `$KUBM_PYTHON`).
 //!
 //!     cargo bench --bench train_speed [-- EPOCHS]
 
@@ -76,32 +78,46 @@ fn main() {
         env!("CARGO_MANIFEST_DIR"),
         "/benches/reference/kubm_torch.py"
     );
-    let out = Command::new("python3")
-        .args([script, "bench", "--windows", path.to_str().unwrap()])
-        .args([
-            "--epochs",
-            &epochs.to_string(),
-            "--batch-size",
-            &kcfg.batch_size.to_string(),
-        ])
-        .args(["--threads", &threads.to_string()])
-        .output();
-    match out {
-        Ok(o) if o.status.success() => {
-            let text = String::from_utf8_lossy(&o.stdout);
-            let v: serde_json::Value = serde_json::from_str(text.trim()).unwrap();
-            let torch_secs = v["secs"].as_f64().unwrap();
-            println!(
-                "pytorch {}: {torch_secs:.2} s, final loss {:.4}",
-                v["torch"],
-                v["final_loss"].as_f64().unwrap_or(f64::NAN)
-            );
-            println!("ratio rust / pytorch: {:.3}", rust_secs / torch_secs);
+    // Every form of the PyTorch loop, so the ratio is against the fastest.
+    let python = std::env::var("KUBM_PYTHON").unwrap_or_else(|_| "python3".into());
+    let mut fastest: Option<(f64, String)> = None;
+    for form in ["loop", "stacked", "powers"] {
+        let out = Command::new(&python)
+            .args([script, "bench", "--windows", path.to_str().unwrap()])
+            .args([
+                "--epochs",
+                &epochs.to_string(),
+                "--batch-size",
+                &kcfg.batch_size.to_string(),
+            ])
+            .args(["--threads", &threads.to_string(), "--loss", form])
+            .output();
+        match out {
+            Ok(o) if o.status.success() => {
+                let text = String::from_utf8_lossy(&o.stdout);
+                let v: serde_json::Value = serde_json::from_str(text.trim()).unwrap();
+                let torch_secs = v["secs"].as_f64().unwrap();
+                println!(
+                    "pytorch {} ({form}): {torch_secs:.2} s, final loss {:.4}; rust / pytorch {:.3}",
+                    v["torch"],
+                    v["final_loss"].as_f64().unwrap_or(f64::NAN),
+                    rust_secs / torch_secs
+                );
+                if fastest.as_ref().is_none_or(|(s, _)| torch_secs < *s) {
+                    fastest = Some((torch_secs, form.to_string()));
+                }
+            }
+            Ok(o) => println!(
+                "pytorch reference ({form}) failed: {}",
+                String::from_utf8_lossy(&o.stderr)
+            ),
+            Err(e) => println!("pytorch reference not run ({python}): {e}"),
         }
-        Ok(o) => println!(
-            "pytorch reference failed: {}",
-            String::from_utf8_lossy(&o.stderr)
-        ),
-        Err(e) => println!("pytorch reference not run: {e}"),
+    }
+    if let Some((secs, form)) = fastest {
+        println!(
+            "ratio rust / fastest pytorch ({form}): {:.3}",
+            rust_secs / secs
+        );
     }
 }

@@ -4,7 +4,7 @@ that kubm's candle implementation is checked and timed against.
     python3 kubm_torch.py fixture OUT.safetensors    # weights, a batch, the loss and every gradient
     python3 kubm_torch.py checkpoint OUT_DIR         # a small model trained here, in kubm's model-folder layout,
                                                      # with the plan it gives (plan.safetensors)
-    python3 kubm_torch.py bench --windows W.safetensors --epochs N --batch-size B --threads T
+    python3 kubm_torch.py bench --windows W.safetensors --epochs N --batch-size B --threads T [--loss FORM]
                                                      # training time on the same windows, as JSON
 
 Tensor names and layouts are kubm's (PyTorch's): lift.0/2/4 are nn.Linear layers
@@ -50,6 +50,41 @@ class Kubm(torch.nn.Module):
             total = total + ((pred - z[:, l]) ** 2).sum()
         return total / b
 
+    def loss_stacked(self, windows):
+        """The same loss with one product per horizon step for the whole batch
+        and one squared difference over all steps (fewer autograd nodes)."""
+        b, length, d = windows.shape
+        z = self.latent(windows.reshape(b * length, d)).reshape(b, length, -1)
+        kt = self.koopman.weight.t()
+        pred, preds = z[:, 0], []
+        for _ in range(1, length):
+            pred = pred @ kt
+            preds.append(pred)
+        return ((torch.stack(preds, 1) - z[:, 1:]) ** 2).sum() / b
+
+    def loss_powers(self, windows):
+        """The same loss from the powers K^1..K^H, every prediction of the batch
+        in one batched product."""
+        b, length, d = windows.shape
+        z = self.latent(windows.reshape(b * length, d)).reshape(b, length, -1)
+        k = self.koopman.weight
+        powers = [k]
+        for _ in range(2, length):
+            powers.append(powers[-1] @ k)
+        pred = torch.einsum("hij,bj->bhi", torch.stack(powers), z[:, 0])
+        return ((pred - z[:, 1:]) ** 2).sum() / b
+
+
+LOSSES = {"loop": Kubm.loss, "stacked": Kubm.loss_stacked, "powers": Kubm.loss_powers}
+
+
+def adam(params, lr):
+    """PyTorch's fastest Adam on this build: fused, else multi-tensor."""
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError):
+        return torch.optim.Adam(params, lr=lr, foreach=True)
+
 
 def fixture(out):
     torch.manual_seed(0)
@@ -66,10 +101,13 @@ def fixture(out):
     print(f"loss {loss.item():.6f}; wrote {out}")
 
 
-def train(model, windows, epochs, batch_size, lr_lift=5e-4, lr_koopman=5e-5, clip=1.0, seed=0, eig=True):
+def train(model, windows, epochs, batch_size, lr_lift=5e-4, lr_koopman=5e-5, clip=1.0, seed=0, eig=True,
+          loss_form="loop", fast_optim=False):
     lift_params = list(model.lift.parameters())
-    opt_lift = torch.optim.Adam(lift_params, lr=lr_lift)
-    opt_k = torch.optim.Adam(model.koopman.parameters(), lr=lr_koopman)
+    make_adam = adam if fast_optim else (lambda p, lr: torch.optim.Adam(p, lr=lr))
+    opt_lift = make_adam(lift_params, lr_lift)
+    opt_k = make_adam(list(model.koopman.parameters()), lr_koopman)
+    loss_fn = LOSSES[loss_form]
     gen = torch.Generator().manual_seed(seed)
     n = windows.shape[0]
     loss_value = float("nan")
@@ -78,7 +116,7 @@ def train(model, windows, epochs, batch_size, lr_lift=5e-4, lr_koopman=5e-5, cli
         total = 0.0
         for start in range(0, n, batch_size):
             batch = windows[order[start:start + batch_size]]
-            loss = model.loss(batch)
+            loss = loss_fn(model, batch)
             opt_lift.zero_grad()
             opt_k.zero_grad()
             loss.backward()
@@ -141,11 +179,13 @@ def bench(args):
     windows = w["windows"].float()
     meta = json.loads(open(args.windows + ".json").read())
     model = Kubm(windows.shape[2], meta["hidden"], meta["lift_dim"])
+    fast = args.loss != "loop"
     start = time.perf_counter()
-    loss = train(model, windows, args.epochs, args.batch_size, seed=args.seed)
+    loss = train(model, windows, args.epochs, args.batch_size, seed=args.seed, loss_form=args.loss,
+                 fast_optim=fast)
     secs = time.perf_counter() - start
     print(json.dumps({"secs": secs, "final_loss": loss, "threads": torch.get_num_threads(),
-                      "torch": torch.__version__, "windows": list(windows.shape)}))
+                      "torch": torch.__version__, "windows": list(windows.shape), "loss": args.loss}))
 
 
 def main():
@@ -159,6 +199,9 @@ def main():
     b.add_argument("--batch-size", type=int, default=128)
     b.add_argument("--threads", type=int, default=2)
     b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--loss", choices=sorted(LOSSES), default="stacked",
+                   help="loop: the loss as written, per-step sums, default Adam; stacked / powers: "
+                        "the same loss batched, with fused Adam")
     a = p.parse_args()
     {"fixture": lambda: fixture(a.out), "checkpoint": lambda: checkpoint(a.out_dir), "bench": lambda: bench(a)}[a.cmd]()
 

@@ -1,13 +1,17 @@
 //! The monitor's costs: a threshold sweep over stored error traces (100
 //! episodes x 100 steps, 60 thresholds x 4 debounce values), which the GUI runs
 //! on every slider move, and one live monitor step on the sim tasks' model
-//! size (9 joints, 128-d flow feature, lift 256; cosine metric on a given
-//! feature, replanning on every trigger).
+//! size (9 joints, 256 tracked points, 128-d flow feature, lift 256; centroid
+//! metric; replanning on every trigger), next to the path the monitor took
+//! before: the flow network written loop by loop and plans by rollout.
 
-use criterion::{Criterion, criterion_group};
+use criterion::{BatchSize, Criterion, criterion_group};
 use kubm::eval::tune::{ErrorTrace, sweep, threshold_grid};
+use kubm::features::flow::{GRID_LEN, grid_from_points, points_from_grid};
+use kubm::monitor::PlanSource;
 use kubm::monitor::{ErrorMetric, Monitor, MonitorConfig, MonitorInput, TriggerRule};
-use kubm::plan::Planner;
+use kubm::plan::flow_net::FlowNet;
+use kubm::plan::{Plan, Planner};
 use kubm::rng::Rng;
 use nalgebra::{DMatrix, DVector};
 
@@ -49,40 +53,105 @@ fn random(rows: usize, cols: usize, scale: f64, rng: &mut Rng) -> DMatrix<f32> {
     DMatrix::from_fn(rows, cols, |_, _| (rng.uniform(-1.0, 1.0) * scale) as f32)
 }
 
-fn bench_monitor_step(c: &mut Criterion) {
+/// A planner at the sim tasks' size (9 joints, 128-d flow feature, lift 256,
+/// d_z 393) with a flow autoencoder of `hidden` channels for 160 px images.
+/// K is a stable matrix with a well-conditioned eigenbasis, as trained
+/// models without the radius projection have.
+fn flow_planner(hidden: usize, rng: &mut Rng) -> (Planner, FlowNet) {
     let (d_q, d_feat, lift) = (9, 128, 256);
-    let mut rng = Rng::new(2);
     let d_xi = d_q + d_feat;
     let layers = [(d_xi, 128), (128, 256), (256, lift)]
         .iter()
         .map(|&(i, o)| {
             (
-                random(o, i, 1.0 / (i as f64).sqrt(), &mut rng),
+                random(o, i, 1.0 / (i as f64).sqrt(), rng),
                 DVector::from_element(o, 0.01),
             )
         })
         .collect();
     let d_z = d_xi + lift;
-    let k = DMatrix::<f32>::identity(d_z, d_z) * 0.98 + random(d_z, d_z, 0.002, &mut rng);
-    let planner = Planner::from_parts(d_q, d_feat, 0, 1.0, layers, k);
-    let features: Vec<Vec<f32>> = (0..100)
-        .map(|_| (0..d_feat).map(|_| rng.uniform(0.0, 1.0) as f32).collect())
+    let k = DMatrix::<f32>::identity(d_z, d_z) * 0.98 + random(d_z, d_z, 0.002, rng);
+    let mut values = |n: usize, scale: f64| -> Vec<f32> {
+        (0..n)
+            .map(|_| (rng.uniform(-1.0, 1.0) * scale) as f32)
+            .collect()
+    };
+    let h = hidden;
+    let mut weights = std::collections::HashMap::new();
+    weights.insert("encoder.0.weight", values(h * 32, 0.2));
+    weights.insert("encoder.0.bias", values(h, 0.1));
+    weights.insert("encoder.2.weight", values(2 * h, 0.3));
+    weights.insert("encoder.2.bias", values(2, 0.1));
+    weights.insert("decoder.0.weight", values(2 * h, 0.5));
+    weights.insert("decoder.0.bias", values(h, 0.1));
+    weights.insert("decoder.2.weight", values(h * 32, 0.2));
+    weights.insert("decoder.2.bias", vec![0.5, 0.5]);
+    let flow = FlowNet::from_values(|n| Ok(weights[n].clone()), h).unwrap();
+    let planner =
+        Planner::from_parts(d_q, d_feat, 0, 1.0, layers, k).with_flow(flow.clone(), (160.0, 160.0));
+    (planner, flow)
+}
+
+/// The monitor's path before the fast forms: flow network written loop by
+/// loop, plans by the plain rollout `z <- K z`.
+struct Direct<'a>(&'a Planner, &'a FlowNet);
+
+impl PlanSource for Direct<'_> {
+    fn d_q(&self) -> usize {
+        self.0.d_q
+    }
+    fn observe_feature(&self, points_px: &[[f32; 2]]) -> Option<Vec<f32>> {
+        let mut grid = vec![0.0; GRID_LEN];
+        grid_from_points(points_px, 160.0, 160.0, &mut grid);
+        Some(self.1.encode_direct(&grid))
+    }
+    fn plan_from(&self, q: &[f64], feature: &[f32], goal: &[f64], horizon: usize) -> Plan {
+        let q: Vec<f32> = q.iter().map(|&v| v as f32).collect();
+        let goal: Vec<f32> = goal.iter().map(|&v| v as f32).collect();
+        self.0
+            .plan(&self.0.behavioral_state(&q, feature, &goal), horizon)
+    }
+    fn predicted_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>> {
+        Some(points_from_grid(
+            &self.1.decode_direct(feature),
+            160.0,
+            160.0,
+        ))
+    }
+}
+
+fn bench_monitor_step(c: &mut Criterion) {
+    let mut rng = Rng::new(2);
+    let hidden = 8;
+    let (planner, flow_net) = flow_planner(hidden, &mut rng);
+    assert!(planner.spectral().is_some(), "the bench's K must decompose");
+    let frames: Vec<Vec<[f32; 2]>> = (0..101)
+        .map(|t| {
+            (0..256)
+                .map(|k| {
+                    let (gx, gy) = ((k % 16) as f64, (k / 16) as f64);
+                    [
+                        (40.0 + 4.0 * gx + 0.3 * t as f64 + rng.uniform(-0.5, 0.5)) as f32,
+                        (40.0 + 4.0 * gy + rng.uniform(-0.5, 0.5)) as f32,
+                    ]
+                })
+                .collect()
+        })
         .collect();
-    let q = vec![0.0; d_q];
+    let visible: Vec<bool> = (0..256).map(|k| k % 7 != 0).collect();
+    let q = vec![0.0; 9];
     let input = |t: usize| MonitorInput {
         step: t,
         q: &q,
-        points_px: &[],
-        visible: &[],
-        feature: Some(&features[t]),
+        points_px: &frames[t],
+        visible: &visible,
+        feature: None,
         goal: &[],
     };
-    for (name, threshold) in [
-        ("monitor_step_no_replan", 10.0),
-        ("monitor_step_replan_every_10", 0.0),
-    ] {
+    let direct = Direct(&planner, &flow_net);
+    for (name, threshold) in [("no_replan", 1e9), ("replan_every_10", 0.0)] {
         let cfg = MonitorConfig {
-            metric: ErrorMetric::Cosine,
+            metric: ErrorMetric::Centroid,
             rule: TriggerRule {
                 threshold,
                 debounce: 1,
@@ -91,16 +160,40 @@ fn bench_monitor_step(c: &mut Criterion) {
             horizon: 100,
             ..MonitorConfig::default()
         };
-        c.bench_function(name, |b| {
-            b.iter(|| {
-                let mut m = Monitor::start(&planner, cfg.clone(), &input(0)).unwrap();
-                for t in 0..100 {
-                    m.step(&input(t)).unwrap();
-                }
-                m.into_trace().replans.len()
-            })
-        });
+        let sources: [(&str, &dyn PlanSource); 2] = [("fast", &planner), ("direct", &direct)];
+        for (path, source) in sources {
+            // 100 monitored steps after the first plan (made outside the timing).
+            c.bench_function(&format!("monitor_100_steps_{name}_{path}"), |b| {
+                b.iter_batched_ref(
+                    || Monitor::start(source, cfg.clone(), &input(0)).unwrap(),
+                    |m| {
+                        for t in 1..=100 {
+                            m.step(&input(t)).unwrap();
+                        }
+                    },
+                    BatchSize::SmallInput,
+                )
+            });
+        }
     }
+    // The parts of one step and of one replan, fast next to direct.
+    let feature = planner.flow_feature(&frames[0]).unwrap();
+    let mut grid = vec![0.0; GRID_LEN];
+    grid_from_points(&frames[0], 160.0, 160.0, &mut grid);
+    c.bench_function("flow_encode_fast", |b| b.iter(|| flow_net.encode(&grid)));
+    c.bench_function("flow_encode_direct", |b| {
+        b.iter(|| flow_net.encode_direct(&grid))
+    });
+    c.bench_function("flow_decode_fast", |b| b.iter(|| flow_net.decode(&feature)));
+    c.bench_function("flow_decode_direct", |b| {
+        b.iter(|| flow_net.decode_direct(&feature))
+    });
+    let xi = planner.behavioral_state(&[0.0; 9], &feature, &[]);
+    c.bench_function("replan_100_steps_spectral", |b| {
+        b.iter(|| planner.plan_fast(&xi, 100))
+    });
+    c.bench_function("replan_100_steps_rollout", |b| {
+        b.iter(|| planner.plan(&xi, 100))
+    });
 }
-
 criterion_group!(benches, bench_sweep, bench_monitor_step);

@@ -43,6 +43,10 @@ pub struct OpenLoopReport {
     pub eigenvalues: Vec<(f64, f64)>,
     /// Joints counted as arm/base for the jerk split.
     pub arm_joints: Vec<String>,
+    /// How far plans in K's eigenbasis came from the rollout (relative); the
+    /// monitor replans in the eigenbasis when this is within
+    /// [`crate::plan::SPECTRAL_TOLERANCE`].
+    pub spectral_form_mismatch: Option<f64>,
 }
 
 /// Joints whose names mark them as arm or base (`base*`, `arm*`, `shoulder*`,
@@ -109,6 +113,11 @@ pub trait OpenLoopModel {
     fn decode_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>>;
     /// Eigenvalues of K as (re, im).
     fn eigenvalues(&self) -> Vec<(f64, f64)>;
+    /// How far plans in K's eigenbasis come from the rollout (see
+    /// [`Planner::spectral_mismatch`]); `None` for models planned otherwise.
+    fn spectral_mismatch(&self) -> Option<f64> {
+        None
+    }
 }
 
 /// A K-UBM model folder, ready to evaluate.
@@ -157,6 +166,9 @@ impl OpenLoopModel for KubmModel {
     fn eigenvalues(&self) -> Vec<(f64, f64)> {
         let k = self.planner.koopman();
         crate::plan::spectral::eigenvalues(k.nrows(), |i, j| f64::from(k[(i, j)]))
+    }
+    fn spectral_mismatch(&self) -> Option<f64> {
+        self.planner.spectral_mismatch().map(f64::from)
     }
 }
 
@@ -335,6 +347,7 @@ pub fn evaluate(
         spectral_radius: eig.first().map_or(0.0, |e| e.0.hypot(e.1)),
         eigenvalues: eig,
         arm_joints: arm.iter().map(|&j| names[j].clone()).collect(),
+        spectral_form_mismatch: model.spectral_mismatch(),
         episodes: out,
     })
 }

@@ -213,6 +213,18 @@ pub fn open_loop_text(report: &super::open_loop::OpenLoopReport) -> OpenLoopText
         report.spectral_radius,
         top.join(", ")
     );
+    if let Some(m) = report.spectral_form_mismatch {
+        let used = if m <= f64::from(crate::plan::SPECTRAL_TOLERANCE) {
+            "the monitor replans in it"
+        } else {
+            "above the tolerance: the monitor replans by rollout"
+        };
+        let _ = writeln!(
+            table,
+            "spectral form: plans in K's eigenbasis differ from the rollout by {m:.2e} of the largest value over {} steps ({used})",
+            crate::plan::SPECTRAL_CHECK_STEPS
+        );
+    }
     let _ = writeln!(
         table,
         "jerk split: arm/base joints {:?}, the rest hand",

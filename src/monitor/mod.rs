@@ -40,7 +40,7 @@ impl PlanSource for Planner {
     fn plan_from(&self, q: &[f64], feature: &[f32], goal: &[f64], horizon: usize) -> Plan {
         let q: Vec<f32> = q.iter().map(|&v| v as f32).collect();
         let goal: Vec<f32> = goal.iter().map(|&v| v as f32).collect();
-        self.plan(&self.behavioral_state(&q, feature, &goal), horizon)
+        self.plan_fast(&self.behavioral_state(&q, feature, &goal), horizon)
     }
     fn predicted_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>> {
         self.decode_points(feature)

@@ -3,6 +3,14 @@
 //! ReLU, Conv(h->2, 1x1); decoder ConvT(2->h, 1x1), ReLU, ConvT(h->2, 4x4,
 //! stride 2, pad 1), ReLU. Weight layouts are PyTorch's (Conv `[out, in, kh, kw]`,
 //! ConvTranspose `[in, out, kh, kw]`).
+//!
+//! The monitor encodes the tracked points and decodes the predicted ones on
+//! every control step, so [`FlowNet::encode`] and [`FlowNet::decode`] are
+//! written as small dense products over contiguous rows (the 4x4 windows
+//! gathered once, the transposed conv's taps scattered once) that the compiler
+//! vectorises. [`FlowNet::encode_direct`] and [`FlowNet::decode_direct`] are
+//! the convolutions spelled out loop by loop: the readable definition the fast
+//! forms are tested and benchmarked against.
 
 use crate::features::flow::{
     FLOW_FEATURE_DIM, GRID_LEN, GRID_SIDE, grid_from_points, points_from_grid,
@@ -11,6 +19,8 @@ use crate::model::ModelError;
 
 const S: usize = GRID_SIDE; // 16
 const L: usize = GRID_SIDE / 2; // 8
+/// Entries of one 2-channel 4x4 kernel.
+const TAPS: usize = 2 * 4 * 4;
 
 #[derive(Debug, Clone)]
 pub struct FlowNet {
@@ -47,6 +57,101 @@ impl FlowNet {
 
     /// Grid `[2, 16, 16]` to feature `[2, 8, 8]` (flattened, 128 values).
     pub fn encode(&self, grid: &[f32]) -> Vec<f32> {
+        let h = self.h;
+        // The grid with its one-pixel zero border, so every window is in bounds.
+        const P: usize = S + 2;
+        let mut padded = [0.0f32; 2 * P * P];
+        for c in 0..2 {
+            for iy in 0..S {
+                padded[(c * P + iy + 1) * P + 1..][..S]
+                    .copy_from_slice(&grid[(c * S + iy) * S..][..S]);
+            }
+        }
+        // windows[k][p]: entry k (the weight's (c, ky, kx) order) of the 2x4x4
+        // window of output pixel p.
+        let mut windows = [0.0f32; TAPS * L * L];
+        for (k, row) in windows.chunks_exact_mut(L * L).enumerate() {
+            let (c, ky, kx) = (k / 16, (k / 4) % 4, k % 4);
+            for (p, v) in row.iter_mut().enumerate() {
+                let (y, x) = (p / L, p % L);
+                *v = padded[(c * P + 2 * y + ky) * P + 2 * x + kx];
+            }
+        }
+        let mut hid = vec![0.0f32; h * L * L];
+        for (o, out) in hid.chunks_exact_mut(L * L).enumerate() {
+            out.fill(self.e0_b[o]);
+            for (&w, row) in self.e0_w[o * TAPS..][..TAPS]
+                .iter()
+                .zip(windows.chunks_exact(L * L))
+            {
+                for (v, &x) in out.iter_mut().zip(row) {
+                    *v += w * x;
+                }
+            }
+            out.iter_mut().for_each(|v| *v = v.max(0.0));
+        }
+        let mut out = vec![0.0f32; FLOW_FEATURE_DIM];
+        for (o, dst) in out.chunks_exact_mut(L * L).enumerate() {
+            dst.fill(self.e2_b[o]);
+            for (c, src) in hid.chunks_exact(L * L).enumerate() {
+                let w = self.e2_w[o * h + c];
+                for (d, &s) in dst.iter_mut().zip(src) {
+                    *d += w * s;
+                }
+            }
+        }
+        out
+    }
+
+    /// Feature (128 values) to grid `[2, 16, 16]`.
+    pub fn decode(&self, feature: &[f32]) -> Vec<f32> {
+        let h = self.h;
+        let (f0, f1) = feature[..2 * L * L].split_at(L * L);
+        // taps[j][p] = sum_c w[c][j] hid[c][p]: what input pixel p adds through
+        // kernel entry j = (o, ky, kx).
+        let mut taps = [0.0f32; TAPS * L * L];
+        let mut hid = [0.0f32; L * L];
+        for c in 0..h {
+            let (a0, a1, b) = (self.d0_w[c], self.d0_w[h + c], self.d0_b[c]);
+            for ((v, &x0), &x1) in hid.iter_mut().zip(f0).zip(f1) {
+                *v = (b + a0 * x0 + a1 * x1).max(0.0);
+            }
+            let wc = &self.d2_w[c * TAPS..][..TAPS];
+            for (row, &w) in taps.chunks_exact_mut(L * L).zip(wc) {
+                for (t, &v) in row.iter_mut().zip(&hid) {
+                    *t += w * v;
+                }
+            }
+        }
+        let mut grid = vec![0.0f32; GRID_LEN];
+        for o in 0..2 {
+            grid[o * S * S..(o + 1) * S * S].fill(self.d2_b[o]);
+        }
+        // Each input pixel (y, x) lands at (2y + ky - 1, 2x + kx - 1).
+        for o in 0..2 {
+            let plane = &mut grid[o * S * S..][..S * S];
+            for ky in 0..4 {
+                for kx in 0..4 {
+                    let row = &taps[((o * 4 + ky) * 4 + kx) * L * L..][..L * L];
+                    for y in 0..L {
+                        let Some(oy) = (2 * y + ky).checked_sub(1).filter(|&v| v < S) else {
+                            continue;
+                        };
+                        for x in 0..L {
+                            if let Some(ox) = (2 * x + kx).checked_sub(1).filter(|&v| v < S) {
+                                plane[oy * S + ox] += row[y * L + x];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        grid.iter_mut().for_each(|g| *g = g.max(0.0));
+        grid
+    }
+
+    /// [`Self::encode`] as the convolution is written, one output at a time.
+    pub fn encode_direct(&self, grid: &[f32]) -> Vec<f32> {
         let h = self.h;
         let mut hid = vec![0.0f32; h * L * L];
         for o in 0..h {
@@ -86,8 +191,8 @@ impl FlowNet {
         out
     }
 
-    /// Feature (128 values) to grid `[2, 16, 16]`.
-    pub fn decode(&self, feature: &[f32]) -> Vec<f32> {
+    /// [`Self::decode`] as the transposed convolution is written.
+    pub fn decode_direct(&self, feature: &[f32]) -> Vec<f32> {
         let h = self.h;
         let mut hid = vec![0.0f32; h * L * L];
         for o in 0..h {

@@ -3,12 +3,19 @@
 //! coordinates) and predicted features (the next ones, divided by the scale),
 //! and decode features to points. Plain `nalgebra` in f32, independent of the
 //! training framework; the rollout allocates nothing per step.
+//!
+//! [`Planner::plan`] is the rollout, the definition. [`Planner::plan_fast`]
+//! gives the same plan through K's eigenbasis ([`spectral`]), about 10x
+//! cheaper, when the eigenbasis reproduces the rollout; the monitor replans
+//! with it.
 
 pub mod flow_net;
 pub mod kodex;
 pub mod mlp;
 pub mod reactive;
 pub mod spectral;
+
+use std::sync::{Arc, OnceLock};
 
 use nalgebra::{DMatrix, DVector};
 
@@ -90,7 +97,20 @@ pub struct Planner {
     k: DMatrix<f32>,
     flow: Option<FlowNet>,
     image_px: Option<(f32, f32)>,
+    /// K's eigenbasis, built on first use; `None` when it does not reproduce
+    /// the rollout (see [`Planner::spectral`]).
+    spectral: OnceLock<SpectralState>,
 }
+
+/// The eigenbasis when usable, and how far it came from the rollout.
+type SpectralState = (Option<Arc<spectral::SpectralPlanner>>, Option<f32>);
+
+/// Steps over which the spectral form must match the rollout to be used.
+pub const SPECTRAL_CHECK_STEPS: usize = 200;
+/// Largest difference allowed between the spectral plan and the rollout over
+/// [`SPECTRAL_CHECK_STEPS`], relative to the largest value of the rollout (at
+/// least 1).
+pub const SPECTRAL_TOLERANCE: f32 = 1e-4;
 
 /// Reusable buffers for [`Planner::rollout_into`].
 #[derive(Debug, Clone)]
@@ -129,6 +149,7 @@ impl Planner {
             k,
             flow,
             image_px,
+            spectral: OnceLock::new(),
         })
     }
 
@@ -153,7 +174,15 @@ impl Planner {
             k,
             flow: None,
             image_px: None,
+            spectral: OnceLock::new(),
         }
+    }
+
+    /// The planner with a flow network for `image_px` (width, height) images.
+    pub fn with_flow(mut self, flow: FlowNet, image_px: (f32, f32)) -> Self {
+        self.flow = Some(flow);
+        self.image_px = Some(image_px);
+        self
     }
 
     /// The Koopman matrix.
@@ -222,6 +251,88 @@ impl Planner {
         let mut plan = Plan::default();
         self.rollout_into(&z0, horizon, &mut plan, &mut self.scratch());
         plan
+    }
+
+    /// K's eigenbasis, decomposed on the first call (about 0.1 s at the
+    /// paper's size; call it before a control loop starts). `None` when K has
+    /// no full set of eigenvectors, or when plans in the eigenbasis differ from
+    /// the rollout by more than [`SPECTRAL_TOLERANCE`] over
+    /// [`SPECTRAL_CHECK_STEPS`] steps from two probe states (an ill-conditioned
+    /// basis loses f32 precision).
+    pub fn spectral(&self) -> Option<&spectral::SpectralPlanner> {
+        self.spectral_state().0.as_deref()
+    }
+
+    /// How far plans in K's eigenbasis came from the rollout when
+    /// [`Self::spectral`] checked them (largest difference relative to the
+    /// largest rollout value); `None` when K could not be decomposed.
+    pub fn spectral_mismatch(&self) -> Option<f32> {
+        self.spectral_state().1
+    }
+
+    fn spectral_state(&self) -> &SpectralState {
+        self.spectral.get_or_init(|| {
+            let Ok(s) = spectral::SpectralPlanner::from_planner(self) else {
+                return (None, None);
+            };
+            let mismatch = self.spectral_mismatch_of(&s);
+            let usable = mismatch <= SPECTRAL_TOLERANCE;
+            (usable.then(|| Arc::new(s)), Some(mismatch))
+        })
+    }
+
+    fn spectral_mismatch_of(&self, s: &spectral::SpectralPlanner) -> f32 {
+        let probes = [
+            self.latent(&vec![0.0; self.d_xi]),
+            self.latent(&vec![1.0; self.d_xi]),
+        ];
+        let values = |p: &Plan| {
+            p.actions
+                .iter()
+                .chain(&p.features)
+                .copied()
+                .collect::<Vec<_>>()
+        };
+        probes
+            .iter()
+            .map(|z0| {
+                let mut reference = Plan::default();
+                self.rollout_into(
+                    z0,
+                    SPECTRAL_CHECK_STEPS,
+                    &mut reference,
+                    &mut self.scratch(),
+                );
+                let (r, f) = (
+                    values(&reference),
+                    values(&s.plan(z0, SPECTRAL_CHECK_STEPS)),
+                );
+                let scale = r.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+                // A value that is not finite on either side counts as no match.
+                let worst = r.iter().zip(&f).fold(0.0f32, |m, (a, b)| {
+                    let d = (a - b).abs();
+                    if d.is_finite() {
+                        m.max(d)
+                    } else {
+                        f32::INFINITY
+                    }
+                });
+                if r.len() == f.len() && scale.is_finite() {
+                    worst / scale
+                } else {
+                    f32::INFINITY
+                }
+            })
+            .fold(0.0, f32::max)
+    }
+
+    /// [`Self::plan`] through the spectral form when [`Self::spectral`] has it,
+    /// else the rollout.
+    pub fn plan_fast(&self, xi0: &[f32], horizon: usize) -> Plan {
+        match self.spectral() {
+            Some(s) => s.plan(&self.latent(xi0), horizon),
+            None => self.plan(xi0, horizon),
+        }
     }
 
     /// The flow feature of one frame of 256 tracked points (pixels).

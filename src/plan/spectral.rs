@@ -26,6 +26,62 @@ pub fn eigenvalues(n: usize, at: impl Fn(usize, usize) -> f64) -> Vec<(f64, f64)
         .unwrap_or_default()
 }
 
+/// `out = a b` for column-major f32 matrices, with the `gemm` crate's
+/// kernels (AVX-512 where the CPU has it, chosen at run time; nalgebra's own
+/// product uses AVX2 at most), single-threaded: a plan is made inside a
+/// control step.
+fn matmul<R, C, S1, S2, S3, K>(
+    out: &mut nalgebra::Matrix<f32, R, C, S1>,
+    a: &nalgebra::Matrix<f32, R, K, S2>,
+    b: &nalgebra::Matrix<f32, K, C, S3>,
+) where
+    R: nalgebra::Dim,
+    C: nalgebra::Dim,
+    K: nalgebra::Dim,
+    S1: nalgebra::StorageMut<f32, R, C>,
+    S2: nalgebra::Storage<f32, R, K>,
+    S3: nalgebra::Storage<f32, K, C>,
+{
+    let (m, n, k) = (a.nrows(), b.ncols(), a.ncols());
+    assert!(
+        out.nrows() == m && out.ncols() == n && b.nrows() == k,
+        "matmul: {}x{} = {m}x{k} * {}x{n}",
+        out.nrows(),
+        out.ncols(),
+        b.nrows()
+    );
+    let (out_rs, out_cs) = out.strides();
+    let (a_rs, a_cs) = a.strides();
+    let (b_rs, b_cs) = b.strides();
+    // SAFETY: the shapes were checked above and the strides are the matrices'
+    // own, so every index gemm forms is inside the three buffers; `out` is
+    // borrowed mutably, so it aliases neither input. With `read_dst` false,
+    // `out` is only written.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            out.as_mut_ptr(),
+            out_cs as isize,
+            out_rs as isize,
+            false,
+            a.as_ptr(),
+            a_cs as isize,
+            a_rs as isize,
+            b.as_ptr(),
+            b_cs as isize,
+            b_rs as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
 /// A planner in K's eigenbasis.
 #[derive(Debug, Clone)]
 pub struct SpectralPlanner {
@@ -231,12 +287,12 @@ impl SpectralPlanner {
         if s.powers.ncols() != horizon || s.powers.nrows() != self.d_z {
             *s = self.scratch(horizon);
         }
-        s.state.gemv(1.0, &self.coef, z0, 0.0);
+        matmul(&mut s.state, &self.coef, z0);
         for t in 0..horizon {
             self.advance(s.state.as_mut_slice());
             s.powers.column_mut(t).copy_from(&s.state);
         }
-        s.out.gemm(1.0, &self.basis, &s.powers, 0.0);
+        matmul(&mut s.out, &self.basis, &s.powers);
         plan.horizon = horizon;
         plan.d_q = self.d_q;
         plan.d_feat = self.d_feat;

@@ -57,13 +57,18 @@ fn autoencoder_shapes_and_plain_rust_twin_agree() {
     let z_all = z.to_vec2::<f32>().unwrap();
     let y_all = y.flatten_from(1).unwrap().to_vec2::<f32>().unwrap();
     for b in 0..3 {
-        let zr = net.encode(&grids[b * GRID_LEN..(b + 1) * GRID_LEN]);
-        for (p, q) in zr.iter().zip(&z_all[b]) {
-            assert!((p - q).abs() < 1e-5, "encode: {p} vs {q}");
+        let grid = &grids[b * GRID_LEN..(b + 1) * GRID_LEN];
+        for zr in [net.encode(grid), net.encode_direct(grid)] {
+            assert_eq!(zr.len(), z_all[b].len());
+            for (p, q) in zr.iter().zip(&z_all[b]) {
+                assert!((p - q).abs() < 1e-5, "encode: {p} vs {q}");
+            }
         }
-        let yr = net.decode(&z_all[b]);
-        for (p, q) in yr.iter().zip(&y_all[b]) {
-            assert!((p - q).abs() < 1e-5, "decode: {p} vs {q}");
+        for yr in [net.decode(&z_all[b]), net.decode_direct(&z_all[b])] {
+            assert_eq!(yr.len(), y_all[b].len());
+            for (p, q) in yr.iter().zip(&y_all[b]) {
+                assert!((p - q).abs() < 1e-5, "decode: {p} vs {q}");
+            }
         }
     }
 }

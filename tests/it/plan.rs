@@ -212,3 +212,46 @@ fn spectral_form_agrees_with_the_rollout() {
     let rho2 = kubm::model::train::spectral_radius(&k).unwrap();
     assert!((rho - rho2).abs() < 1e-9, "{rho} vs {rho2}");
 }
+
+#[test]
+fn monitor_plans_in_the_eigenbasis_only_when_it_reproduces_the_rollout() {
+    let (dir, eps) = trained_model_dir(FeatureSource::External);
+    let m = load_model(dir.path()).unwrap();
+    let planner = Planner::from_model(&m).unwrap();
+    let xi0 = kubm::plan::initial_state(&m.meta, &planner, &eps[1]).unwrap();
+    assert!(planner.spectral().is_some());
+    let mismatch = planner.spectral_mismatch().unwrap();
+    assert!(mismatch <= kubm::plan::SPECTRAL_TOLERANCE, "{mismatch}");
+    let (slow, fast) = (planner.plan(&xi0, 150), planner.plan_fast(&xi0, 150));
+    let scale = slow.actions.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+    for (a, b) in slow
+        .actions
+        .iter()
+        .chain(&slow.features)
+        .zip(fast.actions.iter().chain(&fast.features))
+    {
+        assert!((a - b).abs() <= 1e-3 * scale, "{a} vs {b}");
+    }
+    assert_ne!(slow, fast, "the fast plan must come from the eigenbasis");
+
+    // K with a Jordan block (eigenvalue 0.99 twice, one eigenvector): no
+    // eigenbasis can reproduce its rollout, so plans come from the rollout.
+    let d = 4;
+    let mut k = nalgebra::DMatrix::<f32>::identity(d, d) * 0.99;
+    k[(0, 1)] = 1.0;
+    k[(2, 3)] = 0.5;
+    k[(3, 3)] = 0.9;
+    let layers = vec![(
+        nalgebra::DMatrix::from_element(1, 3, 0.1),
+        nalgebra::DVector::from_element(1, 0.2),
+    )];
+    let jordan = Planner::from_parts(2, 1, 0, 1.0, layers, k);
+    assert!(jordan.spectral().is_none());
+    let xi = [0.3, -0.2, 0.5];
+    assert!(
+        jordan
+            .spectral_mismatch()
+            .is_none_or(|m| m > kubm::plan::SPECTRAL_TOLERANCE)
+    );
+    assert_eq!(jordan.plan_fast(&xi, 80), jordan.plan(&xi, 80));
+}

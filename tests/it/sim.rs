@@ -108,6 +108,41 @@ fn tracked_points_follow_the_object_and_hide_under_the_hand() {
     assert!(hidden > 0, "the hand never hid a point");
 }
 
+/// Point k is grid cell (k / 16, k % 16) for the flow autoencoder; the
+/// tracker's order must put neighbouring points in neighbouring cells, on
+/// every task and all through the episode.
+#[test]
+fn tracked_points_are_in_grid_order() {
+    for task in TaskKind::ALL {
+        let mut c = cfg(task, 2);
+        c.noise_px = 0.0;
+        for e in sim::generate(&c, |_| {}).unwrap() {
+            let t = e.tracks.as_ref().unwrap();
+            assert_eq!(t.n_points, 256);
+            for step in [0, e.len() - 1] {
+                let p = t.points_at(step);
+                let d = |a: usize, b: usize| {
+                    f64::from(p[a][0] - p[b][0]).hypot(f64::from(p[a][1] - p[b][1]))
+                };
+                let mean = |pairs: &[(usize, usize)]| {
+                    pairs.iter().map(|&(a, b)| d(a, b)).sum::<f64>() / pairs.len() as f64
+                };
+                let right: Vec<_> = (0..256)
+                    .filter(|k| k % 16 != 15)
+                    .map(|k| (k, k + 1))
+                    .collect();
+                let down: Vec<_> = (0..240).map(|k| (k, k + 16)).collect();
+                let far: Vec<_> = (0..256).map(|k| (k, (k * 97 + 31) % 256)).collect();
+                let (r, dn, f) = (mean(&right), mean(&down), mean(&far));
+                assert!(
+                    r < 0.5 * f && dn < 0.5 * f,
+                    "{task:?} step {step}: neighbours {r:.1} / {dn:.1} px apart, any two points {f:.1} px"
+                );
+            }
+        }
+    }
+}
+
 fn centroid(p: &[[f32; 2]]) -> [f64; 2] {
     let n = p.len() as f64;
     [
