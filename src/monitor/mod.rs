@@ -11,7 +11,7 @@ pub mod trigger;
 use serde::{Deserialize, Serialize};
 
 pub use metric::{ErrorMetric, PointErrors, StepError, cosine_error, point_errors};
-pub use splice::{Follower, SpliceConfig, closest_index};
+pub use splice::{BlendShape, Follower, SpliceConfig, closest_index};
 pub use trigger::{StepStatus, TriggerRule, TriggerState, triggers};
 
 use crate::plan::{Plan, Planner};

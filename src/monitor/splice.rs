@@ -1,7 +1,15 @@
 //! Switching from one plan to the next without a jump: find the point of the
-//! new plan closest to where the robot is, blend from the last command onto the
-//! new plan over a few steps, then follow it; every command is also held within
-//! a per-step change limit, so no splice can ask the joints to leap.
+//! new plan closest to where the robot is, blend onto the new plan over a few
+//! steps, then follow it; every command is also held within a per-step change
+//! limit, so no splice can ask the joints to leap.
+//!
+//! The blend runs from the outgoing plan, still advancing, onto the new one
+//! with a quintic smoothstep weight, so the command keeps its velocity and
+//! acceleration through the splice ([`BlendShape::Smooth`]). Blending from
+//! the last command held still, with a linear weight, stops the motion for a
+//! step and then restarts it: a jerk spike of the size of the motion's
+//! velocity divided by the step time squared at every replan
+//! ([`BlendShape::Linear`], kept for comparison).
 
 use serde::{Deserialize, Serialize};
 
@@ -21,6 +29,20 @@ pub struct SpliceConfig {
     /// units, rad or m): one value for every joint, or one per joint; empty
     /// turns the limit off.
     pub max_step_delta: Vec<f64>,
+    /// What the blend starts from and how its weight rises.
+    pub blend: BlendShape,
+}
+
+/// How a splice blends onto a new plan.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BlendShape {
+    /// From the outgoing plan, still advancing, with weight
+    /// `6s^5 - 15s^4 + 10s^3` (zero velocity and acceleration at both ends).
+    #[default]
+    Smooth,
+    /// From the last command held still, with weight rising linearly.
+    Linear,
 }
 
 impl Default for SpliceConfig {
@@ -29,7 +51,30 @@ impl Default for SpliceConfig {
             blend_steps: 5,
             search_steps: 20,
             max_step_delta: vec![0.2],
+            blend: BlendShape::Smooth,
         }
+    }
+}
+
+/// The quintic smoothstep on [0, 1].
+fn smoothstep(s: f64) -> f64 {
+    let s = s.clamp(0.0, 1.0);
+    s * s * s * (s * (6.0 * s - 15.0) + 10.0)
+}
+
+/// The plan being left during a smooth blend, with how its indices map to
+/// episode steps.
+#[derive(Debug, Clone)]
+struct Outgoing {
+    plan: Plan,
+    start_step: usize,
+    offset: usize,
+}
+
+impl Outgoing {
+    fn action(&self, step: usize) -> Option<&[f32]> {
+        let i = self.offset + step.saturating_sub(self.start_step);
+        (self.plan.horizon > 0).then(|| self.plan.action(i.min(self.plan.horizon - 1)))
     }
 }
 
@@ -60,7 +105,9 @@ pub struct Follower {
     start_step: usize,
     offset: usize,
     blend_from: Option<Vec<f64>>,
+    outgoing: Option<Outgoing>,
     blend_steps: usize,
+    blend: BlendShape,
     last_command: Option<Vec<f64>>,
     max_step_delta: Vec<f64>,
 }
@@ -74,7 +121,9 @@ impl Follower {
             start_step: step,
             offset: 0,
             blend_from: None,
+            outgoing: None,
             blend_steps: 0,
+            blend: cfg.blend,
             last_command: None,
             max_step_delta: cfg.max_step_delta.clone(),
         }
@@ -107,10 +156,25 @@ impl Follower {
         splice_index: usize,
         cfg: &SpliceConfig,
     ) {
-        self.blend_from = self.last_command.clone();
+        self.blend = cfg.blend;
         self.blend_steps = cfg.blend_steps;
         self.max_step_delta.clone_from(&cfg.max_step_delta);
-        self.plan = plan;
+        let old = std::mem::replace(&mut self.plan, plan);
+        match cfg.blend {
+            BlendShape::Linear => {
+                self.blend_from = self.last_command.clone();
+                self.outgoing = None;
+            }
+            // Without a command yet there is nothing to blend from.
+            BlendShape::Smooth => {
+                self.blend_from = None;
+                self.outgoing = self.last_command.is_some().then_some(Outgoing {
+                    plan: old,
+                    start_step: self.start_step,
+                    offset: self.offset,
+                });
+            }
+        }
         self.plan_id = plan_id;
         self.start_step = step;
         self.offset = splice_index;
@@ -137,6 +201,18 @@ impl Follower {
                 }
             } else {
                 self.blend_from = None;
+            }
+        }
+        if let Some(out) = &self.outgoing {
+            match out.action(step) {
+                Some(old) if into < self.blend_steps => {
+                    let w = smoothstep((into + 1) as f64 / (self.blend_steps + 1) as f64);
+                    for (c, &o) in cmd.iter_mut().zip(old) {
+                        let o = f64::from(o);
+                        *c = o + w * (*c - o);
+                    }
+                }
+                _ => self.outgoing = None,
             }
         }
         if let Some(last) = &self.last_command {

@@ -3,9 +3,9 @@
 
 use kubm::eval::tune::{ErrorTrace, SweepPoint, candidates, recommend, sweep, threshold_grid};
 use kubm::monitor::{
-    ErrorMetric, Follower, Monitor, MonitorConfig, MonitorInput, PlanSource, ReplanReason,
-    SpliceConfig, StepStatus, TriggerRule, TriggerState, closest_index, cosine_error, point_errors,
-    triggers,
+    BlendShape, ErrorMetric, Follower, Monitor, MonitorConfig, MonitorInput, PlanSource,
+    ReplanReason, SpliceConfig, StepStatus, TriggerRule, TriggerState, closest_index, cosine_error,
+    point_errors, triggers,
 };
 use kubm::plan::Plan;
 
@@ -121,6 +121,7 @@ fn splice_never_jumps_more_than_the_limit() {
         blend_steps: 5,
         search_steps: 20,
         max_step_delta: vec![limit],
+        blend: BlendShape::Linear,
     };
     let mut f = Follower::new(ramp_plan(100, 3, 0.0, 0.01), 0, 0, &cfg);
     let mut cmds: Vec<Vec<f64>> = (0..20).map(|t| f.command(t)).collect();
@@ -164,6 +165,50 @@ fn splice_never_jumps_more_than_the_limit() {
         (c[0] - 0.1).abs() < 1e-9 && (c[1] - 0.5).abs() < 1e-9,
         "{c:?}"
     );
+}
+
+/// Largest third difference of a command sequence (joint 0).
+fn max_jerk(cmds: &[Vec<f64>]) -> f64 {
+    cmds.windows(4)
+        .map(|w| (w[3][0] - 3.0 * w[2][0] + 3.0 * w[1][0] - w[0][0]).abs())
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn smooth_splice_keeps_the_motion_going() {
+    // The robot moves at 0.02 per step; the new plan moves the same way but
+    // 0.06 further on. A replan at step 30.
+    let run = |blend: BlendShape| {
+        let cfg = SpliceConfig {
+            blend_steps: 5,
+            search_steps: 1,
+            max_step_delta: Vec::new(),
+            blend,
+        };
+        let mut f = Follower::new(ramp_plan(100, 1, 0.0, 0.02), 0, 0, &cfg);
+        let mut cmds: Vec<Vec<f64>> = (0..30).map(|t| f.command(t)).collect();
+        f.switch(ramp_plan(100, 1, 30.0 * 0.02 + 0.06, 0.02), 1, 30, 0, &cfg);
+        cmds.extend((30..60).map(|t| f.command(t)));
+        cmds
+    };
+    let (smooth, linear) = (run(BlendShape::Smooth), run(BlendShape::Linear));
+    for cmds in [&smooth, &linear] {
+        // Both end on the new plan.
+        assert!(
+            (cmds[59][0] - (0.66 + 0.02 * 29.0)).abs() < 1e-5,
+            "{:?}",
+            cmds[59]
+        );
+    }
+    // Before the splice both follow the first plan exactly.
+    assert_eq!(smooth[..30], linear[..30]);
+    // The linear blend from the held command stops the motion for a step:
+    // its velocity falls from 0.02 per step at the splice.
+    let v = |c: &[Vec<f64>], t: usize| c[t][0] - c[t - 1][0];
+    assert!(v(&linear, 30) < 0.02, "{}", v(&linear, 30));
+    assert!(v(&smooth, 30) >= 0.02 - 1e-6, "{}", v(&smooth, 30));
+    let (js, jl) = (max_jerk(&smooth), max_jerk(&linear));
+    assert!(js < 0.5 * jl, "smooth {js:.4} vs linear {jl:.4}");
 }
 
 /// A toy model: the feature is the centroid (x, y) of the points, the plan
