@@ -45,6 +45,11 @@ pub struct ImportArgs {
     /// Output MCAP file (all episodes, in kubm's layout).
     #[arg(long)]
     out: PathBuf,
+    /// Reorder the points into the flow grid's order by where they are in
+    /// the first frame (rows of 16 along the longer extent), for trackers
+    /// whose points come in no spatial order.
+    #[arg(long)]
+    grid_order: bool,
 }
 
 pub fn info(a: InfoArgs) -> Result<()> {
@@ -179,13 +184,21 @@ pub fn import_tracks(a: ImportArgs, quiet: bool) -> Result<()> {
             n.saturating_sub(1)
         );
     };
-    let tracks = recording::tracks::load_point_tracks(&a.tracks, a.visibility.as_deref())?;
+    let mut tracks = recording::tracks::load_point_tracks(&a.tracks, a.visibility.as_deref())?;
+    if a.grid_order {
+        tracks = tracks.grid_ordered();
+    }
     let (steps, points) = (tracks.steps(), tracks.n_points);
     recording::tracks::attach_tracks(ep, tracks, &a.tracks)?;
     let mut info = rec.info.clone();
     info.insert(
         "imported_tracks".into(),
-        format!("episode {} from {}", a.episode, a.tracks.display()),
+        format!(
+            "episode {} from {}{}",
+            a.episode,
+            a.tracks.display(),
+            if a.grid_order { " (grid order)" } else { "" }
+        ),
     );
     recording::write_recording(
         &a.out,

@@ -23,6 +23,33 @@ pub const FLOW_FEATURE_DIM: usize = 128;
 /// Values in one grid (2 x 16 x 16).
 pub const GRID_LEN: usize = 2 * FLOW_POINTS;
 
+/// The order in which to list `points` so the grid is spatially meaningful
+/// (point k is cell `(k / 16, k % 16)`): rows of 16 along the set's longer
+/// extent, each row sorted across it, so neighbouring cells hold neighbouring
+/// points and the autoencoder's 4x4 convolutions see local patches. Returns
+/// indices into `points`; ties keep their order.
+pub fn grid_order(points: &[[f64; 2]]) -> Vec<usize> {
+    let spread = |axis: usize| {
+        let (lo, hi) = points
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+                (lo.min(p[axis]), hi.max(p[axis]))
+            });
+        hi - lo
+    };
+    let (rows, across) = if spread(0) >= spread(1) {
+        (0, 1)
+    } else {
+        (1, 0)
+    };
+    let mut order: Vec<usize> = (0..points.len()).collect();
+    order.sort_by(|&a, &b| points[a][rows].total_cmp(&points[b][rows]));
+    for row in order.chunks_mut(GRID_SIDE) {
+        row.sort_by(|&a, &b| points[a][across].total_cmp(&points[b][across]));
+    }
+    order
+}
+
 /// Writes one frame's points into a normalised grid (`out.len() == 512`).
 pub fn grid_from_points(points_px: &[[f32; 2]], width_px: f32, height_px: f32, out: &mut [f32]) {
     for (k, p) in points_px.iter().take(FLOW_POINTS).enumerate() {

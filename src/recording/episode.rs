@@ -157,6 +157,32 @@ impl Tracks {
     pub fn visible_at(&self, t: usize) -> &[bool] {
         &self.visible[t * self.n_points..(t + 1) * self.n_points]
     }
+
+    /// The same tracks with the points listed in the flow grid's order
+    /// ([`crate::features::flow::grid_order`]) by where they are in the first
+    /// step; every step is permuted alike.
+    pub fn grid_ordered(&self) -> Tracks {
+        if self.steps() == 0 {
+            return self.clone();
+        }
+        let first: Vec<[f64; 2]> = self
+            .points_at(0)
+            .iter()
+            .map(|p| [f64::from(p[0]), f64::from(p[1])])
+            .collect();
+        let order = crate::features::flow::grid_order(&first);
+        let mut out = Tracks {
+            n_points: self.n_points,
+            points_px: Vec::with_capacity(self.points_px.len()),
+            visible: Vec::with_capacity(self.visible.len()),
+        };
+        for t in 0..self.steps() {
+            let (p, v) = (self.points_at(t), self.visible_at(t));
+            out.points_px.extend(order.iter().map(|&k| p[k]));
+            out.visible.extend(order.iter().map(|&k| v[k]));
+        }
+        out
+    }
 }
 
 /// A vector per step, stored flat: `data[t * dim .. (t + 1) * dim]`.

@@ -9,9 +9,10 @@ use crate::recording::CameraSpec;
 use crate::rng::Rng;
 
 /// Samples `n` points uniformly on the object's top face, in its local frame,
-/// in grid order ([`grid_order`]).
+/// in grid order ([`crate::features::flow::grid_order`]), fixed in the
+/// object's frame so the order moves with the object.
 pub fn sample_object_points(shape: ObjectShape, n: usize, rng: &mut Rng) -> Vec<[f64; 2]> {
-    let mut points: Vec<[f64; 2]> = (0..n)
+    let points: Vec<[f64; 2]> = (0..n)
         .map(|_| match shape {
             ObjectShape::Disc { radius_m } => {
                 let r = radius_m * 0.95 * rng.unit().sqrt();
@@ -31,34 +32,8 @@ pub fn sample_object_points(shape: ObjectShape, n: usize, rng: &mut Rng) -> Vec<
             ],
         })
         .collect();
-    grid_order(&mut points);
-    points
-}
-
-/// Orders points the way the flow grid reads them (point k is cell
-/// `(k / 16, k % 16)`): sorted into rows of 16 along the object's longer
-/// extent, each row sorted across it, so neighbouring cells hold neighbouring
-/// points and the autoencoder's 4x4 convolutions see local patches of the
-/// object. The order is fixed in the object's frame, so it moves with the
-/// object.
-pub fn grid_order(points: &mut [[f64; 2]]) {
-    let spread = |axis: usize| {
-        let (lo, hi) = points
-            .iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
-                (lo.min(p[axis]), hi.max(p[axis]))
-            });
-        hi - lo
-    };
-    let (rows, across) = if spread(0) >= spread(1) {
-        (0, 1)
-    } else {
-        (1, 0)
-    };
-    points.sort_by(|a, b| a[rows].total_cmp(&b[rows]));
-    for row in points.chunks_mut(crate::features::flow::GRID_SIDE) {
-        row.sort_by(|a, b| a[across].total_cmp(&b[across]));
-    }
+    let order = crate::features::flow::grid_order(&points);
+    order.into_iter().map(|k| points[k]).collect()
 }
 
 /// Tracks a fixed set of object points through an episode.

@@ -102,6 +102,87 @@ fn bad_input_fails_with_a_clear_message() {
     );
 }
 
+/// Points from a tracker that lists them in no spatial order: `--grid-order`
+/// puts neighbouring points in neighbouring grid cells, the same permutation
+/// at every step.
+#[test]
+fn import_tracks_can_put_points_in_grid_order() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("rec.mcap");
+    ok(&[
+        "sim",
+        "generate",
+        "--task",
+        "open",
+        "--episodes",
+        "1",
+        "--steps",
+        "6",
+        "--image-size",
+        "160",
+        "--out",
+        s(&rec),
+    ]);
+    // A 32 x 8 patch of points 2 px apart, listed in a scrambled order,
+    // moving 1 px right per step.
+    let (t_len, n) = (6, 256);
+    let scrambled: Vec<usize> = (0..n).map(|k| (k * 77 + 13) % n).collect();
+    let at = |t: usize, k: usize| {
+        let j = scrambled[k];
+        [
+            30.0 + 2.0 * (j % 32) as f32 + t as f32,
+            60.0 + 2.0 * (j / 32) as f32,
+        ]
+    };
+    let body = (0..t_len)
+        .flat_map(|t| (0..n).flat_map(move |k| at(t, k)))
+        .flat_map(f32::to_le_bytes)
+        .collect();
+    let tracks = dir.path().join("tracks.npy");
+    std::fs::write(&tracks, npy(&[t_len, n, 2], "<f4", body)).unwrap();
+    let neighbour_px = |path: &Path| {
+        let r = kubm::recording::read_recording(path, &Default::default()).unwrap();
+        let tr = r.episodes[0].tracks.clone().unwrap();
+        let mut worst = 0.0f32;
+        for t in 0..t_len {
+            let p = tr.points_at(t);
+            let mean = (0..n)
+                .filter(|k| k % 16 != 15)
+                .map(|k| (p[k][0] - p[k + 1][0]).hypot(p[k][1] - p[k + 1][1]))
+                .sum::<f32>()
+                / 240.0;
+            worst = worst.max(mean);
+        }
+        (worst, tr.points_at(0)[0], tr.points_at(5)[0])
+    };
+    for (flag, expect_sorted) in [(false, false), (true, true)] {
+        let out = dir.path().join(format!("out_{flag}.mcap"));
+        let mut args = vec![
+            "import-tracks",
+            "--recording",
+            s(&rec),
+            "--tracks",
+            s(&tracks),
+            "--out",
+            s(&out),
+        ];
+        if flag {
+            args.push("--grid-order");
+        }
+        ok(&args);
+        let (mean_px, first, last) = neighbour_px(&out);
+        if expect_sorted {
+            // Along the 32-point rows: 2 px apart (one row wraps at 16).
+            assert!(mean_px < 3.0, "neighbours {mean_px} px apart");
+            // The same point at step 0 and 5: 5 px to the right.
+            assert_eq!(first, [30.0, 60.0]);
+            assert_eq!(last, [35.0, 60.0]);
+        } else {
+            assert!(mean_px > 10.0, "scrambled neighbours {mean_px} px apart");
+        }
+    }
+}
+
 #[test]
 fn import_tracks_attaches_and_checks_shapes() {
     let dir = tempfile::tempdir().unwrap();
