@@ -140,6 +140,8 @@ impl<'a> StreamCore<'a> {
             )));
         }
         let d_q = names.len();
+        // K's eigenbasis now, not at the first replan.
+        crate::monitor::PlanSource::prepare(planner);
         let control_dt = 1.0 / robot.control_rate_hz.max(1e-3);
         let episode = Episode {
             meta: EpisodeMeta {

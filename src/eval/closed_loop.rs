@@ -88,7 +88,9 @@ pub struct MonitoredRunner<'a, S: PlanSource + ?Sized> {
 }
 
 impl<'a, S: PlanSource + ?Sized> MonitoredRunner<'a, S> {
+    /// Prepares `source` (outside any timed step) and wraps it.
     pub fn new(name: impl Into<String>, source: &'a S, config: MonitorConfig) -> Self {
+        source.prepare();
         Self {
             name: name.into(),
             source,

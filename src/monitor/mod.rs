@@ -28,6 +28,8 @@ pub trait PlanSource {
     fn plan_from(&self, q: &[f64], feature: &[f32], goal: &[f64], horizon: usize) -> Plan;
     /// The points (pixels) a predicted feature stands for.
     fn predicted_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>>;
+    /// One-time work before a control loop (so that no step pays for it).
+    fn prepare(&self) {}
 }
 
 impl PlanSource for Planner {
@@ -44,6 +46,10 @@ impl PlanSource for Planner {
     }
     fn predicted_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>> {
         self.decode_points(feature)
+    }
+    /// Decomposes K for [`Planner::plan_fast`].
+    fn prepare(&self) {
+        self.spectral();
     }
 }
 

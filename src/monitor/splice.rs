@@ -48,7 +48,7 @@ pub enum BlendShape {
 impl Default for SpliceConfig {
     fn default() -> Self {
         Self {
-            blend_steps: 5,
+            blend_steps: 10,
             search_steps: 20,
             max_step_delta: vec![0.2],
             blend: BlendShape::Smooth,
