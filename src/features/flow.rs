@@ -78,6 +78,12 @@ pub struct FlowAeConfig {
     /// Refuse a trained autoencoder whose loss is no better than replacing
     /// every frame by the mean frame (off only for throwaway models).
     pub must_beat_mean_frame: bool,
+    /// Leave points the tracker marks hidden out of the loss (and out of the
+    /// mean-frame baseline): for trackers that report a hidden point at a
+    /// stale or made-up position, which is no target. Off: every point
+    /// counts, as in the paper (kubm's simulator reports hidden points where
+    /// they are).
+    pub mask_hidden: bool,
 }
 
 impl Default for FlowAeConfig {
@@ -89,6 +95,7 @@ impl Default for FlowAeConfig {
             lr: 3e-3,
             lr_decay: 0.995,
             must_beat_mean_frame: true,
+            mask_hidden: false,
         }
     }
 }
@@ -179,9 +186,12 @@ pub struct FlowAeEpoch {
 }
 
 /// Trains the autoencoder on grids (`grids.len() == n * 512`), every frame on its
-/// own, shuffled with `seed`. Calls `progress` after each epoch.
+/// own, shuffled with `seed`. With `weights` (one per grid value, 1 for a
+/// visible point and 0 for a hidden one), the loss is the mean squared error
+/// over the weighted values only. Calls `progress` after each epoch.
 pub fn train_flow_ae(
     grids: &[f32],
+    weights: Option<&[f32]>,
     cfg: &FlowAeConfig,
     seed: u64,
     mut progress: impl FnMut(&FlowAeEpoch),
@@ -190,6 +200,11 @@ pub fn train_flow_ae(
     if n == 0 {
         return Err(FeatureError::Config(
             "flow autoencoder: no frames to train on".into(),
+        ));
+    }
+    if weights.is_some_and(|w| w.len() != grids.len()) {
+        return Err(FeatureError::Config(
+            "flow autoencoder: one weight per grid value is needed".into(),
         ));
     }
     if cfg.batch_size == 0 || cfg.epochs == 0 {
@@ -207,6 +222,18 @@ pub fn train_flow_ae(
     };
     let mut opt = candle_nn::AdamW::new(map.all_vars(), params)?;
     let all = Tensor::from_slice(grids, (n, 2, GRID_SIDE, GRID_SIDE), &Device::Cpu)?;
+    let all_w = weights
+        .map(|w| Tensor::from_slice(w, (n, 2, GRID_SIDE, GRID_SIDE), &Device::Cpu))
+        .transpose()?;
+    let frame_weight = |i: u32| -> f64 {
+        weights.map_or(GRID_LEN as f64, |w| {
+            w[i as usize * GRID_LEN..(i as usize + 1) * GRID_LEN]
+                .iter()
+                .map(|&v| f64::from(v))
+                .sum()
+        })
+    };
+    let total_weight: f64 = (0..n as u32).map(frame_weight).sum();
     let mut rng = Rng::derive(seed, 0xAE_5EED);
     let mut order: Vec<u32> = (0..n as u32).collect();
     let mut log = Vec::with_capacity(cfg.epochs);
@@ -217,13 +244,24 @@ pub fn train_flow_ae(
         for batch in order.chunks(cfg.batch_size) {
             let idx = Tensor::from_slice(batch, batch.len(), &Device::Cpu)?;
             let x = all.index_select(&idx, 0)?;
-            let loss = model.reconstruct(&x)?.sub(&x)?.sqr()?.mean_all()?;
+            let sq = model.reconstruct(&x)?.sub(&x)?.sqr()?;
+            let (loss, weight) = match &all_w {
+                Some(w) => {
+                    let weight: f64 = batch.iter().map(|&i| frame_weight(i)).sum();
+                    if weight == 0.0 {
+                        continue; // every point of the batch hidden: nothing to learn
+                    }
+                    let w = w.index_select(&idx, 0)?;
+                    (sq.mul(&w)?.sum_all()?.affine(1.0 / weight, 0.0)?, weight)
+                }
+                None => (sq.mean_all()?, (batch.len() * GRID_LEN) as f64),
+            };
             opt.backward_step(&loss)?;
-            sum += f64::from(loss.to_scalar::<f32>()?) * batch.len() as f64;
+            sum += f64::from(loss.to_scalar::<f32>()?) * weight;
         }
         let e = FlowAeEpoch {
             epoch,
-            loss: sum / n as f64,
+            loss: sum / total_weight.max(1.0),
             lr,
         };
         if !e.loss.is_finite() {
@@ -243,28 +281,25 @@ pub fn train_flow_ae(
 /// The mean squared error of the plainest reconstruction: every frame replaced
 /// by the mean grid over all frames (each point at its mean position). An
 /// autoencoder that does not beat it has learnt nothing about the frames.
-pub fn mean_grid_mse(grids: &[f32]) -> f64 {
-    let n = grids.len() / GRID_LEN;
-    if n == 0 {
-        return 0.0;
-    }
+/// With `weights` (as for [`train_flow_ae`]) both the mean and the error are
+/// over the weighted values only.
+pub fn mean_grid_mse(grids: &[f32], weights: Option<&[f32]>) -> f64 {
+    let w = |i: usize| weights.map_or(1.0, |w| f64::from(w[i]));
     let mut mean = vec![0.0f64; GRID_LEN];
-    for frame in grids.chunks_exact(GRID_LEN) {
-        for (m, &v) in mean.iter_mut().zip(frame) {
-            *m += f64::from(v);
-        }
+    let mut count = vec![0.0f64; GRID_LEN];
+    for (i, &v) in grids.iter().enumerate() {
+        mean[i % GRID_LEN] += w(i) * f64::from(v);
+        count[i % GRID_LEN] += w(i);
     }
-    mean.iter_mut().for_each(|m| *m /= n as f64);
-    let sq: f64 = grids
-        .chunks_exact(GRID_LEN)
-        .flat_map(|frame| {
-            frame
-                .iter()
-                .zip(&mean)
-                .map(|(&v, &m)| (f64::from(v) - m).powi(2))
-        })
-        .sum();
-    sq / grids.len() as f64
+    for (m, &c) in mean.iter_mut().zip(&count) {
+        *m /= c.max(f64::MIN_POSITIVE);
+    }
+    let (mut sq, mut total) = (0.0, 0.0);
+    for (i, &v) in grids.iter().enumerate() {
+        sq += w(i) * (f64::from(v) - mean[i % GRID_LEN]).powi(2);
+        total += w(i);
+    }
+    if total > 0.0 { sq / total } else { 0.0 }
 }
 
 /// Fisher-Yates shuffle with our generator.

@@ -72,6 +72,25 @@ pub fn episode_grids(ep: &Episode, index: usize) -> Result<Vec<f32>, ModelError>
     Ok(out)
 }
 
+/// Per grid value of [`episode_grids`]: 1 where the tracker saw the point, 0
+/// where it marked it hidden (both coordinates alike).
+pub fn episode_visibility(ep: &Episode, index: usize) -> Result<Vec<f32>, ModelError> {
+    let tracks = ep.tracks.as_ref().ok_or_else(|| {
+        ModelError::Data(format!(
+            "episode {index}: no tracked points (flow features need them)"
+        ))
+    })?;
+    let mut out = vec![0.0f32; ep.len() * GRID_LEN];
+    for (t, frame) in out.chunks_exact_mut(GRID_LEN).enumerate() {
+        for (k, &v) in tracks.visible_at(t).iter().take(FLOW_POINTS).enumerate() {
+            let w = if v { 1.0 } else { 0.0 };
+            frame[k] = w;
+            frame[FLOW_POINTS + k] = w;
+        }
+    }
+    Ok(out)
+}
+
 /// Encodes grids (`n x 512`) to flow features (`n x 128`).
 pub fn encode_grids(ae: &FlowAutoencoder, grids: &[f32]) -> Result<Vec<f32>, ModelError> {
     let n = grids.len() / GRID_LEN;

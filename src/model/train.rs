@@ -229,15 +229,19 @@ pub fn train(
     let mut flow_baseline = None;
     let (flow_map, flow_log) = match cfg.features {
         FeatureSource::Flow => {
-            let mut grids = Vec::new();
+            let (mut grids, mut weights) = (Vec::new(), Vec::new());
             for (i, ep) in train.iter().enumerate() {
                 grids.extend(super::dataset::episode_grids(ep, i)?);
+                if cfg.flow_ae.mask_hidden {
+                    weights.extend(super::dataset::episode_visibility(ep, i)?);
+                }
             }
             debug_assert_eq!(grids.len() % GRID_LEN, 0);
-            let (map, log) = train_flow_ae(&grids, &cfg.flow_ae, cfg.seed, |e| {
+            let weights = cfg.flow_ae.mask_hidden.then_some(weights.as_slice());
+            let (map, log) = train_flow_ae(&grids, weights, &cfg.flow_ae, cfg.seed, |e| {
                 progress(TrainEvent::FlowAe(e))
             })?;
-            let baseline = mean_grid_mse(&grids);
+            let baseline = mean_grid_mse(&grids, weights);
             if let Some(last) = log.last()
                 && cfg.flow_ae.must_beat_mean_frame
                 && last.loss >= baseline

@@ -5,7 +5,9 @@ use crate::common;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
-use kubm::features::flow::{GRID_LEN, grid_from_points, points_from_grid, train_flow_ae};
+use kubm::features::flow::{
+    GRID_LEN, grid_from_points, mean_grid_mse, points_from_grid, train_flow_ae,
+};
 use kubm::features::{FlowAeConfig, FlowAutoencoder};
 use kubm::plan::flow_net::FlowNet;
 use kubm::sim::tasks::TaskKind;
@@ -92,7 +94,7 @@ fn autoencoder_learns_simulated_tracks() {
         batch_size: 16,
         ..FlowAeConfig::default()
     };
-    let (_, log) = train_flow_ae(&grids, &ae_cfg, 0, |_| {}).unwrap();
+    let (_, log) = train_flow_ae(&grids, None, &ae_cfg, 0, |_| {}).unwrap();
     let first = log.first().unwrap().loss;
     let last = log.last().unwrap().loss;
     assert!(last < first / 5.0, "loss {first} -> {last}");
@@ -101,6 +103,93 @@ fn autoencoder_learns_simulated_tracks() {
         "exponential decay per epoch"
     );
     // Seeded: the same run gives the same losses.
-    let (_, again) = train_flow_ae(&grids, &ae_cfg, 0, |_| {}).unwrap();
+    let (_, again) = train_flow_ae(&grids, None, &ae_cfg, 0, |_| {}).unwrap();
     assert_eq!(log, again);
+}
+
+/// A tracker that reports hidden points at made-up positions: with
+/// `mask_hidden` those positions are no targets, and the autoencoder learns
+/// the visible points far better than when it must also reproduce the junk.
+#[test]
+fn hidden_points_can_be_left_out_of_the_autoencoder_loss() {
+    let mut cfg = kubm::sim::SimConfig::new(TaskKind::Relocate);
+    cfg.episodes = 3;
+    cfg.steps = 30;
+    cfg.render = false;
+    let mut eps = kubm::sim::generate(&cfg, |_| {}).unwrap();
+    let mut rng = kubm::rng::Rng::new(5);
+    for e in &mut eps {
+        let tr = e.tracks.as_mut().unwrap();
+        for (p, v) in tr.points_px.iter_mut().zip(tr.visible.iter_mut()) {
+            if rng.unit() < 0.4 {
+                *v = false;
+                *p = [
+                    rng.uniform(0.0, 160.0) as f32,
+                    rng.uniform(0.0, 160.0) as f32,
+                ];
+            }
+        }
+    }
+    let (mut grids, mut weights) = (Vec::new(), Vec::new());
+    for (i, e) in eps.iter().enumerate() {
+        grids.extend(kubm::model::dataset::episode_grids(e, i).unwrap());
+        weights.extend(kubm::model::dataset::episode_visibility(e, i).unwrap());
+    }
+    let visible = weights.iter().filter(|&&w| w > 0.0).count();
+    assert!(visible > grids.len() / 2 && visible < grids.len() * 7 / 10);
+    // The baseline over visible values only differs from the plain one.
+    let (plain, masked) = (
+        mean_grid_mse(&grids, None),
+        mean_grid_mse(&grids, Some(&weights)),
+    );
+    assert!(masked < 0.5 * plain, "{masked} vs {plain}");
+    let ae_cfg = FlowAeConfig {
+        epochs: 60,
+        batch_size: 16,
+        lr: 1e-2,
+        ..FlowAeConfig::default()
+    };
+    // Reconstruction error over the visible points only, for an AE trained
+    // with or without the mask.
+    let visible_mse = |w: Option<&[f32]>| {
+        let (map, log) = train_flow_ae(&grids, w, &ae_cfg, 0, |_| {}).unwrap();
+        let ae = FlowAutoencoder::new(
+            &ae_cfg,
+            VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+        let n = grids.len() / GRID_LEN;
+        let x = Tensor::from_slice(&grids, (n, 2, 16, 16), &Device::Cpu).unwrap();
+        let r = ae
+            .reconstruct(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let (mut sq, mut count) = (0.0f64, 0.0f64);
+        for ((a, b), &wv) in r.iter().zip(&grids).zip(&weights) {
+            sq += f64::from(wv) * f64::from(a - b).powi(2);
+            count += f64::from(wv);
+        }
+        (sq / count, log.last().unwrap().loss)
+    };
+    let (with_mask, loss_masked) = visible_mse(Some(&weights));
+    let (without, _) = visible_mse(None);
+    // The logged loss is the visible points' error.
+    assert!(
+        (loss_masked - with_mask).abs() < 0.5 * with_mask,
+        "{loss_masked} vs {with_mask}"
+    );
+    // Made to reproduce the junk, the plain AE loses to the mean frame on the
+    // visible points (7.1e-3 against 3.2e-3 here); the masked one beats it.
+    assert!(without > masked, "unmasked {without}, mean frame {masked}");
+    assert!(
+        with_mask < masked,
+        "masked {with_mask}, mean frame {masked}"
+    );
+    assert!(
+        with_mask < 0.5 * without,
+        "visible-point error: masked {with_mask}, unmasked {without}"
+    );
 }
