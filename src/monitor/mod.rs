@@ -72,6 +72,10 @@ pub struct MonitorConfig {
     /// the training data, where the state holds the previous command); off:
     /// the measured joint state.
     pub replan_from_command: bool,
+    /// Also replan whenever the plan followed is this many steps old,
+    /// whatever the error (receding horizon; 0: only on triggers and goal
+    /// changes, as in the paper). Needs `replan`.
+    pub replan_every_steps: usize,
 }
 
 impl Default for MonitorConfig {
@@ -85,6 +89,7 @@ impl Default for MonitorConfig {
             horizon: 100,
             min_visible: 8,
             replan_from_command: true,
+            replan_every_steps: 0,
         }
     }
 }
@@ -126,6 +131,13 @@ impl MonitorConfig {
                 &format!("1 to {MAX_HORIZON} steps"),
             );
         }
+        if self.replan_every_steps > MAX_HORIZON {
+            return bad(
+                "replan_every_steps",
+                self.replan_every_steps.to_string(),
+                &format!("0 (off) to {MAX_HORIZON} steps"),
+            );
+        }
         let deltas = &self.splice.max_step_delta;
         if let Some(v) = deltas.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
             return bad(
@@ -165,6 +177,8 @@ pub struct MonitorInput<'a> {
 pub enum ReplanReason {
     Monitor,
     GoalChanged,
+    /// The plan followed was `replan_every_steps` old.
+    Periodic,
 }
 
 /// One replan.
@@ -386,6 +400,8 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             Some(ReplanReason::GoalChanged)
         } else if status == StepStatus::Trigger && self.trace.config.replan {
             Some(ReplanReason::Monitor)
+        } else if self.plan_is_due(input.step) {
+            Some(ReplanReason::Periodic)
         } else {
             None
         };
@@ -395,6 +411,17 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         let cmd = self.follower.command(input.step);
         self.trace.commands.extend_from_slice(&cmd);
         Ok(cmd)
+    }
+
+    /// Whether the plan followed is `replan_every_steps` old.
+    fn plan_is_due(&self, step: usize) -> bool {
+        let cfg = &self.trace.config;
+        let made_at = self
+            .trace
+            .plans
+            .get(self.follower.plan_id())
+            .map_or(0, |p| p.step);
+        cfg.replan && cfg.replan_every_steps > 0 && step >= made_at + cfg.replan_every_steps
     }
 
     fn replan(

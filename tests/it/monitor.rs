@@ -508,3 +508,64 @@ fn closed_loop_candidates_start_at_the_plan_once_budget_and_reach_the_top() {
         [8.0, 9.0, 10.0]
     );
 }
+
+/// `replan_every_steps`: a new plan whenever the one followed is that old,
+/// counted from the last plan of any reason, with no trigger counted for it.
+#[test]
+fn periodic_replans_come_on_time_and_are_not_triggers() {
+    static START: [[f32; 2]; 4] = [[10.0, 10.0]; 4];
+    static MOVED: [[f32; 2]; 4] = [[30.0, 10.0]; 4];
+    let input = |t: usize| MonitorInput {
+        step: t,
+        q: &[0.0, 0.0],
+        points_px: if t < 12 { &START } else { &MOVED },
+        visible: &[true; 4],
+        feature: None,
+        goal: &[],
+    };
+    let cfg = MonitorConfig {
+        rule: rule(5.0, 1, 5),
+        horizon: 50,
+        min_visible: 2,
+        replan_every_steps: 5,
+        ..MonitorConfig::default()
+    };
+    let mut m = Monitor::start(&Toy, cfg.clone(), &input(0)).unwrap();
+    for t in 0..20 {
+        m.step(&input(t)).unwrap();
+    }
+    let tr = m.into_trace();
+    let got: Vec<(usize, ReplanReason)> = tr.replans.iter().map(|r| (r.step, r.reason)).collect();
+    // Every 5 steps from the first plan at 0; the object's move at 12 triggers
+    // at once, and the period restarts from there.
+    assert_eq!(
+        got,
+        vec![
+            (5, ReplanReason::Periodic),
+            (10, ReplanReason::Periodic),
+            (12, ReplanReason::Monitor),
+            (17, ReplanReason::Periodic),
+        ]
+    );
+    assert_eq!(tr.trigger_steps(), vec![12]);
+    // Monitor only: no periodic replans either.
+    let only = MonitorConfig {
+        replan: false,
+        ..cfg.clone()
+    };
+    let mut m = Monitor::start(&Toy, only, &input(0)).unwrap();
+    for t in 0..20 {
+        m.step(&input(t)).unwrap();
+    }
+    assert!(m.into_trace().replans.is_empty());
+    // A period beyond the longest plan is refused, naming the key.
+    let bad = MonitorConfig {
+        replan_every_steps: 1_000_000,
+        ..cfg
+    };
+    let err = Monitor::start(&Toy, bad, &input(0))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("replan_every_steps"), "{err}");
+}
