@@ -73,8 +73,9 @@ pub struct MonitorConfig {
     /// the measured joint state.
     pub replan_from_command: bool,
     /// Also replan whenever the plan followed is this many steps old,
-    /// whatever the error (receding horizon; 0: only on triggers and goal
-    /// changes, as in the paper). Needs `replan`.
+    /// whatever the error, if the tracker sees at least `min_visible` points
+    /// (receding horizon; 0: only on triggers and goal changes, as in the
+    /// paper). Needs `replan`.
     pub replan_every_steps: usize,
 }
 
@@ -400,7 +401,8 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             Some(ReplanReason::GoalChanged)
         } else if status == StepStatus::Trigger && self.trace.config.replan {
             Some(ReplanReason::Monitor)
-        } else if self.plan_is_due(input.step) {
+        } else if tracks_ok && self.plan_is_due(input.step) {
+            // Not in the dark: a blind re-encode would plan from stale tracks.
             Some(ReplanReason::Periodic)
         } else {
             None

@@ -558,6 +558,16 @@ fn periodic_replans_come_on_time_and_are_not_triggers() {
         m.step(&input(t)).unwrap();
     }
     assert!(m.into_trace().replans.is_empty());
+    // In the dark (no point visible from step 3 on) no periodic replan comes.
+    let dark = |t: usize| MonitorInput {
+        visible: if t < 3 { &[true; 4] } else { &[false; 4] },
+        ..input(t)
+    };
+    let mut m = Monitor::start(&Toy, cfg.clone(), &dark(0)).unwrap();
+    for t in 0..20 {
+        m.step(&dark(t)).unwrap();
+    }
+    assert!(m.into_trace().replans.is_empty());
     // A period beyond the longest plan is refused, naming the key.
     let bad = MonitorConfig {
         replan_every_steps: 1_000_000,
