@@ -84,6 +84,11 @@ pub struct FlowAeConfig {
     /// counts, as in the paper (kubm's simulator reports hidden points where
     /// they are).
     pub mask_hidden: bool,
+    /// Start the decoder's output bias at each channel's mean value over the
+    /// training grids instead of PyTorch's random draw, so no output starts
+    /// below its ReLU (an output that does never learns: on some data and
+    /// seeds the autoencoder then stays worse than the mean frame).
+    pub output_bias_from_data: bool,
 }
 
 impl Default for FlowAeConfig {
@@ -96,6 +101,7 @@ impl Default for FlowAeConfig {
             lr_decay: 0.995,
             must_beat_mean_frame: true,
             mask_hidden: false,
+            output_bias_from_data: false,
         }
     }
 }
@@ -213,6 +219,27 @@ pub fn train_flow_ae(
         ));
     }
     let map = FlowAutoencoder::init(cfg, seed)?;
+    if cfg.output_bias_from_data {
+        let mut sums = [0.0f64; 2];
+        let mut counts = [0.0f64; 2];
+        for (i, &v) in grids.iter().enumerate() {
+            let c = (i % GRID_LEN) / FLOW_POINTS;
+            let w = weights.map_or(1.0, |w| f64::from(w[i]));
+            sums[c] += w * f64::from(v);
+            counts[c] += w;
+        }
+        let means: Vec<f32> = (0..2)
+            .map(|c| (sums[c] / counts[c].max(1.0)) as f32)
+            .collect();
+        let vars = map.data().lock().map_err(|_| {
+            FeatureError::Config(
+                "flow autoencoder: its variables are locked by a failed thread".into(),
+            )
+        })?;
+        if let Some(bias) = vars.get("decoder.2.bias") {
+            bias.set(&Tensor::from_slice(&means, 2, &Device::Cpu)?)?;
+        }
+    }
     let vb = VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu);
     let model = FlowAutoencoder::new(cfg, vb)?;
     let params = candle_nn::ParamsAdamW {

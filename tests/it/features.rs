@@ -193,3 +193,52 @@ fn hidden_points_can_be_left_out_of_the_autoencoder_loss() {
         "visible-point error: masked {with_mask}, unmasked {without}"
     );
 }
+
+/// `output_bias_from_data` starts the decoder's output bias at each channel's
+/// mean (x / width, y / height over the frames), so no output starts dead.
+#[test]
+fn output_bias_can_start_at_the_data_mean() {
+    let mut grids = vec![0.0f32; 4 * GRID_LEN];
+    for (i, g) in grids.iter_mut().enumerate() {
+        *g = if (i % GRID_LEN) < GRID_LEN / 2 {
+            0.2
+        } else {
+            0.7
+        };
+    }
+    let cfg = FlowAeConfig {
+        epochs: 1,
+        lr: 1e-9,
+        output_bias_from_data: true,
+        ..FlowAeConfig::default()
+    };
+    let (map, _) = train_flow_ae(&grids, None, &cfg, 0, |_| {}).unwrap();
+    let bias = map.data().lock().unwrap()["decoder.2.bias"]
+        .as_tensor()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert!(
+        (bias[0] - 0.2).abs() < 1e-4 && (bias[1] - 0.7).abs() < 1e-4,
+        "{bias:?}"
+    );
+    // Off: PyTorch's draw, within +-1/sqrt(32).
+    let (map, _) = train_flow_ae(
+        &grids,
+        None,
+        &FlowAeConfig {
+            output_bias_from_data: false,
+            ..cfg
+        },
+        0,
+        |_| {},
+    )
+    .unwrap();
+    let bias = map.data().lock().unwrap()["decoder.2.bias"]
+        .as_tensor()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert!(
+        bias.iter().all(|b| b.abs() <= 0.18) && (bias[1] - 0.7).abs() > 0.3,
+        "{bias:?}"
+    );
+}
