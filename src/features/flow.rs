@@ -252,15 +252,15 @@ pub fn train_flow_ae(
     let all_w = weights
         .map(|w| Tensor::from_slice(w, (n, 2, GRID_SIDE, GRID_SIDE), &Device::Cpu))
         .transpose()?;
-    let frame_weight = |i: u32| -> f64 {
-        weights.map_or(GRID_LEN as f64, |w| {
-            w[i as usize * GRID_LEN..(i as usize + 1) * GRID_LEN]
-                .iter()
-                .map(|&v| f64::from(v))
-                .sum()
-        })
+    // Weight of each frame (its visible values, or all 512), summed once.
+    let frame_weight: Vec<f64> = match weights {
+        Some(w) => w
+            .chunks_exact(GRID_LEN)
+            .map(|f| f.iter().map(|&v| f64::from(v)).sum())
+            .collect(),
+        None => vec![GRID_LEN as f64; n],
     };
-    let total_weight: f64 = (0..n as u32).map(frame_weight).sum();
+    let total_weight: f64 = frame_weight.iter().sum();
     let mut rng = Rng::derive(seed, 0xAE_5EED);
     let mut order: Vec<u32> = (0..n as u32).collect();
     let mut log = Vec::with_capacity(cfg.epochs);
@@ -274,7 +274,7 @@ pub fn train_flow_ae(
             let sq = model.reconstruct(&x)?.sub(&x)?.sqr()?;
             let (loss, weight) = match &all_w {
                 Some(w) => {
-                    let weight: f64 = batch.iter().map(|&i| frame_weight(i)).sum();
+                    let weight: f64 = batch.iter().map(|&i| frame_weight[i as usize]).sum();
                     if weight == 0.0 {
                         continue; // every point of the batch hidden: nothing to learn
                     }
