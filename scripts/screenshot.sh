@@ -4,6 +4,8 @@
 #
 #   scripts/screenshot.sh MODEL_DIR [RECORDING] [OUT_PNG]
 #   scripts/screenshot.sh demo [OUT_PNG]     # the window `kubm demo` opens
+#   HEALTH=1 EPISODE=45 FRAME=0 scripts/screenshot.sh results/models/relocate/kubm \
+#       results/data/relocate.mcap docs/health.png   # with the model-health panel
 # Needs the Debian packages xvfb, libgl1-mesa-dri and imagemagick.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -26,7 +28,8 @@ sleep 1
 if [ "$model" = demo ]; then
   DISPLAY="$display" "$kubm" demo --out "$(mktemp -d)" &
 else
-  DISPLAY="$display" "$kubm" view "$recording" --model "$model" --episode 1 --frame "${FRAME:-60}" &
+  DISPLAY="$display" "$kubm" view "$recording" --model "$model" --episode "${EPISODE:-1}" \
+    --frame "${FRAME:-60}" ${HEALTH:+--health} &
 fi
 view=$!
 sleep "${WAIT_SECS:-8}"

@@ -13,6 +13,7 @@
 
 pub mod browse;
 pub mod data;
+pub mod health;
 pub mod live;
 mod panels;
 pub mod state;
@@ -58,6 +59,8 @@ pub enum Command {
     StopSimulation,
     /// Compare with a second threshold (`None`: no comparison).
     SetCompareThreshold(Option<f64>),
+    /// Show or hide the model-health panel.
+    ToggleHealth,
 }
 
 /// Frame view magnification limits.
@@ -151,6 +154,8 @@ pub struct ViewerApp {
     live: Option<live::LiveRun>,
     live_status: Option<String>,
     summary_compare: Option<(crate::monitor::TriggerRule, Option<Summary>)>,
+    /// The model-health panel's figures.
+    health: health::HealthPanel,
 }
 
 impl ViewerApp {
@@ -374,7 +379,14 @@ impl ViewerApp {
             live: None,
             live_status: None,
             summary_compare: None,
+            health: health::HealthPanel::default(),
         }
+    }
+
+    /// The model-health panel's figures for episode `i` (computed on first use).
+    pub fn health_errors(&mut self, i: usize) -> Option<crate::eval::open_loop::PlanErrors> {
+        let session = self.session.as_ref()?;
+        self.health.episode_errors(session, i).cloned()
     }
 
     pub fn session(&self) -> Option<&Session> {
@@ -620,6 +632,7 @@ impl ViewerApp {
             }
         }
         self.textures.clear();
+        self.health.clear();
         self.session = Some(session);
         self.summary = None;
         self.summary_compare = None;
@@ -705,6 +718,7 @@ impl ViewerApp {
                 Command::SetCompareThreshold(t) => {
                     self.state.compare_threshold = t.filter(|v| v.is_finite()).map(|v| v.max(0.0))
                 }
+                Command::ToggleHealth => self.state.show_health = !self.state.show_health,
             }
         }
     }
@@ -904,11 +918,15 @@ pub fn run(
     compare_model: Option<PathBuf>,
     episode: Option<usize>,
     frame: Option<usize>,
+    show_health: bool,
 ) -> Result<(), String> {
     open_window(move |ctx, stored| {
         let mut state = stored.unwrap_or_default();
         if let Some(e) = episode {
             state.episode = e;
+        }
+        if show_health {
+            state.show_health = true;
         }
         state.frame = frame.unwrap_or(0);
         ViewerApp::new_compare(ctx, state, files, model, compare_model)

@@ -37,6 +37,21 @@ pub fn show(app: &mut ViewerApp, ui: &mut egui::Ui) {
         timeline(app, ui);
         plots(app, ui);
     });
+    if app.state.show_health {
+        let current = app.state.episode;
+        let mut pick = None;
+        egui::Panel::right("health")
+            .min_size(320.0)
+            .default_size(380.0)
+            .show(ui, |ui| {
+                egui::ScrollArea::vertical().show(ui, |ui| {
+                    pick = app.health.ui(app.session.as_ref(), current, ui);
+                });
+            });
+        if let Some(c) = pick {
+            app.push(c);
+        }
+    }
     egui::CentralPanel::default().show(ui, |ui| frame_view(app, ui));
 }
 
@@ -133,6 +148,14 @@ fn status_bar(app: &mut ViewerApp, ui: &mut egui::Ui) {
             );
         }
         ui.separator();
+        let mut health = app.state.show_health;
+        if ui
+            .checkbox(&mut health, "model health")
+            .on_hover_text("loss curves, Koopman modes along the plan, open-loop error per episode")
+            .changed()
+        {
+            app.push(Command::ToggleHealth);
+        }
         if ui
             .add_enabled(!app.is_exporting(), egui::Button::new("export MCAP"))
             .on_hover_text("the current episode with predicted points, residuals and the monitor, next to its recording")

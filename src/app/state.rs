@@ -112,6 +112,8 @@ pub struct UiState {
     /// A second threshold to compare with (same debounce and cooldown).
     pub compare_threshold: Option<f64>,
     pub sim: SimSettings,
+    /// The model-health panel is shown.
+    pub show_health: bool,
 }
 
 impl Default for UiState {
@@ -128,6 +130,7 @@ impl Default for UiState {
             view_center_px: None,
             compare_threshold: None,
             sim: SimSettings::default(),
+            show_health: false,
         }
     }
 }

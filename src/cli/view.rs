@@ -23,9 +23,20 @@ pub struct ViewArgs {
     /// Frame to show first.
     #[arg(long)]
     frame: Option<usize>,
+    /// Open with the model-health panel shown (loss curves, Koopman modes
+    /// along the plan, open-loop error per episode).
+    #[arg(long)]
+    health: bool,
 }
 
 pub fn view(a: ViewArgs) -> Result<()> {
-    kubm::app::run(a.files, a.model, a.compare_model, a.episode, a.frame)
-        .map_err(anyhow::Error::msg)
+    kubm::app::run(
+        a.files,
+        a.model,
+        a.compare_model,
+        a.episode,
+        a.frame,
+        a.health,
+    )
+    .map_err(anyhow::Error::msg)
 }

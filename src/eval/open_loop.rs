@@ -268,6 +268,70 @@ impl OpenLoopModel for KodexModel {
     }
 }
 
+/// RMS distance in pixels between predicted and tracked points over the
+/// points the tracker sees (`None`: it sees none).
+pub fn visible_rmse_px(
+    predicted_px: &[[f32; 2]],
+    tracked_px: &[[f32; 2]],
+    visible: &[bool],
+) -> Option<f64> {
+    let (mut s, mut n) = (0.0, 0usize);
+    for ((p, o), &v) in predicted_px.iter().zip(tracked_px).zip(visible) {
+        if v {
+            s += f64::from(p[0] - o[0]).powi(2) + f64::from(p[1] - o[1]).powi(2);
+            n += 1;
+        }
+    }
+    (n > 0).then(|| (s / n as f64).sqrt())
+}
+
+/// RMS difference between a plan's actions and an episode's commands over the
+/// steps both have (plan step t, `z_{t+1}`, is the command `a_t`).
+pub fn action_rmse(plan: &Plan, ep: &Episode) -> f64 {
+    let steps = ep.len().min(plan.horizon);
+    let d_q = plan.d_q.min(ep.d_q());
+    let mut sq = 0.0;
+    for t in 0..steps {
+        for (p, d) in plan.action(t).iter().zip(ep.a.row(t)).take(d_q) {
+            sq += (f64::from(*p) - d).powi(2);
+        }
+    }
+    (sq / (steps * d_q).max(1) as f64).sqrt()
+}
+
+/// How far one plan is from one episode, step by step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanErrors {
+    pub action_rmse: f64,
+    /// Point RMSE over visible points at each step (`None`: no points to compare).
+    pub point_rmse_px: Vec<Option<f64>>,
+}
+
+impl PlanErrors {
+    /// The point error at the last step that has one.
+    pub fn final_point_rmse_px(&self) -> Option<f64> {
+        self.point_rmse_px.iter().rev().find_map(|e| *e)
+    }
+}
+
+/// A plan (and the points it predicts per step, pixels) against an episode:
+/// the figures `kubm eval-open-loop` reports, at every step.
+pub fn plan_errors(plan: &Plan, points_px: &[Vec<[f32; 2]>], ep: &Episode) -> PlanErrors {
+    let point_rmse_px = (0..ep.len())
+        .map(|t| {
+            let tr = ep.tracks.as_ref()?;
+            if t >= tr.steps() {
+                return None;
+            }
+            visible_rmse_px(points_px.get(t)?, tr.points_at(t), tr.visible_at(t))
+        })
+        .collect();
+    PlanErrors {
+        action_rmse: action_rmse(plan, ep),
+        point_rmse_px,
+    }
+}
+
 /// Evaluates a model on episodes.
 pub fn evaluate(
     model: &dyn OpenLoopModel,
@@ -288,14 +352,7 @@ pub fn evaluate(
                 ep.d_q()
             )));
         }
-        // Plan step t (z_{t+1}) is the demo's command a_t and the feature of frame t.
-        let mut sq = 0.0;
-        for t in 0..t_len {
-            for (p, d) in plan.action(t).iter().zip(ep.a.row(t)) {
-                sq += (f64::from(*p) - d).powi(2);
-            }
-        }
-        let action_rmse = (sq / (t_len * d_q) as f64).sqrt();
+        let action_rmse = action_rmse(&plan, ep);
         let demo: Vec<f32> = ep.a.data.iter().map(|&x| x as f32).collect();
         let at = |p: usize| ((p as f64 / 100.0) * (t_len - 1) as f64).round() as usize;
         let mut point_rmse_px = Vec::new();
@@ -309,18 +366,9 @@ pub fn evaluate(
             if let (Some(pred), Some(tr)) =
                 (model.decode_points(plan.feature(t)), ep.tracks.as_ref())
             {
-                let (mut s, mut n) = (0.0, 0usize);
-                for ((pp, op), &v) in pred.iter().zip(tr.points_at(t)).zip(tr.visible_at(t)) {
-                    if v {
-                        s += f64::from(pp[0] - op[0]).powi(2) + f64::from(pp[1] - op[1]).powi(2);
-                        n += 1;
-                    }
-                }
-                if n > 0 {
-                    point_rmse_px.push((s / n as f64).sqrt());
-                } else {
-                    point_rmse_px.push(f64::NAN);
-                }
+                point_rmse_px.push(
+                    visible_rmse_px(&pred, tr.points_at(t), tr.visible_at(t)).unwrap_or(f64::NAN),
+                );
             }
         }
         out.push(EpisodeEval {

@@ -19,6 +19,9 @@ pub struct ViewModel {
     pub planner: Planner,
     /// Eigenvalues of K as (re, im).
     pub eigenvalues: Vec<(f64, f64)>,
+    /// The training log (`train_log.csv`): empty when the folder has none;
+    /// an error message when it cannot be read (the model still loads).
+    pub train_log: Result<Vec<crate::model::KubmEpoch>, String>,
 }
 
 /// The model's view of one episode.
@@ -95,11 +98,17 @@ pub fn load_view_model(dir: &Path) -> Result<ViewModel, String> {
     let planner = Planner::from_model(&m).map_err(|e| e.to_string())?;
     let k = planner.koopman();
     let eigenvalues = crate::plan::spectral::eigenvalues(k.nrows(), |i, j| f64::from(k[(i, j)]));
+    // The eigenbasis is built here, off any UI thread; clones share it.
+    let _ = planner.spectral();
+    let train_log = crate::model::read_train_log(dir)
+        .map(Option::unwrap_or_default)
+        .map_err(|e| e.to_string());
     Ok(ViewModel {
         dir: dir.to_path_buf(),
         meta: m.meta,
         planner,
         eigenvalues,
+        train_log,
     })
 }
 

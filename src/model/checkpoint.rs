@@ -222,6 +222,84 @@ pub fn save_model(dir: &Path, out: &TrainOutcome, meta: &ModelMeta) -> Result<()
     super::manifest::write(dir, &parts)
 }
 
+/// The largest training log read back (a log of a million epochs is far
+/// beyond any training run; a larger file is not a log).
+pub const MAX_TRAIN_LOG_BYTES: u64 = 64 << 20;
+
+/// Reads `dir/train_log.csv` back (`None`: the folder has no log, as a
+/// model trained elsewhere may not). A malformed log is an error naming the
+/// file, line and column.
+pub fn read_train_log(dir: &Path) -> Result<Option<Vec<super::KubmEpoch>>, ModelError> {
+    let path = dir.join(TRAIN_LOG);
+    let bad = |reason: String| ModelError::Checkpoint {
+        path: path.clone(),
+        reason,
+    };
+    let size = match std::fs::metadata(&path) {
+        Ok(m) => m.len(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(io_err(&path)(e)),
+    };
+    if size > MAX_TRAIN_LOG_BYTES {
+        return Err(bad(format!(
+            "{size} bytes: expected a training log of at most {MAX_TRAIN_LOG_BYTES}"
+        )));
+    }
+    let text = std::fs::read_to_string(&path).map_err(io_err(&path))?;
+    let mut lines = text.lines();
+    const HEADER: &str = "epoch,train_loss,val_loss,spectral_radius,secs";
+    match lines.next() {
+        Some(h) if h.trim() == HEADER => {}
+        other => {
+            return Err(bad(format!(
+                "line 1 is `{}`: expected the header `{HEADER}`",
+                other.unwrap_or("")
+            )));
+        }
+    }
+    let mut out = Vec::new();
+    for (i, line) in lines.enumerate() {
+        let line_no = i + 2;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let fields: Vec<&str> = line.split(',').collect();
+        if fields.len() != 5 {
+            return Err(bad(format!(
+                "line {line_no}: {} fields, expected 5",
+                fields.len()
+            )));
+        }
+        let number = |col: usize, name: &str| -> Result<f64, ModelError> {
+            fields[col].trim().parse::<f64>().map_err(|_| {
+                bad(format!(
+                    "line {line_no}, {name}: `{}` is not a number",
+                    fields[col]
+                ))
+            })
+        };
+        let epoch = fields[0].trim().parse::<usize>().map_err(|_| {
+            bad(format!(
+                "line {line_no}, epoch: `{}` is not a whole number",
+                fields[0]
+            ))
+        })?;
+        let val_loss = if fields[2].trim().is_empty() {
+            None
+        } else {
+            Some(number(2, "val_loss")?)
+        };
+        out.push(super::KubmEpoch {
+            epoch,
+            train_loss: number(1, "train_loss")?,
+            val_loss,
+            spectral_radius: number(3, "spectral_radius")?,
+            secs: number(4, "secs")?,
+        });
+    }
+    Ok(Some(out))
+}
+
 /// A model folder read back: metadata and named tensors (f32).
 #[derive(Debug, Clone)]
 pub struct LoadedModel {

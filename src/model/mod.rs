@@ -11,7 +11,9 @@ pub mod reactive;
 pub mod stable;
 pub mod train;
 
-pub use checkpoint::{LoadedModel, ModelKind, ModelMeta, Provenance, load_model, save_model};
+pub use checkpoint::{
+    LoadedModel, ModelKind, ModelMeta, Provenance, load_model, read_train_log, save_model,
+};
 pub use dataset::{DemoSet, FeatureSource};
 pub use kubm::{Kubm, KubmConfig};
 pub use train::{KubmEpoch, TrainConfig, TrainEvent, TrainOutcome, train};

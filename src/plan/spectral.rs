@@ -82,6 +82,15 @@ fn matmul<R, C, S1, S2, S3, K>(
     }
 }
 
+/// One mode's size along a plan ([`SpectralPlanner::mode_sizes`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModeSize {
+    /// The eigenvalue (the upper member of a conjugate pair).
+    pub eigenvalue: c64,
+    /// The norm of the mode's part of the read-out in `z_t`, `t = 0..=horizon`.
+    pub size: Vec<f64>,
+}
+
 /// A planner in K's eigenbasis.
 #[derive(Debug, Clone)]
 pub struct SpectralPlanner {
@@ -310,6 +319,52 @@ impl SpectralPlanner {
                 *f = v * inv;
             }
         }
+    }
+
+    /// How large each mode (a real eigenvalue, or a conjugate pair) is in
+    /// the plan from `z0`, at `z_t = K^t z_0` for `t = 0..=horizon`: the norm of its part of
+    /// the read-out (actions and features times the scale, the units the loss
+    /// balances). Largest at the last step first. A mode whose eigenvalue has
+    /// modulus above 1 grows along the plan; what it does to the plan depends
+    /// on how much of it `z0` holds, which this shows.
+    pub fn mode_sizes(&self, z0: &DVector<f32>, horizon: usize) -> Vec<ModeSize> {
+        let c = self.coefficients(z0);
+        let nr = self.real.len();
+        let np = self.pair_re.len();
+        let col = |k: usize| self.basis.column(k);
+        let mut out = Vec::with_capacity(nr + np);
+        for (k, &l) in self.real.iter().enumerate() {
+            let b = f64::from(col(k).norm());
+            let c0 = f64::from(c[k]).abs() * b;
+            let l = f64::from(l).abs();
+            out.push(ModeSize {
+                eigenvalue: c64::new(f64::from(self.real[k]), 0.0),
+                size: (0..=horizon).map(|t| c0 * l.powi(t as i32)).collect(),
+            });
+        }
+        for k in 0..np {
+            let (re, im) = (col(nr + k), col(nr + np + k));
+            let (g_rr, g_ri, g_ii) = (
+                f64::from(re.dot(&re)),
+                f64::from(re.dot(&im)),
+                f64::from(im.dot(&im)),
+            );
+            let l = c64::new(f64::from(self.pair_re[k]), f64::from(self.pair_im[k]));
+            let mut x = c64::new(f64::from(c[nr + k]), f64::from(c[nr + np + k]));
+            let mut size = Vec::with_capacity(horizon + 1);
+            for _ in 0..=horizon {
+                let sq = x.re * x.re * g_rr + 2.0 * x.re * x.im * g_ri + x.im * x.im * g_ii;
+                size.push(sq.max(0.0).sqrt());
+                x *= l;
+            }
+            out.push(ModeSize {
+                eigenvalue: l,
+                size,
+            });
+        }
+        let last = |m: &ModeSize| m.size.last().copied().unwrap_or(0.0);
+        out.sort_by(|a, b| last(b).total_cmp(&last(a)));
+        out
     }
 
     /// A whole plan of `horizon` steps from `z0`.

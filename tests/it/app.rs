@@ -517,3 +517,98 @@ fn compares_two_models_on_the_same_episode() {
     h.run();
     assert_eq!(h.state().state.frame, 31);
 }
+
+#[test]
+fn model_health_shows_losses_modes_and_the_worst_episodes() {
+    let (dir, session) = sample_session();
+    let model_dir = session.model.as_ref().unwrap().dir.clone();
+    // The training log read back: one row per epoch, as training wrote it.
+    let log = session.model.as_ref().unwrap().train_log.clone().unwrap();
+    assert_eq!(log.len(), 3);
+    assert!(
+        log.iter()
+            .all(|e| e.train_loss.is_finite() && e.train_loss > 0.0)
+    );
+    let n_test = session
+        .episodes
+        .iter()
+        .filter(|e| e.episode.meta.split == kubm::recording::Split::Test)
+        .count();
+    assert_eq!(
+        log.iter().all(|e| e.val_loss.is_some()),
+        n_test > 0,
+        "validation loss exactly when there are test episodes"
+    );
+
+    // The panel's per-episode figures are what `eval-open-loop` computes.
+    let loaded = kubm::model::load_model(&model_dir).unwrap();
+    let eval_model = kubm::eval::open_loop::KubmModel::new(&loaded).unwrap();
+    let eps: Vec<(usize, &kubm::recording::Episode)> = session
+        .episodes
+        .iter()
+        .enumerate()
+        .map(|(i, e)| (i, &e.episode))
+        .collect();
+    let report = kubm::eval::open_loop::evaluate(&eval_model, &eps).unwrap();
+    let mut h = harness(ViewerApp::with_session(UiState::default(), Some(session)));
+    let mut finals = Vec::new();
+    for (i, want) in report.episodes.iter().enumerate() {
+        let got = h.state_mut().health_errors(i).unwrap();
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-3 * b.abs().max(1.0);
+        assert!(
+            close(got.action_rmse, want.action_rmse),
+            "episode {i}: {} vs {}",
+            got.action_rmse,
+            want.action_rmse
+        );
+        let end = got.final_point_rmse_px().unwrap();
+        let want_end = *want.point_rmse_px.last().unwrap();
+        assert!(close(end, want_end), "episode {i}: {end} vs {want_end} px");
+        finals.push(end);
+    }
+
+    // Shown on demand: the loss curve's figures, the modes, the worst episodes.
+    assert!(h.query_by_label_contains("worst episodes").is_none());
+    h.get_by_label("model health").click();
+    h.run();
+    assert!(h.state().state.show_health);
+    h.get_by_label_contains("training: loss per epoch");
+    h.get_by_label_contains(&format!("epoch 2: train {:.4}", log[2].train_loss));
+    h.get_by_label_contains("Koopman modes along this episode's plan");
+    assert!(
+        h.query_by_label_contains("largest at the end").is_some()
+            || h.query_by_label_contains("no mode sizes").is_some()
+    );
+    if n_test < 2 {
+        h.get_by_label_contains(&format!("train: {} episodes", 2 - n_test));
+    }
+    if n_test > 0 {
+        h.get_by_label_contains(&format!("test: {n_test} episodes"));
+    }
+    // Clicking a listed episode selects it.
+    let other = format!("relocate_sample.mcap:1: {:.1}", finals[1]);
+    h.get_by_label(&other).scroll_to_me();
+    h.run();
+    h.get_by_label(&other).click();
+    h.run();
+    assert_eq!(h.state().state.episode, 1);
+
+    // A malformed log names the file, line and field; the model still loads.
+    std::fs::write(
+        model_dir.join("train_log.csv"),
+        "epoch,train_loss,val_loss,spectral_radius,secs\n0,1.0,,1.0,0.1\n1,abc,,1.0,0.1\n",
+    )
+    .unwrap();
+    let e = kubm::model::read_train_log(&model_dir)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("train_log.csv") && e.contains("line 3, train_loss") && e.contains("`abc`"),
+        "{e}"
+    );
+    let m = kubm::app::data::load_view_model(&model_dir).unwrap();
+    assert!(m.train_log.is_err());
+    std::fs::remove_file(model_dir.join("train_log.csv")).unwrap();
+    assert_eq!(kubm::model::read_train_log(&model_dir).unwrap(), None);
+    drop(dir);
+}

@@ -255,3 +255,60 @@ fn monitor_plans_in_the_eigenbasis_only_when_it_reproduces_the_rollout() {
     );
     assert_eq!(jordan.plan_fast(&xi, 80), jordan.plan(&xi, 80));
 }
+
+#[test]
+fn mode_sizes_follow_each_eigenvalue() {
+    // K = diag(0.9, 1.05) with a rotation by 0.3 rad scaled by 0.98: every
+    // coordinate is read out (2 actions, 2 features, scale 1), so each mode's
+    // part of z_t is its own block of z_0 times |lambda|^t.
+    let (c, s) = (0.98f32 * 0.3f32.cos(), 0.98f32 * 0.3f32.sin());
+    let k = nalgebra::DMatrix::from_row_slice(
+        4,
+        4,
+        &[
+            0.9, 0.0, 0.0, 0.0, //
+            0.0, 1.05, 0.0, 0.0, //
+            0.0, 0.0, c, -s, //
+            0.0, 0.0, s, c,
+        ],
+    );
+    let spectral = kubm::plan::spectral::SpectralPlanner::new(&k, 2, 2, 1.0).unwrap();
+    let z0 = nalgebra::DVector::from_vec(vec![1.0, 2.0, 0.3, 0.4]);
+    let horizon = 20;
+    let modes = spectral.mode_sizes(&z0, horizon);
+    assert_eq!(modes.len(), 3, "two real modes and one pair");
+    for m in &modes {
+        assert_eq!(m.size.len(), horizon + 1);
+    }
+    // Largest at the end first: the growing mode, then the pair, then the decaying one.
+    let r = |m: &kubm::plan::spectral::ModeSize| m.eigenvalue.norm();
+    assert!(
+        (r(&modes[0]) - 1.05).abs() < 1e-6,
+        "{:?}",
+        modes[0].eigenvalue
+    );
+    assert!(
+        (r(&modes[1]) - 0.98).abs() < 1e-6,
+        "{:?}",
+        modes[1].eigenvalue
+    );
+    assert!(
+        (r(&modes[2]) - 0.9).abs() < 1e-6,
+        "{:?}",
+        modes[2].eigenvalue
+    );
+    for t in 0..=horizon {
+        let want = [
+            2.0 * 1.05f64.powi(t as i32),
+            0.5 * 0.98f64.powi(t as i32),
+            0.9f64.powi(t as i32),
+        ];
+        for (m, w) in modes.iter().zip(want) {
+            assert!(
+                (m.size[t] - w).abs() < 1e-4 * w.max(1.0),
+                "step {t}: {} vs {w}",
+                m.size[t]
+            );
+        }
+    }
+}
