@@ -69,7 +69,13 @@ fn main() {
         kcfg.batch_size
     );
     let start = Instant::now();
-    let fit = fit_kubm(&windows, count, d_xi, &[], &kcfg, 0, |_| {}).unwrap();
+    let w = kubm::model::train::Windows {
+        values: &windows,
+        count,
+        d_xi,
+        d_q: 0,
+    };
+    let fit = fit_kubm(w, &[], &kcfg, 0, |_| {}).unwrap();
     let rust_secs = start.elapsed().as_secs_f64();
     let rust_loss = fit.log.last().map_or(f64::NAN, |e| e.train_loss);
     println!("rust (candle): {rust_secs:.2} s, final loss {rust_loss:.4}");

@@ -7,7 +7,7 @@
 //! against PyTorch (tests/parity.rs) and against plain autodiff (tests/model.rs).
 //!
 //! Multi-step loss: with `pred_l = pred_{l-1} K^T` (`pred_0 = z_0`), `e_l = pred_l - z_l` and
-//! `c = 2 / B`: `G_H = c e_H`, `G_l = c e_l + G_{l+1} K`; then
+//! `c = 2 / B` (times the coordinate's weight, when weighted): `G_H = c e_H`, `G_l = c e_l + G_{l+1} K`; then
 //! `dK = sum_l G_l^T pred_{l-1}`, `dz_0 = G_1 K`, `dz_l = -c e_l` (0 with
 //! stop-gradient targets).
 
@@ -20,14 +20,22 @@ use candle_core::{
 /// The loss op over time-major latents `[H+1, B, d]` and K `[d, d]`.
 pub struct MultiStepLoss {
     pub stop_gradient_targets: bool,
+    /// Per-coordinate weights `[d]` of the squared errors; `None`: all 1.
+    weights: Option<Tensor>,
     /// Predictions and errors kept from the forward pass for the backward one.
     saved: Mutex<Option<(Tensor, Tensor)>>,
 }
 
 impl MultiStepLoss {
     pub fn new(stop_gradient_targets: bool) -> Self {
+        Self::weighted(stop_gradient_targets, None)
+    }
+
+    /// The loss `sum_l sum_j w_j (e_l)_j^2 / B` with per-coordinate weights `w`.
+    pub fn weighted(stop_gradient_targets: bool, weights: Option<Tensor>) -> Self {
         Self {
             stop_gradient_targets,
+            weights,
             saved: Mutex::new(None),
         }
     }
@@ -77,7 +85,12 @@ impl CustomOp2 for MultiStepLoss {
             0.0
         } else {
             let (preds, errors) = predict(&z, &k)?;
-            let v = errors.sqr()?.sum_all()?.to_scalar::<f32>()? / b as f32;
+            let sq = errors.sqr()?;
+            let sq = match &self.weights {
+                Some(w) => sq.broadcast_mul(w)?,
+                None => sq,
+            };
+            let v = sq.sum_all()?.to_scalar::<f32>()? / b as f32;
             if let Ok(mut saved) = self.saved.lock() {
                 *saved = Some((preds, errors));
             }
@@ -107,6 +120,10 @@ impl CustomOp2 for MultiStepLoss {
         };
         let c = f64::from(grad_res.to_dtype(DType::F32)?.to_scalar::<f32>()?) * 2.0 / b as f64;
         let scaled = (&errors * c)?;
+        let scaled = match &self.weights {
+            Some(w) => scaled.broadcast_mul(w)?,
+            None => scaled,
+        };
         let mut gs = vec![scaled.get(h - 1)?];
         for l in (0..h - 1).rev() {
             let next = gs.last().map_or_else(

@@ -37,6 +37,10 @@ pub struct KubmConfig {
     /// Keep the weights of the epoch with the lowest validation loss instead
     /// of the last epoch's (the paper keeps the last).
     pub keep_best_val: bool,
+    /// Weight of the action coordinates (the first `d_q` of `z`) in the loss;
+    /// every other coordinate counts once. 1 is the paper's loss, where the
+    /// few action coordinates are a small part of `d_z`.
+    pub action_weight: f64,
 }
 
 impl Default for KubmConfig {
@@ -55,6 +59,7 @@ impl Default for KubmConfig {
             batch_size: 128,
             koopman_max_radius: 0.0,
             keep_best_val: false,
+            action_weight: 1.0,
         }
     }
 }
@@ -92,6 +97,8 @@ pub struct Kubm {
     layers: Vec<Linear>,
     koopman: Tensor,
     d_xi: usize,
+    /// Per-coordinate weights of the loss (`[d_z]`); `None`: all 1.
+    loss_weights: Option<Tensor>,
 }
 
 impl Kubm {
@@ -133,7 +140,27 @@ impl Kubm {
             layers,
             koopman,
             d_xi,
+            loss_weights: None,
         })
+    }
+
+    /// Weighs the first `d_q` latent coordinates (the actions) by
+    /// `action_weight` in the loss ([`KubmConfig::action_weight`]).
+    pub fn with_action_weight(
+        mut self,
+        d_q: usize,
+        action_weight: f64,
+    ) -> candle_core::Result<Self> {
+        let d_z = self.koopman.dim(0)?;
+        self.loss_weights = if action_weight == 1.0 || d_q == 0 {
+            None
+        } else {
+            let w: Vec<f32> = (0..d_z)
+                .map(|i| if i < d_q { action_weight as f32 } else { 1.0 })
+                .collect();
+            Some(Tensor::from_vec(w, d_z, &Device::Cpu)?)
+        };
+        Ok(self)
     }
 
     pub fn koopman(&self) -> &Tensor {
@@ -179,7 +206,7 @@ impl Kubm {
             .contiguous()?;
         z.apply_op2(
             &self.koopman,
-            super::fused::MultiStepLoss::new(stop_gradient_targets),
+            super::fused::MultiStepLoss::weighted(stop_gradient_targets, self.loss_weights.clone()),
         )
     }
 }

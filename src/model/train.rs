@@ -70,6 +70,12 @@ impl TrainConfig {
         }
         rate("kubm.lr_lift", k.lr_lift)?;
         rate("kubm.lr_koopman", k.lr_koopman)?;
+        if !(k.action_weight.is_finite() && k.action_weight > 0.0 && k.action_weight <= 1e6) {
+            return Err(format!(
+                "kubm.action_weight = {}: expected a number above 0 and at most 1e6 (1: the paper's loss)",
+                k.action_weight
+            ));
+        }
         if !(k.koopman_max_radius.is_finite() && k.koopman_max_radius >= 0.0) {
             return Err(format!(
                 "kubm.koopman_max_radius = {}: expected a finite number >= 0 (0 turns it off)",
@@ -296,7 +302,13 @@ pub fn train(
     };
 
     // 3. Lift and K.
-    let fit = fit_kubm(&windows, count, d_xi, &val_batches, kcfg, cfg.seed, |e| {
+    let train_windows = Windows {
+        values: &windows,
+        count,
+        d_xi,
+        d_q: train_set.d_q,
+    };
+    let fit = fit_kubm(train_windows, &val_batches, kcfg, cfg.seed, |e| {
         progress(TrainEvent::Kubm(e))
     })?;
     Ok(TrainOutcome {
@@ -333,17 +345,31 @@ pub struct KubmFit {
     pub selected: Option<usize>,
 }
 
-/// Trains the lift and K on `count` windows of `horizon + 1` states
-/// (`windows.len() == count * (horizon + 1) * d_xi`), validating on `val_batches`.
+/// Training windows: `count` windows of `horizon + 1` behavioural states of
+/// `d_xi` values each, row-major; the first `d_q` values of a state are the action.
+#[derive(Debug, Clone, Copy)]
+pub struct Windows<'a> {
+    pub values: &'a [f32],
+    pub count: usize,
+    pub d_xi: usize,
+    pub d_q: usize,
+}
+
+/// Trains the lift and K on `windows`
+/// (`values.len() == count * (horizon + 1) * d_xi`), validating on `val_batches`.
 pub fn fit_kubm(
-    windows: &[f32],
-    count: usize,
-    d_xi: usize,
+    windows: Windows<'_>,
     val_batches: &[Tensor],
     kcfg: &KubmConfig,
     seed: u64,
     mut on_epoch: impl FnMut(&KubmEpoch),
 ) -> Result<KubmFit, ModelError> {
+    let Windows {
+        values: windows,
+        count,
+        d_xi,
+        d_q,
+    } = windows;
     let len = kcfg.horizon + 1;
     if count == 0 || windows.len() != count * len * d_xi {
         return Err(ModelError::Data(format!(
@@ -356,7 +382,8 @@ pub fn fit_kubm(
         d_xi,
         kcfg,
         VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu),
-    )?;
+    )?
+    .with_action_weight(d_q, kcfg.action_weight)?;
     let (lift_vars, k_vars) = {
         let data = map
             .data()

@@ -166,6 +166,7 @@ fn autodiff_loss(
     cfg: &KubmConfig,
     windows: &Tensor,
     stop: bool,
+    weights: Option<&Tensor>,
 ) -> Tensor {
     let data = map.data().lock().unwrap();
     let get = |n: &str| data[n].as_tensor().clone();
@@ -198,7 +199,11 @@ fn autodiff_loss(
         if stop {
             target = target.detach();
         }
-        total = (total + pred.sub(&target).unwrap().sqr().unwrap().sum_all().unwrap()).unwrap();
+        let mut sq = pred.sub(&target).unwrap().sqr().unwrap();
+        if let Some(w) = weights {
+            sq = sq.broadcast_mul(w).unwrap();
+        }
+        total = (total + sq.sum_all().unwrap()).unwrap();
     }
     (total / b as f64).unwrap()
 }
@@ -213,20 +218,36 @@ fn fused_loss_and_layers_match_plain_autodiff() {
     };
     let d_xi = 4;
     let map = Kubm::init(d_xi, &cfg, 3).unwrap();
-    let model = Kubm::new(
-        d_xi,
-        &cfg,
-        VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu),
-    )
-    .unwrap();
     let (b, len) = (3, 5);
     let w: Vec<f32> = (0..b * len * d_xi)
         .map(|i| ((i * 17) % 11) as f32 * 0.15 - 0.7)
         .collect();
     let windows = Tensor::from_slice(&w, (b, len, d_xi), &Device::Cpu).unwrap();
-    for stop in [false, true] {
+    // The first 2 coordinates are actions; with `action_weight` 7.5 they count 7.5 times.
+    let d_z = cfg.d_z(d_xi);
+    let weights = Tensor::from_vec(
+        (0..d_z).map(|i| if i < 2 { 7.5f32 } else { 1.0 }).collect(),
+        d_z,
+        &Device::Cpu,
+    )
+    .unwrap();
+    for (stop, action_weight) in [(false, 1.0), (true, 1.0), (false, 7.5), (true, 7.5)] {
+        let model = Kubm::new(
+            d_xi,
+            &cfg,
+            VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu),
+        )
+        .unwrap()
+        .with_action_weight(2, action_weight)
+        .unwrap();
         let fused = model.loss(&windows, stop).unwrap();
-        let plain = autodiff_loss(&map, &cfg, &windows, stop);
+        let plain = autodiff_loss(
+            &map,
+            &cfg,
+            &windows,
+            stop,
+            (action_weight != 1.0).then_some(&weights),
+        );
         let (lf, lp) = (
             fused.to_scalar::<f32>().unwrap(),
             plain.to_scalar::<f32>().unwrap(),
