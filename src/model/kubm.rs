@@ -41,6 +41,12 @@ pub struct KubmConfig {
     /// every other coordinate counts once. 1 is the paper's loss, where the
     /// few action coordinates are a small part of `d_z`.
     pub action_weight: f64,
+    /// Weigh each action coordinate's error by the mean variance of the
+    /// action coordinates over its own variance in the training windows (times
+    /// `action_weight`), so a joint that moves little (a base in metres beside
+    /// fingers in radians) counts as much as one that moves a lot. Off: the
+    /// paper's loss.
+    pub standardize_actions: bool,
 }
 
 impl Default for KubmConfig {
@@ -60,6 +66,7 @@ impl Default for KubmConfig {
             koopman_max_radius: 0.0,
             keep_best_val: false,
             action_weight: 1.0,
+            standardize_actions: false,
         }
     }
 }
@@ -146,17 +153,19 @@ impl Kubm {
 
     /// Weighs the first `d_q` latent coordinates (the actions) by
     /// `action_weight` in the loss ([`KubmConfig::action_weight`]).
-    pub fn with_action_weight(
-        mut self,
-        d_q: usize,
-        action_weight: f64,
-    ) -> candle_core::Result<Self> {
+    pub fn with_action_weight(self, d_q: usize, action_weight: f64) -> candle_core::Result<Self> {
+        self.with_action_weights(&vec![action_weight; d_q])
+    }
+
+    /// Weighs latent coordinate `j < weights.len()` (an action) by
+    /// `weights[j]` in the loss; every other coordinate counts once.
+    pub fn with_action_weights(mut self, weights: &[f64]) -> candle_core::Result<Self> {
         let d_z = self.koopman.dim(0)?;
-        self.loss_weights = if action_weight == 1.0 || d_q == 0 {
+        self.loss_weights = if weights.iter().all(|&w| w == 1.0) {
             None
         } else {
             let w: Vec<f32> = (0..d_z)
-                .map(|i| if i < d_q { action_weight as f32 } else { 1.0 })
+                .map(|i| weights.get(i).map_or(1.0, |&w| w as f32))
                 .collect();
             Some(Tensor::from_vec(w, d_z, &Device::Cpu)?)
         };

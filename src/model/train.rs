@@ -345,6 +345,39 @@ pub struct KubmFit {
     pub selected: Option<usize>,
 }
 
+/// The loss weight of each action coordinate: `action_weight`, and with
+/// `standardize_actions` times the mean action variance over the coordinate's
+/// own variance across every state of the windows (a constant coordinate keeps
+/// the plain weight).
+pub fn action_weights(windows: &[f32], d_xi: usize, d_q: usize, kcfg: &KubmConfig) -> Vec<f64> {
+    let mut w = vec![kcfg.action_weight; d_q];
+    if !kcfg.standardize_actions || d_q == 0 || d_xi < d_q {
+        return w;
+    }
+    let (mut sum, mut sq, mut n) = (vec![0.0f64; d_q], vec![0.0f64; d_q], 0usize);
+    for state in windows.chunks_exact(d_xi) {
+        for j in 0..d_q {
+            let v = f64::from(state[j]);
+            sum[j] += v;
+            sq[j] += v * v;
+        }
+        n += 1;
+    }
+    if n == 0 {
+        return w;
+    }
+    let var: Vec<f64> = (0..d_q)
+        .map(|j| (sq[j] / n as f64 - (sum[j] / n as f64).powi(2)).max(0.0))
+        .collect();
+    let mean = var.iter().sum::<f64>() / d_q as f64;
+    for (wj, &v) in w.iter_mut().zip(&var) {
+        if mean > 0.0 && v > 1e-12 * mean {
+            *wj *= mean / v;
+        }
+    }
+    w
+}
+
 /// Training windows: `count` windows of `horizon + 1` behavioural states of
 /// `d_xi` values each, row-major; the first `d_q` values of a state are the action.
 #[derive(Debug, Clone, Copy)]
@@ -383,7 +416,7 @@ pub fn fit_kubm(
         kcfg,
         VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu),
     )?
-    .with_action_weight(d_q, kcfg.action_weight)?;
+    .with_action_weights(&action_weights(windows, d_xi, d_q, kcfg))?;
     let (lift_vars, k_vars) = {
         let data = map
             .data()

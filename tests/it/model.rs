@@ -707,3 +707,31 @@ fn stable_koopman_and_best_validation_epoch_are_switches() {
     let err = cfg.validate().unwrap_err();
     assert!(err.contains("kubm.koopman_max_radius"), "{err}");
 }
+
+#[test]
+fn standardized_action_weights_balance_joints_by_their_variance() {
+    // States of 3 values, 2 of them actions: action 0 varies with variance 1,
+    // action 1 with variance 1/100 (a base in metres beside a finger in radians).
+    let mut windows = Vec::new();
+    for i in 0..400 {
+        let s = if i % 2 == 0 { 1.0f32 } else { -1.0 };
+        windows.extend_from_slice(&[s, 0.1 * s, 7.0]);
+    }
+    let plain = KubmConfig::default();
+    assert_eq!(
+        kubm::model::train::action_weights(&windows, 3, 2, &plain),
+        vec![1.0, 1.0],
+        "the paper's loss counts every coordinate once"
+    );
+    let cfg = KubmConfig {
+        standardize_actions: true,
+        action_weight: 2.0,
+        ..KubmConfig::default()
+    };
+    let w = kubm::model::train::action_weights(&windows, 3, 2, &cfg);
+    // Mean variance 0.505: weights 2 * 0.505 / 1 and 2 * 0.505 / 0.01.
+    assert!((w[0] - 1.01).abs() < 1e-4, "{w:?}");
+    assert!((w[1] - 101.0).abs() < 1e-2, "{w:?}");
+    // Each weighted error then counts the same for an error of one standard deviation.
+    assert!((w[0] * 1.0 - w[1] * 0.01).abs() < 1e-3);
+}
