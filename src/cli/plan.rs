@@ -149,6 +149,7 @@ pub fn eval_open_loop(a: OpenLoopArgs, quiet: bool) -> Result<()> {
         let json = serde_json::to_string_pretty(&report)?;
         for (name, body) in [
             ("episodes.csv", &text.episodes_csv),
+            ("joints.csv", &text.joints_csv),
             ("curves.csv", &text.curves_csv),
             ("eigenvalues.csv", &text.eigenvalues_csv),
             ("report.json", &json),

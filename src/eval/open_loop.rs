@@ -19,6 +19,10 @@ pub struct EpisodeEval {
     pub index: usize,
     pub steps: usize,
     pub action_rmse: f64,
+    /// RMSE of plan against demonstration per joint (the joints of `joint_names`).
+    pub joint_rmse: Vec<f64>,
+    /// Mean of plan minus demonstration per joint: a bias that RMSE alone hides.
+    pub joint_mean_error: Vec<f64>,
     /// RMS jerk (third difference over dt^3) of the plan, arm/base joints.
     pub plan_jerk_arm: f64,
     pub plan_jerk_hand: f64,
@@ -36,6 +40,12 @@ pub struct EpisodeEval {
 pub struct OpenLoopReport {
     pub episodes: Vec<EpisodeEval>,
     pub mean_action_rmse: f64,
+    /// The model's joints, in plan order.
+    pub joint_names: Vec<String>,
+    /// Per joint, the RMSE over every step of every episode (units of the
+    /// joint: metres for a base's x and y, radians for angles), and the mean error.
+    pub joint_rmse: Vec<f64>,
+    pub joint_mean_error: Vec<f64>,
     pub mean_point_rmse_px: Vec<f64>,
     pub mean_feature_cosine: Vec<f64>,
     pub spectral_radius: f64,
@@ -299,6 +309,20 @@ pub fn action_rmse(plan: &Plan, ep: &Episode) -> f64 {
     (sq / (steps * d_q).max(1) as f64).sqrt()
 }
 
+/// Per joint, the sum over the episode's steps of the squared and of the
+/// plain error of plan against demonstration.
+fn joint_errors(plan: &Plan, ep: &Episode, d_q: usize) -> (Vec<f64>, Vec<f64>) {
+    let (mut sq, mut sum) = (vec![0.0; d_q], vec![0.0; d_q]);
+    for t in 0..ep.len().min(plan.horizon) {
+        for (j, (p, d)) in plan.action(t).iter().zip(ep.a.row(t)).enumerate().take(d_q) {
+            let e = f64::from(*p) - d;
+            sq[j] += e * e;
+            sum[j] += e;
+        }
+    }
+    (sq, sum)
+}
+
 /// How far one plan is from one episode, step by step.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlanErrors {
@@ -343,6 +367,7 @@ pub fn evaluate(
     let arm: Vec<usize> = (0..d_q).filter(|&j| is_arm_joint(&names[j])).collect();
     let hand: Vec<usize> = (0..d_q).filter(|j| !arm.contains(j)).collect();
     let mut out = Vec::new();
+    let (mut all_sq, mut all_sum, mut all_steps) = (vec![0.0; d_q], vec![0.0; d_q], 0usize);
     for &(index, ep) in episodes {
         let plan = model.plan_episode(ep)?;
         let t_len = ep.len();
@@ -353,6 +378,19 @@ pub fn evaluate(
             )));
         }
         let action_rmse = action_rmse(&plan, ep);
+        let (joint_sq, joint_sum) = joint_errors(&plan, ep, d_q);
+        for j in 0..d_q {
+            all_sq[j] += joint_sq[j];
+            all_sum[j] += joint_sum[j];
+        }
+        all_steps += t_len;
+        let per = |v: &[f64]| {
+            v.iter()
+                .map(|x| x / t_len.max(1) as f64)
+                .collect::<Vec<_>>()
+        };
+        let joint_rmse = per(&joint_sq).into_iter().map(f64::sqrt).collect();
+        let joint_mean_error = per(&joint_sum);
         let demo: Vec<f32> = ep.a.data.iter().map(|&x| x as f32).collect();
         let at = |p: usize| ((p as f64 / 100.0) * (t_len - 1) as f64).round() as usize;
         let mut point_rmse_px = Vec::new();
@@ -375,6 +413,8 @@ pub fn evaluate(
             index,
             steps: t_len,
             action_rmse,
+            joint_rmse,
+            joint_mean_error,
             plan_jerk_arm: rms_jerk(&plan.actions, d_q, &arm, dt),
             plan_jerk_hand: rms_jerk(&plan.actions, d_q, &hand, dt),
             demo_jerk_arm: rms_jerk(&demo, d_q, &arm, dt),
@@ -388,6 +428,15 @@ pub fn evaluate(
     eig.sort_by(|a, b| (b.0.hypot(b.1)).total_cmp(&a.0.hypot(a.1)));
     Ok(OpenLoopReport {
         mean_action_rmse: out.iter().map(|e| e.action_rmse).sum::<f64>() / n,
+        joint_names: names.to_vec(),
+        joint_rmse: all_sq
+            .iter()
+            .map(|v| (v / all_steps.max(1) as f64).sqrt())
+            .collect(),
+        joint_mean_error: all_sum
+            .iter()
+            .map(|v| v / all_steps.max(1) as f64)
+            .collect(),
         mean_point_rmse_px: mean_columns(&out.iter().map(|e| &e.point_rmse_px).collect::<Vec<_>>()),
         mean_feature_cosine: mean_columns(
             &out.iter().map(|e| &e.feature_cosine).collect::<Vec<_>>(),

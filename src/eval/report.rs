@@ -121,6 +121,8 @@ pub struct OpenLoopText {
     /// The terminal table: per episode, then the curves, spectrum and jerk split.
     pub table: String,
     pub episodes_csv: String,
+    /// Per joint: RMSE and mean error over every step.
+    pub joints_csv: String,
     pub curves_csv: String,
     pub eigenvalues_csv: String,
 }
@@ -183,6 +185,17 @@ pub fn open_loop_text(report: &super::open_loop::OpenLoopReport) -> OpenLoopText
         report.mean_action_rmse,
         report.episodes.len()
     );
+    let mut joints_csv = String::from("joint,rmse,mean_error\n");
+    let _ = writeln!(table, "{:>16} {:>10} {:>11}", "joint", "rmse", "mean_error");
+    for ((j, r), m) in report
+        .joint_names
+        .iter()
+        .zip(&report.joint_rmse)
+        .zip(&report.joint_mean_error)
+    {
+        let _ = writeln!(table, "{j:>16} {r:>10.4} {m:>+11.4}");
+        let _ = writeln!(joints_csv, "{j},{r},{m}");
+    }
     let mut curves_csv = String::from("percentile,point_rmse_px,feature_cosine\n");
     let _ = writeln!(
         table,
@@ -237,6 +250,7 @@ pub fn open_loop_text(report: &super::open_loop::OpenLoopReport) -> OpenLoopText
     OpenLoopText {
         table,
         episodes_csv,
+        joints_csv,
         curves_csv,
         eigenvalues_csv,
     }

@@ -625,6 +625,26 @@ fn eval_open_loop_reports_and_writes_csv() {
         json["eigenvalues"].as_array().unwrap().len(),
         9 + 128 + 2 + 8
     );
+    // Per joint: the squared joint errors average to the action RMSE's square.
+    let joints = std::fs::read_to_string(out.join("joints.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = joints
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    assert_eq!(rows.len(), 9, "{joints}");
+    assert_eq!(rows[0][0], "base_x");
+    let mean_sq = rows
+        .iter()
+        .map(|r| r[1].parse::<f64>().unwrap().powi(2))
+        .sum::<f64>()
+        / 9.0;
+    let action = json["mean_action_rmse"].as_f64().unwrap();
+    assert!(
+        (mean_sq.sqrt() - action).abs() < 1e-9 * action.max(1.0),
+        "{joints} vs {action}"
+    );
+    assert!(report.contains("mean_error"), "{report}");
     let err = fails(&[
         "eval-open-loop",
         "--model",
