@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# More training seeds of the `scripts/results.sh` protocol (docs/results.md): on
+# the same data, K-UBM trained with `--seed S`, evaluated open loop on the test
+# demos, KODex V2 on its autoencoder, the replan rule tuned closed loop and
+# `kubm eval` on every task and scenario. Steps whose outputs exist are skipped.
+#
+#   scripts/seeds.sh RESULTS [OUT] [SEEDS...]   (default OUT: seeds, SEEDS: 1 2)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/kubm/target}"
+results="$1"
+out="${2:-seeds}"
+shift $(( $# < 2 ? $# : 2 ))
+seeds="${*:-1 2}"
+episodes="${EVAL_EPISODES:-50}"
+if [ -z "${KUBM:-}" ]; then
+  cargo build --release --locked
+fi
+kubm="${KUBM:-$CARGO_TARGET_DIR/release/kubm}"
+for seed in $seeds; do
+  for task in relocate reorient open; do
+    data="$results/data/$task.mcap"
+    m="$out/s$seed/models/$task"
+    mkdir -p "$m"
+    [ -f "$m/kubm/model.json" ] || "$kubm" train -q --data "$data" --seed "$seed" --out "$m/kubm"
+    [ -f "$out/s$seed/open_loop/$task/report.json" ] ||
+      "$kubm" eval-open-loop -q --model "$m/kubm" --data "$data" --out "$out/s$seed/open_loop/$task"
+    [ -f "$m/kodex/kodex.json" ] ||
+      "$kubm" train-kodex -q --data "$data" --flow-model "$m/kubm" --lift v2 --out "$m/kodex"
+    [ -f "$m/monitor.toml" ] ||
+      "$kubm" tune -q --model "$m/kubm" --simulate 50 --seed 2000 --out "$out/s$seed/tune/$task" --write-config "$m/monitor.toml"
+  done
+  [ -f "$out/s$seed/eval/scores.csv" ] ||
+    "$kubm" eval -q --model "$out/s$seed/models" --episodes "$episodes" --scenario nominal,perturb,blackout --out "$out/s$seed/eval"
+done
