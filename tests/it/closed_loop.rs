@@ -352,3 +352,53 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
         "{scores}\n{verified}"
     );
 }
+
+/// What `kubm eval` runs as "kubm open loop" is exactly the plan
+/// `eval-open-loop` scores: the commands executed in the simulator are the
+/// plan from the recorded first observation of the same scene.
+#[test]
+fn the_open_loop_policy_executes_the_open_loop_plan() {
+    use kubm::eval::closed_loop::{MonitoredRunner, record_run};
+    use kubm::monitor::MonitorConfig;
+    let dir = tempfile::tempdir().unwrap();
+    let model_dir = crate::common::tiny_model(dir.path());
+    let m = kubm::model::load_model(&model_dir).unwrap();
+    let planner = kubm::plan::Planner::from_model(&m).unwrap();
+    let steps = 40;
+    let cfg = Scenario::Nominal.sim_config(TaskKind::Relocate, 2, 1000, steps);
+    let open = MonitorConfig {
+        replan: false,
+        replan_on_goal_change: false,
+        horizon: steps,
+        ..MonitorConfig::default()
+    };
+    for index in 0..2 {
+        let expert = kubm::eval::closed_loop::record_run(
+            &mut ExpertRunner::new(TaskKind::Relocate),
+            &cfg,
+            index,
+            |_, _, _| true,
+        )
+        .unwrap();
+        let mut runner = MonitoredRunner::new("kubm open loop", &planner, open.clone());
+        let run = record_run(&mut runner, &cfg, index, |_, _, _| true).unwrap();
+        let xi0 = kubm::plan::initial_state(&m.meta, &planner, &expert.episode).unwrap();
+        let plan = planner.plan(&xi0, steps);
+        let mut worst = 0.0f64;
+        let mut moved = 0.0f64;
+        for t in 0..steps {
+            for (j, &p) in plan.action(t).iter().enumerate() {
+                worst = worst.max((run.episode.a.row(t)[j] - f64::from(p)).abs());
+                moved = moved.max((run.episode.a.row(t)[j] - run.episode.a.row(0)[j]).abs());
+            }
+        }
+        assert!(
+            moved > 1e-3,
+            "scene {index}: the plan does not move ({moved})"
+        );
+        assert!(
+            worst < 1e-4,
+            "scene {index}: executed commands differ from the plan by {worst}"
+        );
+    }
+}
