@@ -32,6 +32,9 @@ pub enum SimCommand {
         episodes: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Low-pass factor of the expert's commands (0: raw)
+        #[arg(long, default_value_t = 0.0)]
+        expert_smoothing: f64,
     },
 }
 
@@ -64,6 +67,10 @@ pub struct GenerateArgs {
     /// Tracker noise, pixels (standard deviation).
     #[arg(long, default_value_t = 0.3)]
     noise_px: f64,
+    /// Low-pass factor of the expert's commands, 0 to below 0.99 (0: the
+    /// scripted phases switch at once)
+    #[arg(long, default_value_t = 0.0)]
+    expert_smoothing: f64,
     /// Output MCAP file.
     #[arg(long)]
     out: PathBuf,
@@ -78,7 +85,11 @@ pub fn run(cmd: SimCommand, quiet: bool) -> Result<()> {
             }
             Ok(())
         }
-        SimCommand::ExpertStats { episodes, seed } => expert_stats(episodes, seed, quiet),
+        SimCommand::ExpertStats {
+            episodes,
+            seed,
+            expert_smoothing,
+        } => expert_stats(episodes, seed, expert_smoothing, quiet),
     }
 }
 
@@ -93,6 +104,7 @@ fn generate(a: GenerateArgs, quiet: bool) -> Result<()> {
     cfg.render = !a.no_frames;
     cfg.n_points = a.points;
     cfg.noise_px = a.noise_px;
+    cfg.expert_smoothing = a.expert_smoothing;
     cfg.perturbations = a
         .perturb
         .iter()
@@ -106,7 +118,7 @@ fn generate(a: GenerateArgs, quiet: bool) -> Result<()> {
     info.insert(
         "generator".to_string(),
         format!(
-            "kubm sim generate --task {} --episodes {} --seed {} --steps {} --image-size {} --test-fraction {} --points {} --noise-px {}{}{}",
+            "kubm sim generate --task {} --episodes {} --seed {} --steps {} --image-size {} --test-fraction {} --points {} --noise-px {}{}{}{}",
             task.name(),
             cfg.episodes,
             cfg.seed,
@@ -117,6 +129,11 @@ fn generate(a: GenerateArgs, quiet: bool) -> Result<()> {
             cfg.noise_px,
             if cfg.render { "" } else { " --no-frames" },
             a.perturb.iter().map(|p| format!(" --perturb {p}")).collect::<String>(),
+            if cfg.expert_smoothing > 0.0 {
+                format!(" --expert-smoothing {}", cfg.expert_smoothing)
+            } else {
+                String::new()
+            },
         ),
     );
     recording::write_recording(&a.out, &episodes, &recording::TopicMap::default(), &info)?;
@@ -136,7 +153,7 @@ fn generate(a: GenerateArgs, quiet: bool) -> Result<()> {
     Ok(())
 }
 
-fn expert_stats(episodes: usize, seed: u64, quiet: bool) -> Result<()> {
+fn expert_stats(episodes: usize, seed: u64, expert_smoothing: f64, quiet: bool) -> Result<()> {
     outln!(
         "{:<9} {:>8} {:>9} {:>8}",
         "task",
@@ -149,6 +166,8 @@ fn expert_stats(episodes: usize, seed: u64, quiet: bool) -> Result<()> {
         cfg.episodes = episodes;
         cfg.seed = seed;
         cfg.render = false;
+        cfg.expert_smoothing = expert_smoothing;
+        cfg.validate()?;
         let pb = progress(episodes as u64, quiet, task.name());
         let eps = sim::generate(&cfg, |i| pb.set_position(i as u64))?;
         pb.finish_and_clear();

@@ -188,12 +188,22 @@ impl Env {
 /// It starts its grasp over when the object (or a relocate goal) moves.
 pub struct ExpertPolicy {
     expert: Expert,
+    /// Low-pass factor ([`crate::sim::SimConfig::expert_smoothing`]).
+    smoothing: f64,
+    last: Option<[f64; D_Q]>,
 }
 
 impl ExpertPolicy {
     pub fn new(task: TaskKind) -> Self {
+        Self::smoothed(task, 0.0)
+    }
+
+    /// The expert with its commands low-passed by factor `smoothing`.
+    pub fn smoothed(task: TaskKind, smoothing: f64) -> Self {
         Self {
             expert: Expert::new(task),
+            smoothing,
+            last: None,
         }
     }
 
@@ -208,7 +218,14 @@ impl ExpertPolicy {
                 self.expert.regrasp();
             }
         }
-        self.expert.act(env.world(), env.goal())
+        let raw = self.expert.act(env.world(), env.goal());
+        let s = self.smoothing;
+        let out = match self.last {
+            Some(last) if s > 0.0 => std::array::from_fn(|j| s * last[j] + (1.0 - s) * raw[j]),
+            _ => raw,
+        };
+        self.last = Some(out);
+        out
     }
 }
 

@@ -97,6 +97,10 @@ pub struct SimConfig {
     pub n_points: usize,
     /// Tracker noise, pixels (standard deviation).
     pub noise_px: f64,
+    /// The scripted expert's commands through a first-order low-pass filter:
+    /// `a_t = s a_{t-1} + (1 - s) raw_t` (0: the raw commands, which switch
+    /// phases abruptly).
+    pub expert_smoothing: f64,
 }
 
 impl SimConfig {
@@ -112,6 +116,7 @@ impl SimConfig {
             render: true,
             n_points: 256,
             noise_px: 0.3,
+            expert_smoothing: 0.0,
         }
     }
 
@@ -142,6 +147,12 @@ impl SimConfig {
             return bad(format!(
                 "tracker noise: expected a non-negative number, found {}",
                 self.noise_px
+            ));
+        }
+        if !(self.expert_smoothing.is_finite() && (0.0..0.99).contains(&self.expert_smoothing)) {
+            return bad(format!(
+                "expert smoothing: expected a number from 0 to below 0.99, found {}",
+                self.expert_smoothing
             ));
         }
         for p in &self.perturbations {
@@ -379,7 +390,7 @@ impl Recorder {
 /// Runs one episode with the scripted expert and records it.
 pub fn generate_episode(cfg: &SimConfig, index: usize) -> Result<Episode, SimError> {
     let mut env = Env::new(cfg, index);
-    let mut expert = ExpertPolicy::new(cfg.task);
+    let mut expert = ExpertPolicy::smoothed(cfg.task, cfg.expert_smoothing);
     let mut rec = Recorder::new(cfg, index);
     while !env.done() {
         let obs = env.observe();

@@ -211,3 +211,33 @@ fn bad_configs_are_refused() {
         }
     );
 }
+
+#[test]
+fn a_smoothed_expert_switches_phases_gradually_and_still_succeeds() {
+    let mut cfg = kubm::sim::SimConfig::new(TaskKind::Relocate);
+    cfg.render = false;
+    // RMS second difference of the commands: how abruptly they change.
+    let accel = |ep: &kubm::recording::Episode| {
+        let (mut sq, mut n) = (0.0, 0usize);
+        for t in 2..ep.len() {
+            let (a, b, c) = (ep.a.row(t - 2), ep.a.row(t - 1), ep.a.row(t));
+            for j in 0..a.len() {
+                sq += (c[j] - 2.0 * b[j] + a[j]).powi(2);
+                n += 1;
+            }
+        }
+        (sq / n as f64).sqrt()
+    };
+    let raw = kubm::sim::generate_episode(&cfg, 0).unwrap();
+    cfg.expert_smoothing = 0.7;
+    cfg.validate().unwrap();
+    let smooth = kubm::sim::generate_episode(&cfg, 0).unwrap();
+    assert!(raw.meta.success && smooth.meta.success);
+    let (ar, as_) = (accel(&raw), accel(&smooth));
+    assert!(as_ < 0.6 * ar, "RMS second difference {as_} smoothed against {ar} raw");
+    for bad in [0.99, -0.1, f64::NAN] {
+        cfg.expert_smoothing = bad;
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("expert smoothing"), "{e}");
+    }
+}
