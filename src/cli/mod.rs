@@ -87,6 +87,11 @@ pub enum Command {
                       kubm plan --model models/relocate_kodex --episode relocate.mcap:45"
     )]
     TrainKodex(train::KodexArgs),
+    /// Refit a trained K-UBM's Koopman matrix by least squares on its own lift (one-step, ridge)
+    #[command(
+        after_help = "Example:\n  kubm refit-koopman --model models/relocate/kubm --data relocate.mcap --out models/relocate_refit"
+    )]
+    RefitKoopman(train::RefitArgs),
     /// Train the reactive baseline (last two observations -> chunk of C commands).
     #[command(
         name = "train-reactive",
@@ -136,6 +141,7 @@ pub fn run(command: Command, quiet: bool) -> Result<()> {
         Command::ImportTracks(a) => recording::import_tracks(a, quiet),
         Command::Train(a) => train::train(a, quiet),
         Command::TrainKodex(a) => train::train_kodex(a, quiet),
+        Command::RefitKoopman(a) => train::refit_koopman(a, quiet),
         Command::TrainReactive(a) => train::train_reactive(a, quiet),
         Command::Plan(a) => plan::plan(a, quiet),
         Command::EvalOpenLoop(a) => plan::eval_open_loop(a, quiet),

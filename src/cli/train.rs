@@ -77,6 +77,25 @@ pub struct KodexArgs {
 }
 
 #[derive(Args)]
+pub struct RefitArgs {
+    /// K-UBM model folder whose lift (and flow autoencoder) is kept.
+    #[arg(long)]
+    model: PathBuf,
+    /// Recordings to fit on (train-split episodes).
+    #[arg(long, required = true, num_args = 1..)]
+    data: Vec<PathBuf>,
+    /// Model folder to write (a copy of --model with the refitted K).
+    #[arg(long)]
+    out: PathBuf,
+    /// Ridge (Tikhonov) weight of the least squares.
+    #[arg(long, default_value_t = 1e-6)]
+    ridge: f64,
+    /// Topic map (TOML) for bags recorded with other topic names.
+    #[arg(long)]
+    topic_map: Option<PathBuf>,
+}
+
+#[derive(Args)]
 pub struct ReactiveArgs {
     /// Recordings to learn from (train-split episodes).
     #[arg(long, required = true, num_args = 1..)]
@@ -254,21 +273,23 @@ pub fn train_and_save(
     }
 }
 
-pub fn train_kodex(a: KodexArgs, quiet: bool) -> Result<()> {
-    ensure_writable(&a.out)?;
-    let variant = LiftVariant::from(a.lift);
-    let flow = match &a.flow_model {
-        Some(dir) => Some(Planner::from_model(&load_model(dir)?)?),
-        None => None,
-    };
-    let read_cfg = read_config(a.topic_map.as_deref())?;
+/// The train-split episodes of `data` as behavioural-state sequences in the
+/// units of a model: its flow autoencoder's features (or the recordings'
+/// external ones) times `scale`.
+fn state_sequences(
+    data: &[PathBuf],
+    topic_map: Option<&std::path::Path>,
+    flow: Option<&Planner>,
+    scale: Option<f64>,
+) -> Result<(DemoSet, Vec<Episode>, f64)> {
+    let read_cfg = read_config(topic_map)?;
     let mut episodes = Vec::new();
-    for f in &a.data {
+    for f in data {
         for mut ep in recording::read_recording(f, &read_cfg)?.episodes {
             if ep.meta.split == Split::Train {
                 let mut feats = Series::new(0);
                 for t in 0..ep.len() {
-                    let f = kubm::eval::open_loop::kodex_feature(flow.as_ref(), &ep, t)?;
+                    let f = kubm::eval::open_loop::kodex_feature(flow, &ep, t)?;
                     if t == 0 {
                         feats = Series::new(f.len());
                     }
@@ -284,7 +305,69 @@ pub fn train_kodex(a: KodexArgs, quiet: bool) -> Result<()> {
     }
     let refs: Vec<&Episode> = episodes.iter().collect();
     let set = DemoSet::from_episodes(&refs, FeatureSource::External, None)?;
-    let scale = set.scale();
+    let scale = scale.unwrap_or_else(|| set.scale());
+    Ok((set, episodes, scale))
+}
+
+pub fn refit_koopman(a: RefitArgs, quiet: bool) -> Result<()> {
+    ensure_writable(&a.out)?;
+    let model = load_model(&a.model)?;
+    let planner = Planner::from_model(&model)?;
+    let (set, episodes, scale) = state_sequences(
+        &a.data,
+        a.topic_map.as_deref(),
+        Some(&planner),
+        Some(model.meta.scale),
+    )?;
+    if set.d_xi() != model.meta.d_xi {
+        bail!(
+            "the data's behavioural state has {} values, the model {} (joints, features and goal must match)",
+            set.d_xi(),
+            model.meta.d_xi
+        );
+    }
+    let sequences: Vec<Vec<f32>> = set
+        .demos
+        .iter()
+        .map(|d| set.behavioral_states(d, scale))
+        .collect();
+    let started = std::time::Instant::now();
+    let (k, pairs) = kubm::plan::refit::fit_koopman(&planner, &sequences, a.ridge)?;
+    let mut meta = model.meta.clone();
+    meta.command = std::env::args().collect::<Vec<_>>().join(" ");
+    meta.koopman_refit = Some(kubm::model::KoopmanRefit {
+        ridge: a.ridge,
+        pairs,
+        data: a.data.iter().map(|p| p.display().to_string()).collect(),
+        from: a.model.display().to_string(),
+    });
+    kubm::model::save_with_koopman(&model, &k, &meta, &a.out)?;
+    if !quiet {
+        let rho = kubm::plan::spectral::eigenvalues(k.nrows(), |i, j| f64::from(k[(i, j)]))
+            .iter()
+            .map(|(re, im)| re.hypot(*im))
+            .fold(0.0, f64::max);
+        outln!(
+            "refitted K ({} x {}) on {pairs} pairs from {} demos in {:.2} s: spectral radius {rho:.4}; wrote {}",
+            k.nrows(),
+            k.ncols(),
+            episodes.len(),
+            started.elapsed().as_secs_f64(),
+            a.out.display()
+        )?;
+    }
+    Ok(())
+}
+
+pub fn train_kodex(a: KodexArgs, quiet: bool) -> Result<()> {
+    ensure_writable(&a.out)?;
+    let variant = LiftVariant::from(a.lift);
+    let flow = match &a.flow_model {
+        Some(dir) => Some(Planner::from_model(&load_model(dir)?)?),
+        None => None,
+    };
+    let (set, episodes, scale) =
+        state_sequences(&a.data, a.topic_map.as_deref(), flow.as_ref(), None)?;
     let sequences: Vec<Vec<f64>> = set
         .demos
         .iter()

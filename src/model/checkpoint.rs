@@ -61,6 +61,22 @@ pub struct ModelMeta {
     pub flow_ae_final_mse: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub flow_ae_baseline_mse: Option<f64>,
+    /// Set when K was refitted by least squares on the trained lift
+    /// (`kubm refit-koopman`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub koopman_refit: Option<KoopmanRefit>,
+}
+
+/// How a model's K was refitted (`kubm refit-koopman`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KoopmanRefit {
+    pub ridge: f64,
+    /// State pairs of the fit.
+    pub pairs: usize,
+    /// Recordings whose train-split episodes it was fitted on.
+    pub data: Vec<String>,
+    /// The model folder whose lift it kept.
+    pub from: String,
 }
 
 /// What kind of model a folder holds, told by the file that describes it.
@@ -137,6 +153,7 @@ impl ModelMeta {
                 .map(|e| e.epoch),
             flow_ae_final_mse: outcome.flow_log.last().map(|e| e.loss),
             flow_ae_baseline_mse: outcome.flow_baseline_mse,
+            koopman_refit: None,
         }
     }
 }
@@ -298,6 +315,53 @@ pub fn read_train_log(dir: &Path) -> Result<Option<Vec<super::KubmEpoch>>, Model
         });
     }
     Ok(Some(out))
+}
+
+/// Writes `model` into `dir` with its Koopman matrix replaced by `k`
+/// (`d_z x d_z`, `z_{t+1} = K z_t`) and `meta` as its description; the flow
+/// autoencoder and the training logs are kept. Every file is written whole or
+/// not at all, and the manifest last.
+pub fn save_with_koopman(
+    model: &LoadedModel,
+    k: &nalgebra::DMatrix<f32>,
+    meta: &ModelMeta,
+    dir: &Path,
+) -> Result<(), ModelError> {
+    let d_z = meta.d_z;
+    if k.nrows() != d_z || k.ncols() != d_z {
+        return Err(ModelError::Data(format!(
+            "K is {} x {}, the model's latent has {d_z} coordinates",
+            k.nrows(),
+            k.ncols()
+        )));
+    }
+    std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+    super::manifest::clean_stale_temporaries(dir);
+    let mut kubm = model.kubm.clone();
+    let rows: Vec<f32> = k.transpose().as_slice().to_vec();
+    kubm.insert(
+        KOOPMAN_NAME.to_string(),
+        Tensor::from_vec(rows, (d_z, d_z), &Device::Cpu)?,
+    );
+    write_safetensors(&dir.join(KUBM_WEIGHTS), &kubm)?;
+    let mut parts = vec![MODEL_JSON, KUBM_WEIGHTS];
+    if let Some(f) = &model.flow_ae {
+        write_safetensors(&dir.join(FLOW_WEIGHTS), f)?;
+        parts.push(FLOW_WEIGHTS);
+    }
+    for log in [TRAIN_LOG, FLOW_LOG] {
+        let src = model.dir.join(log);
+        if src.exists() && model.dir != dir {
+            let text = std::fs::read_to_string(&src).map_err(io_err(&src))?;
+            write_text(dir, log, &text)?;
+        }
+    }
+    let json = serde_json::to_string_pretty(meta).map_err(|e| ModelError::Checkpoint {
+        path: dir.join(MODEL_JSON),
+        reason: e.to_string(),
+    })?;
+    write_text(dir, MODEL_JSON, &json)?;
+    super::manifest::write(dir, &parts)
 }
 
 /// A model folder read back: metadata and named tensors (f32).

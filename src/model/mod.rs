@@ -12,7 +12,8 @@ pub mod stable;
 pub mod train;
 
 pub use checkpoint::{
-    LoadedModel, ModelKind, ModelMeta, Provenance, load_model, read_train_log, save_model,
+    KoopmanRefit, LoadedModel, ModelKind, ModelMeta, Provenance, load_model, read_train_log,
+    save_model, save_with_koopman,
 };
 pub use dataset::{DemoSet, FeatureSource};
 pub use kubm::{Kubm, KubmConfig};

@@ -13,6 +13,7 @@ pub mod flow_net;
 pub mod kodex;
 pub mod mlp;
 pub mod reactive;
+pub mod refit;
 pub mod spectral;
 
 use std::sync::{Arc, OnceLock};

@@ -656,3 +656,138 @@ fn eval_open_loop_reports_and_writes_csv() {
     ]);
     assert!(err.contains("val"), "{err}");
 }
+
+#[test]
+fn refit_koopman_is_the_least_squares_k_on_the_trained_lift() {
+    let dir = tempfile::tempdir().unwrap();
+    let setup = Setup {
+        task: "relocate",
+        episodes: "3",
+        steps: "30",
+        test_fraction: "0.34",
+    };
+    let toml = "[kubm]\nhidden = [16]\nlift_dim = 8\nhorizon = 4\n[flow_ae]\nbatch_size = 16\nmust_beat_mean_frame = false\n";
+    let (rec, model, _) = setup.train(dir.path(), toml, &["--epochs", "2", "--ae-epochs", "2"]);
+    let out = dir.path().join("refit");
+    let said = ok(&[
+        "refit-koopman",
+        "--model",
+        s(&model),
+        "--data",
+        s(&rec),
+        "--out",
+        s(&out),
+    ]);
+    assert!(said.contains("on 60 pairs from 2 demos"), "{said}");
+    // A model folder like any other: it loads (manifest checked), records the
+    // refit, keeps the lift and the autoencoder, and plans.
+    let (a, b) = (
+        kubm::model::load_model(&model).unwrap(),
+        kubm::model::load_model(&out).unwrap(),
+    );
+    let r = b.meta.koopman_refit.as_ref().unwrap();
+    assert_eq!((r.pairs, r.ridge), (60, 1e-6));
+    for name in ["lift.0.weight", "lift.2.bias", "encoder.0.weight"] {
+        assert_eq!(a.values(name).unwrap(), b.values(name).unwrap(), "{name}");
+    }
+    assert!(
+        std::fs::read_to_string(out.join("train_log.csv"))
+            .unwrap()
+            .lines()
+            .count()
+            == 3
+    );
+    ok(&["eval-open-loop", "--model", s(&out), "--data", s(&rec)]);
+
+    // Least squares: over the train episodes' state pairs, the refitted K's
+    // one-step residual is below the trained K's and rises when K moves.
+    let planner = kubm::plan::Planner::from_model(&a).unwrap();
+    let refit = kubm::plan::Planner::from_model(&b).unwrap();
+    let rec_read = kubm::recording::read_recording(&rec, &Default::default()).unwrap();
+    let mut pairs = Vec::new();
+    for ep in rec_read
+        .episodes
+        .iter()
+        .filter(|e| e.meta.split == kubm::recording::Split::Train)
+    {
+        // The modified data set: xi_0 = [q_0, phi_0], xi_{t+1} = [a_t, phi_t].
+        let mut prev: Option<nalgebra::DVector<f32>> = None;
+        for t in 0..=ep.len() {
+            let q: Vec<f32> = if t == 0 { ep.q.row(0) } else { ep.a.row(t - 1) }
+                .iter()
+                .map(|&v| v as f32)
+                .collect();
+            let frame = t.saturating_sub(1);
+            let phi = planner
+                .flow_feature(ep.tracks.as_ref().unwrap().points_at(frame))
+                .unwrap();
+            let goal: Vec<f32> = ep.meta.goal.iter().flatten().map(|&g| g as f32).collect();
+            let z = planner.latent(&planner.behavioral_state(&q, &phi, &goal));
+            if let Some(p) = prev.replace(z.clone()) {
+                pairs.push((p, z));
+            }
+        }
+    }
+    assert!(!pairs.is_empty());
+    let residual = |k: &nalgebra::DMatrix<f32>| -> f64 {
+        pairs
+            .iter()
+            .map(|(z0, z1)| f64::from((k * z0 - z1).norm_squared()))
+            .sum()
+    };
+    let (k_trained, k_refit) = (planner.koopman().clone(), refit.koopman().clone());
+    let best = residual(&k_refit);
+    assert!(
+        best < residual(&k_trained),
+        "{best} vs {}",
+        residual(&k_trained)
+    );
+    let mut rng = kubm::rng::Rng::new(7);
+    for _ in 0..5 {
+        let e = nalgebra::DMatrix::<f32>::from_fn(k_refit.nrows(), k_refit.ncols(), |_, _| {
+            1e-3 * rng.uniform(-0.5, 0.5) as f32
+        });
+        assert!(
+            residual(&(&k_refit + e)) > best,
+            "the refit is not a minimum"
+        );
+    }
+
+    // Bad input: a negative ridge; data whose states are not the model's.
+    let err = fails(&[
+        "refit-koopman",
+        "--model",
+        s(&model),
+        "--data",
+        s(&rec),
+        "--ridge=-1",
+        "--out",
+        s(&dir.path().join("x")),
+    ]);
+    assert!(err.contains("ridge -1"), "{err}");
+    let other = dir.path().join("open.mcap");
+    ok(&[
+        "sim",
+        "generate",
+        "--task",
+        "open",
+        "--episodes",
+        "1",
+        "--steps",
+        "5",
+        "--no-frames",
+        "--out",
+        s(&other),
+    ]);
+    let err = fails(&[
+        "refit-koopman",
+        "--model",
+        s(&model),
+        "--data",
+        s(&other),
+        "--out",
+        s(&dir.path().join("y")),
+    ]);
+    assert!(err.contains("values, the model"), "{err}");
+    assert!(!dir.path().join("y").join("model.json").exists());
+}

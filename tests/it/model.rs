@@ -434,6 +434,7 @@ fn meta_for(out: &TrainOutcome, cfg: &TrainConfig) -> ModelMeta {
         selected_epoch: None,
         flow_ae_final_mse: None,
         flow_ae_baseline_mse: None,
+        koopman_refit: None,
     }
 }
 

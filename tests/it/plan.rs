@@ -59,6 +59,7 @@ fn trained_model_dir(features: FeatureSource) -> (tempfile::TempDir, Vec<Episode
         selected_epoch: None,
         flow_ae_final_mse: None,
         flow_ae_baseline_mse: None,
+        koopman_refit: None,
     };
     let dir = tempfile::tempdir().unwrap();
     save_model(dir.path(), &out, &meta).unwrap();

@@ -234,7 +234,10 @@ fn a_smoothed_expert_switches_phases_gradually_and_still_succeeds() {
     let smooth = kubm::sim::generate_episode(&cfg, 0).unwrap();
     assert!(raw.meta.success && smooth.meta.success);
     let (ar, as_) = (accel(&raw), accel(&smooth));
-    assert!(as_ < 0.6 * ar, "RMS second difference {as_} smoothed against {ar} raw");
+    assert!(
+        as_ < 0.6 * ar,
+        "RMS second difference {as_} smoothed against {ar} raw"
+    );
     for bad in [0.99, -0.1, f64::NAN] {
         cfg.expert_smoothing = bad;
         let e = cfg.validate().unwrap_err().to_string();
