@@ -90,6 +90,10 @@ pub struct RefitArgs {
     /// Ridge (Tikhonov) weight of the least squares.
     #[arg(long, default_value_t = 1e-6)]
     ridge: f64,
+    /// Then move eigenvalues of modulus above this onto the circle of this
+    /// radius (as `koopman_max_radius` does in training).
+    #[arg(long)]
+    max_radius: Option<f64>,
     /// Topic map (TOML) for bags recorded with other topic names.
     #[arg(long)]
     topic_map: Option<PathBuf>,
@@ -332,11 +336,24 @@ pub fn refit_koopman(a: RefitArgs, quiet: bool) -> Result<()> {
         .map(|d| set.behavioral_states(d, scale))
         .collect();
     let started = std::time::Instant::now();
-    let (k, pairs) = kubm::plan::refit::fit_koopman(&planner, &sequences, a.ridge)?;
+    let (mut k, pairs) = kubm::plan::refit::fit_koopman(&planner, &sequences, a.ridge)?;
+    if let Some(r) = a.max_radius {
+        if !(r.is_finite() && r > 0.0) {
+            bail!("--max-radius {r}: expected a number above 0");
+        }
+        let k64 = k.map(f64::from);
+        let (projected, _) = kubm::model::stable::project_radius(&k64, r)
+            .or_else(|| kubm::model::stable::project_by_eigenvectors(&k64, r))
+            .ok_or_else(|| {
+                anyhow::anyhow!("the eigenvalues of the refitted K could not be computed")
+            })?;
+        k = projected.map(|v| v as f32);
+    }
     let mut meta = model.meta.clone();
     meta.command = std::env::args().collect::<Vec<_>>().join(" ");
     meta.koopman_refit = Some(kubm::model::KoopmanRefit {
         ridge: a.ridge,
+        max_radius: a.max_radius,
         pairs,
         data: a.data.iter().map(|p| p.display().to_string()).collect(),
         from: a.model.display().to_string(),

@@ -71,6 +71,9 @@ pub struct ModelMeta {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct KoopmanRefit {
     pub ridge: f64,
+    /// Eigenvalues above this modulus were moved onto its circle after the fit.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_radius: Option<f64>,
     /// State pairs of the fit.
     pub pairs: usize,
     /// Recordings whose train-split episodes it was fitted on.
