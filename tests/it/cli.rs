@@ -579,17 +579,24 @@ fn train_then_plan() {
     assert!(err.contains("pixels"), "{err}");
 }
 
-#[test]
-fn eval_open_loop_reports_and_writes_csv() {
-    let dir = tempfile::tempdir().unwrap();
+/// Three relocate episodes of `steps` (one of them test) and a tiny K-UBM
+/// trained on them for 2 epochs: the recording and the model folder.
+fn tiny_relocate(dir: &Path, steps: &'static str) -> (PathBuf, PathBuf) {
     let setup = Setup {
         task: "relocate",
         episodes: "3",
-        steps: "24",
+        steps,
         test_fraction: "0.34",
     };
     let toml = "[kubm]\nhidden = [16]\nlift_dim = 8\nhorizon = 4\n[flow_ae]\nbatch_size = 16\nmust_beat_mean_frame = false\n";
-    let (rec, model, _) = setup.train(dir.path(), toml, &["--epochs", "2", "--ae-epochs", "2"]);
+    let (rec, model, _) = setup.train(dir, toml, &["--epochs", "2", "--ae-epochs", "2"]);
+    (rec, model)
+}
+
+#[test]
+fn eval_open_loop_reports_and_writes_csv() {
+    let dir = tempfile::tempdir().unwrap();
+    let (rec, model) = tiny_relocate(dir.path(), "24");
     let out = dir.path().join("eval");
     let report = ok(&[
         "eval-open-loop",
@@ -660,14 +667,7 @@ fn eval_open_loop_reports_and_writes_csv() {
 #[test]
 fn refit_koopman_is_the_least_squares_k_on_the_trained_lift() {
     let dir = tempfile::tempdir().unwrap();
-    let setup = Setup {
-        task: "relocate",
-        episodes: "3",
-        steps: "30",
-        test_fraction: "0.34",
-    };
-    let toml = "[kubm]\nhidden = [16]\nlift_dim = 8\nhorizon = 4\n[flow_ae]\nbatch_size = 16\nmust_beat_mean_frame = false\n";
-    let (rec, model, _) = setup.train(dir.path(), toml, &["--epochs", "2", "--ae-epochs", "2"]);
+    let (rec, model) = tiny_relocate(dir.path(), "30");
     let out = dir.path().join("refit");
     let said = ok(&[
         "refit-koopman",
