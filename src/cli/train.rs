@@ -314,6 +314,14 @@ fn state_sequences(
 }
 
 pub fn refit_koopman(a: RefitArgs, quiet: bool) -> Result<()> {
+    if let Some(r) = a.max_radius
+        && !(r.is_finite() && r > 0.0)
+    {
+        bail!("--max-radius {r}: expected a number above 0");
+    }
+    if !(a.ridge.is_finite() && a.ridge >= 0.0) {
+        bail!("--ridge {}: expected a finite number >= 0", a.ridge);
+    }
     ensure_writable(&a.out)?;
     let model = load_model(&a.model)?;
     let planner = Planner::from_model(&model)?;
@@ -338,9 +346,6 @@ pub fn refit_koopman(a: RefitArgs, quiet: bool) -> Result<()> {
     let started = std::time::Instant::now();
     let (mut k, pairs) = kubm::plan::refit::fit_koopman(&planner, &sequences, a.ridge)?;
     if let Some(r) = a.max_radius {
-        if !(r.is_finite() && r > 0.0) {
-            bail!("--max-radius {r}: expected a number above 0");
-        }
         let k64 = k.map(f64::from);
         let (projected, _) = kubm::model::stable::project_radius(&k64, r)
             .or_else(|| kubm::model::stable::project_by_eigenvectors(&k64, r))
