@@ -252,6 +252,20 @@ impl HealthPanel {
 /// Loss per epoch (log10) with the final figures and K's spectral radius.
 fn training_plot(model: &ViewModel, ui: &mut egui::Ui, width: f32) {
     ui.label("training: loss per epoch (log10)");
+    if let Some(r) = &model.meta.koopman_refit {
+        let radius = model
+            .eigenvalues
+            .iter()
+            .map(|(re, im)| re.hypot(*im))
+            .fold(0.0, f64::max);
+        ui.colored_label(
+            PREDICTED,
+            format!(
+                "K refitted by least squares on {} pairs (ridge {:e}) after this training; its spectral radius is now {radius:.4}",
+                r.pairs, r.ridge
+            ),
+        );
+    }
     let log = match &model.train_log {
         Err(e) => {
             ui.colored_label(RESIDUAL, format!("training log: {e}"));

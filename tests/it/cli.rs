@@ -698,6 +698,26 @@ fn refit_koopman_is_the_least_squares_k_on_the_trained_lift() {
             == 3
     );
     ok(&["eval-open-loop", "--model", s(&out), "--data", s(&rec)]);
+    // The viewer's health panel says the loss curve is the trained K's.
+    let session = kubm::app::data::load_session(
+        std::slice::from_ref(&rec),
+        Some(&out),
+        &kubm::monitor::MonitorConfig::default(),
+    )
+    .unwrap();
+    let state = kubm::app::UiState {
+        show_health: true,
+        ..kubm::app::UiState::default()
+    };
+    let mut h = egui_kittest::Harness::builder()
+        .with_size(egui::Vec2::new(1280.0, 800.0))
+        .build_ui_state(
+            |ui, app: &mut kubm::app::ViewerApp| app.show(ui),
+            kubm::app::ViewerApp::with_session(state, Some(session)),
+        );
+    h.run();
+    use egui_kittest::kittest::Queryable;
+    h.get_by_label_contains("K refitted by least squares on 60 pairs");
 
     // Least squares: over the train episodes' state pairs, the refitted K's
     // one-step residual is below the trained K's and rises when K moves.
