@@ -127,6 +127,7 @@ impl ModelMeta {
     ) -> Self {
         let d_xi = outcome.d_q + outcome.d_feat + outcome.d_goal;
         let last = outcome.kept_epoch();
+        let refit_data = provenance.trained_on.clone();
         Self {
             format: MODEL_FORMAT,
             kubm_version: env!("CARGO_PKG_VERSION").into(),
@@ -156,7 +157,13 @@ impl ModelMeta {
                 .map(|e| e.epoch),
             flow_ae_final_mse: outcome.flow_log.last().map(|e| e.loss),
             flow_ae_baseline_mse: outcome.flow_baseline_mse,
-            koopman_refit: None,
+            koopman_refit: outcome.koopman_refit_pairs.map(|pairs| KoopmanRefit {
+                ridge: super::refit::DEFAULT_RIDGE,
+                max_radius: None,
+                pairs,
+                data: refit_data,
+                from: "kubm train (kubm.koopman_refit)".into(),
+            }),
         }
     }
 }

@@ -47,6 +47,10 @@ pub struct KubmConfig {
     /// fingers in radians) counts as much as one that moves a lot. Off: the
     /// paper's loss.
     pub standardize_actions: bool,
+    /// After training, replace K by the one-step least-squares K over the
+    /// train demos' latent states on the trained lift ([`super::refit`]; what
+    /// `kubm refit-koopman` does). Off: the paper keeps the jointly trained K.
+    pub koopman_refit: bool,
 }
 
 impl Default for KubmConfig {
@@ -67,6 +71,7 @@ impl Default for KubmConfig {
             keep_best_val: false,
             action_weight: 1.0,
             standardize_actions: false,
+            koopman_refit: false,
         }
     }
 }

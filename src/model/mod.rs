@@ -8,6 +8,7 @@ pub mod kodex;
 pub mod kubm;
 pub mod manifest;
 pub mod reactive;
+pub mod refit;
 pub mod stable;
 pub mod train;
 

@@ -141,6 +141,9 @@ pub struct TrainOutcome {
     /// The entry of `log` whose weights were kept, when not the last
     /// (`keep_best_val`).
     pub selected: Option<usize>,
+    /// Set when K was refitted by least squares after training
+    /// (`kubm.koopman_refit`): the number of state pairs.
+    pub koopman_refit_pairs: Option<usize>,
 }
 
 /// Largest modulus among the eigenvalues of K.
@@ -311,6 +314,11 @@ pub fn train(
     let fit = fit_kubm(train_windows, &val_batches, kcfg, cfg.seed, |e| {
         progress(TrainEvent::Kubm(e))
     })?;
+    let koopman_refit_pairs = if kcfg.koopman_refit && fit.diverged.is_none() {
+        Some(refit_trained_koopman(&fit.map, &train_set, scale, kcfg)?)
+    } else {
+        None
+    };
     Ok(TrainOutcome {
         config: cfg.clone(),
         flow_ae: flow_map,
@@ -324,7 +332,61 @@ pub fn train(
         log: fit.log,
         diverged: fit.diverged,
         selected: fit.selected,
+        koopman_refit_pairs,
     })
+}
+
+/// Replaces the trained K in `map` by the one-step least-squares K over the
+/// latent states of `set`'s demos (`kubm.koopman_refit`); the number of pairs.
+fn refit_trained_koopman(
+    map: &VarMap,
+    set: &DemoSet,
+    scale: f64,
+    kcfg: &KubmConfig,
+) -> Result<usize, ModelError> {
+    let d_xi = set.d_xi();
+    let d_z = kcfg.d_z(d_xi);
+    let model = Kubm::new(
+        d_xi,
+        kcfg,
+        VarBuilder::from_varmap(map, DType::F32, &Device::Cpu),
+    )?;
+    let mut eq = super::refit::NormalEquations::new(d_z);
+    for demo in &set.demos {
+        let xi = set.behavioral_states(demo, scale);
+        let n = xi.len() / d_xi.max(1);
+        if n < 2 {
+            continue;
+        }
+        let z = model
+            .latent(&Tensor::from_slice(
+                &xi[..n * d_xi],
+                (n, d_xi),
+                &Device::Cpu,
+            )?)?
+            .to_dtype(DType::F64)?
+            .to_vec2::<f64>()?;
+        for t in 0..n - 1 {
+            eq.add(
+                nalgebra::DVectorView::from_slice(&z[t], d_z),
+                nalgebra::DVectorView::from_slice(&z[t + 1], d_z),
+            );
+        }
+    }
+    let (k, pairs) = eq.solve(super::refit::DEFAULT_RIDGE)?;
+    let data = map
+        .data()
+        .lock()
+        .map_err(|_| ModelError::Config("variable map lock poisoned".into()))?;
+    let var = data
+        .get(KOOPMAN_NAME)
+        .ok_or_else(|| ModelError::Config("no Koopman matrix among the variables".into()))?;
+    var.set(&Tensor::from_vec(
+        k.transpose().as_slice().to_vec(),
+        (d_z, d_z),
+        &Device::Cpu,
+    )?)?;
+    Ok(pairs)
 }
 
 impl TrainOutcome {

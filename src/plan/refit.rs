@@ -10,6 +10,7 @@ use nalgebra::{DMatrix, DVector};
 
 use super::Planner;
 use crate::model::ModelError;
+use crate::model::refit::NormalEquations;
 
 /// K fitted on `sequences` of behavioural states (each row-major,
 /// `steps x d_xi`, in the model's units: features times its scale), with the
@@ -19,15 +20,8 @@ pub fn fit_koopman(
     sequences: &[Vec<f32>],
     ridge: f64,
 ) -> Result<(DMatrix<f32>, usize), ModelError> {
-    if !(ridge.is_finite() && ridge >= 0.0) {
-        return Err(ModelError::Config(format!(
-            "ridge {ridge}: expected a finite number >= 0"
-        )));
-    }
-    let (d_xi, d_z) = (planner.d_xi, planner.d_z);
-    let mut g = DMatrix::<f64>::zeros(d_z, d_z);
-    let mut c = DMatrix::<f64>::zeros(d_z, d_z);
-    let mut pairs = 0usize;
+    let d_xi = planner.d_xi;
+    let mut eq = NormalEquations::new(planner.d_z);
     let lift = |xi: &[f32]| -> DVector<f64> { planner.latent(xi).map(f64::from) };
     for (i, s) in sequences.iter().enumerate() {
         if s.len() % d_xi != 0 {
@@ -43,32 +37,9 @@ pub fn fit_koopman(
         let mut z = lift(first);
         for next in states {
             let z1 = lift(next);
-            g.ger(1.0, &z, &z, 1.0);
-            c.ger(1.0, &z1, &z, 1.0);
-            pairs += 1;
+            eq.add(z.as_view(), z1.as_view());
             z = z1;
         }
     }
-    if pairs == 0 {
-        return Err(ModelError::Data(
-            "no consecutive state pairs to fit K on".into(),
-        ));
-    }
-    for i in 0..d_z {
-        g[(i, i)] += ridge;
-    }
-    // K G = C with G symmetric: K^T = G^-1 C^T.
-    let kt = match g.clone().cholesky() {
-        Some(ch) => ch.solve(&c.transpose()),
-        None => g.lu().solve(&c.transpose()).ok_or_else(|| {
-            ModelError::Data("the lifted states are degenerate; use a ridge above 0".into())
-        })?,
-    };
-    let k = kt.transpose().map(|v| v as f32);
-    if k.iter().any(|v| !v.is_finite()) {
-        return Err(ModelError::Data(
-            "the refitted K is not finite; use a larger ridge".into(),
-        ));
-    }
-    Ok((k, pairs))
+    eq.solve(ridge)
 }

@@ -773,6 +773,37 @@ fn refit_koopman_is_the_least_squares_k_on_the_trained_lift() {
         );
     }
 
+    // The training option does the same refit after training: the same seed
+    // gives the same lift, so the same K.
+    let dir2 = tempfile::tempdir().unwrap();
+    let setup = Setup {
+        task: "relocate",
+        episodes: "3",
+        steps: "30",
+        test_fraction: "0.34",
+    };
+    let toml = "[kubm]\nhidden = [16]\nlift_dim = 8\nhorizon = 4\nkoopman_refit = true\n[flow_ae]\nbatch_size = 16\nmust_beat_mean_frame = false\n";
+    let (_, trained, _) = setup.train(dir2.path(), toml, &["--epochs", "2", "--ae-epochs", "2"]);
+    let c = kubm::model::load_model(&trained).unwrap();
+    assert_eq!(c.meta.koopman_refit.as_ref().map(|r| r.pairs), Some(60));
+    let (kc, kb) = (
+        c.values("koopman.weight").unwrap(),
+        b.values("koopman.weight").unwrap(),
+    );
+    let scale = kb.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+    let worst = kc
+        .iter()
+        .zip(&kb)
+        .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+    assert!(
+        worst < 1e-3 * scale,
+        "K of the training option differs by {worst} (scale {scale})"
+    );
+    assert_ne!(
+        c.values("koopman.weight").unwrap(),
+        a.values("koopman.weight").unwrap()
+    );
+
     // Bad input: a negative ridge; data whose states are not the model's.
     let err = fails(&[
         "refit-koopman",
