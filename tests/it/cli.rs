@@ -580,23 +580,26 @@ fn train_then_plan() {
 }
 
 /// Three relocate episodes of `steps` (one of them test) and a tiny K-UBM
-/// trained on them for 2 epochs: the recording and the model folder.
-fn tiny_relocate(dir: &Path, steps: &'static str) -> (PathBuf, PathBuf) {
+/// trained on them for 2 epochs, with `kubm` lines added to its `[kubm]`
+/// config: the recording and the model folder.
+fn tiny_relocate(dir: &Path, steps: &'static str, kubm: &str) -> (PathBuf, PathBuf) {
     let setup = Setup {
         task: "relocate",
         episodes: "3",
         steps,
         test_fraction: "0.34",
     };
-    let toml = "[kubm]\nhidden = [16]\nlift_dim = 8\nhorizon = 4\n[flow_ae]\nbatch_size = 16\nmust_beat_mean_frame = false\n";
-    let (rec, model, _) = setup.train(dir, toml, &["--epochs", "2", "--ae-epochs", "2"]);
+    let toml = format!(
+        "[kubm]\nhidden = [16]\nlift_dim = 8\nhorizon = 4\n{kubm}[flow_ae]\nbatch_size = 16\nmust_beat_mean_frame = false\n"
+    );
+    let (rec, model, _) = setup.train(dir, &toml, &["--epochs", "2", "--ae-epochs", "2"]);
     (rec, model)
 }
 
 #[test]
 fn eval_open_loop_reports_and_writes_csv() {
     let dir = tempfile::tempdir().unwrap();
-    let (rec, model) = tiny_relocate(dir.path(), "24");
+    let (rec, model) = tiny_relocate(dir.path(), "24", "");
     let out = dir.path().join("eval");
     let report = ok(&[
         "eval-open-loop",
@@ -667,7 +670,7 @@ fn eval_open_loop_reports_and_writes_csv() {
 #[test]
 fn refit_koopman_is_the_least_squares_k_on_the_trained_lift() {
     let dir = tempfile::tempdir().unwrap();
-    let (rec, model) = tiny_relocate(dir.path(), "30");
+    let (rec, model) = tiny_relocate(dir.path(), "30", "");
     let out = dir.path().join("refit");
     let said = ok(&[
         "refit-koopman",
@@ -776,14 +779,7 @@ fn refit_koopman_is_the_least_squares_k_on_the_trained_lift() {
     // The training option does the same refit after training: the same seed
     // gives the same lift, so the same K.
     let dir2 = tempfile::tempdir().unwrap();
-    let setup = Setup {
-        task: "relocate",
-        episodes: "3",
-        steps: "30",
-        test_fraction: "0.34",
-    };
-    let toml = "[kubm]\nhidden = [16]\nlift_dim = 8\nhorizon = 4\nkoopman_refit = true\n[flow_ae]\nbatch_size = 16\nmust_beat_mean_frame = false\n";
-    let (_, trained, _) = setup.train(dir2.path(), toml, &["--epochs", "2", "--ae-epochs", "2"]);
+    let (_, trained) = tiny_relocate(dir2.path(), "30", "koopman_refit = true\n");
     let c = kubm::model::load_model(&trained).unwrap();
     assert_eq!(c.meta.koopman_refit.as_ref().map(|r| r.pairs), Some(60));
     let (kc, kb) = (
