@@ -319,9 +319,7 @@ pub fn refit_koopman(a: RefitArgs, quiet: bool) -> Result<()> {
     {
         bail!("--max-radius {r}: expected a number above 0");
     }
-    if !(a.ridge.is_finite() && a.ridge >= 0.0) {
-        bail!("--ridge {}: expected a finite number >= 0", a.ridge);
-    }
+    kubm::model::refit::check_ridge(a.ridge)?;
     ensure_writable(&a.out)?;
     let model = load_model(&a.model)?;
     let planner = Planner::from_model(&model)?;

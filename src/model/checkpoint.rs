@@ -215,6 +215,15 @@ pub(crate) fn write_safetensors(
     )
 }
 
+/// Writes `model.json` whole or not at all.
+fn write_meta(dir: &Path, meta: &ModelMeta) -> Result<(), ModelError> {
+    let json = serde_json::to_string_pretty(meta).map_err(|e| ModelError::Checkpoint {
+        path: dir.join(MODEL_JSON),
+        reason: e.to_string(),
+    })?;
+    write_text(dir, MODEL_JSON, &json)
+}
+
 /// Saves a trained model into `dir` (created if needed).
 pub fn save_model(dir: &Path, out: &TrainOutcome, meta: &ModelMeta) -> Result<(), ModelError> {
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
@@ -237,11 +246,7 @@ pub fn save_model(dir: &Path, out: &TrainOutcome, meta: &ModelMeta) -> Result<()
         ));
     }
     write_text(dir, TRAIN_LOG, &csv)?;
-    let json = serde_json::to_string_pretty(meta).map_err(|e| ModelError::Checkpoint {
-        path: dir.join(MODEL_JSON),
-        reason: e.to_string(),
-    })?;
-    write_text(dir, MODEL_JSON, &json)?;
+    write_meta(dir, meta)?;
     let mut parts = vec![MODEL_JSON, KUBM_WEIGHTS];
     if out.flow_ae.is_some() {
         parts.push(FLOW_WEIGHTS);
@@ -366,11 +371,7 @@ pub fn save_with_koopman(
             write_text(dir, log, &text)?;
         }
     }
-    let json = serde_json::to_string_pretty(meta).map_err(|e| ModelError::Checkpoint {
-        path: dir.join(MODEL_JSON),
-        reason: e.to_string(),
-    })?;
-    write_text(dir, MODEL_JSON, &json)?;
+    write_meta(dir, meta)?;
     super::manifest::write(dir, &parts)
 }
 

@@ -10,6 +10,17 @@ use super::ModelError;
 /// The ridge both the command and the training option use unless told otherwise.
 pub const DEFAULT_RIDGE: f64 = 1e-6;
 
+/// A ridge the fit can use: finite and at least 0.
+pub fn check_ridge(ridge: f64) -> Result<(), ModelError> {
+    if ridge.is_finite() && ridge >= 0.0 {
+        Ok(())
+    } else {
+        Err(ModelError::Config(format!(
+            "ridge {ridge}: expected a finite number >= 0"
+        )))
+    }
+}
+
 /// Sums of the normal equations, filled pair by pair.
 pub struct NormalEquations {
     g: DMatrix<f64>,
@@ -39,11 +50,7 @@ impl NormalEquations {
 
     /// K (`d_z x d_z`, `z_{t+1} = K z_t`) and the number of pairs.
     pub fn solve(mut self, ridge: f64) -> Result<(DMatrix<f32>, usize), ModelError> {
-        if !(ridge.is_finite() && ridge >= 0.0) {
-            return Err(ModelError::Config(format!(
-                "ridge {ridge}: expected a finite number >= 0"
-            )));
-        }
+        check_ridge(ridge)?;
         if self.pairs == 0 {
             return Err(ModelError::Data(
                 "no consecutive state pairs to fit K on".into(),

@@ -1,10 +1,6 @@
 //! A trained K-UBM's Koopman matrix refitted by least squares on its own
-//! lift: the lift stays as trained and K becomes the one-step operator that
-//! best maps each latent state of the demonstrations to the next,
-//! `K = C (G + ridge I)^-1` with `G = sum z_t z_t^T`, `C = sum z_{t+1} z_t^T`
-//! (KODex's fit, with the learned lift in place of a polynomial one). It
-//! separates what the lift learned from what the jointly trained K carries:
-//! the least-squares K is unbiased over one step on the data it is fitted to.
+//! lift, from plain-Rust latents ([`crate::model::refit`] holds the fit and
+//! why it exists); what `kubm refit-koopman` runs.
 
 use nalgebra::{DMatrix, DVector};
 
