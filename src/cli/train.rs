@@ -289,15 +289,20 @@ fn state_sequences(
     let read_cfg = read_config(topic_map)?;
     let mut episodes = Vec::new();
     for f in data {
-        for mut ep in recording::read_recording(f, &read_cfg)?.episodes {
+        for (index, mut ep) in recording::read_recording(f, &read_cfg)?
+            .episodes
+            .into_iter()
+            .enumerate()
+        {
             if ep.meta.split == Split::Train {
                 let mut feats = Series::new(0);
                 for t in 0..ep.len() {
-                    let f = kubm::eval::open_loop::kodex_feature(flow, &ep, t)?;
+                    let feat = kubm::eval::open_loop::kodex_feature(flow, &ep, t)
+                        .with_context(|| format!("{}, episode {index}, step {t}", f.display()))?;
                     if t == 0 {
-                        feats = Series::new(f.len());
+                        feats = Series::new(feat.len());
                     }
-                    feats.push(&f.iter().map(|&x| f64::from(x)).collect::<Vec<_>>());
+                    feats.push(&feat.iter().map(|&x| f64::from(x)).collect::<Vec<_>>());
                 }
                 ep.features = Some(feats);
                 episodes.push(ep);

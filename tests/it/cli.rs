@@ -836,5 +836,30 @@ fn refit_koopman_is_the_least_squares_k_on_the_trained_lift() {
         s(&dir.path().join("y")),
     ]);
     assert!(err.contains("values, the model"), "{err}");
+    // A recording without tracked points: the file, episode and step are named.
+    let bare = dir.path().join("bare.mcap");
+    let read = kubm::recording::read_recording(&rec, &Default::default()).unwrap();
+    let mut untracked = read.episodes[0].clone();
+    untracked.tracks = None;
+    kubm::recording::write_recording(
+        &bare,
+        &[untracked],
+        &Default::default(),
+        &Default::default(),
+    )
+    .unwrap();
+    let err = fails(&[
+        "refit-koopman",
+        "--model",
+        s(&model),
+        "--data",
+        s(&bare),
+        "--out",
+        s(&dir.path().join("z")),
+    ]);
+    assert!(
+        err.contains("bare.mcap, episode 0, step 0") && err.contains("no tracked points"),
+        "{err}"
+    );
     assert!(!dir.path().join("y").join("model.json").exists());
 }
