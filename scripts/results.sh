@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Reproduces the closed-loop results table in README: for each built-in task,
-# generate 50 demonstrations (40 train, 10 test), train K-UBM with the paper's
-# defaults, fit KODex (V2) and the reactive baseline (chunk sizes 1, 5, 10, 20),
-# tune the replan threshold on freshly simulated episodes, then run
+# generate 50 demonstrations (40 train, 10 test) and 10 validation demonstrations
+# (seed 7000), train K-UBM with kubm's defaults (validated on those 10: the
+# validation loss and the choice of K), fit KODex (V2) and the reactive baseline
+# (chunk sizes 1, 5, 10, 20), score K-UBM and KODex open loop on the 10 test
+# demos, tune the replan threshold on freshly simulated episodes, then run
 # `kubm eval` on every task and scenario. Steps whose outputs exist are skipped,
 # so an interrupted run continues where it stopped.
 #
@@ -22,8 +24,14 @@ for task in relocate reorient open; do
   data="$out/data/$task.mcap"
   m="$out/models/$task"
   [ -f "$data" ] || "$kubm" sim generate --task "$task" --episodes 50 --seed 0 --test-fraction 0.2 --out "$data"
-  [ -f "$m/kubm/model.json" ] || "$kubm" train --data "$data" --out "$m/kubm"
+  val="$out/data/${task}_val.mcap"
+  [ -f "$val" ] || "$kubm" sim generate --task "$task" --episodes 10 --seed 7000 --out "$val"
+  [ -f "$m/kubm/model.json" ] || "$kubm" train --data "$data" --val-data "$val" --out "$m/kubm"
   [ -f "$m/kodex/kodex.json" ] || "$kubm" train-kodex --data "$data" --flow-model "$m/kubm" --lift v2 --out "$m/kodex"
+  for model in kubm kodex; do
+    [ -f "$out/open_loop/$task/$model/report.json" ] ||
+      "$kubm" eval-open-loop -q --model "$m/$model" --data "$data" --out "$out/open_loop/$task/$model"
+  done
   for c in 1 5 10 20; do
     [ -f "$m/reactive-c$c/reactive.json" ] ||
       "$kubm" train-reactive --data "$data" --flow-model "$m/kubm" --chunk "$c" --out "$m/reactive-c$c"

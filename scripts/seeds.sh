@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # More training seeds of the `scripts/results.sh` protocol (docs/results.md): on
-# the same data, K-UBM trained with `--seed S`, evaluated open loop on the test
+# the same data (and validation demos), K-UBM trained with `--seed S`, evaluated open loop on the test
 # demos, KODex V2 on its autoencoder, the replan rule tuned closed loop and
 # `kubm eval` on every task and scenario. Steps whose outputs exist are skipped.
 #
@@ -22,7 +22,9 @@ for seed in $seeds; do
     data="$results/data/$task.mcap"
     m="$out/s$seed/models/$task"
     mkdir -p "$m"
-    [ -f "$m/kubm/model.json" ] || "$kubm" train -q --data "$data" --seed "$seed" --out "$m/kubm"
+    val=()
+    [ -f "$results/data/${task}_val.mcap" ] && val=(--val-data "$results/data/${task}_val.mcap")
+    [ -f "$m/kubm/model.json" ] || "$kubm" train -q --data "$data" "${val[@]}" --seed "$seed" --out "$m/kubm"
     [ -f "$out/s$seed/open_loop/$task/report.json" ] ||
       "$kubm" eval-open-loop -q --model "$m/kubm" --data "$data" --out "$out/s$seed/open_loop/$task"
     [ -f "$m/kodex/kodex.json" ] ||

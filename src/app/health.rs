@@ -266,6 +266,9 @@ fn training_plot(model: &ViewModel, ui: &mut egui::Ui, width: f32) {
             ),
         );
     }
+    if let Some(s) = &model.meta.koopman_selection {
+        ui.label(s.to_string());
+    }
     let log = match &model.train_log {
         Err(e) => {
             ui.colored_label(RESIDUAL, format!("training log: {e}"));

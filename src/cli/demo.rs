@@ -113,7 +113,7 @@ fn cached_model(a: &DemoArgs, task: TaskKind, quiet: bool) -> Result<PathBuf> {
     train.flow_ae.batch_size = 32;
     train.flow_ae.lr = 1e-2;
     train.kubm.epochs = a.epochs;
-    let summary = super::train::train_and_save(&episodes, &[data], &train, &model, quiet)?;
+    let summary = super::train::train_and_save(&episodes, None, &[data], &train, &model, quiet)?;
     if !quiet {
         eprintln!("{summary}");
     }

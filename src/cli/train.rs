@@ -29,6 +29,11 @@ pub struct TrainArgs {
     /// Recordings to learn from: train-split episodes train, test-split episodes validate.
     #[arg(long, required = true, num_args = 1..)]
     data: Vec<PathBuf>,
+    /// Recordings whose episodes (of any split) validate instead of the test
+    /// split of --data: the validation loss and the choice of K then leave
+    /// the test demos untouched.
+    #[arg(long, num_args = 1..)]
+    val_data: Vec<PathBuf>,
     /// Model folder to write.
     #[arg(long)]
     out: PathBuf,
@@ -84,12 +89,23 @@ pub struct RefitArgs {
     /// Recordings to fit on (train-split episodes).
     #[arg(long, required = true, num_args = 1..)]
     data: Vec<PathBuf>,
+    /// Recordings whose episodes (of any split) score the candidate Ks
+    /// (several --ridge values, --keep-trained-if-better); without them every
+    /// fifth train demo is held out of the fit to score them.
+    #[arg(long, num_args = 1..)]
+    val_data: Vec<PathBuf>,
     /// Model folder to write (a copy of --model with the refitted K).
     #[arg(long)]
     out: PathBuf,
-    /// Ridge (Tikhonov) weight of the least squares.
-    #[arg(long, default_value_t = 1e-6)]
-    ridge: f64,
+    /// Ridge (Tikhonov) weight of the least squares; with several, the one
+    /// whose K predicts every fifth train demo (held out of the fit) best.
+    #[arg(long, num_args = 1.., default_values_t = [1e-6])]
+    ridge: Vec<f64>,
+    /// Keep the model's trained K when it predicts the held-out demos better
+    /// than every least-squares K (what `kubm.koopman_refit = "validated"` does
+    /// in training).
+    #[arg(long)]
+    keep_trained_if_better: bool,
     /// Then move eigenvalues of modulus above this onto the circle of this
     /// radius (as `koopman_max_radius` does in training).
     #[arg(long)]
@@ -145,8 +161,25 @@ pub fn train(a: TrainArgs, quiet: bool) -> Result<()> {
     if let Some(f) = a.features {
         cfg.features = f.into();
     }
-    let episodes = read_all(&a.data, &read_config(a.topic_map.as_deref())?)?;
-    let summary = train_and_save(&episodes, &a.data, &cfg, &a.out, quiet)?;
+    let read_cfg = read_config(a.topic_map.as_deref())?;
+    let episodes = read_all(&a.data, &read_cfg)?;
+    let validation = if a.val_data.is_empty() {
+        None
+    } else {
+        let v = read_all(&a.val_data, &read_cfg)?;
+        if v.is_empty() {
+            bail!("no episodes in the --val-data recordings");
+        }
+        Some(v)
+    };
+    let summary = train_and_save(
+        &episodes,
+        validation.as_deref(),
+        &a.data,
+        &cfg,
+        &a.out,
+        quiet,
+    )?;
     if !quiet {
         outln!("{summary}")?;
     }
@@ -154,10 +187,11 @@ pub fn train(a: TrainArgs, quiet: bool) -> Result<()> {
 }
 
 /// Trains the flow autoencoder and K-UBM on the train-split `episodes` (the
-/// test split validates), with a progress bar, and writes the model folder.
-/// Returns a one-line summary.
+/// test split validates, or every episode of `validation` when given), with a
+/// progress bar, and writes the model folder. Returns a one-line summary.
 pub fn train_and_save(
     episodes: &[Episode],
+    validation: Option<&[Episode]>,
     data: &[PathBuf],
     cfg: &TrainConfig,
     out: &Path,
@@ -167,10 +201,13 @@ pub fn train_and_save(
         .iter()
         .filter(|e| e.meta.split == Split::Train)
         .collect();
-    let val: Vec<&Episode> = episodes
-        .iter()
-        .filter(|e| e.meta.split == Split::Test)
-        .collect();
+    let val: Vec<&Episode> = match validation {
+        Some(v) => v.iter().collect(),
+        None => episodes
+            .iter()
+            .filter(|e| e.meta.split == Split::Test)
+            .collect(),
+    };
     if train.is_empty() {
         bail!(
             "no train-split episodes in {}",
@@ -256,7 +293,7 @@ pub fn train_and_save(
             })
             .unwrap_or_default();
         Ok(format!(
-            "trained on {} demos ({} validation) in {:.1} s: {ae}K-UBM loss {:.4}{}, spectral radius {:.4}{}; wrote {}",
+            "trained on {} demos ({} validation) in {:.1} s: {ae}K-UBM loss {:.4}{}, spectral radius {:.4}{}{}; wrote {}",
             train.len(),
             val.len(),
             started.elapsed().as_secs_f64(),
@@ -272,6 +309,10 @@ pub fn train_and_save(
                     meta.epochs_done
                 ))
                 .unwrap_or_default(),
+            meta.koopman_selection
+                .as_ref()
+                .map(|s| format!("; {s}"))
+                .unwrap_or_default(),
             out.display()
         ))
     }
@@ -285,6 +326,7 @@ fn state_sequences(
     topic_map: Option<&std::path::Path>,
     flow: Option<&Planner>,
     scale: Option<f64>,
+    every_split: bool,
 ) -> Result<(DemoSet, Vec<Episode>, f64)> {
     let read_cfg = read_config(topic_map)?;
     let mut episodes = Vec::new();
@@ -294,7 +336,7 @@ fn state_sequences(
             .into_iter()
             .enumerate()
         {
-            if ep.meta.split == Split::Train {
+            if every_split || ep.meta.split == Split::Train {
                 let mut feats = Series::new(0);
                 for t in 0..ep.len() {
                     let feat = kubm::eval::open_loop::kodex_feature(flow, &ep, t)
@@ -310,7 +352,14 @@ fn state_sequences(
         }
     }
     if episodes.is_empty() {
-        bail!("no train-split episodes in the data");
+        bail!(
+            "no {}episodes in {}",
+            if every_split { "" } else { "train-split " },
+            data.iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
     }
     let refs: Vec<&Episode> = episodes.iter().collect();
     let set = DemoSet::from_episodes(&refs, FeatureSource::External, None)?;
@@ -324,7 +373,9 @@ pub fn refit_koopman(a: RefitArgs, quiet: bool) -> Result<()> {
     {
         bail!("--max-radius {r}: expected a number above 0");
     }
-    kubm::model::refit::check_ridge(a.ridge)?;
+    for &r in &a.ridge {
+        kubm::model::refit::check_ridge(r).with_context(|| format!("--ridge {r}"))?;
+    }
     ensure_writable(&a.out)?;
     let model = load_model(&a.model)?;
     let planner = Planner::from_model(&model)?;
@@ -333,6 +384,7 @@ pub fn refit_koopman(a: RefitArgs, quiet: bool) -> Result<()> {
         a.topic_map.as_deref(),
         Some(&planner),
         Some(model.meta.scale),
+        false,
     )?;
     if set.d_xi() != model.meta.d_xi {
         bail!(
@@ -347,7 +399,33 @@ pub fn refit_koopman(a: RefitArgs, quiet: bool) -> Result<()> {
         .map(|d| set.behavioral_states(d, scale))
         .collect();
     let started = std::time::Instant::now();
-    let (mut k, pairs) = kubm::plan::refit::fit_koopman(&planner, &sequences, a.ridge)?;
+    let latents = kubm::plan::refit::latent_trajectories(&planner, &sequences)?;
+    let validation = if a.val_data.is_empty() {
+        Vec::new()
+    } else {
+        let (vset, _, _) = state_sequences(
+            &a.val_data,
+            a.topic_map.as_deref(),
+            Some(&planner),
+            Some(model.meta.scale),
+            true,
+        )?;
+        let seqs: Vec<Vec<f32>> = vset
+            .demos
+            .iter()
+            .map(|d| vset.behavioral_states(d, scale))
+            .collect();
+        kubm::plan::refit::latent_trajectories(&planner, &seqs)?
+    };
+    let trained = planner.koopman().map(f64::from);
+    let (selection, refit) = kubm::model::refit::select_koopman(
+        &latents,
+        &validation,
+        planner.d_xi,
+        a.keep_trained_if_better.then_some(&trained),
+        &a.ridge,
+    )?;
+    let (mut k, pairs) = refit.unwrap_or_else(|| (planner.koopman().clone(), 0));
     if let Some(r) = a.max_radius {
         let k64 = k.map(f64::from);
         let (projected, _) = kubm::model::stable::project_radius(&k64, r)
@@ -359,13 +437,14 @@ pub fn refit_koopman(a: RefitArgs, quiet: bool) -> Result<()> {
     }
     let mut meta = model.meta.clone();
     meta.command = std::env::args().collect::<Vec<_>>().join(" ");
-    meta.koopman_refit = Some(kubm::model::KoopmanRefit {
-        ridge: a.ridge,
+    meta.koopman_refit = selection.kept_ridge.map(|ridge| kubm::model::KoopmanRefit {
+        ridge,
         max_radius: a.max_radius,
         pairs,
         data: a.data.iter().map(|p| p.display().to_string()).collect(),
         from: a.model.display().to_string(),
     });
+    meta.koopman_selection = (!selection.candidates.is_empty()).then(|| selection.clone());
     kubm::model::save_with_koopman(&model, &k, &meta, &a.out)?;
     if !quiet {
         let rho = kubm::plan::spectral::eigenvalues(k.nrows(), |i, j| f64::from(k[(i, j)]))
@@ -373,11 +452,16 @@ pub fn refit_koopman(a: RefitArgs, quiet: bool) -> Result<()> {
             .map(|(re, im)| re.hypot(*im))
             .fold(0.0, f64::max);
         outln!(
-            "refitted K ({} x {}) on {pairs} pairs from {} demos in {:.2} s: spectral radius {rho:.4}; wrote {}",
-            k.nrows(),
-            k.ncols(),
+            "{selection}; fitted on {} train demos in {:.2} s ({} x {}{}): spectral radius {rho:.4}; wrote {}",
             episodes.len(),
             started.elapsed().as_secs_f64(),
+            k.nrows(),
+            k.ncols(),
+            if selection.kept_ridge.is_some() {
+                format!(", {pairs} pairs")
+            } else {
+                String::new()
+            },
             a.out.display()
         )?;
     }
@@ -392,7 +476,7 @@ pub fn train_kodex(a: KodexArgs, quiet: bool) -> Result<()> {
         None => None,
     };
     let (set, episodes, scale) =
-        state_sequences(&a.data, a.topic_map.as_deref(), flow.as_ref(), None)?;
+        state_sequences(&a.data, a.topic_map.as_deref(), flow.as_ref(), None, false)?;
     let sequences: Vec<Vec<f64>> = set
         .demos
         .iter()

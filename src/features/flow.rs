@@ -87,7 +87,8 @@ pub struct FlowAeConfig {
     /// Start the decoder's output bias at each channel's mean value over the
     /// training grids instead of PyTorch's random draw, so no output starts
     /// below its ReLU (an output that does never learns: on some data and
-    /// seeds the autoencoder then stays worse than the mean frame).
+    /// seeds the autoencoder then stays worse than the mean frame). On by
+    /// default; off is the paper's initialisation.
     pub output_bias_from_data: bool,
 }
 
@@ -101,7 +102,7 @@ impl Default for FlowAeConfig {
             lr_decay: 0.995,
             must_beat_mean_frame: true,
             mask_hidden: false,
-            output_bias_from_data: false,
+            output_bias_from_data: true,
         }
     }
 }

@@ -65,6 +65,10 @@ pub struct ModelMeta {
     /// (`kubm refit-koopman`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub koopman_refit: Option<KoopmanRefit>,
+    /// How K was chosen among the trained and least-squares ones
+    /// (`kubm.koopman_refit`), with each candidate's held-out error.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub koopman_selection: Option<super::refit::KoopmanSelection>,
 }
 
 /// How a model's K was refitted (`kubm refit-koopman`).
@@ -158,12 +162,17 @@ impl ModelMeta {
             flow_ae_final_mse: outcome.flow_log.last().map(|e| e.loss),
             flow_ae_baseline_mse: outcome.flow_baseline_mse,
             koopman_refit: outcome.koopman_refit_pairs.map(|pairs| KoopmanRefit {
-                ridge: super::refit::DEFAULT_RIDGE,
+                ridge: outcome
+                    .koopman_selection
+                    .as_ref()
+                    .and_then(|s| s.kept_ridge)
+                    .unwrap_or(super::refit::DEFAULT_RIDGE),
                 max_radius: None,
                 pairs,
                 data: refit_data,
                 from: "kubm train (kubm.koopman_refit)".into(),
             }),
+            koopman_selection: outcome.koopman_selection.clone(),
         }
     }
 }

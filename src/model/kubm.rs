@@ -9,7 +9,8 @@ use serde::{Deserialize, Serialize};
 use crate::features::init;
 use crate::rng::Rng;
 
-/// Model shape and training recipe; defaults are the paper's.
+/// Model shape and training recipe; defaults are the paper's, except that K
+/// is chosen after training (`koopman_refit`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct KubmConfig {
@@ -47,10 +48,55 @@ pub struct KubmConfig {
     /// fingers in radians) counts as much as one that moves a lot. Off: the
     /// paper's loss.
     pub standardize_actions: bool,
-    /// After training, replace K by the one-step least-squares K over the
-    /// train demos' latent states on the trained lift ([`super::refit`]; what
-    /// `kubm refit-koopman` does). Off: the paper keeps the jointly trained K.
-    pub koopman_refit: bool,
+    /// After training, choose K for the trained lift ([`super::refit`]):
+    /// `"off"` (or `false`) keeps the jointly trained K, the paper's recipe;
+    /// `"on"` (or `true`) replaces it by the one-step least-squares K over
+    /// the train demos' latent states (what `kubm refit-koopman` does), at the
+    /// ridge of `koopman_refit_ridges` that predicts the held-out train demos
+    /// best; `"validated"` (the default) does the same but keeps the trained
+    /// K when it predicts them better.
+    pub koopman_refit: RefitMode,
+    /// The ridges the least-squares K is fitted with, scored on every fifth
+    /// train demo held out of the fit.
+    pub koopman_refit_ridges: Vec<f64>,
+}
+
+/// What training does with K once the lift is trained (`kubm.koopman_refit`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RefitMode {
+    /// The jointly trained K (the paper).
+    Off,
+    /// The least-squares K on the trained lift.
+    On,
+    /// Whichever of the two predicts held-out train demos better.
+    Validated,
+}
+
+impl<'de> Deserialize<'de> for RefitMode {
+    /// `"off"`, `"on"`, `"validated"`, or the booleans earlier configs wrote
+    /// (`false`: off, `true`: on).
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct Visitor;
+        impl serde::de::Visitor<'_> for Visitor {
+            type Value = RefitMode;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str("\"off\", \"on\", \"validated\", true or false")
+            }
+            fn visit_bool<E: serde::de::Error>(self, v: bool) -> Result<RefitMode, E> {
+                Ok(if v { RefitMode::On } else { RefitMode::Off })
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<RefitMode, E> {
+                match v {
+                    "off" => Ok(RefitMode::Off),
+                    "on" => Ok(RefitMode::On),
+                    "validated" => Ok(RefitMode::Validated),
+                    _ => Err(E::invalid_value(serde::de::Unexpected::Str(v), &self)),
+                }
+            }
+        }
+        d.deserialize_any(Visitor)
+    }
 }
 
 impl Default for KubmConfig {
@@ -71,7 +117,8 @@ impl Default for KubmConfig {
             keep_best_val: false,
             action_weight: 1.0,
             standardize_actions: false,
-            koopman_refit: false,
+            koopman_refit: RefitMode::Validated,
+            koopman_refit_ridges: super::refit::DEFAULT_RIDGES.to_vec(),
         }
     }
 }

@@ -17,7 +17,7 @@ pub use checkpoint::{
     save_model, save_with_koopman,
 };
 pub use dataset::{DemoSet, FeatureSource};
-pub use kubm::{Kubm, KubmConfig};
+pub use kubm::{Kubm, KubmConfig, RefitMode};
 pub use train::{KubmEpoch, TrainConfig, TrainEvent, TrainOutcome, train};
 
 /// Why a model could not be trained, saved or loaded.

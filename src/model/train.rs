@@ -12,7 +12,8 @@ use serde::{Deserialize, Serialize};
 
 use super::ModelError;
 use super::dataset::{DemoSet, FeatureSource, batches};
-use super::kubm::{KOOPMAN_NAME, Kubm, KubmConfig};
+use super::kubm::{KOOPMAN_NAME, Kubm, KubmConfig, RefitMode};
+use super::refit::KoopmanSelection;
 use crate::features::flow::{
     FlowAeConfig, FlowAeEpoch, FlowAutoencoder, GRID_LEN, mean_grid_mse, train_flow_ae,
 };
@@ -82,6 +83,23 @@ impl TrainConfig {
                 k.koopman_max_radius
             ));
         }
+        if k.koopman_refit != RefitMode::Off {
+            if k.koopman_refit_ridges.is_empty() || k.koopman_refit_ridges.len() > 64 {
+                return Err(format!(
+                    "kubm.koopman_refit_ridges: {} values: expected 1 to 64 ridges",
+                    k.koopman_refit_ridges.len()
+                ));
+            }
+            if let Some(r) = k
+                .koopman_refit_ridges
+                .iter()
+                .find(|r| !(r.is_finite() && **r >= 0.0))
+            {
+                return Err(format!(
+                    "kubm.koopman_refit_ridges: {r}: expected finite numbers >= 0"
+                ));
+            }
+        }
         if !(k.clip_grad_norm.is_finite() && k.clip_grad_norm >= 0.0) {
             return Err(format!(
                 "kubm.clip_grad_norm = {}: expected a finite number >= 0 (0 turns clipping off)",
@@ -141,8 +159,10 @@ pub struct TrainOutcome {
     /// The entry of `log` whose weights were kept, when not the last
     /// (`keep_best_val`).
     pub selected: Option<usize>,
-    /// Set when K was refitted by least squares after training
-    /// (`kubm.koopman_refit`): the number of state pairs.
+    /// How K was chosen after training (`kubm.koopman_refit`), and the
+    /// number of state pairs of the least-squares K when it replaced the
+    /// trained one.
+    pub koopman_selection: Option<KoopmanSelection>,
     pub koopman_refit_pairs: Option<usize>,
 }
 
@@ -287,8 +307,8 @@ pub fn train(
             "no training window of {len} steps: every demo is shorter than horizon + 1"
         )));
     }
-    let val_batches = if val.is_empty() {
-        Vec::new()
+    let val_set = if val.is_empty() {
+        None
     } else {
         let val_set = DemoSet::from_episodes(val, cfg.features, ae.as_ref())?;
         if val_set.d_xi() != d_xi {
@@ -296,11 +316,17 @@ pub fn train(
                 "validation demos have other dimensions than the training demos".into(),
             ));
         }
-        let (vc, vw) = val_set.windows(scale, kcfg.horizon);
-        if vc == 0 {
-            Vec::new()
-        } else {
-            batches(&vw, vc, len, d_xi, 1024, &mut Rng::new(0))?
+        Some(val_set)
+    };
+    let val_batches = match &val_set {
+        None => Vec::new(),
+        Some(val_set) => {
+            let (vc, vw) = val_set.windows(scale, kcfg.horizon);
+            if vc == 0 {
+                Vec::new()
+            } else {
+                batches(&vw, vc, len, d_xi, 1024, &mut Rng::new(0))?
+            }
         }
     };
 
@@ -314,11 +340,14 @@ pub fn train(
     let fit = fit_kubm(train_windows, &val_batches, kcfg, cfg.seed, |e| {
         progress(TrainEvent::Kubm(e))
     })?;
-    let koopman_refit_pairs = if kcfg.koopman_refit && fit.diverged.is_none() {
-        Some(refit_trained_koopman(&fit.map, &train_set, scale, kcfg)?)
-    } else {
-        None
-    };
+    let (koopman_selection, koopman_refit_pairs) =
+        if kcfg.koopman_refit != RefitMode::Off && fit.diverged.is_none() {
+            let (selection, pairs) =
+                choose_koopman(&fit.map, &train_set, val_set.as_ref(), scale, kcfg)?;
+            (Some(selection), pairs)
+        } else {
+            (None, None)
+        };
     Ok(TrainOutcome {
         config: cfg.clone(),
         flow_ae: flow_map,
@@ -332,18 +361,22 @@ pub fn train(
         log: fit.log,
         diverged: fit.diverged,
         selected: fit.selected,
+        koopman_selection,
         koopman_refit_pairs,
     })
 }
 
-/// Replaces the trained K in `map` by the one-step least-squares K over the
-/// latent states of `set`'s demos (`kubm.koopman_refit`); the number of pairs.
-fn refit_trained_koopman(
+/// Chooses K for the trained lift in `map` among the least-squares Ks over
+/// the latent states of `set`'s demos and, with `validated`, the trained K
+/// ([`super::refit::select_koopman`]); puts the one kept in `map`. Returns the
+/// selection and the least-squares fit's number of pairs when it was kept.
+fn choose_koopman(
     map: &VarMap,
     set: &DemoSet,
+    val: Option<&DemoSet>,
     scale: f64,
     kcfg: &KubmConfig,
-) -> Result<usize, ModelError> {
+) -> Result<(KoopmanSelection, Option<usize>), ModelError> {
     let d_xi = set.d_xi();
     let d_z = kcfg.d_z(d_xi);
     let model = Kubm::new(
@@ -351,29 +384,52 @@ fn refit_trained_koopman(
         kcfg,
         VarBuilder::from_varmap(map, DType::F32, &Device::Cpu),
     )?;
-    let mut eq = super::refit::NormalEquations::new(d_z);
-    for demo in &set.demos {
-        let xi = set.behavioral_states(demo, scale);
-        let n = xi.len() / d_xi.max(1);
-        if n < 2 {
-            continue;
+    let latents = |set: &DemoSet| -> Result<Vec<nalgebra::DMatrix<f64>>, ModelError> {
+        let mut out = Vec::with_capacity(set.demos.len());
+        for demo in &set.demos {
+            let xi = set.behavioral_states(demo, scale);
+            let n = xi.len() / d_xi.max(1);
+            if n == 0 {
+                continue;
+            }
+            let z = model
+                .latent(&Tensor::from_slice(
+                    &xi[..n * d_xi],
+                    (n, d_xi),
+                    &Device::Cpu,
+                )?)?
+                .to_dtype(DType::F64)?
+                .flatten_all()?
+                .to_vec1::<f64>()?;
+            out.push(nalgebra::DMatrix::from_row_slice(n, d_z, &z));
         }
-        let z = model
-            .latent(&Tensor::from_slice(
-                &xi[..n * d_xi],
-                (n, d_xi),
-                &Device::Cpu,
-            )?)?
+        Ok(out)
+    };
+    let train_latents = latents(set)?;
+    let val_latents = match val {
+        Some(v) => latents(v)?,
+        None => Vec::new(),
+    };
+    let trained = if kcfg.koopman_refit == RefitMode::Validated {
+        let k = model
+            .koopman()
             .to_dtype(DType::F64)?
-            .to_vec2::<f64>()?;
-        for t in 0..n - 1 {
-            eq.add(
-                nalgebra::DVectorView::from_slice(&z[t], d_z),
-                nalgebra::DVectorView::from_slice(&z[t + 1], d_z),
-            );
-        }
-    }
-    let (k, pairs) = eq.solve(super::refit::DEFAULT_RIDGE)?;
+            .flatten_all()?
+            .to_vec1::<f64>()?;
+        Some(nalgebra::DMatrix::from_row_slice(d_z, d_z, &k))
+    } else {
+        None
+    };
+    let (selection, refit) = super::refit::select_koopman(
+        &train_latents,
+        &val_latents,
+        d_xi,
+        trained.as_ref(),
+        &kcfg.koopman_refit_ridges,
+    )?;
+    let Some((k, pairs)) = refit else {
+        return Ok((selection, None));
+    };
     let data = map
         .data()
         .lock()
@@ -386,7 +442,13 @@ fn refit_trained_koopman(
         (d_z, d_z),
         &Device::Cpu,
     )?)?;
-    Ok(pairs)
+    // The least-squares K keeps to the radius training kept to.
+    if kcfg.koopman_max_radius > 0.0 && spectral_radius(var.as_tensor())? > kcfg.koopman_max_radius
+    {
+        project_koopman(std::slice::from_ref(var), kcfg.koopman_max_radius)
+            .map_err(|e| ModelError::Config(format!("koopman_max_radius after the refit: {e}")))?;
+    }
+    Ok((selection, Some(pairs)))
 }
 
 impl TrainOutcome {

@@ -1,24 +1,19 @@
-//! A trained K-UBM's Koopman matrix refitted by least squares on its own
-//! lift, from plain-Rust latents ([`crate::model::refit`] holds the fit and
-//! why it exists); what `kubm refit-koopman` runs.
+//! Plain-Rust latent trajectories of a trained K-UBM's lift, what `kubm
+//! refit-koopman` fits and chooses K on ([`crate::model::refit`] holds the fit,
+//! the choice and why they exist).
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::DMatrix;
 
 use super::Planner;
 use crate::model::ModelError;
-use crate::model::refit::NormalEquations;
 
-/// K fitted on `sequences` of behavioural states (each row-major,
-/// `steps x d_xi`, in the model's units: features times its scale), with the
-/// number of state pairs it saw.
-pub fn fit_koopman(
+/// Each sequence's latent trajectory (`steps x d_z`, f64) on `planner`'s lift.
+pub fn latent_trajectories(
     planner: &Planner,
     sequences: &[Vec<f32>],
-    ridge: f64,
-) -> Result<(DMatrix<f32>, usize), ModelError> {
+) -> Result<Vec<DMatrix<f64>>, ModelError> {
     let d_xi = planner.d_xi;
-    let mut eq = NormalEquations::new(planner.d_z);
-    let lift = |xi: &[f32]| -> DVector<f64> { planner.latent(xi).map(f64::from) };
+    let mut out = Vec::with_capacity(sequences.len());
     for (i, s) in sequences.iter().enumerate() {
         if s.len() % d_xi != 0 {
             return Err(ModelError::Data(format!(
@@ -26,16 +21,15 @@ pub fn fit_koopman(
                 s.len()
             )));
         }
-        let mut states = s.chunks_exact(d_xi);
-        let Some(first) = states.next() else {
-            continue;
-        };
-        let mut z = lift(first);
-        for next in states {
-            let z1 = lift(next);
-            eq.add(z.as_view(), z1.as_view());
-            z = z1;
+        let steps = s.len() / d_xi;
+        let mut m = DMatrix::zeros(steps, planner.d_z);
+        for (t, xi) in s.chunks_exact(d_xi).enumerate() {
+            let z = planner.latent(xi);
+            for (j, v) in z.iter().enumerate() {
+                m[(t, j)] = f64::from(*v);
+            }
         }
+        out.push(m);
     }
-    eq.solve(ridge)
+    Ok(out)
 }

@@ -670,7 +670,7 @@ fn eval_open_loop_reports_and_writes_csv() {
 #[test]
 fn refit_koopman_is_the_least_squares_k_on_the_trained_lift() {
     let dir = tempfile::tempdir().unwrap();
-    let (rec, model) = tiny_relocate(dir.path(), "30", "");
+    let (rec, model) = tiny_relocate(dir.path(), "30", "koopman_refit = \"off\"\n");
     let out = dir.path().join("refit");
     let said = ok(&[
         "refit-koopman",
@@ -681,7 +681,10 @@ fn refit_koopman_is_the_least_squares_k_on_the_trained_lift() {
         "--out",
         s(&out),
     ]);
-    assert!(said.contains("on 60 pairs from 2 demos"), "{said}");
+    assert!(
+        said.contains("on 2 train demos") && said.contains(", 60 pairs"),
+        "{said}"
+    );
     // A model folder like any other: it loads (manifest checked), records the
     // refit, keeps the lift and the autoencoder, and plans.
     let (a, b) = (
@@ -779,7 +782,11 @@ fn refit_koopman_is_the_least_squares_k_on_the_trained_lift() {
     // The training option does the same refit after training: the same seed
     // gives the same lift, so the same K.
     let dir2 = tempfile::tempdir().unwrap();
-    let (_, trained) = tiny_relocate(dir2.path(), "30", "koopman_refit = true\n");
+    let (_, trained) = tiny_relocate(
+        dir2.path(),
+        "30",
+        "koopman_refit = true\nkoopman_refit_ridges = [1e-6]\n",
+    );
     let c = kubm::model::load_model(&trained).unwrap();
     assert_eq!(c.meta.koopman_refit.as_ref().map(|r| r.pairs), Some(60));
     let (kc, kb) = (
@@ -862,4 +869,117 @@ fn refit_koopman_is_the_least_squares_k_on_the_trained_lift() {
         "{err}"
     );
     assert!(!dir.path().join("y").join("model.json").exists());
+}
+
+#[test]
+fn train_and_refit_choose_k_on_separate_validation_demos() {
+    let dir = tempfile::tempdir().unwrap();
+    let val = dir.path().join("val.mcap");
+    ok(&[
+        "sim",
+        "generate",
+        "--task",
+        "relocate",
+        "--episodes",
+        "2",
+        "--steps",
+        "30",
+        "--seed",
+        "9",
+        "--no-frames",
+        "--out",
+        s(&val),
+    ]);
+    let setup = Setup {
+        task: "relocate",
+        episodes: "3",
+        steps: "30",
+        test_fraction: "0.34",
+    };
+    let toml = "[kubm]\nhidden = [16]\nlift_dim = 8\nhorizon = 4\n[flow_ae]\nbatch_size = 16\nmust_beat_mean_frame = false\n";
+    let (rec, model, said) = setup.train(
+        dir.path(),
+        toml,
+        &["--epochs", "2", "--ae-epochs", "2", "--val-data", s(&val)],
+    );
+    // The default: K chosen among the trained one and four ridges, on the
+    // two validation demos (the recording's test demo is left alone).
+    assert!(
+        said.contains("(2 validation)") && said.contains("on 2 validation demos"),
+        "{said}"
+    );
+    let m = kubm::model::load_model(&model).unwrap();
+    let sel = m.meta.koopman_selection.as_ref().unwrap();
+    assert!(
+        sel.on_validation && sel.holdout_demos == 2 && sel.candidates.len() == 5,
+        "{sel:?}"
+    );
+    assert_eq!(sel.candidates[0].ridge, None);
+    let best = sel
+        .candidates
+        .iter()
+        .map(|c| c.holdout_mse)
+        .fold(f64::INFINITY, f64::min);
+    let kept = sel
+        .candidates
+        .iter()
+        .find(|c| c.ridge == sel.kept_ridge)
+        .unwrap();
+    assert_eq!(kept.holdout_mse, best);
+    assert_eq!(
+        m.meta.koopman_refit.as_ref().map(|r| r.ridge),
+        sel.kept_ridge
+    );
+
+    // The command: several ridges and the trained K, scored on the same demos.
+    let out = dir.path().join("refit");
+    let said = ok(&[
+        "refit-koopman",
+        "--model",
+        s(&model),
+        "--data",
+        s(&rec),
+        "--val-data",
+        s(&val),
+        "--ridge",
+        "1e-6",
+        "1",
+        "--keep-trained-if-better",
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        said.contains("of 3 candidates") && said.contains("2 validation demos"),
+        "{said}"
+    );
+    let r = kubm::model::load_model(&out).unwrap();
+    assert_eq!(
+        r.meta.koopman_selection.as_ref().unwrap().candidates.len(),
+        3
+    );
+    // Bad input: a validation recording that does not exist, a ridge that is no number.
+    let err = fails(&[
+        "train",
+        "--data",
+        s(&rec),
+        "--val-data",
+        s(&dir.path().join("nope.mcap")),
+        "--out",
+        s(&dir.path().join("m2")),
+    ]);
+    assert!(err.contains("nope.mcap"), "{err}");
+    let err = fails(&[
+        "refit-koopman",
+        "--model",
+        s(&model),
+        "--data",
+        s(&rec),
+        "--ridge",
+        "1e-6",
+        "inf",
+        "--out",
+        s(&dir.path().join("r2")),
+    ]);
+    assert!(err.contains("--ridge inf"), "{err}");
+    assert!(!dir.path().join("r2").exists());
 }

@@ -139,7 +139,7 @@ pub fn train_tiny(dir: &Path, out: &Path, epochs: usize) {
     let cfg = dir.join("train.toml");
     std::fs::write(
         &cfg,
-        "[kubm]\nhidden = [32]\nlift_dim = 16\n[flow_ae]\nbatch_size = 8\nlr = 0.01\n",
+        "[kubm]\nhidden = [32]\nlift_dim = 16\nkoopman_refit = \"off\"\n[flow_ae]\nbatch_size = 8\nlr = 0.01\n",
     )
     .unwrap();
     let sample = sample_recording();

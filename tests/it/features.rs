@@ -143,10 +143,14 @@ fn hidden_points_can_be_left_out_of_the_autoencoder_loss() {
         mean_grid_mse(&grids, Some(&weights)),
     );
     assert!(masked < 0.5 * plain, "{masked} vs {plain}");
+    // The paper's initialisation: started at the data's mean, the masked AE
+    // here takes more than 60 epochs to leave the mean frame (3.3e-3
+    // against 3.2e-3), so the comparison would say nothing about the mask.
     let ae_cfg = FlowAeConfig {
         epochs: 60,
         batch_size: 16,
         lr: 1e-2,
+        output_bias_from_data: false,
         ..FlowAeConfig::default()
     };
     // Reconstruction error over the visible points only, for an AE trained

@@ -435,6 +435,7 @@ fn meta_for(out: &TrainOutcome, cfg: &TrainConfig) -> ModelMeta {
         flow_ae_final_mse: None,
         flow_ae_baseline_mse: None,
         koopman_refit: None,
+        koopman_selection: None,
     }
 }
 
@@ -735,4 +736,159 @@ fn standardized_action_weights_balance_joints_by_their_variance() {
     assert!((w[1] - 101.0).abs() < 1e-2, "{w:?}");
     // Each weighted error then counts the same for an error of one standard deviation.
     assert!((w[0] * 1.0 - w[1] * 0.01).abs() < 1e-3);
+}
+
+/// Latent trajectories of `z_{t+1} = k z_t` from seeded starts (`steps x d`).
+fn rolled_out(
+    k: &nalgebra::DMatrix<f64>,
+    demos: usize,
+    steps: usize,
+    seed: u64,
+) -> Vec<nalgebra::DMatrix<f64>> {
+    let mut rng = kubm::rng::Rng::new(seed);
+    let d = k.nrows();
+    (0..demos)
+        .map(|_| {
+            let mut z = nalgebra::DVector::from_fn(d, |_, _| rng.uniform(-1.0, 1.0));
+            let mut m = nalgebra::DMatrix::zeros(steps, d);
+            for t in 0..steps {
+                m.set_row(t, &z.transpose());
+                z = k * z;
+            }
+            m
+        })
+        .collect()
+}
+
+#[test]
+fn k_is_chosen_by_open_loop_error_on_demos_it_was_not_fitted_on() {
+    use kubm::model::refit::{open_loop_mse, select_koopman};
+    // A stable, rotating K on d_z = 6 whose first 3 coordinates are the
+    // behavioural state.
+    let (d_z, d_xi) = (6, 3);
+    let q = nalgebra::DMatrix::<f64>::from_fn(d_z, d_z, |i, j| ((i * 7 + j * 3) % 5) as f64 - 2.0)
+        + nalgebra::DMatrix::identity(d_z, d_z) * 6.0;
+    let q = q.qr().q();
+    let mut t = nalgebra::DMatrix::<f64>::zeros(d_z, d_z);
+    for b in 0..3 {
+        let (c, s) = ((0.1 * (b + 1) as f64).cos(), (0.1 * (b + 1) as f64).sin());
+        let r = 0.97 + 0.01 * b as f64;
+        t[(2 * b, 2 * b)] = r * c;
+        t[(2 * b, 2 * b + 1)] = -r * s;
+        t[(2 * b + 1, 2 * b)] = r * s;
+        t[(2 * b + 1, 2 * b + 1)] = r * c;
+    }
+    let k_true = &q * t * q.transpose();
+    let train = rolled_out(&k_true, 10, 40, 1);
+    let val = rolled_out(&k_true, 3, 40, 2);
+    assert_eq!(open_loop_mse(&k_true, &val[0], d_xi), 0.0);
+
+    // A trained K that drifts loses to the least squares, which is refitted
+    // on every train demo (39 pairs each) at the ridge that scored best.
+    let drifting = &k_true * 1.05;
+    let (sel, refit) = select_koopman(&train, &val, d_xi, Some(&drifting), &[1e-9, 10.0]).unwrap();
+    assert!(sel.on_validation && sel.holdout_demos == 3, "{sel:?}");
+    assert_eq!(sel.kept_ridge, Some(1e-9), "{sel}");
+    assert_eq!(sel.candidates.len(), 3);
+    assert!(
+        sel.candidates[0].ridge.is_none()
+            && sel.candidates[0].holdout_mse > sel.candidates[1].holdout_mse
+    );
+    let (k, pairs) = refit.unwrap();
+    assert_eq!(pairs, 10 * 39);
+    let worst = (k.map(f64::from) - &k_true).abs().max();
+    assert!(worst < 1e-4, "{worst}");
+    assert!(sel.to_string().contains("3 validation demos"), "{sel}");
+
+    // The true K, trained, beats every ridge that biases the fit: kept.
+    let (sel, refit) = select_koopman(&train, &val, d_xi, Some(&k_true), &[1.0, 100.0]).unwrap();
+    assert_eq!(sel.kept_ridge, None, "{sel}");
+    assert!(refit.is_none());
+    assert!(sel.to_string().starts_with("K: the trained K"), "{sel}");
+
+    // Without validation demos every fifth train demo is held out of the fits.
+    let (sel, refit) = select_koopman(&train, &[], d_xi, Some(&drifting), &[1e-9]).unwrap();
+    assert!(!sel.on_validation && sel.holdout_demos == 2, "{sel:?}");
+    assert_eq!(refit.unwrap().1, 10 * 39);
+    // One candidate: nothing to choose, fitted on every demo.
+    let (sel, refit) = select_koopman(&train, &[], d_xi, None, &[1e-9]).unwrap();
+    assert!(sel.candidates.is_empty() && refit.unwrap().1 == 390);
+    // A K that leaves f64 scores infinite and is never kept.
+    let exploding = &k_true * 1e10;
+    let (sel, _) = select_koopman(&train, &val, d_xi, Some(&exploding), &[1e-9]).unwrap();
+    assert!(sel.candidates[0].holdout_mse.is_infinite() && sel.kept_ridge == Some(1e-9));
+
+    // Bad input: no ridge, a ridge that is not a number, latents of other sizes, one demo.
+    let err = select_koopman(&train, &val, d_xi, None, &[])
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("kubm.koopman_refit_ridges"), "{err}");
+    let err = select_koopman(&train, &val, d_xi, None, &[f64::NAN])
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("ridge NaN"), "{err}");
+    let short = rolled_out(&nalgebra::DMatrix::identity(4, 4), 1, 5, 3);
+    let err = select_koopman(&train, &short, d_xi, None, &[1e-9, 1.0])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("validation latent states of 4 coordinates"),
+        "{err}"
+    );
+    let err = select_koopman(&train[..1], &[], d_xi, Some(&k_true), &[1e-9])
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("at least 2 train demos"), "{err}");
+}
+
+#[test]
+fn the_k_choice_reads_from_train_toml_and_earlier_booleans() {
+    use kubm::model::RefitMode;
+    let parse = |s: &str| toml::from_str::<TrainConfig>(s);
+    assert_eq!(
+        TrainConfig::default().kubm.koopman_refit,
+        RefitMode::Validated
+    );
+    assert_eq!(
+        parse("[kubm]\nkoopman_refit = true\n")
+            .unwrap()
+            .kubm
+            .koopman_refit,
+        RefitMode::On
+    );
+    assert_eq!(
+        parse("[kubm]\nkoopman_refit = false\n")
+            .unwrap()
+            .kubm
+            .koopman_refit,
+        RefitMode::Off
+    );
+    assert_eq!(
+        parse("[kubm]\nkoopman_refit = \"off\"\n")
+            .unwrap()
+            .kubm
+            .koopman_refit,
+        RefitMode::Off
+    );
+    let err = parse("[kubm]\nkoopman_refit = \"sometimes\"\n")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("koopman_refit") && err.contains("validated"),
+        "{err}"
+    );
+    let cfg = parse("[kubm]\nkoopman_refit_ridges = [1e-6, nan]\n").unwrap();
+    let err = cfg.validate().unwrap_err();
+    assert!(
+        err.contains("kubm.koopman_refit_ridges") && err.contains("NaN"),
+        "{err}"
+    );
+    let cfg = parse("[kubm]\nkoopman_refit_ridges = []\n").unwrap();
+    assert!(cfg.validate().unwrap_err().contains("expected 1 to 64"));
+    // Off needs no ridges.
+    let cfg = parse("[kubm]\nkoopman_refit = \"off\"\nkoopman_refit_ridges = []\n").unwrap();
+    assert!(cfg.validate().is_ok());
+    // A model.json written before the choice existed still reads.
+    let meta: kubm::model::KubmConfig = serde_json::from_str("{\"koopman_refit\": false}").unwrap();
+    assert_eq!(meta.koopman_refit, RefitMode::Off);
 }

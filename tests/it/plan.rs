@@ -29,6 +29,8 @@ fn trained_model_dir(features: FeatureSource) -> (tempfile::TempDir, Vec<Episode
     tc.kubm.horizon = 4;
     tc.kubm.epochs = 3;
     tc.kubm.identity_init = false;
+    // The trained K: these tests are about planning from it.
+    tc.kubm.koopman_refit = kubm::model::RefitMode::Off;
     tc.flow_ae.epochs = 2;
     tc.flow_ae.must_beat_mean_frame = false;
     let out = kubm::model::train(&refs, &[], &tc, |_| {}).unwrap();
@@ -60,6 +62,7 @@ fn trained_model_dir(features: FeatureSource) -> (tempfile::TempDir, Vec<Episode
         flow_ae_final_mse: None,
         flow_ae_baseline_mse: None,
         koopman_refit: None,
+        koopman_selection: None,
     };
     let dir = tempfile::tempdir().unwrap();
     save_model(dir.path(), &out, &meta).unwrap();
