@@ -62,19 +62,21 @@ fn smoothstep(s: f64) -> f64 {
     s * s * s * (s * (6.0 * s - 15.0) + 10.0)
 }
 
-/// The plan being left during a smooth blend, with how its indices map to
-/// episode steps.
+/// What the follower was about to command when it switched, for the smooth
+/// blend: the commands it would have given from the switch on (its own blend
+/// in progress included, so a replan during a blend continues from the
+/// blended commands, not from the bare plan it was leaving).
 #[derive(Debug, Clone)]
 struct Outgoing {
-    plan: Plan,
     start_step: usize,
-    offset: usize,
+    commands: Vec<Vec<f64>>,
 }
 
 impl Outgoing {
-    fn action(&self, step: usize) -> Option<&[f32]> {
-        let i = self.offset + step.saturating_sub(self.start_step);
-        (self.plan.horizon > 0).then(|| self.plan.action(i.min(self.plan.horizon - 1)))
+    fn action(&self, step: usize) -> Option<&[f64]> {
+        self.commands
+            .get(step.checked_sub(self.start_step)?)
+            .map(Vec::as_slice)
     }
 }
 
@@ -159,7 +161,6 @@ impl Follower {
         self.blend = cfg.blend;
         self.blend_steps = cfg.blend_steps;
         self.max_step_delta.clone_from(&cfg.max_step_delta);
-        let old = std::mem::replace(&mut self.plan, plan);
         match cfg.blend {
             BlendShape::Linear => {
                 self.blend_from = self.last_command.clone();
@@ -168,13 +169,20 @@ impl Follower {
             // Without a command yet there is nothing to blend from.
             BlendShape::Smooth => {
                 self.blend_from = None;
-                self.outgoing = self.last_command.is_some().then_some(Outgoing {
-                    plan: old,
-                    start_step: self.start_step,
-                    offset: self.offset,
-                });
+                self.outgoing = if self.last_command.is_some() && cfg.blend_steps > 0 {
+                    let mut old = self.clone();
+                    Some(Outgoing {
+                        start_step: step,
+                        commands: (step..step + cfg.blend_steps)
+                            .map(|s| old.command(s))
+                            .collect(),
+                    })
+                } else {
+                    None
+                };
             }
         }
+        self.plan = plan;
         self.plan_id = plan_id;
         self.start_step = step;
         self.offset = splice_index;
@@ -208,7 +216,6 @@ impl Follower {
                 Some(old) if into < self.blend_steps => {
                     let w = smoothstep((into + 1) as f64 / (self.blend_steps + 1) as f64);
                     for (c, &o) in cmd.iter_mut().zip(old) {
-                        let o = f64::from(o);
                         *c = o + w * (*c - o);
                     }
                 }

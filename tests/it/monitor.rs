@@ -211,6 +211,43 @@ fn smooth_splice_keeps_the_motion_going() {
     assert!(js < 0.5 * jl, "smooth {js:.4} vs linear {jl:.4}");
 }
 
+#[test]
+fn a_replan_during_a_blend_continues_from_the_blended_commands() {
+    // Plans 0.5 apart, one every 3 steps while each blend takes 10: every
+    // switch lands inside the previous blend. Leaving the bare plan there
+    // (what the outgoing plan alone gives) jumps by about half the gap; the
+    // blend from what was being commanded stays within the smooth ramp.
+    let cfg = SpliceConfig {
+        blend_steps: 10,
+        search_steps: 1,
+        max_step_delta: Vec::new(),
+        blend: BlendShape::Smooth,
+    };
+    let mut f = Follower::new(ramp_plan(100, 1, 0.0, 0.0), 0, 0, &cfg);
+    let mut cmds: Vec<Vec<f64>> = (0..10).map(|t| f.command(t)).collect();
+    for (k, at) in [10usize, 13, 16, 19].into_iter().enumerate() {
+        let level = 0.5 * (k + 1) as f32;
+        f.switch(ramp_plan(100, 1, level, 0.0), k + 1, at, 0, &cfg);
+        cmds.extend((at..at + 3).map(|t| f.command(t)));
+    }
+    cmds.extend((22..40).map(|t| f.command(t)));
+    let steps: Vec<f64> = cmds.windows(2).map(|w| (w[1][0] - w[0][0]).abs()).collect();
+    let largest = steps.iter().copied().fold(0.0, f64::max);
+    // Blending from the bare outgoing plan jumped 0.44 at each of these
+    // switches; from the blended commands no step exceeds 0.17.
+    assert!(largest < 0.2, "largest step {largest}: {steps:?}");
+    assert!(
+        (cmds[39][0] - 2.0).abs() < 1e-6,
+        "ends on the last plan: {:?}",
+        cmds[39]
+    );
+    // Monotone: never back towards an older plan.
+    assert!(
+        cmds.windows(2).all(|w| w[1][0] >= w[0][0] - 1e-12),
+        "{cmds:?}"
+    );
+}
+
 /// A toy model: the feature is the centroid (x, y) of the points, the plan
 /// keeps it constant and moves every joint by +0.01 per step from `q`; a
 /// predicted feature stands for 4 points at that centroid.
