@@ -58,6 +58,16 @@ pub struct TuneArgs {
     /// those figures; 0 keeps the plan-once sweep's recommendation.
     #[arg(long, default_value_t = 6)]
     verify: usize,
+    /// With --simulate and --verify: also run the recommended rule closed loop
+    /// with a periodic replan every this many steps (comma-separated), and
+    /// keep the period whose success (mean of nominal and perturbed) is
+    /// highest when it is at least --periodic-min-gain above the rule alone's
+    /// and neither scenario's success falls; "0" tries none.
+    #[arg(long, default_value = "5,10")]
+    periodic: String,
+    /// Least gain in mean success (0 to 1) for a periodic replan to be kept.
+    #[arg(long, default_value_t = 0.1)]
+    periodic_min_gain: f64,
     /// Folder for sweep.csv and sweep.png.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -71,6 +81,20 @@ pub struct TuneArgs {
 
 /// The sweep's own settings: a grid of 2 to 10 000 thresholds and a finite
 /// false-trigger limit.
+/// `--periodic`: replan periods of 1 to 100 000 steps; `0` alone for none.
+fn periods(text: &str) -> Result<Vec<usize>> {
+    let mut out = Vec::new();
+    for p in text.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        let v: usize = p.parse().ok().filter(|&v| v <= 100_000).with_context(|| {
+            format!("--periodic: `{p}`; expected whole numbers from 0 to 100000")
+        })?;
+        if v > 0 {
+            out.push(v);
+        }
+    }
+    Ok(out)
+}
+
 fn check_sweep(a: &TuneArgs) -> Result<()> {
     if !(2..=10_000).contains(&a.thresholds) {
         bail!(
@@ -89,6 +113,13 @@ fn check_sweep(a: &TuneArgs) -> Result<()> {
 
 pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     check_sweep(&a)?;
+    let periodic = periods(&a.periodic)?;
+    if !(a.periodic_min_gain.is_finite() && (0.0..=1.0).contains(&a.periodic_min_gain)) {
+        bail!(
+            "--periodic-min-gain {}: expected a number from 0 to 1",
+            a.periodic_min_gain
+        );
+    }
     let model = load_model(&a.model)?;
     let planner = Planner::from_model(&model)?;
     let metric = ErrorMetric::from(a.metric);
@@ -170,14 +201,14 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     let sweep_secs = t0.elapsed().as_secs_f64();
     let chosen = sweep::recommend(&points, a.max_false);
     // Plan-once figures propose; closed-loop runs with replanning decide.
+    let mut live = MonitorConfig {
+        metric,
+        ..MonitorConfig::default()
+    };
+    live.rule.cooldown_steps = a.cooldown;
     let verified = match sim_task {
         Some((task, n)) if a.verify > 0 && chosen.is_some() => {
             let rules = sweep::candidates(&points, a.max_false, a.verify);
-            let mut live = MonitorConfig {
-                metric,
-                ..MonitorConfig::default()
-            };
-            live.rule.cooldown_steps = a.cooldown;
             let bar = super::common::progress(rules.len() as u64, quiet, "closed-loop runs");
             let v = sweep::verify_closed_loop(
                 &planner,
@@ -201,6 +232,40 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     let rule = verified_choice
         .map(|v| (v.threshold, v.debounce))
         .or(chosen.map(|c| (c.threshold, c.debounce)));
+    // The rule kept, beside a periodic replan: kept when it pays on both.
+    let mut periodic_runs = Vec::new();
+    if let (Some((task, n)), Some(choice)) = (sim_task, verified_choice) {
+        for &every in &periodic {
+            let base = MonitorConfig {
+                replan_every_steps: every,
+                ..live.clone()
+            };
+            let v = sweep::verify_closed_loop(
+                &planner,
+                &base,
+                task,
+                &[(choice.threshold, choice.debounce)],
+                n,
+                a.seed,
+                a.at,
+                live.horizon,
+                |_| {},
+            )?;
+            periodic_runs.extend(v.into_iter().map(|p| (every, p)));
+        }
+    }
+    let mean = |p: &sweep::VerifiedPoint| 0.5 * (p.nominal_success + p.perturbed_success);
+    let every_steps = verified_choice.and_then(|c| {
+        periodic_runs
+            .iter()
+            .filter(|(_, p)| {
+                p.nominal_success >= c.nominal_success
+                    && p.perturbed_success >= c.perturbed_success
+                    && mean(p) >= mean(&c) + a.periodic_min_gain - 1e-9
+            })
+            .max_by(|x, y| mean(&x.1).total_cmp(&mean(&y.1)))
+            .map(|(every, _)| *every)
+    });
     if let Some(out) = &a.out {
         std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
         let mut csv = String::from(
@@ -222,11 +287,15 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         write_text(&out.join("sweep.csv"), &csv)?;
         if let Some(v) = &verified {
             let mut csv = String::from(
-                "threshold,debounce,trigger_ratio,false_triggers_per_episode,mean_delay_steps,nominal_success,perturbed_success\n",
+                "threshold,debounce,replan_every_steps,trigger_ratio,false_triggers_per_episode,mean_delay_steps,nominal_success,perturbed_success\n",
             );
-            for p in v {
+            let rows = v
+                .iter()
+                .map(|p| (0, p))
+                .chain(periodic_runs.iter().map(|(e, p)| (*e, p)));
+            for (every, p) in rows {
                 csv.push_str(&format!(
-                    "{},{},{},{},{},{},{}\n",
+                    "{},{},{every},{},{},{},{},{}\n",
                     p.threshold,
                     p.debounce,
                     p.trigger_ratio,
@@ -261,6 +330,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         m.rule.threshold = threshold;
         m.rule.debounce = debounce;
         m.rule.cooldown_steps = a.cooldown;
+        m.replan_every_steps = every_steps.unwrap_or(0);
         let text = toml::to_string(&m).context("monitor config to TOML")?;
         write_text(path, &text)?;
     }
@@ -304,6 +374,22 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                     100.0 * c.perturbed_success
                 )?,
                 None => outln!("closed loop: no rule to recommend")?,
+            }
+        }
+        if let Some(c) = verified_choice {
+            for (every, p) in &periodic_runs {
+                outln!(
+                    "with a replan every {every} steps as well: success {:.0} % nominal / {:.0} % perturbed (the rule alone: {:.0} % / {:.0} %){}",
+                    100.0 * p.nominal_success,
+                    100.0 * p.perturbed_success,
+                    100.0 * c.nominal_success,
+                    100.0 * c.perturbed_success,
+                    if every_steps == Some(*every) {
+                        "; kept: `replan_every_steps` in the recommendation"
+                    } else {
+                        ""
+                    }
+                )?;
             }
         }
     }

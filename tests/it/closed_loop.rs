@@ -296,12 +296,20 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
         "1,3",
         "--verify",
         "2",
+        "--periodic",
+        "2,5",
+        "--periodic-min-gain",
+        "0",
         "--out",
         s(&tune_out),
         "--write-config",
         s(&monitor),
     ]);
     assert!(said.contains("closed loop with replanning"), "{said}");
+    assert!(
+        said.contains("with a replan every 2 steps as well") && said.contains("every 5 steps"),
+        "{said}"
+    );
     let cfg =
         kubm::monitor::MonitorConfig::from_toml(&std::fs::read_to_string(&monitor).unwrap(), 9)
             .unwrap();
@@ -314,8 +322,24 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
                 .map(|v| v.parse().unwrap_or(f64::NAN))
                 .collect::<Vec<f64>>()
         })
-        .find(|r| r[0] == cfg.rule.threshold && r[1] as usize == cfg.rule.debounce)
-        .expect("the written rule is one of the rules run closed loop");
+        .find(|r| {
+            r[0] == cfg.rule.threshold
+                && r[1] as usize == cfg.rule.debounce
+                && r[2] as usize == cfg.replan_every_steps
+        })
+        .expect("the written rule (and period) is one of those run closed loop");
+    // Periodic rows are the kept rule with a period: two of them.
+    let periodic = verified
+        .lines()
+        .skip(1)
+        .filter(|l| l.split(',').nth(2) != Some("0"))
+        .count();
+    assert_eq!(periodic, 2, "{verified}");
+    assert_eq!(
+        cfg.replan_every_steps != 0,
+        said.contains("; kept: `replan_every_steps`"),
+        "{said}"
+    );
     let eval_out = dir.path().join("eval");
     ok(&[
         "eval",
@@ -342,13 +366,19 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
             .unwrap();
         line.split(',').nth(column).unwrap().parse().unwrap()
     };
-    // scores.csv: trigger_ratio is column 5, false_triggers_per_episode 7.
+    // scores.csv: success_rate is column 4, trigger_ratio 5,
+    // false_triggers_per_episode 7; closed_loop.csv: trigger ratio 3, false
+    // triggers 4, success nominal 6 and perturbed 7.
     assert!(
-        (field("perturb", 5) - row[2]).abs() < 1e-3,
+        (field("perturb", 5) - row[3]).abs() < 1e-3,
         "{scores}\n{verified}"
     );
     assert!(
-        (field("nominal", 7) - row[3]).abs() < 1e-3,
+        (field("nominal", 7) - row[4]).abs() < 1e-3,
+        "{scores}\n{verified}"
+    );
+    assert!(
+        (field("nominal", 4) - row[6]).abs() < 1e-3 && (field("perturb", 4) - row[7]).abs() < 1e-3,
         "{scores}\n{verified}"
     );
 }

@@ -191,6 +191,9 @@ fn thresholds_debounce_and_steps_are_refused_on_every_command() {
     for (flag, shown) in [
         ("--thresholds=0", "--thresholds 0"),
         ("--max-false=nan", "--max-false NaN"),
+        ("--periodic=5,x", "--periodic: `x`"),
+        ("--periodic=100001", "--periodic: `100001`"),
+        ("--periodic-min-gain=1.5", "--periodic-min-gain 1.5"),
     ] {
         let err = fails(&["tune", "--model", s(&model), "--simulate", "2", flag]);
         assert!(err.contains(shown), "{flag}: {err}");
