@@ -379,43 +379,36 @@ pub fn refit_koopman(a: RefitArgs, quiet: bool) -> Result<()> {
     ensure_writable(&a.out)?;
     let model = load_model(&a.model)?;
     let planner = Planner::from_model(&model)?;
-    let (set, episodes, scale) = state_sequences(
-        &a.data,
-        a.topic_map.as_deref(),
-        Some(&planner),
-        Some(model.meta.scale),
-        false,
-    )?;
-    if set.d_xi() != model.meta.d_xi {
-        bail!(
-            "the data's behavioural state has {} values, the model {} (joints, features and goal must match)",
-            set.d_xi(),
-            model.meta.d_xi
-        );
-    }
-    let sequences: Vec<Vec<f32>> = set
-        .demos
-        .iter()
-        .map(|d| set.behavioral_states(d, scale))
-        .collect();
-    let started = std::time::Instant::now();
-    let latents = kubm::plan::refit::latent_trajectories(&planner, &sequences)?;
-    let validation = if a.val_data.is_empty() {
-        Vec::new()
-    } else {
-        let (vset, _, _) = state_sequences(
-            &a.val_data,
+    // Latent trajectories of the recordings' episodes (train split, or all).
+    let latents_of = |files: &[PathBuf], every_split: bool| -> Result<(Vec<_>, usize)> {
+        let (set, episodes, scale) = state_sequences(
+            files,
             a.topic_map.as_deref(),
             Some(&planner),
             Some(model.meta.scale),
-            true,
+            every_split,
         )?;
-        let seqs: Vec<Vec<f32>> = vset
+        if set.d_xi() != model.meta.d_xi {
+            bail!(
+                "the data's behavioural state has {} values, the model {} (joints, features and goal must match)",
+                set.d_xi(),
+                model.meta.d_xi
+            );
+        }
+        let sequences: Vec<Vec<f32>> = set
             .demos
             .iter()
-            .map(|d| vset.behavioral_states(d, scale))
+            .map(|d| set.behavioral_states(d, scale))
             .collect();
-        kubm::plan::refit::latent_trajectories(&planner, &seqs)?
+        let latents = kubm::plan::refit::latent_trajectories(&planner, &sequences)?;
+        Ok((latents, episodes.len()))
+    };
+    let started = std::time::Instant::now();
+    let (latents, demos) = latents_of(&a.data, false)?;
+    let validation = if a.val_data.is_empty() {
+        Vec::new()
+    } else {
+        latents_of(&a.val_data, true)?.0
     };
     let trained = planner.koopman().map(f64::from);
     let (selection, refit) = kubm::model::refit::select_koopman(
@@ -452,8 +445,7 @@ pub fn refit_koopman(a: RefitArgs, quiet: bool) -> Result<()> {
             .map(|(re, im)| re.hypot(*im))
             .fold(0.0, f64::max);
         outln!(
-            "{selection}; fitted on {} train demos in {:.2} s ({} x {}{}): spectral radius {rho:.4}; wrote {}",
-            episodes.len(),
+            "{selection}; fitted on {demos} train demos in {:.2} s ({} x {}{}): spectral radius {rho:.4}; wrote {}",
             started.elapsed().as_secs_f64(),
             k.nrows(),
             k.ncols(),
