@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # More training seeds of the `scripts/results.sh` protocol (docs/results.md): on
 # the same data (and validation demos), K-UBM trained with `--seed S`, evaluated open loop on the test
-# demos, KODex V2 on its autoencoder, the replan rule tuned closed loop and
+# demos, KODex V2 on its autoencoder (also open loop), the replan rule tuned closed loop and
 # `kubm eval` on every task and scenario. Steps whose outputs exist are skipped.
 #
 #   scripts/seeds.sh RESULTS [OUT] [SEEDS...]   (default OUT: seeds, SEEDS: 1 2)
@@ -29,6 +29,8 @@ for seed in $seeds; do
       "$kubm" eval-open-loop -q --model "$m/kubm" --data "$data" --out "$out/s$seed/open_loop/$task"
     [ -f "$m/kodex/kodex.json" ] ||
       "$kubm" train-kodex -q --data "$data" --flow-model "$m/kubm" --lift v2 --out "$m/kodex"
+    [ -f "$out/s$seed/open_loop_kodex/$task/report.json" ] ||
+      "$kubm" eval-open-loop -q --model "$m/kodex" --data "$data" --out "$out/s$seed/open_loop_kodex/$task"
     [ -f "$m/monitor.toml" ] ||
       "$kubm" tune -q --model "$m/kubm" --simulate 50 --seed 2000 --out "$out/s$seed/tune/$task" --write-config "$m/monitor.toml"
   done
