@@ -930,6 +930,26 @@ fn train_and_refit_choose_k_on_separate_validation_demos() {
         m.meta.koopman_refit.as_ref().map(|r| r.ridge),
         sel.kept_ridge
     );
+    // The viewer's health panel says how K was chosen.
+    let session = kubm::app::data::load_session(
+        std::slice::from_ref(&rec),
+        Some(&model),
+        &kubm::monitor::MonitorConfig::default(),
+    )
+    .unwrap();
+    let state = kubm::app::UiState {
+        show_health: true,
+        ..kubm::app::UiState::default()
+    };
+    let mut h = egui_kittest::Harness::builder()
+        .with_size(egui::Vec2::new(1280.0, 800.0))
+        .build_ui_state(
+            |ui, app: &mut kubm::app::ViewerApp| app.show(ui),
+            kubm::app::ViewerApp::with_session(state, Some(session)),
+        );
+    h.run();
+    use egui_kittest::kittest::Queryable;
+    h.get_by_label_contains("of 5 candidates, by open-loop mse on 2 validation demos");
 
     // The command: several ridges and the trained K, scored on the same demos.
     let out = dir.path().join("refit");
