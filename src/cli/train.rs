@@ -166,7 +166,18 @@ pub fn train(a: TrainArgs, quiet: bool) -> Result<()> {
     let validation = if a.val_data.is_empty() {
         None
     } else {
-        let v = read_all(&a.val_data, &read_cfg)?;
+        let reference = episodes.iter().find(|e| e.meta.split == Split::Train);
+        let mut v = Vec::new();
+        for f in &a.val_data {
+            let rec = recording::read_recording(f, &read_cfg)?;
+            if let Some(r) = reference {
+                for (i, ep) in rec.episodes.iter().enumerate() {
+                    check_like(r, ep)
+                        .with_context(|| format!("--val-data {}, episode {i}", f.display()))?;
+                }
+            }
+            v.extend(rec.episodes);
+        }
         if v.is_empty() {
             bail!("no episodes in the --val-data recordings");
         }
@@ -182,6 +193,39 @@ pub fn train(a: TrainArgs, quiet: bool) -> Result<()> {
     )?;
     if !quiet {
         outln!("{summary}")?;
+    }
+    Ok(())
+}
+
+/// A validation episode must have the training demos' joints, goal size and
+/// kind of visual input.
+fn check_like(train: &Episode, ep: &Episode) -> Result<()> {
+    let names = |e: &Episode| {
+        e.meta
+            .joints
+            .iter()
+            .map(|j| j.name.clone())
+            .collect::<Vec<_>>()
+    };
+    if names(ep) != names(train) {
+        bail!(
+            "joints {:?}; the training demos have {:?}",
+            names(ep),
+            names(train)
+        );
+    }
+    let goal = |e: &Episode| e.meta.goal.as_ref().map_or(0, Vec::len);
+    if goal(ep) != goal(train) {
+        bail!(
+            "a goal of {} values; the training demos have {}",
+            goal(ep),
+            goal(train)
+        );
+    }
+    if ep.tracks.is_some() != train.tracks.is_some()
+        || ep.features.is_some() != train.features.is_some()
+    {
+        bail!("tracked points or features where the training demos have none, or the reverse");
     }
     Ok(())
 }

@@ -667,6 +667,28 @@ fn eval_open_loop_reports_and_writes_csv() {
     assert!(err.contains("val"), "{err}");
 }
 
+/// The viewer on `rec` with `model`, its model-health panel open, after one frame.
+fn health_panel(rec: &Path, model: &Path) -> egui_kittest::Harness<'static, kubm::app::ViewerApp> {
+    let session = kubm::app::data::load_session(
+        &[rec.to_path_buf()],
+        Some(model),
+        &kubm::monitor::MonitorConfig::default(),
+    )
+    .unwrap();
+    let state = kubm::app::UiState {
+        show_health: true,
+        ..kubm::app::UiState::default()
+    };
+    let mut h = egui_kittest::Harness::builder()
+        .with_size(egui::Vec2::new(1280.0, 800.0))
+        .build_ui_state(
+            |ui, app: &mut kubm::app::ViewerApp| app.show(ui),
+            kubm::app::ViewerApp::with_session(state, Some(session)),
+        );
+    h.run();
+    h
+}
+
 #[test]
 fn refit_koopman_is_the_least_squares_k_on_the_trained_lift() {
     let dir = tempfile::tempdir().unwrap();
@@ -705,25 +727,8 @@ fn refit_koopman_is_the_least_squares_k_on_the_trained_lift() {
     );
     ok(&["eval-open-loop", "--model", s(&out), "--data", s(&rec)]);
     // The viewer's health panel says the loss curve is the trained K's.
-    let session = kubm::app::data::load_session(
-        std::slice::from_ref(&rec),
-        Some(&out),
-        &kubm::monitor::MonitorConfig::default(),
-    )
-    .unwrap();
-    let state = kubm::app::UiState {
-        show_health: true,
-        ..kubm::app::UiState::default()
-    };
-    let mut h = egui_kittest::Harness::builder()
-        .with_size(egui::Vec2::new(1280.0, 800.0))
-        .build_ui_state(
-            |ui, app: &mut kubm::app::ViewerApp| app.show(ui),
-            kubm::app::ViewerApp::with_session(state, Some(session)),
-        );
-    h.run();
     use egui_kittest::kittest::Queryable;
-    h.get_by_label_contains("K refitted by least squares on 60 pairs");
+    health_panel(&rec, &out).get_by_label_contains("K refitted by least squares on 60 pairs");
 
     // Least squares: over the train episodes' state pairs, the refitted K's
     // one-step residual is below the trained K's and rises when K moves.
@@ -931,25 +936,9 @@ fn train_and_refit_choose_k_on_separate_validation_demos() {
         sel.kept_ridge
     );
     // The viewer's health panel says how K was chosen.
-    let session = kubm::app::data::load_session(
-        std::slice::from_ref(&rec),
-        Some(&model),
-        &kubm::monitor::MonitorConfig::default(),
-    )
-    .unwrap();
-    let state = kubm::app::UiState {
-        show_health: true,
-        ..kubm::app::UiState::default()
-    };
-    let mut h = egui_kittest::Harness::builder()
-        .with_size(egui::Vec2::new(1280.0, 800.0))
-        .build_ui_state(
-            |ui, app: &mut kubm::app::ViewerApp| app.show(ui),
-            kubm::app::ViewerApp::with_session(state, Some(session)),
-        );
-    h.run();
     use egui_kittest::kittest::Queryable;
-    h.get_by_label_contains("of 5 candidates, by open-loop mse on 2 validation demos");
+    health_panel(&rec, &model)
+        .get_by_label_contains("of 5 candidates, by open-loop mse on 2 validation demos");
 
     // The command: several ridges and the trained K, scored on the same demos.
     let out = dir.path().join("refit");
@@ -977,7 +966,36 @@ fn train_and_refit_choose_k_on_separate_validation_demos() {
         r.meta.koopman_selection.as_ref().unwrap().candidates.len(),
         3
     );
-    // Bad input: a validation recording that does not exist, a ridge that is no number.
+    // Bad input: validation demos of another task, a validation recording that
+    // does not exist, a ridge that is no number.
+    let door = dir.path().join("door.mcap");
+    ok(&[
+        "sim",
+        "generate",
+        "--task",
+        "open",
+        "--episodes",
+        "1",
+        "--steps",
+        "10",
+        "--no-frames",
+        "--out",
+        s(&door),
+    ]);
+    let err = fails(&[
+        "train",
+        "--data",
+        s(&rec),
+        "--val-data",
+        s(&door),
+        "--out",
+        s(&dir.path().join("m3")),
+    ]);
+    assert!(
+        err.contains("--val-data") && err.contains("door.mcap, episode 0") && err.contains("goal"),
+        "{err}"
+    );
+    assert!(!dir.path().join("m3").exists());
     let err = fails(&[
         "train",
         "--data",
