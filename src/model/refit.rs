@@ -1,7 +1,9 @@
 //! The one-step least-squares Koopman matrix over pairs of latent states,
 //! `K = C (G + ridge I)^-1` with `G = sum z_t z_t^T` and `C = sum z_{t+1} z_t^T`:
 //! what `kubm refit-koopman` and the training option `kubm.koopman_refit` put in
-//! place of the jointly trained K (KODex's fit, with the learned lift).
+//! place of the jointly trained K (KODex's fit, with the learned lift), and
+//! the choice between the two on demos neither was fitted on
+//! ([`select_koopman`]).
 
 use nalgebra::{DMatrix, DVectorView};
 use serde::{Deserialize, Serialize};
@@ -103,7 +105,7 @@ impl NormalEquations {
 /// The ridges `kubm.koopman_refit_ridges` tries unless told otherwise.
 pub const DEFAULT_RIDGES: [f64; 4] = [1e-6, 1e-4, 1e-2, 1.0];
 
-/// One K scored on the held-out demos.
+/// One candidate K and its open-loop error on the demos that score it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RefitCandidate {
     /// The least-squares K at this ridge; `None`: the jointly trained K.
@@ -114,8 +116,8 @@ pub struct RefitCandidate {
     pub holdout_mse: f64,
 }
 
-/// How K was chosen: each candidate's open-loop error on train demos held
-/// out of the fit, and the one kept.
+/// How K was chosen: each candidate's open-loop error on the validation
+/// demos (or on train demos held out of the fit), and the one kept.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct KoopmanSelection {
     /// Demos the candidates were scored on: the validation demos, or every
