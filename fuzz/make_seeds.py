@@ -45,10 +45,15 @@ def kubm_seed():
     meta = {"format": 1, "kubm_version": "0.1.0", "seed": 0, "features": "external",
             "kubm": {"hidden": [3], "lift_dim": 2, "horizon": 5, "lr_lift": 5e-4, "lr_koopman": 5e-5,
                      "separate_koopman_lr": True, "identity_init": True, "clip_grad_norm": 1.0,
-                     "stop_gradient_targets": False, "epochs": 2, "batch_size": 8},
+                     "stop_gradient_targets": False, "epochs": 2, "batch_size": 8,
+                     "koopman_refit": "validated", "koopman_refit_ridges": [1e-6, 1e-2]},
             "flow_ae": None, "d_q": 2, "d_feat": 1, "d_goal": 1, "d_xi": 4, "d_z": 6, "scale": 0.5,
             "image_width_px": None, "image_height_px": None, **common(2), "command": "kubm train",
-            "epochs_done": 2, "final_train_loss": 0.1, "final_val_loss": 0.1}
+            "epochs_done": 2, "final_train_loss": 0.1, "final_val_loss": 0.1,
+            "koopman_refit": {"ridge": 1e-6, "pairs": 8, "data": ["seed.mcap"], "from": "kubm train"},
+            "koopman_selection": {"holdout_demos": 2, "on_validation": True, "kept_ridge": 1e-6,
+                                  "candidates": [{"ridge": None, "holdout_mse": 0.2},
+                                                 {"ridge": 1e-6, "holdout_mse": 0.1}]}}
     w = safetensors({"lift.0.weight": tensor(3, 4), "lift.0.bias": tensor(3), "lift.2.weight": tensor(2, 3),
                      "lift.2.bias": tensor(2), "koopman.weight": tensor(6, 6)})
     return bytes([0]) + json.dumps(meta).encode() + SEPARATOR + w
@@ -90,6 +95,8 @@ def config_seeds():
     return {
         "train": b"\x00[kubm]\nhidden = [32]\nlift_dim = 16\nepochs = 3\nlr_lift = 0.001\n"
                  b"clip_grad_norm = 1.0\n[flow_ae]\nbatch_size = 32\nhidden_channels = 8\nlr_decay = 0.99\n",
+        "train_refit": b"\x00[kubm]\nkoopman_refit = \"validated\"\nkoopman_refit_ridges = [1e-6, 0.01]\n"
+                       b"epochs = 2\n[flow_ae]\noutput_bias_from_data = false\n",
         "monitor": b"\x0a" + b"metric = \"centroid\"\nreplan = true\nhorizon = 100\nmin_visible = 8\n"
                    b"[rule]\nthreshold = 8.0\ndebounce = 2\n[splice]\nsearch_steps = 10\n",
         "topics": b"\x02[topics]\njoint_states = \"/robot/joint_states\"\nimage = \"/cam/image/compressed\"\n"

@@ -587,6 +587,8 @@ fn fuzz_seeds_load() {
         String::from_utf8(data[1..].to_vec()).unwrap()
     };
     kubm::model::TrainConfig::from_toml(&text("train")).unwrap();
+    let refit = kubm::model::TrainConfig::from_toml(&text("train_refit")).unwrap();
+    assert_eq!(refit.kubm.koopman_refit_ridges, vec![1e-6, 0.01]);
     kubm::monitor::MonitorConfig::from_toml(&text("monitor"), 9).unwrap();
     kubm::recording::ReadConfig::from_toml(&text("topics"), std::path::Path::new("topics.toml"))
         .unwrap();
