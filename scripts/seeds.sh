@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # More training seeds of the `scripts/results.sh` protocol (docs/results.md): on
 # the same data (and validation demos), K-UBM trained with `--seed S`, evaluated open loop on the test
-# demos, KODex V2 on its autoencoder (also open loop), the replan rule tuned closed loop and
+# demos, KODex V2 on its autoencoder (also open loop), the reactive baselines on it, the replan rule tuned closed loop and
 # `kubm eval` on every task and scenario. Steps whose outputs exist are skipped.
 #
 #   scripts/seeds.sh RESULTS [OUT] [SEEDS...]   (default OUT: seeds, SEEDS: 1 2)
@@ -29,6 +29,10 @@ for seed in $seeds; do
       "$kubm" eval-open-loop -q --model "$m/kubm" --data "$data" --out "$out/s$seed/open_loop/$task"
     [ -f "$m/kodex/kodex.json" ] ||
       "$kubm" train-kodex -q --data "$data" --flow-model "$m/kubm" --lift v2 --out "$m/kodex"
+    for c in 1 5 10 20; do
+      [ -f "$m/reactive-c$c/reactive.json" ] ||
+        "$kubm" train-reactive -q --data "$data" --flow-model "$m/kubm" --chunk "$c" --out "$m/reactive-c$c"
+    done
     [ -f "$out/s$seed/open_loop_kodex/$task/report.json" ] ||
       "$kubm" eval-open-loop -q --model "$m/kodex" --data "$data" --out "$out/s$seed/open_loop_kodex/$task"
     [ -f "$m/monitor.toml" ] ||
