@@ -254,18 +254,8 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             periodic_runs.extend(v.into_iter().map(|p| (every, p)));
         }
     }
-    let mean = |p: &sweep::VerifiedPoint| 0.5 * (p.nominal_success + p.perturbed_success);
-    let every_steps = verified_choice.and_then(|c| {
-        periodic_runs
-            .iter()
-            .filter(|(_, p)| {
-                p.nominal_success >= c.nominal_success
-                    && p.perturbed_success >= c.perturbed_success
-                    && mean(p) >= mean(&c) + a.periodic_min_gain - 1e-9
-            })
-            .max_by(|x, y| mean(&x.1).total_cmp(&mean(&y.1)))
-            .map(|(every, _)| *every)
-    });
+    let every_steps = verified_choice
+        .and_then(|c| sweep::recommend_period(&c, &periodic_runs, a.periodic_min_gain));
     if let Some(out) = &a.out {
         std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
         let mut csv = String::from(

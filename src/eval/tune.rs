@@ -351,3 +351,23 @@ pub fn recommend_verified(points: &[VerifiedPoint], max_false: f64) -> Option<Ve
         .find(|v| v.threshold == chosen.threshold && v.debounce == chosen.debounce)
         .copied()
 }
+
+/// The replan period to keep beside the chosen `rule`, from the same rule run
+/// closed loop with each period (`(period, figures)`): the one with the
+/// highest mean of nominal and perturbed success, when that mean is at least
+/// `min_gain` above the rule alone's and neither scenario's success falls.
+pub fn recommend_period(
+    rule: &VerifiedPoint,
+    runs: &[(usize, VerifiedPoint)],
+    min_gain: f64,
+) -> Option<usize> {
+    let mean = |p: &VerifiedPoint| 0.5 * (p.nominal_success + p.perturbed_success);
+    runs.iter()
+        .filter(|(_, p)| {
+            p.nominal_success >= rule.nominal_success
+                && p.perturbed_success >= rule.perturbed_success
+                && mean(p) >= mean(rule) + min_gain - 1e-9
+        })
+        .max_by(|x, y| mean(&x.1).total_cmp(&mean(&y.1)))
+        .map(|(every, _)| *every)
+}

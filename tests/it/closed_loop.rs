@@ -432,3 +432,31 @@ fn the_open_loop_policy_executes_the_open_loop_plan() {
         );
     }
 }
+
+/// A replan period is kept only when it pays on both scenarios, by the gain
+/// asked for; the best such period wins.
+#[test]
+fn a_replan_period_is_kept_only_when_it_raises_success_on_both_scenarios() {
+    use kubm::eval::tune::{VerifiedPoint, recommend_period};
+    let point = |nominal: f64, perturbed: f64| VerifiedPoint {
+        threshold: 50.0,
+        debounce: 1,
+        trigger_ratio: 0.0,
+        false_triggers_per_episode: 0.0,
+        mean_delay_steps: None,
+        nominal_success: nominal,
+        perturbed_success: perturbed,
+    };
+    let rule = point(0.2, 0.1);
+    // Reorient-like: both periods pay, every 10 pays most.
+    let runs = [(5, point(0.5, 0.5)), (10, point(0.6, 0.52))];
+    assert_eq!(recommend_period(&rule, &runs, 0.1), Some(10));
+    // Relocate-like: the period raises perturbed success but loses nominal.
+    let runs = [(5, point(0.1, 0.4))];
+    assert_eq!(recommend_period(&rule, &runs, 0.1), None);
+    // A gain below the one asked for is not enough; exactly the gain is.
+    let runs = [(5, point(0.25, 0.15))];
+    assert_eq!(recommend_period(&rule, &runs, 0.1), None);
+    assert_eq!(recommend_period(&rule, &runs, 0.05), Some(5));
+    assert_eq!(recommend_period(&rule, &[], 0.0), None);
+}
