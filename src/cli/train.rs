@@ -31,7 +31,7 @@ pub struct TrainArgs {
     data: Vec<PathBuf>,
     /// Recordings whose episodes (of any split) validate instead of the test
     /// split of --data: the validation loss and the choice of K then leave
-    /// the test demos untouched.
+    /// the test demos untouched. Read with the same --topic-map as --data.
     #[arg(long, num_args = 1..)]
     val_data: Vec<PathBuf>,
     /// Model folder to write.
@@ -91,7 +91,8 @@ pub struct RefitArgs {
     data: Vec<PathBuf>,
     /// Recordings whose episodes (of any split) score the candidate Ks
     /// (several --ridge values, --keep-trained-if-better); without them every
-    /// fifth train demo is held out of the fit to score them.
+    /// fifth train demo is held out of the fit to score them. Read with the
+    /// same --topic-map as --data.
     #[arg(long, num_args = 1..)]
     val_data: Vec<PathBuf>,
     /// Model folder to write (a copy of --model with the refitted K).
@@ -420,7 +421,6 @@ pub fn refit_koopman(a: RefitArgs, quiet: bool) -> Result<()> {
     for &r in &a.ridge {
         kubm::model::refit::check_ridge(r).with_context(|| format!("--ridge {r}"))?;
     }
-    ensure_writable(&a.out)?;
     let model = load_model(&a.model)?;
     let planner = Planner::from_model(&model)?;
     // Latent trajectories of the recordings' episodes (train split, or all).
@@ -434,7 +434,12 @@ pub fn refit_koopman(a: RefitArgs, quiet: bool) -> Result<()> {
         )?;
         if set.d_xi() != model.meta.d_xi {
             bail!(
-                "the data's behavioural state has {} values, the model {} (joints, features and goal must match)",
+                "{}: the data's behavioural state has {} values, the model {} (joints, features and goal must match)",
+                files
+                    .iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", "),
                 set.d_xi(),
                 model.meta.d_xi
             );
@@ -454,6 +459,8 @@ pub fn refit_koopman(a: RefitArgs, quiet: bool) -> Result<()> {
     } else {
         latents_of(&a.val_data, true)?.0
     };
+    // Only once the data read: a folder is made for a refit that can run.
+    ensure_writable(&a.out)?;
     let trained = planner.koopman().map(f64::from);
     let (selection, refit) = kubm::model::refit::select_koopman(
         &latents,

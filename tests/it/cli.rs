@@ -997,6 +997,28 @@ fn train_and_refit_choose_k_on_separate_validation_demos() {
     );
     assert!(!dir.path().join("m3").exists());
     let err = fails(&[
+        "refit-koopman",
+        "--model",
+        s(&model),
+        "--data",
+        s(&rec),
+        "--val-data",
+        s(&door),
+        "--ridge",
+        "1e-6",
+        "1",
+        "--out",
+        s(&dir.path().join("r3")),
+    ]);
+    assert!(
+        err.contains("door.mcap: the data's behavioural state"),
+        "{err}"
+    );
+    assert!(
+        !dir.path().join("r3").exists(),
+        "no folder for a refit that cannot run"
+    );
+    let err = fails(&[
         "train",
         "--data",
         s(&rec),
