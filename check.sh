@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs what the tests need (Python MCAP packages and the rerun CLI, grpcio
-# for the Python example bridge; Debian's ffmpeg and Mesa's software Vulkan),
+# for the Python bridges, MuJoCo and gymnasium-robotics for the Adroit bridge;
+# Debian's ffmpeg and Mesa's software Vulkan),
 # then runs every check: formatting, clippy's lints with warnings as errors, and
 # all tests (unit, integration, the viewer driven by egui_kittest, and the
 # interoperability checks against the official Python MCAP reader and writer,
@@ -19,7 +20,7 @@ pip_install() {
 }
 # A distribution's own python may refuse user installs (PEP 668); the packages
 # are only needed by these tests, so install them for it anyway.
-requirements=(-r tests/interop/requirements.txt -r examples/bridge_python/requirements.txt)
+requirements=(-r tests/interop/requirements.txt -r bridges/python/requirements.txt -r bridges/adroit/requirements.txt)
 pip_install "${requirements[@]}" 2>/dev/null ||
   pip_install --break-system-packages "${requirements[@]}"
 

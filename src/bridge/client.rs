@@ -40,6 +40,14 @@ pub struct StreamConfig {
     pub tls: Option<ClientTls>,
     /// Clear a latched stop after the hello (the operator says it is safe).
     pub clear_stop: bool,
+    /// Largest distance of a plan's first point from the joints (or the last
+    /// command), per joint; `None`: the robot's, else `safety`'s.
+    pub max_first_step: Option<f64>,
+    /// Steps per plan; `None`: the monitor's horizon, cut to the robot's
+    /// longest plan.
+    pub max_plan_steps: Option<usize>,
+    /// Start a new episode first (a bridge that can reset: a simulator).
+    pub reset: Option<proto::Reset>,
 }
 
 /// How to check the bridge's certificate.
@@ -185,7 +193,14 @@ pub async fn stream(
     mut stop: watch::Receiver<bool>,
     observe: &mut dyn FnMut(StreamEvent<'_>),
 ) -> Result<StreamReport, BridgeError> {
-    let (tx, mut inbound) = connect(cfg).await?;
+    let (tx, mut inbound) = connect(
+        &cfg.endpoint,
+        &cfg.token,
+        cfg.tls.as_ref(),
+        &cfg.joint_names,
+        cfg.heartbeat_secs,
+    )
+    .await?;
     let silence = Duration::from_secs_f64(cfg.silence_secs);
     let robot = match next_message(&mut inbound, silence).await? {
         Some(bridge_message::Kind::Robot(r)) => r,
@@ -203,6 +218,7 @@ pub async fn stream(
         }
     };
     let mut core = StreamCore::new(planner, cfg, &robot)?;
+    send_all(&tx, core.start_messages()).await?;
     if cfg.clear_stop {
         send_all(
             &tx,
@@ -267,9 +283,14 @@ pub async fn stream(
 }
 
 /// Opens the session: connects (over TLS when configured) and sends the
-/// hello; returns the outgoing queue and the incoming stream.
-async fn connect(
-    cfg: &StreamConfig,
+/// hello (with no joints: a client that only watches); returns the outgoing
+/// queue and the incoming stream.
+pub(super) async fn connect(
+    endpoint_url: &str,
+    token: &str,
+    tls: Option<&ClientTls>,
+    joint_names: &[String],
+    heartbeat_secs: f64,
 ) -> Result<
     (
         mpsc::Sender<proto::ClientMessage>,
@@ -278,12 +299,12 @@ async fn connect(
     BridgeError,
 > {
     let connect_err = |reason: String| BridgeError::Connect {
-        endpoint: cfg.endpoint.clone(),
+        endpoint: endpoint_url.to_string(),
         reason,
     };
-    let mut endpoint = tonic::transport::Endpoint::from_shared(cfg.endpoint.clone())
+    let mut endpoint = tonic::transport::Endpoint::from_shared(endpoint_url.to_string())
         .map_err(|e| connect_err(error_chain(&e)))?;
-    if let Some(t) = &cfg.tls {
+    if let Some(t) = tls {
         let mut tls = tonic::transport::ClientTlsConfig::new()
             .ca_certificate(tonic::transport::Certificate::from_pem(&t.ca_pem));
         if let Some(d) = &t.domain {
@@ -301,10 +322,10 @@ async fn connect(
     let (tx, rx) = mpsc::channel::<proto::ClientMessage>(256);
     let hello = proto::Hello {
         protocol_version: PROTOCOL_VERSION,
-        token: cfg.token.clone(),
-        joint_names: cfg.joint_names.clone(),
+        token: token.to_string(),
+        joint_names: joint_names.to_vec(),
         plan_rate_hz: 0.0,
-        heartbeat_period_secs: cfg.heartbeat_secs,
+        heartbeat_period_secs: heartbeat_secs,
         client: format!("kubm {}", env!("CARGO_PKG_VERSION")),
     };
     send_all(&tx, [message(client_message::Kind::Hello(hello))]).await?;
@@ -316,7 +337,7 @@ async fn connect(
     Ok((tx, inbound))
 }
 
-fn spawn_heartbeats(
+pub(super) fn spawn_heartbeats(
     tx: mpsc::Sender<proto::ClientMessage>,
     origin: Instant,
     period_secs: f64,
@@ -338,7 +359,7 @@ fn spawn_heartbeats(
     })
 }
 
-async fn send_all(
+pub(super) async fn send_all(
     tx: &mpsc::Sender<proto::ClientMessage>,
     messages: impl IntoIterator<Item = proto::ClientMessage>,
 ) -> Result<(), BridgeError> {
@@ -394,7 +415,7 @@ async fn confirm_mode(
 }
 
 /// The next message of the session, or an error after `silence` without one.
-async fn next_message(
+pub(super) async fn next_message(
     inbound: &mut tonic::Streaming<proto::BridgeMessage>,
     silence: Duration,
 ) -> Result<Option<bridge_message::Kind>, BridgeError> {

@@ -152,6 +152,8 @@ pub fn describe(robot: &dyn Robot) -> proto::RobotDescription {
             })
             .collect(),
         control_rate_hz: 1.0 / robot.control_dt_secs(),
+        command_space: proto::CommandSpace::JointPosition as i32,
+        ..Default::default()
     }
 }
 
@@ -295,6 +297,15 @@ impl BridgeCore {
                 if let Err(r) = self.receive_plan(p, now) {
                     out.push(refusal_message(r));
                 }
+            }
+            // The reference bridge runs one scene per session.
+            Some(client_message::Kind::Reset(_)) => {
+                out.push(refusal(
+                    0,
+                    0,
+                    "reset",
+                    "this bridge cannot reset its scene (it does not say can_reset)".into(),
+                ));
             }
         }
         out
@@ -598,6 +609,7 @@ impl BridgeCore {
             task_success: robot.success(),
             command,
             tick: self.tick,
+            ..Default::default()
         };
         proto::BridgeMessage {
             kind: Some(bridge_message::Kind::Status(status)),

@@ -7,10 +7,11 @@
 
 use super::client::{BridgeError, SessionEnd, StreamConfig, StreamEvent, StreamReport};
 use super::proto::{self, bridge_message, client_message};
+use super::record::EpisodeLog;
 use super::safety::{self, JointLimits, PlanInput, SafetyConfig};
-use crate::monitor::{Monitor, MonitorInput};
+use crate::monitor::{Monitor, MonitorConfig, MonitorInput};
 use crate::plan::{Plan, Planner};
-use crate::recording::{Episode, EpisodeMeta, JointSpec, Series, Split, Tracks};
+use crate::recording::Split;
 
 /// What the session does after a message.
 #[derive(Debug, Clone, PartialEq)]
@@ -103,16 +104,68 @@ fn check_local(
     )
 }
 
+/// The first-step limit: the flag's, which may not exceed the robot's;
+/// else the robot's; else the client's default.
+fn first_step_limit(
+    cfg: &StreamConfig,
+    robot: &proto::RobotDescription,
+) -> Result<Option<f64>, BridgeError> {
+    let theirs = robot.max_first_step;
+    if !(theirs.is_finite() && theirs >= 0.0) {
+        return Err(BridgeError::Protocol(format!(
+            "the robot's max_first_step {theirs}: expected a finite number at least 0"
+        )));
+    }
+    let theirs = (theirs > 0.0).then_some(theirs);
+    match (cfg.max_first_step, theirs) {
+        (Some(ours), Some(theirs)) if ours > theirs => Err(BridgeError::Protocol(format!(
+            "a first step of {ours} was asked for; the robot allows at most {theirs}"
+        ))),
+        (Some(ours), _) => Ok(Some(ours)),
+        (None, Some(theirs)) => Ok(Some(theirs)),
+        (None, None) => Ok(cfg.safety.max_step_from_measured),
+    }
+}
+
+/// The planning horizon: the flag's, which may not exceed the robot's
+/// longest plan; else the monitor's, cut to the robot's longest plan.
+fn plan_steps_limit(
+    cfg: &StreamConfig,
+    robot: &proto::RobotDescription,
+) -> Result<usize, BridgeError> {
+    let theirs = (robot.max_plan_steps > 0).then_some(robot.max_plan_steps as usize);
+    match (cfg.max_plan_steps, theirs) {
+        (Some(ours), Some(theirs)) if ours > theirs => Err(BridgeError::Protocol(format!(
+            "plans of {ours} steps were asked for; the robot takes at most {theirs}"
+        ))),
+        (Some(ours), _) => Ok(ours),
+        (None, Some(theirs)) => Ok(cfg.monitor.horizon.min(theirs)),
+        (None, None) => Ok(cfg.monitor.horizon),
+    }
+}
+
 /// One streaming session, after the bridge described its robot.
 pub struct StreamCore<'a> {
     planner: &'a Planner,
     cfg: &'a StreamConfig,
     limits: Vec<JointLimits>,
+    /// The client's rules with the robot's first-step limit and command space.
+    safety: SafetyConfig,
+    /// The monitor's settings with the robot's longest plan.
+    monitor_cfg: MonitorConfig,
+    /// Commands are position targets: plans are checked against the last
+    /// command, not the measured joints.
+    position_targets: bool,
+    /// What came back, step by step.
+    log: EpisodeLog,
+    /// The reset to send first, if any, and whether the bridge's statuses are
+    /// of the episode it started (always, without a reset).
+    reset: Option<proto::Reset>,
+    started: bool,
     control_dt: f64,
     report: StreamReport,
     /// Plans sent and not yet seen running: (plan id, seconds when sent).
     pending: Vec<(u64, f64)>,
-    tracks: Tracks,
     monitor: Option<Monitor<'a, Planner>>,
     /// The latest status and when it arrived (seconds).
     last_status: Option<(proto::Status, f64)>,
@@ -139,41 +192,41 @@ impl<'a> StreamCore<'a> {
                 cfg.joint_names
             )));
         }
-        let d_q = names.len();
+        let space = proto::CommandSpace::try_from(robot.command_space)
+            .unwrap_or(proto::CommandSpace::Unspecified);
+        let position_targets = space == proto::CommandSpace::PositionTarget;
+        let safety = SafetyConfig {
+            max_step_from_measured: first_step_limit(cfg, robot)?,
+            ..cfg.safety.clone()
+        };
+        let mut monitor_cfg = cfg.monitor.clone();
+        monitor_cfg.horizon = plan_steps_limit(cfg, robot)?;
+        if position_targets {
+            monitor_cfg.replan_from_command = true;
+            monitor_cfg.splice_from_command = true;
+        }
         // K's eigenbasis now, not at the first replan.
         crate::monitor::PlanSource::prepare(planner);
         let control_dt = 1.0 / robot.control_rate_hz.max(1e-3);
-        let episode = Episode {
-            meta: EpisodeMeta {
-                task: cfg.task.clone(),
-                robot: robot.robot.clone(),
-                joints: limits
-                    .iter()
-                    .map(|l| JointSpec {
-                        name: l.name.clone(),
-                        lower: Some(l.position_min),
-                        upper: Some(l.position_max),
-                    })
-                    .collect(),
-                dt_secs: control_dt,
-                camera: None,
-                goal: None,
-                split: Split::Test,
-                seed: 0,
-                success: false,
-                events: Vec::new(),
-            },
-            stamps_ns: Vec::new(),
-            q: Series::new(d_q),
-            a: Series::new(d_q),
-            frames: Vec::new(),
-            tracks: None,
-            features: None,
-        };
+        if cfg.reset.is_some() && !robot.can_reset {
+            return Err(BridgeError::Protocol(format!(
+                "a reset was asked for; the bridge ({}) cannot reset its scene",
+                robot.robot
+            )));
+        }
+        let seed = cfg.reset.as_ref().map_or(0, |r| r.seed);
+        let log = EpisodeLog::new(robot, &cfg.task, Split::Test, seed);
+        let episode = log.episode().clone();
         Ok(Self {
             planner,
             cfg,
             limits,
+            safety,
+            monitor_cfg,
+            position_targets,
+            log,
+            reset: cfg.reset.clone(),
+            started: cfg.reset.is_none(),
             control_dt,
             report: StreamReport {
                 episode,
@@ -187,7 +240,6 @@ impl<'a> StreamCore<'a> {
                 end: SessionEnd::PlanFinished,
             },
             pending: Vec::new(),
-            tracks: Tracks::default(),
             monitor: None,
             last_status: None,
             sequence: 0,
@@ -195,6 +247,14 @@ impl<'a> StreamCore<'a> {
             step: 0,
             last_mode: proto::Mode::Unspecified,
         })
+    }
+
+    /// What to send before anything else: the reset, if one was asked for.
+    pub fn start_messages(&self) -> Vec<proto::ClientMessage> {
+        self.reset
+            .iter()
+            .map(|r| message(client_message::Kind::Reset(r.clone())))
+            .collect()
     }
 
     /// The control period of the robot, seconds.
@@ -206,9 +266,7 @@ impl<'a> StreamCore<'a> {
     pub fn finish(mut self, end: SessionEnd) -> StreamReport {
         self.report.end = end;
         self.report.trace = self.monitor.map(Monitor::into_trace);
-        if self.tracks.steps() == self.report.episode.len() && self.tracks.n_points > 0 {
-            self.report.episode.tracks = Some(self.tracks);
-        }
+        self.report.episode = self.log.finish();
         self.report
     }
 
@@ -246,6 +304,18 @@ impl<'a> StreamCore<'a> {
                 Ok(Next::Continue(Vec::new()))
             }
             bridge_message::Kind::Points(p) => self.on_points(&p, now_secs, observe),
+            bridge_message::Kind::Frame(f) => {
+                if self.started {
+                    self.log.frame(f);
+                }
+                Ok(Next::Continue(Vec::new()))
+            }
+            bridge_message::Kind::Event(e) => {
+                if self.started {
+                    self.log.event(e)?;
+                }
+                Ok(Next::Continue(Vec::new()))
+            }
         }
     }
 
@@ -255,6 +325,13 @@ impl<'a> StreamCore<'a> {
         now_secs: f64,
         observe: &mut dyn FnMut(StreamEvent<'_>),
     ) {
+        if !self.started {
+            // The scene before our reset.
+            if s.episode < 1 {
+                return;
+            }
+            self.started = true;
+        }
         let mode = proto::Mode::try_from(s.mode).unwrap_or(proto::Mode::Unspecified);
         if mode != self.last_mode && matches!(mode, proto::Mode::Holding | proto::Mode::Stopped) {
             observe(StreamEvent::Held {
@@ -275,10 +352,6 @@ impl<'a> StreamCore<'a> {
         }
         self.last_mode = mode;
         self.report.clamps.extend(s.clamps.iter().cloned());
-        self.report.episode.meta.success = s.task_success;
-        if self.report.episode.meta.goal.is_none() && !s.goal.is_empty() {
-            self.report.episode.meta.goal = Some(s.goal.clone());
-        }
         self.last_status = Some((s, now_secs));
     }
 
@@ -293,27 +366,14 @@ impl<'a> StreamCore<'a> {
         let Some((s, status_secs)) = self.last_status.take() else {
             return Ok(Next::Continue(Vec::new()));
         };
-        let d_q = self.limits.len();
-        if s.position.len() != d_q || s.command.len() != d_q {
-            return Err(BridgeError::Protocol(format!(
-                "status of {} positions and {} commands for {d_q} joints",
-                s.position.len(),
-                s.command.len()
-            )));
-        }
         let points: Vec<[f32; 2]> = p.x_px.iter().zip(&p.y_px).map(|(&x, &y)| [x, y]).collect();
-        if points.len() != p.visible.len() {
-            return Err(BridgeError::Protocol(
-                "tracked points and visibility differ in length".into(),
-            ));
-        }
-        self.record(&s, &points, &p.visible);
+        self.log.step(&s, &points, &p.visible)?;
         let mode = proto::Mode::try_from(s.mode).unwrap_or(proto::Mode::Unspecified);
         let age_secs = now_secs - status_secs;
         let (send, monitored) =
             self.monitor_step(&s, mode, &points, &p.visible, now_secs, age_secs, observe)?;
         observe(StreamEvent::Step {
-            episode: &self.report.episode,
+            episode: self.log.episode(),
             trace: self.monitor.as_ref().map(Monitor::trace),
             monitored,
             status: &s,
@@ -323,24 +383,6 @@ impl<'a> StreamCore<'a> {
         let next = self.after_step(&s, mode, send);
         self.last_status = Some((s, status_secs));
         Ok(next)
-    }
-
-    fn record(&mut self, s: &proto::Status, points: &[[f32; 2]], visible: &[bool]) {
-        let ep = &mut self.report.episode;
-        let stamp = s
-            .bridge_time_ns
-            .max(0)
-            .max(ep.stamps_ns.last().map_or(0, |&l| l as i64 + 1)) as u64;
-        ep.stamps_ns.push(stamp);
-        ep.q.push(&s.position);
-        ep.a.push(&s.command);
-        if self.tracks.n_points == 0 {
-            self.tracks.n_points = points.len();
-        }
-        if points.len() == self.tracks.n_points {
-            self.tracks.points_px.extend_from_slice(points);
-            self.tracks.visible.extend_from_slice(visible);
-        }
     }
 
     /// Plans first, then monitors while the bridge executes and sends what a
@@ -377,18 +419,22 @@ impl<'a> StreamCore<'a> {
             }
             None => {
                 // The first plan, from the first measured state.
-                let m = Monitor::start(self.planner, self.cfg.monitor.clone(), &input)?;
+                let m = Monitor::start(self.planner, self.monitor_cfg.clone(), &input)?;
                 let plan = m.current_plan().clone();
+                // A plan's step 0 is the state it was encoded from (the
+                // measured joints): for position targets that is not a
+                // command, and the plan goes out from its first command.
+                let from = usize::from(self.position_targets && plan.horizon > 1);
                 check_local(
                     &self.limits,
-                    &self.cfg.safety,
-                    &positions_from(&plan, 0),
+                    &self.safety,
+                    &positions_from(&plan, from),
                     self.control_dt,
-                    &s.position,
+                    self.reference(s),
                     age_secs,
                 )?;
                 self.monitor = Some(m);
-                send.push(self.send_plan(0, &plan, 0, s.tick, now_secs, observe));
+                send.push(self.send_plan(0, &plan, from, s.tick, now_secs, observe));
                 Ok((send, false))
             }
             Some(m) if mode == proto::Mode::Executing => {
@@ -427,10 +473,10 @@ impl<'a> StreamCore<'a> {
     ) -> Option<proto::ClientMessage> {
         let checked = check_local(
             &self.limits,
-            &self.cfg.safety,
+            &self.safety,
             &positions_from(plan, splice),
             self.control_dt,
-            &s.position,
+            self.reference(s),
             age_secs,
         );
         match checked {
@@ -449,6 +495,16 @@ impl<'a> StreamCore<'a> {
                 self.report.refusals.push(refusal);
                 None
             }
+        }
+    }
+
+    /// What a plan's first point is compared with: the measured joints, or
+    /// the last command when commands are position targets.
+    fn reference<'s>(&self, s: &'s proto::Status) -> &'s [f64] {
+        if self.position_targets {
+            &s.command
+        } else {
+            &s.position
         }
     }
 

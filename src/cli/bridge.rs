@@ -34,8 +34,15 @@ pub enum BridgeCommand {
                       kubm bridge stream --model models/open/kubm --endpoint https://robot-pc:50051 --token secret --tls-ca ca.pem --rerun"
     )]
     Stream(StreamArgs),
+    /// Record demonstrations through a bridge: episodes its own controller
+    /// drives (a scripted expert, a teleoperator), as a recording.
+    #[command(
+        after_help = "Examples:\n  kubm bridge record --endpoint http://127.0.0.1:50051 --token secret --episodes 50 --seed 0 --out demos.mcap --test-fraction 0.2\n  \
+                      kubm bridge record --endpoint http://127.0.0.1:50051 --token secret --episodes 10 --seed 1000 --perturb object@60 --out perturbed.mcap"
+    )]
+    Record(RecordArgs),
     /// Write the simulated robot (limits, start state, first tracked points) as JSON,
-    /// for a bridge written elsewhere to present (examples/bridge_python --dry-run).
+    /// for a bridge written elsewhere to present (bridges/python --dry-run).
     #[command(after_help = "Examples:\n  kubm bridge describe --sim open --out robot.json")]
     Describe(DescribeArgs),
 }
@@ -92,6 +99,43 @@ pub struct ServeArgs {
 }
 
 #[derive(Args)]
+pub struct RecordArgs {
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    endpoint: String,
+    /// Shared secret of the bridge (or KUBM_BRIDGE_TOKEN).
+    #[arg(long, env = "KUBM_BRIDGE_TOKEN")]
+    token: String,
+    /// Episodes to record.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    episodes: u32,
+    /// Episode i is the scene of seed S + i.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// The recording to write (MCAP).
+    #[arg(long)]
+    out: PathBuf,
+    /// The share of the episodes (the last ones) marked as test episodes.
+    #[arg(long, default_value_t = 0.0, value_parser = parse_fraction)]
+    test_fraction: f64,
+    /// What the bridge's task does to each scene, as KIND@TICK (object@40,
+    /// goal@60, blackout@30+10 for 10 ticks); repeatable.
+    #[arg(long, value_parser = parse_perturbation)]
+    perturb: Vec<kubm::bridge::proto::Perturbation>,
+    /// The task name the episodes get (default: the one the bridge says).
+    #[arg(long)]
+    task: Option<String>,
+    /// Give up on an episode that runs past this many ticks.
+    #[arg(long, default_value_t = 10_000)]
+    max_ticks: u64,
+    /// Connect over TLS, trusting this CA for the bridge's certificate (PEM).
+    #[arg(long)]
+    tls_ca: Option<PathBuf>,
+    /// The name the bridge's certificate must be for (default: the endpoint's host).
+    #[arg(long, requires = "tls_ca")]
+    tls_domain: Option<String>,
+}
+
+#[derive(Args)]
 pub struct DescribeArgs {
     #[command(flatten)]
     sim: SimArgs,
@@ -120,6 +164,23 @@ pub struct StreamArgs {
     /// Stop after this many control ticks at most.
     #[arg(long, default_value_t = 300)]
     max_ticks: u64,
+    /// Largest distance of a plan's first point from the joints (from the
+    /// last command where the robot takes position targets), per joint
+    /// (default: the robot's, else 0.2); at most the robot's.
+    #[arg(long, value_parser = parse_positive)]
+    max_first_step: Option<f64>,
+    /// Steps per plan (default: 100, or the robot's longest plan if
+    /// shorter); at most the robot's.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    horizon: Option<u32>,
+    /// Start a new episode of the bridge's task first, the scene of this
+    /// seed (a bridge that can reset: a simulator).
+    #[arg(long)]
+    reset_seed: Option<u64>,
+    /// With --reset-seed: what the bridge's task does to the scene, as
+    /// KIND@TICK (object@40, goal@60, blackout@30+10 for 10 ticks); repeatable.
+    #[arg(long, requires = "reset_seed", value_parser = parse_perturbation)]
+    perturb: Vec<kubm::bridge::proto::Perturbation>,
     /// Connect over TLS, trusting this CA for the bridge's certificate (PEM;
     /// the endpoint is then https://).
     #[arg(long)]
@@ -168,6 +229,7 @@ pub fn run(cmd: BridgeCommand, quiet: bool) -> Result<()> {
     match cmd {
         BridgeCommand::Serve(a) => serve(a, quiet),
         BridgeCommand::Stream(a) => stream_cmd(a, quiet),
+        BridgeCommand::Record(a) => record_cmd(a, quiet),
         BridgeCommand::Describe(a) => {
             let file = kubm::bridge::server::describe_sim(&a.sim.config(String::new()));
             let json = serde_json::to_string_pretty(&file)?;
@@ -249,6 +311,72 @@ fn serve(a: ServeArgs, quiet: bool) -> Result<()> {
     })
 }
 
+fn record_cmd(a: RecordArgs, quiet: bool) -> Result<()> {
+    let https = a.endpoint.starts_with("https://");
+    let tls = match &a.tls_ca {
+        Some(ca) if https => Some(ClientTls {
+            ca_pem: read_pem("--tls-ca", ca)?,
+            domain: a.tls_domain.clone(),
+        }),
+        Some(_) => bail!("--tls-ca: the endpoint {} is not https://", a.endpoint),
+        None if https => bail!(
+            "--endpoint {}: pass --tls-ca FILE (the CA that signed the bridge's certificate)",
+            a.endpoint
+        ),
+        None => None,
+    };
+    let cfg = kubm::bridge::record::RecordConfig {
+        endpoint: a.endpoint.clone(),
+        token: a.token.clone(),
+        tls,
+        episodes: a.episodes as usize,
+        seed: a.seed,
+        test_fraction: a.test_fraction,
+        perturbations: a.perturb.clone(),
+        task: a.task.clone(),
+        heartbeat_secs: 0.1,
+        silence_secs: 5.0,
+        max_ticks: a.max_ticks,
+    };
+    let started = std::time::Instant::now();
+    let mut report = |i: usize, ep: &kubm::recording::Episode| {
+        if !quiet {
+            let _ = outln!(
+                "episode {}/{} (seed {}): {} steps, {} ({:.1} s)",
+                i + 1,
+                a.episodes,
+                ep.meta.seed,
+                ep.len(),
+                if ep.meta.success { "success" } else { "fail" },
+                started.elapsed().as_secs_f64()
+            );
+        }
+    };
+    let episodes = runtime()?
+        .block_on(kubm::bridge::record::record(&cfg, &mut report))
+        .with_context(|| format!("recording from {}", a.endpoint))?;
+    let info = std::collections::BTreeMap::from([
+        ("command".to_string(), command_line()),
+        ("bridge".to_string(), a.endpoint.clone()),
+    ]);
+    kubm::recording::write_recording(
+        &a.out,
+        &episodes,
+        &kubm::recording::TopicMap::default(),
+        &info,
+    )?;
+    let ok = episodes.iter().filter(|e| e.meta.success).count();
+    if !quiet {
+        outln!(
+            "wrote {} episodes to {} ({ok}/{} successful by the task's rule)",
+            episodes.len(),
+            a.out.display(),
+            episodes.len()
+        )?;
+    }
+    Ok(())
+}
+
 fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
     let loaded = kubm::model::load_model(&a.model)?;
     let planner = Planner::from_model(&loaded)?;
@@ -283,6 +411,13 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
         heartbeat_secs: 0.1,
         silence_secs: 2.0,
         max_ticks: a.max_ticks,
+        max_first_step: a.max_first_step,
+        max_plan_steps: a.horizon.map(|h| h as usize),
+        reset: a.reset_seed.map(|seed| kubm::bridge::proto::Reset {
+            seed,
+            expert: false,
+            perturbations: a.perturb.clone(),
+        }),
     };
     let sink = match (&a.save_rrd, a.rerun) {
         (Some(path), _) => Some(rerun_log::Sink::File(path)),
@@ -490,4 +625,54 @@ impl LiveLog {
         }
         Ok(())
     }
+}
+
+/// A finite number above 0.
+fn parse_positive(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("{s}: expected a finite number above 0")),
+    }
+}
+
+/// A number from 0 to 1.
+fn parse_fraction(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
+        _ => Err(format!("{s}: expected a number from 0 to 1")),
+    }
+}
+
+/// KIND@TICK or blackout@TICK+TICKS.
+fn parse_perturbation(s: &str) -> Result<kubm::bridge::proto::Perturbation, String> {
+    use kubm::bridge::proto::perturbation::Kind;
+    let err = || format!("{s}: expected KIND@TICK (object@40, goal@60) or blackout@TICK+TICKS");
+    let (kind, at) = s.split_once('@').ok_or_else(err)?;
+    let (tick, duration) = match at.split_once('+') {
+        Some((t, d)) => (t, Some(d)),
+        None => (at, None),
+    };
+    let tick: u64 = tick.parse().map_err(|_| err())?;
+    if tick == 0 {
+        return Err(format!("{s}: ticks count from 1"));
+    }
+    let duration_ticks: u64 = duration
+        .map(str::parse)
+        .transpose()
+        .map_err(|_| err())?
+        .unwrap_or(0);
+    let kind = match kind {
+        "object" => Kind::Object,
+        "goal" => Kind::Goal,
+        "blackout" => Kind::Blackout,
+        _ => return Err(err()),
+    };
+    if duration.is_some() && kind != Kind::Blackout {
+        return Err(format!("{s}: only a blackout lasts (+TICKS)"));
+    }
+    Ok(kubm::bridge::proto::Perturbation {
+        kind: kind as i32,
+        tick,
+        duration_ticks,
+    })
 }

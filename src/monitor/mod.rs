@@ -72,6 +72,11 @@ pub struct MonitorConfig {
     /// the training data, where the state holds the previous command); off:
     /// the measured joint state.
     pub replan_from_command: bool,
+    /// Join a new plan at the point closest to the joints it was encoded
+    /// from (the last command, with `replan_from_command`) instead of the
+    /// measured joints: for robots whose commands are position targets, which
+    /// settle away from the measured joints.
+    pub splice_from_command: bool,
     /// Also replan whenever the plan followed is this many steps old,
     /// whatever the error, if the tracker sees at least `min_visible` points
     /// (receding horizon; 0: only on triggers and goal changes, as in the
@@ -90,6 +95,7 @@ impl Default for MonitorConfig {
             horizon: 100,
             min_visible: 8,
             replan_from_command: true,
+            splice_from_command: false,
             replan_every_steps: 0,
         }
     }
@@ -446,7 +452,12 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             cfg.horizon,
             input.step,
         )?;
-        let splice_index = closest_index(&plan, input.q, cfg.splice.search_steps);
+        let splice_to = if cfg.splice_from_command {
+            &joints[..]
+        } else {
+            input.q
+        };
+        let splice_index = closest_index(&plan, splice_to, cfg.splice.search_steps);
         let new_id = self.trace.plans.len();
         let replan = Replan {
             step: input.step,

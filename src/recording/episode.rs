@@ -49,6 +49,9 @@ pub enum EventKind {
     ObjectMoved {
         dx_m: f64,
         dy_m: f64,
+        /// Zero on the planar tasks; older recordings have no such field.
+        #[serde(default)]
+        dz_m: f64,
         dtheta_rad: f64,
     },
     /// The goal changed; `goal` is the new goal vector.

@@ -130,6 +130,7 @@ impl Env {
                     fired.push(EventKind::ObjectMoved {
                         dx_m: dx,
                         dy_m: dy,
+                        dz_m: 0.0,
                         dtheta_rad: dth,
                     });
                 }

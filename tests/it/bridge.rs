@@ -1,10 +1,10 @@
 //! The hardware bridge. The safety rules plans pass before they reach a
 //! robot: every rule refuses with its name and the step and joint, and the
 //! clamp policy reports every change it makes and leaves a plan inside every
-//! limit. The protocol on loopback, the same checks against both bridges (the
-//! reference one around the simulator and the Python example in its dry
-//! run): hellos, refused plans, the watchdog, the stop latch, expiry, a lost
-//! segment. `kubm bridge stream` end to end against each (recorded to MCAP
+//! limit. The protocol on loopback, the same checks against every bridge (the
+//! reference one around the simulator, the Python bridge in its dry run, and
+//! the MuJoCo Adroit bridge, whose commands are position targets): hellos,
+//! refused plans, the watchdog, the stop latch, expiry, a lost segment. `kubm bridge stream` end to end against each (recorded to MCAP
 //! and logged live to Rerun), over TLS, and through a link that delays or
 //! stalls.
 
@@ -301,10 +301,7 @@ fn python_bridge(task: TaskKind, extra: &[&str]) -> BridgeProcess {
     let robot = dir.path().join("robot.json");
     let file = kubm::bridge::server::describe_sim(&SimBridgeConfig::new(task, ""));
     std::fs::write(&robot, serde_json::to_string(&file).unwrap()).unwrap();
-    let script = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/examples/bridge_python/bridge.py"
-    );
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/bridges/python/kubm_bridge.py");
     let mut cmd = std::process::Command::new("python3");
     cmd.args([script, "--dry-run", "--robot", common::s(&robot)])
         .args(["--listen", "127.0.0.1:0", "--token", "secret"])
@@ -405,6 +402,15 @@ async fn next_status(
     }
 }
 
+/// A plan for the bridge under a protocol check (rows of its joints).
+fn plan_of(b: &Target, plan_id: u64, sequence: u64, positions: Vec<f64>) -> proto::ClientMessage {
+    let mut m = plan_msg(plan_id, sequence, positions);
+    if let Some(client_message::Kind::Plan(p)) = &mut m.kind {
+        p.steps = (p.positions.len() / b.names.len()) as u32;
+    }
+    m
+}
+
 fn plan_msg(plan_id: u64, sequence: u64, positions: Vec<f64>) -> proto::ClientMessage {
     proto::ClientMessage {
         kind: Some(client_message::Kind::Plan(proto::PlanSegment {
@@ -435,44 +441,71 @@ fn hold_plan(q: &[f64], steps: usize) -> Vec<f64> {
     (0..steps).flat_map(|_| q.iter().copied()).collect()
 }
 
-/// Runs the protocol check `$name(endpoint)` as two tests: `$name::reference`
-/// against the reference bridge in-process and `$name::python` against the
-/// Python bridge's dry run, both with the simulated open-door robot.
-macro_rules! on_both_bridges {
+/// A bridge under a protocol check: where it listens and its joints.
+pub struct Target {
+    pub endpoint: String,
+    pub names: Vec<String>,
+}
+
+/// Runs the protocol check `$name(target)` as three tests: `$name::reference`
+/// against the reference bridge in-process, `$name::python` against the
+/// Python bridge's dry run (both with the simulated open-door robot), and
+/// `$name::adroit` against the MuJoCo Adroit door bridge, whose commands are
+/// position targets.
+macro_rules! on_every_bridge {
     ($name:ident) => {
         mod $name {
             #[tokio::test]
             async fn reference() {
                 let cfg = super::SimBridgeConfig::new(super::TaskKind::Open, "secret");
-                super::$name(&super::start_bridge(cfg).await).await;
+                let endpoint = super::start_bridge(cfg).await;
+                super::$name(&super::Target {
+                    endpoint,
+                    names: super::joints(),
+                })
+                .await;
             }
 
             #[tokio::test]
             async fn python() {
                 let py = super::python_bridge(super::TaskKind::Open, &[]);
-                super::$name(&py.endpoint).await;
+                let target = super::Target {
+                    endpoint: py.endpoint.clone(),
+                    names: super::joints(),
+                };
+                super::$name(&target).await;
+            }
+
+            #[tokio::test]
+            async fn adroit() {
+                let Some(b) = crate::adroit::bridge("door", &["--episode-steps", "100000"]) else {
+                    return;
+                };
+                let target = super::Target {
+                    endpoint: b.endpoint.clone(),
+                    names: b.joint_names.clone(),
+                };
+                super::$name(&target).await;
             }
         }
     };
 }
 
-on_both_bridges!(hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_reason);
+on_every_bridge!(hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_reason);
 
-async fn hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_reason(
-    endpoint: &str,
-) {
-    let mut reversed = joints();
+async fn hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_reason(b: &Target) {
+    let mut reversed = b.names.clone();
     reversed.reverse();
-    let mut old = hello("secret", joints());
+    let mut old = hello("secret", b.names.clone());
     if let Some(client_message::Kind::Hello(h)) = &mut old.kind {
         h.protocol_version = 0;
     }
     for (msg, expect) in [
-        (hello("guess", joints()), "wrong token"),
+        (hello("guess", b.names.clone()), "wrong token"),
         (hello("secret", reversed), "joint order"),
         (old, "protocol version 0"),
     ] {
-        let (_tx, mut inbound) = open_session(endpoint, msg).await;
+        let (_tx, mut inbound) = open_session(&b.endpoint, msg).await;
         match next_kind(&mut inbound).await {
             Some(bridge_message::Kind::Refusal(r)) => {
                 assert_eq!(r.rule, "hello");
@@ -484,34 +517,45 @@ async fn hellos_with_a_wrong_token_version_or_joint_order_are_refused_with_a_rea
     }
 }
 
-on_both_bridges!(nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves);
+on_every_bridge!(nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves);
 
-async fn nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves(endpoint: &str) {
-    let (tx, mut inbound) = open_session(endpoint, hello("secret", joints())).await;
+async fn nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves(b: &Target) {
+    let (tx, mut inbound) = open_session(&b.endpoint, hello("secret", b.names.clone())).await;
     let Some(bridge_message::Kind::Robot(robot)) = next_kind(&mut inbound).await else {
         panic!("no robot description");
     };
-    assert_eq!(robot.joints.len(), JOINT_NAMES.len());
+    assert_eq!(robot.joints.len(), b.names.len());
     let mut refusals = Vec::new();
     let s = next_status(&mut inbound, &mut refusals).await;
-    let q0 = s.position.clone();
+    let q0 = s.command.clone();
     let held = s.command.clone();
     // NaN.
     let mut p = hold_plan(&q0, 10);
     p[13] = f64::NAN;
-    tx.send(plan_msg(1, 1, p)).await.unwrap();
+    tx.send(plan_of(b, 1, 1, p)).await.unwrap();
     // Beyond a position limit.
     let mut p = hold_plan(&q0, 10);
     for t in 5..10 {
-        p[t * JOINT_NAMES.len()] = robot.joints[0].position_max + 1.0;
+        p[t * b.names.len()] = robot.joints[0].position_max + 1.0;
     }
-    tx.send(plan_msg(2, 2, p)).await.unwrap();
-    // Too fast for the speed limit.
+    tx.send(plan_of(b, 2, 2, p)).await.unwrap();
+    // Too fast for the speed limit: one step of 50 ms at 1.5 times the
+    // limit, on a joint with room for it inside its position limits.
     let mut p = hold_plan(&q0, 10);
-    p[5 * JOINT_NAMES.len() + 3] += 0.5;
-    tx.send(plan_msg(3, 3, p)).await.unwrap();
+    let (k, jump) = robot
+        .joints
+        .iter()
+        .enumerate()
+        .map(|(k, j)| (k, 1.5 * j.velocity_max * 0.05, j.position_max - q0[k]))
+        .find(|&(_, jump, room)| jump < room)
+        .map(|(k, jump, _)| (k, jump))
+        .expect("a joint with room to move");
+    for t in 5..10 {
+        p[t * b.names.len() + k] += jump;
+    }
+    tx.send(plan_of(b, 3, 3, p)).await.unwrap();
     // Out of order.
-    tx.send(plan_msg(4, 2, hold_plan(&q0, 10))).await.unwrap();
+    tx.send(plan_of(b, 4, 2, hold_plan(&q0, 10))).await.unwrap();
     for _ in 0..6 {
         tx.send(heartbeat(1)).await.unwrap();
         let s = next_status(&mut inbound, &mut refusals).await;
@@ -527,22 +571,20 @@ async fn nan_out_of_limit_and_out_of_order_plans_are_refused_and_nothing_moves(e
         ["finite", "position", "velocity", "sequence"],
         "{refusals:?}"
     );
-    assert!(
-        refusals[0].reason.contains("step 1 joint left_j2"),
-        "{}",
-        refusals[0].reason
-    );
+    let j = b.names.len();
+    let at = format!("step {} joint {}", 13 / j, b.names[13 % j]);
+    assert!(refusals[0].reason.contains(&at), "{}", refusals[0].reason);
 }
 
-on_both_bridges!(the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches);
+on_every_bridge!(the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches);
 
-async fn the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches(endpoint: &str) {
-    let (tx, mut inbound) = open_session(endpoint, hello("secret", joints())).await;
+async fn the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches(b: &Target) {
+    let (tx, mut inbound) = open_session(&b.endpoint, hello("secret", b.names.clone())).await;
     let _ = next_kind(&mut inbound).await;
     let mut refusals = Vec::new();
     let s = next_status(&mut inbound, &mut refusals).await;
     // A slow plan: the base moves 0.1 over 2 s.
-    let q0 = s.position.clone();
+    let q0 = s.command.clone();
     let p: Vec<f64> = (0..40)
         .flat_map(|t| {
             let mut q = q0.clone();
@@ -550,11 +592,12 @@ async fn the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches(endpoint
             q
         })
         .collect();
-    tx.send(plan_msg(1, 1, p)).await.unwrap();
+    tx.send(plan_of(b, 1, 1, p)).await.unwrap();
     let mut executing = false;
     let mut held = None;
-    // No heartbeats from here: within 0.3 s (6 ticks) and some slack it holds.
-    for _ in 0..20 {
+    // No heartbeats from here: within 0.3 s and some slack it holds.
+    let until = std::time::Instant::now() + std::time::Duration::from_secs(2);
+    while std::time::Instant::now() < until {
         let s = next_status(&mut inbound, &mut refusals).await;
         executing |=
             s.mode == proto::Mode::Executing as i32 || s.mode == proto::Mode::Ramping as i32;
@@ -580,7 +623,7 @@ async fn the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches(endpoint
     let s = next_status(&mut inbound, &mut refusals).await;
     assert_eq!(s.mode, proto::Mode::Stopped as i32);
     assert!(s.estop);
-    tx.send(plan_msg(2, 2, hold_plan(&s.position, 10)))
+    tx.send(plan_of(b, 2, 2, hold_plan(&s.command, 10)))
         .await
         .unwrap();
     let s = next_status(&mut inbound, &mut refusals).await;
@@ -601,24 +644,24 @@ async fn the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches(endpoint
     drop(tx);
     drop(inbound);
     tokio::time::sleep(std::time::Duration::from_millis(300)).await;
-    let (_tx, mut again) = open_session(endpoint, hello("secret", joints())).await;
+    let (_tx, mut again) = open_session(&b.endpoint, hello("secret", b.names.clone())).await;
     assert!(matches!(
         next_kind(&mut again).await,
         Some(bridge_message::Kind::Robot(_))
     ));
 }
 
-on_both_bridges!(after_a_dropped_segment_a_plan_that_assumed_it_is_refused);
+on_every_bridge!(after_a_dropped_segment_a_plan_that_assumed_it_is_refused);
 
 /// Plan 1 runs; plan 2 (sequence 2) is lost on the way; plan 3 continues
 /// from where plan 2 would have taken the hand. The bridge refuses plan 3
 /// (its first point is far from the measured joints) and plan 1 goes on.
-async fn after_a_dropped_segment_a_plan_that_assumed_it_is_refused(endpoint: &str) {
-    let (tx, mut inbound) = open_session(endpoint, hello("secret", joints())).await;
+async fn after_a_dropped_segment_a_plan_that_assumed_it_is_refused(b: &Target) {
+    let (tx, mut inbound) = open_session(&b.endpoint, hello("secret", b.names.clone())).await;
     let _ = next_kind(&mut inbound).await;
     let mut refusals = Vec::new();
     let s = next_status(&mut inbound, &mut refusals).await;
-    let q0 = s.position.clone();
+    let q0 = s.command.clone();
     let yaw = |to: f64, steps: usize| -> Vec<f64> {
         (0..steps)
             .flat_map(|t| {
@@ -628,14 +671,14 @@ async fn after_a_dropped_segment_a_plan_that_assumed_it_is_refused(endpoint: &st
             })
             .collect()
     };
-    tx.send(plan_msg(1, 1, yaw(0.1, 40))).await.unwrap();
+    tx.send(plan_of(b, 1, 1, yaw(0.1, 40))).await.unwrap();
     for _ in 0..4 {
         tx.send(heartbeat(1)).await.unwrap();
         next_status(&mut inbound, &mut refusals).await;
     }
     // Plan 2 would have turned the base by 0.35; plan 3 starts there.
-    let from_plan_2: Vec<f64> = yaw(0.35, 20).split_off(19 * JOINT_NAMES.len());
-    tx.send(plan_msg(3, 3, hold_plan(&from_plan_2, 10)))
+    let from_plan_2: Vec<f64> = yaw(0.35, 20).split_off(19 * b.names.len());
+    tx.send(plan_of(b, 3, 3, hold_plan(&from_plan_2, 10)))
         .await
         .unwrap();
     let mut still_plan_1 = 0;
@@ -652,14 +695,14 @@ async fn after_a_dropped_segment_a_plan_that_assumed_it_is_refused(endpoint: &st
         (3, "first_step")
     );
     assert!(
-        refusals[0].reason.contains("base_yaw"),
+        refusals[0].reason.contains(&b.names[2]),
         "{}",
         refusals[0].reason
     );
     assert_eq!(still_plan_1, 4, "plan 1 kept running");
 }
 
-on_both_bridges!(a_plan_waits_for_its_start_time_and_a_past_one_is_refused);
+on_every_bridge!(a_plan_waits_for_its_start_time_and_a_past_one_is_refused);
 
 fn start_at(mut m: proto::ClientMessage, t_ns: i64) -> proto::ClientMessage {
     if let Some(client_message::Kind::Plan(p)) = &mut m.kind {
@@ -668,31 +711,32 @@ fn start_at(mut m: proto::ClientMessage, t_ns: i64) -> proto::ClientMessage {
     m
 }
 
-async fn a_plan_waits_for_its_start_time_and_a_past_one_is_refused(endpoint: &str) {
-    let (tx, mut inbound) = open_session(endpoint, hello("secret", joints())).await;
+async fn a_plan_waits_for_its_start_time_and_a_past_one_is_refused(b: &Target) {
+    let (tx, mut inbound) = open_session(&b.endpoint, hello("secret", b.names.clone())).await;
     let _ = next_kind(&mut inbound).await;
     let mut refusals = Vec::new();
     let s = next_status(&mut inbound, &mut refusals).await;
-    let q = s.position.clone();
+    let q = s.command.clone();
     // Its 10 steps of 50 ms ended half a second ago.
     let past = start_at(
-        plan_msg(1, 1, hold_plan(&q, 10)),
+        plan_of(b, 1, 1, hold_plan(&q, 10)),
         s.bridge_time_ns - 1_000_000_000,
     );
     tx.send(past).await.unwrap();
     // Says 5 steps, carries 10.
-    let mut wrong = plan_msg(2, 2, hold_plan(&q, 10));
+    let mut wrong = plan_of(b, 2, 2, hold_plan(&q, 10));
     if let Some(client_message::Kind::Plan(p)) = &mut wrong.kind {
         p.steps = 5;
     }
     tx.send(wrong).await.unwrap();
     // Starts 0.6 s from now.
     let start = s.bridge_time_ns + 600_000_000;
-    tx.send(start_at(plan_msg(3, 3, hold_plan(&q, 40)), start))
+    tx.send(start_at(plan_of(b, 3, 3, hold_plan(&q, 40)), start))
         .await
         .unwrap();
     let mut ran_at = None;
-    for _ in 0..30 {
+    let until = std::time::Instant::now() + std::time::Duration::from_secs(2);
+    while std::time::Instant::now() < until {
         tx.send(heartbeat(1)).await.unwrap();
         let s = next_status(&mut inbound, &mut refusals).await;
         let running =
@@ -727,16 +771,16 @@ async fn a_plan_waits_for_its_start_time_and_a_past_one_is_refused(endpoint: &st
     );
 }
 
-on_both_bridges!(a_stop_stays_latched_across_sessions_until_cleared);
+on_every_bridge!(a_stop_stays_latched_across_sessions_until_cleared);
 
-async fn a_stop_stays_latched_across_sessions_until_cleared(endpoint: &str) {
+async fn a_stop_stays_latched_across_sessions_until_cleared(b: &Target) {
     let stop = proto::ClientMessage {
         kind: Some(client_message::Kind::Stop(proto::Stop {
             reason: "operator".into(),
         })),
     };
     {
-        let (tx, mut inbound) = open_session(endpoint, hello("secret", joints())).await;
+        let (tx, mut inbound) = open_session(&b.endpoint, hello("secret", b.names.clone())).await;
         let _ = next_kind(&mut inbound).await;
         tx.send(stop).await.unwrap();
         let mut refusals = Vec::new();
@@ -747,7 +791,7 @@ async fn a_stop_stays_latched_across_sessions_until_cleared(endpoint: &str) {
         assert_eq!(s.mode, proto::Mode::Stopped as i32);
     }
     // A new session (the first client went away) starts stopped.
-    let (tx, mut inbound) = open_session(endpoint, hello("secret", joints())).await;
+    let (tx, mut inbound) = open_session(&b.endpoint, hello("secret", b.names.clone())).await;
     assert!(matches!(
         next_kind(&mut inbound).await,
         Some(bridge_message::Kind::Robot(_))
@@ -761,7 +805,7 @@ async fn a_stop_stays_latched_across_sessions_until_cleared(endpoint: &str) {
         "{}",
         s.hold_reason
     );
-    tx.send(plan_msg(1, 1, hold_plan(&s.position, 10)))
+    tx.send(plan_of(b, 1, 1, hold_plan(&s.command, 10)))
         .await
         .unwrap();
     for _ in 0..2 {
@@ -777,7 +821,7 @@ async fn a_stop_stays_latched_across_sessions_until_cleared(endpoint: &str) {
         kind: Some(client_message::Kind::ClearStop(proto::ClearStop {})),
     };
     tx.send(clear).await.unwrap();
-    tx.send(plan_msg(2, 2, hold_plan(&s.position, 10)))
+    tx.send(plan_of(b, 2, 2, hold_plan(&s.command, 10)))
         .await
         .unwrap();
     let mut ran = false;
@@ -1089,21 +1133,21 @@ fn a_wrong_token_or_a_dead_bridge_is_a_clear_error() {
     assert!(err.contains("cannot reach the bridge at"), "{err}");
 }
 
-on_both_bridges!(a_plan_delivered_after_its_valid_until_is_refused_as_expired);
+on_every_bridge!(a_plan_delivered_after_its_valid_until_is_refused_as_expired);
 
-async fn a_plan_delivered_after_its_valid_until_is_refused_as_expired(endpoint: &str) {
-    let (tx, mut inbound) = open_session(endpoint, hello("secret", joints())).await;
+async fn a_plan_delivered_after_its_valid_until_is_refused_as_expired(b: &Target) {
+    let (tx, mut inbound) = open_session(&b.endpoint, hello("secret", b.names.clone())).await;
     let _ = next_kind(&mut inbound).await;
     let mut refusals = Vec::new();
     let s = next_status(&mut inbound, &mut refusals).await;
     // Valid until 50 ms before the bridge's last status: it arrives too late.
-    let mut late = plan_msg(1, 1, hold_plan(&s.position, 10));
+    let mut late = plan_of(b, 1, 1, hold_plan(&s.command, 10));
     if let Some(client_message::Kind::Plan(p)) = &mut late.kind {
         p.valid_until_ns = s.bridge_time_ns - 50_000_000;
     }
     tx.send(late).await.unwrap();
     // One valid a second ahead runs.
-    let mut fresh = plan_msg(2, 2, hold_plan(&s.position, 10));
+    let mut fresh = plan_of(b, 2, 2, hold_plan(&s.command, 10));
     if let Some(client_message::Kind::Plan(p)) = &mut fresh.kind {
         p.valid_until_ns = s.bridge_time_ns + 1_000_000_000;
     }

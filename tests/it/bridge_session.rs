@@ -482,6 +482,9 @@ mod streaming {
             max_ticks: 3,
             tls: None,
             clear_stop: false,
+            max_first_step: None,
+            max_plan_steps: None,
+            reset: None,
         }
     }
 

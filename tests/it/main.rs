@@ -1,6 +1,7 @@
 //! kubm's integration tests, one binary with a module per area (linking the
 //! whole crate once instead of once per area).
 
+mod adroit;
 mod app;
 mod bridge;
 mod bridge_session;

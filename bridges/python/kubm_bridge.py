@@ -14,9 +14,13 @@ The robot is a `RobotDriver`. `--dry-run` uses `DryRunRobot`, which takes the
 commands as the measured state and reports fixed tracked points from a robot
 file (`kubm bridge describe --sim TASK --out robot.json`). For a real robot,
 implement `RobotDriver` around your driver and pass `--driver module:Class`.
+A driver may also have a camera (frames), a task (success, goal, an episode
+that ends), take resets by seed with perturbations, and have its own
+controller that drives an episode (for demonstrations); `bridges/adroit`
+builds its MuJoCo bridge on this module that way.
 
-    python3 bridge.py --dry-run --robot robot.json --token secret --listen 127.0.0.1:50051
-    python3 bridge.py ... --tls-cert bridge.pem --tls-key bridge.key   # over TLS
+    python3 kubm_bridge.py --dry-run --robot robot.json --token secret --listen 127.0.0.1:50051
+    python3 kubm_bridge.py ... --tls-cert bridge.pem --tls-key bridge.key   # over TLS
 """
 
 from __future__ import annotations
@@ -96,6 +100,45 @@ class RobotDriver:
         """Whether the robot's own emergency stop is pressed."""
         return False
 
+    # Optional: what a robot with a camera, a task or a reset routine adds.
+    # `description()` may then also hold "command_space" ("joint_position" or
+    # "position_target"), "max_first_step", "max_plan_steps", "camera" ({"width_px",
+    # "height_px", "fx_px", "fy_px", "cx_px", "cy_px"}), "task", "episode_steps",
+    # "can_reset" and "has_expert".
+
+    def initial_command(self) -> list[float]:
+        """The command that holds the robot where it is now. For position
+        targets that is not the measured state (servos settle away from their
+        targets); the first step of a plan is checked against it."""
+        return self.read_state()[0]
+
+    def frame(self):
+        """(format, bytes) of this tick's camera image ("png" or "jpeg"), or None."""
+        return None
+
+    def take_events(self) -> list[dict]:
+        """What the task did to the scene since the last call: dicts with "kind"
+        ("object_moved": dx_m, dy_m, dz_m, dtheta_rad; "goal_moved": goal;
+        "blackout": until_tick) and "tick"."""
+        return []
+
+    def task_success(self) -> bool:
+        """The task's own success rule this tick."""
+        return False
+
+    def task_over(self) -> bool:
+        """The task's episode has ended (the bridge then holds)."""
+        return False
+
+    def reset(self, seed: int, perturbations: list[dict]) -> None:
+        """A new episode: the scene of `seed`; perturbations are dicts with
+        "kind" ("object", "goal", "blackout"), "tick" and "duration_ticks"."""
+        raise NotImplementedError
+
+    def expert_command(self) -> list[float]:
+        """This tick's command from the robot's own controller (Reset.expert)."""
+        raise NotImplementedError
+
 
 class DryRunRobot(RobotDriver):
     """No hardware: the commanded position becomes the measured one."""
@@ -151,8 +194,10 @@ class Refused(Exception):
         self.rule, self.reason = rule, reason
 
 
-def check_plan(limits, positions, dt, measured, max_step, valid_until_ns, now_ns):
-    """Raises Refused with the first rule the plan breaks."""
+def check_plan(limits, positions, dt, measured, max_step, valid_until_ns, now_ns, what="measured"):
+    """Raises Refused with the first rule the plan breaks. `measured` is what
+    the first point is compared with: the measured joints, or the last command
+    (`what="last command"`) for position targets."""
     j = len(limits)
     if j == 0 or not positions or len(positions) % j:
         raise Refused("shape", f"{len(positions)} positions do not form rows of {j} joints")
@@ -174,7 +219,7 @@ def check_plan(limits, positions, dt, measured, max_step, valid_until_ns, now_ns
                 raise Refused(
                     "first_step",
                     f"joint {lim['name']}: first point {positions[k]:.4f} is {d:.4f} "
-                    f"from the measured {measured[k]:.4f} (at most {max_step})",
+                    f"from the {what} {measured[k]:.4f} (at most {max_step})",
                 )
     x = lambda t, k: positions[t * j + k]  # noqa: E731
     for t in range(steps):
@@ -219,6 +264,17 @@ class Bridge:
         self.names = [j["name"] for j in self.limits]
         self.control_dt = 1.0 / float(desc["control_rate_hz"])
         self.robot_name = desc["robot"]
+        self.desc = desc
+        space = desc.get("command_space", "joint_position")
+        if space not in ("joint_position", "position_target"):
+            raise SystemExit(f"the driver's command_space {space!r}: expected joint_position or position_target")
+        self.position_targets = space == "position_target"
+        # The robot's own first-step limit, if tighter than the flag.
+        theirs = desc.get("max_first_step")
+        if theirs is not None:
+            if not (math.isfinite(theirs) and theirs > 0):
+                raise SystemExit(f"the driver's max_first_step {theirs}: expected a finite number above 0")
+            self.max_step = theirs if self.max_step is None else min(self.max_step, theirs)
 
     def msg(self, **kind):
         return self.pb.BridgeMessage(**kind)
@@ -234,7 +290,8 @@ class Bridge:
             )
         if h.token != self.token:
             return "wrong token"
-        if list(h.joint_names) != self.names:
+        # No joints: a client that only watches (and records); its plans are refused.
+        if h.joint_names and list(h.joint_names) != self.names:
             return f"joint order {list(h.joint_names)} differs from the robot's {self.names}"
         return None
 
@@ -285,24 +342,55 @@ class Bridge:
         if why:
             yield self.refusal(0, 0, "hello", why)
             return
-        fields = pb.JointLimits.DESCRIPTOR.fields_by_name
-        yield self.msg(
-            robot=pb.RobotDescription(
-                protocol_version=PROTOCOL_VERSION,
-                robot=self.robot_name,
-                joints=[pb.JointLimits(**{k: lim[k] for k in fields}) for lim in self.limits],
-                control_rate_hz=1.0 / self.control_dt,
-            )
-        )
-        yield from self.control_loop(inbox, outbox, context)
+        yield self.msg(robot=self.description_message())
+        yield from self.control_loop(inbox, outbox, context, watching=not first.hello.joint_names)
 
-    def control_loop(self, inbox, outbox, context):
+    def description_message(self):
+        pb, d = self.pb, self.desc
+        fields = pb.JointLimits.DESCRIPTOR.fields_by_name
+        camera = None
+        if d.get("camera"):
+            camera = pb.CameraInfo(**{k: d["camera"][k] for k in pb.CameraInfo.DESCRIPTOR.fields_by_name})
+        return pb.RobotDescription(
+            protocol_version=PROTOCOL_VERSION,
+            robot=self.robot_name,
+            joints=[pb.JointLimits(**{k: lim[k] for k in fields}) for lim in self.limits],
+            control_rate_hz=1.0 / self.control_dt,
+            command_space=pb.COMMAND_SPACE_POSITION_TARGET if self.position_targets else pb.COMMAND_SPACE_JOINT_POSITION,
+            max_first_step=self.max_step or 0.0,
+            max_plan_steps=int(d.get("max_plan_steps", 0)),
+            camera=camera,
+            task=d.get("task", ""),
+            episode_steps=int(d.get("episode_steps", 0)),
+            can_reset=bool(d.get("can_reset", False)),
+            has_expert=bool(d.get("has_expert", False)),
+            success_ticks=d.get("success_ticks"),
+        )
+
+    def event_message(self, e: dict):
+        pb = self.pb
+        kind = e["kind"]
+        if kind == "object_moved":
+            body = dict(object_moved=pb.ObjectMoved(**{k: float(e.get(k, 0.0)) for k in ("dx_m", "dy_m", "dz_m", "dtheta_rad")}))
+        elif kind == "goal_moved":
+            body = dict(goal_moved=pb.GoalMoved(goal=[float(v) for v in e["goal"]]))
+        elif kind == "blackout":
+            body = dict(blackout=pb.Blackout(until_tick=int(e.get("until_tick", 0))))
+        else:
+            raise ValueError(f"the driver reported an event of kind {kind!r}")
+        return self.msg(event=pb.Event(tick=int(e["tick"]), **body))
+
+    def control_loop(self, inbox, outbox, context, watching=False):
         pb, j, dt = self.pb, len(self.limits), self.control_dt
         q, _, _ = self.robot.read_state()
         mode, cause, reason = pb.MODE_IDLE, pb.HOLD_CAUSE_UNSPECIFIED, ""
         if self.latched:
             mode, cause, reason = pb.MODE_STOPPED, pb.HOLD_CAUSE_STOP, f"{self.latched} (latched; clear the stop to move)"
-        hold_at, last_cmd = list(q), list(q)
+        hold_at, last_cmd = list(q), list(self.robot.initial_command())
+        # The first point of a plan is checked against this (and ramped from the last command).
+        reference = lambda q: last_cmd if self.position_targets else q  # noqa: E731
+        what = "last command" if self.position_targets else "measured"
+        expert, seed, episode = False, 0, 0
         plan = None  # dict(id, rows, dt, ticks, ramp_ticks, ramp_from)
         scheduled = None  # a plan segment to start at a later bridge time
         last_seq = None
@@ -312,8 +400,9 @@ class Bridge:
         next_tick = time.monotonic() + dt
 
         def hold(new_mode, new_cause, why, at):
-            nonlocal mode, cause, reason, hold_at, plan, scheduled
+            nonlocal mode, cause, reason, hold_at, plan, scheduled, expert
             mode, cause, reason, hold_at, plan, scheduled = new_mode, new_cause, why, list(at), None, None
+            expert = False
 
         while context.is_active():
             # Acknowledgements go out as they come, until the tick is due.
@@ -353,8 +442,50 @@ class Bridge:
                 elif kind == "hold" and mode != pb.MODE_STOPPED:
                     hold(pb.MODE_HOLDING, pb.HOLD_CAUSE_REQUESTED, "hold requested", q)
                     due.clear()
+                elif kind == "reset":
+                    r = m.reset
+                    if not self.desc.get("can_reset"):
+                        refusals.append(self.refusal(0, 0, "reset", "this robot cannot reset its scene"))
+                        continue
+                    if r.expert and not self.desc.get("has_expert"):
+                        refusals.append(self.refusal(0, 0, "reset", "this robot has no controller of its own"))
+                        continue
+                    if mode == pb.MODE_STOPPED:
+                        refusals.append(self.refusal(0, 0, "stopped", "the bridge is stopped; clear the stop first"))
+                        continue
+                    names = {pb.Perturbation.KIND_OBJECT: "object", pb.Perturbation.KIND_GOAL: "goal", pb.Perturbation.KIND_BLACKOUT: "blackout"}
+                    bad = [p for p in r.perturbations if p.kind not in names]
+                    if bad:
+                        refusals.append(self.refusal(0, 0, "reset", f"a perturbation of unknown kind {bad[0].kind}"))
+                        continue
+                    try:
+                        self.robot.reset(
+                            int(r.seed),
+                            [dict(kind=names[p.kind], tick=int(p.tick), duration_ticks=int(p.duration_ticks)) for p in r.perturbations],
+                        )
+                    except ValueError as e:
+                        refusals.append(self.refusal(0, 0, "reset", str(e)))
+                        continue
+                    q, qd, stamp_ns = self.robot.read_state()
+                    last_cmd = list(self.robot.initial_command())
+                    hold(pb.MODE_IDLE, pb.HOLD_CAUSE_UNSPECIFIED, "", last_cmd)
+                    expert, seed, tick = bool(r.expert), int(r.seed), 0
+                    episode += 1
+                    if expert:
+                        mode = pb.MODE_EXECUTING
+                    due.clear()
                 elif kind == "plan":
                     p = m.plan
+                    if expert:
+                        refusals.append(
+                            self.refusal(p.plan_id, p.sequence, "expert", "the robot's own controller drives this episode")
+                        )
+                        continue
+                    if watching:
+                        refusals.append(
+                            self.refusal(p.plan_id, p.sequence, "hello", "a client that named no joints only watches")
+                        )
+                        continue
                     if mode == pb.MODE_STOPPED:
                         refusals.append(
                             self.refusal(p.plan_id, p.sequence, "stopped", "the bridge is stopped; clear the stop first")
@@ -397,7 +528,14 @@ class Bridge:
                 positions = list(p.positions)[entered * j :] if entered else list(p.positions)
                 try:
                     check_plan(
-                        self.limits, positions, p.dt_secs, q, self.max_step, p.valid_until_ns, time.time_ns()
+                        self.limits,
+                        positions,
+                        p.dt_secs,
+                        reference(q),
+                        self.max_step,
+                        p.valid_until_ns,
+                        time.time_ns(),
+                        what,
                     )
                 except Refused as r:
                     refusals.append(self.refusal(p.plan_id, p.sequence, r.rule, r.reason))
@@ -416,6 +554,8 @@ class Bridge:
             if client_gone and mode != pb.MODE_STOPPED:
                 hold(pb.MODE_HOLDING, pb.HOLD_CAUSE_CLIENT_GONE, "the client went away; holding", q)
             quiet = time.monotonic() - last_heard
+            if self.robot.task_over() and mode not in (pb.MODE_STOPPED, pb.MODE_HOLDING, pb.MODE_IDLE):
+                hold(pb.MODE_HOLDING, pb.HOLD_CAUSE_TASK_OVER, "the task's episode is over; holding", last_cmd)
             if mode == pb.MODE_EXECUTING and quiet > self.watchdog_secs:
                 hold(pb.MODE_HOLDING, pb.HOLD_CAUSE_WATCHDOG, f"watchdog: nothing from the client for {quiet:.2f} s", q)
             if self.robot.estop() and mode != pb.MODE_STOPPED:
@@ -423,7 +563,9 @@ class Bridge:
             # This tick's target.
             ramping, index, plan_id = False, 0, plan["id"] if plan else 0
             target = hold_at
-            if plan is not None and mode == pb.MODE_EXECUTING:
+            if expert and mode == pb.MODE_EXECUTING:
+                target = list(self.robot.expert_command())
+            elif plan is not None and mode == pb.MODE_EXECUTING:
                 rows = plan["rows"]
                 if plan["ticks"] < plan["ramp"]:
                     ramping = True
@@ -453,6 +595,9 @@ class Bridge:
             tick += 1
             for r in refusals:
                 yield r
+            # What the task did this tick comes before the tick's status.
+            for e in self.robot.take_events():
+                yield self.event_message(e)
             yield self.msg(
                 status=pb.Status(
                     bridge_time_ns=time.time_ns(),
@@ -466,14 +611,22 @@ class Bridge:
                     hold_reason=reason,
                     hold_cause=cause,
                     goal=self.robot.goal(),
+                    task_success=self.robot.task_success(),
                     command=cmd,
                     tick=tick,
+                    seed=seed,
+                    expert=expert,
+                    episode=episode,
                 )
             )
             pts = self.robot.tracked_points()
             if pts is not None:
                 x, y, vis = pts
                 yield self.msg(points=pb.TrackedPoints(stamp_ns=time.time_ns(), x_px=x, y_px=y, visible=vis))
+            image = self.robot.frame()
+            if image is not None:
+                fmt, data = image
+                yield self.msg(frame=pb.Frame(tick=tick, format=fmt, data=data))
             if client_gone:
                 return
 
@@ -492,23 +645,24 @@ def make_driver(args) -> RobotDriver:
         raise SystemExit(f"--driver {args.driver}: {e}")
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def add_server_args(ap: argparse.ArgumentParser) -> None:
+    """The flags every bridge built on this module takes (address, token, safety, TLS)."""
     ap.add_argument("--listen", default="127.0.0.1:50051", help="address (port 0: any free port; printed)")
     ap.add_argument("--token", default=os.environ.get("KUBM_BRIDGE_TOKEN"), help="shared secret (or KUBM_BRIDGE_TOKEN)")
-    ap.add_argument("--dry-run", action="store_true", help="no hardware: commands become the measured state")
-    ap.add_argument("--robot", help="robot file for --dry-run (kubm bridge describe)")
-    ap.add_argument("--driver", help="module:Class of a RobotDriver for a real robot")
     ap.add_argument("--watchdog-secs", type=float, default=0.3, help="hold when the client is quiet this long")
-    ap.add_argument("--max-step", type=float, default=0.2, help="largest first step from the measured joints")
+    ap.add_argument("--max-step", type=float, default=0.2, help="largest first step from the joints (or the last command)")
     ap.add_argument("--proto", default=DEFAULT_PROTO_ROOT, help="folder holding kubm/bridge/v1/bridge.proto")
     ap.add_argument("--tls-cert", help="serve over TLS with this certificate chain (PEM; with --tls-key)")
     ap.add_argument("--tls-key", help="the certificate's private key (PEM)")
-    args = ap.parse_args(argv)
+
+
+def serve(args, pb, rpc, robot: RobotDriver, what: str) -> int:
+    """Serves `robot` behind the protocol until interrupted; prints the address first."""
     if not args.token:
         raise SystemExit("--token: an empty token would let any client in")
-    pb, rpc = load_protocol(args.proto)
-    robot = make_driver(args)
+    for flag, value in (("--watchdog-secs", args.watchdog_secs), ("--max-step", args.max_step)):
+        if not (math.isfinite(value) and value > 0):
+            raise SystemExit(f"{flag} {value}: expected a finite number above 0")
     bridge = Bridge(pb, robot, args.token, args.watchdog_secs, args.max_step)
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
     rpc.add_BridgeServicer_to_server(bridge, server)
@@ -527,13 +681,26 @@ def main(argv=None) -> int:
         raise SystemExit(f"--listen {args.listen}: cannot bind")
     server.start()
     host = args.listen.rsplit(":", 1)[0]
-    mode = "dry run" if args.dry_run else args.driver
-    print(f"listening on {host}:{port} ({bridge.robot_name}, {mode}{', TLS' if args.tls_cert else ''})", flush=True)
+    print(f"listening on {host}:{port} ({bridge.robot_name}, {what}{', TLS' if args.tls_cert else ''})", flush=True)
     try:
         server.wait_for_termination()
     except KeyboardInterrupt:
         server.stop(grace=0.5)
     return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_server_args(ap)
+    ap.add_argument("--dry-run", action="store_true", help="no hardware: commands become the measured state")
+    ap.add_argument("--robot", help="robot file for --dry-run (kubm bridge describe)")
+    ap.add_argument("--driver", help="module:Class of a RobotDriver for a real robot")
+    args = ap.parse_args(argv)
+    if not args.token:
+        raise SystemExit("--token: an empty token would let any client in")
+    pb, rpc = load_protocol(args.proto)
+    robot = make_driver(args)
+    return serve(args, pb, rpc, robot, "dry run" if args.dry_run else args.driver)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,230 @@
+"""Scripted experts for the Adroit tasks, from the simulator's privileged state.
+
+They play the role of the paper's RL experts: each one, every control step,
+turns the true object and goal poses into target joint positions for the
+hand's position actuators. Motion comes from damped least-squares inverse
+kinematics of the palm site on the arm and wrist joints, and from fixed finger
+synergies (open, wrapped around a handle, closed on a ball). Targets are
+smoothed (a first-order filter) so demonstrations move like a controller, not
+like a switch.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+
+class Kinematics:
+    """Joint bookkeeping of one Adroit model: actuators, their joints, IK."""
+
+    def __init__(self, model):
+        m = self.m = model
+        self.joint_ids = m.actuator_trnid[:, 0].copy()
+        self.names = [m.joint(j).name for j in self.joint_ids]
+        self.index = {n: i for i, n in enumerate(self.names)}
+        self.qadr = m.jnt_qposadr[self.joint_ids]
+        self.dadr = m.jnt_dofadr[self.joint_ids]
+        self.ctrl_lo = m.actuator_ctrlrange[:, 0].copy()
+        self.ctrl_hi = m.actuator_ctrlrange[:, 1].copy()
+        # A position actuator (gain kp, bias -kb * q) settles where
+        # q = ctrl * kp / kb: the target and the joint are different numbers.
+        self.ctrl_per_joint = -m.actuator_biasprm[:, 1] / m.actuator_gainprm[:, 0]
+        self.still = mujoco.MjData(m)
+
+    def joints(self, data) -> np.ndarray:
+        return data.qpos[self.qadr].copy()
+
+    def ctrl_for(self, q_desired: np.ndarray, data=None) -> np.ndarray:
+        """The targets that hold `q_desired`: with `data`, including the force
+        that holds the arm against gravity at the current state (without it
+        the vertical slide sags by more than its whole range)."""
+        ctrl = q_desired * self.ctrl_per_joint
+        if data is not None:
+            # Gravity alone: the bias force at the same pose, standing still.
+            g = self.still
+            g.qpos[:] = data.qpos
+            g.qvel[:] = 0.0
+            mujoco.mj_forward(self.m, g)
+            ctrl = ctrl + g.qfrc_bias[self.dadr] / self.m.actuator_gainprm[:, 0]
+        return np.clip(ctrl, self.ctrl_lo, self.ctrl_hi)
+
+    def ik(self, data, site, p_des, joints, R_des=None, w_rot=0.3, damping=0.05, max_dq=0.1):
+        """One damped least-squares step of `joints` toward the site pose."""
+        m = self.m
+        jacp = np.zeros((3, m.nv))
+        jacr = np.zeros((3, m.nv))
+        mujoco.mj_jacSite(m, data, jacp, jacr, site)
+        cols = [self.dadr[self.index[j]] for j in joints]
+        e = np.asarray(p_des, float) - data.site_xpos[site]
+        J = jacp[:, cols]
+        if R_des is not None:
+            R = data.site_xmat[site].reshape(3, 3)
+            quat = np.zeros(4)
+            mujoco.mju_mat2Quat(quat, (R_des @ R.T).flatten())
+            w = np.zeros(3)
+            mujoco.mju_quat2Vel(w, quat, 1.0)
+            J = np.vstack([J, w_rot * jacr[:, cols]])
+            e = np.concatenate([e, w_rot * w])
+        dq = J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(len(e)), e)
+        biggest = np.abs(dq).max()
+        if biggest > max_dq:
+            dq *= max_dq / biggest
+        return dq
+
+
+# Finger targets (joint radians) of the synergies: open, and wrapped around
+# a ball or a handle.
+OPEN = {}
+BALL = {
+    **{f"{f}J{k}": v for f in ("FF", "MF", "RF", "LF") for k, v in ((2, 1.6), (1, 1.6), (0, 1.2))},
+    "THJ4": 1.0,
+    "THJ3": 1.3,
+    "THJ2": 0.2,
+    "THJ1": 0.5,
+    "THJ0": -0.8,
+}
+HANDLE = {
+    **{f"{f}J{k}": v for f in ("FF", "MF", "RF", "LF") for k, v in ((2, 1.3), (1, 1.3), (0, 1.3))},
+    "THJ4": 0.6,
+    "THJ3": 1.0,
+    "THJ0": -0.5,
+}
+
+ARM6 = ["ARTx", "ARTy", "ARTz", "ARRx", "ARRy", "ARRz"]
+
+
+class Expert:
+    """Target joints kept by the expert. Inverse kinematics runs on the
+    target configuration (a scratch copy of the state with the joints at their
+    targets), not on the measured one: the servos lag and sag under load, and
+    feeding that back through the IK makes the arm oscillate."""
+
+    def __init__(self, kin: Kinematics, model, site: str):
+        self.kin, self.m = kin, model
+        self.site = model.site(site).id
+        self.q_target = None
+        self.tick = 0
+        self.R0 = None
+        self.scratch = mujoco.MjData(model)
+        jr = model.jnt_range[kin.joint_ids]
+        self.q_lo, self.q_hi = jr[:, 0], jr[:, 1]
+
+    def move_site(self, data, p_des, joints, w_rot=0.05, max_dq=0.006):
+        s = self.scratch
+        s.qpos[:] = data.qpos
+        s.qpos[self.kin.qadr] = self.q_target
+        mujoco.mj_kinematics(self.m, s)
+        mujoco.mj_comPos(self.m, s)
+        dq = self.kin.ik(s, self.site, p_des, joints, self.R0, w_rot=w_rot, max_dq=max_dq)
+        # A joint at a limit that the step pushes further drops out, and the
+        # others make up for it.
+        pinned = [
+            j
+            for j, v in zip(joints, dq)
+            if (v < 0 and self.q_target[self.kin.index[j]] <= self.q_lo[self.kin.index[j]] + 1e-6)
+            or (v > 0 and self.q_target[self.kin.index[j]] >= self.q_hi[self.kin.index[j]] - 1e-6)
+        ]
+        if pinned:
+            joints = [j for j in joints if j not in pinned]
+            dq = self.kin.ik(s, self.site, p_des, joints, self.R0, w_rot=w_rot, max_dq=max_dq)
+        for j, v in zip(joints, dq):
+            i = self.kin.index[j]
+            self.q_target[i] = np.clip(self.q_target[i] + v, self.q_lo[i], self.q_hi[i])
+
+    def blend_fingers(self, want: dict, rate: float = 0.03):
+        """Fingers toward a synergy, `rate` of each joint's range per tick."""
+        for name, i in self.kin.index.items():
+            if name in ARM6 or name.startswith("WR"):
+                continue
+            goal = want.get(name, 0.0)
+            step = rate * (self.q_hi[i] - self.q_lo[i])
+            self.q_target[i] += np.clip(goal - self.q_target[i], -step, step)
+
+    def act(self, data) -> np.ndarray:
+        if self.q_target is None:
+            self.q_target = self.kin.joints(data)
+            self.R0 = data.site_xmat[self.site].reshape(3, 3).copy()
+        self.step(data)
+        self.tick += 1
+        return self.kin.ctrl_for(self.q_target, data)
+
+    def step(self, data):
+        raise NotImplementedError
+
+
+class RelocateExpert(Expert):
+    """Above the ball, down onto it, close the hand, carry it to the target.
+    Each phase ends when its pose is reached (or its time is up)."""
+
+    def __init__(self, kin, model):
+        super().__init__(kin, model, "S_grasp")
+        self.obj = model.body("Object").id
+        self.target = model.site("target").id
+        self.phase, self.since = "above", 0
+
+    def next(self, phase):
+        self.phase, self.since = phase, self.tick
+
+    def step(self, data):
+        ball, goal = data.xpos[self.obj].copy(), data.site_xpos[self.target].copy()
+        # Where the targets put the hand (the servos follow a little later).
+        site = self.scratch.site_xpos[self.site]
+        age = self.tick - self.since
+        if self.phase == "above":
+            want = ball + [0.0, 0.0, 0.10]
+            self.move_site(data, want, ARM6, max_dq=0.012)
+            if np.linalg.norm((site - want)[:2]) < 0.01 or age > 60:
+                self.next("down")
+        elif self.phase == "down":
+            want = ball + [0.0, 0.0, -0.005]
+            self.move_site(data, want, ARM6, max_dq=0.008)
+            if (np.linalg.norm(site - want) < 0.01 and age > 15) or age > 40:
+                self.next("close")
+        elif self.phase == "close":
+            self.move_site(data, ball + [0.0, 0.0, -0.005], ARM6, max_dq=0.004)
+            self.blend_fingers(BALL)
+            if age > 20:
+                self.next("carry")
+        else:
+            self.blend_fingers(BALL)
+            self.move_site(data, goal, ARM6, max_dq=0.004)
+
+
+class DoorExpert(Expert):
+    """Hand to the handle, fingers around it, the latch turned, the door pulled."""
+
+    def __init__(self, kin, model):
+        super().__init__(kin, model, "S_grasp")
+        self.handle = model.site("S_handle").id
+        self.hinge = model.joint("door_hinge").qposadr[0]
+        self.latch = model.joint("latch").qposadr[0]
+
+    def step(self, data):
+        t, h = self.tick, data.site_xpos[self.handle].copy()
+        arm = ["ARTz", "ARRx", "ARRy", "ARRz", "WRJ1", "WRJ0"]
+        if t < 30:
+            self.move_site(data, h + [0.0, -0.12, 0.05], arm)
+        elif t < 50:
+            self.move_site(data, h + [0.0, -0.03, 0.0], arm)
+        elif t < 65:
+            self.move_site(data, h + [0.0, -0.03, 0.0], arm)
+            self.blend_fingers(HANDLE)
+        elif data.qpos[self.latch] < 1.2:
+            # Turn the latch: roll the forearm.
+            i = self.kin.index["ARRy"]
+            self.q_target[i] = max(self.q_target[i] - 0.03, self.kin.ctrl_lo[i] / self.kin.ctrl_per_joint[i])
+            self.blend_fingers(HANDLE)
+        else:
+            self.move_site(data, h + [0.0, -0.08, 0.0], arm, w_rot=0.0, max_dq=0.03)
+            self.blend_fingers(HANDLE)
+
+
+EXPERTS = {"relocate": RelocateExpert, "door": DoorExpert}
+
+
+def make_expert(task: str, kin: Kinematics, model):
+    """The scripted expert of `task`; ValueError for a task without one."""
+    if task not in EXPERTS:
+        raise ValueError(f"no scripted expert for the {task} task (there are: {', '.join(EXPERTS)})")
+    return EXPERTS[task](kin, model)

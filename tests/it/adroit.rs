@@ -1,0 +1,298 @@
+//! The paper's benchmark through the bridge: the MuJoCo Adroit bridge
+//! (`bridges/adroit`) on loopback. Demonstrations recorded from its scripted
+//! expert (frames, 256 tracked points, commands that are position targets
+//! and differ from the measured joints, the task's success), a tiny model
+//! trained on them and streamed back with a perturbation, and the recording
+//! of that run with the bridge's event. The protocol checks of `bridge.rs`
+//! run against this bridge too (`on_every_bridge!`).
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+
+use crate::common;
+
+const SCRIPT: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/bridges/adroit/adroit_bridge.py"
+);
+
+/// Whether the Python here has MuJoCo, gymnasium-robotics and grpcio (the
+/// test command installs them; without them these tests say so and pass).
+fn available() -> bool {
+    let ok = Command::new("python3")
+        .args(["-c", "import mujoco, gymnasium_robotics, grpc"])
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ok {
+        eprintln!(
+            "skipped: python3 cannot import mujoco, gymnasium_robotics and grpc (pip install -r bridges/adroit/requirements.txt)"
+        );
+    }
+    ok
+}
+
+/// A running Adroit bridge.
+pub struct AdroitBridge {
+    child: Child,
+    pub endpoint: String,
+    pub joint_names: Vec<String>,
+}
+
+impl Drop for AdroitBridge {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The Adroit bridge of `task` on a free loopback port with token `secret`
+/// (frames off, 32 points unless `extra` says otherwise); `None` when MuJoCo
+/// is not installed.
+pub fn bridge(task: &str, extra: &[&str]) -> Option<AdroitBridge> {
+    if !available() {
+        return None;
+    }
+    let description = Command::new("python3")
+        .args([SCRIPT, "--task", task, "--frame-size", "0", "--describe"])
+        .env("MUJOCO_GL", "egl")
+        .output()
+        .unwrap();
+    assert!(
+        description.status.success(),
+        "{}",
+        String::from_utf8_lossy(&description.stderr)
+    );
+    let d: serde_json::Value = serde_json::from_slice(&description.stdout).unwrap();
+    let joint_names = d["joints"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|j| j["name"].as_str().unwrap().to_string())
+        .collect();
+    let mut cmd = Command::new("python3");
+    cmd.args([SCRIPT, "--task", task, "--listen", "127.0.0.1:0"])
+        .args(["--token", "secret", "--frame-size", "0", "--points", "32"])
+        .args(extra)
+        .env("MUJOCO_GL", "egl");
+    let (child, endpoint) = spawn_listening(cmd);
+    Some(AdroitBridge {
+        child,
+        endpoint,
+        joint_names,
+    })
+}
+
+fn spawn_listening(mut cmd: Command) -> (Child, String) {
+    use std::io::BufRead;
+    let mut child = cmd
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line
+        .strip_prefix("listening on ")
+        .and_then(|l| l.split_whitespace().next())
+        .unwrap_or_else(|| panic!("no address in {line:?}"))
+        .to_string();
+    (child, format!("http://{addr}"))
+}
+
+fn tiny_train(dir: &Path, data: &Path, out: &Path) {
+    let cfg = dir.join("train.toml");
+    std::fs::write(
+        &cfg,
+        "[kubm]\nhidden = [32]\nlift_dim = 16\nkoopman_refit = \"off\"\n[flow_ae]\nbatch_size = 32\nlr = 0.01\nmust_beat_mean_frame = false\n",
+    )
+    .unwrap();
+    common::ok(&[
+        "train",
+        "--config",
+        common::s(&cfg),
+        "--data",
+        common::s(data),
+        "--out",
+        common::s(out),
+        "--epochs",
+        "3",
+        "--ae-epochs",
+        "10",
+        "--horizon",
+        "5",
+        "--quiet",
+    ]);
+}
+
+#[test]
+fn record_demonstrations_train_and_stream_back_with_a_perturbation() {
+    let Some(b) = bridge("relocate", &["--frame-size", "32", "--points", "256"]) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let demos = dir.path().join("demos.mcap");
+    let out = common::ok(&[
+        "bridge",
+        "record",
+        "--endpoint",
+        &b.endpoint,
+        "--token",
+        "secret",
+        "--episodes",
+        "2",
+        "--seed",
+        "3",
+        "--test-fraction",
+        "0.5",
+        "--out",
+        common::s(&demos),
+    ]);
+    assert!(out.contains("wrote 2 episodes"), "{out}");
+    let r = kubm::recording::read_recording(&demos, &Default::default()).unwrap();
+    assert_eq!(r.episodes.len(), 2);
+    for (i, ep) in r.episodes.iter().enumerate() {
+        assert_eq!(ep.meta.seed, 3 + i as u64);
+        assert_eq!(ep.meta.task, "adroit-relocate");
+        assert_eq!(ep.len(), 200, "the task's episode length");
+        assert_eq!(ep.d_q(), 30);
+        assert_eq!(ep.frames.len(), ep.len(), "a frame per step");
+        let img = ep.frames[0].decode_rgb().unwrap();
+        assert_eq!(img.dimensions(), (32, 32));
+        let cam = ep.meta.camera.as_ref().expect("the camera's intrinsics");
+        assert_eq!((cam.width_px, cam.height_px), (32, 32));
+        let tracks = ep.tracks.as_ref().expect("tracked points");
+        assert_eq!(tracks.n_points, 256);
+        assert!(
+            tracks.visible_at(0).iter().any(|&v| v),
+            "some points are seen at the start"
+        );
+        assert_eq!(ep.meta.goal.as_ref().map(Vec::len), Some(3), "the target");
+        // Commands are position targets: the vertical slide's holds the arm
+        // against gravity, well away from the joint it drives.
+        let gap = (0..ep.len())
+            .map(|t| (ep.a.row(t)[1] - ep.q.row(t)[1]).abs())
+            .fold(0.0, f64::max);
+        assert!(gap > 0.05, "commands and joints differ by {gap}");
+    }
+    assert_eq!(
+        r.episodes
+            .iter()
+            .map(|e| e.meta.split.to_string())
+            .collect::<Vec<_>>(),
+        ["train", "test"]
+    );
+    let model = dir.path().join("model");
+    tiny_train(dir.path(), &demos, &model);
+    let run = dir.path().join("run.mcap");
+    let out = common::ok(&[
+        "bridge",
+        "stream",
+        "--model",
+        common::s(&model),
+        "--endpoint",
+        &b.endpoint,
+        "--token",
+        "secret",
+        "--reset-seed",
+        "7",
+        "--perturb",
+        "object@20",
+        "--max-ticks",
+        "60",
+        "--record",
+        common::s(&run),
+    ]);
+    assert!(!out.contains("refused"), "{out}");
+    let r = kubm::recording::read_recording(&run, &Default::default()).unwrap();
+    let ep = &r.episodes[0];
+    assert!(ep.len() >= 40, "{} steps", ep.len());
+    assert_eq!(ep.frames.len(), ep.len(), "the frames came back");
+    let moved: Vec<_> = ep
+        .meta
+        .events
+        .iter()
+        .filter(|e| e.kind.name() == "object_moved")
+        .collect();
+    assert_eq!(moved.len(), 1, "{:?}", ep.meta.events);
+    assert!(
+        (18..=21).contains(&moved[0].step),
+        "the event at step {}",
+        moved[0].step
+    );
+    if let kubm::recording::EventKind::ObjectMoved { dx_m, dy_m, .. } = moved[0].kind {
+        let d = dx_m.hypot(dy_m);
+        assert!((0.05..=0.3).contains(&d), "moved by {d} m");
+    }
+    let log: serde_json::Value = serde_json::from_str(&r.info["bridge_log"]).unwrap();
+    assert!(
+        log["refusals"].as_array().unwrap().is_empty(),
+        "position targets pass the first-step check against the last command: {log}"
+    );
+}
+
+#[test]
+fn a_bridge_that_cannot_record_and_bad_perturbations_are_clear_errors() {
+    // The reference bridge takes no watch-only client and cannot reset.
+    let sim = common::kubm(&[
+        "bridge",
+        "record",
+        "--endpoint",
+        "http://127.0.0.1:9",
+        "--token",
+        "secret",
+        "--episodes",
+        "1",
+        "--out",
+        "/nonexistent/x.mcap",
+    ]);
+    assert!(!sim.status.success());
+    let err = String::from_utf8_lossy(&sim.stderr);
+    assert!(err.contains("recording from http://127.0.0.1:9"), "{err}");
+    let err = common::fails(&[
+        "bridge",
+        "record",
+        "--token",
+        "secret",
+        "--episodes",
+        "1",
+        "--out",
+        "x.mcap",
+        "--perturb",
+        "object@0",
+    ]);
+    assert!(err.contains("ticks count from 1"), "{err}");
+    let err = common::fails(&[
+        "bridge",
+        "record",
+        "--token",
+        "secret",
+        "--episodes",
+        "1",
+        "--out",
+        "x.mcap",
+        "--perturb",
+        "object@10+5",
+    ]);
+    assert!(err.contains("only a blackout lasts"), "{err}");
+    let Some(b) = bridge("door", &[]) else {
+        return;
+    };
+    let err = common::fails(&[
+        "bridge",
+        "record",
+        "--endpoint",
+        &b.endpoint,
+        "--token",
+        "secret",
+        "--episodes",
+        "1",
+        "--out",
+        "x.mcap",
+        "--perturb",
+        "goal@10",
+    ]);
+    assert!(err.contains("the door task has no goal to move"), "{err}");
+}
