@@ -3,10 +3,11 @@
 They play the role of the paper's RL experts: each one, every control step,
 turns the true object and goal poses into target joint positions for the
 hand's position actuators. Motion comes from damped least-squares inverse
-kinematics of the palm site on the arm and wrist joints, and from fixed finger
-synergies (open, wrapped around a handle, closed on a ball). Targets are
-smoothed (a first-order filter) so demonstrations move like a controller, not
-like a switch.
+kinematics of the grasp site on the arm joints (run on the target
+configuration, not the lagging measured one), and fixed finger synergies
+(wrapped around a ball or a handle) blended in at a bounded rate. The
+targets hold the arm against gravity and damp its servos, which alone ring;
+the bridge's last-line speed limit applies to them like to any plan.
 """
 
 from __future__ import annotations
@@ -47,6 +48,16 @@ class Kinematics:
             g.qvel[:] = 0.0
             mujoco.mj_forward(self.m, g)
             ctrl = ctrl + g.qfrc_bias[self.dadr] / self.m.actuator_gainprm[:, 0]
+            # Damping up to 0.9 of critical where the servo alone rings (the
+            # arm's slides: ratio about 0.3), bounded so that a control period
+            # of delay cannot make it unstable.
+            full = np.zeros((self.m.nv, self.m.nv))
+            mujoco.mj_fullM(self.m, g, full)
+            inertia = np.diag(full)[self.dadr]
+            kb = -self.m.actuator_biasprm[:, 1]
+            dt = self.m.opt.timestep * 5
+            extra = np.clip(1.8 * np.sqrt(kb * inertia) - self.m.dof_damping[self.dadr], 0.0, 0.3 * inertia / dt)
+            ctrl = ctrl - extra * data.qvel[self.dadr] / self.m.actuator_gainprm[:, 0]
         return np.clip(ctrl, self.ctrl_lo, self.ctrl_hi)
 
     def ik(self, data, site, p_des, joints, R_des=None, w_rot=0.3, damping=0.05, max_dq=0.1):
@@ -162,6 +173,10 @@ class RelocateExpert(Expert):
         self.obj = model.body("Object").id
         self.target = model.site("target").id
         self.phase, self.since = "above", 0
+        # Ticks to close the hand; the carry's largest joint step per tick;
+        # how far below the ball's centre the grasp site goes (a deeper,
+        # firmer grasp). Chosen on seeds 0-19.
+        self.close_ticks, self.carry_dq, self.grip = 20, 0.010, 0.03
 
     def next(self, phase):
         self.phase, self.since = phase, self.tick
@@ -177,18 +192,18 @@ class RelocateExpert(Expert):
             if np.linalg.norm((site - want)[:2]) < 0.01 or age > 60:
                 self.next("down")
         elif self.phase == "down":
-            want = ball + [0.0, 0.0, -0.005]
+            want = ball + [0.0, 0.0, -0.005 - self.grip]
             self.move_site(data, want, ARM6, max_dq=0.008)
             if (np.linalg.norm(site - want) < 0.01 and age > 15) or age > 40:
                 self.next("close")
         elif self.phase == "close":
             self.move_site(data, ball + [0.0, 0.0, -0.005], ARM6, max_dq=0.004)
             self.blend_fingers(BALL)
-            if age > 20:
+            if age > self.close_ticks:
                 self.next("carry")
         else:
             self.blend_fingers(BALL)
-            self.move_site(data, goal, ARM6, max_dq=0.004)
+            self.move_site(data, goal, ARM6, max_dq=self.carry_dq)
 
 
 class DoorExpert(Expert):

@@ -564,6 +564,100 @@ mod streaming {
         assert_eq!(report.plan_latency_secs.len(), 1);
     }
 
+    /// The first plan of `core` after a status whose commands are the
+    /// measured joints plus `offset` on every joint.
+    fn first_plan(core: &mut StreamCore, offset: f64) -> Result<Next, BridgeError> {
+        let (mut status, points) = step(proto::Mode::Idle, 1);
+        if let bridge_message::Kind::Status(s) = &mut status {
+            s.command.iter_mut().for_each(|c| *c += offset);
+        }
+        core.on_message(status, 0.0, &mut |_| {})?;
+        core.on_message(points, 0.01, &mut |_| {})
+    }
+
+    #[test]
+    fn position_targets_are_checked_against_the_last_command_and_sent_from_the_first_command() {
+        let (_dir, planner) = planner();
+        let names: Vec<String> = sim_limits().iter().map(|l| l.name.clone()).collect();
+        let cfg = config(names.clone());
+        let joint_robot = robot();
+        let mut target_robot = robot();
+        target_robot.command_space = proto::CommandSpace::PositionTarget as i32;
+        // Commands 0.05 from the joints: both spaces plan; a joint-position
+        // robot gets the whole plan, a position-target one all but step 0
+        // (the state the plan was encoded from).
+        let mut lengths = Vec::new();
+        for r in [&joint_robot, &target_robot] {
+            let mut core = StreamCore::new(&planner, &cfg, r).unwrap();
+            let Next::Continue(sent) = first_plan(&mut core, 0.05).unwrap() else {
+                panic!("a plan goes out");
+            };
+            let Some(client_message::Kind::Plan(p)) = &sent[0].kind else {
+                panic!("{sent:?}");
+            };
+            lengths.push(p.steps);
+        }
+        assert_eq!(lengths[0], lengths[1] + 1, "{lengths:?}");
+        // Commands 0.3 from the joints: the joint-position robot's first step
+        // is checked against the joints and passes; the position-target
+        // robot's against the last command, and is refused.
+        let mut core = StreamCore::new(&planner, &cfg, &joint_robot).unwrap();
+        assert!(matches!(first_plan(&mut core, 0.3), Ok(Next::Continue(_))));
+        let mut core = StreamCore::new(&planner, &cfg, &target_robot).unwrap();
+        let err = first_plan(&mut core, 0.3).unwrap_err();
+        assert!(err.to_string().contains("first_step"), "{err}");
+    }
+
+    #[test]
+    fn the_robots_first_step_and_plan_limits_bound_the_flags() {
+        let (_dir, planner) = planner();
+        let names: Vec<String> = sim_limits().iter().map(|l| l.name.clone()).collect();
+        let mut r = robot();
+        r.command_space = proto::CommandSpace::PositionTarget as i32;
+        r.max_first_step = 0.1;
+        r.max_plan_steps = 20;
+        // The robot's values replace the client's defaults.
+        let cfg = config(names.clone());
+        let mut core = StreamCore::new(&planner, &cfg, &r).unwrap();
+        let Next::Continue(sent) = first_plan(&mut core, 0.0).unwrap() else {
+            panic!("a plan goes out");
+        };
+        let Some(client_message::Kind::Plan(p)) = &sent[0].kind else {
+            panic!("{sent:?}");
+        };
+        assert_eq!(
+            p.steps, 19,
+            "the robot's longest plan, from its first command"
+        );
+        let mut core = StreamCore::new(&planner, &cfg, &r).unwrap();
+        let err = first_plan(&mut core, 0.15).unwrap_err();
+        assert!(
+            err.to_string().contains("first_step"),
+            "0.15 > the robot's 0.1: {err}"
+        );
+        // Flags may tighten them, not loosen them.
+        let mut cfg = config(names);
+        cfg.max_first_step = Some(0.5);
+        let err = StreamCore::new(&planner, &cfg, &r).err().unwrap();
+        assert!(
+            err.to_string().contains("the robot allows at most 0.1"),
+            "{err}"
+        );
+        cfg.max_first_step = None;
+        cfg.max_plan_steps = Some(50);
+        let err = StreamCore::new(&planner, &cfg, &r).err().unwrap();
+        assert!(err.to_string().contains("takes at most 20"), "{err}");
+        cfg.max_plan_steps = Some(10);
+        let mut core = StreamCore::new(&planner, &cfg, &r).unwrap();
+        let Next::Continue(sent) = first_plan(&mut core, 0.0).unwrap() else {
+            panic!("a plan goes out");
+        };
+        let Some(client_message::Kind::Plan(p)) = &sent[0].kind else {
+            panic!("{sent:?}");
+        };
+        assert_eq!(p.steps, 9);
+    }
+
     #[test]
     fn refuses_another_robot_a_latched_stop_and_malformed_statuses() {
         let (_dir, planner) = planner();
@@ -604,5 +698,232 @@ mod streaming {
         // The status arrived a second ago: too old to plan from.
         let err = core.on_message(points, 1.0, &mut |_| {}).unwrap_err();
         assert!(matches!(err, BridgeError::Unsafe(_)), "{err}");
+    }
+}
+
+mod record {
+    //! Recording demonstrations without sockets: `RecordCore` fed what a
+    //! bridge that resets and drives itself sends.
+
+    use kubm::bridge::client::BridgeError;
+    use kubm::bridge::proto::{self, bridge_message, client_message};
+    use kubm::bridge::record::{RecordConfig, RecordCore, RecordNext};
+    use kubm::recording::{EventKind, Split};
+
+    fn robot(can_reset: bool) -> proto::RobotDescription {
+        proto::RobotDescription {
+            protocol_version: 1,
+            robot: "two-joint test robot".into(),
+            joints: ["a", "b"]
+                .iter()
+                .map(|n| proto::JointLimits {
+                    name: n.to_string(),
+                    position_min: -1.0,
+                    position_max: 1.0,
+                    velocity_max: 1.0,
+                    acceleration_max: 10.0,
+                    jerk_max: 100.0,
+                })
+                .collect(),
+            control_rate_hz: 100.0,
+            command_space: proto::CommandSpace::PositionTarget as i32,
+            camera: Some(proto::CameraInfo {
+                width_px: 8,
+                height_px: 8,
+                fx_px: 8.0,
+                fy_px: 8.0,
+                cx_px: 4.0,
+                cy_px: 4.0,
+            }),
+            task: "test-task".into(),
+            episode_steps: 3,
+            can_reset,
+            has_expert: can_reset,
+            success_ticks: Some(1),
+            ..Default::default()
+        }
+    }
+
+    fn config(episodes: usize) -> RecordConfig {
+        RecordConfig {
+            endpoint: "http://unused".into(),
+            token: "t".into(),
+            tls: None,
+            episodes,
+            seed: 10,
+            test_fraction: 0.5,
+            perturbations: vec![proto::Perturbation {
+                kind: proto::perturbation::Kind::Object as i32,
+                tick: 2,
+                duration_ticks: 0,
+            }],
+            task: None,
+            heartbeat_secs: 0.1,
+            silence_secs: 1.0,
+            max_ticks: 100,
+        }
+    }
+
+    fn status(
+        episode: u64,
+        seed: u64,
+        tick: u64,
+        success: bool,
+        over: bool,
+    ) -> bridge_message::Kind {
+        bridge_message::Kind::Status(proto::Status {
+            mode: if over {
+                proto::Mode::Holding
+            } else {
+                proto::Mode::Executing
+            } as i32,
+            hold_cause: if over {
+                proto::HoldCause::TaskOver
+            } else {
+                proto::HoldCause::Unspecified
+            } as i32,
+            position: vec![0.1 * tick as f64, 0.0],
+            // Position targets: not the joints.
+            command: vec![0.1 * tick as f64 + 0.5, 0.0],
+            goal: vec![1.0, 2.0],
+            task_success: success,
+            tick,
+            seed,
+            episode,
+            expert: true,
+            bridge_time_ns: tick as i64 * 10_000_000,
+            ..Default::default()
+        })
+    }
+
+    fn points() -> bridge_message::Kind {
+        bridge_message::Kind::Points(proto::TrackedPoints {
+            x_px: vec![1.0, 2.0],
+            y_px: vec![3.0, 4.0],
+            visible: vec![true, false],
+            ..Default::default()
+        })
+    }
+
+    fn frame(tick: u64) -> bridge_message::Kind {
+        bridge_message::Kind::Frame(proto::Frame {
+            tick,
+            format: "png".into(),
+            data: vec![tick as u8],
+        })
+    }
+
+    /// One episode of three ticks: success on ticks 2 and 3 (more than the
+    /// criterion's 1), the object moved before tick 2's status.
+    fn episode(core: &mut RecordCore, n: u64, seed: u64) -> Vec<RecordNext> {
+        let mut out = Vec::new();
+        let mut seen = |_: usize, _: &kubm::recording::Episode| {};
+        for tick in 1..=3 {
+            if tick == 2 {
+                let moved = proto::Event {
+                    tick,
+                    kind: Some(proto::event::Kind::ObjectMoved(proto::ObjectMoved {
+                        dx_m: 0.1,
+                        dy_m: 0.0,
+                        dz_m: 0.0,
+                        dtheta_rad: 0.0,
+                    })),
+                };
+                core.on_message(bridge_message::Kind::Event(moved), &mut seen)
+                    .unwrap();
+            }
+            out.push(
+                core.on_message(status(n, seed, tick, tick >= 2, false), &mut seen)
+                    .unwrap(),
+            );
+            out.push(core.on_message(points(), &mut seen).unwrap());
+            out.push(core.on_message(frame(tick), &mut seen).unwrap());
+        }
+        out.push(
+            core.on_message(status(n, seed, 4, false, true), &mut seen)
+                .unwrap(),
+        );
+        out
+    }
+
+    #[test]
+    fn records_episodes_the_bridge_drives_with_frames_events_and_its_criterion() {
+        let cfg = config(2);
+        let (mut core, first) = RecordCore::new(&cfg, robot(true)).unwrap();
+        let Some(client_message::Kind::Reset(r)) = &first[0].kind else {
+            panic!("starts with a reset: {first:?}");
+        };
+        assert_eq!((r.seed, r.expert, r.perturbations.len()), (10, true, 1));
+        // The scene before the reset is not recorded.
+        let mut seen = |_: usize, _: &kubm::recording::Episode| {};
+        core.on_message(status(0, 0, 57, false, false), &mut seen)
+            .unwrap();
+        core.on_message(points(), &mut seen).unwrap();
+        let first_episode = episode(&mut core, 1, 10);
+        let Some(RecordNext::Continue(next)) = first_episode.last() else {
+            panic!("{first_episode:?}");
+        };
+        let Some(client_message::Kind::Reset(r)) = &next[0].kind else {
+            panic!("the next reset: {next:?}");
+        };
+        assert_eq!(r.seed, 11);
+        assert_eq!(episode(&mut core, 2, 11).last(), Some(&RecordNext::Done));
+        let eps = core.finish();
+        assert_eq!(eps.len(), 2);
+        for (i, ep) in eps.iter().enumerate() {
+            assert_eq!(ep.len(), 3, "the hold after the episode is not a step");
+            assert_eq!(ep.meta.seed, 10 + i as u64);
+            assert_eq!(ep.meta.task, "test-task");
+            assert!(ep.meta.success, "2 successful ticks > 1");
+            assert_eq!(ep.meta.goal, Some(vec![1.0, 2.0]));
+            assert_eq!(ep.frames.len(), 3);
+            assert_eq!(ep.frames[2].data, vec![3]);
+            assert_eq!(ep.tracks.as_ref().unwrap().visible_at(0), [true, false]);
+            assert_eq!(ep.a.row(0), [0.6, 0.0], "the commands, not the joints");
+            assert_eq!(ep.q.row(0), [0.1, 0.0]);
+            assert_eq!(ep.meta.events.len(), 1);
+            assert_eq!(ep.meta.events[0].step, 1, "before tick 2's status: step 1");
+            assert!(
+                matches!(ep.meta.events[0].kind, EventKind::ObjectMoved { dx_m, .. } if dx_m == 0.1)
+            );
+        }
+        assert_eq!(eps[0].meta.split, Split::Train);
+        assert_eq!(eps[1].meta.split, Split::Test);
+    }
+
+    #[test]
+    fn a_bridge_that_cannot_reset_or_reports_another_scene_is_an_error() {
+        let cfg = config(1);
+        let err = RecordCore::new(&cfg, robot(false)).err().unwrap();
+        assert!(
+            err.to_string().contains("cannot record demonstrations"),
+            "{err}"
+        );
+        let (mut core, _) = RecordCore::new(&cfg, robot(true)).unwrap();
+        let err = core
+            .on_message(status(1, 99, 1, false, false), &mut |_, _| {})
+            .unwrap_err();
+        assert!(matches!(err, BridgeError::Protocol(_)), "{err}");
+        assert!(err.to_string().contains("seed 99"), "{err}");
+        let (mut core, _) = RecordCore::new(&cfg, robot(true)).unwrap();
+        let mut held = status(1, 10, 1, false, true);
+        if let bridge_message::Kind::Status(s) = &mut held {
+            s.hold_cause = proto::HoldCause::Watchdog as i32;
+            s.hold_reason = "watchdog: nothing for 0.31 s".into();
+        }
+        let err = core.on_message(held, &mut |_, _| {}).unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("held during a demonstration: watchdog"),
+            "{err}"
+        );
+        let (mut core, _) = RecordCore::new(&cfg, robot(true)).unwrap();
+        let refusal = bridge_message::Kind::Refusal(proto::Refusal {
+            rule: "reset".into(),
+            reason: "the door task has no goal to move".into(),
+            ..Default::default()
+        });
+        let err = core.on_message(refusal, &mut |_, _| {}).unwrap_err();
+        assert!(err.to_string().contains("no goal to move"), "{err}");
     }
 }
