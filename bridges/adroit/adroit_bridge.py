@@ -155,9 +155,9 @@ class AdroitRobot(kubm_bridge.RobotDriver):
         self.intrinsics = dict(
             width_px=self.image_px, height_px=self.image_px, fx_px=f, fy_px=f, cx_px=self.image_px / 2, cy_px=self.image_px / 2
         )
-        # An EGL context belongs to the thread that made it: the renderer is
-        # made by the thread that renders (a session's), again if that changes.
-        self.renderer, self.renderer_thread = None, None
+        # An EGL context belongs to the thread that made it: a renderer is
+        # made by each thread that renders (a session's).
+        self.renderer, self.renderers = None, {}
         # The tracked points, on the object's geoms, in each geom's frame.
         rng = np.random.default_rng(TRACKER_SEED)
         self.geom_of, local = [], []
@@ -298,11 +298,13 @@ class AdroitRobot(kubm_bridge.RobotDriver):
 
         from PIL import Image
 
-        if self.renderer_thread != threading.get_ident():
-            if self.renderer is not None:
-                self.renderer.close()
-            self.renderer = self.mj.Renderer(self.m, self.frame_size, self.frame_size)
-            self.renderer_thread = threading.get_ident()
+        # One renderer per session thread, kept: closing one from another
+        # thread (its context current there) fails.
+        renderer = self.renderers.get(threading.get_ident())
+        if renderer is None:
+            renderer = self.mj.Renderer(self.m, self.frame_size, self.frame_size)
+            self.renderers[threading.get_ident()] = renderer
+        self.renderer = renderer
 
         if self.dark_until is not None and (self.dark_until == 0 or self.tick < self.dark_until):
             rgb = np.zeros((self.frame_size, self.frame_size, 3), np.uint8)

@@ -16,8 +16,8 @@ use super::PROTOCOL_VERSION;
 use super::proto::{self, bridge_message, client_message};
 use super::safety::{self, SafetyConfig};
 use super::streaming::{Next, StreamCore, hold, message};
+use crate::monitor::PlanSource;
 use crate::monitor::{MonitorConfig, MonitorTrace};
-use crate::plan::Planner;
 use crate::recording::Episode;
 
 /// How to stream.
@@ -102,6 +102,11 @@ pub struct StreamReport {
     pub plan_latency_secs: Vec<(u64, f64)>,
     /// Heartbeat round trips (seconds), from the bridge's acknowledgements.
     pub heartbeat_rtt_secs: Vec<f64>,
+    /// Seconds spent planning and monitoring (the policy's share of each
+    /// step), summed over the session.
+    pub policy_secs: f64,
+    /// Values the client's own check clamped before sending (clamp policy).
+    pub local_clamps: usize,
     pub end: SessionEnd,
 }
 
@@ -188,7 +193,7 @@ pub enum StreamEvent<'a> {
 /// holds for good, or `stop` turns true; `observe` sees each event as it
 /// happens. The session's logic is [`StreamCore`]; this moves its messages.
 pub async fn stream(
-    planner: &Planner,
+    planner: &dyn PlanSource,
     cfg: &StreamConfig,
     mut stop: watch::Receiver<bool>,
     observe: &mut dyn FnMut(StreamEvent<'_>),

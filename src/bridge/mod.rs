@@ -1,9 +1,10 @@
 //! Streaming joint plans to a robot's hardware bridge. The wire protocol is
 //! `proto/kubm/bridge/v1/bridge.proto` (gRPC, one bidirectional stream per
 //! session): the safety rules both ends apply, the streaming client, demonstrations
-//! recorded through a bridge, and the reference bridge that wraps the simulator.
+//! recorded and closed-loop evaluation through a bridge, and the reference bridge that wraps the simulator.
 
 pub mod client;
+pub mod eval;
 pub mod record;
 pub mod safety;
 pub mod server;

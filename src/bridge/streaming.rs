@@ -9,8 +9,8 @@ use super::client::{BridgeError, SessionEnd, StreamConfig, StreamEvent, StreamRe
 use super::proto::{self, bridge_message, client_message};
 use super::record::EpisodeLog;
 use super::safety::{self, JointLimits, PlanInput, SafetyConfig};
-use crate::monitor::{Monitor, MonitorConfig, MonitorInput};
-use crate::plan::{Plan, Planner};
+use crate::monitor::{Monitor, MonitorConfig, MonitorInput, PlanSource};
+use crate::plan::Plan;
 use crate::recording::Split;
 
 /// What the session does after a message.
@@ -59,11 +59,13 @@ fn positions_from(plan: &Plan, from: usize) -> Vec<f64> {
 }
 
 /// The plan message for `plan` from step `from`.
+/// The plan message of `positions` (rows of `d_q`), as the local check
+/// passed them (clamped, with the clamp policy).
 fn plan_message(
     plan_id: u64,
     sequence: u64,
-    plan: &Plan,
-    from: usize,
+    positions: Vec<f64>,
+    d_q: usize,
     dt_secs: f64,
 ) -> proto::ClientMessage {
     message(client_message::Kind::Plan(proto::PlanSegment {
@@ -71,8 +73,8 @@ fn plan_message(
         sequence,
         start: Some(proto::plan_segment::Start::StartOnReceipt(true)),
         dt_secs,
-        steps: plan.horizon.saturating_sub(from) as u32,
-        positions: positions_from(plan, from),
+        steps: (positions.len() / d_q.max(1)) as u32,
+        positions,
         velocities: Vec::new(),
         valid_until_ns: 0,
         splice_index: 0,
@@ -128,7 +130,8 @@ fn first_step_limit(
 }
 
 /// The planning horizon: the flag's, which may not exceed the robot's
-/// longest plan; else the monitor's, cut to the robot's longest plan.
+/// longest plan; else the bridge's episode length (the monitor's horizon
+/// without one), cut to the robot's longest plan.
 fn plan_steps_limit(
     cfg: &StreamConfig,
     robot: &proto::RobotDescription,
@@ -139,14 +142,20 @@ fn plan_steps_limit(
             "plans of {ours} steps were asked for; the robot takes at most {theirs}"
         ))),
         (Some(ours), _) => Ok(ours),
-        (None, Some(theirs)) => Ok(cfg.monitor.horizon.min(theirs)),
-        (None, None) => Ok(cfg.monitor.horizon),
+        (None, theirs) => {
+            // A plan as long as the bridge's episode, where it has one.
+            let ours = match robot.episode_steps {
+                0 => cfg.monitor.horizon,
+                n => n as usize,
+            };
+            Ok(theirs.map_or(ours, |t| ours.min(t)))
+        }
     }
 }
 
 /// One streaming session, after the bridge described its robot.
 pub struct StreamCore<'a> {
-    planner: &'a Planner,
+    planner: &'a (dyn PlanSource + 'a),
     cfg: &'a StreamConfig,
     limits: Vec<JointLimits>,
     /// The client's rules with the robot's first-step limit and command space.
@@ -166,7 +175,7 @@ pub struct StreamCore<'a> {
     report: StreamReport,
     /// Plans sent and not yet seen running: (plan id, seconds when sent).
     pending: Vec<(u64, f64)>,
-    monitor: Option<Monitor<'a, Planner>>,
+    monitor: Option<Monitor<'a, dyn PlanSource + 'a>>,
     /// The latest status and when it arrived (seconds).
     last_status: Option<(proto::Status, f64)>,
     sequence: u64,
@@ -178,7 +187,7 @@ pub struct StreamCore<'a> {
 impl<'a> StreamCore<'a> {
     /// A session on the robot `robot` describes; its joints must be the model's.
     pub fn new(
-        planner: &'a Planner,
+        planner: &'a (dyn PlanSource + 'a),
         cfg: &'a StreamConfig,
         robot: &proto::RobotDescription,
     ) -> Result<Self, BridgeError> {
@@ -206,7 +215,7 @@ impl<'a> StreamCore<'a> {
             monitor_cfg.splice_from_command = true;
         }
         // K's eigenbasis now, not at the first replan.
-        crate::monitor::PlanSource::prepare(planner);
+        planner.prepare();
         let control_dt = 1.0 / robot.control_rate_hz.max(1e-3);
         if cfg.reset.is_some() && !robot.can_reset {
             return Err(BridgeError::Protocol(format!(
@@ -237,6 +246,8 @@ impl<'a> StreamCore<'a> {
                 plans_sent: Vec::new(),
                 plan_latency_secs: Vec::new(),
                 heartbeat_rtt_secs: Vec::new(),
+                policy_secs: 0.0,
+                local_clamps: 0,
                 end: SessionEnd::PlanFinished,
             },
             pending: Vec::new(),
@@ -370,8 +381,10 @@ impl<'a> StreamCore<'a> {
         self.log.step(&s, &points, &p.visible)?;
         let mode = proto::Mode::try_from(s.mode).unwrap_or(proto::Mode::Unspecified);
         let age_secs = now_secs - status_secs;
+        let started = std::time::Instant::now();
         let (send, monitored) =
             self.monitor_step(&s, mode, &points, &p.visible, now_secs, age_secs, observe)?;
+        self.report.policy_secs += started.elapsed().as_secs_f64();
         observe(StreamEvent::Step {
             episode: self.log.episode(),
             trace: self.monitor.as_ref().map(Monitor::trace),
@@ -425,7 +438,7 @@ impl<'a> StreamCore<'a> {
                 // measured joints): for position targets that is not a
                 // command, and the plan goes out from its first command.
                 let from = usize::from(self.position_targets && plan.horizon > 1);
-                check_local(
+                let checked = check_local(
                     &self.limits,
                     &self.safety,
                     &positions_from(&plan, from),
@@ -434,7 +447,7 @@ impl<'a> StreamCore<'a> {
                     age_secs,
                 )?;
                 self.monitor = Some(m);
-                send.push(self.send_plan(0, &plan, from, s.tick, now_secs, observe));
+                send.push(self.send_plan(0, checked, s.tick, now_secs, observe));
                 Ok((send, false))
             }
             Some(m) if mode == proto::Mode::Executing => {
@@ -480,7 +493,7 @@ impl<'a> StreamCore<'a> {
             age_secs,
         );
         match checked {
-            Ok(_) => Some(self.send_plan(id, plan, splice, s.tick, now_secs, observe)),
+            Ok(checked) => Some(self.send_plan(id, checked, s.tick, now_secs, observe)),
             Err(e) => {
                 if let Some(m) = self.monitor.as_mut() {
                     m.reject_last_replan();
@@ -511,8 +524,7 @@ impl<'a> StreamCore<'a> {
     fn send_plan(
         &mut self,
         id: u64,
-        plan: &Plan,
-        from: usize,
+        checked: safety::Checked,
         tick: u64,
         now_secs: f64,
         observe: &mut dyn FnMut(StreamEvent<'_>),
@@ -526,7 +538,14 @@ impl<'a> StreamCore<'a> {
             sequence,
             tick,
         });
-        plan_message(id, sequence, plan, from, self.control_dt)
+        self.report.local_clamps += checked.clamps.len();
+        plan_message(
+            id,
+            sequence,
+            checked.positions,
+            self.limits.len(),
+            self.control_dt,
+        )
     }
 
     /// Once our plan has run, a hold ends the session; a stop does at any

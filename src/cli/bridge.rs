@@ -41,6 +41,14 @@ pub enum BridgeCommand {
                       kubm bridge record --endpoint http://127.0.0.1:50051 --token secret --episodes 10 --seed 1000 --perturb object@60 --out perturbed.mcap"
     )]
     Record(RecordArgs),
+    /// Closed-loop evaluation through a bridge that resets: a model open loop
+    /// and with replanning (and the bridge's own controller) on the same
+    /// scenes, nominal or perturbed, scored like `kubm eval`.
+    #[command(
+        after_help = "Examples:\n  kubm bridge eval --model models/adroit-relocate/kubm --endpoint http://127.0.0.1:50051 --token secret --episodes 30 --seed 1000 --out results/adroit\n  \
+                      kubm bridge eval --model models/adroit-relocate/kubm --token secret --episodes 30 --seed 1000 --perturb goal@60 --expert --out results/adroit-goal"
+    )]
+    Eval(EvalArgs),
     /// Write the simulated robot (limits, start state, first tracked points) as JSON,
     /// for a bridge written elsewhere to present (bridges/python --dry-run).
     #[command(after_help = "Examples:\n  kubm bridge describe --sim open --out robot.json")]
@@ -136,6 +144,47 @@ pub struct RecordArgs {
 }
 
 #[derive(Args)]
+pub struct EvalArgs {
+    /// K-UBM model folder (a `monitor.toml` beside it sets the monitor).
+    #[arg(long)]
+    model: PathBuf,
+    /// A KODex model folder to evaluate open loop as well.
+    #[arg(long)]
+    kodex: Option<PathBuf>,
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    endpoint: String,
+    /// Shared secret of the bridge (or KUBM_BRIDGE_TOKEN).
+    #[arg(long, env = "KUBM_BRIDGE_TOKEN")]
+    token: String,
+    /// Episodes per policy; episode i is the scene of seed S + i.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    episodes: u32,
+    #[arg(long, default_value_t = 1000)]
+    seed: u64,
+    /// What the bridge's task does to each scene, as KIND@TICK (object@60,
+    /// goal@60, blackout@30+10); none: the nominal scenario.
+    #[arg(long, value_parser = parse_perturbation)]
+    perturb: Vec<kubm::bridge::proto::Perturbation>,
+    /// Replan threshold (the monitor metric's unit; default: monitor.toml's or 8 px).
+    #[arg(long)]
+    threshold: Option<f64>,
+    /// Also run the bridge's own controller on the same scenes (the reference row).
+    #[arg(long)]
+    expert: bool,
+    /// Give up on an episode that runs past this many ticks.
+    #[arg(long, default_value_t = 10_000)]
+    max_ticks: u64,
+    /// Clamp a plan that leaves a limit into it (and rate-limit it) before
+    /// sending, instead of refusing it; jerk, non-finite values and too large
+    /// a first step are still refused.
+    #[arg(long)]
+    clamp: bool,
+    /// Folder for report.md, scores.csv and run.json.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
 pub struct DescribeArgs {
     #[command(flatten)]
     sim: SimArgs,
@@ -173,6 +222,11 @@ pub struct StreamArgs {
     /// shorter); at most the robot's.
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=100_000))]
     horizon: Option<u32>,
+    /// Clamp a plan that leaves a limit into it (and rate-limit it) before
+    /// sending, instead of refusing it; jerk, non-finite values and too large
+    /// a first step are still refused.
+    #[arg(long)]
+    clamp: bool,
     /// Start a new episode of the bridge's task first, the scene of this
     /// seed (a bridge that can reset: a simulator).
     #[arg(long)]
@@ -230,6 +284,7 @@ pub fn run(cmd: BridgeCommand, quiet: bool) -> Result<()> {
         BridgeCommand::Serve(a) => serve(a, quiet),
         BridgeCommand::Stream(a) => stream_cmd(a, quiet),
         BridgeCommand::Record(a) => record_cmd(a, quiet),
+        BridgeCommand::Eval(a) => eval_cmd(a, quiet),
         BridgeCommand::Describe(a) => {
             let file = kubm::bridge::server::describe_sim(&a.sim.config(String::new()));
             let json = serde_json::to_string_pretty(&file)?;
@@ -377,6 +432,205 @@ fn record_cmd(a: RecordArgs, quiet: bool) -> Result<()> {
     Ok(())
 }
 
+fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
+    use kubm::bridge::eval::{expert_runs, run_episodes};
+    use kubm::eval::closed_loop::{ScenarioKind, score_runs};
+    if a.endpoint.starts_with("https://") {
+        bail!(
+            "--endpoint {}: bridge eval speaks plain gRPC on a trusted link (loopback)",
+            a.endpoint
+        );
+    }
+    let loaded = kubm::model::load_model(&a.model)?;
+    let planner = Planner::from_model(&loaded)?;
+    let monitor_toml = a.model.parent().map(|p| p.join("monitor.toml"));
+    let base = match monitor_toml.as_ref().filter(|p| p.is_file()) {
+        Some(p) => super::closed_loop::read_monitor_config(p, loaded.meta.d_q)?,
+        None => MonitorConfig::default(),
+    };
+    let monitor = super::common::monitor_settings(base, a.threshold, None, loaded.meta.d_q)?;
+    let open_cfg = MonitorConfig {
+        replan: false,
+        replan_on_goal_change: false,
+        ..monitor.clone()
+    };
+    let kodex = a
+        .kodex
+        .as_deref()
+        .map(kubm::eval::open_loop::KodexModel::load)
+        .transpose()?;
+    let template = |monitor: MonitorConfig| StreamConfig {
+        endpoint: a.endpoint.clone(),
+        token: a.token.clone(),
+        joint_names: loaded.meta.joint_names.clone(),
+        task: loaded.meta.task.clone(),
+        monitor,
+        safety: SafetyConfig {
+            policy: if a.clamp {
+                ViolationPolicy::Clamp
+            } else {
+                ViolationPolicy::Refuse
+            },
+            ..SafetyConfig::default()
+        },
+        heartbeat_secs: 0.1,
+        silence_secs: 5.0,
+        max_ticks: a.max_ticks,
+        tls: None,
+        clear_stop: false,
+        max_first_step: None,
+        max_plan_steps: None,
+        reset: None,
+    };
+    let (kind, scenario) = match a.perturb.first() {
+        None => (ScenarioKind::Nominal, "nominal".to_string()),
+        Some(p) => {
+            let blackout = p.kind == kubm::bridge::proto::perturbation::Kind::Blackout as i32;
+            let names: Vec<String> = a.perturb.iter().map(perturbation_name).collect();
+            let kind = if blackout {
+                ScenarioKind::Blackout
+            } else {
+                ScenarioKind::Perturb
+            };
+            (kind, names.join("+"))
+        }
+    };
+    std::fs::create_dir_all(&a.out).with_context(|| format!("--out {}", a.out.display()))?;
+    let started = std::time::Instant::now();
+    let rt = runtime()?;
+    let mut scores = Vec::new();
+    let task = loaded.meta.task.clone();
+    let say = |label: &str, i: usize, success: bool, triggers: usize| {
+        if !quiet {
+            let _ = outln!(
+                "{label} episode {}/{}: {}, {triggers} triggers ({:.0} s)",
+                i + 1,
+                a.episodes,
+                if success { "success" } else { "fail" },
+                started.elapsed().as_secs_f64()
+            );
+        }
+    };
+    if a.expert {
+        let rec = kubm::bridge::record::RecordConfig {
+            endpoint: a.endpoint.clone(),
+            token: a.token.clone(),
+            tls: None,
+            episodes: a.episodes as usize,
+            seed: a.seed,
+            test_fraction: 0.0,
+            perturbations: a.perturb.clone(),
+            task: None,
+            heartbeat_secs: 0.1,
+            silence_secs: 5.0,
+            max_ticks: a.max_ticks,
+        };
+        let runs = rt
+            .block_on(expert_runs(&rec, |i, r| say("expert", i, r.success, 0)))
+            .with_context(|| format!("the bridge's expert at {}", a.endpoint))?;
+        scores.push(score_runs("expert", &task, &scenario, kind, &runs));
+    }
+    let mut policies: Vec<(&str, &dyn kubm::monitor::PlanSource, MonitorConfig)> = vec![
+        ("kubm open loop", &planner, open_cfg.clone()),
+        ("kubm + replan", &planner, monitor.clone()),
+    ];
+    if let Some(k) = &kodex {
+        policies.push(("kodex open loop", k, open_cfg.clone()));
+    }
+    let mut refusals = serde_json::Map::new();
+    let mut notes = String::new();
+    for (name, source, cfg) in policies {
+        let runs = rt
+            .block_on(run_episodes(
+                source,
+                &template(cfg),
+                a.episodes as usize,
+                a.seed,
+                &a.perturb,
+                |i, r| {
+                    let triggers = r.run.trace.as_ref().map_or(0, |t| t.trigger_steps().len());
+                    say(name, i, r.run.success, triggers);
+                },
+            ))
+            .with_context(|| format!("{name} through {}", a.endpoint))?;
+        let refused: Vec<_> = runs
+            .iter()
+            .filter_map(|r| r.refused.as_ref().map(|why| (r.run.index, why.clone())))
+            .collect();
+        if let Some((_, why)) = refused.first() {
+            notes.push_str(&format!(
+                "\n{} of {} episodes of {name} never ran (counted as failures): {why}\n",
+                refused.len(),
+                a.episodes
+            ));
+        }
+        refusals.insert(
+            name.to_string(),
+            serde_json::json!({
+                "refusals": runs.iter().filter_map(|r| r.report.as_ref()).map(|r| r.refusals.len()).sum::<usize>(),
+                "local_clamps": runs.iter().filter_map(|r| r.report.as_ref()).map(|r| r.local_clamps).sum::<usize>(),
+                "episodes_refused": refused,
+            }),
+        );
+        let plain: Vec<_> = runs.into_iter().map(|r| r.run).collect();
+        scores.push(score_runs(name, &task, &scenario, kind, &plain));
+    }
+    let md = format!(
+        "# Closed-loop evaluation through a bridge\n\n{} episodes per policy through {}; scenes from seed {}; scenario {scenario}; detection window {} steps.\n\n{}",
+        a.episodes,
+        a.endpoint,
+        a.seed,
+        kubm::eval::closed_loop::DETECTION_WINDOW,
+        kubm::eval::report::scores_markdown(&scores)
+    ) + &notes;
+    write_text(&a.out.join("report.md"), &md)?;
+    write_text(
+        &a.out.join("scores.csv"),
+        &kubm::eval::report::scores_csv(&scores),
+    )?;
+    let run = serde_json::json!({
+        "kubm_version": env!("CARGO_PKG_VERSION"),
+        "command": command_line(),
+        "endpoint": a.endpoint,
+        "model": a.model.display().to_string(),
+        "seed": a.seed,
+        "episodes": a.episodes,
+        "scenario": scenario,
+        "monitor": monitor,
+        "refusals": refusals,
+        "scores": scores,
+        "secs": started.elapsed().as_secs_f64(),
+    });
+    write_text(
+        &a.out.join("run.json"),
+        &serde_json::to_string_pretty(&run)?,
+    )?;
+    if !quiet {
+        outln!("{md}")?;
+        outln!(
+            "wrote report.md, scores.csv and run.json to {} in {:.1} s",
+            a.out.display(),
+            started.elapsed().as_secs_f64()
+        )?;
+    }
+    Ok(())
+}
+
+/// `object@60`, `blackout@30+10`.
+fn perturbation_name(p: &kubm::bridge::proto::Perturbation) -> String {
+    use kubm::bridge::proto::perturbation::Kind;
+    let kind = match Kind::try_from(p.kind) {
+        Ok(Kind::Object) => "object",
+        Ok(Kind::Goal) => "goal",
+        Ok(Kind::Blackout) => "blackout",
+        _ => "unknown",
+    };
+    match p.duration_ticks {
+        0 => format!("{kind}@{}", p.tick),
+        d => format!("{kind}@{}+{d}", p.tick),
+    }
+}
+
 fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
     let loaded = kubm::model::load_model(&a.model)?;
     let planner = Planner::from_model(&loaded)?;
@@ -407,7 +661,14 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
         joint_names: loaded.meta.joint_names.clone(),
         task: loaded.meta.task.clone(),
         monitor,
-        safety: SafetyConfig::default(),
+        safety: SafetyConfig {
+            policy: if a.clamp {
+                ViolationPolicy::Clamp
+            } else {
+                ViolationPolicy::Refuse
+            },
+            ..SafetyConfig::default()
+        },
         heartbeat_secs: 0.1,
         silence_secs: 2.0,
         max_ticks: a.max_ticks,

@@ -380,8 +380,40 @@ pub struct PolicyScore {
 /// Steps after the event within which a trigger counts as its detection.
 pub const DETECTION_WINDOW: usize = 20;
 
+/// What happens in a scenario's episodes, for scoring.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ScenarioKind {
+    Nominal,
+    /// The object or goal moves at each run's `event_step`.
+    Perturb,
+    /// The camera goes dark at each run's `event_step`.
+    Blackout,
+}
+
+impl From<Scenario> for ScenarioKind {
+    fn from(s: Scenario) -> Self {
+        match s {
+            Scenario::Perturb { .. } => ScenarioKind::Perturb,
+            Scenario::Blackout { .. } => ScenarioKind::Blackout,
+            _ => ScenarioKind::Nominal,
+        }
+    }
+}
+
 /// Scores a policy's runs.
 pub fn score(policy: &str, task: TaskKind, scenario: Scenario, runs: &[EpisodeRun]) -> PolicyScore {
+    score_runs(policy, task.name(), scenario.name(), scenario.into(), runs)
+}
+
+/// Scores a policy's runs of any task (the built-in simulator's or a
+/// bridge's), each run with its own event step.
+pub fn score_runs(
+    policy: &str,
+    task: &str,
+    scenario: &str,
+    kind: ScenarioKind,
+    runs: &[EpisodeRun],
+) -> PolicyScore {
     let n = runs.len().max(1) as f64;
     let mean = |f: &dyn Fn(&EpisodeRun) -> f64| runs.iter().map(f).sum::<f64>() / n;
     let traced: Vec<(&EpisodeRun, Vec<usize>)> = runs
@@ -389,21 +421,20 @@ pub fn score(policy: &str, task: TaskKind, scenario: Scenario, runs: &[EpisodeRu
         .filter_map(|r| r.trace.as_ref().map(|t| (r, t.trigger_steps())))
         .collect();
     let monitored = !traced.is_empty();
-    let event = scenario.event_step();
     let mut detected = 0usize;
     let mut delays = Vec::new();
     let mut false_triggers = 0usize;
     let mut dark_triggers = 0usize;
-    for (_, trig) in &traced {
-        match (scenario, event) {
-            (Scenario::Perturb { .. }, Some(p)) => {
+    for (r, trig) in &traced {
+        match (kind, r.event_step) {
+            (ScenarioKind::Perturb, Some(p)) => {
                 false_triggers += trig.iter().filter(|&&t| t < p).count();
                 if let Some(&t) = trig.iter().find(|&&t| t >= p && t < p + DETECTION_WINDOW) {
                     detected += 1;
                     delays.push((t - p) as f64);
                 }
             }
-            (Scenario::Blackout { step }, _) => {
+            (ScenarioKind::Blackout, Some(step)) => {
                 false_triggers += trig.iter().filter(|&&t| t < step).count();
                 dark_triggers += trig.iter().filter(|&&t| t >= step).count();
             }
@@ -411,19 +442,18 @@ pub fn score(policy: &str, task: TaskKind, scenario: Scenario, runs: &[EpisodeRu
         }
     }
     let m = traced.len().max(1) as f64;
-    let is_perturb = matches!(scenario, Scenario::Perturb { .. });
+    let is_perturb = kind == ScenarioKind::Perturb;
     PolicyScore {
         policy: policy.into(),
-        task: task.name().into(),
-        scenario: scenario.name().into(),
+        task: task.into(),
+        scenario: scenario.into(),
         episodes: runs.len(),
         success_rate: mean(&|r| f64::from(u8::from(r.success))),
         trigger_ratio: (monitored && is_perturb).then(|| detected as f64 / m),
         detection_delay_steps: (monitored && !delays.is_empty())
             .then(|| delays.iter().sum::<f64>() / delays.len() as f64),
         false_triggers_per_episode: monitored.then(|| false_triggers as f64 / m),
-        blackout_triggers: (monitored && matches!(scenario, Scenario::Blackout { .. }))
-            .then_some(dark_triggers),
+        blackout_triggers: (monitored && kind == ScenarioKind::Blackout).then_some(dark_triggers),
         replans_per_episode: monitored.then(|| {
             traced
                 .iter()

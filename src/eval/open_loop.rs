@@ -63,9 +63,13 @@ pub struct OpenLoopReport {
 /// `elbow*`, `wrist*`); every other joint is a hand joint.
 pub fn is_arm_joint(name: &str) -> bool {
     let n = name.to_ascii_lowercase();
-    ["base", "arm", "shoulder", "elbow", "wrist"]
-        .iter()
-        .any(|p| n.starts_with(p))
+    // The built-in hand's base; common arm names; Adroit's arm (ARTx..ARRz)
+    // and wrist (WRJ1, WRJ0).
+    [
+        "base", "arm", "shoulder", "elbow", "wrist", "art", "arr", "wrj",
+    ]
+    .iter()
+    .any(|p| n.starts_with(p))
 }
 
 /// RMS jerk of a `steps x d` trajectory over the selected columns.

@@ -3,8 +3,9 @@
 //! expert (frames, 256 tracked points, commands that are position targets
 //! and differ from the measured joints, the task's success), a tiny model
 //! trained on them and streamed back with a perturbation, and the recording
-//! of that run with the bridge's event. The protocol checks of `bridge.rs`
-//! run against this bridge too (`on_every_bridge!`).
+//! of that run with the bridge's event, and `kubm bridge eval` through it.
+//! The protocol checks of `bridge.rs` run against this bridge too
+//! (`on_every_bridge!`).
 
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -231,6 +232,61 @@ fn record_demonstrations_train_and_stream_back_with_a_perturbation() {
         log["refusals"].as_array().unwrap().is_empty(),
         "position targets pass the first-step check against the last command: {log}"
     );
+
+    // Closed-loop evaluation through the same bridge: the expert, the model
+    // open loop and with replanning on the same two perturbed scenes.
+    let results = dir.path().join("eval");
+    let out = common::ok(&[
+        "bridge",
+        "eval",
+        "--model",
+        common::s(&model),
+        "--endpoint",
+        &b.endpoint,
+        "--token",
+        "secret",
+        "--episodes",
+        "2",
+        "--seed",
+        "20",
+        "--perturb",
+        "object@30",
+        "--expert",
+        "--clamp",
+        "--out",
+        common::s(&results),
+    ]);
+    assert!(out.contains("wrote report.md"), "{out}");
+    let run: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(results.join("run.json")).unwrap()).unwrap();
+    let scores = run["scores"].as_array().unwrap();
+    let names: Vec<&str> = scores
+        .iter()
+        .map(|s| s["policy"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["expert", "kubm open loop", "kubm + replan"]);
+    for s in scores {
+        assert_eq!(s["episodes"], 2);
+        assert_eq!(s["scenario"], "object@30");
+        let rate = s["success_rate"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&rate), "{s}");
+        assert!(s["jerk_arm"].as_f64().unwrap() > 0.0, "{s}");
+    }
+    // The monitored rows are scored against the bridge's event.
+    assert!(scores[0]["trigger_ratio"].is_null());
+    for s in &scores[1..] {
+        let ratio = s["trigger_ratio"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&ratio), "{s}");
+        assert!(s["us_per_step"].as_f64().unwrap() > 0.0, "{s}");
+    }
+    let replan = &run["refusals"]["kubm + replan"];
+    assert_eq!(replan["refusals"], 0, "{run}");
+    assert!(
+        replan["episodes_refused"].as_array().unwrap().is_empty(),
+        "{run}"
+    );
+    let md = std::fs::read_to_string(results.join("report.md")).unwrap();
+    assert!(md.contains("kubm + replan"), "{md}");
 }
 
 #[test]
