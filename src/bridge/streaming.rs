@@ -434,14 +434,10 @@ impl<'a> StreamCore<'a> {
                 // The first plan, from the first measured state.
                 let m = Monitor::start(self.planner, self.monitor_cfg.clone(), &input)?;
                 let plan = m.current_plan().clone();
-                // A plan's step 0 is the state it was encoded from (the
-                // measured joints): for position targets that is not a
-                // command, and the plan goes out from its first command.
-                let from = usize::from(self.position_targets && plan.horizon > 1);
                 let checked = check_local(
                     &self.limits,
                     &self.safety,
-                    &positions_from(&plan, from),
+                    &positions_from(&plan, 0),
                     self.control_dt,
                     self.reference(s),
                     age_secs,

@@ -151,6 +151,11 @@ pub struct EvalArgs {
     /// A KODex model folder to evaluate open loop as well.
     #[arg(long)]
     kodex: Option<PathBuf>,
+    /// Also evaluate the per-step mean of the commands of this recording's
+    /// train episodes, sent open loop whatever the scene (the baseline a
+    /// learned planner has to beat).
+    #[arg(long)]
+    mean_of: Option<PathBuf>,
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     endpoint: String,
     /// Shared secret of the bridge (or KUBM_BRIDGE_TOKEN).
@@ -435,6 +440,7 @@ fn record_cmd(a: RecordArgs, quiet: bool) -> Result<()> {
 fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
     use kubm::bridge::eval::{expert_runs, run_episodes};
     use kubm::eval::closed_loop::{ScenarioKind, score_runs};
+    use kubm::monitor::PlanSource as _;
     if a.endpoint.starts_with("https://") {
         bail!(
             "--endpoint {}: bridge eval speaks plain gRPC on a trusted link (loopback)",
@@ -536,6 +542,35 @@ fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
     ];
     if let Some(k) = &kodex {
         policies.push(("kodex open loop", k, open_cfg.clone()));
+    }
+    let mean = match &a.mean_of {
+        Some(path) => {
+            let r = kubm::recording::read_recording(path, &Default::default())?;
+            let train: Vec<_> = r
+                .episodes
+                .iter()
+                .filter(|e| e.meta.split == kubm::recording::Split::Train)
+                .collect();
+            let mean = kubm::eval::mean_plan::MeanCommands::new(&train).with_context(|| {
+                format!(
+                    "--mean-of {}: no train episodes with commands of one size",
+                    path.display()
+                )
+            })?;
+            if mean.d_q() != loaded.meta.d_q {
+                bail!(
+                    "--mean-of {}: commands of {} joints, the model has {}",
+                    path.display(),
+                    mean.d_q(),
+                    loaded.meta.d_q
+                );
+            }
+            Some(mean)
+        }
+        None => None,
+    };
+    if let Some(m) = &mean {
+        policies.push(("mean of training commands", m, open_cfg.clone()));
     }
     let mut refusals = serde_json::Map::new();
     let mut notes = String::new();

@@ -1,6 +1,7 @@
 //! Evaluation of trained models against demonstrations.
 
 pub mod closed_loop;
+pub mod mean_plan;
 pub mod open_loop;
 pub mod plot;
 pub mod prediction;

@@ -234,7 +234,8 @@ fn record_demonstrations_train_and_stream_back_with_a_perturbation() {
     );
 
     // Closed-loop evaluation through the same bridge: the expert, the model
-    // open loop and with replanning on the same two perturbed scenes.
+    // open loop and with replanning, and the mean of the training commands,
+    // on the same two perturbed scenes.
     let results = dir.path().join("eval");
     let out = common::ok(&[
         "bridge",
@@ -253,6 +254,8 @@ fn record_demonstrations_train_and_stream_back_with_a_perturbation() {
         "object@30",
         "--expert",
         "--clamp",
+        "--mean-of",
+        common::s(&demos),
         "--out",
         common::s(&results),
     ]);
@@ -264,7 +267,15 @@ fn record_demonstrations_train_and_stream_back_with_a_perturbation() {
         .iter()
         .map(|s| s["policy"].as_str().unwrap())
         .collect();
-    assert_eq!(names, ["expert", "kubm open loop", "kubm + replan"]);
+    assert_eq!(
+        names,
+        [
+            "expert",
+            "kubm open loop",
+            "kubm + replan",
+            "mean of training commands"
+        ]
+    );
     for s in scores {
         assert_eq!(s["episodes"], 2);
         assert_eq!(s["scenario"], "object@30");
@@ -274,7 +285,7 @@ fn record_demonstrations_train_and_stream_back_with_a_perturbation() {
     }
     // The monitored rows are scored against the bridge's event.
     assert!(scores[0]["trigger_ratio"].is_null());
-    for s in &scores[1..] {
+    for s in &scores[1..3] {
         let ratio = s["trigger_ratio"].as_f64().unwrap();
         assert!((0.0..=1.0).contains(&ratio), "{s}");
         assert!(s["us_per_step"].as_f64().unwrap() > 0.0, "{s}");

@@ -576,16 +576,15 @@ mod streaming {
     }
 
     #[test]
-    fn position_targets_are_checked_against_the_last_command_and_sent_from_the_first_command() {
+    fn position_targets_are_checked_against_the_last_command() {
         let (_dir, planner) = planner();
         let names: Vec<String> = sim_limits().iter().map(|l| l.name.clone()).collect();
         let cfg = config(names.clone());
         let joint_robot = robot();
         let mut target_robot = robot();
         target_robot.command_space = proto::CommandSpace::PositionTarget as i32;
-        // Commands 0.05 from the joints: both spaces plan; a joint-position
-        // robot gets the whole plan, a position-target one all but step 0
-        // (the state the plan was encoded from).
+        // Commands 0.05 from the joints: both spaces plan, the whole plan
+        // (its row 0 is the command for the current step).
         let mut lengths = Vec::new();
         for r in [&joint_robot, &target_robot] {
             let mut core = StreamCore::new(&planner, &cfg, r).unwrap();
@@ -597,7 +596,7 @@ mod streaming {
             };
             lengths.push(p.steps);
         }
-        assert_eq!(lengths[0], lengths[1] + 1, "{lengths:?}");
+        assert_eq!(lengths[0], lengths[1], "{lengths:?}");
         // Commands 0.3 from the joints: the joint-position robot's first step
         // is checked against the joints and passes; the position-target
         // robot's against the last command, and is refused.
@@ -625,10 +624,7 @@ mod streaming {
         let Some(client_message::Kind::Plan(p)) = &sent[0].kind else {
             panic!("{sent:?}");
         };
-        assert_eq!(
-            p.steps, 19,
-            "the robot's longest plan, from its first command"
-        );
+        assert_eq!(p.steps, 20, "the robot's longest plan");
         let mut core = StreamCore::new(&planner, &cfg, &r).unwrap();
         let err = first_plan(&mut core, 0.15).unwrap_err();
         assert!(
@@ -655,7 +651,7 @@ mod streaming {
         let Some(client_message::Kind::Plan(p)) = &sent[0].kind else {
             panic!("{sent:?}");
         };
-        assert_eq!(p.steps, 9);
+        assert_eq!(p.steps, 10);
     }
 
     #[test]
