@@ -21,10 +21,10 @@ use tonic::{Request, Response, Status, Streaming};
 use super::proto::{self, bridge_message, client_message};
 use super::safety::{JointLimits, SafetyConfig};
 use super::session::{self, BridgeCore, CoreConfig, Now, Robot, RobotState};
-use crate::sim::Env;
 use crate::sim::Scenario;
 use crate::sim::tasks::TaskKind;
 use crate::sim::world::{JOINT_LIMITS, JOINT_NAMES};
+use crate::sim::{Env, ExpertPolicy, Observation, Perturbation};
 
 /// How the reference bridge runs.
 #[derive(Debug, Clone)]
@@ -211,17 +211,30 @@ fn now_ns() -> i64 {
         .map_or(0, |d| d.as_nanos() as i64)
 }
 
-/// The simulator as the bridge's robot.
+/// The simulator as the bridge's robot: the scene `kubm bridge serve` was
+/// started with, or that of a reset's seed and perturbations; its scripted
+/// expert is the robot's own controller.
 pub struct SimRobot {
+    cfg: SimBridgeConfig,
     env: Env,
     limits: Vec<JointLimits>,
+    expert: ExpertPolicy,
+    /// The last observation (observing fires the scene's events, so the
+    /// expert reads this one).
+    last: Option<Observation>,
+    /// Events of `env` already reported.
+    events_sent: usize,
 }
 
 impl SimRobot {
     pub fn new(cfg: &SimBridgeConfig) -> Self {
         Self {
+            cfg: cfg.clone(),
             env: cfg.env(),
             limits: sim_limits(),
+            expert: ExpertPolicy::new(cfg.task),
+            last: None,
+            events_sent: 0,
         }
     }
 }
@@ -238,12 +251,14 @@ impl Robot for SimRobot {
     }
     fn observe(&mut self) -> RobotState {
         let obs = self.env.observe();
-        RobotState {
+        let state = RobotState {
             position: obs.q.to_vec(),
-            goal: obs.goal,
-            points_px: obs.points_px,
-            visible: obs.visible,
-        }
+            goal: obs.goal.clone(),
+            points_px: obs.points_px.clone(),
+            visible: obs.visible.clone(),
+        };
+        self.last = Some(obs);
+        state
     }
     fn act(&mut self, command: &[f64]) {
         self.env.act(command);
@@ -253,6 +268,76 @@ impl Robot for SimRobot {
     }
     fn success(&self) -> bool {
         self.env.success()
+    }
+    fn task(&self) -> Option<(String, u32)> {
+        Some((self.cfg.task.name().to_string(), self.cfg.steps as u32))
+    }
+    fn can_reset(&self) -> bool {
+        true
+    }
+    fn reset(&mut self, seed: u64, perturbations: &[proto::Perturbation]) -> Result<(), String> {
+        use proto::perturbation::Kind;
+        let mut sim = Scenario::Nominal.sim_config(self.cfg.task, 1, seed, self.cfg.steps);
+        sim.perturbations = perturbations
+            .iter()
+            .map(|p| {
+                let step = usize::try_from(p.tick).unwrap_or(usize::MAX);
+                match Kind::try_from(p.kind) {
+                    Ok(Kind::Object) => Ok(Perturbation::Object { step }),
+                    Ok(Kind::Goal) => Ok(Perturbation::Goal { step }),
+                    Ok(Kind::Blackout) => Ok(Perturbation::Blackout {
+                        step,
+                        until: (p.duration_ticks > 0)
+                            .then(|| step.saturating_add(p.duration_ticks as usize)),
+                    }),
+                    _ => Err(format!("a perturbation of unknown kind {}", p.kind)),
+                }
+            })
+            .collect::<Result<_, _>>()?;
+        sim.validate().map_err(|e| e.to_string())?;
+        self.env = Env::new(&sim, 0);
+        self.expert = ExpertPolicy::new(self.cfg.task);
+        self.last = None;
+        self.events_sent = 0;
+        Ok(())
+    }
+    fn has_expert(&self) -> bool {
+        true
+    }
+    fn expert_command(&mut self) -> Option<Vec<f64>> {
+        let obs = self.last.as_ref()?;
+        Some(self.expert.act(&self.env, obs).to_vec())
+    }
+    fn take_events(&mut self) -> Vec<proto::Event> {
+        use crate::recording::EventKind;
+        use proto::event::Kind;
+        let events = self.env.events();
+        let new = events.get(self.events_sent..).unwrap_or_default();
+        self.events_sent = events.len();
+        new.iter()
+            .map(|e| proto::Event {
+                tick: e.step as u64,
+                kind: Some(match &e.kind {
+                    EventKind::ObjectMoved {
+                        dx_m,
+                        dy_m,
+                        dz_m,
+                        dtheta_rad,
+                    } => Kind::ObjectMoved(proto::ObjectMoved {
+                        dx_m: *dx_m,
+                        dy_m: *dy_m,
+                        dz_m: *dz_m,
+                        dtheta_rad: *dtheta_rad,
+                    }),
+                    EventKind::GoalMoved { goal } => {
+                        Kind::GoalMoved(proto::GoalMoved { goal: goal.clone() })
+                    }
+                    EventKind::Blackout { until_step } => Kind::Blackout(proto::Blackout {
+                        until_tick: until_step.map_or(0, |u| u as u64),
+                    }),
+                }),
+            })
+            .collect()
     }
 }
 
@@ -341,9 +426,9 @@ async fn run_session(
     tx: mpsc::Sender<Result<proto::BridgeMessage, Status>>,
     latched: Latch,
 ) {
-    if read_hello(&mut inbound, &tx, &cfg.token).await.is_none() {
+    let Some(hello) = read_hello(&mut inbound, &tx, &cfg.token).await else {
         return;
-    }
+    };
     let mut robot = SimRobot::new(&cfg);
     let robot_msg = proto::BridgeMessage {
         kind: Some(bridge_message::Kind::Robot(session::describe(&robot))),
@@ -366,6 +451,9 @@ async fn run_session(
             return;
         }
     };
+    if hello.joint_names.is_empty() {
+        state.watch_only();
+    }
     let mut interval = tokio::time::interval(Duration::from_secs_f64(robot.control_dt_secs()));
     interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {

@@ -39,6 +39,31 @@ pub trait Robot {
     fn done(&self) -> bool;
     /// The task's own success rule holds.
     fn success(&self) -> bool;
+    /// The task's name and its episode's length in ticks, where it has them.
+    fn task(&self) -> Option<(String, u32)> {
+        None
+    }
+    /// Whether [`Robot::reset`] works.
+    fn can_reset(&self) -> bool {
+        false
+    }
+    /// A new episode: the scene of `seed`, with `perturbations` at their
+    /// ticks (tick t is the measurement after the t-th command).
+    fn reset(&mut self, _seed: u64, _perturbations: &[proto::Perturbation]) -> Result<(), String> {
+        Err("this robot cannot reset its scene".into())
+    }
+    /// Whether the robot has a controller of its own ([`Robot::expert_command`]).
+    fn has_expert(&self) -> bool {
+        false
+    }
+    /// Its own controller's command for this tick.
+    fn expert_command(&mut self) -> Option<Vec<f64>> {
+        None
+    }
+    /// What the task did to the scene since the last call.
+    fn take_events(&mut self) -> Vec<proto::Event> {
+        Vec::new()
+    }
 }
 
 /// The time as the core sees it: wall-clock nanoseconds (for plan start
@@ -125,7 +150,8 @@ pub fn check_hello(
         return Err("wrong token".into());
     }
     let ours: Vec<&str> = joints.iter().map(|j| j.name.as_str()).collect();
-    if hello.joint_names != ours {
+    // No joints: a client that only watches (its plans are refused).
+    if !hello.joint_names.is_empty() && hello.joint_names != ours {
         return Err(format!(
             "joint order {:?} differs from the robot's {:?}",
             hello.joint_names, ours
@@ -136,6 +162,7 @@ pub fn check_hello(
 
 /// The robot description a bridge sends after a good hello.
 pub fn describe(robot: &dyn Robot) -> proto::RobotDescription {
+    let (task, episode_steps) = robot.task().unwrap_or_default();
     proto::RobotDescription {
         protocol_version: PROTOCOL_VERSION,
         robot: robot.name().into(),
@@ -153,6 +180,10 @@ pub fn describe(robot: &dyn Robot) -> proto::RobotDescription {
             .collect(),
         control_rate_hz: 1.0 / robot.control_dt_secs(),
         command_space: proto::CommandSpace::JointPosition as i32,
+        task,
+        episode_steps,
+        can_reset: robot.can_reset(),
+        has_expert: robot.has_expert(),
         ..Default::default()
     }
 }
@@ -181,6 +212,14 @@ pub struct BridgeCore {
     due: Vec<proto::PlanSegment>,
     /// A stop outlives the session that sent it: its reason, until cleared.
     latched: Option<String>,
+    /// The client named no joints: it watches, its plans are refused.
+    watching: bool,
+    /// A reset to apply at the next tick, resets so far, and the scene's seed.
+    pending_reset: Option<proto::Reset>,
+    episode: u64,
+    seed: u64,
+    /// The robot's own controller drives this episode.
+    expert: bool,
 }
 
 impl BridgeCore {
@@ -225,6 +264,11 @@ impl BridgeCore {
             scheduled: None,
             due: Vec::new(),
             latched: None,
+            watching: false,
+            pending_reset: None,
+            episode: 0,
+            seed: 0,
+            expert: false,
         };
         if let Some(why) = latched {
             core.mode = Mode::Stopped;
@@ -233,6 +277,11 @@ impl BridgeCore {
             core.latched = Some(why);
         }
         Ok(core)
+    }
+
+    /// The client only watches (its hello named no joints): plans are refused.
+    pub fn watch_only(&mut self) {
+        self.watching = true;
     }
 
     /// The stop latched now (kept by the bridge for the next session).
@@ -252,6 +301,7 @@ impl BridgeCore {
     }
 
     fn hold_here(&mut self, cause: proto::HoldCause, reason: String) {
+        self.expert = false;
         self.mode = Mode::Holding;
         self.hold_cause = cause;
         self.hold_reason = reason;
@@ -298,14 +348,18 @@ impl BridgeCore {
                     out.push(refusal_message(r));
                 }
             }
-            // The reference bridge runs one scene per session.
-            Some(client_message::Kind::Reset(_)) => {
-                out.push(refusal(
-                    0,
-                    0,
-                    "reset",
-                    "this bridge cannot reset its scene (it does not say can_reset)".into(),
-                ));
+            Some(client_message::Kind::Reset(r)) => {
+                if self.mode == Mode::Stopped {
+                    out.push(refusal(
+                        0,
+                        0,
+                        "stopped",
+                        "the bridge is stopped; clear the stop first".into(),
+                    ));
+                } else {
+                    // Applied at the next tick, with the robot at hand.
+                    self.pending_reset = Some(r);
+                }
             }
         }
         out
@@ -313,6 +367,22 @@ impl BridgeCore {
 
     /// Checks a plan's order and shape and files it to start now or later.
     fn receive_plan(&mut self, p: proto::PlanSegment, now: Now) -> Result<(), proto::Refusal> {
+        if self.watching {
+            return Err(refuse(
+                p.plan_id,
+                p.sequence,
+                "hello",
+                "a client that named no joints only watches".into(),
+            ));
+        }
+        if self.expert {
+            return Err(refuse(
+                p.plan_id,
+                p.sequence,
+                "expert",
+                "the robot's own controller drives this episode".into(),
+            ));
+        }
         if self.mode == Mode::Stopped {
             return Err(refuse(
                 p.plan_id,
@@ -508,7 +578,13 @@ impl BridgeCore {
     /// whatever happened before), measures it, and returns what to send:
     /// refusals, the status and the tracked points.
     pub fn tick(&mut self, robot: &mut dyn Robot, now: Now) -> Vec<proto::BridgeMessage> {
-        let mut out = self.take_due(now);
+        let mut out = Vec::new();
+        if let Some(r) = self.pending_reset.take()
+            && let Err(why) = self.reset(robot, &r)
+        {
+            out.push(refusal(0, 0, "reset", why));
+        }
+        out.extend(self.take_due(now));
         if self.client_gone && self.mode != Mode::Stopped {
             self.hold_here(
                 proto::HoldCause::ClientGone,
@@ -534,7 +610,16 @@ impl BridgeCore {
             }
             self.client_gone = true;
         }
-        let (target, ramping, index) = self.target();
+        let (mut target, ramping, index) = self.target();
+        if self.expert && self.mode == Mode::Executing {
+            match robot.expert_command() {
+                Some(c) if c.len() == target.len() && c.iter().all(|v| v.is_finite()) => target = c,
+                _ => self.hold_here(
+                    proto::HoldCause::Fault,
+                    "the robot's own controller gave no usable command".into(),
+                ),
+            }
+        }
         let control_dt = self.control_dt;
         let cmd: Vec<f64> = target
             .iter()
@@ -564,6 +649,15 @@ impl BridgeCore {
             .collect();
         self.last_q = self.obs.position.clone();
         self.tick += 1;
+        // What the task did this tick comes before the tick's status.
+        out.extend(
+            robot
+                .take_events()
+                .into_iter()
+                .map(|e| proto::BridgeMessage {
+                    kind: Some(bridge_message::Kind::Event(e)),
+                }),
+        );
         out.push(self.status(robot, now, cmd, velocity, ramping, index));
         out.push(proto::BridgeMessage {
             kind: Some(bridge_message::Kind::Points(proto::TrackedPoints {
@@ -574,6 +668,36 @@ impl BridgeCore {
             })),
         });
         out
+    }
+
+    /// Starts a new episode on `robot`: ticks from 0, holding where it is
+    /// (or driven by its own controller).
+    fn reset(&mut self, robot: &mut dyn Robot, r: &proto::Reset) -> Result<(), String> {
+        if r.expert && !robot.has_expert() {
+            return Err("this robot has no controller of its own".into());
+        }
+        robot.reset(r.seed, &r.perturbations)?;
+        self.obs = robot.observe();
+        // Events of the scene's set-up are not the episode's.
+        robot.take_events();
+        self.tick = 0;
+        self.episode += 1;
+        self.seed = r.seed;
+        self.expert = r.expert;
+        self.active = None;
+        self.scheduled = None;
+        self.due.clear();
+        self.hold_at = self.obs.position.clone();
+        self.last_cmd = self.obs.position.clone();
+        self.last_q = self.obs.position.clone();
+        self.hold_reason.clear();
+        self.hold_cause = proto::HoldCause::Unspecified;
+        self.mode = if r.expert {
+            Mode::Executing
+        } else {
+            Mode::Idle
+        };
+        Ok(())
     }
 
     fn status(
@@ -609,7 +733,9 @@ impl BridgeCore {
             task_success: robot.success(),
             command,
             tick: self.tick,
-            ..Default::default()
+            seed: self.seed,
+            episode: self.episode,
+            expert: self.expert,
         };
         proto::BridgeMessage {
             kind: Some(bridge_message::Kind::Status(status)),

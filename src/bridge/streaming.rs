@@ -130,8 +130,8 @@ fn first_step_limit(
 }
 
 /// The planning horizon: the flag's, which may not exceed the robot's
-/// longest plan; else the bridge's episode length (the monitor's horizon
-/// without one), cut to the robot's longest plan.
+/// longest plan; else the monitor's, cut to the bridge's episode length and
+/// the robot's longest plan.
 fn plan_steps_limit(
     cfg: &StreamConfig,
     robot: &proto::RobotDescription,
@@ -143,11 +143,11 @@ fn plan_steps_limit(
         ))),
         (Some(ours), _) => Ok(ours),
         (None, theirs) => {
-            // A plan as long as the bridge's episode, where it has one.
-            let ours = match robot.episode_steps {
-                0 => cfg.monitor.horizon,
-                n => n as usize,
-            };
+            // No longer than the bridge's episode, where it has one.
+            let mut ours = cfg.monitor.horizon;
+            if robot.episode_steps > 0 {
+                ours = ours.min(robot.episode_steps as usize);
+            }
             Ok(theirs.map_or(ours, |t| ours.min(t)))
         }
     }

@@ -184,6 +184,9 @@ pub struct EvalArgs {
     /// a first step are still refused.
     #[arg(long)]
     clamp: bool,
+    /// Steps per plan, cut to the bridge's episode (default: all of it).
+    #[arg(long, default_value_t = 10_000, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    horizon: u32,
     /// Folder for report.md, scores.csv and run.json.
     #[arg(long)]
     out: PathBuf,
@@ -455,6 +458,11 @@ fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
         None => MonitorConfig::default(),
     };
     let monitor = super::common::monitor_settings(base, a.threshold, None, loaded.meta.d_q)?;
+    // Plans as long as the bridge's episode (the stream cuts them to it).
+    let monitor = MonitorConfig {
+        horizon: a.horizon as usize,
+        ..monitor
+    };
     let open_cfg = MonitorConfig {
         replan: false,
         replan_on_goal_change: false,

@@ -1105,6 +1105,120 @@ fn stream_args<'a>(model: &'a std::path::Path, endpoint: &'a str, token: &'a str
     ]
 }
 
+/// The reference bridge resets to a seed's scene with perturbations, its
+/// scripted expert drives episodes for `kubm bridge record`, and `kubm
+/// bridge eval` runs through it: the same scenes and outcomes as the
+/// simulator run directly.
+#[test]
+fn the_reference_bridge_resets_records_its_expert_and_evaluates() {
+    use kubm::recording::EventKind;
+    use kubm::sim::{Env, ExpertPolicy};
+    let dir = tempfile::tempdir().unwrap();
+    let b = serve(&["--sim", "relocate", "--steps", "60"]);
+    let demos = dir.path().join("demos.mcap");
+    let out = common::ok(&[
+        "bridge",
+        "record",
+        "--endpoint",
+        &b.endpoint,
+        "--token",
+        "secret",
+        "--episodes",
+        "2",
+        "--seed",
+        "1000",
+        "--perturb",
+        "object@20",
+        "--out",
+        common::s(&demos),
+    ]);
+    assert!(out.contains("wrote 2 episodes"), "{out}");
+    let r = kubm::recording::read_recording(&demos, &Default::default()).unwrap();
+    for (i, ep) in r.episodes.iter().enumerate() {
+        assert_eq!(ep.len(), 60, "the simulator's episode");
+        assert_eq!(ep.meta.task, "relocate");
+        assert!(ep.tracks.is_some());
+        // The same scene and perturbation run directly.
+        let cfg = kubm::sim::Scenario::Perturb {
+            step: 20,
+            goal: false,
+        }
+        .sim_config(TaskKind::Relocate, 1, 1000 + i as u64, 60);
+        let mut env = Env::new(&cfg, 0);
+        let mut expert = ExpertPolicy::new(TaskKind::Relocate);
+        let first = env.observe();
+        assert_eq!(ep.q.row(0).len(), first.q.len());
+        let mut obs = first;
+        while !env.done() {
+            let cmd = expert.act(&env, &obs);
+            env.act(&cmd);
+            obs = env.observe();
+        }
+        let direct = &env.events()[0];
+        let recorded = &ep.meta.events[0];
+        assert_eq!(
+            recorded.step, 19,
+            "tick 20 is the 20th step recorded (step 19)"
+        );
+        match (&direct.kind, &recorded.kind) {
+            (EventKind::ObjectMoved { dx_m: a, .. }, EventKind::ObjectMoved { dx_m: b, .. }) => {
+                assert_eq!(a, b, "the same perturbation")
+            }
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(ep.meta.success, env.success(), "episode {i}");
+    }
+    let model = common::tiny_model(dir.path());
+    let results = dir.path().join("eval");
+    common::ok(&[
+        "bridge",
+        "eval",
+        "--model",
+        common::s(&model),
+        "--endpoint",
+        &b.endpoint,
+        "--token",
+        "secret",
+        "--episodes",
+        "2",
+        "--seed",
+        "1000",
+        "--perturb",
+        "object@20",
+        "--expert",
+        "--clamp",
+        "--out",
+        common::s(&results),
+    ]);
+    let run: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(results.join("run.json")).unwrap()).unwrap();
+    let scores = run["scores"].as_array().unwrap();
+    let expert_rate = r.episodes.iter().filter(|e| e.meta.success).count() as f64 / 2.0;
+    assert_eq!(scores[0]["policy"], "expert");
+    assert_eq!(scores[0]["success_rate"].as_f64(), Some(expert_rate));
+    assert_eq!(scores[0]["task"], "relocate");
+    assert!(scores[2]["trigger_ratio"].as_f64().is_some(), "{run}");
+    // A reset the scene cannot take is refused with the simulator's reason.
+    let err = common::fails(&[
+        "bridge",
+        "record",
+        "--endpoint",
+        &b.endpoint,
+        "--token",
+        "secret",
+        "--episodes",
+        "1",
+        "--perturb",
+        "goal@500",
+        "--out",
+        common::s(&dir.path().join("x.mcap")),
+    ]);
+    assert!(
+        err.contains("the bridge refused (reset)") && err.contains("step 500"),
+        "{err}"
+    );
+}
+
 #[test]
 fn a_wrong_token_or_a_dead_bridge_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap();
