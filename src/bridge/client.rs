@@ -198,30 +198,16 @@ pub async fn stream(
     mut stop: watch::Receiver<bool>,
     observe: &mut dyn FnMut(StreamEvent<'_>),
 ) -> Result<StreamReport, BridgeError> {
-    let (tx, mut inbound) = connect(
+    let silence = Duration::from_secs_f64(cfg.silence_secs);
+    let (tx, mut inbound, robot) = open(
         &cfg.endpoint,
         &cfg.token,
         cfg.tls.as_ref(),
         &cfg.joint_names,
         cfg.heartbeat_secs,
+        silence,
     )
     .await?;
-    let silence = Duration::from_secs_f64(cfg.silence_secs);
-    let robot = match next_message(&mut inbound, silence).await? {
-        Some(bridge_message::Kind::Robot(r)) => r,
-        Some(bridge_message::Kind::Refusal(r)) => {
-            return Err(BridgeError::Refused {
-                rule: r.rule,
-                reason: r.reason,
-            });
-        }
-        None => return Err(BridgeError::Closed("the bridge closed the session".into())),
-        Some(_) => {
-            return Err(BridgeError::Protocol(
-                "the first message was not the robot description".into(),
-            ));
-        }
-    };
     let mut core = StreamCore::new(planner, cfg, &robot)?;
     send_all(&tx, core.start_messages()).await?;
     if cfg.clear_stop {
@@ -287,10 +273,41 @@ pub async fn stream(
     }
 }
 
+/// Opens a session and reads the robot description (or the refusal of the
+/// hello).
+pub(super) async fn open(
+    endpoint: &str,
+    token: &str,
+    tls: Option<&ClientTls>,
+    joint_names: &[String],
+    heartbeat_secs: f64,
+    silence: Duration,
+) -> Result<
+    (
+        mpsc::Sender<proto::ClientMessage>,
+        tonic::Streaming<proto::BridgeMessage>,
+        proto::RobotDescription,
+    ),
+    BridgeError,
+> {
+    let (tx, mut inbound) = connect(endpoint, token, tls, joint_names, heartbeat_secs).await?;
+    match next_message(&mut inbound, silence).await? {
+        Some(bridge_message::Kind::Robot(r)) => Ok((tx, inbound, r)),
+        Some(bridge_message::Kind::Refusal(r)) => Err(BridgeError::Refused {
+            rule: r.rule,
+            reason: r.reason,
+        }),
+        None => Err(BridgeError::Closed("the bridge closed the session".into())),
+        Some(_) => Err(BridgeError::Protocol(
+            "the first message was not the robot description".into(),
+        )),
+    }
+}
+
 /// Opens the session: connects (over TLS when configured) and sends the
 /// hello (with no joints: a client that only watches); returns the outgoing
 /// queue and the incoming stream.
-pub(super) async fn connect(
+async fn connect(
     endpoint_url: &str,
     token: &str,
     tls: Option<&ClientTls>,

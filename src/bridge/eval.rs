@@ -12,6 +12,7 @@ use super::proto;
 use super::record::{RecordConfig, record};
 use crate::eval::closed_loop::EpisodeRun;
 use crate::eval::open_loop::{is_arm_joint, rms_jerk};
+use crate::eval::tune::perturbation_step;
 use crate::monitor::PlanSource;
 use crate::recording::{Episode, EventKind};
 
@@ -25,20 +26,19 @@ pub struct BridgeRun {
     pub refused: Option<String>,
 }
 
-/// The scene-changing event of an episode (a perturbation or a blackout).
+/// The scene-changing event of an episode: its first perturbation or
+/// blackout.
 pub fn event_step(ep: &Episode) -> Option<usize> {
-    ep.meta
+    let blackout = ep
+        .meta
         .events
         .iter()
-        .find(|e| {
-            matches!(
-                e.kind,
-                EventKind::ObjectMoved { .. }
-                    | EventKind::GoalMoved { .. }
-                    | EventKind::Blackout { .. }
-            )
-        })
-        .map(|e| e.step)
+        .find(|e| matches!(e.kind, EventKind::Blackout { .. }))
+        .map(|e| e.step);
+    match (perturbation_step(ep), blackout) {
+        (Some(p), Some(b)) => Some(p.min(b)),
+        (p, b) => p.or(b),
+    }
 }
 
 /// The score's view of an episode that ran.

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::mpsc;
 
-use super::client::{BridgeError, ClientTls, connect, next_message, send_all, spawn_heartbeats};
+use super::client::{BridgeError, ClientTls, next_message, open, send_all, spawn_heartbeats};
 use super::proto::{self, bridge_message, client_message};
 use super::streaming::{limits_of, message};
 use crate::recording::{
@@ -458,30 +458,16 @@ pub async fn record(
     cfg: &RecordConfig,
     finished: &mut dyn FnMut(usize, &Episode),
 ) -> Result<Vec<Episode>, BridgeError> {
-    let (tx, mut inbound) = connect(
+    let silence = Duration::from_secs_f64(cfg.silence_secs);
+    let (tx, mut inbound, robot) = open(
         &cfg.endpoint,
         &cfg.token,
         cfg.tls.as_ref(),
         &[],
         cfg.heartbeat_secs,
+        silence,
     )
     .await?;
-    let silence = Duration::from_secs_f64(cfg.silence_secs);
-    let robot = match next_message(&mut inbound, silence).await? {
-        Some(bridge_message::Kind::Robot(r)) => r,
-        Some(bridge_message::Kind::Refusal(r)) => {
-            return Err(BridgeError::Refused {
-                rule: r.rule,
-                reason: r.reason,
-            });
-        }
-        None => return Err(BridgeError::Closed("the bridge closed the session".into())),
-        Some(_) => {
-            return Err(BridgeError::Protocol(
-                "the first message was not the robot description".into(),
-            ));
-        }
-    };
     let (mut core, first) = RecordCore::new(cfg, robot)?;
     send_all(&tx, first).await?;
     let heartbeat = spawn_heartbeats(tx.clone(), Instant::now(), cfg.heartbeat_secs);

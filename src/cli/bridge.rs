@@ -329,14 +329,7 @@ fn serve(a: ServeArgs, quiet: bool) -> Result<()> {
     }
     let cfg = SimBridgeConfig {
         watchdog_secs: a.watchdog_secs,
-        safety: SafetyConfig {
-            policy: if a.clamp {
-                ViolationPolicy::Clamp
-            } else {
-                ViolationPolicy::Refuse
-            },
-            ..SafetyConfig::default()
-        },
+        safety: safety_for(a.clamp),
         ..a.sim.config(a.token.clone())
     };
     let (task, scenario) = (cfg.task, cfg.scenario);
@@ -375,19 +368,7 @@ fn serve(a: ServeArgs, quiet: bool) -> Result<()> {
 }
 
 fn record_cmd(a: RecordArgs, quiet: bool) -> Result<()> {
-    let https = a.endpoint.starts_with("https://");
-    let tls = match &a.tls_ca {
-        Some(ca) if https => Some(ClientTls {
-            ca_pem: read_pem("--tls-ca", ca)?,
-            domain: a.tls_domain.clone(),
-        }),
-        Some(_) => bail!("--tls-ca: the endpoint {} is not https://", a.endpoint),
-        None if https => bail!(
-            "--endpoint {}: pass --tls-ca FILE (the CA that signed the bridge's certificate)",
-            a.endpoint
-        ),
-        None => None,
-    };
+    let tls = client_tls(&a.endpoint, a.tls_ca.as_deref(), a.tls_domain.as_ref())?;
     let cfg = kubm::bridge::record::RecordConfig {
         endpoint: a.endpoint.clone(),
         token: a.token.clone(),
@@ -479,14 +460,7 @@ fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
         joint_names: loaded.meta.joint_names.clone(),
         task: loaded.meta.task.clone(),
         monitor,
-        safety: SafetyConfig {
-            policy: if a.clamp {
-                ViolationPolicy::Clamp
-            } else {
-                ViolationPolicy::Refuse
-            },
-            ..SafetyConfig::default()
-        },
+        safety: safety_for(a.clamp),
         heartbeat_secs: 0.1,
         silence_secs: 5.0,
         max_ticks: a.max_ticks,
@@ -683,19 +657,7 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
         None,
         loaded.meta.d_q,
     )?;
-    let https = a.endpoint.starts_with("https://");
-    let tls = match &a.tls_ca {
-        Some(ca) if https => Some(ClientTls {
-            ca_pem: read_pem("--tls-ca", ca)?,
-            domain: a.tls_domain.clone(),
-        }),
-        Some(_) => bail!("--tls-ca: the endpoint {} is not https://", a.endpoint),
-        None if https => bail!(
-            "--endpoint {}: pass --tls-ca FILE (the CA that signed the bridge's certificate)",
-            a.endpoint
-        ),
-        None => None,
-    };
+    let tls = client_tls(&a.endpoint, a.tls_ca.as_deref(), a.tls_domain.as_ref())?;
     let cfg = StreamConfig {
         tls,
         clear_stop: a.clear_stop,
@@ -704,14 +666,7 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
         joint_names: loaded.meta.joint_names.clone(),
         task: loaded.meta.task.clone(),
         monitor,
-        safety: SafetyConfig {
-            policy: if a.clamp {
-                ViolationPolicy::Clamp
-            } else {
-                ViolationPolicy::Refuse
-            },
-            ..SafetyConfig::default()
-        },
+        safety: safety_for(a.clamp),
         heartbeat_secs: 0.1,
         silence_secs: 2.0,
         max_ticks: a.max_ticks,
@@ -978,5 +933,37 @@ fn parse_perturbation(s: &str) -> Result<kubm::bridge::proto::Perturbation, Stri
         kind: kind as i32,
         tick,
         duration_ticks,
+    })
+}
+
+/// The safety rules with the clamp policy, or the refuse policy.
+fn safety_for(clamp: bool) -> SafetyConfig {
+    SafetyConfig {
+        policy: if clamp {
+            ViolationPolicy::Clamp
+        } else {
+            ViolationPolicy::Refuse
+        },
+        ..SafetyConfig::default()
+    }
+}
+
+/// TLS to the bridge: with an `https://` endpoint, the CA to trust (required).
+fn client_tls(
+    endpoint: &str,
+    tls_ca: Option<&std::path::Path>,
+    tls_domain: Option<&String>,
+) -> Result<Option<ClientTls>> {
+    let https = endpoint.starts_with("https://");
+    Ok(match tls_ca {
+        Some(ca) if https => Some(ClientTls {
+            ca_pem: read_pem("--tls-ca", ca)?,
+            domain: tls_domain.cloned(),
+        }),
+        Some(_) => bail!("--tls-ca: the endpoint {endpoint} is not https://"),
+        None if https => bail!(
+            "--endpoint {endpoint}: pass --tls-ca FILE (the CA that signed the bridge's certificate)"
+        ),
+        None => None,
     })
 }
