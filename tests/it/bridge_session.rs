@@ -607,6 +607,10 @@ mod streaming {
         assert!(err.to_string().contains("first_step"), "{err}");
     }
 
+    fn names_again() -> Vec<String> {
+        sim_limits().iter().map(|l| l.name.clone()).collect()
+    }
+
     #[test]
     fn the_robots_first_step_and_plan_limits_bound_the_flags() {
         let (_dir, planner) = planner();
@@ -643,6 +647,15 @@ mod streaming {
         cfg.max_plan_steps = Some(50);
         let err = StreamCore::new(&planner, &cfg, &r).err().unwrap();
         assert!(err.to_string().contains("takes at most 20"), "{err}");
+        // A robot's first-step limit that compares as nothing is refused.
+        for bad in [f64::NAN, -0.1, f64::INFINITY] {
+            let mut r = r.clone();
+            r.max_first_step = bad;
+            let err = StreamCore::new(&planner, &config(names_again()), &r)
+                .err()
+                .unwrap();
+            assert!(err.to_string().contains("max_first_step"), "{bad}: {err}");
+        }
         cfg.max_plan_steps = Some(10);
         let mut core = StreamCore::new(&planner, &cfg, &r).unwrap();
         let Next::Continue(sent) = first_plan(&mut core, 0.0).unwrap() else {
