@@ -201,9 +201,10 @@ impl EpisodeLog {
         Ok(())
     }
 
-    /// The episode, with its tracks and frames where every step has them. A
-    /// session that ended between a tick's points and its frame loses that
-    /// last step (rather than the frames of every step).
+    /// The episode, with its tracks and frames where every step has them and
+    /// the events that fall on one of its steps. A session that ended between
+    /// a tick's points and its frame loses that last step (rather than the
+    /// frames of every step).
     pub fn finish(mut self) -> Episode {
         let mut n = self.episode.len();
         if !self.frames_broken && n > 1 && self.frames.len() + 1 == n {
@@ -216,6 +217,8 @@ impl EpisodeLog {
             self.tracks.points_px.truncate(n * k);
             self.tracks.visible.truncate(n * k);
         }
+        // An event after the last step recorded has no step to belong to.
+        self.episode.meta.events.retain(|e| e.step < n);
         if self.tracks.n_points > 0 && self.tracks.steps() == n {
             self.episode.tracks = Some(self.tracks);
         }
