@@ -411,6 +411,8 @@ def main(argv=None) -> int:
     ap.add_argument("--episode-steps", type=int, help="ticks per episode (default: the task's, e.g. 200)")
     ap.add_argument("--describe", action="store_true", help="print the robot description as JSON and exit")
     args = ap.parse_args(argv)
+    if not args.describe:
+        kubm_bridge.check_server_args(args)
     if args.task not in TASKS:
         raise SystemExit(f"--task {args.task}: expected one of {', '.join(TASKS)}")
     robot = AdroitRobot(args.task, args.frame_size, args.points, args.seed, args.camera, args.episode_steps)

@@ -41,6 +41,7 @@ from concurrent import futures
 import grpc
 
 PROTOCOL_VERSION = 1
+MAX_WATCHDOG_SECS = 5.0
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_PROTO_ROOT = os.path.normpath(os.path.join(HERE, "..", "..", "proto"))
 
@@ -656,18 +657,27 @@ def add_server_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--tls-key", help="the certificate's private key (PEM)")
 
 
-def serve(args, pb, rpc, robot: RobotDriver, what: str) -> int:
-    """Serves `robot` behind the protocol until interrupted; prints the address first."""
+def check_server_args(args) -> None:
+    """Refuses a token or safety value that would not protect anything (before any robot starts)."""
     if not args.token:
         raise SystemExit("--token: an empty token would let any client in")
     for flag, value in (("--watchdog-secs", args.watchdog_secs), ("--max-step", args.max_step)):
         if not (math.isfinite(value) and value > 0):
             raise SystemExit(f"{flag} {value}: expected a finite number above 0")
+    # The same bound as `kubm bridge serve`: a robot left moving on a plan for
+    # longer than this after its client went quiet is not held by a watchdog.
+    if args.watchdog_secs > MAX_WATCHDOG_SECS:
+        raise SystemExit(f"--watchdog-secs {args.watchdog_secs}: expected at most {MAX_WATCHDOG_SECS} s")
+    if bool(args.tls_cert) != bool(args.tls_key):
+        raise SystemExit("--tls-cert and --tls-key go together")
+
+
+def serve(args, pb, rpc, robot: RobotDriver, what: str) -> int:
+    """Serves `robot` behind the protocol until interrupted; prints the address first."""
+    check_server_args(args)
     bridge = Bridge(pb, robot, args.token, args.watchdog_secs, args.max_step)
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
     rpc.add_BridgeServicer_to_server(bridge, server)
-    if bool(args.tls_cert) != bool(args.tls_key):
-        raise SystemExit("--tls-cert and --tls-key go together")
     if args.tls_cert:
         try:
             with open(args.tls_key, "rb") as k, open(args.tls_cert, "rb") as c:
@@ -696,8 +706,7 @@ def main(argv=None) -> int:
     ap.add_argument("--robot", help="robot file for --dry-run (kubm bridge describe)")
     ap.add_argument("--driver", help="module:Class of a RobotDriver for a real robot")
     args = ap.parse_args(argv)
-    if not args.token:
-        raise SystemExit("--token: an empty token would let any client in")
+    check_server_args(args)
     pb, rpc = load_protocol(args.proto)
     robot = make_driver(args)
     return serve(args, pb, rpc, robot, "dry run" if args.dry_run else args.driver)

@@ -363,3 +363,54 @@ fn a_bridge_that_cannot_record_and_bad_perturbations_are_clear_errors() {
     ]);
     assert!(err.contains("the door task has no goal to move"), "{err}");
 }
+
+/// The Python bridges refuse a safety value that would protect nothing
+/// before any robot starts, naming the flag.
+#[test]
+fn python_bridges_refuse_safety_values_that_protect_nothing() {
+    let python = concat!(env!("CARGO_MANIFEST_DIR"), "/bridges/python/kubm_bridge.py");
+    for (flag, value, expect) in [
+        (
+            "--watchdog-secs",
+            "nan",
+            "--watchdog-secs nan: expected a finite number above 0",
+        ),
+        (
+            "--watchdog-secs",
+            "0",
+            "--watchdog-secs 0.0: expected a finite number above 0",
+        ),
+        (
+            "--watchdog-secs",
+            "9",
+            "--watchdog-secs 9.0: expected at most 5.0 s",
+        ),
+        (
+            "--max-step",
+            "-1",
+            "--max-step -1.0: expected a finite number above 0",
+        ),
+        (
+            "--max-step",
+            "inf",
+            "--max-step inf: expected a finite number above 0",
+        ),
+    ] {
+        let mut scripts = vec![(python, vec!["--dry-run", "--robot", "/nonexistent.json"])];
+        if available() {
+            scripts.push((SCRIPT, vec!["--task", "door"]));
+        }
+        for (script, args) in scripts {
+            let out = Command::new("python3")
+                .arg(script)
+                .args(args)
+                .args(["--token", "secret", flag, value])
+                .env("MUJOCO_GL", "egl")
+                .output()
+                .unwrap();
+            assert!(!out.status.success(), "{script} {flag} {value}");
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert!(err.contains(expect), "{script} {flag} {value}: {err}");
+        }
+    }
+}
