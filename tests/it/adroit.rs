@@ -76,31 +76,12 @@ pub fn bridge(task: &str, extra: &[&str]) -> Option<AdroitBridge> {
         .args(["--token", "secret", "--frame-size", "0", "--points", "32"])
         .args(extra)
         .env("MUJOCO_GL", "egl");
-    let (child, endpoint) = spawn_listening(cmd);
+    let (child, endpoint) = crate::bridge::spawn_listening(cmd);
     Some(AdroitBridge {
         child,
         endpoint,
         joint_names,
     })
-}
-
-fn spawn_listening(mut cmd: Command) -> (Child, String) {
-    use std::io::BufRead;
-    let mut child = cmd
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    std::io::BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let addr = line
-        .strip_prefix("listening on ")
-        .and_then(|l| l.split_whitespace().next())
-        .unwrap_or_else(|| panic!("no address in {line:?}"))
-        .to_string();
-    (child, format!("http://{addr}"))
 }
 
 fn tiny_train(dir: &Path, data: &Path, out: &Path) {

@@ -316,7 +316,7 @@ fn python_bridge(task: TaskKind, extra: &[&str]) -> BridgeProcess {
 
 /// Starts a bridge process and reads the address from its first line
 /// (`listening on ADDR ...`).
-fn spawn_listening(mut cmd: std::process::Command) -> (std::process::Child, String) {
+pub fn spawn_listening(mut cmd: std::process::Command) -> (std::process::Child, String) {
     use std::io::BufRead;
     let mut child = cmd
         .stdout(std::process::Stdio::piped())
