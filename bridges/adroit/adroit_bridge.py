@@ -337,12 +337,17 @@ class AdroitRobot(kubm_bridge.RobotDriver):
             v = k["cy_px"] - k["fy_px"] * rel[:, 1] / depth
         inside = (depth > 1e-3) & (u >= 0) & (u < k["width_px"]) & (v >= 0) & (v < k["height_px"])
         vis = np.zeros(len(world), bool)
-        geomid = np.zeros(1, np.int32)
-        for i in np.flatnonzero(inside):
-            vec = world[i] - cam_pos
-            dist = float(np.linalg.norm(vec))
-            hit = mj.mj_ray(self.m, d, cam_pos, vec / dist, None, 1, -1, geomid)
-            vis[i] = hit < 0 or geomid[0] == self.geom_of[i] or hit >= dist - 2e-3
+        idx = np.flatnonzero(inside)
+        if len(idx):
+            # One call casts every ray from the camera (a Python loop of
+            # mj_ray took most of the tracker's time).
+            vec = world[idx] - cam_pos
+            dist = np.linalg.norm(vec, axis=1)
+            unit = np.ascontiguousarray((vec / dist[:, None]).reshape(-1))
+            geomid = np.zeros(len(idx), np.int32)
+            hit = np.zeros(len(idx))
+            mj.mj_multiRay(self.m, d, cam_pos.copy(), unit, None, True, -1, geomid, hit, None, len(idx), 10.0)
+            vis[idx] = (hit < 0) | (geomid == self.geom_of[idx]) | (hit >= dist - 2e-3)
         uv = np.stack([np.nan_to_num(u, nan=-1.0), np.nan_to_num(v, nan=-1.0)], axis=1).astype(np.float32)
         if self.order is not None:
             uv, vis = uv[self.order], vis[self.order]
