@@ -111,6 +111,58 @@ def sample_surface(model, geom: int, n: int, rng: np.random.Generator) -> np.nda
     raise ValueError(f"geom {geom} of type {t}: only spheres, boxes, cylinders and capsules are sampled")
 
 
+class RenderThread:
+    """Renders the robot's camera on a thread of its own; `render` waits for
+    the frame (the caller's state does not change meanwhile)."""
+
+    def __init__(self, robot):
+        import queue
+        import threading
+
+        self.robot, self.jobs = robot, queue.Queue()
+        ready, self.failure = queue.Queue(), None
+        threading.Thread(target=self._run, args=(ready,), daemon=True).start()
+        failure = ready.get()
+        if failure is not None:
+            raise SystemExit(f"--frame-size {robot.frame_size}: cannot render off screen ({failure}); MUJOCO_GL=egl, or --frame-size 0")
+
+    def _run(self, ready):
+        r = self.robot
+        try:
+            renderer = r.mj.Renderer(r.m, r.frame_size, r.frame_size)
+            self._draw(renderer)
+        except Exception as e:  # noqa: BLE001 - reported to the constructor
+            ready.put(repr(e))
+            return
+        ready.put(None)
+        while True:
+            done = self.jobs.get()
+            try:
+                done.put(self._draw(renderer))
+            except Exception as e:  # noqa: BLE001 - raised in the caller
+                done.put(e)
+
+    def _draw(self, renderer):
+        r = self.robot
+        renderer.update_scene(r.d, camera=r.cam)
+        # Without shadows, reflections and the skybox a frame takes about
+        # 12 ms on Mesa's software renderer instead of 85.
+        flags = renderer.scene.flags
+        for f in (r.mj.mjtRndFlag.mjRND_SHADOW, r.mj.mjtRndFlag.mjRND_REFLECTION, r.mj.mjtRndFlag.mjRND_SKYBOX):
+            flags[f] = 0
+        return renderer.render().copy()
+
+    def render(self) -> np.ndarray:
+        import queue
+
+        done = queue.Queue(maxsize=1)
+        self.jobs.put(done)
+        out = done.get()
+        if isinstance(out, Exception):
+            raise out
+        return out
+
+
 class AdroitRobot(kubm_bridge.RobotDriver):
     """One Adroit task as the robot behind a bridge."""
 
@@ -155,9 +207,11 @@ class AdroitRobot(kubm_bridge.RobotDriver):
         self.intrinsics = dict(
             width_px=self.image_px, height_px=self.image_px, fx_px=f, fy_px=f, cx_px=self.image_px / 2, cy_px=self.image_px / 2
         )
-        # An EGL context belongs to the thread that made it: a renderer is
-        # made by each thread that renders (a session's).
-        self.renderer, self.renderers = None, {}
+        # One rendering thread with the EGL context (a context belongs to the
+        # thread that made it), made and warmed before the bridge listens: a
+        # context and the software renderer's first frame take 2-4 s, which a
+        # session's first tick would otherwise wait for.
+        self.renderer = RenderThread(self) if frame_size else None
         # The tracked points, on the object's geoms, in each geom's frame.
         rng = np.random.default_rng(TRACKER_SEED)
         self.geom_of, local = [], []
@@ -294,27 +348,11 @@ class AdroitRobot(kubm_bridge.RobotDriver):
     def frame(self):
         if not self.frame_size:
             return None
-        import threading
-
         from PIL import Image
-
-        # One renderer per session thread, kept: closing one from another
-        # thread (its context current there) fails.
-        renderer = self.renderers.get(threading.get_ident())
-        if renderer is None:
-            renderer = self.mj.Renderer(self.m, self.frame_size, self.frame_size)
-            self.renderers[threading.get_ident()] = renderer
-        self.renderer = renderer
 
         if self.dark_until is not None and (self.dark_until == 0 or self.tick < self.dark_until):
             rgb = np.zeros((self.frame_size, self.frame_size, 3), np.uint8)
         else:
-            self.renderer.update_scene(self.d, camera=self.cam)
-            # Without shadows, reflections and the skybox a frame takes about
-            # 12 ms on Mesa's software renderer instead of 85.
-            flags = self.renderer.scene.flags
-            for f in (self.mj.mjtRndFlag.mjRND_SHADOW, self.mj.mjtRndFlag.mjRND_REFLECTION, self.mj.mjtRndFlag.mjRND_SKYBOX):
-                flags[f] = 0
             rgb = self.renderer.render()
         buf = io.BytesIO()
         Image.fromarray(rgb).save(buf, format="PNG", compress_level=1)

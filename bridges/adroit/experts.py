@@ -85,7 +85,7 @@ class Kinematics:
 
 
 # Finger targets (joint radians) of the synergies: open, and wrapped around
-# a ball or a handle.
+# a ball.
 OPEN = {}
 BALL = {
     **{f"{f}J{k}": v for f in ("FF", "MF", "RF", "LF") for k, v in ((2, 1.6), (1, 1.6), (0, 1.2))},
@@ -94,12 +94,6 @@ BALL = {
     "THJ2": 0.2,
     "THJ1": 0.5,
     "THJ0": -0.8,
-}
-HANDLE = {
-    **{f"{f}J{k}": v for f in ("FF", "MF", "RF", "LF") for k, v in ((2, 1.3), (1, 1.3), (0, 1.3))},
-    "THJ4": 0.6,
-    "THJ3": 1.0,
-    "THJ0": -0.5,
 }
 
 ARM6 = ["ARTx", "ARTy", "ARTz", "ARRx", "ARRy", "ARRz"]
@@ -206,33 +200,133 @@ class RelocateExpert(Expert):
             self.move_site(data, goal, ARM6, max_dq=self.carry_dq)
 
 
+def rot_y(angle: float) -> np.ndarray:
+    """The rotation by `angle` about the world's y axis (the latch's axis)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def fingers(j2: float, j1: float, j0: float, **thumb) -> dict:
+    """The four fingers' flexion at joints 2, 1 and 0 (the thumb's by name)."""
+    out = {f"{f}J{k}": v for f in ("FF", "MF", "RF", "LF") for k, v in ((2, j2), (1, j1), (0, j0))}
+    out.update(thumb)
+    return out
+
+
+# Fingers bent down from the knuckles (a hook that clears the bar from above),
+# and closed around the bar.
+HOOK = fingers(0.3, 1.2, 1.0)
+GRIP = fingers(1.0, 1.3, 1.0)
+
+
 class DoorExpert(Expert):
-    """Hand to the handle, fingers around it, the latch turned, the door pulled."""
+    """Over the handle with the fingers hooked, down onto it, the fingers
+    closed, the lever turned down about the latch's axis until the bolt clears
+    the frame, the door pulled along its arc, then let go while still moving
+    so that it swings open the rest of the way.
+
+    The door's handle travels about 0.45 m along its arc, further than the
+    arm's rotations reach while holding it: the pull gives the door speed, the
+    fingers start opening at 0.3 rad (the weak finger servos take a while, and
+    fingers still around the bar brake the door), and the hand lets go at
+    0.55 rad, moving on along the door's path and down out of the way. The door arm's servos are slow (gain 500 against 200 of
+    stiffness and 20 of damping): the arm's targets lead the measured joints
+    by twice their lag, and phases end on the measured hand, not the targets.
+    Chosen on seeds 0-99."""
+
+    ARM = ["ARTz", "ARRx", "ARRy", "ARRz", "WRJ1", "WRJ0"]
+    # The arm's targets lead the measured joints by this many times their lag.
+    BOOST = 2.0
+    # Where the grasp site goes, from the handle's site: above it, then on it.
+    ABOVE = np.array([0.0, -0.01, 0.07])
+    ON = np.array([0.0, -0.01, -0.012])
+    TOLERANCE_M = 0.015
+    CLOSE_TICKS = 10
+    # The lever turns at most this fast and this far ahead of the latch.
+    TURN_RAD_PER_TICK, TURN_LEAD_RAD, TURN_MAX_RAD = 0.06, 0.25, 1.5
+    # The bolt clears the frame past about 1.2 rad.
+    UNLATCHED_RAD = 1.3
+    # Pull: a target this far along the door's arc each tick; let go past this angle.
+    PULL_M, RELEASE_RAD = 0.25, 0.55
+    # The fingers open from this angle on, this share of their range per tick.
+    LOOSEN_RAD, LOOSEN_RATE = 0.3, 0.3
+    # After letting go: along the door's path and down, per tick.
+    FOLLOW_M, DROP_M = 0.15, 0.03
 
     def __init__(self, kin, model):
         super().__init__(kin, model, "S_grasp")
         self.handle = model.site("S_handle").id
-        self.hinge = model.joint("door_hinge").qposadr[0]
-        self.latch = model.joint("latch").qposadr[0]
+        self.latch_joint = model.joint("latch").id
+        self.hinge_joint = model.joint("door_hinge").id
+        self.latch = model.jnt_qposadr[self.latch_joint]
+        self.hinge = model.jnt_qposadr[self.hinge_joint]
+        self.arm = [kin.index[j] for j in self.ARM]
+        self.phase, self.since, self.theta = "above", 0, 0.0
+        self.grip0 = self.R_start = None
+
+    def act(self, data) -> np.ndarray:
+        if self.q_target is None:
+            self.q_target = self.kin.joints(data)
+            self.R0 = data.site_xmat[self.site].reshape(3, 3).copy()
+        self.step(data)
+        self.tick += 1
+        q = self.q_target.copy()
+        q[self.arm] += self.BOOST * (self.q_target[self.arm] - self.kin.joints(data)[self.arm])
+        return self.kin.ctrl_for(q, data)
+
+    def next(self, phase):
+        self.phase, self.since = phase, self.tick
 
     def step(self, data):
-        t, h = self.tick, data.site_xpos[self.handle].copy()
-        arm = ["ARTz", "ARRx", "ARRy", "ARRz", "WRJ1", "WRJ0"]
-        if t < 30:
-            self.move_site(data, h + [0.0, -0.12, 0.05], arm)
-        elif t < 50:
-            self.move_site(data, h + [0.0, -0.03, 0.0], arm)
-        elif t < 65:
-            self.move_site(data, h + [0.0, -0.03, 0.0], arm)
-            self.blend_fingers(HANDLE)
-        elif data.qpos[self.latch] < 1.2:
-            # Turn the latch: roll the forearm.
-            i = self.kin.index["ARRy"]
-            self.q_target[i] = max(self.q_target[i] - 0.03, self.kin.ctrl_lo[i] / self.kin.ctrl_per_joint[i])
-            self.blend_fingers(HANDLE)
+        h = data.site_xpos[self.handle].copy()
+        pivot = data.xanchor[self.latch_joint].copy()
+        planned = self.scratch.site_xpos[self.site]
+        measured = data.site_xpos[self.site]
+        latch, hinge = data.qpos[self.latch], data.qpos[self.hinge]
+        age = self.tick - self.since
+        if self.phase == "above":
+            want = h + self.ABOVE
+            self.move_site(data, want, self.ARM, max_dq=0.02)
+            self.blend_fingers(HOOK, rate=0.05)
+            if np.linalg.norm(measured - want) < self.TOLERANCE_M or age > 80:
+                self.next("down")
+        elif self.phase == "down":
+            want = h + self.ON
+            self.move_site(data, want, self.ARM, max_dq=0.012)
+            self.blend_fingers(HOOK, rate=0.05)
+            if np.linalg.norm(measured - want) < self.TOLERANCE_M or age > 40:
+                self.next("close")
+        elif self.phase == "close":
+            self.move_site(data, h + self.ON, self.ARM, max_dq=0.004)
+            self.blend_fingers(GRIP, rate=0.05)
+            if age > self.CLOSE_TICKS:
+                self.next("turn")
+                self.grip0, self.R_start = planned - pivot, self.R0.copy()
+        elif self.phase == "turn":
+            # The grasp and the hand's orientation turn with the lever.
+            self.theta = min(self.theta + self.TURN_RAD_PER_TICK, latch + self.TURN_LEAD_RAD, self.TURN_MAX_RAD)
+            self.R0 = rot_y(self.theta) @ self.R_start
+            self.move_site(data, pivot + rot_y(self.theta) @ self.grip0, self.ARM, w_rot=0.3, max_dq=0.05)
+            self.blend_fingers(GRIP, rate=0.05)
+            if latch > self.UNLATCHED_RAD:
+                self.next("pull")
+        elif self.phase == "pull":
+            along = np.array([np.sin(hinge), -np.cos(hinge), 0.0])
+            self.move_site(data, planned + self.PULL_M * along, self.ARM, w_rot=0.0, max_dq=0.08)
+            if hinge > self.LOOSEN_RAD:
+                self.blend_fingers(OPEN, rate=self.LOOSEN_RATE)
+            else:
+                self.blend_fingers(GRIP, rate=0.05)
+            if hinge > self.RELEASE_RAD:
+                self.next("release")
         else:
-            self.move_site(data, h + [0.0, -0.08, 0.0], arm, w_rot=0.0, max_dq=0.03)
-            self.blend_fingers(HANDLE)
+            # The door's direction of motion at the handle, from the hinge.
+            r = h[:2] - data.xanchor[self.hinge_joint][:2]
+            r /= np.linalg.norm(r)
+            along = np.array([-r[1], r[0], 0.0])
+            want = planned + self.FOLLOW_M * along - [0.0, 0.0, self.DROP_M]
+            self.move_site(data, want, self.ARM, w_rot=0.0, max_dq=0.08)
+            self.blend_fingers(OPEN, rate=0.15)
 
 
 EXPERTS = {"relocate": RelocateExpert, "door": DoorExpert}

@@ -187,6 +187,11 @@ pub enum StreamEvent<'a> {
     Refused(&'a proto::Refusal),
     /// The bridge started holding or stopped.
     Held { tick: u64, reason: &'a str },
+    /// The camera frame of step `step` arrived (after that step's status).
+    Frame {
+        step: usize,
+        frame: &'a crate::recording::Frame,
+    },
 }
 
 /// Streams `planner`'s plans to the bridge until its plan ends, the bridge

@@ -135,8 +135,9 @@ impl EpisodeLog {
 
     /// A frame belongs to the step recorded last (it follows that tick's
     /// status and points); a frame for any other tick, or in a format we
-    /// cannot store, leaves the episode without frames.
-    pub fn frame(&mut self, f: proto::Frame) {
+    /// cannot store, leaves the episode without frames. The step and the
+    /// frame kept, if it was.
+    pub fn frame(&mut self, f: proto::Frame) -> Option<(usize, &Frame)> {
         let format = match f.format.as_str() {
             "png" => Some(ImageFormat::Png),
             "jpeg" | "jpg" => Some(ImageFormat::Jpeg),
@@ -151,8 +152,13 @@ impl EpisodeLog {
                     format,
                     data: f.data,
                 });
+                let step = self.frames.len() - 1;
+                self.frames.last().map(|frame| (step, frame))
             }
-            _ => self.frames_broken = true,
+            _ => {
+                self.frames_broken = true;
+                None
+            }
         }
     }
 
@@ -411,7 +417,7 @@ impl<'a> RecordCore<'a> {
             }
             bridge_message::Kind::Frame(f) => {
                 if let Some(log) = self.log.as_mut() {
-                    log.frame(f);
+                    let _ = log.frame(f);
                 }
                 Ok(none)
             }

@@ -316,8 +316,10 @@ impl<'a> StreamCore<'a> {
             }
             bridge_message::Kind::Points(p) => self.on_points(&p, now_secs, observe),
             bridge_message::Kind::Frame(f) => {
-                if self.started {
-                    self.log.frame(f);
+                if self.started
+                    && let Some((step, frame)) = self.log.frame(f)
+                {
+                    observe(StreamEvent::Frame { step, frame });
                 }
                 Ok(Next::Continue(Vec::new()))
             }

@@ -156,6 +156,11 @@ pub struct EvalArgs {
     /// learned planner has to beat).
     #[arg(long)]
     mean_of: Option<PathBuf>,
+    /// A reactive baseline folder (`kubm train-reactive`, on the flow
+    /// autoencoder of --model) to evaluate as well: a new chunk of commands
+    /// every chunk steps from the last two observations. Repeatable.
+    #[arg(long)]
+    reactive: Vec<PathBuf>,
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     endpoint: String,
     /// Shared secret of the bridge (or KUBM_BRIDGE_TOKEN).
@@ -554,6 +559,41 @@ fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
     if let Some(m) = &mean {
         policies.push(("mean of training commands", m, open_cfg.clone()));
     }
+    let reactive: Vec<kubm::plan::reactive::ReactivePolicy> = a
+        .reactive
+        .iter()
+        .map(|dir| {
+            kubm::plan::reactive::ReactivePolicy::load(dir)
+                .with_context(|| format!("--reactive {}", dir.display()))
+        })
+        .collect::<Result<_>>()?;
+    let reactive_sources = reactive
+        .iter()
+        .zip(&a.reactive)
+        .map(|(policy, dir)| {
+            kubm::eval::reactive_plan::ReactivePlans::new(policy, &planner).with_context(|| {
+                format!(
+                    "--reactive {}: {} joints and {} features, --model {} has {} and {}",
+                    dir.display(),
+                    policy.meta.d_q,
+                    policy.meta.d_feat,
+                    a.model.display(),
+                    planner.d_q,
+                    planner.d_feat
+                )
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    // Policies without a monitor: no triggers to score.
+    let mut unmonitored = Vec::new();
+    let reactive_names: Vec<String> = reactive
+        .iter()
+        .map(|p| format!("reactive C={}", p.chunk()))
+        .collect();
+    for (source, name) in reactive_sources.iter().zip(&reactive_names) {
+        policies.push((name, source, source.monitor_config(&monitor)));
+        unmonitored.push(name.as_str());
+    }
     let mut refusals = serde_json::Map::new();
     let mut notes = String::new();
     for (name, source, cfg) in policies {
@@ -589,7 +629,13 @@ fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
                 "episodes_refused": refused,
             }),
         );
-        let plain: Vec<_> = runs.into_iter().map(|r| r.run).collect();
+        let plain: Vec<_> = runs
+            .into_iter()
+            .map(|r| kubm::eval::closed_loop::EpisodeRun {
+                trace: r.run.trace.filter(|_| !unmonitored.contains(&name)),
+                ..r.run
+            })
+            .collect();
         scores.push(score_runs(name, &task, &scenario, kind, &plain));
     }
     let md = format!(
@@ -689,6 +735,7 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
             .map(|s| rerun_log::open("kubm_bridge", s))
             .transpose()?,
         failed: None,
+        dt_secs: loaded.meta.dt_secs,
     };
     let streamed = runtime()?.block_on(async {
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
@@ -827,18 +874,28 @@ fn write_record(path: &std::path::Path, a: &StreamArgs, report: &StreamReport) -
 struct LiveLog {
     rec: Option<rerun::RecordingStream>,
     failed: Option<anyhow::Error>,
+    /// The robot's control period, from the steps seen.
+    dt_secs: f64,
 }
 
 impl LiveLog {
     fn observe(&mut self, planner: &Planner, event: StreamEvent<'_>) {
         let Some(rec) = &self.rec else { return };
-        if let Err(e) = Self::log(rec, planner, event) {
+        if let StreamEvent::Step { episode, .. } = &event {
+            self.dt_secs = episode.meta.dt_secs;
+        }
+        if let Err(e) = Self::log(rec, planner, self.dt_secs, event) {
             self.failed = Some(e);
             self.rec = None;
         }
     }
 
-    fn log(rec: &rerun::RecordingStream, planner: &Planner, event: StreamEvent<'_>) -> Result<()> {
+    fn log(
+        rec: &rerun::RecordingStream,
+        planner: &Planner,
+        dt_secs: f64,
+        event: StreamEvent<'_>,
+    ) -> Result<()> {
         let text = |level, msg: String| -> Result<()> {
             rec.log("events", &rerun::TextLog::new(msg).with_level(level))?;
             Ok(())
@@ -880,6 +937,12 @@ impl LiveLog {
             )?,
             StreamEvent::Held { tick, reason } => {
                 text(rerun::TextLogLevel::WARN, format!("tick {tick}: {reason}"))?
+            }
+            // The frame follows its step's status: logged at that step.
+            StreamEvent::Frame { step, frame } => {
+                rec.set_time_sequence("step", step as i64);
+                rec.set_duration_secs("time", step as f64 * dt_secs);
+                rerun_log::log_frame(rec, frame)?;
             }
         }
         Ok(())

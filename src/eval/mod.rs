@@ -5,5 +5,6 @@ pub mod mean_plan;
 pub mod open_loop;
 pub mod plot;
 pub mod prediction;
+pub mod reactive_plan;
 pub mod report;
 pub mod tune;

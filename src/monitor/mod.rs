@@ -30,6 +30,10 @@ pub trait PlanSource {
     fn predicted_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>>;
     /// One-time work before a control loop (so that no step pays for it).
     fn prepare(&self) {}
+    /// Sees every step's measured joints and observed feature before any
+    /// plan of that step is made, `first` at a monitor's first step (a policy
+    /// that reads a history keeps it, and starts it again on `first`).
+    fn observe(&self, _first: bool, _q: &[f64], _feature: &[f32]) {}
 }
 
 impl PlanSource for Planner {
@@ -299,6 +303,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
     ) -> Result<Self, MonitorError> {
         config.validate(source.d_q())?;
         let feature = observed_feature(source, input)?;
+        source.observe(true, input.q, &feature);
         let plan = finite_plan(
             source,
             input.q,
@@ -368,6 +373,9 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             Vec::new()
         };
         let observed = observed_feature(self.source, input).ok();
+        if let Some(f) = &observed {
+            self.source.observe(false, input.q, f);
+        }
         let pts = match self.source.predicted_points(&predicted_feature) {
             Some(pred) if !input.points_px.is_empty() => Some(point_errors(
                 &pred,

@@ -124,6 +124,19 @@ pub fn log_layout(rec: &rerun::RecordingStream) -> Result<()> {
     Ok(())
 }
 
+/// Logs a camera frame at the current time.
+pub fn log_frame(rec: &rerun::RecordingStream, frame: &crate::recording::Frame) -> Result<()> {
+    let media = match frame.format {
+        crate::recording::ImageFormat::Png => rerun::MediaType::PNG,
+        crate::recording::ImageFormat::Jpeg => rerun::MediaType::JPEG,
+    };
+    rec.log(
+        "camera/image",
+        &rerun::EncodedImage::new(frame.data.clone()).with_media_type(media),
+    )?;
+    Ok(())
+}
+
 /// Logs step `t` of `ep`: the camera frame, tracked points, and where the
 /// monitor looked at it (`monitor`: its trace and step), what the plan
 /// followed predicted and the monitor error; the joints, the events.
@@ -139,14 +152,7 @@ pub fn log_step(
     rec.set_time_sequence("step", t as i64);
     rec.set_duration_secs("time", t as f64 * dt);
     if let Some(frame) = ep.frames.get(t) {
-        let media = match frame.format {
-            crate::recording::ImageFormat::Png => rerun::MediaType::PNG,
-            crate::recording::ImageFormat::Jpeg => rerun::MediaType::JPEG,
-        };
-        rec.log(
-            "camera/image",
-            &rerun::EncodedImage::new(frame.data.clone()).with_media_type(media),
-        )?;
+        log_frame(rec, frame)?;
     }
     if let Some(tracks) = &ep.tracks {
         log_tracked(rec, tracks.points_at(t), tracks.visible_at(t))?;

@@ -186,8 +186,16 @@ fn record_demonstrations_train_and_stream_back_with_a_perturbation() {
         "60",
         "--record",
         common::s(&run),
+        "--save-rrd",
+        common::s(&dir.path().join("run.rrd")),
     ]);
     assert!(!out.contains("refused"), "{out}");
+    // The live Rerun log has the bridge's frames too (they follow their
+    // step's status).
+    let printed = common::verified_rrd(&dir.path().join("run.rrd"));
+    for entity in ["/camera/image", "/camera/tracked", "/bridge/mode"] {
+        assert!(printed.contains(entity), "{entity} missing");
+    }
     let r = kubm::recording::read_recording(&run, &Default::default()).unwrap();
     let ep = &r.episodes[0];
     assert!(ep.len() >= 40, "{} steps", ep.len());
@@ -279,6 +287,40 @@ fn record_demonstrations_train_and_stream_back_with_a_perturbation() {
     );
     let md = std::fs::read_to_string(results.join("report.md")).unwrap();
     assert!(md.contains("kubm + replan"), "{md}");
+}
+
+#[test]
+fn the_door_expert_opens_the_door_through_the_bridge() {
+    let Some(b) = bridge("door", &[]) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let demos = dir.path().join("door.mcap");
+    let out = common::ok(&[
+        "bridge",
+        "record",
+        "--endpoint",
+        &b.endpoint,
+        "--token",
+        "secret",
+        "--episodes",
+        "2",
+        "--seed",
+        "0",
+        "--out",
+        common::s(&demos),
+    ]);
+    assert!(out.contains("wrote 2 episodes"), "{out}");
+    let r = kubm::recording::read_recording(&demos, &Default::default()).unwrap();
+    for ep in &r.episodes {
+        assert_eq!(ep.meta.task, "adroit-door");
+        assert_eq!(ep.d_q(), 28);
+        assert!(
+            ep.meta.success,
+            "seed {}: the door did not stay open past 1.35 rad for 25 ticks",
+            ep.meta.seed
+        );
+    }
 }
 
 #[test]

@@ -620,7 +620,14 @@ async fn the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches(b: &Targ
         })),
     };
     tx.send(stop).await.unwrap();
-    let s = next_status(&mut inbound, &mut refusals).await;
+    // Statuses already on the way may come first.
+    let mut s = next_status(&mut inbound, &mut refusals).await;
+    for _ in 0..100 {
+        if s.mode == proto::Mode::Stopped as i32 {
+            break;
+        }
+        s = next_status(&mut inbound, &mut refusals).await;
+    }
     assert_eq!(s.mode, proto::Mode::Stopped as i32);
     assert!(s.estop);
     tx.send(plan_of(b, 2, 2, hold_plan(&s.command, 10)))
@@ -1169,10 +1176,26 @@ fn the_reference_bridge_resets_records_its_expert_and_evaluates() {
         assert_eq!(ep.meta.success, env.success(), "episode {i}");
     }
     let model = common::tiny_model(dir.path());
+    let reactive = dir.path().join("reactive-c5");
+    common::ok(&[
+        "train-reactive",
+        "--data",
+        common::s(&demos),
+        "--flow-model",
+        common::s(&model),
+        "--chunk",
+        "5",
+        "--epochs",
+        "3",
+        "--out",
+        common::s(&reactive),
+    ]);
     let results = dir.path().join("eval");
     common::ok(&[
         "bridge",
         "eval",
+        "--reactive",
+        common::s(&reactive),
         "--model",
         common::s(&model),
         "--endpoint",
@@ -1198,6 +1221,17 @@ fn the_reference_bridge_resets_records_its_expert_and_evaluates() {
     assert_eq!(scores[0]["success_rate"].as_f64(), Some(expert_rate));
     assert_eq!(scores[0]["task"], "relocate");
     assert!(scores[2]["trigger_ratio"].as_f64().is_some(), "{run}");
+    // The reactive baseline ran through the same client, unmonitored.
+    let r5 = scores.last().unwrap();
+    assert_eq!(r5["policy"], "reactive C=5", "{run}");
+    assert_eq!(r5["episodes"], 2);
+    assert!(
+        r5["trigger_ratio"].is_null(),
+        "no monitor, no trigger ratio: {r5}"
+    );
+    assert!(r5["us_per_step"].as_f64().unwrap() > 0.0, "{r5}");
+    let report = std::fs::read_to_string(results.join("report.md")).unwrap();
+    assert!(report.contains("reactive C=5"), "{report}");
     // A reset the scene cannot take is refused with the simulator's reason.
     let err = common::fails(&[
         "bridge",
