@@ -460,3 +460,95 @@ fn a_replan_period_is_kept_only_when_it_raises_success_on_both_scenarios() {
     assert_eq!(recommend_period(&rule, &runs, 0.05), Some(5));
     assert_eq!(recommend_period(&rule, &[], 0.0), None);
 }
+
+/// The reactive baseline as a plan source (how it runs through a bridge):
+/// each plan is the network's chunk from the previous and the current
+/// observation the monitor handed it, the current one twice at an
+/// episode's first step, the last command held past the chunk.
+#[test]
+fn the_reactive_plan_source_reads_the_last_two_observations() {
+    use kubm::eval::reactive_plan::ReactivePlans;
+    use kubm::monitor::PlanSource;
+    let dir = tempfile::tempdir().unwrap();
+    let model = crate::common::tiny_model(dir.path());
+    let reactive = dir.path().join("reactive-c4");
+    let sample = crate::common::sample_recording();
+    ok(&[
+        "train-reactive",
+        "--data",
+        s(&sample),
+        "--flow-model",
+        s(&model),
+        "--chunk",
+        "4",
+        "--epochs",
+        "2",
+        "--out",
+        s(&reactive),
+        "--quiet",
+    ]);
+    let planner =
+        kubm::plan::Planner::from_model(&kubm::model::load_model(&model).unwrap()).unwrap();
+    let policy = kubm::plan::reactive::ReactivePolicy::load(&reactive).unwrap();
+    let source = ReactivePlans::new(&policy, &planner).expect("the same flow model");
+    let r = kubm::recording::read_recording(&sample, &Default::default()).unwrap();
+    let ep = &r.episodes[0];
+    let tracks = ep.tracks.as_ref().unwrap();
+    let obs = |t: usize| {
+        (
+            ep.q.row(t).to_vec(),
+            source.observe_feature(tracks.points_at(t)).unwrap(),
+        )
+    };
+    let goal: Vec<f64> = ep.meta.goal.clone().unwrap_or_default();
+    let d_q = policy.meta.d_q;
+    let first_rows = |plan: &kubm::plan::Plan| -> Vec<f64> {
+        (0..4)
+            .flat_map(|k| {
+                plan.action(k)
+                    .iter()
+                    .map(|&v| f64::from(v))
+                    .collect::<Vec<_>>()
+            })
+            .collect()
+    };
+    let close = |a: &[f64], b: &[f64]| {
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(b) {
+            assert!((x - y).abs() < 1e-5, "{x} vs {y}");
+        }
+    };
+    let (q0, f0) = obs(0);
+    let (q1, f1) = obs(1);
+    let (q5, f5) = obs(5);
+    source.observe(true, &q0, &f0);
+    let plan = source.plan_from(&q0, &f0, &goal, 9);
+    assert_eq!((plan.horizon, plan.d_q, plan.d_feat), (9, d_q, 0));
+    close(
+        &first_rows(&plan),
+        &policy.predict(&q0, &f0, &q0, &f0, &goal),
+    );
+    // Past the chunk the last command holds.
+    assert_eq!(plan.action(8), plan.action(3));
+    source.observe(false, &q1, &f1);
+    let plan = source.plan_from(&q1, &f1, &goal, 9);
+    let want = policy.predict(&q0, &f0, &q1, &f1, &goal);
+    close(&first_rows(&plan), &want);
+    assert_ne!(
+        want,
+        policy.predict(&q1, &f1, &q1, &f1, &goal),
+        "the history matters"
+    );
+    // A new episode starts the history again.
+    source.observe(true, &q5, &f5);
+    let plan = source.plan_from(&q5, &f5, &goal, 9);
+    close(
+        &first_rows(&plan),
+        &policy.predict(&q5, &f5, &q5, &f5, &goal),
+    );
+    // It predicts no points: the monitor has nothing to compare for it.
+    assert!(source.predicted_points(&[]).is_none());
+    let cfg = source.monitor_config(&kubm::monitor::MonitorConfig::default());
+    assert_eq!(cfg.replan_every_steps, 4);
+    assert!(cfg.replan && !cfg.replan_from_command);
+}
