@@ -152,7 +152,11 @@ class Expert:
             self.R0 = data.site_xmat[self.site].reshape(3, 3).copy()
         self.step(data)
         self.tick += 1
-        return self.kin.ctrl_for(self.q_target, data)
+        return self.kin.ctrl_for(self.commanded(data), data)
+
+    def commanded(self, data) -> np.ndarray:
+        """The joints the servos are sent to, from the targets kept."""
+        return self.q_target
 
     def step(self, data):
         raise NotImplementedError
@@ -264,15 +268,10 @@ class DoorExpert(Expert):
         self.phase, self.since, self.theta = "above", 0, 0.0
         self.grip0 = self.R_start = None
 
-    def act(self, data) -> np.ndarray:
-        if self.q_target is None:
-            self.q_target = self.kin.joints(data)
-            self.R0 = data.site_xmat[self.site].reshape(3, 3).copy()
-        self.step(data)
-        self.tick += 1
+    def commanded(self, data) -> np.ndarray:
         q = self.q_target.copy()
         q[self.arm] += self.BOOST * (self.q_target[self.arm] - self.kin.joints(data)[self.arm])
-        return self.kin.ctrl_for(q, data)
+        return q
 
     def next(self, phase):
         self.phase, self.since = phase, self.tick
@@ -284,18 +283,15 @@ class DoorExpert(Expert):
         measured = data.site_xpos[self.site]
         latch, hinge = data.qpos[self.latch], data.qpos[self.hinge]
         age = self.tick - self.since
-        if self.phase == "above":
-            want = h + self.ABOVE
-            self.move_site(data, want, self.ARM, max_dq=0.02)
+        if self.phase in ("above", "down"):
+            # Over the handle, then down onto it, the fingers hooked; each ends
+            # when the measured hand is there (or its time is up).
+            offset, max_dq, timeout, then = (self.ABOVE, 0.02, 80, "down") if self.phase == "above" else (self.ON, 0.012, 40, "close")
+            want = h + offset
+            self.move_site(data, want, self.ARM, max_dq=max_dq)
             self.blend_fingers(HOOK, rate=0.05)
-            if np.linalg.norm(measured - want) < self.TOLERANCE_M or age > 80:
-                self.next("down")
-        elif self.phase == "down":
-            want = h + self.ON
-            self.move_site(data, want, self.ARM, max_dq=0.012)
-            self.blend_fingers(HOOK, rate=0.05)
-            if np.linalg.norm(measured - want) < self.TOLERANCE_M or age > 40:
-                self.next("close")
+            if np.linalg.norm(measured - want) < self.TOLERANCE_M or age > timeout:
+                self.next(then)
         elif self.phase == "close":
             self.move_site(data, h + self.ON, self.ARM, max_dq=0.004)
             self.blend_fingers(GRIP, rate=0.05)

@@ -116,23 +116,7 @@ fn record_demonstrations_train_and_stream_back_with_a_perturbation() {
     };
     let dir = tempfile::tempdir().unwrap();
     let demos = dir.path().join("demos.mcap");
-    let out = common::ok(&[
-        "bridge",
-        "record",
-        "--endpoint",
-        &b.endpoint,
-        "--token",
-        "secret",
-        "--episodes",
-        "2",
-        "--seed",
-        "3",
-        "--test-fraction",
-        "0.5",
-        "--out",
-        common::s(&demos),
-    ]);
-    assert!(out.contains("wrote 2 episodes"), "{out}");
+    crate::bridge::record(&b.endpoint, 2, 3, &demos, &["--test-fraction", "0.5"]);
     let r = kubm::recording::read_recording(&demos, &Default::default()).unwrap();
     assert_eq!(r.episodes.len(), 2);
     for (i, ep) in r.episodes.iter().enumerate() {
@@ -296,21 +280,7 @@ fn the_door_expert_opens_the_door_through_the_bridge() {
     };
     let dir = tempfile::tempdir().unwrap();
     let demos = dir.path().join("door.mcap");
-    let out = common::ok(&[
-        "bridge",
-        "record",
-        "--endpoint",
-        &b.endpoint,
-        "--token",
-        "secret",
-        "--episodes",
-        "2",
-        "--seed",
-        "0",
-        "--out",
-        common::s(&demos),
-    ]);
-    assert!(out.contains("wrote 2 episodes"), "{out}");
+    crate::bridge::record(&b.endpoint, 2, 0, &demos, &[]);
     let r = kubm::recording::read_recording(&demos, &Default::default()).unwrap();
     for ep in &r.episodes {
         assert_eq!(ep.meta.task, "adroit-door");

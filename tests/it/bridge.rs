@@ -316,6 +316,39 @@ fn python_bridge(task: TaskKind, extra: &[&str]) -> BridgeProcess {
 
 /// Starts a bridge process and reads the address from its first line
 /// (`listening on ADDR ...`).
+/// `kubm bridge record` of `episodes` episodes from seed `seed` into `out`
+/// (token `secret`), checked to have written them; its output.
+pub fn record(
+    endpoint: &str,
+    episodes: u32,
+    seed: u64,
+    out: &std::path::Path,
+    extra: &[&str],
+) -> String {
+    let (episodes, seed) = (episodes.to_string(), seed.to_string());
+    let mut args = vec![
+        "bridge",
+        "record",
+        "--endpoint",
+        endpoint,
+        "--token",
+        "secret",
+        "--episodes",
+        &episodes,
+        "--seed",
+        &seed,
+        "--out",
+        common::s(out),
+    ];
+    args.extend_from_slice(extra);
+    let printed = common::ok(&args);
+    assert!(
+        printed.contains(&format!("wrote {episodes} episodes")),
+        "{printed}"
+    );
+    printed
+}
+
 pub fn spawn_listening(mut cmd: std::process::Command) -> (std::process::Child, String) {
     use std::io::BufRead;
     let mut child = cmd
@@ -1123,23 +1156,7 @@ fn the_reference_bridge_resets_records_its_expert_and_evaluates() {
     let dir = tempfile::tempdir().unwrap();
     let b = serve(&["--sim", "relocate", "--steps", "60"]);
     let demos = dir.path().join("demos.mcap");
-    let out = common::ok(&[
-        "bridge",
-        "record",
-        "--endpoint",
-        &b.endpoint,
-        "--token",
-        "secret",
-        "--episodes",
-        "2",
-        "--seed",
-        "1000",
-        "--perturb",
-        "object@20",
-        "--out",
-        common::s(&demos),
-    ]);
-    assert!(out.contains("wrote 2 episodes"), "{out}");
+    record(&b.endpoint, 2, 1000, &demos, &["--perturb", "object@20"]);
     let r = kubm::recording::read_recording(&demos, &Default::default()).unwrap();
     for (i, ep) in r.episodes.iter().enumerate() {
         assert_eq!(ep.len(), 60, "the simulator's episode");
