@@ -39,24 +39,39 @@ perturbation() {
   esac
 }
 
+# The bridge of a task on $port (extra flags after the task), once it listens.
+start_bridge() {
+  local task="$1" log="$out/logs/bridge-$1.log"
+  shift
+  python3 bridges/adroit/adroit_bridge.py --task "$task" --token "$KUBM_BRIDGE_TOKEN" \
+    --listen "127.0.0.1:$port" "$@" >"$log" 2>&1 &
+  bridge_pid=$!
+  for _ in $(seq 150); do
+    grep -q "listening" "$log" 2>/dev/null && return
+    sleep 0.2
+  done
+  echo "the $task bridge did not start: $log" >&2
+  exit 1
+}
+
 mkdir -p "$out/data" "$out/models" "$out/eval" "$out/logs"
 for task in "${tasks[@]}"; do
   endpoint="http://127.0.0.1:$port"
-  python3 bridges/adroit/adroit_bridge.py --task "$task" --token "$KUBM_BRIDGE_TOKEN" \
-    --listen "127.0.0.1:$port" >"$out/logs/bridge-$task.log" 2>&1 &
-  bridge_pid=$!
-  for _ in $(seq 100); do
-    grep -q "listening" "$out/logs/bridge-$task.log" 2>/dev/null && break
-    sleep 0.2
-  done
   data="$out/data/$task.mcap"
   m="$out/models/$task"
-  [ -f "$data" ] || "$kubm" bridge record --endpoint "$endpoint" --episodes 50 --seed 0 \
-    --test-fraction 0.2 --out "$data" | tee "$out/logs/record-$task.txt"
+  if [ ! -f "$data" ]; then
+    # Demonstrations with 128 px frames.
+    start_bridge "$task"
+    "$kubm" bridge record --endpoint "$endpoint" --episodes 50 --seed 0 \
+      --test-fraction 0.2 --out "$data" | tee "$out/logs/record-$task.txt"
+    stop_bridge
+  fi
   [ -f "$m/kubm/model.json" ] || "$kubm" train --data "$data" --out "$m/kubm" --epochs 100 --ae-epochs 100
   [ -f "$m/kodex/kodex.json" ] || "$kubm" train-kodex --data "$data" --flow-model "$m/kubm" --lift v2 --out "$m/kodex"
   [ -f "$m/reactive-c10/reactive.json" ] ||
     "$kubm" train-reactive --data "$data" --flow-model "$m/kubm" --chunk 10 --out "$m/reactive-c10"
+  # The evaluation needs no frames (the monitor reads the tracked points).
+  start_bridge "$task" --frame-size 0
   common=(--model "$m/kubm" --kodex "$m/kodex" --mean-of "$data" --reactive "$m/reactive-c10"
     --endpoint "$endpoint" --episodes "$episodes" --seed 1000 --expert --clamp)
   [ -f "$out/eval/$task-nominal/run.json" ] ||
