@@ -50,7 +50,9 @@ fn shown_rows<'a>(rows: &[&'a PolicyScore]) -> Vec<(&'a PolicyScore, Spread)> {
     {
         let lo = reactive.iter().map(|s| s.success_rate).fold(1.0, f64::min);
         let hi = reactive.iter().map(|s| s.success_rate).fold(0.0, f64::max);
-        out.push((best, Some((lo, hi, reactive.len()))));
+        // The spread only when there is more than one variant.
+        let spread = (reactive.len() > 1).then_some((lo, hi, reactive.len()));
+        out.push((best, spread));
     }
     out
 }

@@ -653,15 +653,7 @@ async fn the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches(b: &Targ
         })),
     };
     tx.send(stop).await.unwrap();
-    // Statuses already on the way may come first.
-    let mut s = next_status(&mut inbound, &mut refusals).await;
-    for _ in 0..100 {
-        if s.mode == proto::Mode::Stopped as i32 {
-            break;
-        }
-        s = next_status(&mut inbound, &mut refusals).await;
-    }
-    assert_eq!(s.mode, proto::Mode::Stopped as i32);
+    let s = status_in_mode(&mut inbound, &mut refusals, proto::Mode::Stopped).await;
     assert!(s.estop);
     tx.send(plan_of(b, 2, 2, hold_plan(&s.command, 10)))
         .await
@@ -678,8 +670,7 @@ async fn the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches(b: &Targ
         kind: Some(client_message::Kind::ClearStop(proto::ClearStop {})),
     };
     tx.send(clear).await.unwrap();
-    let s = next_status(&mut inbound, &mut refusals).await;
-    assert_eq!(s.mode, proto::Mode::Holding as i32);
+    status_in_mode(&mut inbound, &mut refusals, proto::Mode::Holding).await;
     // The client goes away: the session ends and the bridge takes a new one.
     drop(tx);
     drop(inbound);
@@ -689,6 +680,22 @@ async fn the_watchdog_holds_when_the_client_goes_quiet_and_stop_latches(b: &Targ
         next_kind(&mut again).await,
         Some(bridge_message::Kind::Robot(_))
     ));
+}
+
+/// The first status in `mode` after a command that changes it (statuses
+/// already on the way come first; up to 100 are read).
+async fn status_in_mode(
+    inbound: &mut tonic::Streaming<proto::BridgeMessage>,
+    refusals: &mut Vec<proto::Refusal>,
+    mode: proto::Mode,
+) -> proto::Status {
+    for _ in 0..100 {
+        let s = next_status(inbound, refusals).await;
+        if s.mode == mode as i32 {
+            return s;
+        }
+    }
+    panic!("no status in mode {mode:?} among the next 100");
 }
 
 on_every_bridge!(after_a_dropped_segment_a_plan_that_assumed_it_is_refused);
