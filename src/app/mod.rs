@@ -17,6 +17,7 @@ pub mod health;
 pub mod live;
 mod panels;
 pub mod state;
+pub mod tuning;
 
 use std::collections::{HashMap, VecDeque};
 use std::path::PathBuf;
@@ -25,7 +26,7 @@ use std::sync::mpsc::{Receiver, channel};
 use crate::eval::tune::{ErrorTrace, SweepPoint, sweep};
 use crate::monitor::{MonitorConfig, triggers};
 pub use data::{Session, ViewEpisode};
-pub use state::{Layer, Layers, SimSettings, UiState};
+pub use state::{EpisodeList, EpisodeSort, Layer, Layers, SimSettings, UiState};
 
 /// Something the user asked for; applied once per frame.
 #[derive(Debug, Clone, PartialEq)]
@@ -38,8 +39,27 @@ pub enum Command {
     SetDebounce(usize),
     ToggleLayer(Layer),
     SetJoint(usize),
-    /// Write the current episode with the model's overlays as MCAP next to its recording.
+    /// Show or hide a further joint in the joint plot.
+    ToggleJoint(usize),
+    /// Set the whole trigger rule (e.g. read from a `monitor.toml`).
+    SetRule(crate::monitor::TriggerRule),
+    /// Select the episode `n` rows down (negative: up) in the episode list's order.
+    StepEpisode(i64),
+    /// Open the export dialog for the current episode (folder and file name
+    /// proposed next to its recording, never an existing file).
     ExportMcap,
+    /// Write the current episode with the model's overlays as MCAP to `path`;
+    /// an existing file is only replaced with `overwrite`.
+    ExportTo {
+        path: PathBuf,
+        overwrite: bool,
+    },
+    /// Show or hide the tuning window (per-episode table, sweep, monitor.toml).
+    ToggleTuning,
+    /// Show or hide the keyboard shortcuts.
+    ToggleHelp,
+    /// Hide the keyboard shortcuts.
+    CloseHelp,
     /// Magnify the frame view by `factor`, keeping image point `about_px` in place.
     Zoom {
         factor: f32,
@@ -156,6 +176,47 @@ pub struct ViewerApp {
     summary_compare: Option<(crate::monitor::TriggerRule, Option<Summary>)>,
     /// The model-health panel's figures.
     health: health::HealthPanel,
+    /// Bumped whenever the loaded episodes change; keys the caches below.
+    generation: u64,
+    /// Per-episode figures at the current rule (side A) and at rule B.
+    stats: StatsCache,
+    stats_compare: StatsCache,
+    /// The sweep curve at the current debounce and cooldown.
+    curve: Option<((usize, usize, u64), Vec<SweepPoint>)>,
+    pub(crate) tuning: tuning::TuningPanel,
+    pub(crate) export_dialog: Option<ExportDialog>,
+    pub(crate) show_help: bool,
+}
+
+/// Per-episode figures cached for one rule and session generation.
+#[derive(Default)]
+struct StatsCache {
+    key: Option<(crate::monitor::TriggerRule, u64)>,
+    stats: Vec<Option<tuning::EpisodeStats>>,
+}
+
+/// The export dialog's fields.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExportDialog {
+    pub folder: String,
+    pub file: String,
+    pub overwrite: bool,
+}
+
+/// A file name in `folder` that does not exist yet: `stem.ext`, else
+/// `stem.2.ext`, `stem.3.ext`, ...
+pub fn unused_file_name(folder: &std::path::Path, stem: &str, ext: &str) -> String {
+    let name = |i: usize| {
+        if i <= 1 {
+            format!("{stem}.{ext}")
+        } else {
+            format!("{stem}.{i}.{ext}")
+        }
+    };
+    (1..)
+        .map(name)
+        .find(|n| !folder.join(n).exists())
+        .unwrap_or_else(|| name(1))
 }
 
 impl ViewerApp {
@@ -351,8 +412,7 @@ impl ViewerApp {
             if self.state.episode == i {
                 self.state.frame = self.frame_count().saturating_sub(1);
             }
-            self.summary = None;
-            self.summary_compare = None;
+            self.invalidate();
         }
         if !finished {
             self.live = Some(run);
@@ -380,6 +440,13 @@ impl ViewerApp {
             live_status: None,
             summary_compare: None,
             health: health::HealthPanel::default(),
+            generation: 0,
+            stats: StatsCache::default(),
+            stats_compare: StatsCache::default(),
+            curve: None,
+            tuning: tuning::TuningPanel::default(),
+            export_dialog: None,
+            show_help: false,
         }
     }
 
@@ -387,6 +454,77 @@ impl ViewerApp {
     pub fn health_errors(&mut self, i: usize) -> Option<crate::eval::open_loop::PlanErrors> {
         let session = self.session.as_ref()?;
         self.health.episode_errors(session, i).cloned()
+    }
+
+    /// Forgets every figure derived from the loaded episodes.
+    fn invalidate(&mut self) {
+        self.generation += 1;
+        self.summary = None;
+        self.summary_compare = None;
+    }
+
+    /// Brings the per-episode figures up to date with the rules (one pass
+    /// over the traces when the rule or the episodes changed, else nothing).
+    fn refresh_stats(&mut self) {
+        let Some(session) = self.session.as_ref() else {
+            self.stats = StatsCache::default();
+            self.stats_compare = StatsCache::default();
+            return;
+        };
+        let key = (self.state.rule, self.generation);
+        if self.stats.key != Some(key) {
+            self.stats.stats = tuning::session_stats(session, &self.state.rule);
+            self.stats.key = Some(key);
+        }
+        match self.compare_rule() {
+            Some(rule) => {
+                let key = (rule, self.generation);
+                if self.stats_compare.key != Some(key) {
+                    let b = session.compare_model.is_some();
+                    let until = tuning::scored_until(session);
+                    self.stats_compare.stats = session
+                        .episodes
+                        .iter()
+                        .map(|e| {
+                            compare_prediction(e, b).map(|p| tuning::episode_stats(p, &rule, until))
+                        })
+                        .collect();
+                    self.stats_compare.key = Some(key);
+                }
+            }
+            None => self.stats_compare = StatsCache::default(),
+        }
+    }
+
+    /// Each loaded episode's figures at the current rule (as of the last
+    /// frame; `None`: no prediction).
+    pub fn episode_stats(&mut self) -> &[Option<tuning::EpisodeStats>] {
+        self.refresh_stats();
+        &self.stats.stats
+    }
+
+    /// The sweep curve at the current debounce and cooldown (cached).
+    pub fn sweep_curve(&mut self) -> &[SweepPoint] {
+        let rule = self.state.rule;
+        let key = (rule.debounce, rule.cooldown_steps, self.generation);
+        if self.curve.as_ref().is_none_or(|(k, _)| *k != key) {
+            let curve = self
+                .session
+                .as_ref()
+                .map(|s| tuning::sweep_curve(s, &rule))
+                .unwrap_or_default();
+            self.curve = Some((key, curve));
+        }
+        self.curve.as_ref().map_or(&[], |(_, c)| c.as_slice())
+    }
+
+    /// Indices of the episodes the list shows, in its order.
+    pub fn listed_episodes(&mut self) -> Vec<usize> {
+        self.refresh_stats();
+        let Some(session) = self.session.as_ref() else {
+            return Vec::new();
+        };
+        list_order(session, &self.stats.stats, &self.state.episode_list)
     }
 
     pub fn session(&self) -> Option<&Session> {
@@ -402,25 +540,60 @@ impl ViewerApp {
     pub fn export_status(&self) -> Option<&str> {
         self.export_status.as_deref()
     }
+    /// The export dialog's fields while it is open.
+    pub fn export_dialog(&self) -> Option<&ExportDialog> {
+        self.export_dialog.as_ref()
+    }
+    pub fn export_dialog_mut(&mut self) -> Option<&mut ExportDialog> {
+        self.export_dialog.as_mut()
+    }
     pub fn is_exporting(&self) -> bool {
         self.export.is_some()
     }
 
     /// Starts writing the current episode with its overlays on a background thread.
-    fn start_export(&mut self, ctx: Option<&egui::Context>) {
+    /// Proposes a folder (the recording's) and a file name that exists
+    /// nowhere yet for the current episode's export.
+    fn open_export_dialog(&mut self) {
+        let Some(e) = self.current() else { return };
+        if e.prediction.is_none() {
+            self.export_status = Some("export needs a model (--model DIR)".into());
+            return;
+        }
+        let stem = e
+            .file
+            .file_stem()
+            .map_or_else(|| "recording".into(), |s| s.to_string_lossy().into_owned());
+        let folder = e
+            .file
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .map_or_else(|| PathBuf::from("."), std::path::Path::to_path_buf);
+        let file = unused_file_name(&folder, &format!("{stem}.ep{}.annotated", e.index), "mcap");
+        self.export_dialog = Some(ExportDialog {
+            folder: folder.display().to_string(),
+            file,
+            overwrite: false,
+        });
+    }
+
+    /// Starts writing the current episode with its overlays to `path` on a
+    /// background thread; an existing file is refused unless `overwrite`.
+    fn start_export(&mut self, path: PathBuf, overwrite: bool, ctx: Option<&egui::Context>) {
         let Some(e) = self.current() else { return };
         let Some(pred) = &e.prediction else {
             self.export_status = Some("export needs a model (--model DIR)".into());
             return;
         };
+        if path.exists() && !overwrite {
+            self.export_status = Some(format!(
+                "{} exists: pick another name or tick overwrite",
+                path.display()
+            ));
+            return;
+        }
         let overlay = data::overlay(&e.episode, pred, &self.state.rule);
-        let stem = e
-            .file
-            .file_stem()
-            .map_or_else(|| "recording".into(), |s| s.to_string_lossy().into_owned());
-        let path = e
-            .file
-            .with_file_name(format!("{stem}.ep{}.annotated.mcap", e.index));
+        let path = std::path::absolute(&path).unwrap_or(path);
         let episode = e.episode.clone();
         let (tx, rx) = channel();
         let ctx = ctx.cloned();
@@ -434,8 +607,11 @@ impl ViewerApp {
                     &crate::recording::TopicMap::default(),
                     &std::collections::BTreeMap::new(),
                 )
-                .map(|()| path)
-                .map_err(|e| e.to_string());
+                .map(|()| path.clone())
+                .map_err(|e| {
+                    let folder = path.parent().unwrap_or(&path).display().to_string();
+                    format!("cannot write in {folder} ({e}): choose another folder")
+                });
                 let _ = tx.send(result);
                 if let Some(ctx) = ctx {
                     ctx.request_repaint();
@@ -456,6 +632,7 @@ impl ViewerApp {
             Ok(Ok(path)) => {
                 self.export_status = Some(format!("exported {}", path.display()));
                 self.export = None;
+                self.export_dialog = None;
             }
             Ok(Err(e)) => {
                 self.export_status = Some(format!("export failed: {e}"));
@@ -580,8 +757,7 @@ impl ViewerApp {
                         .get_or_insert_with(Session::default)
                         .episodes
                         .push(*e);
-                    self.summary = None;
-                    self.summary_compare = None;
+                    self.invalidate();
                 }
                 Ok(Ok(data::LoadEvent::Warning(w))) => self
                     .session
@@ -634,8 +810,7 @@ impl ViewerApp {
         self.textures.clear();
         self.health.clear();
         self.session = Some(session);
-        self.summary = None;
-        self.summary_compare = None;
+        self.invalidate();
     }
 
     fn frame_count(&self) -> usize {
@@ -675,8 +850,48 @@ impl ViewerApp {
                     let v = self.state.layers.get_mut(l);
                     *v = !*v;
                 }
-                Command::SetJoint(j) => self.state.joint = j,
-                Command::ExportMcap => self.start_export(ctx),
+                Command::SetJoint(j) => {
+                    self.state.joint = j;
+                    self.state.extra_joints.retain(|&k| k != j);
+                }
+                Command::ToggleJoint(j) => {
+                    if j != self.state.joint {
+                        let extra = &mut self.state.extra_joints;
+                        match extra.iter().position(|&k| k == j) {
+                            Some(at) => {
+                                extra.remove(at);
+                            }
+                            None => extra.push(j),
+                        }
+                    }
+                }
+                Command::SetRule(rule) => {
+                    if rule.threshold.is_finite() && rule.debounce >= 1 {
+                        self.state.rule = crate::monitor::TriggerRule {
+                            threshold: rule.threshold.max(0.0),
+                            ..rule
+                        };
+                    }
+                }
+                Command::StepEpisode(d) => {
+                    let order = self.listed_episodes();
+                    if !order.is_empty() {
+                        let at = order.iter().position(|&i| i == self.state.episode);
+                        let next = match at {
+                            Some(at) => (at as i64 + d).clamp(0, order.len() as i64 - 1) as usize,
+                            None => 0,
+                        };
+                        if order[next] != self.state.episode {
+                            self.state.episode = order[next];
+                            self.state.frame = 0;
+                        }
+                    }
+                }
+                Command::ExportMcap => self.open_export_dialog(),
+                Command::ExportTo { path, overwrite } => self.start_export(path, overwrite, ctx),
+                Command::ToggleTuning => self.state.show_tuning = !self.state.show_tuning,
+                Command::ToggleHelp => self.show_help = !self.show_help,
+                Command::CloseHelp => self.show_help = false,
                 Command::Zoom { factor, about_px } if factor.is_finite() && factor > 0.0 => {
                     let center = self.view_center();
                     let zoom = (self.state.zoom * factor).clamp(ZOOM_RANGE.0, ZOOM_RANGE.1);
@@ -773,22 +988,10 @@ impl ViewerApp {
     pub fn show(&mut self, ui: &mut egui::Ui) {
         self.poll_loader();
         let ctx = ui.ctx().clone();
-        // Keys: arrows step, space plays.
-        let (left, right, space) = ctx.input(|i| {
-            (
-                i.key_pressed(egui::Key::ArrowLeft),
-                i.key_pressed(egui::Key::ArrowRight),
-                i.key_pressed(egui::Key::Space),
-            )
-        });
-        if left {
-            self.push(Command::StepFrame(-1));
-        }
-        if right {
-            self.push(Command::StepFrame(1));
-        }
-        if space {
-            self.push(Command::TogglePlay);
+        // Shortcuts, unless a text field has the keyboard.
+        if !ctx.egui_wants_keyboard_input() {
+            let keys = ctx.input(shortcut_commands);
+            self.commands.extend(keys);
         }
         self.poll_export();
         self.poll_live();
@@ -819,6 +1022,71 @@ impl eframe::App for ViewerApp {
     }
 }
 
+/// The keyboard shortcuts and what they do, as the help window lists them.
+pub const SHORTCUTS: [(&str, &str); 10] = [
+    ("Left / Right", "previous / next frame"),
+    ("Shift + Left / Right", "10 frames back / on"),
+    ("Home / End", "first / last frame"),
+    ("Space", "play / pause"),
+    ("Up / Down", "previous / next episode in the list"),
+    ("T", "tuning window: per-episode table, sweep, monitor.toml"),
+    ("M", "model health"),
+    ("Ctrl + O", "open recordings or a model folder"),
+    ("?", "show or hide these shortcuts"),
+    ("Esc", "close this help"),
+];
+
+/// The commands of the keys pressed this frame (only called when no text
+/// field has the keyboard).
+fn shortcut_commands(i: &egui::InputState) -> Vec<Command> {
+    use egui::Key;
+    let mut out = Vec::new();
+    let step = if i.modifiers.shift { 10 } else { 1 };
+    let pressed = |k| i.key_pressed(k);
+    if pressed(Key::ArrowLeft) {
+        out.push(Command::StepFrame(-step));
+    }
+    if pressed(Key::ArrowRight) {
+        out.push(Command::StepFrame(step));
+    }
+    if pressed(Key::Home) {
+        out.push(Command::SetFrame(0));
+    }
+    if pressed(Key::End) {
+        out.push(Command::SetFrame(usize::MAX));
+    }
+    if pressed(Key::Space) {
+        out.push(Command::TogglePlay);
+    }
+    if pressed(Key::ArrowUp) {
+        out.push(Command::StepEpisode(-1));
+    }
+    if pressed(Key::ArrowDown) {
+        out.push(Command::StepEpisode(1));
+    }
+    if i.modifiers.command && pressed(Key::O) {
+        out.push(Command::ToggleFileDialog);
+    } else if !i.modifiers.command && !i.modifiers.alt {
+        if pressed(Key::T) {
+            out.push(Command::ToggleTuning);
+        }
+        if pressed(Key::M) {
+            out.push(Command::ToggleHealth);
+        }
+    }
+    let question = i
+        .events
+        .iter()
+        .any(|e| matches!(e, egui::Event::Text(t) if t == "?"));
+    if pressed(Key::Questionmark) || question {
+        out.push(Command::ToggleHelp);
+    }
+    if pressed(Key::Escape) {
+        out.push(Command::CloseHelp);
+    }
+    out
+}
+
 /// The prediction side B shows: the comparison model's, or with none loaded
 /// the model's own (a second threshold on the same trace).
 fn compare_prediction(e: &ViewEpisode, compare_model: bool) -> Option<&data::EpisodePrediction> {
@@ -827,6 +1095,40 @@ fn compare_prediction(e: &ViewEpisode, compare_model: bool) -> Option<&data::Epi
     } else {
         e.prediction.as_ref()
     }
+}
+
+/// The episode list: the episodes `list` lets through, in its order (ties
+/// in load order).
+fn list_order(
+    session: &Session,
+    stats: &[Option<tuning::EpisodeStats>],
+    list: &EpisodeList,
+) -> Vec<usize> {
+    let stat = |i: usize| stats.get(i).copied().flatten();
+    let mut out: Vec<usize> = session
+        .episodes
+        .iter()
+        .enumerate()
+        .filter(|(i, e)| {
+            let meta = &e.episode.meta;
+            list.split.is_none_or(|s| meta.split == s)
+                && list.success.is_none_or(|s| meta.success == s)
+                && (!list.triggered || stat(*i).is_some_and(|s| s.triggers > 0))
+                && (!list.replanned || stat(*i).is_some_and(|s| s.replans > 0))
+        })
+        .map(|(i, _)| i)
+        .collect();
+    match list.sort {
+        EpisodeSort::Loaded => {}
+        EpisodeSort::Triggers => {
+            out.sort_by_key(|&i| std::cmp::Reverse(stat(i).map_or(0, |s| s.triggers)))
+        }
+        EpisodeSort::Replans => {
+            out.sort_by_key(|&i| std::cmp::Reverse(stat(i).map_or(0, |s| s.replans)))
+        }
+        EpisodeSort::Outcome => out.sort_by_key(|&i| session.episodes[i].episode.meta.success),
+    }
+    out
 }
 
 /// Splits the loaded episodes into nominal and perturbed traces and scores the rule.
@@ -840,7 +1142,8 @@ fn compute_summary_of(
     rule: &crate::monitor::TriggerRule,
     b: bool,
 ) -> Option<Summary> {
-    let (mut nominal, mut perturbed): (Vec<ErrorTrace>, Vec<ErrorTrace>) = (Vec::new(), Vec::new());
+    let (mut nominal, mut perturbed): (Vec<&ErrorTrace>, Vec<&ErrorTrace>) =
+        (Vec::new(), Vec::new());
     let compare_model = b && session.compare_model.is_some();
     for e in &session.episodes {
         let p = if b {
@@ -850,9 +1153,9 @@ fn compute_summary_of(
         };
         if let Some(p) = p {
             if p.trace.event_step.is_some() {
-                perturbed.push(p.trace.clone());
+                perturbed.push(&p.trace);
             } else {
-                nominal.push(p.trace.clone());
+                nominal.push(&p.trace);
             }
         }
     }

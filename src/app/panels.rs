@@ -13,7 +13,6 @@ use egui::{Color32, Pos2, Stroke, Vec2};
 use egui_plot::{HLine, Line, Plot, PlotPoints, Points, VLine};
 
 use super::{Command, Layer, ViewerApp};
-use crate::monitor::triggers;
 
 const fn color(c: crate::palette::Rgb) -> Color32 {
     Color32::from_rgb(c[0], c[1], c[2])
@@ -30,8 +29,13 @@ pub const COMPARE: Color32 = color(crate::palette::COMPARE);
 pub fn show(app: &mut ViewerApp, ui: &mut egui::Ui) {
     egui::Panel::top("status").show(ui, |ui| status_bar(app, ui));
     file_dialog(app, ui);
+    export_dialog(app, ui);
+    help_window(app, ui);
+    tuning_window(app, ui);
     egui::Panel::left("episodes")
-        .default_size(230.0)
+        .resizable(true)
+        .default_size(250.0)
+        .min_size(180.0)
         .show(ui, |ui| episode_browser(app, ui));
     egui::Panel::bottom("timeline").show(ui, |ui| {
         timeline(app, ui);
@@ -41,8 +45,9 @@ pub fn show(app: &mut ViewerApp, ui: &mut egui::Ui) {
         let current = app.state.episode;
         let mut pick = None;
         egui::Panel::right("health")
-            .min_size(320.0)
-            .default_size(380.0)
+            .resizable(true)
+            .min_size(280.0)
+            .default_size(360.0)
             .show(ui, |ui| {
                 egui::ScrollArea::vertical().show(ui, |ui| {
                     pick = app.health.ui(app.session.as_ref(), current, ui);
@@ -55,8 +60,34 @@ pub fn show(app: &mut ViewerApp, ui: &mut egui::Ui) {
     egui::CentralPanel::default().show(ui, |ui| frame_view(app, ui));
 }
 
+/// "n/a" when nothing was scored, else the value formatted.
+fn or_na(n: usize, value: impl FnOnce() -> String) -> String {
+    if n == 0 { "n/a".into() } else { value() }
+}
+
+/// The rule's figures over all episodes, in a line (n/a where an episode
+/// kind is missing).
+fn summary_text(s: &super::Summary) -> String {
+    format!(
+        "trigger ratio {} ({} perturbed), false triggers {} ({} nominal), delay {}",
+        or_na(s.perturbed, || format!(
+            "{:.0} %",
+            100.0 * s.point.trigger_ratio
+        )),
+        s.perturbed,
+        or_na(s.nominal, || format!(
+            "{:.2} / episode",
+            s.point.false_triggers_per_episode
+        )),
+        s.nominal,
+        s.point
+            .mean_delay_steps
+            .map_or_else(|| "n/a".into(), |d| format!("{d:.1} steps"))
+    )
+}
+
 fn status_bar(app: &mut ViewerApp, ui: &mut egui::Ui) {
-    ui.horizontal(|ui| {
+    ui.horizontal_wrapped(|ui| {
         if app.is_loading() {
             ui.spinner();
             ui.label("loading recordings and model...");
@@ -79,36 +110,41 @@ fn status_bar(app: &mut ViewerApp, ui: &mut egui::Ui) {
             app.push(Command::SetDebounce(debounce));
         }
         let n = app.current_triggers().len();
-        ui.label(format!("triggers in episode: {n}"));
+        let replay = app
+            .current()
+            .and_then(|e| e.prediction.as_ref())
+            .is_some_and(|p| !p.closed_loop);
+        ui.label(format!("triggers in episode: {n}")).on_hover_text(if replay {
+            "a replay of the recording under its first plan: a live run would replan at the first trigger, so later ones are not what it does"
+        } else {
+            "the run's own monitor trace"
+        });
         match app.summary() {
             Some(s) => {
-                ui.label(format!(
-                    "all episodes: trigger ratio {:.0} % ({} perturbed), false triggers {:.2} / nominal episode ({}), delay {}",
-                    100.0 * s.point.trigger_ratio,
-                    s.perturbed,
-                    s.point.false_triggers_per_episode,
-                    s.nominal,
-                    s.point
-                        .mean_delay_steps
-                        .map_or_else(|| "-".into(), |d| format!("{d:.1} steps"))
-                ));
+                ui.label(format!("all episodes: {}", summary_text(&s)))
+                    .on_hover_text("scored as `kubm tune` scores: up to the end of the detection window; see the tuning window (T)");
             }
             None => {
                 ui.label("no model predictions loaded");
             }
         }
     });
-    ui.horizontal(|ui| {
+    ui.horizontal_wrapped(|ui| {
         if ui
             .button("open...")
-            .on_hover_text("recordings (.mcap) and model folders; or drop them on the window")
+            .on_hover_text(
+                "recordings (.mcap) and model folders; or drop them on the window (Ctrl+O)",
+            )
             .clicked()
         {
             app.push(Command::ToggleFileDialog);
         }
         let mut compare = app.state.compare_threshold.is_some();
         if ui
-            .checkbox(&mut compare, egui::RichText::new("compare threshold").color(COMPARE))
+            .checkbox(
+                &mut compare,
+                egui::RichText::new("compare threshold").color(COMPARE),
+            )
             .changed()
         {
             let t = compare.then_some(app.state.rule.threshold * 1.5);
@@ -124,19 +160,9 @@ fn status_bar(app: &mut ViewerApp, ui: &mut egui::Ui) {
         }
         if app.compare_rule().is_some() {
             let n = app.compare_triggers().map_or(0, |t| t.len());
-            let summary = app.compare_summary().map_or_else(
-                || "-".into(),
-                |s| {
-                    format!(
-                        "ratio {:.0} %, false {:.2} / ep, delay {}",
-                        100.0 * s.point.trigger_ratio,
-                        s.point.false_triggers_per_episode,
-                        s.point
-                            .mean_delay_steps
-                            .map_or_else(|| "-".into(), |d| format!("{d:.1}"))
-                    )
-                },
-            );
+            let summary = app
+                .compare_summary()
+                .map_or_else(|| "-".into(), |s| summary_text(&s));
             let side = if app.has_compare_model() {
                 "B (comparison model)"
             } else {
@@ -148,17 +174,29 @@ fn status_bar(app: &mut ViewerApp, ui: &mut egui::Ui) {
             );
         }
         ui.separator();
+        let mut tuning = app.state.show_tuning;
+        if ui
+            .checkbox(&mut tuning, "tuning")
+            .on_hover_text("per-episode table, sweep curve, monitor.toml (T)")
+            .changed()
+        {
+            app.push(Command::ToggleTuning);
+        }
         let mut health = app.state.show_health;
         if ui
             .checkbox(&mut health, "model health")
-            .on_hover_text("loss curves, Koopman modes along the plan, open-loop error per episode")
+            .on_hover_text(
+                "loss curves, Koopman modes along the plan, open-loop error per episode (M)",
+            )
             .changed()
         {
             app.push(Command::ToggleHealth);
         }
         if ui
             .add_enabled(!app.is_exporting(), egui::Button::new("export MCAP"))
-            .on_hover_text("the current episode with predicted points, residuals and the monitor, next to its recording")
+            .on_hover_text(
+                "the current episode with predicted points, residuals and the monitor; asks where",
+            )
             .clicked()
         {
             app.push(Command::ExportMcap);
@@ -169,11 +207,125 @@ fn status_bar(app: &mut ViewerApp, ui: &mut egui::Ui) {
         if let Some(s) = app.export_status() {
             ui.label(s);
         }
+        if ui
+            .button("?")
+            .on_hover_text("keyboard shortcuts (?)")
+            .clicked()
+        {
+            app.push(Command::ToggleHelp);
+        }
     });
     if let Some(s) = app.session()
         && !s.warnings.is_empty()
     {
         ui.colored_label(HIDDEN, s.warnings.join("; "));
+    }
+}
+
+/// The export dialog: folder, file name (proposed so that nothing is
+/// overwritten) and an explicit overwrite tick.
+fn export_dialog(app: &mut ViewerApp, ui: &mut egui::Ui) {
+    let Some(d) = &mut app.export_dialog else {
+        return;
+    };
+    let mut open = true;
+    let mut write = None;
+    egui::Window::new("Export the episode as MCAP")
+        .open(&mut open)
+        .default_pos([300.0, 100.0])
+        .default_width(460.0)
+        .show(ui.ctx(), |ui| {
+            egui::Grid::new("export_grid")
+                .num_columns(2)
+                .show(ui, |ui| {
+                    let l = ui.label("folder");
+                    ui.add(egui::TextEdit::singleline(&mut d.folder).desired_width(340.0))
+                        .labelled_by(l.id);
+                    ui.end_row();
+                    let l = ui.label("file");
+                    ui.add(egui::TextEdit::singleline(&mut d.file).desired_width(340.0))
+                        .labelled_by(l.id);
+                    ui.end_row();
+                });
+            let path = std::path::Path::new(&d.folder).join(&d.file);
+            let exists = path.exists();
+            if exists {
+                ui.colored_label(RESIDUAL, format!("{} exists", path.display()));
+                ui.checkbox(&mut d.overwrite, "overwrite it");
+            }
+            let ok = !d.file.trim().is_empty() && (!exists || d.overwrite);
+            if ui.add_enabled(ok, egui::Button::new("write")).clicked() {
+                write = Some((path, d.overwrite));
+            }
+        });
+    if let Some((path, overwrite)) = write {
+        app.push(Command::ExportTo { path, overwrite });
+    }
+    if !open {
+        app.export_dialog = None;
+    }
+}
+
+fn help_window(app: &mut ViewerApp, ui: &mut egui::Ui) {
+    let mut open = app.show_help;
+    egui::Window::new("Keyboard shortcuts")
+        .open(&mut open)
+        .default_pos([400.0, 120.0])
+        .collapsible(false)
+        .resizable(false)
+        .show(ui.ctx(), |ui| {
+            egui::Grid::new("shortcuts").num_columns(2).show(ui, |ui| {
+                for (keys, what) in super::SHORTCUTS {
+                    ui.strong(keys);
+                    ui.label(what);
+                    ui.end_row();
+                }
+            });
+            ui.label(
+                egui::RichText::new("Keys do nothing while a text field has the keyboard.").small(),
+            );
+        });
+    if !open && app.show_help {
+        app.push(Command::CloseHelp);
+    }
+}
+
+fn tuning_window(app: &mut ViewerApp, ui: &mut egui::Ui) {
+    if !app.state.show_tuning {
+        return;
+    }
+    if app.tuning.toml_path.is_empty() {
+        app.tuning.toml_path = super::tuning::TuningPanel::default_path(app.model_dir.as_deref())
+            .display()
+            .to_string();
+    }
+    let mut open = true;
+    let current = app.summary().map(|s| s.point);
+    app.refresh_stats();
+    let curve = app.sweep_curve().to_vec();
+    let mut out = Vec::new();
+    if let Some(session) = app.session.as_ref() {
+        let view = super::tuning::TuningView {
+            session,
+            rule: app.state.rule,
+            stats: &app.stats.stats,
+            curve: &curve,
+            current,
+            d_q: session.model.as_ref().map(|m| m.planner.d_q),
+            selected: app.state.episode,
+        };
+        let panel = &mut app.tuning;
+        egui::Window::new("Threshold tuning")
+            .open(&mut open)
+            .default_width(620.0)
+            .default_pos([300.0, 120.0])
+            .show(ui.ctx(), |ui| {
+                out = panel.ui(&view, ui);
+            });
+    }
+    app.commands.extend(out);
+    if !open {
+        app.push(Command::ToggleTuning);
     }
 }
 
@@ -183,6 +335,7 @@ fn file_dialog(app: &mut ViewerApp, ui: &mut egui::Ui) {
     if let Some(d) = &mut app.dialog {
         egui::Window::new("Open a recording or model folder")
             .open(&mut open)
+            .default_pos([300.0, 100.0])
             .default_width(480.0)
             .show(ui.ctx(), |ui| {
                 ui.label(format!("in {}", d.dir().display()));
@@ -244,42 +397,63 @@ fn simulate_panel(app: &mut ViewerApp, ui: &mut egui::Ui) {
 
 fn episode_browser(app: &mut ViewerApp, ui: &mut egui::Ui) {
     ui.heading("Episodes");
-    let rule = app.state.rule;
-    let compare = app.compare_rule();
+    list_controls(app, ui);
+    let order = app.listed_episodes();
+    let compare = app.compare_rule().is_some();
     let selected = app.state.episode;
+    let live = app.live.as_ref().and_then(|r| r.index);
     let mut clicked = None;
-    if let Some(session) = app.session() {
+    if let Some(session) = app.session.as_ref() {
+        let total = session.episodes.len();
+        if order.len() < total {
+            ui.label(format!("{} of {total} shown", order.len()));
+        }
+        let stats = &app.stats.stats;
+        let stats_b = &app.stats_compare.stats;
+        let row_h = 2.0 * ui.text_style_height(&egui::TextStyle::Body) + 4.0;
         egui::ScrollArea::vertical()
+            .id_salt("episode_list")
             .max_height(300.0)
-            .show(ui, |ui| {
-                for (i, e) in session.episodes.iter().enumerate() {
-                    let trig = e.prediction.as_ref().map_or_else(
-                        || "-".into(),
-                        |p| {
-                            let a = triggers(&p.trace.errors, &rule).len();
-                            match &compare {
-                                Some(b) => {
-                                    format!("{a} / B {}", triggers(&p.trace.errors, b).len())
-                                }
-                                None => a.to_string(),
-                            }
-                        },
-                    );
-                    let run = e
-                        .prediction
-                        .as_ref()
-                        .filter(|p| p.closed_loop)
-                        .map_or_else(String::new, |p| {
-                            format!("  run, {} replans", p.monitor.replans.len())
-                        });
+            .auto_shrink([false, true])
+            .show_rows(ui, row_h, order.len(), |ui, range| {
+                for &i in &order[range] {
+                    let e = &session.episodes[i];
+                    let s = stats.get(i).copied().flatten();
+                    let trig = match (s, compare) {
+                        (None, _) => "-".into(),
+                        (Some(a), false) => a.triggers.to_string(),
+                        (Some(a), true) => format!(
+                            "{} / B {}",
+                            a.triggers,
+                            stats_b
+                                .get(i)
+                                .copied()
+                                .flatten()
+                                .map_or_else(|| "-".into(), |b| b.triggers.to_string())
+                        ),
+                    };
+                    let outcome = if Some(i) == live {
+                        "running"
+                    } else if e.episode.meta.success {
+                        "ok"
+                    } else {
+                        "fail"
+                    };
+                    let run = s
+                        .filter(|s| s.closed_loop)
+                        .map_or_else(String::new, |s| format!(", run: {} replans", s.replans));
                     let text = format!(
-                        "{}  {}  {} steps  triggers {}{run}",
+                        "{}  {}  {}\n{} steps, triggers {trig}{run}",
                         e.label(),
-                        if e.episode.meta.success { "ok" } else { "fail" },
+                        e.episode.meta.split,
+                        outcome,
                         e.episode.len(),
-                        trig
                     );
-                    if ui.selectable_label(i == selected, text).clicked() {
+                    let label = egui::Button::selectable(i == selected, text);
+                    if ui
+                        .add_sized([ui.available_width(), row_h - 2.0], label)
+                        .clicked()
+                    {
                         clicked = Some(i);
                     }
                 }
@@ -326,19 +500,63 @@ fn episode_browser(app: &mut ViewerApp, ui: &mut egui::Ui) {
     simulate_panel(app, ui);
 }
 
+/// Sort and filter of the episode list (settings edited in place).
+fn list_controls(app: &mut ViewerApp, ui: &mut egui::Ui) {
+    let list = &mut app.state.episode_list;
+    ui.horizontal_wrapped(|ui| {
+        egui::ComboBox::from_label("order")
+            .selected_text(list.sort.name())
+            .show_ui(ui, |ui| {
+                for s in super::EpisodeSort::ALL {
+                    ui.selectable_value(&mut list.sort, s, s.name());
+                }
+            });
+        let split = |s: Option<crate::recording::Split>| {
+            s.map_or_else(|| "all splits".to_string(), |s| s.to_string())
+        };
+        egui::ComboBox::from_label("split")
+            .selected_text(split(list.split))
+            .show_ui(ui, |ui| {
+                for s in [
+                    None,
+                    Some(crate::recording::Split::Train),
+                    Some(crate::recording::Split::Test),
+                ] {
+                    ui.selectable_value(&mut list.split, s, split(s));
+                }
+            });
+        let outcome = |s: Option<bool>| match s {
+            None => "any outcome",
+            Some(true) => "successes",
+            Some(false) => "failures",
+        };
+        egui::ComboBox::from_label("outcome")
+            .selected_text(outcome(list.success))
+            .show_ui(ui, |ui| {
+                for s in [None, Some(true), Some(false)] {
+                    ui.selectable_value(&mut list.success, s, outcome(s));
+                }
+            });
+        ui.checkbox(&mut list.triggered, "triggered");
+        ui.checkbox(&mut list.replanned, "replanned");
+    });
+}
+
 fn timeline(app: &mut ViewerApp, ui: &mut egui::Ui) {
     let n = app.current_frames();
-    ui.horizontal(|ui| {
+    let dt_secs = app.current().map_or(0.05, |e| e.episode.meta.dt_secs);
+    ui.horizontal_wrapped(|ui| {
         if ui
             .button(if app.state.playing { "pause" } else { "play" })
+            .on_hover_text("Space")
             .clicked()
         {
             app.push(Command::TogglePlay);
         }
-        if ui.button("<").clicked() {
+        if ui.button("<").on_hover_text("Left (Shift: 10)").clicked() {
             app.push(Command::StepFrame(-1));
         }
-        if ui.button(">").clicked() {
+        if ui.button(">").on_hover_text("Right (Shift: 10)").clicked() {
             app.push(Command::StepFrame(1));
         }
         let mut frame = app.state.frame;
@@ -349,17 +567,36 @@ fn timeline(app: &mut ViewerApp, ui: &mut egui::Ui) {
         {
             app.push(Command::SetFrame(frame));
         }
+        ui.label(format!("{:.2} s", app.state.frame as f64 * dt_secs));
         ui.add(egui::Slider::new(&mut app.state.speed, 0.1..=4.0).text("speed"));
+        ui.add(
+            egui::Slider::new(&mut app.state.plot_height, PLOT_HEIGHT.0..=PLOT_HEIGHT.1)
+                .text("plot height"),
+        );
         let trig = app.current_triggers();
         if !trig.is_empty() {
-            ui.label(format!("triggers at {trig:?}"));
+            ui.label(format!("triggers at {}", steps_text(&trig)));
         }
         let replans = app.current_replans();
         if !replans.is_empty() {
-            ui.colored_label(REPLANNED, format!("replanned at {replans:?}"));
+            ui.colored_label(REPLANNED, format!("replanned at {}", steps_text(&replans)));
         }
     });
     event_bar(app, ui, n);
+}
+
+/// Plot heights the slider allows, points.
+pub const PLOT_HEIGHT: (f32, f32) = (100.0, 400.0);
+
+/// Steps as a short list ("1, 13, 25 and 6 more").
+fn steps_text(steps: &[usize]) -> String {
+    const SHOWN: usize = 8;
+    let head: Vec<String> = steps.iter().take(SHOWN).map(usize::to_string).collect();
+    if steps.len() > SHOWN {
+        format!("{} and {} more", head.join(", "), steps.len() - SHOWN)
+    } else {
+        head.join(", ")
+    }
 }
 
 /// A bar under the timeline with the current frame, the perturbation, the
@@ -408,43 +645,80 @@ fn event_bar(app: &mut ViewerApp, ui: &mut egui::Ui, n: usize) {
 
 fn plots(app: &mut ViewerApp, ui: &mut egui::Ui) {
     let mut new_threshold = None;
-    let mut joint_pick = None;
+    let mut joint_cmds = Vec::new();
     let Some(ep) = app.current() else {
         return;
     };
-    let width = ui.available_width() / 3.0 - 8.0;
-    ui.horizontal(|ui| {
-        ui.vertical(|ui| new_threshold = error_plot(app, ep, ui, width));
-        ui.vertical(|ui| joint_pick = joint_plot(app, ep, ui, width));
-        ui.vertical(|ui| spectrum_plot(app, ep, ui, width));
+    ui.columns(3, |cols| {
+        new_threshold = error_plot(app, ep, &mut cols[0]);
+        joint_cmds = joint_plot(app, ep, &mut cols[1]);
+        spectrum_plot(app, &mut cols[2]);
     });
     if let Some(t) = new_threshold {
         app.push(Command::SetThreshold(t));
     }
-    if let Some(j) = joint_pick {
-        app.push(Command::SetJoint(j));
+    app.commands.extend(joint_cmds);
+}
+
+/// A legend in small type (plots keep more of their area visible).
+fn legend(corner: egui_plot::Corner) -> egui_plot::Legend {
+    egui_plot::Legend::default()
+        .position(corner)
+        .text_style(egui::TextStyle::Small)
+        .background_alpha(0.6)
+}
+
+/// A hover read-out: the series, the step with its time, and the value.
+fn step_readout(
+    dt_secs: f64,
+    unit: &'static str,
+) -> impl Fn(&egui_plot::HoverPosition<'_>) -> Option<String> {
+    move |h| {
+        let (name, p) = match h {
+            egui_plot::HoverPosition::NearDataPoint {
+                plot_name,
+                position,
+                ..
+            } => (*plot_name, position),
+            egui_plot::HoverPosition::Elsewhere { position } => ("", position),
+        };
+        let step = p.x.round().max(0.0);
+        let head = if name.is_empty() {
+            String::new()
+        } else {
+            format!("{name}\n")
+        };
+        Some(format!(
+            "{head}step {step:.0} ({:.2} s)\n{:.3} {unit}",
+            step * dt_secs,
+            p.y
+        ))
     }
 }
 
 /// Monitor error with the threshold (drag in the plot to move it); the
 /// threshold dragged to, if any.
-fn error_plot(
-    app: &ViewerApp,
-    ep: &super::ViewEpisode,
-    ui: &mut egui::Ui,
-    width: f32,
-) -> Option<f64> {
+fn error_plot(app: &ViewerApp, ep: &super::ViewEpisode, ui: &mut egui::Ui) -> Option<f64> {
     let frame = app.state.frame as f64;
     let threshold = app.state.rule.threshold;
     let trig = app.current_triggers();
     let compare = app.compare_rule().map(|r| r.threshold);
     let trig_b = app.compare_triggers().unwrap_or_default();
-    ui.label("monitor error (centroid, px); drag to set the threshold");
+    let replay = ep.prediction.as_ref().is_some_and(|p| !p.closed_loop);
+    ui.label(if replay {
+        "monitor error, replay under the first plan (drag to set the threshold)"
+    } else {
+        "monitor error of the run (drag to set the threshold)"
+    });
     let resp = Plot::new("error_plot")
-        .width(width)
-        .height(180.0)
+        .width(ui.available_width())
+        .height(app.state.plot_height)
+        .legend(legend(egui_plot::Corner::LeftTop))
+        .x_axis_label("step")
+        .y_axis_label("error (px)")
+        .label_formatter(step_readout(ep.episode.meta.dt_secs, "px"))
+        .include_y(0.0)
         .allow_drag(false)
-        .allow_zoom(false)
         .allow_scroll(false)
         .show(ui, |p| {
             if let Some(pred) = &ep.prediction {
@@ -478,7 +752,7 @@ fn error_plot(
                         .color(COMPARE),
                 );
             }
-            p.vline(VLine::new("frame", frame).color(HIDDEN));
+            p.vline(VLine::new("", frame).color(HIDDEN));
             if p.response().dragged() {
                 p.pointer_coordinate().map(|c| c.y)
             } else {
@@ -488,14 +762,20 @@ fn error_plot(
     resp.inner
 }
 
-/// A joint's plan, replans and comparison plan against the demonstration
-/// (or what was executed); the joint picked, if it changed.
-fn joint_plot(
-    app: &ViewerApp,
-    ep: &super::ViewEpisode,
-    ui: &mut egui::Ui,
-    width: f32,
-) -> Option<usize> {
+/// Colours of further joints in the joint plot (the first joint keeps the
+/// overlay colours).
+const JOINT_COLORS: [Color32; 6] = [
+    Color32::from_rgb(120, 170, 255),
+    Color32::from_rgb(255, 210, 90),
+    Color32::from_rgb(200, 140, 255),
+    Color32::from_rgb(120, 230, 200),
+    Color32::from_rgb(255, 150, 150),
+    Color32::from_rgb(190, 190, 190),
+];
+
+/// Joints' plans, replans and comparison plans against the demonstration
+/// (or what was executed, drawn on top); commands for the joints picked.
+fn joint_plot(app: &ViewerApp, ep: &super::ViewEpisode, ui: &mut egui::Ui) -> Vec<Command> {
     let frame = app.state.frame as f64;
     let names: Vec<String> = ep
         .episode
@@ -505,74 +785,140 @@ fn joint_plot(
         .map(|j| j.name.clone())
         .collect();
     let j = app.state.joint.min(names.len().saturating_sub(1));
-    let mut joint_pick = None;
+    let mut joints = vec![j];
+    joints.extend(
+        app.state
+            .extra_joints
+            .iter()
+            .copied()
+            .filter(|&k| k < names.len() && k != j),
+    );
+    let mut cmds = Vec::new();
+    let executed = ep.prediction.as_ref().is_some_and(|p| p.closed_loop);
     ui.horizontal(|ui| {
         let mut pick = j;
-        let executed = ep.prediction.as_ref().is_some_and(|p| p.closed_loop);
-        egui::ComboBox::from_label(if executed {
-            "plan (orange), replans (magenta) vs executed (green)"
-        } else {
-            "plan (orange), replans (magenta) vs demonstration (green)"
-        })
-        .selected_text(names.get(j).map_or("", String::as_str))
-        .show_ui(ui, |ui| {
-            for (k, n) in names.iter().enumerate() {
-                ui.selectable_value(&mut pick, k, n);
-            }
-        });
+        egui::ComboBox::from_label("joint")
+            .selected_text(names.get(j).map_or("", String::as_str))
+            .show_ui(ui, |ui| {
+                for (k, n) in names.iter().enumerate() {
+                    ui.selectable_value(&mut pick, k, n);
+                }
+            });
         if pick != j {
-            joint_pick = Some(pick);
+            cmds.push(Command::SetJoint(pick));
         }
-    });
-    Plot::new("joint_plot")
-        .width(width)
-        .height(180.0)
-        .show(ui, |p| {
-            let demo: Vec<[f64; 2]> = (0..ep.episode.len())
-                .map(|t| [t as f64, ep.episode.a.row(t)[j]])
-                .collect();
-            let executed = ep.prediction.as_ref().is_some_and(|p| p.closed_loop);
-            let name = if executed {
-                "executed"
-            } else {
-                "demonstration"
-            };
-            p.line(Line::new(name, PlotPoints::from(demo)).color(TRACKED));
-            if let Some(pred) = &ep.prediction {
-                let plan: Vec<[f64; 2]> = (0..pred.plan.horizon)
-                    .filter_map(|t| Some([t as f64, f64::from(*pred.plan.action(t).get(j)?)]))
-                    .collect();
-                p.line(Line::new("plan", PlotPoints::from(plan)).color(PREDICTED));
-                if let Some(b) = &ep.compare {
-                    let plan: Vec<[f64; 2]> = (0..b.plan.horizon)
-                        .filter_map(|t| Some([t as f64, f64::from(*b.plan.action(t).get(j)?)]))
-                        .collect();
-                    p.line(Line::new("plan B", PlotPoints::from(plan)).color(COMPARE));
-                }
-                // Each later plan from the step it was made at, entered at its splice index.
-                for r in pred.monitor.plans.iter().skip(1) {
-                    let pts: Vec<[f64; 2]> = (r.splice_index..r.plan.horizon)
-                        .filter_map(|i| {
-                            let t = r.step + i - r.splice_index;
-                            Some([t as f64, f64::from(*r.plan.action(i).get(j)?)])
-                        })
-                        .take_while(|pt| pt[0] < ep.episode.len() as f64)
-                        .collect();
-                    p.line(Line::new("replans", PlotPoints::from(pts)).color(REPLANNED));
-                }
-            }
-            p.vline(VLine::new("frame", frame).color(HIDDEN));
+        ui.menu_button(format!("+ joints ({})", joints.len() - 1), |ui| {
+            egui::ScrollArea::vertical()
+                .max_height(300.0)
+                .show(ui, |ui| {
+                    for (k, n) in names.iter().enumerate() {
+                        if k == j {
+                            continue;
+                        }
+                        let mut on = joints.contains(&k);
+                        if ui.checkbox(&mut on, n).changed() {
+                            cmds.push(Command::ToggleJoint(k));
+                        }
+                    }
+                });
         });
-    joint_pick
+    });
+    let reference = if executed {
+        "executed"
+    } else {
+        "demonstration"
+    };
+    Plot::new("joint_plot")
+        .width(ui.available_width())
+        .height(app.state.plot_height)
+        .legend(legend(egui_plot::Corner::LeftTop))
+        .x_axis_label("step")
+        .y_axis_label("position (rad or m)")
+        .label_formatter(step_readout(ep.episode.meta.dt_secs, "rad or m"))
+        .show(ui, |p| {
+            let several = joints.len() > 1;
+            for (n, &j) in joints.iter().enumerate() {
+                let name = names.get(j).map_or("", String::as_str);
+                let (c_ref, c_plan, c_replan) = if n == 0 {
+                    (TRACKED, PREDICTED, REPLANNED)
+                } else {
+                    let c = JOINT_COLORS[(n - 1) % JOINT_COLORS.len()];
+                    (c, c, c)
+                };
+                let label = |what: &str| {
+                    if several {
+                        format!("{name} {what}")
+                    } else {
+                        what.to_string()
+                    }
+                };
+                if let Some(pred) = &ep.prediction {
+                    let plan: Vec<[f64; 2]> = (0..pred.plan.horizon)
+                        .filter_map(|t| Some([t as f64, f64::from(*pred.plan.action(t).get(j)?)]))
+                        .collect();
+                    p.line(
+                        Line::new(label("plan"), PlotPoints::from(plan))
+                            .color(c_plan)
+                            .style(if n == 0 {
+                                egui_plot::LineStyle::Solid
+                            } else {
+                                egui_plot::LineStyle::dashed_dense()
+                            }),
+                    );
+                    if let Some(b) = &ep.compare {
+                        let plan: Vec<[f64; 2]> = (0..b.plan.horizon)
+                            .filter_map(|t| Some([t as f64, f64::from(*b.plan.action(t).get(j)?)]))
+                            .collect();
+                        p.line(Line::new(label("plan B"), PlotPoints::from(plan)).color(COMPARE));
+                    }
+                    // Each later plan from the step it was made at, entered at its splice index.
+                    for r in pred.monitor.plans.iter().skip(1) {
+                        let pts: Vec<[f64; 2]> = (r.splice_index..r.plan.horizon)
+                            .filter_map(|i| {
+                                let t = r.step + i - r.splice_index;
+                                Some([t as f64, f64::from(*r.plan.action(i).get(j)?)])
+                            })
+                            .take_while(|pt| pt[0] < ep.episode.len() as f64)
+                            .collect();
+                        p.line(
+                            Line::new(label("replans"), PlotPoints::from(pts))
+                                .color(c_replan)
+                                .style(egui_plot::LineStyle::dotted_dense()),
+                        );
+                    }
+                }
+                // The reference last, so no plan line hides it.
+                let demo: Vec<[f64; 2]> = (0..ep.episode.len())
+                    .map(|t| [t as f64, ep.episode.a.row(t)[j]])
+                    .collect();
+                p.line(
+                    Line::new(label(reference), PlotPoints::from(demo))
+                        .color(c_ref)
+                        .width(2.0),
+                );
+            }
+            p.vline(VLine::new("", frame).color(HIDDEN));
+        });
+    cmds
 }
 
 /// The spectrum of K against the unit circle.
-fn spectrum_plot(app: &ViewerApp, ep: &super::ViewEpisode, ui: &mut egui::Ui, width: f32) {
-    ui.label("eigenvalues of K and the unit circle");
+fn spectrum_plot(app: &ViewerApp, ui: &mut egui::Ui) {
+    let eigs = app_model_eigs(app);
+    let radius = eigs
+        .as_ref()
+        .and_then(|e| e.iter().map(|[re, im]| re.hypot(*im)).reduce(f64::max));
+    ui.label(match radius {
+        Some(r) => format!("eigenvalues of K (spectral radius {r:.3})"),
+        None => "eigenvalues of K (no model loaded)".into(),
+    });
     Plot::new("spectrum_plot")
-        .width(width)
-        .height(180.0)
+        .width(ui.available_width())
+        .height(app.state.plot_height)
         .data_aspect(1.0)
+        .legend(legend(egui_plot::Corner::LeftTop))
+        .x_axis_label("Re")
+        .y_axis_label("Im")
         .show(ui, |p| {
             let circle: Vec<[f64; 2]> = (0..=128)
                 .map(|i| {
@@ -581,9 +927,9 @@ fn spectrum_plot(app: &ViewerApp, ep: &super::ViewEpisode, ui: &mut egui::Ui, wi
                 })
                 .collect();
             p.line(Line::new("unit circle", PlotPoints::from(circle)).color(HIDDEN));
-            if let Some(m) = &app_model_eigs(ep, app) {
+            if let Some(m) = eigs {
                 p.points(
-                    Points::new("eigenvalues", PlotPoints::from(m.clone()))
+                    Points::new("eigenvalues", PlotPoints::from(m))
                         .radius(2.5)
                         .color(PREDICTED),
                 );
@@ -610,7 +956,7 @@ fn trigger_marks(errors: &[Option<f64>], steps: &[usize]) -> PlotPoints<'static>
     PlotPoints::from(pts)
 }
 
-fn app_model_eigs(_ep: &super::ViewEpisode, app: &ViewerApp) -> Option<Vec<[f64; 2]>> {
+fn app_model_eigs(app: &ViewerApp) -> Option<Vec<[f64; 2]>> {
     let m = app.session()?.model.as_ref()?;
     Some(m.eigenvalues.iter().map(|&(re, im)| [re, im]).collect())
 }

@@ -90,6 +90,53 @@ impl Default for SimSettings {
     }
 }
 
+/// Order of the episode list.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EpisodeSort {
+    /// As loaded (file, then episode index).
+    #[default]
+    Loaded,
+    /// Most triggers at the current rule first.
+    Triggers,
+    /// Most replans first (closed-loop runs).
+    Replans,
+    /// Failures first.
+    Outcome,
+}
+
+impl EpisodeSort {
+    pub const ALL: [EpisodeSort; 4] = [
+        EpisodeSort::Loaded,
+        EpisodeSort::Triggers,
+        EpisodeSort::Replans,
+        EpisodeSort::Outcome,
+    ];
+    pub fn name(self) -> &'static str {
+        match self {
+            EpisodeSort::Loaded => "as loaded",
+            EpisodeSort::Triggers => "triggers",
+            EpisodeSort::Replans => "replans",
+            EpisodeSort::Outcome => "failures first",
+        }
+    }
+}
+
+/// Which episodes the list shows; `None` in a field: any.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct EpisodeList {
+    pub sort: EpisodeSort,
+    /// Only this split.
+    pub split: Option<crate::recording::Split>,
+    /// Only successes (`true`) or failures (`false`).
+    pub success: Option<bool>,
+    /// Only episodes with at least one trigger at the current rule.
+    pub triggered: bool,
+    /// Only episodes that replanned (closed-loop runs).
+    pub replanned: bool,
+}
+
 /// Everything the user set.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -102,8 +149,16 @@ pub struct UiState {
     pub playing: bool,
     /// Playback speed, in multiples of the recording's rate.
     pub speed: f32,
-    /// Joint shown in the joint plot.
+    /// Joint shown in the joint plot (the first of `joints` when several are picked).
     pub joint: usize,
+    /// Further joints drawn in the joint plot beside `joint`.
+    pub extra_joints: Vec<usize>,
+    /// Height of each plot in the bottom panel, points.
+    pub plot_height: f32,
+    /// How the episode list is ordered and which episodes it shows.
+    pub episode_list: EpisodeList,
+    /// The tuning window (per-episode table, sweep curve, monitor.toml) is shown.
+    pub show_tuning: bool,
     /// Frame view magnification (1: the frame fits the panel).
     pub zoom: f32,
     /// Image point (pixels) at the centre of the frame view; `None`: the
@@ -126,6 +181,10 @@ impl Default for UiState {
             playing: false,
             speed: 1.0,
             joint: 0,
+            extra_joints: Vec::new(),
+            plot_height: 180.0,
+            episode_list: EpisodeList::default(),
+            show_tuning: false,
             zoom: 1.0,
             view_center_px: None,
             compare_threshold: None,

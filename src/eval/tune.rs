@@ -14,6 +14,8 @@
 //! scores them with the same [`score`], so the recommendation's figures are
 //! what a live run gives.
 
+use std::borrow::Borrow;
+
 use serde::Serialize;
 
 use crate::monitor::{
@@ -125,10 +127,10 @@ pub fn recorded_trace<S: PlanSource + ?Sized>(
 
 /// `n` thresholds at evenly spaced quantiles (5 % to 99.5 %) of every error
 /// value in the traces, so the grid is dense where the errors are.
-pub fn threshold_grid(traces: &[ErrorTrace], n: usize) -> Vec<f64> {
+pub fn threshold_grid<T: Borrow<ErrorTrace>>(traces: &[T], n: usize) -> Vec<f64> {
     let mut all: Vec<f64> = traces
         .iter()
-        .flat_map(|t| t.errors.iter().flatten().copied())
+        .flat_map(|t| t.borrow().errors.iter().flatten().copied())
         .filter(|v| v.is_finite())
         .collect();
     if all.is_empty() || n == 0 {
@@ -144,14 +146,17 @@ pub fn threshold_grid(traces: &[ErrorTrace], n: usize) -> Vec<f64> {
 }
 
 /// Sweeps every threshold and debounce value over nominal and perturbed traces.
-pub fn sweep(
-    nominal: &[ErrorTrace],
-    perturbed: &[ErrorTrace],
+pub fn sweep<T: Borrow<ErrorTrace>>(
+    nominal: &[T],
+    perturbed: &[T],
     thresholds: &[f64],
     debounces: &[usize],
     cooldown_steps: usize,
 ) -> Vec<SweepPoint> {
-    let mut steps: Vec<usize> = perturbed.iter().filter_map(|t| t.event_step).collect();
+    let mut steps: Vec<usize> = perturbed
+        .iter()
+        .filter_map(|t| t.borrow().event_step)
+        .collect();
     steps.sort_unstable();
     let scored_until = steps
         .get(steps.len() / 2)
@@ -167,7 +172,7 @@ pub fn sweep(
             let false_count: usize = nominal
                 .iter()
                 .map(|t| {
-                    triggers(&t.errors, &rule)
+                    triggers(&t.borrow().errors, &rule)
                         .iter()
                         .filter(|&&s| s < scored_until)
                         .count()
@@ -175,6 +180,7 @@ pub fn sweep(
                 .sum();
             let (mut detected, mut early, mut delay_sum) = (0usize, 0usize, 0.0f64);
             for t in perturbed {
+                let t = t.borrow();
                 let p = t.event_step.unwrap_or(0);
                 let trig = triggers(&t.errors, &rule);
                 early += trig.iter().filter(|&&s| s < p).count();

@@ -109,6 +109,10 @@ fn browse_scrub_tune_and_toggle() {
     assert_eq!(app.state.frame, 99, "clamped to the last frame");
 }
 
+fn app_replans(h: &Harness<'static, ViewerApp>) -> Vec<usize> {
+    h.state().current_replans()
+}
+
 /// Steps the harness until the background loader has answered (at most 4 s).
 fn wait_loaded(h: &mut Harness<'static, ViewerApp>) {
     for _ in 0..200 {
@@ -156,8 +160,25 @@ fn without_a_display_view_says_so() {
     assert!(err.contains("no display"), "{err}");
 }
 
+/// Clicks "export MCAP", then "write" in the dialog, and waits for the export.
+fn export_via_dialog(h: &mut Harness<'static, ViewerApp>) -> String {
+    h.get_by_label("export MCAP").click();
+    h.run();
+    h.get_by_label("write").click();
+    h.step();
+    for _ in 0..200 {
+        if !h.state().is_exporting() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        h.step();
+    }
+    h.run();
+    h.state().export_status().unwrap_or_default().to_string()
+}
+
 #[test]
-fn export_button_writes_an_annotated_recording() {
+fn export_asks_where_never_overwrites_and_names_the_path() {
     let dir = tempfile::tempdir().unwrap();
     let model = common::tiny_model(dir.path());
     let copy = dir.path().join("demo.mcap");
@@ -174,7 +195,51 @@ fn export_button_writes_an_annotated_recording() {
     };
     let mut h = harness(ViewerApp::with_session(state, Some(session)));
     h.run();
+    let status = export_via_dialog(&mut h);
+    let out = dir.path().join("demo.ep1.annotated.mcap");
+    assert!(
+        status.contains("exported") && status.contains(&out.display().to_string()),
+        "the full path is named: {status}"
+    );
+    let rec =
+        kubm::recording::read_recording(&out, &kubm::recording::ReadConfig::default()).unwrap();
+    assert_eq!(rec.episodes.len(), 1);
+    assert_eq!(rec.episodes[0].len(), 100);
+    h.get_by_label_contains("exported ");
+    assert!(
+        h.state().export_dialog().is_none(),
+        "the dialog closes once written"
+    );
+    let first = std::fs::read(&out).unwrap();
+
+    // Again: a new name, the first file untouched.
+    let status = export_via_dialog(&mut h);
+    let second = dir.path().join("demo.ep1.annotated.2.mcap");
+    assert!(status.contains(&second.display().to_string()), "{status}");
+    assert!(second.is_file());
+    assert_eq!(std::fs::read(&out).unwrap(), first);
+
+    // An existing name typed in is refused until overwrite is ticked.
+    h.state_mut().push(Command::ExportTo {
+        path: out.clone(),
+        overwrite: false,
+    });
+    h.state_mut().apply_commands();
+    let status = h.state().export_status().unwrap().to_string();
+    assert!(
+        status.contains("exists") && status.contains("demo.ep1.annotated.mcap"),
+        "{status}"
+    );
+    assert!(!h.state().is_exporting());
+
+    // A folder that cannot be written: the error names it, the dialog stays.
+    let blocked = dir.path().join("not-a-folder");
+    std::fs::write(&blocked, b"a file").unwrap();
     h.get_by_label("export MCAP").click();
+    h.run();
+    h.state_mut().export_dialog_mut().unwrap().folder = blocked.display().to_string();
+    h.run();
+    h.get_by_label("write").click();
     h.step();
     for _ in 0..200 {
         if !h.state().is_exporting() {
@@ -185,16 +250,93 @@ fn export_button_writes_an_annotated_recording() {
     }
     h.run();
     let status = h.state().export_status().unwrap().to_string();
-    let out = dir.path().join("demo.ep1.annotated.mcap");
     assert!(
-        status.contains("exported") && status.contains("demo.ep1.annotated.mcap"),
+        status.contains("cannot write in") && status.contains("not-a-folder"),
         "{status}"
     );
-    let rec =
-        kubm::recording::read_recording(&out, &kubm::recording::ReadConfig::default()).unwrap();
-    assert_eq!(rec.episodes.len(), 1);
-    assert_eq!(rec.episodes[0].len(), 100);
-    h.get_by_label_contains("exported ");
+    assert!(
+        h.state().export_dialog().is_some(),
+        "the dialog stays for another folder"
+    );
+}
+
+#[test]
+fn shortcuts_stay_out_of_text_fields_and_are_listed() {
+    let (_dir, session) = sample_session();
+    let state = UiState {
+        frame: 5,
+        ..UiState::default()
+    };
+    let mut h = harness(ViewerApp::with_session(state, Some(session)));
+    h.run();
+    h.key_press(egui::Key::ArrowRight);
+    h.run();
+    assert_eq!(h.state().state.frame, 6);
+    h.key_press_modifiers(egui::Modifiers::SHIFT, egui::Key::ArrowRight);
+    h.run();
+    assert_eq!(h.state().state.frame, 16);
+    h.key_press(egui::Key::End);
+    h.run();
+    assert_eq!(h.state().state.frame, 99);
+    h.key_press(egui::Key::Home);
+    h.run();
+    assert_eq!(h.state().state.frame, 0);
+    h.key_press(egui::Key::ArrowDown);
+    h.run();
+    assert_eq!(h.state().state.episode, 1);
+    h.key_press(egui::Key::ArrowUp);
+    h.run();
+    assert_eq!(h.state().state.episode, 0);
+    h.key_press(egui::Key::ArrowRight);
+    h.run();
+    assert_eq!(h.state().state.frame, 1);
+
+    // In the file dialog's path field the keys edit the text, nothing else.
+    h.get_by_label("open...").click();
+    h.run();
+    let field = h.get_by_role(egui::accesskit::Role::TextInput);
+    field.focus();
+    h.run();
+    field_type(&mut h, "ab");
+    for key in [
+        egui::Key::ArrowLeft,
+        egui::Key::Space,
+        egui::Key::ArrowDown,
+        egui::Key::End,
+        egui::Key::T,
+    ] {
+        h.key_press(key);
+        h.run();
+    }
+    let app = h.state();
+    assert_eq!(
+        app.state.frame, 1,
+        "Left and End in a text field keep the frame"
+    );
+    assert!(!app.state.playing, "Space in a text field does not play");
+    assert_eq!(app.state.episode, 0);
+    assert!(!app.state.show_tuning);
+    assert!(app.file_dialog().is_some());
+
+    // The help lists the shortcuts; Escape closes it.
+    h.get_by_label("open...").click();
+    h.run();
+    assert!(h.state().file_dialog().is_none());
+    h.get_by_label("?").click();
+    h.run();
+    h.get_by_label("Shift + Left / Right");
+    h.get_by_label_contains("Keys do nothing while a text field");
+    h.state_mut().push(Command::CloseHelp);
+    h.state_mut().apply_commands();
+    h.run();
+    assert!(h.query_by_label("Shift + Left / Right").is_none());
+}
+
+/// Types into the focused text field.
+fn field_type(h: &mut Harness<'static, ViewerApp>, text: &str) {
+    h.get_by_role(egui::accesskit::Role::TextInput)
+        .type_text(text);
+    h.run();
 }
 
 #[test]
@@ -259,8 +401,11 @@ fn runs_a_simulation_from_the_app_and_shows_it_as_it_runs() {
     );
     let status = app.simulation_status().unwrap().to_string();
     assert!(status.starts_with("run finished"), "{status}");
-    h.get_by_label_contains("run, ");
-    h.get_by_label_contains("replanned at [");
+    let replans = app_replans(&h);
+    h.get_by_label_contains(&format!("run: {} replans", replans.len()));
+    if !replans.is_empty() {
+        h.get_by_label_contains(&format!("replanned at {}", replans[0]));
+    }
 }
 
 #[test]
