@@ -1,9 +1,11 @@
 //! The viewer's CPU cost per frame, driven headless by `egui_kittest` (the egui
 //! pass and the tessellation of what it painted; no GPU): a
 //! 640 x 640 camera frame with 256 tracked, 256 predicted and 256 replanned
-//! points (plus residual lines) and the three plots, over a session of 100 loaded episodes;
-//! and the threshold recompute over those 100 episodes (current episode's
-//! triggers and the all-episode summary), which runs on every slider move.
+//! points (plus residual lines) and the three plots, with 1 and with 500
+//! loaded episodes side by side (per-frame work must not grow with the
+//! episode count); and the threshold recompute over those episodes (the
+//! current episode's triggers, every episode's figures for the list and the
+//! all-episode summary), which runs on every slider move.
 
 use criterion::{Criterion, criterion_group};
 use egui_kittest::Harness;
@@ -14,14 +16,21 @@ use kubm::monitor::{MonitorConfig, MonitorTrace, PlanRecord, Replan, ReplanReaso
 use kubm::plan::Plan;
 use kubm::sim::{self, SimConfig, tasks::TaskKind};
 
-fn session() -> Session {
+/// Episodes in the large session.
+const MANY: usize = 500;
+
+fn session(n: usize) -> Session {
     let mut cfg = SimConfig::new(TaskKind::Relocate);
     cfg.episodes = 1;
     cfg.image_px = 640;
     let shown = sim::generate(&cfg, |_| {}).expect("sim").remove(0);
-    cfg.episodes = 99;
+    cfg.episodes = n - 1;
     cfg.render = false;
-    let rest = sim::generate(&cfg, |_| {}).expect("sim");
+    let rest = if n > 1 {
+        sim::generate(&cfg, |_| {}).expect("sim")
+    } else {
+        Vec::new()
+    };
     let mut episodes = Vec::new();
     for (i, episode) in std::iter::once(shown).chain(rest).enumerate() {
         let tracks = episode.tracks.clone().expect("tracks");
@@ -108,35 +117,50 @@ fn session() -> Session {
 }
 
 fn bench_viewer(c: &mut Criterion) {
-    let state = UiState {
-        frame: 50,
-        ..UiState::default()
-    };
-    let app = ViewerApp::with_session(state, Some(session()));
-    let mut h = Harness::builder()
-        .with_size(egui::Vec2::new(1280.0, 900.0))
-        .build_ui_state(|ui, app: &mut ViewerApp| app.show(ui), app);
-    h.step();
-    // One egui pass plus tessellation of everything it painted (what a frame
-    // costs on the CPU before the GPU draws the meshes).
-    c.bench_function("viewer_frame_640px_768_points_3_plots", |b| {
-        b.iter(|| {
-            h.step();
-            let out = h.output();
-            let ppp = out.pixels_per_point;
-            h.ctx.tessellate(out.shapes.clone(), ppp).len()
-        })
-    });
-    let mut t = 0.0;
-    c.bench_function("viewer_threshold_recompute_100_episodes", |b| {
-        b.iter(|| {
-            t = (t + 0.37) % 20.0;
-            let app = h.state_mut();
-            app.push(Command::SetThreshold(t));
-            app.apply_commands();
-            (app.current_triggers().len(), app.summary())
-        })
-    });
+    for n in [1, MANY] {
+        let state = UiState {
+            frame: 50,
+            ..UiState::default()
+        };
+        let app = ViewerApp::with_session(state, Some(session(n)));
+        let mut h = Harness::builder()
+            .with_size(egui::Vec2::new(1280.0, 800.0))
+            .build_ui_state(|ui, app: &mut ViewerApp| app.show(ui), app);
+        h.step();
+        // One egui pass plus tessellation of everything it painted (what a
+        // frame costs on the CPU before the GPU draws the meshes).
+        c.bench_function(
+            &format!("viewer_frame_768_points_3_plots_{n}_episodes"),
+            |b| {
+                b.iter(|| {
+                    h.step();
+                    let out = h.output();
+                    let ppp = out.pixels_per_point;
+                    h.ctx.tessellate(out.shapes.clone(), ppp).len()
+                })
+            },
+        );
+        let mut t = 0.0;
+        c.bench_function(&format!("viewer_threshold_recompute_{n}_episodes"), |b| {
+            b.iter(|| {
+                t = (t + 0.37) % 20.0;
+                let app = h.state_mut();
+                app.push(Command::SetThreshold(t));
+                app.apply_commands();
+                let list = app.episode_stats().len();
+                (app.current_triggers().len(), list, app.summary())
+            })
+        });
+        // A frame right after a threshold move: the recompute plus the pass.
+        c.bench_function(&format!("viewer_threshold_drag_frame_{n}_episodes"), |b| {
+            b.iter(|| {
+                t = (t + 0.37) % 20.0;
+                h.state_mut().push(Command::SetThreshold(t));
+                h.step();
+                h.output().shapes.len()
+            })
+        });
+    }
 }
 
 criterion_group!(benches, bench_viewer);

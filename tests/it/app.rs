@@ -757,3 +757,191 @@ fn model_health_shows_losses_modes_and_the_worst_episodes() {
     assert_eq!(kubm::model::read_train_log(&model_dir).unwrap(), None);
     drop(dir);
 }
+
+/// The sample session with episode 1 marked perturbed at step 10.
+fn perturbed_sample() -> (tempfile::TempDir, kubm::app::Session) {
+    let (dir, mut session) = sample_session();
+    session.episodes[1]
+        .prediction
+        .as_mut()
+        .unwrap()
+        .trace
+        .event_step = Some(10);
+    (dir, session)
+}
+
+#[test]
+fn tuning_window_table_sweep_and_monitor_toml() {
+    // Two nominal episodes: no trigger ratio to speak of.
+    let (_d, session) = sample_session();
+    let mut h = harness(ViewerApp::with_session(UiState::default(), Some(session)));
+    h.run();
+    h.get_by_label_contains("trigger ratio n/a (0 perturbed)");
+
+    let (dir, session) = perturbed_sample();
+    let errors: Vec<Vec<Option<f64>>> = session
+        .episodes
+        .iter()
+        .map(|e| e.prediction.as_ref().unwrap().trace.errors.clone())
+        .collect();
+    let mut h = harness(ViewerApp::with_session(UiState::default(), Some(session)));
+    h.run();
+    h.key_press(egui::Key::T);
+    h.run();
+    assert!(h.state().state.show_tuning);
+    h.get_by_label_contains("2 replayed recordings, 0 closed-loop runs");
+    h.get_by_label_contains("Replays plan once at the first frame");
+    h.get_by_label_contains("sweep over 1 nominal and 1 perturbed episodes");
+
+    // The table's figures are the trigger rule's on each stored trace.
+    for threshold in [2.0, 8.0, 25.0] {
+        h.state_mut().push(Command::SetThreshold(threshold));
+        h.state_mut().apply_commands();
+        h.run();
+        let rule = h.state().state.rule;
+        let stats = h.state_mut().episode_stats().to_vec();
+        for (i, e) in errors.iter().enumerate() {
+            let trig = triggers(e, &rule);
+            let s = stats[i].unwrap();
+            assert_eq!(s.triggers, trig.len());
+            assert_eq!(s.first_trigger, trig.first().copied());
+        }
+        let s1 = stats[1].unwrap();
+        let detected = triggers(&errors[1], &rule)
+            .into_iter()
+            .find(|&t| (10..30).contains(&t));
+        assert_eq!(s1.delay_steps, detected.map(|t| t - 10));
+        assert_eq!(
+            s1.false_triggers,
+            triggers(&errors[1], &rule)
+                .iter()
+                .filter(|&&t| t < 10)
+                .count()
+        );
+        // The all-episode line is the sum of the table.
+        let summary = h.state_mut().summary().unwrap();
+        assert_eq!(
+            summary.point.trigger_ratio,
+            f64::from(u8::from(detected.is_some()))
+        );
+        assert_eq!(
+            summary.point.false_triggers_per_episode,
+            stats[0].unwrap().false_triggers as f64
+        );
+        h.get_by_label_contains(&format!("{threshold:.2} px, debounce"));
+    }
+    // The sweep curve: false triggers never rise with the threshold.
+    let curve = h.state_mut().sweep_curve().to_vec();
+    assert!(curve.len() > 10, "{}", curve.len());
+    assert!(curve.windows(2).all(|w| w[0].threshold < w[1].threshold
+        && w[1].false_triggers_per_episode <= w[0].false_triggers_per_episode));
+
+    // Clicking a row selects the episode.
+    h.get_by_label("relocate_sample.mcap:1").click();
+    h.run();
+    assert_eq!(h.state().state.episode, 1);
+
+    // Write the rule into a monitor.toml, change it, read it back.
+    let toml = dir.path().join("monitor.toml");
+    h.get_by_label("monitor.toml")
+        .set_text_value_accesskit(&toml.display().to_string());
+    h.run();
+    h.state_mut().push(Command::SetThreshold(12.5));
+    h.state_mut().apply_commands();
+    h.run();
+    h.get_by_label("save").click();
+    h.run();
+    h.get_by_label_contains(&format!("wrote {}", toml.display()));
+    let cfg = MonitorConfig::from_toml(&std::fs::read_to_string(&toml).unwrap(), 9).unwrap();
+    assert_eq!(cfg.rule.threshold, 12.5);
+    h.state_mut().push(Command::SetThreshold(3.0));
+    h.state_mut().apply_commands();
+    h.run();
+    h.get_by_label("load").click();
+    h.run();
+    assert_eq!(h.state().state.rule.threshold, 12.5);
+    h.get_by_label_contains(&format!("loaded {}", toml.display()));
+
+    // Saving keeps the file's other settings.
+    let text = std::fs::read_to_string(&toml)
+        .unwrap()
+        .replace("replan_every_steps = 0", "replan_every_steps = 7");
+    std::fs::write(&toml, text).unwrap();
+    h.get_by_label("save").click();
+    h.run();
+    let cfg = MonitorConfig::from_toml(&std::fs::read_to_string(&toml).unwrap(), 9).unwrap();
+    assert_eq!(cfg.replan_every_steps, 7);
+
+    // A bad file: the error names it and the key; the rule stays.
+    std::fs::write(&toml, "[rule]\nthreshold = -1.0\n").unwrap();
+    h.get_by_label("load").click();
+    h.run();
+    h.get_by_label_contains("rule.threshold = -1");
+    h.get_by_label_contains(&toml.display().to_string());
+    assert_eq!(h.state().state.rule.threshold, 12.5);
+}
+
+#[test]
+fn episode_list_sorts_and_filters_and_up_down_follow_it() {
+    let (_dir, session) = perturbed_sample();
+    let n1 = triggers(
+        &session.episodes[1]
+            .prediction
+            .as_ref()
+            .unwrap()
+            .trace
+            .errors,
+        &UiState::default().rule,
+    )
+    .len();
+    let n0 = triggers(
+        &session.episodes[0]
+            .prediction
+            .as_ref()
+            .unwrap()
+            .trace
+            .errors,
+        &UiState::default().rule,
+    )
+    .len();
+    assert_ne!(n0, n1, "the two sample episodes trigger differently");
+    let mut h = harness(ViewerApp::with_session(UiState::default(), Some(session)));
+    h.run();
+    // The split is shown.
+    h.get_by_label_contains("relocate_sample.mcap:0  train");
+    h.get_by_label_contains("relocate_sample.mcap:1  test");
+    assert_eq!(h.state_mut().listed_episodes(), vec![0, 1]);
+    h.state_mut().state.episode_list.sort = kubm::app::EpisodeSort::Triggers;
+    let most_first = if n1 > n0 { vec![1, 0] } else { vec![0, 1] };
+    assert_eq!(h.state_mut().listed_episodes(), most_first);
+    // Down follows the list's order.
+    h.state_mut().push(Command::SelectEpisode(most_first[0]));
+    h.state_mut().apply_commands();
+    h.key_press(egui::Key::ArrowDown);
+    h.run();
+    assert_eq!(h.state().state.episode, most_first[1]);
+    h.state_mut().state.episode_list.split = Some(kubm::recording::Split::Test);
+    h.run();
+    assert_eq!(h.state_mut().listed_episodes(), vec![1]);
+    h.get_by_label_contains("1 of 2 shown");
+    assert!(
+        h.query_by_label_contains("relocate_sample.mcap:0")
+            .is_none()
+    );
+    h.state_mut().state.episode_list = kubm::app::EpisodeList {
+        success: Some(false),
+        ..Default::default()
+    };
+    assert!(
+        h.state_mut().listed_episodes().is_empty(),
+        "both samples succeed"
+    );
+    h.state_mut().state.episode_list = kubm::app::EpisodeList {
+        replanned: true,
+        ..Default::default()
+    };
+    assert!(
+        h.state_mut().listed_episodes().is_empty(),
+        "replays never replan"
+    );
+}
