@@ -21,6 +21,8 @@ pub const EVENT: Rgb = [150, 80, 200];
 pub const COMPARE: Rgb = [60, 200, 230];
 /// The replan threshold line.
 pub const THRESHOLD: Rgb = PREDICTED;
+/// The simulator's goal marker (kept apart from the residual red).
+pub const GOAL: Rgb = [40, 100, 220];
 /// The monitor error curve.
 pub const ERROR: Rgb = [90, 140, 255];
 

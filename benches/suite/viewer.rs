@@ -106,6 +106,7 @@ fn session(n: usize) -> Session {
             }),
             episode,
             compare: None,
+            stored: false,
         });
     }
     Session {

@@ -10,7 +10,7 @@ pub use crate::eval::prediction::{
     EpisodePrediction, ViewModel, load_view_model, overlay, predict, predict_with,
 };
 use crate::monitor::MonitorConfig;
-use crate::recording::{Episode, IndexedRecording, ReadConfig, read_recording};
+use crate::recording::{Episode, IndexedRecording, ReadConfig, StoredRun, read_recording};
 
 /// One episode with everything derived from it.
 pub struct ViewEpisode {
@@ -21,6 +21,9 @@ pub struct ViewEpisode {
     pub prediction: Option<EpisodePrediction>,
     /// The comparison model's view of the same episode.
     pub compare: Option<EpisodePrediction>,
+    /// `prediction` is the run the recording stored (as it happened), not
+    /// one computed here.
+    pub stored: bool,
 }
 
 impl ViewEpisode {
@@ -82,9 +85,29 @@ pub fn load_progressively(
         return Ok(());
     }
     for f in files {
-        let mut emit = |index: usize, episode: Episode| -> bool {
-            let prediction = match &planner_view {
-                Some(m) => match predict(m, monitor, &episode) {
+        let mut emit = |index: usize, episode: Episode, run: Option<StoredRun>| -> bool {
+            // What the recording holds comes first; the model replays the rest.
+            let mut stored = false;
+            let from_file = match run.map(EpisodePrediction::from_stored) {
+                Some(Ok(p)) => {
+                    stored = true;
+                    Some(p)
+                }
+                Some(Err(e)) => {
+                    if !on_event(LoadEvent::Warning(format!(
+                        "{}:{index}: the stored run is not shown: {e}",
+                        f.display()
+                    ))) {
+                        return false;
+                    }
+                    None
+                }
+                None => None,
+            };
+            let prediction = match (&planner_view, from_file) {
+                (_, Some(p)) => Some(p),
+                (None, None) => None,
+                (Some(m), None) => match predict(m, monitor, &episode) {
                     Ok(p) => Some(p),
                     Err(e) => {
                         if !on_event(LoadEvent::Warning(format!(
@@ -96,7 +119,6 @@ pub fn load_progressively(
                         None
                     }
                 },
-                None => None,
             };
             // The comparison model's problems are its own warnings too.
             let compare = match &compare_view {
@@ -120,21 +142,23 @@ pub fn load_progressively(
                 episode,
                 prediction,
                 compare,
+                stored,
             })))
         };
         match IndexedRecording::open(f, &ReadConfig::default()).map_err(|e| e.to_string())? {
             Some(mut rec) => {
                 for index in 0..rec.len() {
-                    let episode = rec.episode(index).map_err(|e| e.to_string())?;
-                    if !emit(index, episode) {
+                    let (episode, run) = rec.episode_with_run(index).map_err(|e| e.to_string())?;
+                    if !emit(index, episode, run) {
                         return Ok(());
                     }
                 }
             }
             None => {
                 let rec = read_recording(f, &ReadConfig::default()).map_err(|e| e.to_string())?;
-                for (index, episode) in rec.episodes.into_iter().enumerate() {
-                    if !emit(index, episode) {
+                let runs = rec.runs;
+                for (index, (episode, run)) in rec.episodes.into_iter().zip(runs).enumerate() {
+                    if !emit(index, episode, run) {
                         return Ok(());
                     }
                 }

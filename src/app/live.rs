@@ -92,6 +92,7 @@ pub fn start(
                     episode,
                     prediction: Some(prediction),
                     compare: None,
+                    stored: false,
                 })
             };
             let mut policy = MonitoredRunner::new("kubm + replan", &planner, monitor);

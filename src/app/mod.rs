@@ -26,7 +26,7 @@ use std::sync::mpsc::{Receiver, channel};
 use crate::eval::tune::{ErrorTrace, SweepPoint, sweep};
 use crate::monitor::{MonitorConfig, triggers};
 pub use data::{Session, ViewEpisode};
-pub use state::{EpisodeList, EpisodeSort, Layer, Layers, SimSettings, UiState};
+pub use state::{EpisodeList, EpisodeSort, Layer, Layers, ResidualMode, SimSettings, UiState};
 
 /// Something the user asked for; applied once per frame.
 #[derive(Debug, Clone, PartialEq)]
@@ -186,6 +186,10 @@ pub struct ViewerApp {
     pub(crate) tuning: tuning::TuningPanel,
     pub(crate) export_dialog: Option<ExportDialog>,
     pub(crate) show_help: bool,
+    /// What hovering a point in the frame view reads out (last frame).
+    hovered_point: Option<String>,
+    /// How the frame view mapped image pixels to the screen (last frame).
+    frame_transform: Option<panels::FrameTransform>,
 }
 
 /// Per-episode figures cached for one rule and session generation.
@@ -447,6 +451,8 @@ impl ViewerApp {
             tuning: tuning::TuningPanel::default(),
             export_dialog: None,
             show_help: false,
+            hovered_point: None,
+            frame_transform: None,
         }
     }
 
@@ -540,6 +546,16 @@ impl ViewerApp {
     pub fn export_status(&self) -> Option<&str> {
         self.export_status.as_deref()
     }
+    /// The read-out of the point under the pointer in the frame view.
+    pub fn hovered_point(&self) -> Option<&str> {
+        self.hovered_point.as_deref()
+    }
+
+    /// Where image point `p_px` was drawn on the screen in the last frame.
+    pub fn image_to_screen(&self, p_px: [f32; 2]) -> Option<egui::Pos2> {
+        self.frame_transform.map(|t| t.to_screen(p_px))
+    }
+
     /// The export dialog's fields while it is open.
     pub fn export_dialog(&self) -> Option<&ExportDialog> {
         self.export_dialog.as_ref()

@@ -23,6 +23,7 @@ pub const PREDICTED: Color32 = color(crate::palette::PREDICTED);
 pub const RESIDUAL: Color32 = color(crate::palette::RESIDUAL);
 pub const REPLANNED: Color32 = color(crate::palette::REPLANNED);
 pub const EVENT: Color32 = color(crate::palette::EVENT);
+pub const ERROR: Color32 = color(crate::palette::ERROR);
 /// The comparison threshold and its triggers.
 pub const COMPARE: Color32 = color(crate::palette::COMPARE);
 
@@ -465,6 +466,23 @@ fn episode_browser(app: &mut ViewerApp, ui: &mut egui::Ui) {
     ui.separator();
     ui.label("Layers");
     let layers = app.state.layers;
+    // Layers with nothing to draw in this episode are greyed out.
+    let ep = app.current();
+    let tracks = ep.is_some_and(|e| e.episode.tracks.is_some());
+    let points = ep
+        .and_then(|e| e.prediction.as_ref())
+        .is_some_and(|p| !p.points_px.is_empty());
+    let replanned = ep
+        .and_then(|e| e.prediction.as_ref())
+        .is_some_and(|p| p.replanned_px.iter().any(Option::is_some));
+    let compare = ep.is_some_and(|e| e.compare.is_some());
+    let applies = |l: Layer| match l {
+        Layer::Tracked | Layer::Hidden => tracks,
+        Layer::Predicted => points,
+        Layer::Residuals => points && tracks,
+        Layer::Replanned => replanned,
+        Layer::Compare => compare,
+    };
     for (layer, on, name, color) in [
         (Layer::Tracked, layers.tracked, "tracked points", TRACKED),
         (Layer::Hidden, layers.hidden, "hidden points", HIDDEN),
@@ -489,11 +507,26 @@ fn episode_browser(app: &mut ViewerApp, ui: &mut egui::Ui) {
         ),
     ] {
         let mut v = on;
-        if ui
-            .checkbox(&mut v, egui::RichText::new(name).color(color))
-            .changed()
-        {
+        let ok = applies(layer);
+        let resp = ui
+            .add_enabled(
+                ok,
+                egui::Checkbox::new(&mut v, egui::RichText::new(name).color(color)),
+            )
+            .on_disabled_hover_text("nothing to draw in this episode");
+        if resp.changed() {
             app.push(Command::ToggleLayer(layer));
+        }
+        if layer == Layer::Residuals && ok {
+            let mode = &mut app.state.residual_mode;
+            egui::ComboBox::from_label("residuals as")
+                .selected_text(mode.name())
+                .width(110.0)
+                .show_ui(ui, |ui| {
+                    for m in super::ResidualMode::ALL {
+                        ui.selectable_value(mode, m, m.name());
+                    }
+                });
         }
     }
     ui.separator();
@@ -618,11 +651,7 @@ fn event_bar(app: &mut ViewerApp, ui: &mut egui::Ui, n: usize) {
             Stroke::new(2.0, color),
         );
     };
-    if let Some(ev) = app
-        .current()
-        .and_then(|e| e.prediction.as_ref())
-        .and_then(|p| p.trace.event_step)
-    {
+    if let Some(ev) = app.current().and_then(event_step) {
         tick(ev, EVENT, 1.0);
     }
     for t in app.current_triggers() {
@@ -704,12 +733,10 @@ fn error_plot(app: &ViewerApp, ep: &super::ViewEpisode, ui: &mut egui::Ui) -> Op
     let trig = app.current_triggers();
     let compare = app.compare_rule().map(|r| r.threshold);
     let trig_b = app.compare_triggers().unwrap_or_default();
-    let replay = ep.prediction.as_ref().is_some_and(|p| !p.closed_loop);
-    ui.label(if replay {
-        "monitor error, replay under the first plan (drag to set the threshold)"
-    } else {
-        "monitor error of the run (drag to set the threshold)"
-    });
+    ui.label(format!(
+        "monitor error: {} (drag to set the threshold)",
+        source_text(ep)
+    ));
     let resp = Plot::new("error_plot")
         .width(ui.available_width())
         .height(app.state.plot_height)
@@ -722,18 +749,19 @@ fn error_plot(app: &ViewerApp, ep: &super::ViewEpisode, ui: &mut egui::Ui) -> Op
         .allow_scroll(false)
         .show(ui, |p| {
             if let Some(pred) = &ep.prediction {
-                p.line(Line::new("error", error_points(&pred.trace.errors)));
+                p.line(Line::new("error", error_points(&pred.trace.errors)).color(ERROR));
                 p.points(
                     Points::new("triggers", trigger_marks(&pred.trace.errors, &trig))
                         .radius(4.0)
                         .color(RESIDUAL),
                 );
-                if let Some(ev) = pred.trace.event_step {
-                    p.vline(VLine::new("perturbation", ev as f64).color(EVENT));
-                }
+
                 for r in &pred.monitor.replans {
                     p.vline(VLine::new("replans", r.step as f64).color(REPLANNED));
                 }
+            }
+            if let Some(ev) = event_step(ep) {
+                p.vline(VLine::new("perturbation", ev as f64).color(EVENT));
             }
             p.hline(HLine::new("threshold", threshold).color(PREDICTED));
             if let Some(b) = &ep.compare {
@@ -760,6 +788,27 @@ fn error_plot(app: &ViewerApp, ep: &super::ViewEpisode, ui: &mut egui::Ui) -> Op
             }
         });
     resp.inner
+}
+
+/// The perturbation's step: the prediction's, else the recording's own events.
+fn event_step(ep: &super::ViewEpisode) -> Option<usize> {
+    ep.prediction
+        .as_ref()
+        .and_then(|p| p.trace.event_step)
+        .or_else(|| crate::eval::tune::perturbation_step(&ep.episode))
+}
+
+/// Where the shown prediction comes from, for labels.
+pub fn source_text(ep: &super::ViewEpisode) -> String {
+    match &ep.prediction {
+        None => "no prediction (open a model folder, or a recording with a stored run)".into(),
+        Some(p) => match (ep.stored, p.closed_loop) {
+            (true, true) => format!("the run as recorded ({} replans)", p.monitor.replans.len()),
+            (true, false) => "a replay as recorded (first plan kept)".into(),
+            (false, true) => format!("the run ({} replans)", p.monitor.replans.len()),
+            (false, false) => "fresh replay of the model under its first plan".into(),
+        },
+    }
 }
 
 /// Colours of further joints in the joint plot (the first joint keeps the
@@ -1039,6 +1088,11 @@ fn frame_view(app: &mut ViewerApp, ui: &mut egui::Ui) {
     if resp.double_clicked() {
         app.push(Command::ResetView);
     }
+    app.frame_transform = Some(FrameTransform {
+        screen_center: rect.center(),
+        image_center_px: center,
+        scale,
+    });
     let painter = ui.painter_at(rect);
     let img_rect = egui::Rect::from_two_pos(to_screen([0.0, 0.0]), to_screen([w_px, h_px]));
     match &tex {
@@ -1057,13 +1111,30 @@ fn frame_view(app: &mut ViewerApp, ui: &mut egui::Ui) {
     // Dots grow a little with the zoom so they stay readable.
     let r = 2.0 * app.state.zoom.sqrt();
     let monitored = pts.replanned.as_ref().or(pts.predicted.as_ref());
+    let mode = app.state.residual_mode;
     if let (Some((tracked, vis)), Some(pred)) = (&pts.tracked, monitored)
         && layers.residuals
     {
-        for ((p, o), v) in pred.iter().zip(tracked).zip(vis) {
-            if *v {
-                painter.line_segment([to_screen(*p), to_screen(*o)], Stroke::new(1.0, RESIDUAL));
+        match mode {
+            super::ResidualMode::Centroid => {
+                if let Some((a, b)) = centroids(pred, tracked, vis) {
+                    let (a, b) = (to_screen(a), to_screen(b));
+                    painter.line_segment([a, b], Stroke::new(2.5, RESIDUAL));
+                    painter.circle_stroke(a, r + 3.0, Stroke::new(2.0, RESIDUAL));
+                    painter.circle_filled(b, r + 1.5, RESIDUAL);
+                }
             }
+            super::ResidualMode::PerPoint => {
+                for ((p, o), v) in pred.iter().zip(tracked).zip(vis) {
+                    if *v {
+                        painter.line_segment(
+                            [to_screen(*p), to_screen(*o)],
+                            Stroke::new(1.0, RESIDUAL),
+                        );
+                    }
+                }
+            }
+            super::ResidualMode::ErrorColour => {}
         }
     }
     if let Some((tracked, vis)) = &pts.tracked {
@@ -1088,6 +1159,45 @@ fn frame_view(app: &mut ViewerApp, ui: &mut egui::Ui) {
             }
         }
     }
+    // Per-point error as colour, over the other layers.
+    let scale_px = (2.0 * app.state.rule.threshold).max(1.0) as f32;
+    if let (Some((tracked, vis)), Some(pred)) = (&pts.tracked, monitored)
+        && layers.residuals
+        && mode == super::ResidualMode::ErrorColour
+    {
+        for ((p, o), v) in pred.iter().zip(tracked).zip(vis) {
+            if *v {
+                let e = (p[0] - o[0]).hypot(p[1] - o[1]);
+                painter.circle_filled(to_screen(*p), r + 1.0, error_colour(e / scale_px));
+            }
+        }
+    }
+    // Hovering a point: its id, tracked and predicted positions and error.
+    app.hovered_point = None;
+    if let Some(pointer) = resp.hover_pos() {
+        let near = |p: &[f32; 2]| to_screen(*p).distance(pointer);
+        let nearest = [pts.tracked.as_ref().map(|t| &t.0), monitored]
+            .into_iter()
+            .flatten()
+            .flat_map(|set| set.iter().enumerate().map(|(k, p)| (k, near(p))))
+            .filter(|(_, d)| *d <= 8.0)
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        if let Some((k, _)) = nearest {
+            let tracked = pts
+                .tracked
+                .as_ref()
+                .and_then(|(t, v)| Some((*t.get(k)?, *v.get(k)?)));
+            let predicted = monitored.and_then(|m| m.get(k).copied());
+            let text = point_text(k, tracked, predicted);
+            app.hovered_point = Some(text.clone());
+            let galley =
+                painter.layout_no_wrap(text, egui::FontId::monospace(12.0), Color32::WHITE);
+            let at = pointer + Vec2::new(14.0, 14.0);
+            let bg = egui::Rect::from_min_size(at, galley.size()).expand(4.0);
+            painter.rect_filled(bg, 3.0, Color32::from_black_alpha(210));
+            painter.galley(at, galley, Color32::WHITE);
+        }
+    }
     if app.state.zoom > 1.0 {
         painter.text(
             rect.left_top() + Vec2::new(6.0, 6.0),
@@ -1097,6 +1207,80 @@ fn frame_view(app: &mut ViewerApp, ui: &mut egui::Ui) {
             Color32::WHITE,
         );
     }
+}
+
+/// Image pixels to screen points as the frame view last drew them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameTransform {
+    pub screen_center: Pos2,
+    pub image_center_px: [f32; 2],
+    pub scale: f32,
+}
+
+impl FrameTransform {
+    pub fn to_screen(self, p: [f32; 2]) -> Pos2 {
+        self.screen_center
+            + Vec2::new(
+                p[0] - self.image_center_px[0],
+                p[1] - self.image_center_px[1],
+            ) * self.scale
+    }
+}
+
+/// The centroids of the visible predicted and tracked points (pixels).
+fn centroids(
+    pred: &[[f32; 2]],
+    tracked: &[[f32; 2]],
+    vis: &[bool],
+) -> Option<([f32; 2], [f32; 2])> {
+    let (mut a, mut b, mut n) = ([0.0f32; 2], [0.0f32; 2], 0usize);
+    for ((p, o), v) in pred.iter().zip(tracked).zip(vis) {
+        if *v {
+            a = [a[0] + p[0], a[1] + p[1]];
+            b = [b[0] + o[0], b[1] + o[1]];
+            n += 1;
+        }
+    }
+    let n = n as f32;
+    (n > 0.0).then(|| ([a[0] / n, a[1] / n], [b[0] / n, b[1] / n]))
+}
+
+/// Green (no error) through yellow to red (`x` >= 1).
+fn error_colour(x: f32) -> Color32 {
+    let x = x.clamp(0.0, 1.0);
+    let (r, g) = if x < 0.5 {
+        (2.0 * x, 1.0)
+    } else {
+        (1.0, 2.0 - 2.0 * x)
+    };
+    Color32::from_rgb((r * 240.0) as u8, (g * 210.0) as u8, 40)
+}
+
+/// What hovering point `k` reads out.
+pub fn point_text(
+    k: usize,
+    tracked: Option<([f32; 2], bool)>,
+    predicted: Option<[f32; 2]>,
+) -> String {
+    let mut lines = vec![format!("point {k}")];
+    if let Some((t, v)) = tracked {
+        lines.push(format!(
+            "tracked   ({:.1}, {:.1}) px{}",
+            t[0],
+            t[1],
+            if v { "" } else { ", hidden" }
+        ));
+    }
+    if let Some(p) = predicted {
+        lines.push(format!("predicted ({:.1}, {:.1}) px", p[0], p[1]));
+    }
+    if let (Some((t, _)), Some(p)) = (tracked, predicted) {
+        lines.push(format!(
+            "error     {:.2} px",
+            (p[0] - t[0]).hypot(p[1] - t[1])
+        ));
+    }
+    lines.join("\n")
 }
 
 impl ViewerApp {

@@ -90,6 +90,34 @@ impl Default for SimSettings {
     }
 }
 
+/// How residuals between the monitored plan's points and the tracked ones are drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ResidualMode {
+    /// One line between the two centroids (what the default metric compares).
+    #[default]
+    Centroid,
+    /// A line per point pair (points are paired by index).
+    PerPoint,
+    /// Each predicted point coloured by its own error (green to red at twice the threshold).
+    ErrorColour,
+}
+
+impl ResidualMode {
+    pub const ALL: [ResidualMode; 3] = [
+        ResidualMode::Centroid,
+        ResidualMode::PerPoint,
+        ResidualMode::ErrorColour,
+    ];
+    pub fn name(self) -> &'static str {
+        match self {
+            ResidualMode::Centroid => "centroids",
+            ResidualMode::PerPoint => "per point",
+            ResidualMode::ErrorColour => "error colour",
+        }
+    }
+}
+
 /// Order of the episode list.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -159,6 +187,7 @@ pub struct UiState {
     pub episode_list: EpisodeList,
     /// The tuning window (per-episode table, sweep curve, monitor.toml) is shown.
     pub show_tuning: bool,
+    pub residual_mode: ResidualMode,
     /// Frame view magnification (1: the frame fits the panel).
     pub zoom: f32,
     /// Image point (pixels) at the centre of the frame view; `None`: the
@@ -185,6 +214,7 @@ impl Default for UiState {
             plot_height: 180.0,
             episode_list: EpisodeList::default(),
             show_tuning: false,
+            residual_mode: ResidualMode::default(),
             zoom: 1.0,
             view_center_px: None,
             compare_threshold: None,

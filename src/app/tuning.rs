@@ -370,8 +370,15 @@ fn absolute(path: &str) -> PathBuf {
     std::path::absolute(path).unwrap_or_else(|_| PathBuf::from(path))
 }
 
-/// A sweep plot: its id, the series' name, whether it has data, and the value it shows.
-type Series = (&'static str, &'static str, bool, fn(&SweepPoint) -> f64);
+/// A sweep plot: its id, the series' name, its axis name, whether it has
+/// data, and the value it shows.
+type Series = (
+    &'static str,
+    &'static str,
+    &'static str,
+    bool,
+    fn(&SweepPoint) -> f64,
+);
 
 /// Trigger ratio and false triggers per nominal episode against the
 /// threshold (two plots on one threshold axis), the current threshold
@@ -390,27 +397,34 @@ fn sweep_plot(view: &TuningView<'_>, ui: &mut egui::Ui) -> Option<f64> {
         (
             "sweep_ratio",
             "trigger ratio (%)",
+            "ratio (%)",
             !perturbed.is_empty(),
             |p| 100.0 * p.trigger_ratio,
         ),
         (
             "sweep_false",
             "false triggers / nominal episode",
+            "false / episode",
             !nominal.is_empty(),
             |p| p.false_triggers_per_episode,
         ),
     ];
     let width = (ui.available_width() / 2.0 - 8.0).max(120.0);
     ui.horizontal(|ui| {
-        for (id, name, has, value) in series {
+        for (id, name, axis, has, value) in series {
             let pts: Vec<[f64; 2]> = view.curve.iter().map(|p| [p.threshold, value(p)]).collect();
             let current = view.current.as_ref().map(value);
             let resp = Plot::new(id)
                 .width(width)
                 .height(150.0)
-                .legend(Legend::default().position(egui_plot::Corner::RightTop))
+                .legend(
+                    Legend::default()
+                        .position(egui_plot::Corner::RightTop)
+                        .text_style(egui::TextStyle::Small)
+                        .background_alpha(0.6),
+                )
                 .x_axis_label("threshold (px)")
-                .y_axis_label(name)
+                .y_axis_label(axis)
                 .link_axis(link, [true, false])
                 .allow_scroll(false)
                 .show(ui, |p| {

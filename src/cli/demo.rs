@@ -194,6 +194,7 @@ fn open_viewer(
             episode,
             prediction: Some(prediction),
             compare: None,
+            stored: false,
         }],
         model: Some(model),
         compare_model: None,

@@ -83,6 +83,41 @@ impl EpisodePrediction {
         })
     }
 
+    /// What an annotated recording stores of this prediction, so that it
+    /// shows without the model.
+    pub fn to_stored(&self, rule: &TriggerRule) -> crate::recording::StoredRun {
+        crate::recording::StoredRun {
+            version: crate::recording::STORED_RUN_VERSION,
+            closed_loop: self.closed_loop,
+            threshold: rule.threshold,
+            event_step: self.trace.event_step,
+            predicted_px: self.points_px.clone(),
+            replanned_px: self.replanned_px.clone(),
+            monitor: self.monitor.clone(),
+        }
+    }
+
+    /// The prediction a recording stored (see [`Self::to_stored`]).
+    pub fn from_stored(run: crate::recording::StoredRun) -> Result<Self, String> {
+        let plan = run
+            .monitor
+            .plans
+            .first()
+            .map(|p| p.plan.clone())
+            .ok_or_else(|| "the stored run has no plan".to_string())?;
+        Ok(Self {
+            plan,
+            points_px: run.predicted_px,
+            replanned_px: run.replanned_px,
+            trace: ErrorTrace {
+                errors: run.monitor.errors(),
+                event_step: run.event_step,
+            },
+            monitor: run.monitor,
+            closed_loop: run.closed_loop,
+        })
+    }
+
     /// The points of the plan the monitor compared with the tracker at step `t`.
     pub fn monitored_px(&self, t: usize) -> Option<&[[f32; 2]]> {
         match self.replanned_px.get(t) {
@@ -162,5 +197,6 @@ pub fn overlay(ep: &Episode, pred: &EpisodePrediction, rule: &TriggerRule) -> Ov
             })
             .collect(),
         threshold: rule.threshold,
+        run: Some(Box::new(pred.to_stored(rule))),
     }
 }

@@ -211,7 +211,7 @@ pub struct Replan {
 }
 
 /// One plan made during the episode.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PlanRecord {
     pub id: usize,
     /// Episode step the plan was made at.
@@ -238,7 +238,7 @@ pub struct TraceStep {
 }
 
 /// Everything one monitored episode did.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MonitorTrace {
     pub config: MonitorConfig,
     pub steps: Vec<TraceStep>,

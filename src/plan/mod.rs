@@ -28,7 +28,7 @@ use flow_net::FlowNet;
 use mlp::Mlp;
 
 /// A plan: `horizon` steps of actions and predicted visual features.
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct Plan {
     pub horizon: usize,
     pub d_q: usize,

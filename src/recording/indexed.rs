@@ -20,6 +20,7 @@ use mcap::sans_io::LinearReaderOptions;
 
 use super::episode::Episode;
 use super::reader::{Collector, MAX_CHUNK_BYTES, for_each_record};
+use super::writer::StoredRun;
 use super::{META_EPISODE, META_RECORDING, ReadConfig, RecordingError};
 
 const MAGIC_LEN: u64 = 8;
@@ -191,6 +192,14 @@ impl<R: Read + Seek> IndexedRecording<R> {
 
     /// Reads episode `index` from the chunks that overlap it.
     pub fn episode(&mut self, index: usize) -> Result<Episode, RecordingError> {
+        self.episode_with_run(index).map(|(ep, _)| ep)
+    }
+
+    /// Episode `index` and the model's run stored with it, if any.
+    pub fn episode_with_run(
+        &mut self,
+        index: usize,
+    ) -> Result<(Episode, Option<StoredRun>), RecordingError> {
         let path = self.path.clone();
         let corrupt = |reason: String| RecordingError::Corrupt {
             path: path.clone(),
@@ -223,7 +232,10 @@ impl<R: Read + Seek> IndexedRecording<R> {
         }
         collector.sort();
         collector.require_joints()?;
-        collector.streams().native_episode(index, &rec)
+        let streams = collector.streams();
+        let ep = streams.native_episode(index, &rec)?;
+        let run = streams.stored_run(index, &ep)?;
+        Ok((ep, run))
     }
 
     fn read_chunk(

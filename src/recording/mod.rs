@@ -24,8 +24,9 @@ pub use indexed::IndexedRecording;
 pub use reader::{Recording, TopicSummary, read_recording, read_recording_bytes};
 pub use topics::{ForeignEpisode, ReadConfig, TopicMap};
 pub use writer::{
-    BASE_FRAME, CAMERA_FRAME, MONITOR_TOPIC, Overlay, TRACK_HIDDEN_COLOR, TRACK_VISIBLE_COLOR,
-    encode_recording, write_recording, write_recording_annotated,
+    BASE_FRAME, CAMERA_FRAME, MONITOR_TOPIC, Overlay, RUN_SCHEMA, RUN_TOPIC, STORED_RUN_VERSION,
+    StoredRun, TRACK_HIDDEN_COLOR, TRACK_VISIBLE_COLOR, encode_recording, write_recording,
+    write_recording_annotated,
 };
 
 /// Version of the episode layout inside our MCAP files.

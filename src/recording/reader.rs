@@ -15,6 +15,7 @@ use super::mcap_guard;
 
 use super::episode::*;
 use super::msgs::*;
+use super::writer::{RUN_SCHEMA, RUN_TOPIC, STORED_RUN_VERSION, StoredRun};
 use super::{META_EPISODE, META_RECORDING, ReadConfig, RecordingError, TopicMap};
 
 /// One topic of a recording: its schema and how many messages it holds.
@@ -30,6 +31,8 @@ pub struct TopicSummary {
 pub struct Recording {
     pub path: PathBuf,
     pub episodes: Vec<Episode>,
+    /// The model's run stored with each episode (annotated recordings).
+    pub runs: Vec<Option<StoredRun>>,
     pub topics: Vec<TopicSummary>,
     /// True when the file carries kubm episode metadata (written by kubm).
     pub native: bool,
@@ -286,16 +289,21 @@ pub fn read_recording_bytes(
     let streams = c.streams();
     let native = !episode_records.is_empty();
     let mut episodes = Vec::new();
+    let mut runs = Vec::new();
     if native {
         for (i, rec) in episode_records.iter().enumerate() {
-            episodes.push(streams.native_episode(i, rec)?);
+            let ep = streams.native_episode(i, rec)?;
+            runs.push(streams.stored_run(i, &ep)?);
+            episodes.push(ep);
         }
     } else {
         episodes.push(streams.foreign_episode(cfg)?);
     }
+    runs.resize(episodes.len(), None);
     Ok(Recording {
         path: path.to_path_buf(),
         episodes,
+        runs,
         topics: c.summary.into_values().collect(),
         native,
         info,
@@ -312,6 +320,7 @@ pub(super) struct Collector<'p> {
     info: Stream<CameraInfo>,
     trk: Stream<TrackedPoints>,
     feat: Stream<FeatureVector>,
+    run: Stream<StoredRun>,
     summary: BTreeMap<String, TopicSummary>,
     checked: BTreeMap<u16, ()>,
 }
@@ -326,6 +335,7 @@ impl<'p> Collector<'p> {
             info: Stream::new(&topics.camera_info),
             trk: Stream::new(&topics.tracks),
             feat: Stream::new(&topics.features),
+            run: Stream::new(RUN_TOPIC),
             summary: BTreeMap::new(),
             checked: BTreeMap::new(),
         }
@@ -379,6 +389,24 @@ impl<'p> Collector<'p> {
             take!(self.trk, TrackedPoints)
         } else if topic == self.feat.topic && self.feat.enabled() {
             take!(self.feat, FeatureVector)
+        } else if topic == RUN_TOPIC {
+            if ch.message_encoding != "json" {
+                return Err(RecordingError::Schema {
+                    path: path.to_path_buf(),
+                    topic: topic.to_string(),
+                    found: format!("messages {}", ch.message_encoding),
+                    expected: format!("{RUN_SCHEMA} (messages json)"),
+                });
+            }
+            let run: StoredRun = serde_json::from_slice(&msg.data)
+                .map_err(|e| bad(format!("not a stored run: {e}")))?;
+            if run.version != STORED_RUN_VERSION {
+                return Err(bad(format!(
+                    "stored run version {}, this kubm reads version {STORED_RUN_VERSION}",
+                    run.version
+                )));
+            }
+            self.run.items.push((msg.log_time, run));
         }
         Ok(())
     }
@@ -390,6 +418,7 @@ impl<'p> Collector<'p> {
         self.info.sort();
         self.trk.sort();
         self.feat.sort();
+        self.run.sort();
     }
 
     pub(super) fn require_joints(&self) -> Result<(), RecordingError> {
@@ -417,6 +446,7 @@ impl<'p> Collector<'p> {
             info: &self.info,
             trk: &self.trk,
             feat: &self.feat,
+            run: &self.run,
         }
     }
 }
@@ -429,6 +459,45 @@ pub(super) struct Streams<'a> {
     info: &'a Stream<CameraInfo>,
     trk: &'a Stream<TrackedPoints>,
     feat: &'a Stream<FeatureVector>,
+    run: &'a Stream<StoredRun>,
+}
+
+impl Streams<'_> {
+    /// The run stored with the episode between `start_ns` and `end_ns`
+    /// (annotated recordings), checked against its length.
+    pub(super) fn stored_run(
+        &self,
+        index: usize,
+        ep: &Episode,
+    ) -> Result<Option<StoredRun>, RecordingError> {
+        let (Some(&start_ns), Some(&end_ns)) = (ep.stamps_ns.first(), ep.stamps_ns.last()) else {
+            return Ok(None);
+        };
+        let steps = ep.len();
+        let Some((_, run)) = self.run.range(start_ns, end_ns).first() else {
+            return Ok(None);
+        };
+        let bad = |what: &str, n: usize| RecordingError::Mismatch {
+            path: self.path.to_path_buf(),
+            episode: index,
+            topic: format!("{RUN_TOPIC} ({what})"),
+            found: n,
+            expected: format!("{steps} (one per step)"),
+        };
+        if run.monitor.steps.len() != steps {
+            return Err(bad("monitor steps", run.monitor.steps.len()));
+        }
+        if !run.predicted_px.is_empty() && run.predicted_px.len() != steps {
+            return Err(bad("predicted points", run.predicted_px.len()));
+        }
+        if !run.replanned_px.is_empty() && run.replanned_px.len() != steps {
+            return Err(bad("replanned points", run.replanned_px.len()));
+        }
+        if run.monitor.plans.is_empty() {
+            return Err(bad("plans", 0));
+        }
+        Ok(Some(run.clone()))
+    }
 }
 
 fn meta_field<'m>(

@@ -71,7 +71,45 @@ pub struct Overlay {
     /// points, whether the trigger rule fired.
     pub monitor: Vec<(Option<f64>, u32, bool)>,
     pub threshold: f64,
+    /// Everything the viewer needs to show the run as it happened without
+    /// the model (on [`RUN_TOPIC`]).
+    pub run: Option<Box<StoredRun>>,
 }
+
+/// A model's run over an episode as the monitor saw it: written into
+/// annotated recordings (one JSON message on [`RUN_TOPIC`] at the episode's
+/// first stamp) so that `kubm view` shows the run as it happened, replans
+/// and plans included, without the model.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StoredRun {
+    /// Version of this layout.
+    pub version: u32,
+    /// The model ran the episode closed loop (its commands are the model's);
+    /// else the monitor was replayed over a recording.
+    pub closed_loop: bool,
+    /// Threshold the run used (the metric's unit).
+    pub threshold: f64,
+    /// The perturbation's step, if any.
+    pub event_step: Option<usize>,
+    /// The first plan's points per step (pixels).
+    pub predicted_px: Vec<Vec<[f32; 2]>>,
+    /// After a replan, the followed plan's points per step.
+    pub replanned_px: Vec<Option<Vec<[f32; 2]>>>,
+    /// Every step, replan and plan of the monitor.
+    pub monitor: crate::monitor::MonitorTrace,
+}
+
+/// Version of [`StoredRun`]'s layout.
+pub const STORED_RUN_VERSION: u32 = 1;
+
+/// The JSON Schema of a stored run (its top-level fields), for tools that
+/// decode JSON channels (Foxglove).
+const RUN_JSON_SCHEMA: &str = r#"{"type":"object","title":"kubm.StoredRun","properties":{"version":{"type":"integer"},"closed_loop":{"type":"boolean"},"threshold":{"type":"number"},"event_step":{"type":["integer","null"]},"predicted_px":{"type":"array"},"replanned_px":{"type":"array"},"monitor":{"type":"object"}}}"#;
+
+/// Topic of the stored runs in annotated recordings.
+pub const RUN_TOPIC: &str = "/kubm/run";
+/// Schema name of a stored run (JSON).
+pub const RUN_SCHEMA: &str = "kubm.StoredRun";
 
 /// Topic of the monitor's state in annotated recordings.
 pub const MONITOR_TOPIC: &str = "/kubm/monitor";
@@ -176,6 +214,19 @@ fn write_to<W: Write + Seek>(
         None
     };
 
+    // Stored runs: JSON messages, one per annotated episode.
+    let run_channel = if overlays.iter().flatten().any(|o| o.run.is_some()) {
+        let schema = w
+            .add_schema(RUN_SCHEMA, "jsonschema", RUN_JSON_SCHEMA.as_bytes())
+            .map_err(mcap_err)?;
+        Some(
+            w.add_channel(schema, RUN_TOPIC, "json", &BTreeMap::new())
+                .map_err(mcap_err)?,
+        )
+    } else {
+        None
+    };
+
     let mut rec = info.clone();
     rec.insert("format_version".to_string(), FORMAT_VERSION.to_string());
     rec.insert("episodes".to_string(), episodes.len().to_string());
@@ -221,6 +272,14 @@ fn write_to<W: Write + Seek>(
             ],
             ..Default::default()
         });
+        if let (Some(run), Some(id)) = (overlay.and_then(|o| o.run.as_deref()), run_channel) {
+            let json = serde_json::to_vec(run).map_err(|e| RecordingError::Encode {
+                path: path.to_path_buf(),
+                what: format!("episode {index}'s stored run"),
+                reason: e.to_string(),
+            })?;
+            put(&mut w, id, ep.stamps_ns[0], &json).map_err(mcap_err)?;
+        }
         for t in 0..ep.len() {
             let stamp = ep.stamps_ns[t];
             if let Some(ci) = &camera_info

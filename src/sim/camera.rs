@@ -99,7 +99,8 @@ pub fn render(
     );
 
     // Goal marker.
-    let goal_paint = paint(220, 40, 40, 170);
+    let [r, g, b] = crate::palette::GOAL;
+    let goal_paint = paint(r, g, b, 170);
     match (task.kind, task.shape, goal) {
         (TaskKind::Relocate, ObjectShape::Disc { radius_m }, Some(g)) => {
             if let Some(c) = PathBuilder::from_circle(g[0] as f32, g[1] as f32, radius_m as f32) {

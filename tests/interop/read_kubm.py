@@ -9,8 +9,18 @@ Exits non-zero if any message fails to decode.
 import json
 import sys
 
+from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
+
+
+class JsonDecoderFactory(McapDecoderFactory):
+    """Decodes JSON channels (kubm's stored runs) into dicts."""
+
+    def decoder_for(self, message_encoding, schema):
+        if message_encoding == "json":
+            return lambda data: json.loads(data)
+        return None
 
 
 def main(path):
@@ -18,7 +28,7 @@ def main(path):
     schemas = {}
     first = {}
     with open(path, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        reader = make_reader(f, decoder_factories=[DecoderFactory(), JsonDecoderFactory()])
         header = reader.get_header()
         metadata = [m.name for m in reader.iter_metadata()]
         stats = reader.get_summary().statistics
@@ -27,7 +37,7 @@ def main(path):
             schemas[channel.topic] = schema.name
             if message.log_time == 0:
                 raise SystemExit(f"{channel.topic}: message with log_time 0")
-            stamp = decoded.header.stamp if hasattr(decoded, "header") else None
+            stamp = decoded.header.stamp if hasattr(decoded, "header") and not isinstance(decoded, dict) else None
             if stamp is not None and stamp.sec * 1_000_000_000 + stamp.nanosec != message.log_time:
                 raise SystemExit(f"{channel.topic}: log_time differs from header stamp")
             if channel.topic not in first:
@@ -48,6 +58,14 @@ def main(path):
                 elif schema.name == "foxglove_msgs/msg/ImageAnnotations":
                     first[channel.topic] = {"points": len(decoded.points[0].points), "type": decoded.points[0].type,
                                             "sets": [[p.type, len(p.points)] for p in decoded.points]}
+                elif schema.name == "kubm.StoredRun":
+                    monitor = decoded["monitor"]
+                    first[channel.topic] = {"version": decoded["version"], "closed_loop": decoded["closed_loop"],
+                                            "threshold": decoded["threshold"], "steps": len(monitor["steps"]),
+                                            "plans": len(monitor["plans"]), "replans": len(monitor["replans"]),
+                                            "predicted_steps": len(decoded["predicted_px"]),
+                                            "encoding": channel.message_encoding,
+                                            "schema_encoding": schema.encoding}
                 elif schema.name == "kubm_msgs/msg/MonitorState":
                     first[channel.topic] = {"has_error": bool(decoded.has_error), "error": decoded.error,
                                             "threshold": decoded.threshold, "visible": decoded.visible}

@@ -406,6 +406,61 @@ fn runs_a_simulation_from_the_app_and_shows_it_as_it_runs() {
     if !replans.is_empty() {
         h.get_by_label_contains(&format!("replanned at {}", replans[0]));
     }
+
+    // Exported, the run reopens as it ran without any model: its monitor
+    // trace, replans, plans, points and the perturbation.
+    let out = tempfile::tempdir().unwrap();
+    let path = out.path().join("run.mcap");
+    let ran = {
+        let p = h.state().session().unwrap().episodes[2]
+            .prediction
+            .as_ref()
+            .unwrap();
+        (
+            p.monitor.replans.clone(),
+            p.monitor.plans.clone(),
+            p.trace.clone(),
+            p.replanned_px.clone(),
+            p.points_px.clone(),
+        )
+    };
+    h.state_mut().push(Command::ExportTo {
+        path: path.clone(),
+        overwrite: false,
+    });
+    h.state_mut().apply_commands();
+    for _ in 0..200 {
+        h.step();
+        if !h.state().is_exporting() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let status = h.state().export_status().unwrap().to_string();
+    assert!(status.starts_with("exported"), "{status}");
+    let whole = kubm::recording::read_recording(&path, &Default::default()).unwrap();
+    assert!(
+        whole.runs[0].is_some(),
+        "the whole-file reader reads the stored run"
+    );
+    let session =
+        load_session(std::slice::from_ref(&path), None, &MonitorConfig::default()).unwrap();
+    assert!(session.model.is_none());
+    let e = &session.episodes[0];
+    assert!(e.stored);
+    let back = e.prediction.as_ref().unwrap();
+    assert!(back.closed_loop);
+    assert_eq!(back.monitor.replans, ran.0);
+    assert_eq!(back.monitor.plans, ran.1);
+    assert_eq!(back.trace, ran.2);
+    assert_eq!(back.replanned_px, ran.3);
+    assert_eq!(back.points_px, ran.4);
+    assert_eq!(back.trace.event_step, Some(5));
+    let mut h = harness(ViewerApp::with_session(UiState::default(), Some(session)));
+    h.run();
+    h.get_by_label_contains(&format!("the run as recorded ({} replans)", ran.0.len()));
+    h.get_by_label_contains(&format!("run: {} replans", ran.0.len()));
+    assert_eq!(h.state().current_replans(), replans);
 }
 
 #[test]
@@ -944,4 +999,90 @@ fn episode_list_sorts_and_filters_and_up_down_follow_it() {
         h.state_mut().listed_episodes().is_empty(),
         "replays never replan"
     );
+}
+
+#[test]
+fn hovering_a_point_reads_it_out_and_layers_that_cannot_apply_are_greyed() {
+    let (_dir, session) = sample_session();
+    let ep = &session.episodes[1];
+    let t = 40;
+    let tracks = ep.episode.tracks.as_ref().unwrap();
+    let k = tracks.visible_at(t).iter().position(|&v| v).unwrap();
+    let tracked = tracks.points_at(t)[k];
+    let predicted = ep.prediction.as_ref().unwrap().monitored_px(t).unwrap()[k];
+    let state = UiState {
+        episode: 1,
+        frame: t,
+        ..UiState::default()
+    };
+    let mut h = harness(ViewerApp::with_session(state, Some(session)));
+    h.run();
+    let at = h.state().image_to_screen(tracked).unwrap();
+    h.hover_at(at);
+    h.run();
+    let text = h
+        .state()
+        .hovered_point()
+        .expect("a point under the pointer")
+        .to_string();
+    // The nearest point of either set is read out; both positions and the error.
+    assert!(text.starts_with("point "), "{text}");
+    let error = (predicted[0] - tracked[0]).hypot(predicted[1] - tracked[1]);
+    if text.starts_with(&format!("point {k}\n")) {
+        assert!(
+            text.contains(&format!("({:.1}, {:.1}) px", tracked[0], tracked[1])),
+            "{text}"
+        );
+        assert!(text.contains(&format!("error     {error:.2} px")), "{text}");
+    }
+    assert!(text.contains("tracked") && text.contains("predicted") && text.contains("error"));
+    // Away from every point nothing is read out.
+    h.hover_at(egui::Pos2::new(700.0, 70.0));
+    h.run();
+    assert!(h.state().hovered_point().is_none());
+
+    // No comparison model and no replan in a replay: those layers are greyed.
+    let before = h.state().state.layers;
+    for name in ["comparison model points", "replanned points"] {
+        h.get_by_label(name).click();
+        h.run();
+    }
+    assert_eq!(
+        h.state().state.layers,
+        before,
+        "greyed layers do not toggle"
+    );
+    h.get_by_label("residuals").click();
+    h.run();
+    assert!(!h.state().state.layers.residuals);
+    h.get_by_label("residuals").click();
+    h.run();
+    // Every residual drawing draws.
+    for mode in kubm::app::ResidualMode::ALL {
+        h.state_mut().state.residual_mode = mode;
+        h.run();
+    }
+}
+
+/// The tuning window over the perturbed sample with per-point error colours,
+/// rendered for the docs (`tests/snapshots/viewer_tuning.png`).
+#[test]
+fn rendered_snapshot_of_the_tuning_window() {
+    let (_dir, session) = perturbed_sample();
+    let state = UiState {
+        episode: 1,
+        frame: 40,
+        show_tuning: true,
+        residual_mode: kubm::app::ResidualMode::ErrorColour,
+        ..UiState::default()
+    };
+    let mut h = Harness::builder()
+        .with_size(egui::Vec2::new(1280.0, 800.0))
+        .wgpu()
+        .build_ui_state(
+            |ui, app: &mut ViewerApp| app.show(ui),
+            ViewerApp::with_session(state, Some(session)),
+        );
+    h.run();
+    h.snapshot("viewer_tuning");
 }

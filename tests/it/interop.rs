@@ -258,10 +258,26 @@ fn annotated_export_reads_back_in_python_and_in_kubm() {
     assert!((1..=10).contains(&triggered), "{v}");
     assert_eq!(v["first"]["/kubm/monitor"]["threshold"], 0.0);
 
-    // kubm reads the annotated file like any recording.
+    // The stored run: one JSON message the official reader decodes.
+    assert_eq!(v["counts"]["/kubm/run"], 1, "{v}");
+    let run = &v["first"]["/kubm/run"];
+    assert_eq!(run["encoding"], "json");
+    assert_eq!(run["schema_encoding"], "jsonschema");
+    assert_eq!(run["steps"], 100);
+    assert_eq!(run["predicted_steps"], 100);
+    assert_eq!(
+        run["closed_loop"], false,
+        "an export of a recording is a replay"
+    );
+    assert!(run["plans"].as_u64().unwrap() >= 1, "{run}");
+
+    // kubm reads the annotated file like any recording, and its stored run.
     let rec = read_recording(&out, &ReadConfig::default()).unwrap();
     assert_eq!(rec.episodes.len(), 1);
     assert_eq!(rec.episodes[0].len(), 100);
+    let stored = rec.runs[0].as_ref().expect("the stored run reads back");
+    assert_eq!(stored.monitor.steps.len(), 100);
+    assert_eq!(stored.threshold, 0.0);
 }
 
 #[test]
