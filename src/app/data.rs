@@ -36,6 +36,38 @@ impl ViewEpisode {
     }
 }
 
+/// Why `model` does not fit episode `ep` (another task, or another joint
+/// set), in one line; `None` when it fits.
+pub fn model_mismatch(model: &ViewModel, ep: &Episode) -> Option<String> {
+    let names: Vec<&str> = ep.meta.joints.iter().map(|j| j.name.as_str()).collect();
+    let known: Vec<&str> = model.meta.joint_names.iter().map(String::as_str).collect();
+    let mut why = Vec::new();
+    if !model.meta.task.is_empty() && model.meta.task != ep.meta.task {
+        why.push(format!(
+            "trained on task `{}`, this episode is `{}`",
+            model.meta.task, ep.meta.task
+        ));
+    }
+    if !known.is_empty() && known != names {
+        let first = known
+            .iter()
+            .zip(&names)
+            .position(|(a, b)| a != b)
+            .map_or_else(String::new, |i| {
+                format!(
+                    ", first difference at joint {i}: `{}` vs `{}`",
+                    known[i], names[i]
+                )
+            });
+        why.push(format!(
+            "knows {} joints, the episode has {}{first}",
+            known.len(),
+            names.len()
+        ));
+    }
+    (!why.is_empty()).then(|| format!("the model ({}) {}", model.dir.display(), why.join("; it ")))
+}
+
 /// Everything loaded.
 #[derive(Default)]
 pub struct Session {

@@ -135,6 +135,16 @@ impl HealthPanel {
             ui.label("no model loaded");
             return None;
         };
+        if let Some(why) = session
+            .episodes
+            .get(current)
+            .and_then(|e| super::data::model_mismatch(model, &e.episode))
+        {
+            ui.colored_label(
+                RESIDUAL,
+                format!("{why}: these figures are the model's, not this episode's"),
+            );
+        }
         let width = ui.available_width();
         training_plot(model, ui, width);
         ui.separator();

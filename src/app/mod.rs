@@ -546,6 +546,12 @@ impl ViewerApp {
     pub fn export_status(&self) -> Option<&str> {
         self.export_status.as_deref()
     }
+    /// Why the loaded model does not fit the current episode, if it does not.
+    pub fn model_mismatch(&self) -> Option<String> {
+        let model = self.session.as_ref()?.model.as_ref()?;
+        data::model_mismatch(model, &self.current()?.episode)
+    }
+
     /// The read-out of the point under the pointer in the frame view.
     pub fn hovered_point(&self) -> Option<&str> {
         self.hovered_point.as_deref()

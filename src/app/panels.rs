@@ -221,6 +221,12 @@ fn status_bar(app: &mut ViewerApp, ui: &mut egui::Ui) {
     {
         ui.colored_label(HIDDEN, s.warnings.join("; "));
     }
+    if let Some(why) = app.model_mismatch() {
+        ui.colored_label(
+            RESIDUAL,
+            format!("{why}: its predictions, plans and spectrum do not apply here"),
+        );
+    }
 }
 
 /// The export dialog: folder, file name (proposed so that nothing is
@@ -957,10 +963,19 @@ fn spectrum_plot(app: &ViewerApp, ui: &mut egui::Ui) {
     let radius = eigs
         .as_ref()
         .and_then(|e| e.iter().map(|[re, im]| re.hypot(*im)).reduce(f64::max));
-    ui.label(match radius {
-        Some(r) => format!("eigenvalues of K (spectral radius {r:.3})"),
+    let task = app
+        .session()
+        .and_then(|s| s.model.as_ref())
+        .map_or("", |m| m.meta.task.as_str());
+    let text = match radius {
+        Some(r) => format!("eigenvalues of K, model of `{task}` (spectral radius {r:.3})"),
         None => "eigenvalues of K (no model loaded)".into(),
-    });
+    };
+    if app.model_mismatch().is_some() {
+        ui.colored_label(RESIDUAL, format!("{text}: another task or joint set"));
+    } else {
+        ui.label(text);
+    }
     Plot::new("spectrum_plot")
         .width(ui.available_width())
         .height(app.state.plot_height)

@@ -1086,3 +1086,34 @@ fn rendered_snapshot_of_the_tuning_window() {
     h.run();
     h.snapshot("viewer_tuning");
 }
+
+#[test]
+fn a_model_of_another_task_is_flagged() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let open = sample().with_file_name("open_sample.mcap");
+    let session = load_session(&[open, sample()], Some(&model), &MonitorConfig::default()).unwrap();
+    let state = UiState {
+        show_health: true,
+        ..UiState::default()
+    };
+    let mut h = harness(ViewerApp::with_session(state, Some(session)));
+    h.run();
+    let why = h
+        .state()
+        .model_mismatch()
+        .expect("relocate model on the open task");
+    assert!(
+        why.contains("trained on task `relocate`, this episode is `open`"),
+        "{why}"
+    );
+    h.get_by_label_contains("its predictions, plans and spectrum do not apply here");
+    h.get_by_label_contains("these figures are the model's, not this episode's");
+    h.get_by_label_contains("another task or joint set");
+    // On the relocate episodes the model fits: no warning.
+    h.state_mut().push(Command::SelectEpisode(2));
+    h.state_mut().apply_commands();
+    h.run();
+    assert!(h.state().model_mismatch().is_none());
+    assert!(h.query_by_label_contains("do not apply here").is_none());
+}
