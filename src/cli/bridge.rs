@@ -911,7 +911,9 @@ impl LiveLog {
             } => {
                 let t = episode.len().saturating_sub(1);
                 if t == 0 {
-                    rerun_log::log_layout(rec)?;
+                    let names: Vec<String> =
+                        episode.meta.joints.iter().map(|j| j.name.clone()).collect();
+                    rerun_log::log_layout(rec, &names)?;
                 }
                 let monitor = trace
                     .filter(|_| monitored)

@@ -93,18 +93,71 @@ pub fn log_tracked(
     Ok(())
 }
 
-/// The layout (camera; monitor and joints over time) and the series styles.
-pub fn log_layout(rec: &rerun::RecordingStream) -> Result<()> {
+/// Whether a joint moves the arm or the floating base (else the hand's
+/// fingers): the built-in simulator's `base_*`, Adroit's arm translations
+/// and rotations (`ARTx`, `ARRz`, ...) and wrist, and any `arm`/`base` name.
+pub fn is_arm_or_base(name: &str) -> bool {
+    let n = name.to_ascii_lowercase();
+    n.starts_with("base")
+        || n.starts_with("arm")
+        || n.starts_with("art")
+        || n.starts_with("arr")
+        || n.starts_with("a_ar")
+        || n.starts_with("wrj")
+        || n.contains("wrist")
+}
+
+/// The content query of the given joints' series.
+fn joint_queries<'a>(names: impl IntoIterator<Item = &'a str>) -> Vec<String> {
+    names
+        .into_iter()
+        .map(|n| format!("+ /joints/{n}/**"))
+        .collect()
+}
+
+/// The layout and the series styles: the camera over the event log; the
+/// monitor error with its threshold, the visible-point count, and the joints
+/// (arm and base apart from the hand), each in its own time series view so
+/// no scale flattens another.
+pub fn log_layout(rec: &rerun::RecordingStream, joint_names: &[String]) -> Result<()> {
     use rerun::blueprint::{
-        Blueprint, BlueprintActivation, Horizontal, Spatial2DView, TimeSeriesView, Vertical,
+        Blueprint, BlueprintActivation, Horizontal, Spatial2DView, TextLogView, TimeSeriesView,
+        Vertical,
     };
+    let (arm, hand): (Vec<&str>, Vec<&str>) = joint_names
+        .iter()
+        .map(String::as_str)
+        .partition(|n| is_arm_or_base(n));
+    let mut series = vec![
+        TimeSeriesView::new("monitor error (px) and threshold")
+            .with_origin("monitor")
+            .with_contents(["+ /monitor/error", "+ /monitor/threshold"])
+            .into(),
+        TimeSeriesView::new("visible tracked points")
+            .with_origin("monitor")
+            .with_contents(["+ /monitor/visible_points"])
+            .into(),
+    ];
+    for (name, set) in [
+        ("arm and base joints (m, rad)", arm),
+        ("hand joints (rad)", hand),
+    ] {
+        if !set.is_empty() {
+            series.push(
+                TimeSeriesView::new(name)
+                    .with_origin("joints")
+                    .with_contents(joint_queries(set))
+                    .into(),
+            );
+        }
+    }
     let blueprint = Blueprint::new(Horizontal::new([
-        Spatial2DView::new("camera").with_origin("camera").into(),
         Vertical::new([
-            TimeSeriesView::new("monitor").with_origin("monitor").into(),
-            TimeSeriesView::new("joints").with_origin("joints").into(),
+            Spatial2DView::new("camera").with_origin("camera").into(),
+            TextLogView::new("events").with_origin("events").into(),
         ])
         .into(),
+        Vertical::new(series).into(),
     ]));
     blueprint.send(
         rec,
@@ -225,7 +278,8 @@ pub fn log_episode(
     ep: &Episode,
     trace: &MonitorTrace,
 ) -> Result<()> {
-    log_layout(rec)?;
+    let names: Vec<String> = ep.meta.joints.iter().map(|j| j.name.clone()).collect();
+    log_layout(rec, &names)?;
     for t in 0..ep.len() {
         log_step(
             rec,

@@ -411,6 +411,40 @@ fn rollout_rrd_verifies_with_the_rerun_cli() {
     }
     // A blueprint store travels with the recording.
     assert!(printed.contains("Blueprint"), "no blueprint");
+
+    // The Rerun viewer renders it headless (Mesa's software Vulkan): the
+    // camera view shows the simulator's table.
+    let png = dir.path().join("rerun.png");
+    let out = std::process::Command::new("rerun")
+        .args(["--headless", "--window-size", "1280x800", "--screenshot-to"])
+        .arg(&png)
+        .arg(&rrd)
+        .env("WGPU_BACKEND", "vulkan")
+        .output()
+        .expect("the rerun CLI (pip install rerun-sdk==0.36.3; ./check.sh installs it)");
+    assert!(
+        out.status.success(),
+        "rerun --headless failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let img = image::open(&png).unwrap().to_rgb8();
+    assert!(
+        img.width() >= 1280 && img.height() >= 800,
+        "{:?}",
+        img.dimensions()
+    );
+    let table = img
+        .pixels()
+        .filter(|p| {
+            let [r, g, b] = p.0;
+            r.abs_diff(214) <= 6 && g.abs_diff(200) <= 6 && b.abs_diff(170) <= 6
+        })
+        .count();
+    let share = table as f64 / f64::from(img.width() * img.height());
+    assert!(
+        share > 0.02,
+        "the camera frame is not in the picture ({share:.4} of the pixels)"
+    );
 }
 
 #[test]
