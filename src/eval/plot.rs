@@ -17,6 +17,11 @@ pub struct PlotError {
     pub reason: String,
 }
 
+/// Makes the bundled font the `sans-serif` of plotters (idempotent).
+pub fn register_font() {
+    register();
+}
+
 fn register() {
     // Registering twice is harmless; the font is valid TrueType.
     let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);

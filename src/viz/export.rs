@@ -12,7 +12,7 @@ use crate::eval::prediction::{EpisodePrediction, overlay};
 use crate::monitor::{TriggerRule, triggers};
 use crate::recording::{self, Episode, RecordingError, TopicMap};
 
-use super::{FrameOverlay, VizError, annotate};
+use super::{FrameOverlay, VizError, annotate, annotate_video};
 
 /// Why an export failed.
 #[derive(Debug, thiserror::Error)]
@@ -81,7 +81,55 @@ fn png_of(rgba: &[u8], w: u32, h: u32) -> Result<Vec<u8>, ExportError> {
     Ok(png)
 }
 
-/// Renders every frame with its overlays; writes PNGs or pipes them to
+/// Steps a trigger stays written in the video's caption, so it can be read.
+const TRIGGER_SHOWN_STEPS: usize = 5;
+
+/// The caption of video frame `t`: step and time, error against the
+/// threshold, and the monitor's state; `true` while a trigger is shown.
+fn caption(
+    ep: &Episode,
+    pred: &EpisodePrediction,
+    threshold: f64,
+    fired: &[usize],
+    t: usize,
+) -> (Vec<String>, bool) {
+    let recent = fired
+        .iter()
+        .rev()
+        .find(|&&s| s <= t && t - s < TRIGGER_SHOWN_STEPS);
+    let replans = pred.monitor.replans.iter().filter(|r| r.step <= t).count();
+    let state = match recent {
+        Some(s) => format!("TRIGGER at step {s}"),
+        None => "monitoring".to_string(),
+    };
+    let following = if replans == 0 {
+        "first plan".to_string()
+    } else {
+        format!("after {replans} replans")
+    };
+    let error = pred
+        .trace
+        .errors
+        .get(t)
+        .copied()
+        .flatten()
+        .map_or_else(|| "-".to_string(), |e| format!("{e:.2} px"));
+    (
+        vec![
+            format!("{state}; {following}"),
+            format!(
+                "step {t} / {}   {:.2} s",
+                ep.len().saturating_sub(1),
+                t as f64 * ep.meta.dt_secs
+            ),
+            format!("error {error}   threshold {threshold:.2} px"),
+        ],
+        recent.is_some(),
+    )
+}
+
+/// Renders every frame with its overlays; writes PNGs at the camera's size
+/// or pipes frames scaled to at least 720 px tall, with a caption, to
 /// ffmpeg. Returns the number of frames.
 pub fn write_frames(
     out: &Path,
@@ -110,7 +158,13 @@ pub fn write_frames(
             step: t,
             triggers: fired,
         };
-        let (rgba, w, h) = annotate(&ep.frames[t].data, &overlay)?;
+        let (rgba, w, h) = match format {
+            FrameFormat::Png => annotate(&ep.frames[t].data, &overlay)?,
+            FrameFormat::Mp4 => {
+                let (caption, alert) = caption(ep, pred, threshold, fired, t);
+                annotate_video(&ep.frames[t].data, &overlay, &caption, alert)?
+            }
+        };
         png_of(&rgba, w, h)
     };
     if format == FrameFormat::Png {

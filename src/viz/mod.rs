@@ -48,7 +48,7 @@ pub struct FrameOverlay<'a> {
 }
 
 /// Why a frame could not be annotated.
-#[derive(Debug, thiserror::Error)]
+#[derive(Debug, Clone, thiserror::Error)]
 pub enum VizError {
     #[error("frame {step}: cannot decode the camera image: {reason}")]
     Decode { step: usize, reason: String },
@@ -81,15 +81,104 @@ pub fn annotate(frame: &[u8], o: &FrameOverlay<'_>) -> Result<(Vec<u8>, u32, u32
     // Opaque camera pixels: straight and premultiplied RGBA agree.
     let row = (w * 4) as usize;
     pix.data_mut()[..row * h as usize].copy_from_slice(img.as_raw());
-    draw_points(&mut pix, o);
+    draw_points(&mut pix, o, Transform::identity());
     if let Some((errors, threshold)) = o.errors {
-        draw_strip(&mut pix, errors, threshold, o.step, o.triggers, h, strip);
+        draw_strip(&mut pix, o, (errors, threshold), (h, strip), 1.0);
     }
     let (w, h) = (pix.width(), pix.height());
     Ok((pix.take(), w, h))
 }
 
-fn draw_points(pix: &mut Pixmap, o: &FrameOverlay<'_>) {
+/// Least height of a video frame, pixels.
+pub const VIDEO_MIN_HEIGHT_PX: u32 = 720;
+
+/// [`annotate`] for video: the frame and its strip scaled up by a whole
+/// factor to at least [`VIDEO_MIN_HEIGHT_PX`] tall (overlays drawn at that
+/// size, so residuals stay legible), with `caption` lines written at the
+/// top left (the first line in `alert` red when set).
+pub fn annotate_video(
+    frame: &[u8],
+    o: &FrameOverlay<'_>,
+    caption: &[String],
+    alert: bool,
+) -> Result<(Vec<u8>, u32, u32), VizError> {
+    let img = image::load_from_memory(frame)
+        .map_err(|e| VizError::Decode {
+            step: o.step,
+            reason: e.to_string(),
+        })?
+        .to_rgba8();
+    let (w, h) = img.dimensions();
+    let strip = if o.errors.is_some() { STRIP_PX } else { 0 };
+    let k = VIDEO_MIN_HEIGHT_PX.div_ceil((h + strip).max(1)).max(1);
+    let size_err = VizError::Size {
+        step: o.step,
+        width: w,
+        height: h,
+    };
+    let (sw, sh) = (
+        w.checked_mul(k).ok_or_else(|| size_err.clone())?,
+        h.checked_mul(k).ok_or_else(|| size_err.clone())?,
+    );
+    let big = image::imageops::resize(&img, sw, sh, image::imageops::FilterType::Triangle);
+    let mut pix = Pixmap::new(sw, sh + strip * k).ok_or(size_err)?;
+    pix.fill(tiny_skia::Color::from_rgba8(20, 20, 20, 255));
+    let row = (sw * 4) as usize;
+    pix.data_mut()[..row * sh as usize].copy_from_slice(big.as_raw());
+    let kf = k as f32;
+    draw_points(&mut pix, o, Transform::from_scale(kf, kf));
+    if let Some((errors, threshold)) = o.errors {
+        draw_strip(&mut pix, o, (errors, threshold), (sh, strip * k), kf);
+    }
+    let (w, h) = (pix.width(), pix.height());
+    let mut rgba = pix.take();
+    write_caption(&mut rgba, w, h, caption, alert, kf);
+    Ok((rgba, w, h))
+}
+
+/// Writes `lines` over a dark box at the top left of an opaque RGBA image.
+fn write_caption(rgba: &mut [u8], w: u32, h: u32, lines: &[String], alert: bool, scale: f32) {
+    use plotters::prelude::*;
+    if lines.is_empty() {
+        return;
+    }
+    crate::eval::plot::register_font();
+    let mut rgb: Vec<u8> = rgba
+        .chunks_exact(4)
+        .flat_map(|p| [p[0], p[1], p[2]])
+        .collect();
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
+        let size = (7.0 * scale).clamp(14.0, 40.0) as i32;
+        let line_h = size + size / 3;
+        let widest = lines.iter().map(|l| l.chars().count()).max().unwrap_or(0) as i32;
+        let box_w = (widest * size * 6 / 10 + size).min(w as i32);
+        let box_h = line_h * lines.len() as i32 + size / 2;
+        let _ = root.draw(&Rectangle::new(
+            [(0, 0), (box_w, box_h)],
+            BLACK.mix(0.65).filled(),
+        ));
+        for (i, line) in lines.iter().enumerate() {
+            let color = if i == 0 && alert {
+                RGBColor(RESIDUAL_RGB[0], RESIDUAL_RGB[1], RESIDUAL_RGB[2])
+            } else {
+                WHITE
+            };
+            let style = ("sans-serif", size).into_font().color(&color);
+            let _ = root.draw(&Text::new(
+                line.clone(),
+                (size / 2, size / 4 + line_h * i as i32),
+                style,
+            ));
+        }
+        let _ = root.present();
+    }
+    for (p, c) in rgba.chunks_exact_mut(4).zip(rgb.chunks_exact(3)) {
+        p[..3].copy_from_slice(c);
+    }
+}
+
+fn draw_points(pix: &mut Pixmap, o: &FrameOverlay<'_>, tf: Transform) {
     let thin = Stroke {
         width: 1.0,
         line_cap: LineCap::Round,
@@ -104,13 +193,7 @@ fn draw_points(pix: &mut Pixmap, o: &FrameOverlay<'_>) {
             }
         }
         if let Some(path) = pb.finish() {
-            pix.stroke_path(
-                &path,
-                &paint(RESIDUAL_RGB, 200),
-                &thin,
-                Transform::identity(),
-                None,
-            );
+            pix.stroke_path(&path, &paint(RESIDUAL_RGB, 200), &thin, tf, None);
         }
     }
     for (p, &v) in o.tracked_px.iter().zip(o.visible) {
@@ -120,17 +203,11 @@ fn draw_points(pix: &mut Pixmap, o: &FrameOverlay<'_>) {
                     &c,
                     &paint(TRACKED_RGB, 255),
                     tiny_skia::FillRule::Winding,
-                    Transform::identity(),
+                    tf,
                     None,
                 );
             } else {
-                pix.stroke_path(
-                    &c,
-                    &paint(HIDDEN_RGB, 255),
-                    &thin,
-                    Transform::identity(),
-                    None,
-                );
+                pix.stroke_path(&c, &paint(HIDDEN_RGB, 255), &thin, tf, None);
             }
         }
     }
@@ -140,29 +217,23 @@ fn draw_points(pix: &mut Pixmap, o: &FrameOverlay<'_>) {
     ] {
         for p in points.unwrap_or(&[]) {
             if let Some(c) = PathBuilder::from_circle(p[0], p[1], 1.5) {
-                pix.fill_path(
-                    &c,
-                    &paint(rgb, 255),
-                    tiny_skia::FillRule::Winding,
-                    Transform::identity(),
-                    None,
-                );
+                pix.fill_path(&c, &paint(rgb, 255), tiny_skia::FillRule::Winding, tf, None);
             }
         }
     }
 }
 
+/// The error strip in rows `top..top + height` (`area`), line widths times `scale`.
 fn draw_strip(
     pix: &mut Pixmap,
-    errors: &[Option<f64>],
-    threshold: f64,
-    step: usize,
-    triggers: &[usize],
-    top: u32,
-    height: u32,
+    o: &FrameOverlay<'_>,
+    (errors, threshold): (&[Option<f64>], f64),
+    (top, height): (u32, u32),
+    scale: f32,
 ) {
+    let (step, triggers) = (o.step, o.triggers);
     let w = pix.width() as f32;
-    let (top, height) = (top as f32 + 4.0, height as f32 - 8.0);
+    let (top, height) = (top as f32 + 4.0 * scale, height as f32 - 8.0 * scale);
     let max = errors
         .iter()
         .flatten()
@@ -174,7 +245,7 @@ fn draw_strip(
     let x = |t: usize| t as f32 / n * (w - 1.0);
     let y = |v: f64| top + height - (v / max) as f32 * height;
     let line = Stroke {
-        width: 1.5,
+        width: 1.5 * scale,
         ..Stroke::default()
     };
     let mut pb = PathBuilder::new();
@@ -215,7 +286,7 @@ fn draw_strip(
     }
     for &t in triggers.iter().filter(|&&t| t <= step) {
         let v = errors.get(t).copied().flatten().unwrap_or(threshold);
-        if let Some(c) = PathBuilder::from_circle(x(t), y(v), 3.0) {
+        if let Some(c) = PathBuilder::from_circle(x(t), y(v), 3.0 * scale) {
             pix.fill_path(
                 &c,
                 &paint(RESIDUAL_RGB, 255),

@@ -340,9 +340,45 @@ fn png_and_mp4_exports_burn_the_overlays_in() {
     ]);
     assert!(msg.contains("100 frames at 20 fps"), "{msg}");
     let st = probe_video(&mp4);
+    // Scaled up by a whole factor to at least 720 px tall.
     assert_eq!(
         (st["width"].as_u64(), st["height"].as_u64()),
-        (Some(160), Some(240))
+        (Some(480), Some(720))
+    );
+    // The caption (step, time, error, threshold, monitor state) is written
+    // in white on a dark box at the top left.
+    let still = dir.path().join("still.png");
+    let done = Command::new("ffmpeg")
+        .args(["-y", "-loglevel", "error", "-ss", "1.0", "-i"])
+        .arg(&mp4)
+        .args(["-frames:v", "1"])
+        .arg(&still)
+        .status()
+        .unwrap();
+    assert!(done.success());
+    let img = image::open(&still).unwrap().to_rgb8();
+    let in_box = |white: bool| {
+        (0..240u32)
+            .flat_map(|x| (0..90u32).map(move |y| (x, y)))
+            .filter(|&(x, y)| {
+                let p = img.get_pixel(x, y).0;
+                if white {
+                    p.iter().all(|&c| c > 200)
+                } else {
+                    p.iter().all(|&c| c < 100)
+                }
+            })
+            .count()
+    };
+    assert!(
+        in_box(true) > 150,
+        "no caption text: {} white pixels",
+        in_box(true)
+    );
+    assert!(
+        in_box(false) > 5000,
+        "no caption box: {} dark pixels",
+        in_box(false)
     );
 }
 
