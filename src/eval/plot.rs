@@ -287,6 +287,10 @@ pub fn sweep_png(
         .iter()
         .map(|p| p.false_triggers_per_episode)
         .fold(1.0, f64::max);
+    let max_delay = points
+        .iter()
+        .filter_map(|p| p.mean_delay_steps)
+        .fold(1.0, f64::max);
     let mut debounces: Vec<usize> = points.iter().map(|p| p.debounce).collect();
     debounces.dedup();
     let colors = [
@@ -296,21 +300,41 @@ pub fn sweep_png(
         RGBColor(200, 120, 0),
         BLACK,
     ];
-    let w = 1000u32;
-    render_png(path, w, 420, |root| {
+    let title = match chosen {
+        Some(p) => format!(
+            "{title}; recommended (black dot): {:.2} {unit}, debounce {}: ratio {:.2}, false {:.2} / episode, delay {}",
+            p.threshold,
+            p.debounce,
+            p.trigger_ratio,
+            p.false_triggers_per_episode,
+            p.mean_delay_steps
+                .map_or_else(|| "n/a".into(), |d| format!("{d:.1} steps"))
+        ),
+        None => title.to_string(),
+    };
+    render_png(path, 1500, 440, |root| {
         let root = root
-            .titled(title, ("sans-serif", 20))
+            .titled(&title, ("sans-serif", 18))
             .map_err(|e| e.to_string())?;
-        let (left, right) = root.split_horizontally(w / 2);
-        for (area, caption, y_max, pick) in [
-            (&left, "trigger ratio (perturbed)", 1.05, 0usize),
+        let areas = root.split_evenly((1, 3));
+        let panels: [(&str, &str, f64, SweepValue); 3] = [
+            ("trigger ratio (perturbed)", "ratio", 1.05, |p| {
+                Some(p.trigger_ratio)
+            }),
             (
-                &right,
                 "false triggers per nominal episode",
+                "per episode",
                 max_false * 1.05,
-                1,
+                |p| Some(p.false_triggers_per_episode),
             ),
-        ] {
+            (
+                "mean delay to detection (detected episodes)",
+                "steps",
+                max_delay * 1.1,
+                |p| p.mean_delay_steps,
+            ),
+        ];
+        for (area, (caption, y_desc, y_max, value)) in areas.iter().zip(panels) {
             let mut c = ChartBuilder::on(area)
                 .margin(12)
                 .x_label_area_size(36)
@@ -320,32 +344,40 @@ pub fn sweep_png(
                 .map_err(|e| e.to_string())?;
             c.configure_mesh()
                 .x_desc(format!("threshold ({unit})"))
+                .y_desc(y_desc)
                 .draw()
                 .map_err(|e| e.to_string())?;
-            let value = |p: &super::tune::SweepPoint| {
-                if pick == 0 {
-                    p.trigger_ratio
-                } else {
-                    p.false_triggers_per_episode
-                }
-            };
             for (i, &d) in debounces.iter().enumerate() {
                 let color = colors[i % colors.len()];
-                let line: Vec<(f64, f64)> = points
-                    .iter()
-                    .filter(|p| p.debounce == d)
-                    .map(|p| (p.threshold, value(p)))
-                    .collect();
-                c.draw_series(LineSeries::new(line, color.stroke_width(2)))
-                    .map_err(|e| e.to_string())?
-                    .label(format!("debounce {d}"))
-                    .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], color));
+                // Gaps where a value is undefined (nothing detected: no delay).
+                let mut runs: Vec<Vec<(f64, f64)>> = vec![Vec::new()];
+                for p in points.iter().filter(|p| p.debounce == d) {
+                    match (value(p), runs.last_mut()) {
+                        (Some(v), Some(run)) => run.push((p.threshold, v)),
+                        _ => runs.push(Vec::new()),
+                    }
+                }
+                let mut first = true;
+                for run in runs.into_iter().filter(|r| !r.is_empty()) {
+                    let series = c
+                        .draw_series(LineSeries::new(run, color.stroke_width(2)))
+                        .map_err(|e| e.to_string())?;
+                    if first {
+                        series
+                            .label(format!("debounce {d}"))
+                            .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], color));
+                        first = false;
+                    }
+                }
             }
-            if let Some(p) = chosen {
-                c.draw_series([Circle::new((p.threshold, value(p)), 6, BLACK.filled())])
+            if let Some(p) = chosen
+                && let Some(v) = value(p)
+            {
+                c.draw_series([Circle::new((p.threshold, v), 6, BLACK.filled())])
                     .map_err(|e| e.to_string())?;
             }
             c.configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
                 .background_style(WHITE.mix(0.8))
                 .border_style(BLACK)
                 .draw()
@@ -354,6 +386,9 @@ pub fn sweep_png(
         Ok(())
     })
 }
+
+/// One sweep panel's value of a point (`None`: undefined there).
+type SweepValue = fn(&super::tune::SweepPoint) -> Option<f64>;
 
 /// Success rate per policy, one panel per task, one bar colour per scenario.
 pub fn success_png(
@@ -375,49 +410,76 @@ pub fn success_png(
         }
     }
     let colors = [BLUE, RED, RGBColor(0, 150, 60), RGBColor(200, 120, 0)];
-    let w = 420 * tasks.len().max(1) as u32;
-    render_png(path, w, 460, |root| {
+    let n = policies.len().max(1);
+    // Horizontal bars: policy names read left of their bars, never over them.
+    let row_px = 18 * scenarios.len().max(1) as u32 + 14;
+    let h = (row_px * n as u32 + 120).max(260);
+    let w = 520 * tasks.len().max(1) as u32;
+    // The first policy at the top.
+    let row = |i: usize| (n - 1 - i) as f64;
+    render_png(path, w, h, |root| {
         let panels = root.split_evenly((1, tasks.len().max(1)));
         for (area, task) in panels.iter().zip(&tasks) {
             let mut c = ChartBuilder::on(area)
                 .margin(12)
-                .x_label_area_size(110)
-                .y_label_area_size(40)
+                .x_label_area_size(40)
+                .y_label_area_size(150)
                 .caption(*task, ("sans-serif", 16))
-                .build_cartesian_2d(0f64..policies.len() as f64, 0f64..1.05)
+                // Room right of 100 % for the values and the legend.
+                .build_cartesian_2d(0f64..1.7, 0f64..n as f64)
                 .map_err(|e| e.to_string())?;
             let names = policies.clone();
             c.configure_mesh()
-                .x_labels(policies.len() * 2 + 1)
-                .x_label_formatter(&|x| {
-                    let i = x.floor() as usize;
-                    if (x - i as f64 - 0.5).abs() < 0.26 {
-                        names.get(i).map_or(String::new(), |s| (*s).to_string())
+                .y_labels(n * 2 + 1)
+                .y_label_formatter(&|y| {
+                    let i = y.floor() as usize;
+                    if (y - i as f64 - 0.5).abs() < 0.26 && i < n {
+                        names
+                            .get(n - 1 - i)
+                            .map_or(String::new(), |s| (*s).to_string())
                     } else {
                         String::new()
                     }
                 })
-                .x_label_style(
-                    ("sans-serif", 11)
-                        .into_font()
-                        .transform(FontTransform::Rotate90),
-                )
-                .y_desc("success rate")
+                .x_labels(12)
+                .x_label_formatter(&|x| {
+                    if *x <= 1.0 + 1e-9 {
+                        format!("{:.0} %", x * 100.0)
+                    } else {
+                        String::new()
+                    }
+                })
+                .x_desc("success rate")
+                .disable_y_mesh()
                 .draw()
                 .map_err(|e| e.to_string())?;
-            let width = 0.8 / scenarios.len().max(1) as f64;
+            let height = 0.8 / scenarios.len().max(1) as f64;
             for (k, sc) in scenarios.iter().enumerate() {
                 let color = colors[k % colors.len()];
-                let bars: Vec<Rectangle<(f64, f64)>> = scores
+                let mine: Vec<(f64, f64)> = scores
                     .iter()
                     .filter(|s| s.task == *task && s.scenario == *sc)
                     .filter_map(|s| {
-                        let i = policies.iter().position(|p| *p == s.policy)? as f64;
-                        let x0 = i + 0.1 + k as f64 * width;
-                        Some(Rectangle::new(
-                            [(x0, 0.0), (x0 + width * 0.9, s.success_rate)],
-                            color.filled(),
-                        ))
+                        let i = policies.iter().position(|p| *p == s.policy)?;
+                        // Scenarios top to bottom within a policy's row.
+                        let y0 = row(i) + 0.9 - (k + 1) as f64 * height;
+                        Some((y0, s.success_rate))
+                    })
+                    .collect();
+                let bars: Vec<Rectangle<(f64, f64)>> = mine
+                    .iter()
+                    .map(|&(y0, v)| {
+                        Rectangle::new([(0.0, y0), (v, y0 + height * 0.9)], color.filled())
+                    })
+                    .collect();
+                let values: Vec<Text<'_, (f64, f64), String>> = mine
+                    .iter()
+                    .map(|&(y0, v)| {
+                        Text::new(
+                            format!("{:.0} %", v * 100.0),
+                            (v + 0.02, y0 + height * 0.85),
+                            ("sans-serif", 11).into_font(),
+                        )
                     })
                     .collect();
                 c.draw_series(bars)
@@ -426,9 +488,11 @@ pub fn success_png(
                     .legend(move |(x, y)| {
                         Rectangle::new([(x, y - 5), (x + 12, y + 5)], color.filled())
                     });
+                c.draw_series(values).map_err(|e| e.to_string())?;
             }
             c.configure_series_labels()
-                .background_style(WHITE.mix(0.8))
+                .position(SeriesLabelPosition::UpperRight)
+                .background_style(WHITE.mix(0.9))
                 .border_style(BLACK)
                 .draw()
                 .map_err(|e| e.to_string())?;
