@@ -190,6 +190,8 @@ pub struct ViewerApp {
     hovered_point: Option<String>,
     /// How the frame view mapped image pixels to the screen (last frame).
     frame_transform: Option<panels::FrameTransform>,
+    /// The episode the list last scrolled to.
+    list_scrolled_to: Option<usize>,
 }
 
 /// Per-episode figures cached for one rule and session generation.
@@ -453,6 +455,7 @@ impl ViewerApp {
             show_help: false,
             hovered_point: None,
             frame_transform: None,
+            list_scrolled_to: None,
         }
     }
 

@@ -410,6 +410,7 @@ fn episode_browser(app: &mut ViewerApp, ui: &mut egui::Ui) {
     let selected = app.state.episode;
     let live = app.live.as_ref().and_then(|r| r.index);
     let mut clicked = None;
+    let mut centred = false;
     if let Some(session) = app.session.as_ref() {
         let total = session.episodes.len();
         if order.len() < total {
@@ -417,56 +418,74 @@ fn episode_browser(app: &mut ViewerApp, ui: &mut egui::Ui) {
         }
         let stats = &app.stats.stats;
         let stats_b = &app.stats_compare.stats;
-        let row_h = 2.0 * ui.text_style_height(&egui::TextStyle::Body) + 4.0;
-        egui::ScrollArea::vertical()
+        // Two lines of text in a button: the rows show_rows lays out.
+        let row_h = 2.0 * ui.text_style_height(&egui::TextStyle::Body)
+            + 2.0 * ui.spacing().button_padding.y;
+        let mut area = egui::ScrollArea::vertical()
             .id_salt("episode_list")
             .max_height(300.0)
-            .auto_shrink([false, true])
-            .show_rows(ui, row_h, order.len(), |ui, range| {
-                for &i in &order[range] {
-                    let e = &session.episodes[i];
-                    let s = stats.get(i).copied().flatten();
-                    let trig = match (s, compare) {
-                        (None, _) => "-".into(),
-                        (Some(a), false) => a.triggers.to_string(),
-                        (Some(a), true) => format!(
-                            "{} / B {}",
-                            a.triggers,
-                            stats_b
-                                .get(i)
-                                .copied()
-                                .flatten()
-                                .map_or_else(|| "-".into(), |b| b.triggers.to_string())
-                        ),
-                    };
-                    let outcome = if Some(i) == live {
-                        "running"
-                    } else if e.episode.meta.success {
-                        "ok"
-                    } else {
-                        "fail"
-                    };
-                    let run = s
-                        .filter(|s| s.closed_loop)
-                        .map_or_else(String::new, |s| format!(", run: {} replans", s.replans));
-                    let text = format!(
-                        "{}  {}  {}\n{} steps, triggers {trig}{run}",
-                        e.label(),
-                        e.episode.meta.split,
-                        outcome,
-                        e.episode.len(),
-                    );
-                    let label = egui::Button::selectable(i == selected, text);
-                    if ui
-                        .add_sized([ui.available_width(), row_h - 2.0], label)
-                        .clicked()
-                    {
-                        clicked = Some(i);
-                    }
+            .auto_shrink([false, true]);
+        // A selection made elsewhere (keys, the tuning table, --episode) scrolls into view.
+        // (Once the episode is loaded and listed: near it first, so that its
+        // row is laid out, then centred on it.)
+        let pending = app.list_scrolled_to != Some(selected);
+        if pending && let Some(pos) = order.iter().position(|&i| i == selected) {
+            let spacing = ui.spacing().item_spacing.y;
+            let offset = (row_h + spacing) * pos as f32 - 150.0;
+            area = area.vertical_scroll_offset(offset.max(0.0));
+        }
+        area.show_rows(ui, row_h, order.len(), |ui, range| {
+            for &i in &order[range] {
+                let e = &session.episodes[i];
+                let s = stats.get(i).copied().flatten();
+                let trig = match (s, compare) {
+                    (None, _) => "-".into(),
+                    (Some(a), false) => a.triggers.to_string(),
+                    (Some(a), true) => format!(
+                        "{} / B {}",
+                        a.triggers,
+                        stats_b
+                            .get(i)
+                            .copied()
+                            .flatten()
+                            .map_or_else(|| "-".into(), |b| b.triggers.to_string())
+                    ),
+                };
+                let outcome = if Some(i) == live {
+                    "running"
+                } else if e.episode.meta.success {
+                    "ok"
+                } else {
+                    "fail"
+                };
+                let run = s
+                    .filter(|s| s.closed_loop)
+                    .map_or_else(String::new, |s| format!(", run: {} replans", s.replans));
+                let text = format!(
+                    "{}  {}  {}\n{} steps, triggers {trig}{run}",
+                    e.label(),
+                    e.episode.meta.split,
+                    outcome,
+                    e.episode.len(),
+                );
+                let label = egui::Button::selectable(i == selected, text);
+                let resp = ui.add_sized([ui.available_width(), row_h], label);
+                if pending && i == selected {
+                    resp.scroll_to_me(Some(egui::Align::Center));
+                    centred = true;
                 }
-            });
+                if resp.clicked() {
+                    clicked = Some(i);
+                }
+            }
+        });
+    }
+    if centred {
+        app.list_scrolled_to = Some(selected);
     }
     if let Some(i) = clicked {
+        // Clicked in the list: it is in view already.
+        app.list_scrolled_to = Some(i);
         app.push(Command::SelectEpisode(i));
     }
     ui.separator();
