@@ -121,7 +121,11 @@ fn smoke(task: &str) {
     assert!(msg.contains("recommended: threshold"), "{msg}");
     let csv = std::fs::read_to_string(tune_dir.join("sweep.csv")).unwrap();
     assert!(csv.lines().count() > 4, "{csv}");
-    assert_eq!(png_size(&tune_dir.join("sweep.png")), (1000, 420));
+    assert_eq!(
+        png_size(&tune_dir.join("sweep.png")),
+        (1500, 440),
+        "three panels: ratio, false triggers, delay"
+    );
     let monitor = std::fs::read_to_string(m.join("monitor.toml")).unwrap();
     assert!(
         monitor.contains("threshold") && monitor.contains("debounce"),
@@ -189,7 +193,10 @@ fn smoke(task: &str) {
     assert_eq!(run_json["seed"], 1000);
     assert_eq!(run_json["event_step"], 10);
     assert!(run_json["tasks"][task]["monitor"]["rule"]["threshold"].is_number());
-    assert_eq!(png_size(&out.join("success.png")).1, 460);
+    // One 520 px panel per task; a row of bars per policy.
+    let (w, h) = png_size(&out.join("success.png"));
+    assert_eq!(w, 520);
+    assert!(h >= 260, "{h}");
     for sc in ["nominal", "perturb", "blackout"] {
         let p = out.join(format!("trace_{task}_{sc}.png"));
         assert_eq!(png_size(&p), (900, 380));
