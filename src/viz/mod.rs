@@ -63,12 +63,7 @@ pub enum VizError {
 /// Decodes a camera frame (PNG or JPEG) and draws the overlays on it; with
 /// errors, a plot strip is added below. Returns RGBA8 and its size.
 pub fn annotate(frame: &[u8], o: &FrameOverlay<'_>) -> Result<(Vec<u8>, u32, u32), VizError> {
-    let img = image::load_from_memory(frame)
-        .map_err(|e| VizError::Decode {
-            step: o.step,
-            reason: e.to_string(),
-        })?
-        .to_rgba8();
+    let img = decode(frame, o.step)?;
     let (w, h) = img.dimensions();
     let strip = if o.errors.is_some() { STRIP_PX } else { 0 };
     let size_err = VizError::Size {
@@ -89,6 +84,16 @@ pub fn annotate(frame: &[u8], o: &FrameOverlay<'_>) -> Result<(Vec<u8>, u32, u32
     Ok((pix.take(), w, h))
 }
 
+/// A camera frame (PNG or JPEG) as RGBA8.
+fn decode(frame: &[u8], step: usize) -> Result<image::RgbaImage, VizError> {
+    image::load_from_memory(frame)
+        .map(|img| img.to_rgba8())
+        .map_err(|e| VizError::Decode {
+            step,
+            reason: e.to_string(),
+        })
+}
+
 /// Least height of a video frame, pixels.
 pub const VIDEO_MIN_HEIGHT_PX: u32 = 720;
 
@@ -102,12 +107,7 @@ pub fn annotate_video(
     caption: &[String],
     alert: bool,
 ) -> Result<(Vec<u8>, u32, u32), VizError> {
-    let img = image::load_from_memory(frame)
-        .map_err(|e| VizError::Decode {
-            step: o.step,
-            reason: e.to_string(),
-        })?
-        .to_rgba8();
+    let img = decode(frame, o.step)?;
     let (w, h) = img.dimensions();
     let strip = if o.errors.is_some() { STRIP_PX } else { 0 };
     let k = VIDEO_MIN_HEIGHT_PX.div_ceil((h + strip).max(1)).max(1);

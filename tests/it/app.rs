@@ -663,6 +663,12 @@ fn rendered_snapshot_of_the_viewer() {
         frame: 40,
         ..UiState::default()
     };
+    rendered_snapshot(state, session, "viewer_relocate_sample");
+}
+
+/// The viewer at 1280 x 800 rendered by wgpu and compared with
+/// `tests/snapshots/NAME.png`.
+fn rendered_snapshot(state: UiState, session: kubm::app::Session, name: &str) {
     let mut h = Harness::builder()
         .with_size(egui::Vec2::new(1280.0, 800.0))
         .wgpu()
@@ -671,7 +677,7 @@ fn rendered_snapshot_of_the_viewer() {
             ViewerApp::with_session(state, Some(session)),
         );
     h.run();
-    h.snapshot("viewer_relocate_sample");
+    h.snapshot(name);
 }
 
 #[test]
@@ -1076,15 +1082,7 @@ fn rendered_snapshot_of_the_tuning_window() {
         residual_mode: kubm::app::ResidualMode::ErrorColour,
         ..UiState::default()
     };
-    let mut h = Harness::builder()
-        .with_size(egui::Vec2::new(1280.0, 800.0))
-        .wgpu()
-        .build_ui_state(
-            |ui, app: &mut ViewerApp| app.show(ui),
-            ViewerApp::with_session(state, Some(session)),
-        );
-    h.run();
-    h.snapshot("viewer_tuning");
+    rendered_snapshot(state, session, "viewer_tuning");
 }
 
 #[test]
