@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Installs what the tests need (Python MCAP packages and the rerun CLI, grpcio
 # for the Python bridges, MuJoCo and gymnasium-robotics for the Adroit bridge;
-# Debian's ffmpeg and Mesa's software Vulkan),
+# Debian's ffmpeg, Mesa's software Vulkan and OpenGL, and Xvfb),
 # then runs every check: formatting, clippy's lints with warnings as errors, and
 # all tests (unit, integration, the viewer driven by egui_kittest, and the
 # interoperability checks against the official Python MCAP reader and writer,
@@ -24,11 +24,11 @@ requirements=(-r tests/interop/requirements.txt -r bridges/python/requirements.t
 pip_install "${requirements[@]}" 2>/dev/null ||
   pip_install --break-system-packages "${requirements[@]}"
 
-echo "== system packages: ffmpeg (video export, ffprobe), Mesa's software Vulkan (the rendered snapshot test)"
+echo "== system packages: ffmpeg (video export, ffprobe), Mesa's software Vulkan (the rendered snapshot test), Xvfb and Mesa's OpenGL (kubm view --screenshot)"
 missing=()
 command -v ffmpeg >/dev/null && command -v ffprobe >/dev/null || missing+=(ffmpeg)
 if command -v dpkg-query >/dev/null; then
-  for pkg in mesa-vulkan-drivers libvulkan1; do
+  for pkg in mesa-vulkan-drivers libvulkan1 xvfb xauth libgl1-mesa-dri; do
     dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")
   done
 fi

@@ -192,6 +192,8 @@ pub struct ViewerApp {
     frame_transform: Option<panels::FrameTransform>,
     /// The episode the list last scrolled to.
     list_scrolled_to: Option<usize>,
+    /// `kubm view --screenshot`: the picture to take, then close.
+    screenshot: Option<ScreenshotJob>,
 }
 
 /// Per-episode figures cached for one rule and session generation.
@@ -456,6 +458,7 @@ impl ViewerApp {
             hovered_point: None,
             frame_transform: None,
             list_scrolled_to: None,
+            screenshot: None,
         }
     }
 
@@ -463,6 +466,41 @@ impl ViewerApp {
     pub fn health_errors(&mut self, i: usize) -> Option<crate::eval::open_loop::PlanErrors> {
         let session = self.session.as_ref()?;
         self.health.episode_errors(session, i).cloned()
+    }
+
+    /// `kubm view --screenshot`: once loading is done and the layout has
+    /// settled, asks for the picture; once written, closes the window.
+    fn take_screenshot(&mut self, ctx: &egui::Context) {
+        let loading = self.loading.is_some();
+        let Some(job) = &mut self.screenshot else {
+            return;
+        };
+        ctx.request_repaint();
+        if loading {
+            return;
+        }
+        if let Some(err) = &self.load_error {
+            if let Ok(mut r) = job.result.lock() {
+                *r = Some(Err(format!("nothing to picture: {err}")));
+            }
+            ctx.send_viewport_cmd(egui::ViewportCommand::Close);
+            return;
+        }
+        job.settled_frames += 1;
+        if job.settled_frames >= SCREENSHOT_SETTLE_FRAMES && !job.requested {
+            job.requested = true;
+            let (path, result, wake) = (job.path.clone(), job.result.clone(), ctx.clone());
+            ctx.request_screenshot(move |img| {
+                let saved = save_screenshot(&path, &img);
+                if let Ok(mut r) = result.lock() {
+                    *r = Some(saved);
+                }
+                wake.request_repaint();
+            });
+        }
+        if job.result.lock().is_ok_and(|r| r.is_some()) {
+            ctx.send_viewport_cmd(egui::ViewportCommand::Close);
+        }
     }
 
     /// Forgets every figure derived from the loaded episodes.
@@ -1034,6 +1072,7 @@ impl ViewerApp {
         panels::show(self, ui);
         self.apply_commands_in(Some(&ctx));
         self.advance_playback(&ctx);
+        self.take_screenshot(&ctx);
     }
 }
 
@@ -1043,7 +1082,10 @@ impl eframe::App for ViewerApp {
     }
 
     fn save(&mut self, storage: &mut dyn eframe::Storage) {
-        eframe::set_value(storage, eframe::APP_KEY, &self.state);
+        // A screenshot run leaves the user's saved state alone.
+        if self.screenshot.is_none() {
+            eframe::set_value(storage, eframe::APP_KEY, &self.state);
+        }
     }
 }
 
@@ -1214,15 +1256,28 @@ fn check_display() -> Result<(), String> {
     }
 }
 
+/// Opens the window at `size` (with `persist`, the size and layout of the
+/// last run win, and are saved for the next).
 fn open_window(
+    size: [f32; 2],
+    persist: bool,
     make: impl FnOnce(&egui::Context, Option<UiState>) -> ViewerApp + 'static,
 ) -> Result<(), String> {
     check_display()?;
+    // Without persistence, an empty storage of its own: nothing of the last
+    // run (window size, layout, UI state) is read, nothing written over it.
+    let scratch = if persist {
+        None
+    } else {
+        Some(tempfile::tempdir().map_err(|e| format!("cannot make a scratch folder: {e}"))?)
+    };
     let options = eframe::NativeOptions {
         viewport: egui::ViewportBuilder::default()
             .with_title("kubm view")
-            .with_inner_size([1280.0, 800.0])
+            .with_inner_size(size)
             .with_drag_and_drop(true),
+        persist_window: persist,
+        persistence_path: scratch.as_ref().map(|d| d.path().join("app.ron")),
         ..Default::default()
     };
     eframe::run_native(
@@ -1238,31 +1293,102 @@ fn open_window(
     .map_err(|e| format!("cannot open the viewer window: {e}"))
 }
 
+/// What `kubm view` opens.
+#[derive(Debug, Clone, Default)]
+pub struct ViewOptions {
+    pub files: Vec<PathBuf>,
+    pub model: Option<PathBuf>,
+    pub compare_model: Option<PathBuf>,
+    pub episode: Option<usize>,
+    pub frame: Option<usize>,
+    pub show_health: bool,
+    /// Render one frame of the app to this PNG once everything is loaded,
+    /// then close (the saved UI state is neither read nor written).
+    pub screenshot: Option<PathBuf>,
+    /// Window size, points (default 1280 x 800).
+    pub size: Option<[f32; 2]>,
+}
+
+/// The default window size, points.
+pub const WINDOW_SIZE: [f32; 2] = [1280.0, 800.0];
+
 /// Opens the viewer window on recordings (loaded in the background). Fails
-/// with a clear message when there is no display.
-pub fn run(
-    files: Vec<PathBuf>,
-    model: Option<PathBuf>,
-    compare_model: Option<PathBuf>,
-    episode: Option<usize>,
-    frame: Option<usize>,
-    show_health: bool,
-) -> Result<(), String> {
-    open_window(move |ctx, stored| {
-        let mut state = stored.unwrap_or_default();
-        if let Some(e) = episode {
-            state.episode = e;
-        }
-        if show_health {
-            state.show_health = true;
-        }
-        state.frame = frame.unwrap_or(0);
-        ViewerApp::new_compare(ctx, state, files, model, compare_model)
-    })
+/// with a clear message when there is no display. With a screenshot path
+/// it returns once the picture is written (or says why it was not).
+pub fn run(o: ViewOptions) -> Result<(), String> {
+    let result: std::sync::Arc<std::sync::Mutex<Option<Result<PathBuf, String>>>> =
+        Default::default();
+    let shot = o.screenshot.clone().map(|path| ScreenshotJob {
+        path,
+        settled_frames: 0,
+        requested: false,
+        result: result.clone(),
+    });
+    let screenshot = shot.is_some();
+    open_window(
+        o.size.unwrap_or(WINDOW_SIZE),
+        !screenshot,
+        move |ctx, stored| {
+            let mut state = if screenshot {
+                UiState::default()
+            } else {
+                stored.unwrap_or_default()
+            };
+            if let Some(e) = o.episode {
+                state.episode = e;
+            }
+            if o.show_health {
+                state.show_health = true;
+            }
+            state.frame = o.frame.unwrap_or(0);
+            let mut app = ViewerApp::new_compare(ctx, state, o.files, o.model, o.compare_model);
+            app.screenshot = shot;
+            app
+        },
+    )?;
+    if !screenshot {
+        return Ok(());
+    }
+    let taken = result
+        .lock()
+        .map_err(|_| "the screenshot thread failed".to_string())?
+        .take();
+    match taken {
+        Some(r) => r.map(|_| ()),
+        None => Err("the window closed before the screenshot was taken".into()),
+    }
 }
 
 /// Opens the viewer window on a session built elsewhere (e.g. a closed-loop
 /// run), starting from `state`.
 pub fn run_session(session: Session, state: UiState) -> Result<(), String> {
-    open_window(move |_, _| ViewerApp::with_session(state, Some(session)))
+    open_window(WINDOW_SIZE, true, move |_, _| {
+        ViewerApp::with_session(state, Some(session))
+    })
+}
+
+/// A one-frame render of the real app (`kubm view --screenshot`).
+struct ScreenshotJob {
+    path: PathBuf,
+    /// Frames drawn since loading finished (the layout settles over a few).
+    settled_frames: u32,
+    requested: bool,
+    result: std::sync::Arc<std::sync::Mutex<Option<Result<PathBuf, String>>>>,
+}
+
+/// Frames drawn after loading before the picture is taken.
+const SCREENSHOT_SETTLE_FRAMES: u32 = 5;
+
+/// Writes a screenshot as PNG.
+fn save_screenshot(path: &std::path::Path, img: &egui::ColorImage) -> Result<PathBuf, String> {
+    let [w, h] = img.size;
+    let bytes: Vec<u8> = img.pixels.iter().flat_map(|c| c.to_array()).collect();
+    let rgba = image::RgbaImage::from_raw(w as u32, h as u32, bytes)
+        .ok_or_else(|| format!("a screenshot of {w} x {h} pixels with the wrong byte count"))?;
+    let mut png = Vec::new();
+    rgba.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .map_err(|e| format!("encoding the screenshot: {e}"))?;
+    crate::files::write_atomic(path, &png)
+        .map_err(|e| format!("cannot write {}: {e}", path.display()))?;
+    Ok(path.to_path_buf())
 }

@@ -27,16 +27,44 @@ pub struct ViewArgs {
     /// along the plan, open-loop error per episode).
     #[arg(long)]
     health: bool,
+    /// Render the app once everything is loaded to this PNG and exit (for
+    /// docs and tests; needs a display, e.g. `xvfb-run -a kubm view ...`).
+    #[arg(long)]
+    screenshot: Option<PathBuf>,
+    /// Window size in points, WIDTHxHEIGHT (default 1280x800).
+    #[arg(long, value_parser = parse_size)]
+    size: Option<[f32; 2]>,
+}
+
+/// `WIDTHxHEIGHT` in points, each 200 to 8000.
+fn parse_size(s: &str) -> Result<[f32; 2], String> {
+    let bad = || format!("`{s}`: expected WIDTHxHEIGHT in points, e.g. 1280x800, each 200 to 8000");
+    let (w, h) = s.split_once(['x', 'X']).ok_or_else(bad)?;
+    let parse = |v: &str| {
+        v.trim()
+            .parse::<u32>()
+            .ok()
+            .filter(|v| (200..=8000).contains(v))
+            .ok_or_else(bad)
+    };
+    Ok([parse(w)? as f32, parse(h)? as f32])
 }
 
 pub fn view(a: ViewArgs) -> Result<()> {
-    kubm::app::run(
-        a.files,
-        a.model,
-        a.compare_model,
-        a.episode,
-        a.frame,
-        a.health,
-    )
-    .map_err(anyhow::Error::msg)
+    let shot = a.screenshot.clone();
+    kubm::app::run(kubm::app::ViewOptions {
+        files: a.files,
+        model: a.model,
+        compare_model: a.compare_model,
+        episode: a.episode,
+        frame: a.frame,
+        show_health: a.health,
+        screenshot: a.screenshot,
+        size: a.size,
+    })
+    .map_err(anyhow::Error::msg)?;
+    if let Some(p) = shot {
+        println!("wrote {}", p.display());
+    }
+    Ok(())
 }

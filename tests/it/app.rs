@@ -1115,3 +1115,57 @@ fn a_model_of_another_task_is_flagged() {
     assert!(h.state().model_mismatch().is_none());
     assert!(h.query_by_label_contains("do not apply here").is_none());
 }
+
+/// `kubm view --screenshot` renders the real app (eframe, OpenGL on Mesa)
+/// under Xvfb once the recording and model are loaded, and exits.
+#[test]
+fn view_screenshot_renders_the_real_app_and_exits() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let png = dir.path().join("view.png");
+    let out = std::process::Command::new("xvfb-run")
+        .args(["-a", "-s", "-screen 0 1600x1000x24"])
+        .arg(env!("CARGO_BIN_EXE_kubm"))
+        .arg("view")
+        .arg(sample())
+        .arg("--model")
+        .arg(&model)
+        .args([
+            "--episode",
+            "1",
+            "--frame",
+            "40",
+            "--size",
+            "1100x720",
+            "--screenshot",
+        ])
+        .arg(&png)
+        .output()
+        .expect("xvfb-run (Debian package xvfb; ./check.sh installs it)");
+    assert!(
+        out.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("wrote "));
+    let img = image::open(&png).unwrap().to_rgb8();
+    assert_eq!(img.dimensions(), (1100, 720));
+    // The camera frame (the simulator's table) is in the picture.
+    let table = img
+        .pixels()
+        .filter(|p| {
+            let [r, g, b] = p.0;
+            r.abs_diff(214) <= 4 && g.abs_diff(200) <= 4 && b.abs_diff(170) <= 4
+        })
+        .count();
+    assert!(table > 20_000, "{table} table pixels");
+    // A bad size is refused by name.
+    let bad = std::process::Command::new(env!("CARGO_BIN_EXE_kubm"))
+        .args(["view", "--size", "12x12", "--screenshot"])
+        .arg(&png)
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("expected WIDTHxHEIGHT"));
+}
