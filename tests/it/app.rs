@@ -160,10 +160,8 @@ fn without_a_display_view_says_so() {
     assert!(err.contains("no display"), "{err}");
 }
 
-/// Clicks "export MCAP", then "write" in the dialog, and waits for the export.
-fn export_via_dialog(h: &mut Harness<'static, ViewerApp>) -> String {
-    h.get_by_label("export MCAP").click();
-    h.run();
+/// Clicks "write" in the export dialog and waits for the export (at most 4 s).
+fn write_and_wait(h: &mut Harness<'static, ViewerApp>) {
     h.get_by_label("write").click();
     h.step();
     for _ in 0..200 {
@@ -174,6 +172,13 @@ fn export_via_dialog(h: &mut Harness<'static, ViewerApp>) -> String {
         h.step();
     }
     h.run();
+}
+
+/// Clicks "export MCAP", then "write" in the dialog, and waits for the export.
+fn export_via_dialog(h: &mut Harness<'static, ViewerApp>) -> String {
+    h.get_by_label("export MCAP").click();
+    h.run();
+    write_and_wait(h);
     h.state().export_status().unwrap_or_default().to_string()
 }
 
@@ -239,16 +244,7 @@ fn export_asks_where_never_overwrites_and_names_the_path() {
     h.run();
     h.state_mut().export_dialog_mut().unwrap().folder = blocked.display().to_string();
     h.run();
-    h.get_by_label("write").click();
-    h.step();
-    for _ in 0..200 {
-        if !h.state().is_exporting() {
-            break;
-        }
-        std::thread::sleep(std::time::Duration::from_millis(20));
-        h.step();
-    }
-    h.run();
+    write_and_wait(&mut h);
     let status = h.state().export_status().unwrap().to_string();
     assert!(
         status.contains("cannot write in") && status.contains("not-a-folder"),
