@@ -23,7 +23,7 @@ use std::collections::{HashMap, VecDeque};
 use std::path::PathBuf;
 use std::sync::mpsc::{Receiver, channel};
 
-use crate::eval::tune::{ErrorTrace, SweepPoint, sweep};
+use crate::eval::tune::{SweepPoint, sweep};
 use crate::monitor::{MonitorConfig, triggers};
 pub use data::{Session, ViewEpisode};
 pub use state::{EpisodeList, EpisodeSort, Layer, Layers, ResidualMode, SimSettings, UiState};
@@ -520,22 +520,15 @@ impl ViewerApp {
         };
         let key = (self.state.rule, self.generation);
         if self.stats.key != Some(key) {
-            self.stats.stats = tuning::session_stats(session, &self.state.rule);
+            self.stats.stats = tuning::session_stats(session, &self.state.rule, tuning::side_a);
             self.stats.key = Some(key);
         }
         match self.compare_rule() {
             Some(rule) => {
                 let key = (rule, self.generation);
                 if self.stats_compare.key != Some(key) {
-                    let b = session.compare_model.is_some();
-                    let until = tuning::scored_until(session);
-                    self.stats_compare.stats = session
-                        .episodes
-                        .iter()
-                        .map(|e| {
-                            compare_prediction(e, b).map(|p| tuning::episode_stats(p, &rule, until))
-                        })
-                        .collect();
+                    self.stats_compare.stats =
+                        tuning::session_stats(session, &rule, compare_prediction);
                     self.stats_compare.key = Some(key);
                 }
             }
@@ -1209,23 +1202,12 @@ fn compute_summary_of(
     rule: &crate::monitor::TriggerRule,
     b: bool,
 ) -> Option<Summary> {
-    let (mut nominal, mut perturbed): (Vec<&ErrorTrace>, Vec<&ErrorTrace>) =
-        (Vec::new(), Vec::new());
-    let compare_model = b && session.compare_model.is_some();
-    for e in &session.episodes {
-        let p = if b {
-            compare_prediction(e, compare_model)
-        } else {
-            e.prediction.as_ref()
-        };
-        if let Some(p) = p {
-            if p.trace.event_step.is_some() {
-                perturbed.push(&p.trace);
-            } else {
-                nominal.push(&p.trace);
-            }
-        }
-    }
+    let pick: tuning::Pick = if b {
+        compare_prediction
+    } else {
+        tuning::side_a
+    };
+    let (nominal, perturbed) = tuning::split_traces(session, pick);
     if nominal.is_empty() && perturbed.is_empty() {
         return None;
     }

@@ -16,9 +16,9 @@ use std::path::{Path, PathBuf};
 use egui_plot::{Legend, Line, Plot, PlotPoints, VLine};
 
 use super::Command;
-use super::data::{EpisodePrediction, Session};
+use super::data::{EpisodePrediction, Session, ViewEpisode};
 use crate::eval::closed_loop::DETECTION_WINDOW;
-use crate::eval::tune::{ErrorTrace, SweepPoint, sweep, threshold_grid};
+use crate::eval::tune::{ErrorTrace, SweepPoint, detection, scored_until, sweep, threshold_grid};
 use crate::monitor::{MonitorConfig, TriggerRule, triggers};
 
 /// What the rule does on one episode's trace.
@@ -40,29 +40,19 @@ pub struct EpisodeStats {
     pub closed_loop: bool,
 }
 
-/// The last step scored on nominal traces, as [`sweep`] scores them: the
-/// perturbed episodes' median event step plus the detection window.
-pub fn scored_until(session: &Session) -> usize {
-    let mut steps: Vec<usize> = session
-        .episodes
-        .iter()
-        .filter_map(|e| e.prediction.as_ref()?.trace.event_step)
-        .collect();
-    steps.sort_unstable();
-    steps
-        .get(steps.len() / 2)
-        .map_or(usize::MAX, |&p| p + DETECTION_WINDOW)
+/// Which prediction of an episode figures are made of (side A's, or side B's).
+pub type Pick = for<'a> fn(&'a ViewEpisode, bool) -> Option<&'a EpisodePrediction>;
+
+/// Side A: the model's prediction.
+pub fn side_a(e: &ViewEpisode, _compare_model: bool) -> Option<&EpisodePrediction> {
+    e.prediction.as_ref()
 }
 
 /// The rule's figures on one prediction; nominal traces are scored up to `until`.
 pub fn episode_stats(p: &EpisodePrediction, rule: &TriggerRule, until: usize) -> EpisodeStats {
     let trig = triggers(&p.trace.errors, rule);
     let event = p.trace.event_step;
-    let detected = event.and_then(|e| {
-        trig.iter()
-            .copied()
-            .find(|&s| s >= e && s < e + DETECTION_WINDOW)
-    });
+    let detected = event.and_then(|e| detection(&trig, e));
     let false_triggers = match event {
         Some(e) => trig.iter().filter(|&&s| s < e).count(),
         None => trig.iter().filter(|&&s| s < until).count(),
@@ -82,24 +72,32 @@ pub fn episode_stats(p: &EpisodePrediction, rule: &TriggerRule, until: usize) ->
     }
 }
 
-/// Every episode's figures at `rule` (`None`: no prediction).
-pub fn session_stats(session: &Session, rule: &TriggerRule) -> Vec<Option<EpisodeStats>> {
-    let until = scored_until(session);
+/// Every episode's figures at `rule` on the predictions `pick` chooses
+/// (`None`: no prediction), scored as [`sweep`] scores them.
+pub fn session_stats(
+    session: &Session,
+    rule: &TriggerRule,
+    pick: Pick,
+) -> Vec<Option<EpisodeStats>> {
+    let b = session.compare_model.is_some();
+    let until = scored_until(
+        session
+            .episodes
+            .iter()
+            .filter_map(|e| pick(e, b)?.trace.event_step),
+    );
     session
         .episodes
         .iter()
-        .map(|e| e.prediction.as_ref().map(|p| episode_stats(p, rule, until)))
+        .map(|e| pick(e, b).map(|p| episode_stats(p, rule, until)))
         .collect()
 }
 
-/// The loaded traces split into nominal and perturbed (references, no copies).
-pub fn split_traces(session: &Session) -> (Vec<&ErrorTrace>, Vec<&ErrorTrace>) {
+/// The traces `pick` chooses split into nominal and perturbed (references, no copies).
+pub fn split_traces(session: &Session, pick: Pick) -> (Vec<&ErrorTrace>, Vec<&ErrorTrace>) {
+    let b = session.compare_model.is_some();
     let (mut nominal, mut perturbed) = (Vec::new(), Vec::new());
-    for p in session
-        .episodes
-        .iter()
-        .filter_map(|e| e.prediction.as_ref())
-    {
+    for p in session.episodes.iter().filter_map(|e| pick(e, b)) {
         if p.trace.event_step.is_some() {
             perturbed.push(&p.trace);
         } else {
@@ -115,7 +113,7 @@ pub const CURVE_POINTS: usize = 60;
 /// The sweep curve at the rule's debounce and cooldown: trigger ratio and
 /// false triggers over thresholds spread over the loaded errors.
 pub fn sweep_curve(session: &Session, rule: &TriggerRule) -> Vec<SweepPoint> {
-    let (nominal, perturbed) = split_traces(session);
+    let (nominal, perturbed) = split_traces(session, side_a);
     let all: Vec<&ErrorTrace> = nominal.iter().chain(&perturbed).copied().collect();
     let grid = threshold_grid(&all, CURVE_POINTS);
     sweep(
@@ -384,7 +382,7 @@ type Series = (
 /// threshold (two plots on one threshold axis), the current threshold
 /// marked; a click sets the threshold.
 fn sweep_plot(view: &TuningView<'_>, ui: &mut egui::Ui) -> Option<f64> {
-    let (nominal, perturbed) = split_traces(view.session);
+    let (nominal, perturbed) = split_traces(view.session, side_a);
     ui.label(format!(
         "sweep over {} nominal and {} perturbed episodes at debounce {} (click a plot to set the threshold)",
         nominal.len(),

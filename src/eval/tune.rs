@@ -145,6 +145,25 @@ pub fn threshold_grid<T: Borrow<ErrorTrace>>(traces: &[T], n: usize) -> Vec<f64>
     grid
 }
 
+/// The last step scored on nominal traces: the perturbed episodes' median
+/// event step plus the detection window (every step without perturbed episodes).
+pub fn scored_until(event_steps: impl Iterator<Item = usize>) -> usize {
+    let mut steps: Vec<usize> = event_steps.collect();
+    steps.sort_unstable();
+    steps
+        .get(steps.len() / 2)
+        .map_or(usize::MAX, |&p| p + DETECTION_WINDOW)
+}
+
+/// The trigger that detects a perturbation at `event`: the first one within
+/// the detection window after it.
+pub fn detection(triggers: &[usize], event: usize) -> Option<usize> {
+    triggers
+        .iter()
+        .copied()
+        .find(|&s| s >= event && s < event + DETECTION_WINDOW)
+}
+
 /// Sweeps every threshold and debounce value over nominal and perturbed traces.
 pub fn sweep<T: Borrow<ErrorTrace>>(
     nominal: &[T],
@@ -153,14 +172,7 @@ pub fn sweep<T: Borrow<ErrorTrace>>(
     debounces: &[usize],
     cooldown_steps: usize,
 ) -> Vec<SweepPoint> {
-    let mut steps: Vec<usize> = perturbed
-        .iter()
-        .filter_map(|t| t.borrow().event_step)
-        .collect();
-    steps.sort_unstable();
-    let scored_until = steps
-        .get(steps.len() / 2)
-        .map_or(usize::MAX, |&p| p + DETECTION_WINDOW);
+    let scored_until = scored_until(perturbed.iter().filter_map(|t| t.borrow().event_step));
     let mut out = Vec::with_capacity(thresholds.len() * debounces.len());
     for &debounce in debounces {
         for &threshold in thresholds {
@@ -184,7 +196,7 @@ pub fn sweep<T: Borrow<ErrorTrace>>(
                 let p = t.event_step.unwrap_or(0);
                 let trig = triggers(&t.errors, &rule);
                 early += trig.iter().filter(|&&s| s < p).count();
-                if let Some(&s) = trig.iter().find(|&&s| s >= p && s < p + DETECTION_WINDOW) {
+                if let Some(s) = detection(&trig, p) {
                     detected += 1;
                     delay_sum += (s - p) as f64;
                 }
