@@ -106,6 +106,7 @@ pub fn load_progressively(
     model_dir: Option<&Path>,
     compare_dir: Option<&Path>,
     monitor: &MonitorConfig,
+    read: &ReadConfig,
     mut on_event: impl FnMut(LoadEvent) -> bool,
 ) -> Result<(), String> {
     let model = model_dir.map(load_view_model).transpose()?;
@@ -177,7 +178,7 @@ pub fn load_progressively(
                 stored,
             })))
         };
-        match IndexedRecording::open(f, &ReadConfig::default()).map_err(|e| e.to_string())? {
+        match IndexedRecording::open(f, read).map_err(|e| e.to_string())? {
             Some(mut rec) => {
                 for index in 0..rec.len() {
                     let (episode, run) = rec.episode_with_run(index).map_err(|e| e.to_string())?;
@@ -187,7 +188,7 @@ pub fn load_progressively(
                 }
             }
             None => {
-                let rec = read_recording(f, &ReadConfig::default()).map_err(|e| e.to_string())?;
+                let rec = read_recording(f, read).map_err(|e| e.to_string())?;
                 let runs = rec.runs;
                 for (index, (episode, run)) in rec.episodes.into_iter().zip(runs).enumerate() {
                     if !emit(index, episode, run) {
@@ -218,16 +219,23 @@ pub fn load_session_compare(
     monitor: &MonitorConfig,
 ) -> Result<Session, String> {
     let mut session = Session::default();
-    load_progressively(files, model_dir, compare_dir, monitor, |ev| {
-        match ev {
-            LoadEvent::Models(m) => {
-                session.model = m.model;
-                session.compare_model = m.compare;
+    load_progressively(
+        files,
+        model_dir,
+        compare_dir,
+        monitor,
+        &ReadConfig::default(),
+        |ev| {
+            match ev {
+                LoadEvent::Models(m) => {
+                    session.model = m.model;
+                    session.compare_model = m.compare;
+                }
+                LoadEvent::Episode(e) => session.episodes.push(*e),
+                LoadEvent::Warning(w) => session.warnings.push(w),
             }
-            LoadEvent::Episode(e) => session.episodes.push(*e),
-            LoadEvent::Warning(w) => session.warnings.push(w),
-        }
-        true
-    })?;
+            true
+        },
+    )?;
     Ok(session)
 }

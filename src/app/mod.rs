@@ -194,6 +194,8 @@ pub struct ViewerApp {
     list_scrolled_to: Option<usize>,
     /// `kubm view --screenshot`: the picture to take, then close.
     screenshot: Option<ScreenshotJob>,
+    /// How recordings are read (a topic map for bags recorded elsewhere).
+    read_cfg: crate::recording::ReadConfig,
 }
 
 /// Per-episode figures cached for one rule and session generation.
@@ -262,6 +264,7 @@ impl ViewerApp {
         let files = self.opened.clone();
         let model = self.model_dir.clone();
         let compare = self.compare_model_dir.clone();
+        let read = self.read_cfg.clone();
         let spawned = std::thread::Builder::new()
             .name("kubm-load".into())
             .spawn(move || {
@@ -275,6 +278,7 @@ impl ViewerApp {
                     model.as_deref(),
                     compare.as_deref(),
                     &monitor,
+                    &read,
                     |ev| {
                         let sent = tx.send(LoaderMsg::Event(ev)).is_ok();
                         wake();
@@ -459,6 +463,7 @@ impl ViewerApp {
             frame_transform: None,
             list_scrolled_to: None,
             screenshot: None,
+            read_cfg: crate::recording::ReadConfig::default(),
         }
     }
 
@@ -1289,6 +1294,8 @@ pub struct ViewOptions {
     pub screenshot: Option<PathBuf>,
     /// Window size, points (default 1280 x 800).
     pub size: Option<[f32; 2]>,
+    /// How to read the recordings (a topic map for bags recorded elsewhere).
+    pub read: crate::recording::ReadConfig,
 }
 
 /// The default window size, points.
@@ -1323,8 +1330,13 @@ pub fn run(o: ViewOptions) -> Result<(), String> {
                 state.show_health = true;
             }
             state.frame = o.frame.unwrap_or(0);
-            let mut app = ViewerApp::new_compare(ctx, state, o.files, o.model, o.compare_model);
+            let mut app = ViewerApp::with_session(state, None);
+            app.opened = o.files;
+            app.model_dir = o.model;
+            app.compare_model_dir = o.compare_model;
+            app.read_cfg = o.read;
             app.screenshot = shot;
+            app.start_loading(Some(ctx));
             app
         },
     )?;

@@ -34,6 +34,9 @@ pub struct ViewArgs {
     /// Window size in points, WIDTHxHEIGHT (default 1280x800).
     #[arg(long, value_parser = parse_size)]
     size: Option<[f32; 2]>,
+    /// Topic map (TOML) for bags recorded with other topic names.
+    #[arg(long)]
+    topic_map: Option<PathBuf>,
 }
 
 /// `WIDTHxHEIGHT` in points, each 200 to 8000.
@@ -52,6 +55,7 @@ fn parse_size(s: &str) -> Result<[f32; 2], String> {
 
 pub fn view(a: ViewArgs) -> Result<()> {
     let shot = a.screenshot.clone();
+    let read = super::common::read_config(a.topic_map.as_deref())?;
     kubm::app::run(kubm::app::ViewOptions {
         files: a.files,
         model: a.model,
@@ -61,6 +65,7 @@ pub fn view(a: ViewArgs) -> Result<()> {
         show_health: a.health,
         screenshot: a.screenshot,
         size: a.size,
+        read,
     })
     .map_err(anyhow::Error::msg)?;
     if let Some(p) = shot {

@@ -164,6 +164,29 @@ split = "test"
         "{err}"
     );
 
+    // The viewer opens the bag through the same topic map (the real app, under Xvfb).
+    let png = dir.path().join("bag.png");
+    let out = Command::new("xvfb-run")
+        .args(["-a", "-s", "-screen 0 1600x1000x24"])
+        .arg(env!("CARGO_BIN_EXE_kubm"))
+        .arg("view")
+        .arg(&path)
+        .arg("--topic-map")
+        .arg(&cfg_path)
+        .args(["--size", "900x600", "--screenshot"])
+        .arg(&png)
+        .output()
+        .expect("xvfb-run (Debian package xvfb; ./check.sh installs it)");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(
+        image::open(&png).unwrap().to_rgb8().dimensions(),
+        (900, 600)
+    );
+
     // A camera driver that stamps two frames alike: the repeated time is
     // reported as such, not as a bad period.
     let repeated = dir.path().join("repeated_stamp.mcap");
