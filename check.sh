@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Installs what the tests need (Python MCAP packages and the rerun CLI, grpcio
 # for the Python bridges, MuJoCo and gymnasium-robotics for the Adroit bridge;
-# Debian's ffmpeg, Mesa's software Vulkan and OpenGL, and Xvfb),
+# Debian's ffmpeg, Mesa's software Vulkan and OpenGL, Xvfb and Chromium;
+# playwright-core from npm; the browser bundle's toolchain), builds the
+# browser bundle,
 # then runs every check: formatting, clippy's lints with warnings as errors, and
 # all tests (unit, integration, the viewer driven by egui_kittest, and the
 # interoperability checks against the official Python MCAP reader and writer,
@@ -24,11 +26,11 @@ requirements=(-r tests/interop/requirements.txt -r bridges/python/requirements.t
 pip_install "${requirements[@]}" 2>/dev/null ||
   pip_install --break-system-packages "${requirements[@]}"
 
-echo "== system packages: ffmpeg (video export, ffprobe), Mesa's software Vulkan (the rendered snapshot test), Xvfb and Mesa's OpenGL (kubm view --screenshot)"
+echo "== system packages: ffmpeg (video export, ffprobe), Mesa's software Vulkan (the rendered snapshot test), Xvfb and Mesa's OpenGL (kubm view --screenshot), Chromium (the browser test)"
 missing=()
 command -v ffmpeg >/dev/null && command -v ffprobe >/dev/null || missing+=(ffmpeg)
 if command -v dpkg-query >/dev/null; then
-  for pkg in mesa-vulkan-drivers libvulkan1 xvfb xauth libgl1-mesa-dri; do
+  for pkg in mesa-vulkan-drivers libvulkan1 xvfb xauth libgl1-mesa-dri chromium; do
     dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")
   done
 fi
@@ -58,6 +60,13 @@ export CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
 
 echo "== build every target with clippy's lints (-D warnings)"
 cargo test --release --locked --all-targets --no-run
+
+echo "== the browser bundle (wasm32; installs the standard library's source and wasm-bindgen-cli once)"
+./scripts/web-build.sh
+
+echo "== playwright-core for the browser test (drives Debian's chromium)"
+command -v node >/dev/null || { echo "node not found: the browser test runs playwright-core on Node.js" >&2; exit 1; }
+npm ci --prefix tests/web --no-audit --no-fund --loglevel=error >/dev/null
 
 echo "== tests"
 cargo test --release --locked

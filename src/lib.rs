@@ -19,5 +19,7 @@ pub mod palette;
 pub mod plan;
 pub mod recording;
 pub mod rng;
+#[cfg(feature = "serve")]
+pub mod serve;
 pub mod sim;
 pub mod viz;

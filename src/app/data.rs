@@ -7,7 +7,8 @@
 use std::path::{Path, PathBuf};
 
 pub use crate::eval::prediction::{
-    EpisodePrediction, ViewModel, load_view_model, overlay, predict, predict_with,
+    EpisodePrediction, ViewModel, load_view_model, load_view_model_files, overlay, predict,
+    predict_with,
 };
 use crate::monitor::MonitorConfig;
 use crate::recording::{Episode, IndexedRecording, ReadConfig, StoredRun, read_recording};
@@ -119,64 +120,21 @@ pub fn load_progressively(
     }
     for f in files {
         let mut emit = |index: usize, episode: Episode, run: Option<StoredRun>| -> bool {
-            // What the recording holds comes first; the model replays the rest.
-            let mut stored = false;
-            let from_file = match run.map(EpisodePrediction::from_stored) {
-                Some(Ok(p)) => {
-                    stored = true;
-                    Some(p)
-                }
-                Some(Err(e)) => {
-                    if !on_event(LoadEvent::Warning(format!(
-                        "{}:{index}: the stored run is not shown: {e}",
-                        f.display()
-                    ))) {
-                        return false;
-                    }
-                    None
-                }
-                None => None,
-            };
-            let prediction = match (&planner_view, from_file) {
-                (_, Some(p)) => Some(p),
-                (None, None) => None,
-                (Some(m), None) => match predict(m, monitor, &episode) {
-                    Ok(p) => Some(p),
-                    Err(e) => {
-                        if !on_event(LoadEvent::Warning(format!(
-                            "{}:{index}: no prediction: {e}",
-                            f.display()
-                        ))) {
-                            return false;
-                        }
-                        None
-                    }
-                },
-            };
-            // The comparison model's problems are its own warnings too.
-            let compare = match &compare_view {
-                Some(m) => match predict(m, monitor, &episode) {
-                    Ok(p) => Some(p),
-                    Err(e) => {
-                        if !on_event(LoadEvent::Warning(format!(
-                            "{}:{index}: no prediction of the comparison model: {e}",
-                            f.display()
-                        ))) {
-                            return false;
-                        }
-                        None
-                    }
-                },
-                None => None,
-            };
-            on_event(LoadEvent::Episode(Box::new(ViewEpisode {
-                file: f.clone(),
+            let mut warnings = Vec::new();
+            let e = view_episode(
+                f,
                 index,
                 episode,
-                prediction,
-                compare,
-                stored,
-            })))
+                run,
+                planner_view.as_ref(),
+                compare_view.as_ref(),
+                monitor,
+                &mut warnings,
+            );
+            warnings
+                .into_iter()
+                .all(|w| on_event(LoadEvent::Warning(w)))
+                && on_event(LoadEvent::Episode(Box::new(e)))
         };
         match IndexedRecording::open(f, read).map_err(|e| e.to_string())? {
             Some(mut rec) => {
@@ -199,6 +157,68 @@ pub fn load_progressively(
         }
     }
     Ok(())
+}
+
+/// One episode with what the viewer derives from it: the run the recording
+/// stored (shown as it ran) or else the model's replay, and the comparison
+/// model's replay. Problems become lines in `warnings`.
+#[allow(clippy::too_many_arguments)]
+pub fn view_episode(
+    file: &Path,
+    index: usize,
+    episode: Episode,
+    run: Option<StoredRun>,
+    model: Option<&ViewModel>,
+    compare_model: Option<&ViewModel>,
+    monitor: &MonitorConfig,
+    warnings: &mut Vec<String>,
+) -> ViewEpisode {
+    // What the recording holds comes first; the model replays the rest.
+    let mut stored = false;
+    let from_file = match run.map(EpisodePrediction::from_stored) {
+        Some(Ok(p)) => {
+            stored = true;
+            Some(p)
+        }
+        Some(Err(e)) => {
+            warnings.push(format!(
+                "{}:{index}: the stored run is not shown: {e}",
+                file.display()
+            ));
+            None
+        }
+        None => None,
+    };
+    let prediction = match (model, from_file) {
+        (_, Some(p)) => Some(p),
+        (None, None) => None,
+        (Some(m), None) => match predict(m, monitor, &episode) {
+            Ok(p) => Some(p),
+            Err(e) => {
+                warnings.push(format!("{}:{index}: no prediction: {e}", file.display()));
+                None
+            }
+        },
+    };
+    // The comparison model's problems are its own warnings too.
+    let compare = compare_model.and_then(|m| match predict(m, monitor, &episode) {
+        Ok(p) => Some(p),
+        Err(e) => {
+            warnings.push(format!(
+                "{}:{index}: no prediction of the comparison model: {e}",
+                file.display()
+            ));
+            None
+        }
+    });
+    ViewEpisode {
+        file: file.to_path_buf(),
+        index,
+        episode,
+        prediction,
+        compare,
+        stored,
+    }
 }
 
 /// Reads recordings and a model, computing every episode's prediction (all

@@ -18,6 +18,7 @@ pub mod live;
 mod panels;
 pub mod state;
 pub mod tuning;
+pub mod web;
 
 use std::collections::{HashMap, VecDeque};
 use std::path::PathBuf;
@@ -87,7 +88,10 @@ pub enum Command {
 pub const ZOOM_RANGE: (f32, f32) = (1.0, 16.0);
 
 /// What the loader thread sends.
-enum LoaderMsg {
+/// What a loader sends the app: events as they come, then the end (an
+/// error when a file or the model could not be read). The desktop loader is
+/// a thread; the browser's is an async task fetching from `kubm serve`.
+pub enum LoaderMsg {
     Event(data::LoadEvent),
     Done(Result<(), String>),
 }
@@ -196,6 +200,13 @@ pub struct ViewerApp {
     screenshot: Option<ScreenshotJob>,
     /// How recordings are read (a topic map for bags recorded elsewhere).
     read_cfg: crate::recording::ReadConfig,
+    /// In the browser: no file system, threads or simulator, so the
+    /// controls that need them are not shown.
+    web: bool,
+    /// Where the threshold slider was drawn (last frame).
+    threshold_rect: Option<egui::Rect>,
+    /// Where the camera frame was drawn, clipped to its panel (last frame).
+    frame_rect: Option<egui::Rect>,
 }
 
 /// Per-episode figures cached for one rule and session generation.
@@ -464,7 +475,37 @@ impl ViewerApp {
             list_scrolled_to: None,
             screenshot: None,
             read_cfg: crate::recording::ReadConfig::default(),
+            web: false,
+            threshold_rect: None,
+            frame_rect: None,
         }
+    }
+
+    /// The app in a browser, fed by a loader of its own (the page fetches
+    /// recordings and the model from `kubm serve`): opening files,
+    /// exporting, `monitor.toml` files and the simulator are not offered.
+    pub fn web(state: UiState, loader: Receiver<LoaderMsg>) -> Self {
+        let mut app = Self::with_session(state, None);
+        app.web = true;
+        app.loading = Some(loader);
+        app
+    }
+
+    /// Where the status bar's threshold slider was drawn in the last frame
+    /// (points), for drivers of the page that move it as a user would.
+    pub fn threshold_slider_rect(&self) -> Option<egui::Rect> {
+        self.threshold_rect
+    }
+
+    /// Where the camera frame was drawn in the last frame (points, clipped
+    /// to the frame view).
+    pub fn frame_image_rect(&self) -> Option<egui::Rect> {
+        self.frame_rect
+    }
+
+    /// Running in a browser (see [`Self::web`]).
+    pub fn is_web(&self) -> bool {
+        self.web
     }
 
     /// The model-health panel's figures for episode `i` (computed on first use).
@@ -884,7 +925,20 @@ impl ViewerApp {
     }
 
     fn apply_commands_in(&mut self, ctx: Option<&egui::Context>) {
-        let commands = std::mem::take(&mut self.commands);
+        let mut commands = std::mem::take(&mut self.commands);
+        if self.web {
+            // The browser has no files to open or write and no simulator.
+            commands.retain(|c| {
+                !matches!(
+                    c,
+                    Command::Open(_)
+                        | Command::ToggleFileDialog
+                        | Command::ExportMcap
+                        | Command::ExportTo { .. }
+                        | Command::RunSimulation
+                )
+            });
+        }
         let n_eps = self.session.as_ref().map_or(0, |s| s.episodes.len());
         for c in commands {
             match c {
@@ -1232,6 +1286,7 @@ fn compute_summary_of(
     })
 }
 
+#[cfg(not(target_arch = "wasm32"))]
 fn check_display() -> Result<(), String> {
     if crate::viz::display_available() {
         Ok(())
@@ -1245,6 +1300,7 @@ fn check_display() -> Result<(), String> {
 
 /// Opens the window at `size` (with `persist`, the size and layout of the
 /// last run win, and are saved for the next).
+#[cfg(not(target_arch = "wasm32"))]
 fn open_window(
     size: [f32; 2],
     persist: bool,
@@ -1304,6 +1360,7 @@ pub const WINDOW_SIZE: [f32; 2] = [1280.0, 800.0];
 /// Opens the viewer window on recordings (loaded in the background). Fails
 /// with a clear message when there is no display. With a screenshot path
 /// it returns once the picture is written (or says why it was not).
+#[cfg(not(target_arch = "wasm32"))]
 pub fn run(o: ViewOptions) -> Result<(), String> {
     let result: std::sync::Arc<std::sync::Mutex<Option<Result<PathBuf, String>>>> =
         Default::default();
@@ -1355,6 +1412,7 @@ pub fn run(o: ViewOptions) -> Result<(), String> {
 
 /// Opens the viewer window on a session built elsewhere (e.g. a closed-loop
 /// run), starting from `state`.
+#[cfg(not(target_arch = "wasm32"))]
 pub fn run_session(session: Session, state: UiState) -> Result<(), String> {
     open_window(WINDOW_SIZE, true, move |_, _| {
         ViewerApp::with_session(state, Some(session))

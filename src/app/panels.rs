@@ -100,7 +100,9 @@ fn status_bar(app: &mut ViewerApp, ui: &mut egui::Ui) {
         let slider = egui::Slider::new(&mut threshold, 0.0..=60.0)
             .text("threshold (px)")
             .clamping(egui::SliderClamping::Never);
-        if ui.add(slider).changed() {
+        let r = ui.add(slider);
+        app.threshold_rect = Some(r.rect);
+        if r.changed() {
             app.push(Command::SetThreshold(threshold));
         }
         let mut debounce = app.state.rule.debounce;
@@ -131,8 +133,9 @@ fn status_bar(app: &mut ViewerApp, ui: &mut egui::Ui) {
         }
     });
     ui.horizontal_wrapped(|ui| {
-        if ui
-            .button("open...")
+        if !app.is_web()
+            && ui
+                .button("open...")
             .on_hover_text(
                 "recordings (.mcap) and model folders; or drop them on the window (Ctrl+O)",
             )
@@ -193,12 +196,13 @@ fn status_bar(app: &mut ViewerApp, ui: &mut egui::Ui) {
         {
             app.push(Command::ToggleHealth);
         }
-        if ui
-            .add_enabled(!app.is_exporting(), egui::Button::new("export MCAP"))
-            .on_hover_text(
-                "the current episode with predicted points, residuals and the monitor; asks where",
-            )
-            .clicked()
+        if !app.is_web()
+            && ui
+                .add_enabled(!app.is_exporting(), egui::Button::new("export MCAP"))
+                .on_hover_text(
+                    "the current episode with predicted points, residuals and the monitor; asks where",
+                )
+                .clicked()
         {
             app.push(Command::ExportMcap);
         }
@@ -320,6 +324,7 @@ fn tuning_window(app: &mut ViewerApp, ui: &mut egui::Ui) {
             current,
             d_q: session.model.as_ref().map(|m| m.planner.d_q),
             selected: app.state.episode,
+            files: !app.is_web(),
         };
         let panel = &mut app.tuning;
         egui::Window::new("Threshold tuning")
@@ -554,8 +559,10 @@ fn episode_browser(app: &mut ViewerApp, ui: &mut egui::Ui) {
                 });
         }
     }
-    ui.separator();
-    simulate_panel(app, ui);
+    if !app.is_web() {
+        ui.separator();
+        simulate_panel(app, ui);
+    }
 }
 
 /// Sort and filter of the episode list (settings edited in place).
@@ -1129,6 +1136,7 @@ fn frame_view(app: &mut ViewerApp, ui: &mut egui::Ui) {
     });
     let painter = ui.painter_at(rect);
     let img_rect = egui::Rect::from_two_pos(to_screen([0.0, 0.0]), to_screen([w_px, h_px]));
+    app.frame_rect = Some(img_rect.intersect(rect));
     match &tex {
         Some(tex) => {
             painter.image(

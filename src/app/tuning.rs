@@ -157,6 +157,15 @@ pub fn write_monitor_toml(
         .map_err(|e| format!("cannot write {}: {e}", path.display()))
 }
 
+/// `rule` as the `[rule]` table of a `monitor.toml`.
+pub fn rule_toml(rule: &TriggerRule) -> String {
+    #[derive(serde::Serialize)]
+    struct OnlyRule<'a> {
+        rule: &'a TriggerRule,
+    }
+    toml::to_string(&OnlyRule { rule }).unwrap_or_else(|e| format!("# cannot write the rule: {e}"))
+}
+
 /// The tuning window's own state (the path field and what the last load or
 /// save said).
 #[derive(Default)]
@@ -178,6 +187,9 @@ pub struct TuningView<'a> {
     /// Joints of the loaded model (to check a `monitor.toml`).
     pub d_q: Option<usize>,
     pub selected: usize,
+    /// `monitor.toml` can be read and written (not in the browser, which
+    /// shows the rule's TOML to copy instead).
+    pub files: bool,
 }
 
 /// Where the first plan is followed for good: the label of a trace's kind.
@@ -232,6 +244,34 @@ impl TuningPanel {
             out.push(Command::SetThreshold(t));
         }
         ui.separator();
+        if !view.files {
+            // No file system in the browser: the rule as the `[rule]` table
+            // of a monitor.toml, to copy.
+            let mut text = rule_toml(&view.rule);
+            ui.label("monitor.toml (copy into the file beside the model):");
+            ui.add(
+                egui::TextEdit::multiline(&mut text)
+                    .code_editor()
+                    .desired_rows(4)
+                    .interactive(true),
+            );
+        }
+        if view.files {
+            self.file_row(view, ui, &mut out);
+        }
+        ui.separator();
+        ui.checkbox(
+            &mut self.worst_first,
+            "sort: false triggers, then delay (worst first)",
+        );
+        if let Some(pick) = self.table(view, ui) {
+            out.push(Command::SelectEpisode(pick));
+        }
+        out
+    }
+
+    /// The `monitor.toml` path field with its load and save buttons.
+    fn file_row(&mut self, view: &TuningView<'_>, ui: &mut egui::Ui, out: &mut Vec<Command>) {
         ui.horizontal(|ui| {
             let l = ui.label("monitor.toml");
             ui.add(egui::TextEdit::singleline(&mut self.toml_path).desired_width(320.0))
@@ -272,15 +312,6 @@ impl TuningPanel {
         if let Some(s) = &self.status {
             ui.label(s);
         }
-        ui.separator();
-        ui.checkbox(
-            &mut self.worst_first,
-            "sort: false triggers, then delay (worst first)",
-        );
-        if let Some(pick) = self.table(view, ui) {
-            out.push(Command::SelectEpisode(pick));
-        }
-        out
     }
 
     /// The per-episode table; the episode clicked, if any.

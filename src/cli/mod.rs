@@ -27,6 +27,7 @@ pub mod export;
 pub mod plan;
 pub mod recording;
 pub mod rollout;
+pub mod serve;
 pub mod sim;
 pub mod train;
 pub mod tune;
@@ -117,6 +118,13 @@ pub enum Command {
                       xvfb-run kubm view demo/open.mcap --model models/open/kubm"
     )]
     View(view::ViewArgs),
+    /// The visual debugger as a web page: the viewer compiled to WebAssembly with these recordings and models.
+    #[command(
+        after_help = "Examples:\n  kubm serve recordings --model models/relocate/kubm\n  \
+                      kubm serve a.mcap b.mcap --listen 127.0.0.1:0\n  \
+                      kubm serve recordings --listen 0.0.0.0:8080 --public"
+    )]
+    Serve(serve::ServeArgs),
     /// Write an episode with the model's overlays (predicted points, residuals, monitor): MCAP, .rrd, PNG, MP4.
     #[command(
         after_help = "Examples:\n  kubm export --format mcap --model models/relocate/kubm --data relocate.mcap --episode 45 --out annotated.mcap\n  \
@@ -152,5 +160,6 @@ pub fn run(command: Command, quiet: bool) -> Result<()> {
         Command::Demo(a) => demo::demo(a, quiet),
         Command::Bridge(c) => bridge::run(c, quiet),
         Command::View(a) => view::view(a),
+        Command::Serve(a) => serve::serve(a),
     }
 }

@@ -7,6 +7,7 @@ use plotters::prelude::*;
 
 use super::open_loop::{OpenLoopReport, PERCENTILES};
 
+#[cfg(not(target_arch = "wasm32"))]
 static FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
 
 /// Why a plot could not be drawn or written.
@@ -24,7 +25,10 @@ pub fn register_font() {
 
 fn register() {
     // Registering twice is harmless; the font is valid TrueType.
+    #[cfg(not(target_arch = "wasm32"))]
     let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
+    // plotters registers no fonts in the browser build, which draws no
+    // PNG figures.
 }
 
 /// One chart: every episode's curve faint, the mean bold.

@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use crate::eval::tune::{ErrorTrace, perturbation_step, replay_monitor, replay_recorded};
-use crate::model::{ModelMeta, load_model};
+use crate::model::ModelMeta;
 use crate::monitor::{MonitorConfig, MonitorTrace, TriggerRule, triggers};
 use crate::plan::{Plan, Planner};
 use crate::recording::{Episode, Overlay};
@@ -129,17 +129,23 @@ impl EpisodePrediction {
 
 /// Loads a K-UBM model folder with its planner and the eigenvalues of K.
 pub fn load_view_model(dir: &Path) -> Result<ViewModel, String> {
-    let m = load_model(dir).map_err(|e| e.to_string())?;
+    load_view_model_files(crate::model::ModelFiles::Dir(dir.to_path_buf()))
+}
+
+/// [`load_view_model`] on a model folder's files from wherever they are
+/// (the browser build fetches them).
+pub fn load_view_model_files(files: crate::model::ModelFiles) -> Result<ViewModel, String> {
+    let m = crate::model::load_model_files(files.clone()).map_err(|e| e.to_string())?;
     let planner = Planner::from_model(&m).map_err(|e| e.to_string())?;
     let k = planner.koopman();
     let eigenvalues = crate::plan::spectral::eigenvalues(k.nrows(), |i, j| f64::from(k[(i, j)]));
     // The eigenbasis is built here, off any UI thread; clones share it.
     let _ = planner.spectral();
-    let train_log = crate::model::read_train_log(dir)
+    let train_log = crate::model::read_train_log_files(&files)
         .map(Option::unwrap_or_default)
         .map_err(|e| e.to_string());
     Ok(ViewModel {
-        dir: dir.to_path_buf(),
+        dir: files.dir().to_path_buf(),
         meta: m.meta,
         planner,
         eigenvalues,

@@ -272,21 +272,52 @@ pub const MAX_TRAIN_LOG_BYTES: u64 = 64 << 20;
 /// file, line and column.
 pub fn read_train_log(dir: &Path) -> Result<Option<Vec<super::KubmEpoch>>, ModelError> {
     let path = dir.join(TRAIN_LOG);
-    let bad = |reason: String| ModelError::Checkpoint {
-        path: path.clone(),
-        reason,
-    };
     let size = match std::fs::metadata(&path) {
         Ok(m) => m.len(),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
         Err(e) => return Err(io_err(&path)(e)),
     };
-    if size > MAX_TRAIN_LOG_BYTES {
-        return Err(bad(format!(
-            "{size} bytes: expected a training log of at most {MAX_TRAIN_LOG_BYTES}"
-        )));
+    check_train_log_size(&path, size)?;
+    let text = std::fs::read(&path).map_err(io_err(&path))?;
+    parse_train_log(&path, &text).map(Some)
+}
+
+/// [`read_train_log`] on a model folder's files from wherever they are.
+pub fn read_train_log_files(
+    files: &super::manifest::ModelFiles,
+) -> Result<Option<Vec<super::KubmEpoch>>, ModelError> {
+    let path = files.dir().join(TRAIN_LOG);
+    match files {
+        super::manifest::ModelFiles::Dir(dir) => read_train_log(dir),
+        super::manifest::ModelFiles::Memory { .. } => match files.get(TRAIN_LOG)? {
+            None => Ok(None),
+            Some(bytes) => {
+                check_train_log_size(&path, bytes.len() as u64)?;
+                parse_train_log(&path, &bytes).map(Some)
+            }
+        },
     }
-    let text = std::fs::read_to_string(&path).map_err(io_err(&path))?;
+}
+
+fn check_train_log_size(path: &Path, size: u64) -> Result<(), ModelError> {
+    if size > MAX_TRAIN_LOG_BYTES {
+        return Err(ModelError::Checkpoint {
+            path: path.to_path_buf(),
+            reason: format!(
+                "{size} bytes: expected a training log of at most {MAX_TRAIN_LOG_BYTES}"
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// Parses a training log's bytes (`path` is named in errors).
+fn parse_train_log(path: &Path, bytes: &[u8]) -> Result<Vec<super::KubmEpoch>, ModelError> {
+    let bad = |reason: String| ModelError::Checkpoint {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let text = std::str::from_utf8(bytes).map_err(|e| bad(format!("not UTF-8 text: {e}")))?;
     let mut lines = text.lines();
     const HEADER: &str = "epoch,train_loss,val_loss,spectral_radius,secs";
     match lines.next() {
@@ -338,7 +369,7 @@ pub fn read_train_log(dir: &Path) -> Result<Option<Vec<super::KubmEpoch>>, Model
             secs: number(4, "secs")?,
         });
     }
-    Ok(Some(out))
+    Ok(out)
 }
 
 /// Writes `model` into `dir` with its Koopman matrix replaced by `k`
@@ -556,8 +587,15 @@ pub fn flow_shapes(cfg: &FlowAeConfig) -> Vec<(String, Vec<usize>)> {
 
 /// Loads a model folder, checking every tensor's presence and shape.
 pub fn load_model(dir: &Path) -> Result<LoadedModel, ModelError> {
+    load_model_files(super::manifest::ModelFiles::Dir(dir.to_path_buf()))
+}
+
+/// [`load_model`] on a model folder's files from wherever they are.
+pub fn load_model_files(files: super::manifest::ModelFiles) -> Result<LoadedModel, ModelError> {
+    let parts = super::manifest::Parts::from_files(files)?;
+    let dir = parts.files().dir().to_path_buf();
+    let dir = dir.as_path();
     let meta_path = dir.join(MODEL_JSON);
-    let parts = super::manifest::Parts::open(dir)?;
     let text = parts.read_text(MODEL_JSON)?;
     let meta: ModelMeta = serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint {
         path: meta_path.clone(),

@@ -67,41 +67,97 @@ pub fn write(dir: &Path, parts: &[&str]) -> Result<(), ModelError> {
     crate::files::write_atomic(&path, json.as_bytes()).map_err(io_err(&path))
 }
 
+/// Where a model folder's files come from: the folder itself, or its files
+/// already fetched into memory (the browser build, which has no file
+/// system), named as in the folder.
+#[derive(Debug, Clone)]
+pub enum ModelFiles {
+    Dir(std::path::PathBuf),
+    Memory {
+        /// The folder the files came from (named in errors).
+        dir: std::path::PathBuf,
+        files: BTreeMap<String, Vec<u8>>,
+    },
+}
+
+impl ModelFiles {
+    /// The folder (named in errors).
+    pub fn dir(&self) -> &Path {
+        match self {
+            Self::Dir(d) | Self::Memory { dir: d, .. } => d,
+        }
+    }
+
+    /// The bytes of file `name`; `Ok(None)` when the folder has no such file.
+    pub fn get(&self, name: &str) -> Result<Option<Vec<u8>>, ModelError> {
+        match self {
+            Self::Dir(dir) => {
+                let path = dir.join(name);
+                match std::fs::read(&path) {
+                    Ok(d) => Ok(Some(d)),
+                    Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+                    Err(e) => Err(io_err(&path)(e)),
+                }
+            }
+            Self::Memory { files, .. } => Ok(files.get(name).cloned()),
+        }
+    }
+
+    /// The bytes of file `name`, which must exist.
+    pub fn require(&self, name: &str) -> Result<Vec<u8>, ModelError> {
+        let path = self.dir().join(name);
+        self.get(name)?.ok_or_else(|| {
+            io_err(&path)(std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                "No such file or directory",
+            ))
+        })
+    }
+}
+
 /// A model folder being loaded: each part is read once, and checked against
 /// the manifest when the folder has one.
 pub struct Parts {
-    dir: std::path::PathBuf,
+    files: ModelFiles,
     manifest: Option<Manifest>,
 }
 
 impl Parts {
     pub fn open(dir: &Path) -> Result<Self, ModelError> {
-        let path = dir.join(MANIFEST_JSON);
-        let manifest = match std::fs::read_to_string(&path) {
-            Ok(text) => Some(
-                serde_json::from_str(&text).map_err(|e| ModelError::Checkpoint {
-                    path: path.clone(),
-                    reason: format!("not a model manifest: {e}"),
-                })?,
-            ),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
-            Err(e) => return Err(io_err(&path)(e)),
+        Self::from_files(ModelFiles::Dir(dir.to_path_buf()))
+    }
+
+    /// A model folder's files, from wherever they are.
+    pub fn from_files(files: ModelFiles) -> Result<Self, ModelError> {
+        let path = files.dir().join(MANIFEST_JSON);
+        let manifest = match files.get(MANIFEST_JSON)? {
+            Some(bytes) => {
+                Some(
+                    serde_json::from_slice(&bytes).map_err(|e| ModelError::Checkpoint {
+                        path: path.clone(),
+                        reason: format!("not a model manifest: {e}"),
+                    })?,
+                )
+            }
+            None => None,
         };
-        Ok(Self {
-            dir: dir.to_path_buf(),
-            manifest,
-        })
+        Ok(Self { files, manifest })
+    }
+
+    /// The files the parts are read from.
+    pub fn files(&self) -> &ModelFiles {
+        &self.files
     }
 
     /// The bytes of part `name`.
     pub fn read(&self, name: &str) -> Result<Vec<u8>, ModelError> {
-        let path = self.dir.join(name);
-        let data = std::fs::read(&path).map_err(io_err(&path))?;
+        let path = self.files.dir().join(name);
+        let data = self.files.require(name)?;
         let Some(m) = &self.manifest else {
             return Ok(data);
         };
         let want = m.parts.get(name).ok_or_else(|| ModelError::Checkpoint {
-            path: self.dir.join(MANIFEST_JSON),
+            path: self.files.dir().join(MANIFEST_JSON),
             reason: format!("does not list `{name}`: the folder's parts come from different saves"),
         })?;
         let got = Part {
@@ -124,7 +180,7 @@ impl Parts {
     /// Part `name` as UTF-8 text.
     pub fn read_text(&self, name: &str) -> Result<String, ModelError> {
         String::from_utf8(self.read(name)?).map_err(|e| ModelError::Checkpoint {
-            path: self.dir.join(name),
+            path: self.files.dir().join(name),
             reason: format!("not UTF-8 text: {e}"),
         })
     }

@@ -13,11 +13,12 @@ pub mod stable;
 pub mod train;
 
 pub use checkpoint::{
-    KoopmanRefit, LoadedModel, ModelKind, ModelMeta, Provenance, load_model, read_train_log,
-    save_model, save_with_koopman,
+    KoopmanRefit, LoadedModel, ModelKind, ModelMeta, Provenance, load_model, load_model_files,
+    read_train_log, read_train_log_files, save_model, save_with_koopman,
 };
 pub use dataset::{DemoSet, FeatureSource};
 pub use kubm::{Kubm, KubmConfig, RefitMode};
+pub use manifest::ModelFiles;
 pub use train::{KubmEpoch, TrainConfig, TrainEvent, TrainOutcome, train};
 
 /// Why a model could not be trained, saved or loaded.

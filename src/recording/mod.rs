@@ -11,6 +11,7 @@ mod reader;
 mod schema;
 mod topics;
 pub mod tracks;
+pub mod transcode;
 mod writer;
 
 use std::path::PathBuf;

@@ -138,6 +138,13 @@ pub fn encode_recording(
     Ok(cursor.into_inner())
 }
 
+/// Chunks are Zstandard-compressed where the build has it (everywhere but
+/// the browser build).
+#[cfg(feature = "zstd")]
+const CHUNK_COMPRESSION: Option<mcap::Compression> = Some(mcap::Compression::Zstd);
+#[cfg(not(feature = "zstd"))]
+const CHUNK_COMPRESSION: Option<mcap::Compression> = None;
+
 /// Writes episodes to `path` atomically (temporary file in the same folder, then rename).
 /// `info` goes into the `kubm.recording` metadata record (e.g. the generator's config).
 pub fn write_recording(
@@ -193,9 +200,10 @@ fn write_to<W: Write + Seek>(
     let opts = mcap::WriteOptions::new()
         .profile("ros2")
         .library(concat!("kubm ", env!("CARGO_PKG_VERSION")))
-        .compression(Some(mcap::Compression::Zstd))
-        .compression_level(3)
+        .compression(CHUNK_COMPRESSION)
         .chunk_size(Some(4 << 20));
+    #[cfg(feature = "zstd")]
+    let opts = opts.compression_level(3);
     let mut w = opts.create(out).map_err(mcap_err)?;
     let ch = add_channels(&mut w, topics).map_err(mcap_err)?;
 

@@ -19,3 +19,4 @@ mod plan;
 mod recording;
 mod safety_values;
 mod sim;
+mod web;
