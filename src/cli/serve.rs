@@ -60,7 +60,8 @@ pub fn serve(a: ServeArgs) -> Result<()> {
     let n = site.recording_names().len();
     kubm::serve::serve(Arc::new(site), a.listen, a.public, |addr| {
         // Scripts wait for this line (the port, when 0 was asked for).
-        println!("serving {n} recordings at http://{addr}/");
+        let noun = if n == 1 { "recording" } else { "recordings" };
+        println!("serving {n} {noun} at http://{addr}/");
     })
     .context("kubm serve")?;
     Ok(())

@@ -231,6 +231,34 @@ fn serve_refuses_bad_setups() {
     assert!(err.contains("holds no .mcap recording"), "{err}");
 }
 
+/// `--public` lets the server listen off loopback, and says what that means.
+#[test]
+fn serve_warns_when_public() {
+    let t = tree();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_kubm"))
+        .args(["serve", s(&t.root.join("a.mcap")), "--bundle", s(&t.bundle)])
+        .args(["--listen", "0.0.0.0:0", "--public"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("runs kubm serve");
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    child.kill().unwrap();
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        line.starts_with("serving 1 recording at http://0.0.0.0:"),
+        "{line}"
+    );
+    assert!(
+        err.contains("warning: listening on 0.0.0.0:0 (not loopback)"),
+        "{err}"
+    );
+}
+
 /// `kubm serve` as a process; killed when dropped.
 struct Server {
     child: Child,
