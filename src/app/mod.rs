@@ -207,6 +207,8 @@ pub struct ViewerApp {
     threshold_rect: Option<egui::Rect>,
     /// Where the camera frame was drawn, clipped to its panel (last frame).
     frame_rect: Option<egui::Rect>,
+    /// The bottom panel (timeline and plots; last frame).
+    bottom_rect: Option<egui::Rect>,
 }
 
 /// Per-episode figures cached for one rule and session generation.
@@ -478,6 +480,7 @@ impl ViewerApp {
             web: false,
             threshold_rect: None,
             frame_rect: None,
+            bottom_rect: None,
         }
     }
 
@@ -501,6 +504,12 @@ impl ViewerApp {
     /// to the frame view).
     pub fn frame_image_rect(&self) -> Option<egui::Rect> {
         self.frame_rect
+    }
+
+    /// Where the bottom panel (timeline and plots) was drawn in the last
+    /// frame; its top edge is dragged to resize it.
+    pub fn bottom_panel_rect(&self) -> Option<egui::Rect> {
+        self.bottom_rect
     }
 
     /// Running in a browser (see [`Self::web`]).

@@ -38,10 +38,16 @@ pub fn show(app: &mut ViewerApp, ui: &mut egui::Ui) {
         .default_size(250.0)
         .min_size(180.0)
         .show(ui, |ui| episode_browser(app, ui));
-    egui::Panel::bottom("timeline").show(ui, |ui| {
-        timeline(app, ui);
-        plots(app, ui);
-    });
+    // Drag its top edge to give the plots more or less room.
+    let bottom = egui::Panel::bottom("timeline")
+        .resizable(true)
+        .default_size(bottom_panel_height(app.state.plot_height))
+        .min_size(bottom_panel_height(MIN_PLOT_HEIGHT))
+        .show(ui, |ui| {
+            timeline(app, ui);
+            plots(app, ui);
+        });
+    app.bottom_rect = Some(bottom.response.rect);
     if app.state.show_health {
         let current = app.state.episode;
         let mut pick = None;
@@ -634,10 +640,6 @@ fn timeline(app: &mut ViewerApp, ui: &mut egui::Ui) {
         }
         ui.label(format!("{:.2} s", app.state.frame as f64 * dt_secs));
         ui.add(egui::Slider::new(&mut app.state.speed, 0.1..=4.0).text("speed"));
-        ui.add(
-            egui::Slider::new(&mut app.state.plot_height, PLOT_HEIGHT.0..=PLOT_HEIGHT.1)
-                .text("plot height"),
-        );
         let trig = app.current_triggers();
         if !trig.is_empty() {
             ui.label(format!("triggers at {}", steps_text(&trig)));
@@ -650,8 +652,21 @@ fn timeline(app: &mut ViewerApp, ui: &mut egui::Ui) {
     event_bar(app, ui, n);
 }
 
-/// Plot heights the slider allows, points.
-pub const PLOT_HEIGHT: (f32, f32) = (100.0, 400.0);
+/// The smallest plot height, points (a smaller panel grows to it).
+pub const MIN_PLOT_HEIGHT: f32 = 100.0;
+
+/// A plot fills what is left of its column, down to the panel's bottom edge
+/// (dragged by the user).
+fn plot_height(ui: &egui::Ui) -> f32 {
+    // All of it: the panel keeps the size of what it holds.
+    ui.available_height().max(MIN_PLOT_HEIGHT)
+}
+
+/// The bottom panel's height before the user drags it, points: the
+/// timeline, the plot titles and plots of `plot_height` points.
+fn bottom_panel_height(plot_height: f32) -> f32 {
+    plot_height + 120.0
+}
 
 /// Steps as a short list ("1, 13, 25 and 6 more").
 fn steps_text(steps: &[usize]) -> String {
@@ -771,7 +786,7 @@ fn error_plot(app: &ViewerApp, ep: &super::ViewEpisode, ui: &mut egui::Ui) -> Op
     ));
     let resp = Plot::new("error_plot")
         .width(ui.available_width())
-        .height(app.state.plot_height)
+        .height(plot_height(ui))
         .legend(legend(egui_plot::Corner::LeftTop))
         .x_axis_label("step")
         .y_axis_label("error (px)")
@@ -911,7 +926,7 @@ fn joint_plot(app: &ViewerApp, ep: &super::ViewEpisode, ui: &mut egui::Ui) -> Ve
     };
     Plot::new("joint_plot")
         .width(ui.available_width())
-        .height(app.state.plot_height)
+        .height(plot_height(ui))
         .legend(legend(egui_plot::Corner::LeftTop))
         .x_axis_label("step")
         .y_axis_label("position (rad or m)")
@@ -1004,7 +1019,7 @@ fn spectrum_plot(app: &ViewerApp, ui: &mut egui::Ui) {
     }
     Plot::new("spectrum_plot")
         .width(ui.available_width())
-        .height(app.state.plot_height)
+        .height(plot_height(ui))
         .data_aspect(1.0)
         .legend(legend(egui_plot::Corner::LeftTop))
         .x_axis_label("Re")

@@ -181,7 +181,8 @@ pub struct UiState {
     pub joint: usize,
     /// Further joints drawn in the joint plot beside `joint`.
     pub extra_joints: Vec<usize>,
-    /// Height of each plot in the bottom panel, points.
+    /// Height of each plot the bottom panel opens with, points (drag the
+    /// panel's top edge to change it; egui keeps the dragged size).
     pub plot_height: f32,
     /// How the episode list is ordered and which episodes it shows.
     pub episode_list: EpisodeList,

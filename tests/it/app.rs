@@ -1165,3 +1165,43 @@ fn view_screenshot_renders_the_real_app_and_exits() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("expected WIDTHxHEIGHT"));
 }
+
+/// The bottom panel's top edge drags: the plots get the room, the frame view
+/// gives it up; the panel cannot shrink below plots of the minimum height.
+#[test]
+fn the_plot_panel_resizes_by_dragging_its_edge() {
+    let (_dir, session) = sample_session();
+    let mut h = harness(ViewerApp::with_session(UiState::default(), Some(session)));
+    h.run();
+    let before = h.state().bottom_panel_rect().unwrap();
+    let frame_before = h.state().frame_image_rect().unwrap();
+    let drag = |h: &mut Harness<'static, ViewerApp>, from: egui::Pos2, to: egui::Pos2| {
+        h.hover_at(from);
+        h.run();
+        h.drag_at(from);
+        h.run();
+        for i in 1..=5 {
+            h.hover_at(from + (to - from) * (i as f32 / 5.0));
+            h.run();
+        }
+        h.drop_at(to);
+        h.run();
+    };
+    let edge = egui::pos2(700.0, before.top());
+    drag(&mut h, edge, edge - egui::vec2(0.0, 150.0));
+    let after = h.state().bottom_panel_rect().unwrap();
+    assert!(
+        (after.height() - before.height() - 150.0).abs() < 8.0,
+        "{before:?} -> {after:?}"
+    );
+    let frame_after = h.state().frame_image_rect().unwrap();
+    assert!(frame_after.height() < frame_before.height() - 100.0);
+    // Down past the minimum: the panel stops at plots of the minimum height.
+    let edge = egui::pos2(700.0, after.top());
+    drag(&mut h, edge, egui::pos2(700.0, 790.0));
+    let low = h.state().bottom_panel_rect().unwrap();
+    assert!(
+        low.height() >= 200.0 && low.height() < before.height(),
+        "{low:?}"
+    );
+}

@@ -28,6 +28,7 @@ const ERROR_ID: &str = "kubm_error";
 
 #[wasm_bindgen(start)]
 pub fn start() -> Result<(), JsValue> {
+    mark(|m| &mut m.wasm_started_ms);
     let document = document()?;
     let canvas = document
         .get_element_by_id(CANVAS_ID)
@@ -112,6 +113,32 @@ fn show_error(text: &str) {
     }
 }
 
+thread_local! {
+    /// When loading reached each step (ms since navigation), for `#kubm_status`.
+    static MILESTONES: std::cell::RefCell<Milestones> = Default::default();
+}
+
+/// When each step of loading finished, ms since navigation.
+#[derive(Default, Clone, Copy, Serialize)]
+struct Milestones {
+    wasm_started_ms: Option<f64>,
+    index_ms: Option<f64>,
+    models_ms: Option<f64>,
+    first_recording_fetched_ms: Option<f64>,
+    first_episode_planned_ms: Option<f64>,
+}
+
+fn mark(f: impl FnOnce(&mut Milestones) -> &mut Option<f64>) {
+    let t = now_ms();
+    MILESTONES.with(|m| {
+        let mut m = m.borrow_mut();
+        let slot = f(&mut m);
+        if slot.is_none() {
+            *slot = Some(t);
+        }
+    });
+}
+
 fn now_ms() -> f64 {
     web_sys::window()
         .and_then(|w| w.performance())
@@ -161,6 +188,7 @@ struct Status<'a> {
     mean_frame_ms: f64,
     max_frame_ms: f64,
     cached_frames: usize,
+    milestones: Milestones,
 }
 
 impl WebApp {
@@ -205,6 +233,7 @@ impl WebApp {
             mean_frame_ms: self.frame_times_ms.total_ms / self.frame_times_ms.frames.max(1) as f64,
             max_frame_ms: self.frame_times_ms.max_ms,
             cached_frames: self.app.cached_frames(),
+            milestones: MILESTONES.with(|m| *m.borrow()),
         };
         let Ok(json) = serde_json::to_string(&status) else {
             return;
@@ -263,6 +292,7 @@ async fn load_all(send: &impl Fn(LoaderMsg)) -> Result<(), String> {
     let bytes = fetch("api/session").await?;
     let index: WebIndex = serde_json::from_slice(&bytes)
         .map_err(|e| format!("api/session: not a kubm serve index: {e}"))?;
+    mark(|m| &mut m.index_ms);
     let model = match &index.model {
         Some(m) => Some(fetch_model(m).await?),
         None => None,
@@ -271,6 +301,7 @@ async fn load_all(send: &impl Fn(LoaderMsg)) -> Result<(), String> {
         Some(m) => Some(fetch_model(m).await?),
         None => None,
     };
+    mark(|m| &mut m.models_ms);
     send(LoaderMsg::Event(LoadEvent::Models(Box::new(
         LoadedModels {
             model: model.clone(),
@@ -281,7 +312,10 @@ async fn load_all(send: &impl Fn(LoaderMsg)) -> Result<(), String> {
     let mut errors = Vec::new();
     for r in &index.recordings {
         let episodes = match fetch(&r.url).await {
-            Ok(bytes) => served_episodes(&r.name, &bytes, &index.read),
+            Ok(bytes) => {
+                mark(|m| &mut m.first_recording_fetched_ms);
+                served_episodes(&r.name, &bytes, &index.read)
+            }
             Err(e) => Err(e),
         };
         let episodes = match episodes {
@@ -295,6 +329,7 @@ async fn load_all(send: &impl Fn(LoaderMsg)) -> Result<(), String> {
             for ev in episode_events(&r.name, i, e, model.as_ref(), compare.as_ref(), &monitor) {
                 send(LoaderMsg::Event(ev));
             }
+            mark(|m| &mut m.first_episode_planned_ms);
             // Let the page draw between episodes.
             next_tick().await;
         }
