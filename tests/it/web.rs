@@ -235,17 +235,16 @@ fn serve_refuses_bad_setups() {
 #[test]
 fn serve_warns_when_public() {
     let t = tree();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_kubm"))
-        .args(["serve", s(&t.root.join("a.mcap")), "--bundle", s(&t.bundle)])
-        .args(["--listen", "0.0.0.0:0", "--public"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("runs kubm serve");
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
+    let rec = t.root.join("a.mcap");
+    let args = [
+        s(&rec),
+        "--bundle",
+        s(&t.bundle),
+        "--listen",
+        "0.0.0.0:0",
+        "--public",
+    ];
+    let (mut child, line) = spawn_serve(&args, Stdio::piped());
     child.kill().unwrap();
     let out = child.wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
@@ -272,19 +271,29 @@ impl Drop for Server {
     }
 }
 
-fn start_server(args: &[&str]) -> Server {
+/// `kubm serve ARGS`, once it said where it listens; that line.
+fn spawn_serve(args: &[&str], stderr: Stdio) -> (Child, String) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_kubm"))
         .arg("serve")
         .args(args)
-        .args(["--listen", "127.0.0.1:0"])
         .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
+        .stderr(stderr)
         .spawn()
         .expect("runs kubm serve");
     let mut line = String::new();
     BufReader::new(child.stdout.take().unwrap())
         .read_line(&mut line)
         .unwrap();
+    (child, line)
+}
+
+fn start_server(args: &[&str]) -> Server {
+    let args: Vec<&str> = args
+        .iter()
+        .copied()
+        .chain(["--listen", "127.0.0.1:0"])
+        .collect();
+    let (child, line) = spawn_serve(&args, Stdio::inherit());
     let addr = line
         .trim()
         .rsplit("http://")
@@ -480,6 +489,9 @@ fn browser_shows_the_viewer() {
         r["after_scrub"]["frame"].as_u64().unwrap(),
     );
     assert_eq!(f1, f0 + 20, "{r:#}");
+    // M and T opened the model-health panel and the tuning window.
+    assert_eq!(r["panels"]["show_health"], serde_json::json!(true), "{r:#}");
+    assert_eq!(r["panels"]["show_tuning"], serde_json::json!(true), "{r:#}");
     println!(
         "first episode frame at {} ms; app frame time {:.2} ms mean, {:.2} ms max over {} frames",
         loaded["first_episode_frame_ms"],

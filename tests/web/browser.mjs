@@ -109,6 +109,13 @@ try {
     app_ms: p1.mean_frame_ms * p1.frames - p0.mean_frame_ms * p0.frames,
     episode_frames_advanced: p1.frame - p0.frame,
   };
+
+  // The model-health panel (M) and the tuning window (T) open in the page.
+  await page.keyboard.press("m");
+  await page.keyboard.press("t");
+  result.panels = await waitFor("the health panel and the tuning window", (s) => s.show_health && s.show_tuning);
+  await page.waitForTimeout(1000);
+  writeFileSync(join(outDir, "panels.png"), await page.screenshot());
 } catch (e) {
   result.errors.push(String(e && e.stack ? e.stack : e));
 } finally {

@@ -188,6 +188,8 @@ struct Status<'a> {
     mean_frame_ms: f64,
     max_frame_ms: f64,
     cached_frames: usize,
+    show_health: bool,
+    show_tuning: bool,
     milestones: Milestones,
 }
 
@@ -233,6 +235,8 @@ impl WebApp {
             mean_frame_ms: self.frame_times_ms.total_ms / self.frame_times_ms.frames.max(1) as f64,
             max_frame_ms: self.frame_times_ms.max_ms,
             cached_frames: self.app.cached_frames(),
+            show_health: self.app.state.show_health,
+            show_tuning: self.app.state.show_tuning,
             milestones: MILESTONES.with(|m| *m.borrow()),
         };
         let Ok(json) = serde_json::to_string(&status) else {
