@@ -137,10 +137,16 @@ pub fn load_view_model(dir: &Path) -> Result<ViewModel, String> {
 pub fn load_view_model_files(files: crate::model::ModelFiles) -> Result<ViewModel, String> {
     let m = crate::model::load_model_files(files.clone()).map_err(|e| e.to_string())?;
     let planner = Planner::from_model(&m).map_err(|e| e.to_string())?;
-    let k = planner.koopman();
-    let eigenvalues = crate::plan::spectral::eigenvalues(k.nrows(), |i, j| f64::from(k[(i, j)]));
-    // The eigenbasis is built here, off any UI thread; clones share it.
-    let _ = planner.spectral();
+    // The eigenbasis is built here (off the UI thread on the desktop); clones
+    // share it, and its eigenvalues are the spectrum shown (K is decomposed
+    // once; only when that fails are the eigenvalues computed alone).
+    let eigenvalues = match planner.spectral() {
+        Some(s) => s.eigenvalues().iter().map(|c| (c.re, c.im)).collect(),
+        None => {
+            let k = planner.koopman();
+            crate::plan::spectral::eigenvalues(k.nrows(), |i, j| f64::from(k[(i, j)]))
+        }
+    };
     let train_log = crate::model::read_train_log_files(&files)
         .map(Option::unwrap_or_default)
         .map_err(|e| e.to_string());

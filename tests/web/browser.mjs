@@ -4,18 +4,20 @@
 // screenshots into OUT_DIR and prints one JSON object with what it saw (the
 // page's #kubm_status at each point, and timings). The Rust test judges it.
 //
-//   node tests/web/browser.mjs URL OUT_DIR [--scrub N]
+//   node tests/web/browser.mjs URL OUT_DIR [--scrub N] [--size WIDTHxHEIGHT]
 import { chromium } from "playwright-core";
 import { writeFileSync } from "node:fs";
 import { join } from "node:path";
 
 const [url, outDir, ...rest] = process.argv.slice(2);
 if (!url || !outDir) {
-  console.error("usage: node browser.mjs URL OUT_DIR [--scrub N]");
+  console.error("usage: node browser.mjs URL OUT_DIR [--scrub N] [--size WIDTHxHEIGHT]");
   process.exit(2);
 }
 const scrubIdx = rest.indexOf("--scrub");
 const scrubSteps = scrubIdx >= 0 ? Number(rest[scrubIdx + 1]) : 30;
+const sizeIdx = rest.indexOf("--size");
+const [width, height] = (sizeIdx >= 0 ? rest[sizeIdx + 1] : "1280x800").split("x").map(Number);
 const timeoutMs = 120000;
 
 const browser = await chromium.launch({
@@ -33,7 +35,7 @@ const browser = await chromium.launch({
 });
 const result = { console: [], errors: [] };
 try {
-  const page = await browser.newPage({ viewport: { width: 1280, height: 800 } });
+  const page = await browser.newPage({ viewport: { width, height } });
   page.on("console", (m) => result.console.push(`${m.type()}: ${m.text()}`));
   page.on("pageerror", (e) => result.errors.push(String(e)));
   const status = async () => {
