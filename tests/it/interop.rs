@@ -105,6 +105,44 @@ fn python_reader_decodes_every_message_we_write() {
     assert_eq!(meta, ["kubm.recording", "kubm.episode", "kubm.episode"]);
 }
 
+/// `kubm serve` on a bag the Python MCAP stack wrote (its own chunk
+/// compression, other topic names): the page's index carries the topic map,
+/// and the transcoded copy the page gets reads through it to the same episode.
+#[test]
+fn serve_hands_the_page_a_python_bag_it_can_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("robot_bag.mcap");
+    python("write_bag.py", &path);
+    let read = ReadConfig::from_toml(
+        "[topics]\njoint_states = \"/robot/joint_states\"\njoint_commands = \"/robot/joint_commands\"\n\
+         image = \"/cam/color/image/compressed\"\ncamera_info = \"/cam/color/camera_info\"\n",
+        Path::new("topics.toml"),
+    )
+    .unwrap();
+    let bundle = dir.path().join("bundle");
+    std::fs::create_dir_all(&bundle).unwrap();
+    for f in kubm::serve::BUNDLE_FILES {
+        std::fs::write(bundle.join(f), f).unwrap();
+    }
+    let site = kubm::serve::Site::new(&kubm::serve::ServeConfig {
+        inputs: vec![path.clone()],
+        bundle,
+        read: read.clone(),
+        ..Default::default()
+    })
+    .unwrap();
+    let index: kubm::app::web::WebIndex =
+        serde_json::from_slice(&site.respond("GET", "/api/session", false).body).unwrap();
+    assert_eq!(index.read, read);
+    let copy = site.respond("GET", "/api/recording/0", false);
+    assert_eq!(copy.status, 200, "{}", String::from_utf8_lossy(&copy.body));
+    let original = read_recording(&path, &read).unwrap();
+    let episodes =
+        kubm::app::web::served_episodes("robot_bag.mcap", &copy.body, &index.read).unwrap();
+    assert_eq!(episodes.len(), 1);
+    assert_eq!(episodes[0].0, original.episodes[0]);
+}
+
 #[test]
 fn we_read_a_bag_written_by_the_python_stack() {
     let dir = tempfile::tempdir().unwrap();
