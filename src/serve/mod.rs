@@ -280,6 +280,9 @@ impl Site {
         }
         let packed = Arc::new(gzip_bytes(&body));
         if let Ok(mut c) = self.gzipped.lock() {
+            // One copy per URL: an older version of the same file goes.
+            let url = key.split('@').next().unwrap_or(key);
+            c.retain(|k, _| k.split('@').next() != Some(url));
             c.insert(key.to_string(), packed.clone());
         }
         Reply {
