@@ -1,12 +1,13 @@
 //! `kubm export`: one episode with the model's overlays, as an MCAP file that
 //! Foxglove draws (tracked, predicted and replanned points, residual lines,
 //! the monitor's error, threshold and triggers per step), a Rerun `.rrd`, or
-//! frames with the overlays burned in (PNG folder, H.264 MP4).
+//! frames with the overlays burned in (PNG folder, H.264 MP4); or a whole
+//! recording as a LeRobot v3.0 dataset.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 
 use kubm::eval::prediction::{load_view_model, predict_with};
@@ -22,6 +23,14 @@ pub enum ExportFormat {
     Rrd,
     Png,
     Mp4,
+    Lerobot,
+}
+
+/// The video encoder of `--format lerobot`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum CodecArg {
+    Av1,
+    H264,
 }
 
 #[derive(Args)]
@@ -30,17 +39,25 @@ pub struct ExportArgs {
     /// foxglove_msgs/ImageAnnotations, the monitor as kubm_msgs/MonitorState);
     /// rrd (a Rerun recording, as `kubm rollout --data` writes);
     /// png (a folder of frames with the overlays and the error strip burned in);
-    /// mp4 (the same frames as H.264 video, through ffmpeg).
+    /// mp4 (the same frames as H.264 video, through ffmpeg);
+    /// lerobot (the recording's episodes, or --episodes, as a LeRobot v3.0
+    /// dataset folder with tracked points as a per-frame feature; no model).
     #[arg(long, value_enum, default_value = "mcap")]
     format: ExportFormat,
-    /// K-UBM model folder.
+    /// K-UBM model folder (every format but lerobot).
     #[arg(long)]
-    model: PathBuf,
+    model: Option<PathBuf>,
     /// Recording holding the episode.
     #[arg(long)]
     data: PathBuf,
     #[arg(long, default_value_t = 0)]
     episode: usize,
+    /// Episodes of --format lerobot (a list such as 0-9,20; default: all).
+    #[arg(long)]
+    episodes: Option<String>,
+    /// Video encoder of --format lerobot: av1 (SVT-AV1, LeRobot's default) or h264.
+    #[arg(long, value_enum, default_value = "av1")]
+    codec: CodecArg,
     /// Replan threshold of the monitor (its metric's unit).
     #[arg(long)]
     threshold: Option<f64>,
@@ -59,8 +76,17 @@ pub struct ExportArgs {
 
 pub fn export(a: ExportArgs, quiet: bool) -> Result<()> {
     let read_cfg = read_config(a.topic_map.as_deref())?;
+    if a.format == ExportFormat::Lerobot {
+        return export_lerobot(&a, &read_cfg, quiet);
+    }
+    let Some(model_dir) = &a.model else {
+        bail!(
+            "--model: --format {:?} draws a model's predictions; give its folder (only --format lerobot needs none)",
+            a.format
+        );
+    };
     let ep = read_episode(&a.data, a.episode, &read_cfg)?;
-    let model = load_view_model(&a.model).map_err(anyhow::Error::msg)?;
+    let model = load_view_model(model_dir).map_err(anyhow::Error::msg)?;
     let monitor = monitor_settings(
         MonitorConfig::default(),
         a.threshold,
@@ -76,7 +102,7 @@ pub fn export(a: ExportArgs, quiet: bool) -> Result<()> {
             let info = BTreeMap::from([
                 ("exported_from".to_string(), a.data.display().to_string()),
                 ("exported_episode".to_string(), a.episode.to_string()),
-                ("model".to_string(), a.model.display().to_string()),
+                ("model".to_string(), model_dir.display().to_string()),
                 ("threshold".to_string(), rule.threshold.to_string()),
                 ("debounce".to_string(), rule.debounce.to_string()),
             ]);
@@ -112,9 +138,56 @@ pub fn export(a: ExportArgs, quiet: bool) -> Result<()> {
             let fps = (1.0 / ep.meta.dt_secs.max(1e-3)).round().max(1.0);
             format!("wrote {} ({n} frames at {fps} fps, H.264)", a.out.display())
         }
+        ExportFormat::Lerobot => unreachable!("handled above"),
     };
     if !quiet {
         outln!("{message}")?;
+    }
+    Ok(())
+}
+
+fn export_lerobot(a: &ExportArgs, cfg: &kubm::recording::ReadConfig, quiet: bool) -> Result<()> {
+    use kubm::recording::lerobot::{ExportOptions, VideoCodec, export_dataset};
+    let rec = kubm::recording::read_recording(&a.data, cfg)?;
+    let count = rec.episodes.len();
+    let episodes = match &a.episodes {
+        None => rec.episodes,
+        Some(list) => {
+            let wanted = super::import::parse_list(list).context("--episodes")?;
+            if let Some(bad) = wanted.iter().find(|&&e| e >= count) {
+                bail!(
+                    "--episodes: {} has {count} episodes (0 to {}), not {bad}",
+                    a.data.display(),
+                    count.saturating_sub(1)
+                );
+            }
+            let mut all: Vec<Option<kubm::recording::Episode>> =
+                rec.episodes.into_iter().map(Some).collect();
+            wanted.iter().filter_map(|&e| all[e].take()).collect()
+        }
+    };
+    let opts = ExportOptions {
+        codec: match a.codec {
+            CodecArg::Av1 => VideoCodec::Av1,
+            CodecArg::H264 => VideoCodec::H264,
+        },
+        ..ExportOptions::default()
+    };
+    let summary = export_dataset(&episodes, &a.out, &opts)
+        .with_context(|| format!("exporting {}", a.data.display()))?;
+    if !quiet {
+        outln!(
+            "wrote {} (LeRobot v3.0: {} episodes, {} frames at {} fps, {} video frames, features {})",
+            a.out.display(),
+            summary.episodes,
+            summary.frames,
+            summary.fps,
+            summary.video_frames,
+            summary.features.join(", ")
+        )?;
+        for note in &summary.notes {
+            outln!("  note: {note}")?;
+        }
     }
     Ok(())
 }

@@ -24,6 +24,7 @@ pub mod closed_loop;
 pub mod common;
 pub mod demo;
 pub mod export;
+pub mod import;
 pub mod plan;
 pub mod recording;
 pub mod rollout;
@@ -55,6 +56,9 @@ pub enum Command {
         after_help = "Examples:\n  kubm info recordings/relocate_sample.mcap\n  kubm info bag.mcap --topic-map topics.toml"
     )]
     Info(recording::InfoArgs),
+    /// Import datasets made by other tools (LeRobot v3.0) as kubm recordings.
+    #[command(subcommand)]
+    Import(import::ImportCommand),
     /// Attach point tracks (CoTracker-style .npz/.npy) to an episode of a recording.
     #[command(
         name = "import-tracks",
@@ -125,11 +129,13 @@ pub enum Command {
                       kubm serve recordings --listen 0.0.0.0:8080 --public"
     )]
     Serve(serve::ServeArgs),
-    /// Write an episode with the model's overlays (predicted points, residuals, monitor): MCAP, .rrd, PNG, MP4.
+    /// Write an episode with the model's overlays (predicted points, residuals, monitor): MCAP, .rrd, PNG, MP4;
+    /// or a recording as a LeRobot v3.0 dataset.
     #[command(
         after_help = "Examples:\n  kubm export --format mcap --model models/relocate/kubm --data relocate.mcap --episode 45 --out annotated.mcap\n  \
                       kubm export --format rrd --replan --model models/relocate/kubm --data relocate.mcap --episode 45 --out episode.rrd\n  \
-                      kubm export --format mp4 --model models/relocate/kubm --data relocate.mcap --episode 45 --out episode.mp4"
+                      kubm export --format mp4 --model models/relocate/kubm --data relocate.mcap --episode 45 --out episode.mp4\n  \
+                      kubm export --format lerobot --data relocate.mcap --out datasets/relocate"
     )]
     Export(export::ExportArgs),
     /// Run one closed-loop episode with the monitor and replanning (or replay a recorded one) and send it to Rerun.
@@ -146,6 +152,7 @@ pub fn run(command: Command, quiet: bool) -> Result<()> {
     match command {
         Command::Sim(c) => sim::run(c, quiet),
         Command::Info(a) => recording::info(a),
+        Command::Import(c) => import::run(c, quiet),
         Command::ImportTracks(a) => recording::import_tracks(a, quiet),
         Command::Train(a) => train::train(a, quiet),
         Command::TrainKodex(a) => train::train_kodex(a, quiet),

@@ -132,6 +132,26 @@ pub struct Frame {
 }
 
 impl Frame {
+    /// Encodes RGB8 pixels as a PNG frame (fast compression: frames are many).
+    pub fn png_from_rgb(
+        rgb: &[u8],
+        width_px: u32,
+        height_px: u32,
+    ) -> Result<Frame, image::ImageError> {
+        use image::ImageEncoder;
+        let mut data = Vec::with_capacity(rgb.len() / 4);
+        image::codecs::png::PngEncoder::new_with_quality(
+            &mut data,
+            image::codecs::png::CompressionType::Fast,
+            image::codecs::png::FilterType::Adaptive,
+        )
+        .write_image(rgb, width_px, height_px, image::ExtendedColorType::Rgb8)?;
+        Ok(Frame {
+            format: ImageFormat::Png,
+            data,
+        })
+    }
+
     /// Decodes the frame to RGB8.
     pub fn decode_rgb(&self) -> Result<image::RgbImage, image::ImageError> {
         let fmt = match self.format {

@@ -4,6 +4,8 @@
 mod cdr;
 mod episode;
 pub mod indexed;
+#[cfg(feature = "lerobot")]
+pub mod lerobot;
 mod mcap_guard;
 pub mod msgs;
 pub mod npy;

@@ -43,6 +43,27 @@ pub struct Recording {
 /// Largest decompressed chunk we accept (256 MiB); writers use a few MiB.
 pub const MAX_CHUNK_BYTES: u64 = 256 << 20;
 
+/// Refuses a chunk record (`data`, its body) whose declared uncompressed size
+/// (bytes 16..24) is over [`MAX_CHUNK_BYTES`], before anything is decompressed.
+pub(super) fn check_chunk_size(data: &[u8], path: &Path) -> Result<(), RecordingError> {
+    let corrupt = |reason: String| RecordingError::Corrupt {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let declared = data
+        .get(16..24)
+        .and_then(|b| <[u8; 8]>::try_from(b).ok())
+        .map(u64::from_le_bytes)
+        .ok_or_else(|| corrupt(format!("a chunk record of {} bytes", data.len())))?;
+    if declared > MAX_CHUNK_BYTES {
+        return Err(corrupt(format!(
+            "a chunk ({} bytes) declares {declared} bytes uncompressed; at most {MAX_CHUNK_BYTES} are read",
+            data.len()
+        )));
+    }
+    Ok(())
+}
+
 /// Drives the sans-io MCAP reader over `bytes`, handing each raw record to `f`
 /// after its length fields are checked (see `mcap_guard`).
 pub(super) fn for_each_record(
@@ -261,21 +282,7 @@ pub fn read_recording_bytes(
                     }
                 }
             }
-            // Bytes 16..24 of a chunk record are its declared uncompressed size.
-            op::CHUNK => {
-                let mut a = [0u8; 8];
-                a.copy_from_slice(&data[16..24]);
-                let uncompressed = u64::from_le_bytes(a);
-                if uncompressed > MAX_CHUNK_BYTES {
-                    return Err(RecordingError::Corrupt {
-                        path: path.to_path_buf(),
-                        reason: format!(
-                            "a chunk ({} bytes) declares {uncompressed} bytes uncompressed; at most {MAX_CHUNK_BYTES} are read",
-                            data.len()
-                        ),
-                    });
-                }
-            }
+            op::CHUNK => check_chunk_size(data, path)?,
             _ => {}
         }
         Ok(())

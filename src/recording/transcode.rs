@@ -12,7 +12,7 @@ use mcap::records::{MessageHeader, Metadata, Record, op};
 use mcap::sans_io::linear_reader::LinearReaderOptions;
 
 use super::RecordingError;
-use super::reader::{MAX_CHUNK_BYTES, for_each_record};
+use super::reader::{MAX_CHUNK_BYTES, check_chunk_size, for_each_record};
 
 /// Re-encodes the MCAP file in `bytes` (named `path` in errors) with
 /// uncompressed chunks, checking chunk CRCs and every record's lengths as
@@ -21,10 +21,6 @@ pub fn uncompressed_mcap(bytes: &[u8], path: &Path) -> Result<Vec<u8>, Recording
     let mcap_err = |cause| RecordingError::Mcap {
         path: path.to_path_buf(),
         cause,
-    };
-    let corrupt = |reason: String| RecordingError::Corrupt {
-        path: path.to_path_buf(),
-        reason,
     };
     // Chunks are checked whole before any is decompressed (declared sizes).
     let outer = LinearReaderOptions::default()
@@ -38,19 +34,7 @@ pub fn uncompressed_mcap(bytes: &[u8], path: &Path) -> Result<Vec<u8>, Recording
                     profile = h.profile;
                 }
             }
-            // Bytes 16..24 of a chunk record are its declared uncompressed size.
-            op::CHUNK => {
-                let declared = data
-                    .get(16..24)
-                    .and_then(|b| <[u8; 8]>::try_from(b).ok())
-                    .map(u64::from_le_bytes)
-                    .ok_or_else(|| corrupt(format!("a chunk record of {} bytes", data.len())))?;
-                if declared > MAX_CHUNK_BYTES {
-                    return Err(corrupt(format!(
-                        "a chunk declares {declared} bytes uncompressed; at most {MAX_CHUNK_BYTES} are read"
-                    )));
-                }
-            }
+            op::CHUNK => check_chunk_size(data, path)?,
             _ => {}
         }
         Ok(())

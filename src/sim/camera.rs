@@ -223,13 +223,5 @@ pub fn render(
 
 /// Encodes an RGB8 frame as PNG.
 pub fn encode_png(rgb: &[u8], width_px: u32, height_px: u32) -> Result<Vec<u8>, image::ImageError> {
-    use image::ImageEncoder;
-    let mut out = Vec::with_capacity(rgb.len() / 4);
-    image::codecs::png::PngEncoder::new_with_quality(
-        &mut out,
-        image::codecs::png::CompressionType::Fast,
-        image::codecs::png::FilterType::Adaptive,
-    )
-    .write_image(rgb, width_px, height_px, image::ExtendedColorType::Rgb8)?;
-    Ok(out)
+    crate::recording::Frame::png_from_rgb(rgb, width_px, height_px).map(|f| f.data)
 }

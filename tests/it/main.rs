@@ -12,6 +12,7 @@ mod eval;
 mod features;
 mod interop;
 mod kodex;
+mod lerobot;
 mod model;
 mod monitor;
 mod parity;
