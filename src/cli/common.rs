@@ -1,12 +1,11 @@
 //! What several commands share: the value types of their flags (clap
-//! `ValueEnum`s mapped onto the library's types), progress bars, and reading
+//! `ValueEnum`s mapped onto the library's types), progress, and reading
 //! recordings and episodes named on the command line.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::ValueEnum;
-use indicatif::{ProgressBar, ProgressStyle};
 
 use kubm::model::FeatureSource;
 use kubm::model::kodex::LiftVariant;
@@ -146,19 +145,9 @@ impl From<MetricArg> for ErrorMetric {
     }
 }
 
-/// A progress bar on stderr (hidden when quiet).
-pub fn progress(len: u64, quiet: bool, what: &str) -> ProgressBar {
-    if quiet {
-        return ProgressBar::hidden();
-    }
-    let pb = ProgressBar::new(len);
-    if let Ok(style) =
-        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}")
-    {
-        pb.set_style(style.progress_chars("=> "));
-    }
-    pb.set_message(what.to_string());
-    pb
+/// Progress on stderr: a bar on a terminal, plain lines otherwise, nothing when quiet.
+pub fn progress(len: u64, quiet: bool, what: &str) -> super::progress::Progress {
+    super::progress::Progress::new(len, quiet, what)
 }
 
 /// How to read recordings: the default topics, or a topic map (TOML) for

@@ -26,6 +26,7 @@ pub mod demo;
 pub mod export;
 pub mod import;
 pub mod plan;
+pub mod progress;
 pub mod recording;
 pub mod rollout;
 pub mod serve;

@@ -272,7 +272,7 @@ pub fn train_and_save(
     let pb = progress(
         (ae_epochs + cfg.kubm.epochs) as u64,
         quiet,
-        "flow autoencoder",
+        "training epochs",
     );
     let started = std::time::Instant::now();
     let outcome = model::train(&train, &val, cfg, |ev| match ev {

@@ -95,14 +95,17 @@ pub fn parse_npy(bytes: &[u8]) -> Result<NpyArray, NpyError> {
     let descr = dict_value(header, "descr")
         .map(|s| s.trim_matches(|c| c == '\'' || c == '"').to_string())
         .ok_or_else(|| err("header", "missing 'descr'"))?;
-    let fortran = dict_value(header, "fortran_order")
-        .ok_or_else(|| err("header", "missing 'fortran_order'"))?;
-    if fortran != "False" {
-        return Err(err(
-            "fortran_order",
-            "expected C order (False); save with np.ascontiguousarray",
-        ));
-    }
+    let fortran = match dict_value(header, "fortran_order") {
+        Some("False") => false,
+        Some("True") => true,
+        Some(other) => {
+            return Err(err(
+                "fortran_order",
+                format!("expected True or False, found `{other}`"),
+            ));
+        }
+        None => return Err(err("header", "missing 'fortran_order'")),
+    };
     let shape_text = dict_value(header, "shape").ok_or_else(|| err("header", "missing 'shape'"))?;
     let inner = shape_text.trim_start_matches('(').trim_end_matches(')');
     let mut shape = Vec::new();
@@ -112,30 +115,7 @@ pub fn parse_npy(bytes: &[u8]) -> Result<NpyArray, NpyError> {
                 .map_err(|_| err("shape", format!("expected integers, found `{shape_text}`")))?,
         );
     }
-    let (size, read): (usize, fn(&[u8]) -> f64) = match descr.as_str() {
-        "<f4" => (4, |b| {
-            f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        }),
-        "<f8" => (8, |b| {
-            f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]])
-        }),
-        "|b1" | "|u1" => (1, |b| f64::from(b[0])),
-        "|i1" => (1, |b| f64::from(b[0] as i8)),
-        "<i4" => (4, |b| {
-            f64::from(i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        }),
-        "<i8" => (8, |b| {
-            i64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f64
-        }),
-        other => {
-            return Err(err(
-                "descr",
-                format!(
-                    "dtype `{other}` not supported; expected <f4, <f8, |b1, |u1, |i1, <i4 or <i8"
-                ),
-            ));
-        }
-    };
+    let (size, read) = element_reader(&descr)?;
     let count = shape
         .iter()
         .try_fold(1usize, |acc, &d| acc.checked_mul(d))
@@ -159,8 +139,102 @@ pub fn parse_npy(bytes: &[u8]) -> Result<NpyArray, NpyError> {
             ),
         ));
     }
-    let data = body.chunks_exact(size).map(read).collect();
+    let data: Vec<f64> = body.chunks_exact(size).map(read).collect();
+    let data = if fortran && shape.len() > 1 {
+        fortran_to_c(&data, &shape)
+    } else {
+        data
+    };
     Ok(NpyArray { shape, data, descr })
+}
+
+/// Reads one element's bytes as f64.
+type ElementReader = fn(&[u8]) -> f64;
+
+/// How to read one element of a dtype: any byte order (`<`, `>`, `|`, `=`)
+/// of booleans, signed and unsigned integers of 1 to 8 bytes, and floats of
+/// 2, 4 and 8 bytes.
+fn element_reader(descr: &str) -> Result<(usize, ElementReader), NpyError> {
+    let unsupported = || {
+        err(
+            "descr",
+            format!(
+                "dtype `{descr}` not supported; expected a boolean, integer or float dtype \
+                 (b1, i1/i2/i4/i8, u1/u2/u4/u8, f2/f4/f8, either byte order)"
+            ),
+        )
+    };
+    let (order, rest) = match descr.chars().next() {
+        Some(c @ ('<' | '>' | '|' | '=')) => (c, &descr[1..]),
+        _ => ('=', descr),
+    };
+    let big = order == '>';
+    let r: ElementReader = match (rest, big) {
+        ("b1", _) | ("u1", _) => |b| f64::from(b[0]),
+        ("i1", _) => |b| f64::from(b[0] as i8),
+        ("u2", false) => |b| f64::from(u16::from_le_bytes([b[0], b[1]])),
+        ("u2", true) => |b| f64::from(u16::from_be_bytes([b[0], b[1]])),
+        ("i2", false) => |b| f64::from(i16::from_le_bytes([b[0], b[1]])),
+        ("i2", true) => |b| f64::from(i16::from_be_bytes([b[0], b[1]])),
+        ("u4", false) => |b| f64::from(u32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+        ("u4", true) => |b| f64::from(u32::from_be_bytes([b[0], b[1], b[2], b[3]])),
+        ("i4", false) => |b| f64::from(i32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+        ("i4", true) => |b| f64::from(i32::from_be_bytes([b[0], b[1], b[2], b[3]])),
+        ("u8", false) => |b| u64::from_le_bytes(eight(b)) as f64,
+        ("u8", true) => |b| u64::from_be_bytes(eight(b)) as f64,
+        ("i8", false) => |b| i64::from_le_bytes(eight(b)) as f64,
+        ("i8", true) => |b| i64::from_be_bytes(eight(b)) as f64,
+        ("f2", false) => |b| half_to_f64(u16::from_le_bytes([b[0], b[1]])),
+        ("f2", true) => |b| half_to_f64(u16::from_be_bytes([b[0], b[1]])),
+        ("f4", false) => |b| f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+        ("f4", true) => |b| f64::from(f32::from_be_bytes([b[0], b[1], b[2], b[3]])),
+        ("f8", false) => |b| f64::from_le_bytes(eight(b)),
+        ("f8", true) => |b| f64::from_be_bytes(eight(b)),
+        _ => return Err(unsupported()),
+    };
+    let size = rest[1..].parse::<usize>().map_err(|_| unsupported())?;
+    Ok((size, r))
+}
+
+fn eight(b: &[u8]) -> [u8; 8] {
+    [b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]
+}
+
+/// IEEE 754 half precision to f64.
+fn half_to_f64(h: u16) -> f64 {
+    let sign = if h & 0x8000 != 0 { -1.0 } else { 1.0 };
+    let exp = i32::from((h >> 10) & 0x1f);
+    let frac = f64::from(h & 0x3ff);
+    match exp {
+        0 => sign * frac * 2f64.powi(-24),
+        31 if frac == 0.0 => sign * f64::INFINITY,
+        31 => f64::NAN,
+        e => sign * (1.0 + frac / 1024.0) * 2f64.powi(e - 15),
+    }
+}
+
+/// Reorders values stored in Fortran order (first index fastest) into C order.
+fn fortran_to_c(data: &[f64], shape: &[usize]) -> Vec<f64> {
+    // Fortran stride of each axis.
+    let mut stride = vec![1usize; shape.len()];
+    for k in 1..shape.len() {
+        stride[k] = stride[k - 1] * shape[k - 1];
+    }
+    let mut out = Vec::with_capacity(data.len());
+    let mut index = vec![0usize; shape.len()];
+    for _ in 0..data.len() {
+        let at: usize = index.iter().zip(&stride).map(|(i, s)| i * s).sum();
+        out.push(data[at]);
+        // Next C-order index: the last axis fastest.
+        for k in (0..shape.len()).rev() {
+            index[k] += 1;
+            if index[k] < shape[k] {
+                break;
+            }
+            index[k] = 0;
+        }
+    }
+    out
 }
 
 /// Reads the named member (`name` or `name.npy`) of a `.npz` archive.
@@ -249,10 +323,50 @@ mod tests {
     }
 
     #[test]
+    fn reads_any_byte_order_and_width() {
+        let be: Vec<u8> = [1.5f32, -2.0]
+            .iter()
+            .flat_map(|x| x.to_be_bytes())
+            .collect();
+        assert_eq!(
+            parse_npy(&encode_npy(">f4", &[2], &be)).unwrap().data,
+            [1.5, -2.0]
+        );
+        let h: Vec<u8> = [0x3e00u16, 0xc000]
+            .iter()
+            .flat_map(|x| x.to_le_bytes())
+            .collect();
+        assert_eq!(
+            parse_npy(&encode_npy("<f2", &[2], &h)).unwrap().data,
+            [1.5, -2.0]
+        );
+        let u: Vec<u8> = [65535u16, 7].iter().flat_map(|x| x.to_le_bytes()).collect();
+        assert_eq!(
+            parse_npy(&encode_npy("<u2", &[2], &u)).unwrap().data,
+            [65535.0, 7.0]
+        );
+    }
+
+    #[test]
+    fn fortran_order_comes_out_in_c_order() {
+        // [[1, 2, 3], [4, 5, 6]] stored column by column.
+        let body: Vec<u8> = [1.0f64, 4.0, 2.0, 5.0, 3.0, 6.0]
+            .iter()
+            .flat_map(|x| x.to_le_bytes())
+            .collect();
+        let mut f = encode_npy("<f8", &[2, 3], &body);
+        let (from, to) = (b"'fortran_order': False", b"'fortran_order': True ");
+        let at = f.windows(from.len()).position(|w| w == from).unwrap();
+        f[at..at + to.len()].copy_from_slice(to);
+        let a = parse_npy(&f).unwrap();
+        assert_eq!(a.data, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+    }
+
+    #[test]
     fn rejects_short_body_and_bad_dtype() {
         let e = parse_npy(&encode_npy("<f4", &[2, 2], &[0; 12])).unwrap_err();
         assert_eq!(e.what, "data");
-        let e = parse_npy(&encode_npy(">f4", &[1], &[0; 4])).unwrap_err();
+        let e = parse_npy(&encode_npy("<c8", &[1], &[0; 8])).unwrap_err();
         assert_eq!(e.what, "descr");
         assert!(parse_npy(b"not numpy").is_err());
     }

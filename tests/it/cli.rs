@@ -37,6 +37,31 @@ fn generate_then_info() {
         s(&out),
     ]);
     assert!(msg.contains("wrote 3 episodes of open"), "{msg}");
+    // stderr is a pipe here: progress comes as plain lines, not a bar.
+    let again = kubm(&[
+        "sim",
+        "generate",
+        "--task",
+        "open",
+        "--episodes",
+        "3",
+        "--steps",
+        "40",
+        "--image-size",
+        "96",
+        "--out",
+        s(&dir.path().join("again.mcap")),
+    ]);
+    let progress = String::from_utf8_lossy(&again.stderr);
+    assert!(
+        progress.contains("sim open: 3/3 (100%) after"),
+        "{progress}"
+    );
+    assert!(progress.contains("sim open: done, 3 in"), "{progress}");
+    assert!(
+        !progress.contains('\r') && !progress.contains("\u{1b}["),
+        "no terminal codes: {progress:?}"
+    );
     let info = ok(&["info", s(&out), "--episodes"]);
     for needle in [
         "episodes: 3",

@@ -256,8 +256,37 @@ fn numpy_point_tracks_import() {
         String::from_utf8_lossy(&out.stderr)
     );
     let tracks = kubm::recording::tracks::load_point_tracks(&npz, None).unwrap();
+    check_made_tracks(&tracks);
+    // The same values as NumPy saves them from other code: a Fortran-ordered
+    // big-endian float64 array, and visibility as a float16 score.
+    let out = Command::new("python3")
+        .arg(&script)
+        .arg(&npz)
+        .args(["8", "24", "fortran"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (t, v) = (
+        dir.path().join("cotracker_tracks.npy"),
+        dir.path().join("cotracker_visibility.npy"),
+    );
+    assert!(
+        std::fs::read(&t)
+            .unwrap()
+            .windows(20)
+            .any(|w| w == b"'fortran_order': Tru")
+    );
+    let tracks = kubm::recording::tracks::load_point_tracks(&t, Some(&v)).unwrap();
+    check_made_tracks(&tracks);
+}
+
+/// make_tracks.py: x = 10 + t + k, y = 20 + 2t; visible unless (t + k) % 5 == 0.
+fn check_made_tracks(tracks: &kubm::recording::Tracks) {
     assert_eq!((tracks.steps(), tracks.n_points), (8, 24));
-    // make_tracks.py: x = 10 + t + k, y = 20 + 2t; visible unless (t + k) % 5 == 0.
     for t in 0..8 {
         for k in 0..24 {
             assert_eq!(
