@@ -60,6 +60,12 @@ pub enum Command {
     /// Import datasets made by other tools (LeRobot v3.0) as kubm recordings.
     #[command(subcommand)]
     Import(import::ImportCommand),
+    /// Merge recordings and bags (each cut into episodes by the topic map) into one recording.
+    #[command(
+        after_help = "Examples:\n  kubm merge episode_*.mcap --topic-map topics.toml --out demos.mcap\n  \
+                      kubm merge relocate.mcap reorient.mcap --out both.mcap"
+    )]
+    Merge(recording::MergeArgs),
     /// Attach point tracks (CoTracker-style .npz/.npy) to an episode of a recording.
     #[command(
         name = "import-tracks",
@@ -154,6 +160,7 @@ pub fn run(command: Command, quiet: bool) -> Result<()> {
         Command::Sim(c) => sim::run(c, quiet),
         Command::Info(a) => recording::info(a),
         Command::Import(c) => import::run(c, quiet),
+        Command::Merge(a) => recording::merge(a, quiet),
         Command::ImportTracks(a) => recording::import_tracks(a, quiet),
         Command::Train(a) => train::train(a, quiet),
         Command::TrainKodex(a) => train::train_kodex(a, quiet),

@@ -1,6 +1,6 @@
 //! `kubm info` (what a recording holds: episodes, topics, joints, camera,
-//! success) and `kubm import-tracks` (point tracks from a tracker attached to
-//! an episode).
+//! success), `kubm import-tracks` (point tracks from a tracker attached to
+//! an episode) and `kubm merge` (several recordings or bags as one).
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -50,6 +50,67 @@ pub struct ImportArgs {
     /// whose points come in no spatial order.
     #[arg(long)]
     grid_order: bool,
+}
+
+#[derive(Args)]
+pub struct MergeArgs {
+    /// Recordings or bags to merge, in order.
+    #[arg(required = true, num_args = 1..)]
+    files: Vec<PathBuf>,
+    /// Topic map (TOML) for bags recorded with other topic names (and how to
+    /// cut each into episodes).
+    #[arg(long)]
+    topic_map: Option<PathBuf>,
+    /// Output MCAP file.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn merge(a: MergeArgs, quiet: bool) -> Result<()> {
+    let cfg = read_config(a.topic_map.as_deref())?;
+    let mut episodes: Vec<recording::Episode> = Vec::new();
+    let mut restamped = 0;
+    for f in &a.files {
+        let rec = recording::read_recording(f, &cfg)?;
+        for mut ep in rec.episodes {
+            // Episodes must follow each other in time: one that starts before
+            // the last one ended is moved to start a second after it.
+            if let (Some(prev_end), Some(&first)) = (
+                episodes.last().and_then(|e| e.stamps_ns.last().copied()),
+                ep.stamps_ns.first(),
+            ) && first <= prev_end
+            {
+                let shift = prev_end + 1_000_000_000 - first;
+                for t in &mut ep.stamps_ns {
+                    *t += shift;
+                }
+                restamped += 1;
+            }
+            episodes.push(ep);
+        }
+    }
+    let info = BTreeMap::from([
+        ("generator".to_string(), super::common::command_line()),
+        (
+            "merged_from".to_string(),
+            a.files
+                .iter()
+                .map(|f| f.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", "),
+        ),
+    ]);
+    recording::write_recording(&a.out, &episodes, &recording::TopicMap::default(), &info)
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    if !quiet {
+        outln!(
+            "merged {} episodes from {} files into {} ({restamped} moved in time to follow the one before)",
+            episodes.len(),
+            a.files.len(),
+            a.out.display()
+        )?;
+    }
+    Ok(())
 }
 
 pub fn info(a: InfoArgs) -> Result<()> {
@@ -185,9 +246,25 @@ pub fn import_tracks(a: ImportArgs, quiet: bool) -> Result<()> {
         );
     };
     let mut tracks = recording::tracks::load_point_tracks(&a.tracks, a.visibility.as_deref())?;
-    if a.grid_order {
+    // The flow autoencoder reads point k as grid cell (k / 16, k % 16): say
+    // so when the points come in another order.
+    let out_of_order = if a.grid_order {
         tracks = tracks.grid_ordered();
-    }
+        0
+    } else if tracks.steps() > 0 {
+        let first: Vec<[f64; 2]> = tracks
+            .points_at(0)
+            .iter()
+            .map(|p| [f64::from(p[0]), f64::from(p[1])])
+            .collect();
+        kubm::features::flow::grid_order(&first)
+            .iter()
+            .enumerate()
+            .filter(|(k, i)| k != *i)
+            .count()
+    } else {
+        0
+    };
     let (steps, points) = (tracks.steps(), tracks.n_points);
     recording::tracks::attach_tracks(ep, tracks, &a.tracks)?;
     let mut info = rec.info.clone();
@@ -213,6 +290,12 @@ pub fn import_tracks(a: ImportArgs, quiet: bool) -> Result<()> {
             a.episode,
             a.out.display()
         )?;
+        if out_of_order > 0 {
+            outln!(
+                "  note: {out_of_order} of {points} points are not where the flow grid expects them \
+                 (point k is cell (k / 16, k % 16), rows along the longer extent); pass --grid-order to reorder them"
+            )?;
+        }
     }
     Ok(())
 }

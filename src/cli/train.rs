@@ -218,7 +218,8 @@ fn check_like(train: &Episode, ep: &Episode) -> Result<()> {
     let goal = |e: &Episode| e.meta.goal.as_ref().map_or(0, Vec::len);
     if goal(ep) != goal(train) {
         bail!(
-            "a goal of {} values; the training demos have {}",
+            "a goal of {} values; the training demos have {} (a bag's goal comes from its topic map: \
+             [episode] goal = [...], or goal in an [[episodes]] entry)",
             goal(ep),
             goal(train)
         );
@@ -226,7 +227,10 @@ fn check_like(train: &Episode, ep: &Episode) -> Result<()> {
     if ep.tracks.is_some() != train.tracks.is_some()
         || ep.features.is_some() != train.features.is_some()
     {
-        bail!("tracked points or features where the training demos have none, or the reverse");
+        bail!(
+            "tracked points or features where the training demos have none, or the reverse \
+             (attach points with `kubm import-tracks`; features come from the topic map's `features` topic)"
+        );
     }
     Ok(())
 }

@@ -3,7 +3,7 @@
 //! ratio, false triggers and delay; recommends a setting and can write it as
 //! `monitor.toml` for `kubm eval`.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -24,12 +24,12 @@ pub struct TuneArgs {
     /// K-UBM model folder.
     #[arg(long)]
     model: PathBuf,
-    /// Recording of nominal episodes (every episode without a perturbation is used).
-    #[arg(long, requires = "perturbed")]
-    nominal: Option<PathBuf>,
-    /// Recording of perturbed episodes (each with an object_moved or goal_moved event).
-    #[arg(long, requires = "nominal")]
-    perturbed: Option<PathBuf>,
+    /// Recordings of nominal episodes (every episode without a perturbation is used).
+    #[arg(long, requires = "perturbed", num_args = 1..)]
+    nominal: Vec<PathBuf>,
+    /// Recordings of perturbed episodes (each with an object_moved or goal_moved event).
+    #[arg(long, requires = "nominal", num_args = 1..)]
+    perturbed: Vec<PathBuf>,
     /// Instead of recordings: simulate this many nominal and perturbed
     /// episodes, the model following its plan open loop under the monitor.
     #[arg(long, conflicts_with_all = ["nominal", "perturbed"])]
@@ -141,31 +141,36 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         ..MonitorConfig::default()
     };
     let mut sim_task = None;
-    let (nominal, perturbed) = match (&a.nominal, &a.perturbed, a.simulate) {
-        (Some(n), Some(p), None) => {
+    let from_files = !a.nominal.is_empty() && !a.perturbed.is_empty();
+    let (nominal, perturbed) = match (from_files, a.simulate) {
+        (true, None) => {
             let read_cfg = read_config(a.topic_map.as_deref())?;
-            let traces = |file: &Path, want_event: bool| -> Result<Vec<sweep::ErrorTrace>> {
-                let rec = recording::read_recording(file, &read_cfg)?;
+            let traces = |files: &[PathBuf], want_event: bool| -> Result<Vec<sweep::ErrorTrace>> {
                 let mut out = Vec::new();
-                for (i, ep) in rec.episodes.iter().enumerate() {
-                    let tr = sweep::recorded_trace(&planner, &cfg, ep)
-                        .with_context(|| format!("{} episode {i}", file.display()))?;
-                    if tr.event_step.is_some() == want_event {
-                        out.push(tr);
+                for file in files {
+                    let rec = recording::read_recording(file, &read_cfg)?;
+                    for (i, ep) in rec.episodes.iter().enumerate() {
+                        let tr = sweep::recorded_trace(&planner, &cfg, ep)
+                            .with_context(|| format!("{} episode {i}", file.display()))?;
+                        if tr.event_step.is_some() == want_event {
+                            out.push(tr);
+                        }
                     }
                 }
                 if out.is_empty() {
+                    let names: Vec<String> =
+                        files.iter().map(|f| f.display().to_string()).collect();
                     bail!(
                         "{}: no {} episodes",
-                        file.display(),
+                        names.join(", "),
                         if want_event { "perturbed" } else { "nominal" }
                     );
                 }
                 Ok(out)
             };
-            (traces(n, false)?, traces(p, true)?)
+            (traces(&a.nominal, false)?, traces(&a.perturbed, true)?)
         }
-        (None, None, Some(n)) => {
+        (false, Some(n)) => {
             let task = TaskKind::from_name(&model.meta.task).with_context(|| {
                 format!(
                     "--simulate: the model's task `{}` is not a built-in task",

@@ -407,7 +407,8 @@ pub fn initial_state(
     let goal: Vec<f32> = ep.meta.goal.iter().flatten().map(|&g| g as f32).collect();
     if goal.len() != meta.d_goal {
         return Err(ModelError::Data(format!(
-            "goal of {} values, the model needs {}",
+            "goal of {} values, the model needs {} (a bag's goal comes from its topic map: \
+             [episode] goal = [...], or goal in an [[episodes]] entry)",
             goal.len(),
             meta.d_goal
         )));

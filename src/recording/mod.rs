@@ -14,6 +14,7 @@ mod schema;
 mod topics;
 pub mod tracks;
 pub mod transcode;
+mod urdf;
 mod writer;
 
 use std::path::PathBuf;
@@ -25,11 +26,12 @@ pub use episode::{
 };
 pub use indexed::IndexedRecording;
 pub use reader::{Recording, TopicSummary, read_recording, read_recording_bytes};
-pub use topics::{ForeignEpisode, ReadConfig, TopicMap};
+pub use topics::{EpisodeOverride, ForeignEpisode, ReadConfig, Segmentation, TopicMap};
+pub use urdf::joint_limits;
 pub use writer::{
     BASE_FRAME, CAMERA_FRAME, MONITOR_TOPIC, Overlay, RUN_SCHEMA, RUN_TOPIC, STORED_RUN_VERSION,
     StoredRun, TRACK_HIDDEN_COLOR, TRACK_VISIBLE_COLOR, encode_recording, write_recording,
-    write_recording_annotated,
+    write_recording_annotated, write_recording_with,
 };
 
 /// Version of the episode layout inside our MCAP files.

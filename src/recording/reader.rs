@@ -289,7 +289,7 @@ pub fn read_recording_bytes(
     })?;
 
     // Pass 2: messages, checked against their schemas and decoded.
-    let mut c = Collector::new(path, topics);
+    let mut c = Collector::new(path, topics).with_markers(&cfg.segment.marker_topic);
     for_each_message(bytes, path, |msg| c.take(&msg))?;
     c.sort();
     c.require_joints()?;
@@ -304,7 +304,7 @@ pub fn read_recording_bytes(
             episodes.push(ep);
         }
     } else {
-        episodes.push(streams.foreign_episode(cfg)?);
+        episodes = streams.foreign_episodes(cfg)?;
     }
     runs.resize(episodes.len(), None);
     Ok(Recording {
@@ -328,6 +328,8 @@ pub(super) struct Collector<'p> {
     trk: Stream<TrackedPoints>,
     feat: Stream<FeatureVector>,
     run: Stream<StoredRun>,
+    /// Stamps of the `[segment] marker_topic` messages (any type).
+    markers: Stream<()>,
     summary: BTreeMap<String, TopicSummary>,
     checked: BTreeMap<u16, ()>,
 }
@@ -343,14 +345,24 @@ impl<'p> Collector<'p> {
             trk: Stream::new(&topics.tracks),
             feat: Stream::new(&topics.features),
             run: Stream::new(RUN_TOPIC),
+            markers: Stream::new(""),
             summary: BTreeMap::new(),
             checked: BTreeMap::new(),
         }
     }
 
+    /// Also collects the stamps of every message on `topic` (episode markers).
+    pub(super) fn with_markers(mut self, topic: &str) -> Self {
+        self.markers = Stream::new(topic);
+        self
+    }
+
     pub(super) fn take(&mut self, msg: &mcap::Message<'_>) -> Result<(), RecordingError> {
         let path = self.path;
         let ch = &msg.channel;
+        if self.markers.enabled() && ch.topic == self.markers.topic {
+            self.markers.items.push((msg.log_time, ()));
+        }
         let entry = self
             .summary
             .entry(ch.topic.clone())
@@ -426,6 +438,7 @@ impl<'p> Collector<'p> {
         self.trk.sort();
         self.feat.sort();
         self.run.sort();
+        self.markers.sort();
     }
 
     pub(super) fn require_joints(&self) -> Result<(), RecordingError> {
@@ -454,6 +467,7 @@ impl<'p> Collector<'p> {
             trk: &self.trk,
             feat: &self.feat,
             run: &self.run,
+            markers: &self.markers,
         }
     }
 }
@@ -467,6 +481,7 @@ pub(super) struct Streams<'a> {
     trk: &'a Stream<TrackedPoints>,
     feat: &'a Stream<FeatureVector>,
     run: &'a Stream<StoredRun>,
+    markers: &'a Stream<()>,
 }
 
 impl Streams<'_> {
@@ -790,35 +805,138 @@ impl Streams<'_> {
         Ok(ep)
     }
 
-    /// A bag recorded elsewhere: one episode; steps follow the camera (or the
-    /// measured joints when there is no camera), other streams are sampled at
-    /// the nearest stamp; tracks and features must have one message per step.
-    fn foreign_episode(&self, cfg: &ReadConfig) -> Result<Episode, RecordingError> {
-        let path = self.path;
+    /// The episodes of a bag recorded elsewhere: one, or as many as the
+    /// topic map's `[segment]` rule cuts it into.
+    fn foreign_episodes(&self, cfg: &ReadConfig) -> Result<Vec<Episode>, RecordingError> {
         let clock: Vec<u64> = if self.img.items.is_empty() {
             stamps_of(&self.q.items)
         } else {
             stamps_of(&self.img.items)
         };
+        let ranges = self.segments(cfg, &clock)?;
+        ranges
+            .iter()
+            .enumerate()
+            .map(|(k, &(lo, hi))| self.foreign_episode(cfg, k, lo, hi))
+            .collect()
+    }
+
+    /// Inclusive stamp ranges of the bag's episodes.
+    fn segments(&self, cfg: &ReadConfig, clock: &[u64]) -> Result<Vec<(u64, u64)>, RecordingError> {
+        let (Some(&first), Some(&last)) = (clock.first(), clock.last()) else {
+            return Ok(Vec::new());
+        };
+        let seg = &cfg.segment;
+        let groups = |cut: &dyn Fn(usize) -> bool| -> Vec<(u64, u64)> {
+            let mut out = Vec::new();
+            let mut start = 0;
+            for i in 1..=clock.len() {
+                if i == clock.len() || cut(i) {
+                    out.push((clock[start], clock[i - 1]));
+                    start = i;
+                }
+            }
+            out
+        };
+        if let Some(gap) = seg.gap_secs {
+            let gap_ns = (gap * 1e9) as u64;
+            return Ok(groups(&|i| clock[i] - clock[i - 1] > gap_ns));
+        }
+        if !seg.marker_topic.is_empty() {
+            let marks = stamps_of(&self.markers.items);
+            if marks.is_empty() {
+                return Err(RecordingError::MissingTopic {
+                    path: self.path.to_path_buf(),
+                    topic: seg.marker_topic.clone(),
+                    role: "episode markers ([segment] marker_topic)",
+                });
+            }
+            let group = |t: u64| marks.partition_point(|&m| m <= t);
+            return Ok(groups(&|i| group(clock[i]) != group(clock[i - 1])));
+        }
+        if !seg.ranges_secs.is_empty() {
+            let mut out: Vec<(u64, u64)> = Vec::new();
+            for (i, [a, b]) in seg.ranges_secs.iter().enumerate() {
+                let (lo, hi) = (first + (a * 1e9) as u64, first + (b * 1e9) as u64);
+                let steps = clock.iter().filter(|&&t| t >= lo && t <= hi).count();
+                let span = (last - first) as f64 * 1e-9;
+                if steps == 0 {
+                    return Err(RecordingError::Config {
+                        path: self.path.to_path_buf(),
+                        reason: format!(
+                            "[segment] ranges_secs[{i}] = [{a}, {b}]: no steps there (the bag's steps span 0 to {span:.3} s)"
+                        ),
+                    });
+                }
+                if out.last().is_some_and(|&(_, prev_hi)| lo <= prev_hi) {
+                    return Err(RecordingError::Config {
+                        path: self.path.to_path_buf(),
+                        reason: format!(
+                            "[segment] ranges_secs[{i}] = [{a}, {b}]: expected ranges in order, each after the one before"
+                        ),
+                    });
+                }
+                out.push((lo, hi));
+            }
+            return Ok(out);
+        }
+        Ok(vec![(first, last)])
+    }
+
+    /// Episode `index` of a bag recorded elsewhere, between stamps `lo` and
+    /// `hi`: steps follow the camera (or the measured joints when there is no
+    /// camera), other streams are sampled at the nearest stamp; tracks and
+    /// features must have one message per step.
+    fn foreign_episode(
+        &self,
+        cfg: &ReadConfig,
+        index: usize,
+        lo: u64,
+        hi: u64,
+    ) -> Result<Episode, RecordingError> {
+        let path = self.path;
+        let (qs, as_, imgs) = (
+            self.q.range(lo, hi),
+            self.a.range(lo, hi),
+            self.img.range(lo, hi),
+        );
+        for (items, topic) in [
+            (qs.is_empty(), &self.q.topic),
+            (as_.is_empty(), &self.a.topic),
+        ] {
+            if items {
+                return Err(self.mismatch(
+                    index,
+                    topic,
+                    0,
+                    "at least one message in the episode's span".into(),
+                ));
+            }
+        }
+        let clock: Vec<u64> = if imgs.is_empty() {
+            stamps_of(qs)
+        } else {
+            stamps_of(imgs)
+        };
         let names: Vec<String> = if cfg.episode.joints.is_empty() {
-            self.q.items[0].1.name.clone()
+            qs[0].1.name.clone()
         } else {
             cfg.episode.joints.clone()
         };
         if names.is_empty() {
             return Err(self.msg_err(
                 &self.q.topic,
-                self.q.items[0].0,
+                qs[0].0,
                 "the first joint state names no joints; list them under [episode] joints in the topic map".into(),
             ));
         }
         let mut q = Series::new(names.len());
         let mut a = Series::new(names.len());
         for &t in &clock {
-            if let Some(m) = nearest(&self.q.items, t) {
+            if let Some(m) = nearest(qs, t) {
                 self.joint_row(&self.q.topic, t, m, &names, &mut q)?;
             }
-            if let Some(m) = nearest(&self.a.items, t) {
+            if let Some(m) = nearest(as_, t) {
                 self.joint_row(&self.a.topic, t, m, &names, &mut a)?;
             }
         }
@@ -840,7 +958,7 @@ impl Streams<'_> {
                 cx_px: ci.k[2],
                 cy_px: ci.k[5],
             }),
-            None if !self.img.items.is_empty() => {
+            None if !imgs.is_empty() => {
                 return Err(RecordingError::MissingTopic {
                     path: path.to_path_buf(),
                     topic: self.info.topic.clone(),
@@ -849,36 +967,39 @@ impl Streams<'_> {
             }
             None => None,
         };
-        let mut frames = Vec::with_capacity(self.img.items.len());
-        for (t, m) in &self.img.items {
+        let mut frames = Vec::with_capacity(imgs.len());
+        for (t, m) in imgs {
             frames.push(self.frame(*t, m)?);
         }
         let steps = clock.len();
-        let trk = &self.trk.items;
+        let trk = self.trk.range(lo, hi);
         if !trk.is_empty() && trk.len() != steps {
             return Err(self.mismatch(
-                0,
+                index,
                 &self.trk.topic,
                 trk.len(),
                 format!("{steps} (one per step)"),
             ));
         }
-        let feat = &self.feat.items;
+        let feat = self.feat.range(lo, hi);
         if !feat.is_empty() && feat.len() != steps {
             return Err(self.mismatch(
-                0,
+                index,
                 &self.feat.topic,
                 feat.len(),
                 format!("{steps} (one per step)"),
             ));
         }
-        let task = if cfg.episode.task.is_empty() {
+        let over = cfg.override_for(index);
+        let stem = || {
             path.file_stem()
                 .map(|s| s.to_string_lossy().into_owned())
                 .unwrap_or_else(|| "unknown".into())
-        } else {
-            cfg.episode.task.clone()
         };
+        let task = over
+            .and_then(|o| o.task.clone())
+            .or_else(|| (!cfg.episode.task.is_empty()).then(|| cfg.episode.task.clone()))
+            .unwrap_or_else(stem);
         let robot = if cfg.episode.robot.is_empty() {
             "unknown".to_string()
         } else {
@@ -890,30 +1011,41 @@ impl Streams<'_> {
                 robot,
                 joints: names
                     .into_iter()
-                    .map(|name| JointSpec {
-                        name,
-                        lower: None,
-                        upper: None,
+                    .map(|name| {
+                        let lim = cfg.episode.limits.get(&name);
+                        JointSpec {
+                            lower: lim.map(|l| l[0]),
+                            upper: lim.map(|l| l[1]),
+                            name,
+                        }
                     })
                     .collect(),
                 dt_secs,
                 camera,
-                goal: None,
-                split: cfg.episode.split,
-                seed: 0,
-                success: false,
+                goal: over
+                    .and_then(|o| o.goal.clone())
+                    .or_else(|| cfg.episode.goal.clone()),
+                split: over.and_then(|o| o.split).unwrap_or(cfg.episode.split),
+                seed: over
+                    .and_then(|o| o.seed)
+                    .or(cfg.episode.seed)
+                    .unwrap_or(index as u64),
+                success: over
+                    .and_then(|o| o.success)
+                    .or(cfg.episode.success)
+                    .unwrap_or(false),
                 events: Vec::new(),
             },
             stamps_ns: clock,
             q,
             a,
             frames,
-            tracks: self.tracks(0, trk)?,
-            features: self.features(0, feat)?,
+            tracks: self.tracks(index, trk)?,
+            features: self.features(index, feat)?,
         };
         ep.validate().map_err(|source| RecordingError::Invalid {
             path: path.to_path_buf(),
-            episode: 0,
+            episode: index,
             cause: source,
         })?;
         Ok(ep)

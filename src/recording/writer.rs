@@ -133,6 +133,7 @@ pub fn encode_recording(
         &[],
         topics,
         info,
+        &[],
         Path::new("<memory>"),
     )?;
     Ok(cursor.into_inner())
@@ -165,6 +166,19 @@ pub fn write_recording_annotated(
     topics: &TopicMap,
     info: &BTreeMap<String, String>,
 ) -> Result<(), RecordingError> {
+    write_recording_with(path, episodes, overlays, topics, info, &[])
+}
+
+/// [`write_recording_annotated`] with more metadata records (`name`, its
+/// key-value pairs), such as a viewer layout.
+pub fn write_recording_with(
+    path: &Path,
+    episodes: &[Episode],
+    overlays: &[Option<Overlay>],
+    topics: &TopicMap,
+    info: &BTreeMap<String, String>,
+    extra: &[(String, BTreeMap<String, String>)],
+) -> Result<(), RecordingError> {
     let io_err = |source| RecordingError::Io {
         path: path.to_path_buf(),
         cause: source,
@@ -172,7 +186,7 @@ pub fn write_recording_annotated(
     // The encoder's own errors travel out through the I/O error's payload.
     let mut failed: Option<RecordingError> = None;
     let written = crate::files::write_atomic_with(path, |w| {
-        write_to(w, episodes, overlays, topics, info, path).map_err(|e| {
+        write_to(w, episodes, overlays, topics, info, extra, path).map_err(|e| {
             failed = Some(e);
             std::io::Error::other("encoding failed")
         })
@@ -190,6 +204,7 @@ fn write_to<W: Write + Seek>(
     overlays: &[Option<Overlay>],
     topics: &TopicMap,
     info: &BTreeMap<String, String>,
+    extra: &[(String, BTreeMap<String, String>)],
     path: &Path,
 ) -> Result<(), RecordingError> {
     check_episodes(episodes, path)?;
@@ -247,6 +262,13 @@ fn write_to<W: Write + Seek>(
         metadata: rec,
     })
     .map_err(mcap_err)?;
+    for (name, metadata) in extra {
+        w.write_metadata(&Metadata {
+            name: name.clone(),
+            metadata: metadata.clone(),
+        })
+        .map_err(mcap_err)?;
+    }
 
     let mut seq = BTreeMap::<u16, u32>::new();
     let mut put = |w: &mut mcap::Writer<W>, channel_id: u16, stamp_ns: u64, data: &[u8]| {

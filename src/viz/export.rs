@@ -45,7 +45,9 @@ fn io_err(path: &Path) -> impl Fn(std::io::Error) -> ExportError + '_ {
     }
 }
 
-/// Writes `ep` with the prediction's overlays as MCAP; returns the trigger count.
+/// Writes `ep` with the prediction's overlays as MCAP, with a Foxglove layout
+/// in a `foxglove.layout` metadata record and beside it (`NAME.layout.json`);
+/// returns the trigger count.
 pub fn write_mcap(
     out: &Path,
     ep: &Episode,
@@ -55,14 +57,32 @@ pub fn write_mcap(
 ) -> Result<usize, ExportError> {
     let overlay = overlay(ep, pred, rule);
     let fired = overlay.monitor.iter().filter(|m| m.2).count();
-    recording::write_recording_annotated(
+    let topics = TopicMap::default();
+    let layout = super::layout::foxglove_layout(ep, &topics).to_string();
+    let record = BTreeMap::from([
+        ("name".to_string(), "kubm episode".to_string()),
+        ("layout".to_string(), layout.clone()),
+    ]);
+    recording::write_recording_with(
         out,
         std::slice::from_ref(ep),
         &[Some(overlay)],
-        &TopicMap::default(),
+        &topics,
         info,
+        &[(super::layout::LAYOUT_RECORD.to_string(), record)],
     )?;
+    // The same layout beside the file, for File > Import layout.
+    let sidecar = layout_sidecar(out);
+    crate::files::write_atomic(&sidecar, layout.as_bytes()).map_err(io_err(&sidecar))?;
     Ok(fired)
+}
+
+/// `run.mcap` -> `run.layout.json`.
+pub fn layout_sidecar(out: &Path) -> std::path::PathBuf {
+    let stem = out
+        .file_stem()
+        .map_or_else(|| "export".into(), |s| s.to_string_lossy().into_owned());
+    out.with_file_name(format!("{stem}.layout.json"))
 }
 
 /// Frames with burned-in overlays: a folder of PNGs or an H.264 MP4.

@@ -3,11 +3,13 @@
 //! residuals between them burned in, and a strip under it plotting the
 //! monitor error against the threshold up to the current step, in the
 //! viewer's colours ([`crate::palette`]). [`export`] writes annotated MCAP,
-//! PNG folders and MP4; [`rerun_log`] (feature `rerun`) logs to Rerun.
+//! PNG folders and MP4, with the Foxglove layout of [`layout`]; [`rerun_log`]
+//! (feature `rerun`) logs to Rerun.
 
 use tiny_skia::{LineCap, Paint, PathBuilder, Pixmap, Stroke, Transform};
 
 pub mod export;
+pub mod layout;
 #[cfg(feature = "rerun")]
 pub mod rerun_log;
 

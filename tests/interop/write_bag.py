@@ -2,9 +2,10 @@
 record one: standard message types, topic names of its own choosing, joint
 states at a higher rate than the camera, and joint names in another order.
 
-Usage: python3 write_bag.py OUT.mcap [--repeat-stamp K]
+Usage: python3 write_bag.py OUT.mcap [--repeat-stamp K] [--episodes N]
 (--repeat-stamp K: frame K+1 carries frame K's stamp, as a camera driver that
-repeats a stamp writes it.)
+repeats a stamp writes it. --episodes N: N episodes one after another in the
+bag, 2 s apart, each announced by a std_msgs/String on /episode_start.)
 """
 
 import argparse
@@ -58,51 +59,63 @@ def stamp(ns):
     return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
 
 
-def main(out, repeat_stamp=None):
-    t0 = 1_700_000_000_000_000_000
+STRING = "string data\n"
+
+
+def main(out, repeat_stamp=None, episodes=1):
+    with open(out, "wb") as f:
+        w = Writer(f)
+        for ep in range(episodes):
+            write_episode(w, ep, 1_700_000_000_000_000_000 + ep * 3_200_000_000, repeat_stamp, episodes > 1)
+        w.finish()
+
+
+def write_episode(w, ep, t0, repeat_stamp, marked):
     frames = 12
     frame_dt = 100_000_000  # 10 Hz camera
     joint_dt = 20_000_000  # 50 Hz joints
     names = ["shoulder", "elbow", "wrist"]
-    with open(out, "wb") as f:
-        w = Writer(f)
-        js = w.register_msgdef("sensor_msgs/msg/JointState", JOINT_STATE)
-        img = w.register_msgdef("sensor_msgs/msg/CompressedImage", COMPRESSED)
-        info = w.register_msgdef("sensor_msgs/msg/CameraInfo", CAMERA_INFO)
-        for i in range(frames * 5):
-            t = t0 + i * joint_dt
-            q = [0.01 * i, -0.02 * i, 0.5]
-            w.write_message("/robot/joint_states", js, {
-                "header": {"stamp": stamp(t), "frame_id": "base"},
-                "name": names, "position": q, "velocity": [], "effort": [],
-            }, log_time=t, publish_time=t, sequence=i)
-            # Commands list the joints in another order.
-            w.write_message("/robot/joint_commands", js, {
-                "header": {"stamp": stamp(t), "frame_id": "base"},
-                "name": ["wrist", "shoulder", "elbow"], "position": [0.5, 0.01 * i + 0.005, -0.02 * i],
-                "velocity": [], "effort": [],
-            }, log_time=t, publish_time=t, sequence=i)
-        for k in range(frames):
-            t = t0 + (k - 1 if repeat_stamp is not None and k == repeat_stamp + 1 else k) * frame_dt
-            w.write_message("/cam/color/camera_info", info, {
-                "header": {"stamp": stamp(t), "frame_id": "cam"},
-                "height": 24, "width": 32, "distortion_model": "plumb_bob", "d": [0.0] * 5,
-                "k": [40.0, 0.0, 16.0, 0.0, 40.0, 12.0, 0.0, 0.0, 1.0],
-                "r": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-                "p": [40.0, 0.0, 16.0, 0.0, 0.0, 40.0, 12.0, 0.0, 0.0, 0.0, 1.0, 0.0],
-                "binning_x": 0, "binning_y": 0,
-                "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False},
-            }, log_time=t, publish_time=t, sequence=k)
-            w.write_message("/cam/color/image/compressed", img, {
-                "header": {"stamp": stamp(t), "frame_id": "cam"},
-                "format": "rgb8; png compressed bgr8", "data": png(32, 24, 10 * k),
-            }, log_time=t, publish_time=t, sequence=k)
-        w.finish()
+    js = w.register_msgdef("sensor_msgs/msg/JointState", JOINT_STATE)
+    img = w.register_msgdef("sensor_msgs/msg/CompressedImage", COMPRESSED)
+    info = w.register_msgdef("sensor_msgs/msg/CameraInfo", CAMERA_INFO)
+    if marked:
+        start = w.register_msgdef("std_msgs/msg/String", STRING)
+        w.write_message("/episode_start", start, {"data": f"episode {ep}"},
+                        log_time=t0 - 1_000_000, publish_time=t0 - 1_000_000, sequence=ep)
+    for i in range(frames * 5):
+        t = t0 + i * joint_dt
+        q = [0.01 * i + ep, -0.02 * i, 0.5]
+        w.write_message("/robot/joint_states", js, {
+            "header": {"stamp": stamp(t), "frame_id": "base"},
+            "name": names, "position": q, "velocity": [], "effort": [],
+        }, log_time=t, publish_time=t, sequence=i)
+        # Commands list the joints in another order.
+        w.write_message("/robot/joint_commands", js, {
+            "header": {"stamp": stamp(t), "frame_id": "base"},
+            "name": ["wrist", "shoulder", "elbow"], "position": [0.5, 0.01 * i + ep + 0.005, -0.02 * i],
+            "velocity": [], "effort": [],
+        }, log_time=t, publish_time=t, sequence=i)
+    for k in range(frames):
+        t = t0 + (k - 1 if repeat_stamp is not None and k == repeat_stamp + 1 else k) * frame_dt
+        w.write_message("/cam/color/camera_info", info, {
+            "header": {"stamp": stamp(t), "frame_id": "cam"},
+            "height": 24, "width": 32, "distortion_model": "plumb_bob", "d": [0.0] * 5,
+            "k": [40.0, 0.0, 16.0, 0.0, 40.0, 12.0, 0.0, 0.0, 1.0],
+            "r": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            "p": [40.0, 0.0, 16.0, 0.0, 0.0, 40.0, 12.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+            "binning_x": 0, "binning_y": 0,
+            "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False},
+        }, log_time=t, publish_time=t, sequence=k)
+        w.write_message("/cam/color/image/compressed", img, {
+            "header": {"stamp": stamp(t), "frame_id": "cam"},
+            "format": "rgb8; png compressed bgr8", "data": png(32, 24, 10 * k),
+        }, log_time=t, publish_time=t, sequence=k)
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser()
     parser.add_argument("out")
     parser.add_argument("--repeat-stamp", type=int)
+    parser.add_argument("--episodes", type=int, default=1)
     args = parser.parse_args()
-    main(args.out, args.repeat_stamp)
+    main(args.out, args.repeat_stamp, args.episodes)

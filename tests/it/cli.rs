@@ -194,7 +194,9 @@ fn import_tracks_can_put_points_in_grid_order() {
         if flag {
             args.push("--grid-order");
         }
-        ok(&args);
+        let printed = ok(&args);
+        // Out of order without the flag: the command says so and names it.
+        assert_eq!(printed.contains("pass --grid-order"), !flag, "{printed}");
         let (mean_px, first, last) = neighbour_px(&out);
         if expect_sorted {
             // Along the 32-point rows: 2 px apart (one row wraps at 16).

@@ -368,6 +368,33 @@ fn annotated_export_reads_back_in_python_and_in_kubm() {
     let stored = rec.runs[0].as_ref().expect("the stored run reads back");
     assert_eq!(stored.monitor.steps.len(), 100);
     assert_eq!(stored.threshold, 0.0);
+
+    // The layout Foxglove and Lichtblick open it with: in a metadata record
+    // and beside the file, valid against the layout schema, every panel
+    // reading topics the file has.
+    let layout: serde_json::Value = serde_json::from_str(&python("check_layout.py", &out)).unwrap();
+    assert_eq!(
+        layout["panels"],
+        serde_json::json!(["Image", "Plot", "Plot", "RawMessages", "StateTransitions"]),
+        "{layout}"
+    );
+    for topic in [
+        "/kubm/camera/image/compressed",
+        "/kubm/camera/annotations",
+        "/kubm/monitor",
+        "/kubm/joint_states",
+        "/kubm/joint_commands",
+        "/kubm/events",
+    ] {
+        assert!(
+            layout["topics_read"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .any(|t| t == topic),
+            "{topic}: {layout}"
+        );
+    }
 }
 
 #[test]
@@ -697,4 +724,170 @@ fn demo_without_a_display_writes_mcap_mp4_and_rrd_and_caches_the_model() {
     // A second run uses the cached model.
     let (_, stderr) = run();
     assert!(stderr.contains("using the cached model"), "{stderr}");
+}
+
+#[test]
+fn a_bag_of_several_episodes_is_cut_merged_and_described_by_its_topic_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let bag = dir.path().join("three.mcap");
+    python_with("write_bag.py", &bag, &["--episodes", "3"]);
+    let single = dir.path().join("one.mcap");
+    python("write_bag.py", &single);
+    std::fs::write(
+        dir.path().join("arm3.urdf"),
+        r#"<?xml version="1.0"?>
+<robot name="arm3">
+  <link name="base"/>
+  <joint name="shoulder" type="revolute">
+    <parent link="base"/><child link="l1"/>
+    <limit lower="-1.5" upper="1.5" effort="10" velocity="2"/>
+  </joint>
+  <joint name="elbow" type="prismatic"><limit lower="-2.0" upper="0.5"/></joint>
+  <joint name="wrist" type="continuous"><limit effort="3" velocity="1"/></joint>
+  <joint name="tool" type="fixed"/>
+</robot>"#,
+    )
+    .unwrap();
+    let map = |segment: &str| {
+        let path = dir.path().join("topics.toml");
+        std::fs::write(
+            &path,
+            format!(
+                r#"
+[topics]
+joint_states = "/robot/joint_states"
+joint_commands = "/robot/joint_commands"
+image = "/cam/color/image/compressed"
+camera_info = "/cam/color/camera_info"
+
+[episode]
+task = "pour"
+robot = "arm3"
+goal = [0.2, -0.1]
+success = true
+urdf = "arm3.urdf"
+limits = {{ wrist = [-3.0, 3.0] }}
+
+[segment]
+{segment}
+
+[[episodes]]
+index = 2
+split = "test"
+success = false
+seed = 77
+goal = [0.5, 0.5]
+"#
+            ),
+        )
+        .unwrap();
+        path
+    };
+    // The three rules cut the bag alike: 2 s gaps, a marker before each
+    // episode, or the episodes' own time spans.
+    for segment in [
+        "gap_secs = 1.0",
+        "marker_topic = \"/episode_start\"",
+        "ranges_secs = [[0.0, 1.1], [3.2, 4.3], [6.4, 7.5]]",
+    ] {
+        let cfg = ReadConfig::load(&map(segment)).unwrap();
+        let rec = read_recording(&bag, &cfg).unwrap();
+        assert_eq!(rec.episodes.len(), 3, "{segment}");
+        for (k, e) in rec.episodes.iter().enumerate() {
+            assert_eq!(e.len(), 12, "{segment}: episode {k}");
+            // write_bag.py: shoulder = 0.01 i + episode.
+            assert!(
+                (e.q.row(0)[0] - k as f64).abs() < 1e-12,
+                "{segment}: episode {k}"
+            );
+            let limits: Vec<(Option<f64>, Option<f64>)> =
+                e.meta.joints.iter().map(|j| (j.lower, j.upper)).collect();
+            assert_eq!(
+                limits,
+                [
+                    (Some(-1.5), Some(1.5)),
+                    (Some(-2.0), Some(0.5)),
+                    (Some(-3.0), Some(3.0))
+                ],
+                "URDF limits, the topic map's over them"
+            );
+        }
+        let (e1, e2) = (&rec.episodes[1].meta, &rec.episodes[2].meta);
+        assert_eq!(
+            (e1.split, e1.success, e1.seed),
+            (kubm::recording::Split::Train, true, 1)
+        );
+        assert_eq!(e1.goal.as_deref(), Some(&[0.2, -0.1][..]));
+        assert_eq!(
+            (e2.split, e2.success, e2.seed),
+            (kubm::recording::Split::Test, false, 77)
+        );
+        assert_eq!(e2.goal.as_deref(), Some(&[0.5, 0.5][..]));
+    }
+
+    // `kubm merge`: bags recorded at the same wall-clock times follow each
+    // other in the merged recording, which reads back episode for episode.
+    let cfg_path = map("gap_secs = 1.0");
+    let merged = dir.path().join("merged.mcap");
+    let printed = common::ok(&[
+        "merge",
+        common::s(&single),
+        common::s(&bag),
+        "--topic-map",
+        common::s(&cfg_path),
+        "--out",
+        common::s(&merged),
+    ]);
+    assert!(
+        printed.contains("merged 4 episodes from 2 files"),
+        "{printed}"
+    );
+    let rec = read_recording(&merged, &ReadConfig::default()).unwrap();
+    assert!(rec.native);
+    assert_eq!(rec.episodes.len(), 4);
+    assert!((rec.episodes[3].q.row(0)[0] - 2.0).abs() < 1e-12);
+    assert_eq!(rec.episodes[3].meta.split, kubm::recording::Split::Test);
+    for w in rec.episodes.windows(2) {
+        assert!(w[0].stamps_ns.last() < w[1].stamps_ns.first());
+    }
+    let info = common::ok(&["info", common::s(&merged)]);
+    assert!(info.contains("success 3/4"), "{info}");
+
+    // Bad topic maps are refused at load, naming the key and what it expects.
+    for (segment, expect) in [
+        ("gap_secs = -1.0", "gap_secs: expected a positive number"),
+        (
+            "gap_secs = 1.0\nmarker_topic = \"/x\"",
+            "give one of gap_secs, marker_topic and ranges_secs",
+        ),
+        (
+            "ranges_secs = [[2.0, 1.0]]",
+            "ranges_secs[0]: expected [start, end]",
+        ),
+    ] {
+        let err = ReadConfig::load(&map(segment)).unwrap_err().to_string();
+        assert!(err.contains("topics.toml") && err.contains(expect), "{err}");
+    }
+    let cfg = ReadConfig::load(&map("ranges_secs = [[20.0, 21.0]]")).unwrap();
+    let err = read_recording(&bag, &cfg).unwrap_err().to_string();
+    assert!(
+        err.contains("no steps there") && err.contains("three.mcap"),
+        "{err}"
+    );
+    let cfg = ReadConfig::load(&map("marker_topic = \"/nothing\"")).unwrap();
+    let err = read_recording(&bag, &cfg).unwrap_err().to_string();
+    assert!(
+        err.contains("/nothing") && err.contains("episode markers"),
+        "{err}"
+    );
+    std::fs::write(
+        dir.path().join("arm3.urdf"),
+        r#"<robot><joint name="shoulder" type="revolute"><limit lower="1" upper="-1"/></joint></robot>"#,
+    )
+    .unwrap();
+    let err = ReadConfig::load(&map("")).unwrap_err().to_string();
+    assert!(
+        err.contains("arm3.urdf") && err.contains("expected lower <= upper"),
+        "{err}"
+    );
 }
