@@ -31,6 +31,7 @@ pub mod recording;
 pub mod rollout;
 pub mod serve;
 pub mod sim;
+pub mod sweep;
 pub mod train;
 pub mod tune;
 pub mod view;
@@ -117,6 +118,10 @@ pub enum Command {
                       kubm eval --model models/open/kubm --tasks open --episodes 5 --scenario perturb --threshold 6 --out /tmp/open"
     )]
     EvalClosedLoop(closed_loop::ClosedLoopArgs),
+    /// Seed sweeps: plan a campaign (tasks x seeds x variants), run its entries (a local pool,
+    /// Slurm or Ray), collect mean +- std tables.
+    #[command(subcommand)]
+    Sweep(sweep::SweepCommand),
     /// Sweep the replan threshold and debounce; report trigger ratio, false triggers, delay.
     #[command(
         after_help = "Examples:\n  kubm tune --model models/relocate/kubm --nominal nominal.mcap --perturbed perturbed.mcap --out tune/relocate\n  \
@@ -170,6 +175,7 @@ pub fn run(command: Command, quiet: bool) -> Result<()> {
         Command::EvalOpenLoop(a) => plan::eval_open_loop(a, quiet),
         Command::EvalClosedLoop(a) => closed_loop::eval_closed_loop(a, quiet),
         Command::Tune(a) => tune::tune(a, quiet),
+        Command::Sweep(c) => sweep::run(c, quiet),
         Command::Export(a) => export::export(a, quiet),
         Command::Rollout(a) => rollout::rollout(a, quiet),
         Command::Demo(a) => demo::demo(a, quiet),

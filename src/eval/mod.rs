@@ -1,5 +1,6 @@
 //! Evaluation of trained models against demonstrations.
 
+pub mod campaign;
 pub mod closed_loop;
 pub mod mean_plan;
 pub mod open_loop;

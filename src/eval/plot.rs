@@ -504,3 +504,60 @@ pub fn success_png(
         Ok(())
     })
 }
+
+/// One bar of [`bar_chart`]: a labelled value with an error (a standard deviation).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Bar {
+    pub label: String,
+    pub value: f64,
+    pub error: f64,
+}
+
+/// Horizontal bars of rates in [0, 1] with +- error whiskers, labels at the
+/// left, the first bar at the top.
+pub fn bar_chart(path: &Path, title: &str, bars: &[Bar]) -> Result<(), PlotError> {
+    let n = bars.len().max(1);
+    let h = (22 * n as u32 + 110).max(200);
+    let row = |i: usize| (n - 1 - i) as f64;
+    render_png(path, 900, h, |root| {
+        let mut c = ChartBuilder::on(root)
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(330)
+            .caption(title, ("sans-serif", 16))
+            .build_cartesian_2d(0f64..1.05, 0f64..n as f64)
+            .map_err(|e| e.to_string())?;
+        let names: Vec<String> = bars.iter().map(|b| b.label.clone()).collect();
+        c.configure_mesh()
+            .y_labels(n * 2 + 1)
+            .y_label_formatter(&|y| {
+                let i = y.floor() as usize;
+                if (y - i as f64 - 0.5).abs() < 0.26 && i < n {
+                    names.get(n - 1 - i).cloned().unwrap_or_default()
+                } else {
+                    String::new()
+                }
+            })
+            .x_labels(11)
+            .x_label_formatter(&|x| format!("{:.0} %", x * 100.0))
+            .disable_y_mesh()
+            .draw()
+            .map_err(|e| e.to_string())?;
+        for (i, b) in bars.iter().enumerate() {
+            let y = row(i);
+            let v = b.value.clamp(0.0, 1.05);
+            c.draw_series(std::iter::once(Rectangle::new(
+                [(0.0, y + 0.15), (v, y + 0.85)],
+                BLUE.mix(0.6).filled(),
+            )))
+            .map_err(|e| e.to_string())?;
+            let (lo, hi) = ((b.value - b.error).max(0.0), (b.value + b.error).min(1.05));
+            c.draw_series(std::iter::once(PathElement::new(
+                vec![(lo, y + 0.5), (hi, y + 0.5)],
+                BLACK.stroke_width(2),
+            )))
+            .map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    })
+}

@@ -20,4 +20,5 @@ mod plan;
 mod recording;
 mod safety_values;
 mod sim;
+mod sweep;
 mod web;
