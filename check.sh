@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Installs what the tests need (Python MCAP packages and the rerun CLI, grpcio
-# for the Python bridges, MuJoCo and gymnasium-robotics for the Adroit bridge;
+# for the Python bridges, MuJoCo and gymnasium-robotics for the Adroit bridge,
+# datasets/pandas/pyarrow for LeRobot datasets, jsonschema for the layout
+# schema, ray for the sweep's Ray driver;
 # Debian's ffmpeg, Mesa's software Vulkan and OpenGL, Xvfb and Chromium;
 # playwright-core from npm; the browser bundle's toolchain), builds the
 # browser bundle,

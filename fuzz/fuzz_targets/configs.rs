@@ -40,7 +40,21 @@ fuzz_target!(|data: &[u8]| {
             }
         }
         _ => {
-            let _ = ReadConfig::from_toml(text, Path::new("topics.toml"));
+            if let Ok(cfg) = ReadConfig::from_toml(text, Path::new("topics.toml")) {
+                // What the checks promise a bag's reader.
+                for [lo, hi] in cfg.episode.limits.values() {
+                    assert!(lo.is_finite() && hi.is_finite() && lo <= hi);
+                }
+                let seg = &cfg.segment;
+                assert!(seg.gap_secs.is_none_or(|g| g.is_finite() && g > 0.0));
+                for [a, b] in &seg.ranges_secs {
+                    assert!(a.is_finite() && b.is_finite() && *a >= 0.0 && a <= b);
+                }
+                let goals = cfg.episodes.iter().filter_map(|o| o.goal.as_ref());
+                for g in goals.chain(cfg.episode.goal.as_ref()) {
+                    assert!(!g.is_empty() && g.iter().all(|x| x.is_finite()));
+                }
+            }
         }
     }
 });
