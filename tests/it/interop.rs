@@ -868,6 +868,37 @@ goal = [0.5, 0.5]
         let err = ReadConfig::load(&map(segment)).unwrap_err().to_string();
         assert!(err.contains("topics.toml") && err.contains(expect), "{err}");
     }
+    for (text, expect) in [
+        (
+            "[episode]\nlimits = { wrist = [nan, 1.0] }\n",
+            "limits.wrist: expected finite",
+        ),
+        (
+            "[episode]\nlimits = { wrist = [1.0, -1.0] }\n",
+            "lower <= upper",
+        ),
+        (
+            "[episode]\ngoal = [inf]\n",
+            "goal: expected a non-empty list of finite numbers",
+        ),
+        ("[episode]\ngoal = []\n", "goal: expected a non-empty list"),
+        (
+            "[segment]\ngap_secs = nan\n",
+            "gap_secs: expected a positive number",
+        ),
+        (
+            "[[episodes]]\nindex = 1\n[[episodes]]\nindex = 1\n",
+            "index 1 is given twice",
+        ),
+    ] {
+        let err = ReadConfig::from_toml(text, Path::new("nan.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("nan.toml") && err.contains(expect),
+            "{text}: {err}"
+        );
+    }
     let cfg = ReadConfig::load(&map("ranges_secs = [[20.0, 21.0]]")).unwrap();
     let err = read_recording(&bag, &cfg).unwrap_err().to_string();
     assert!(

@@ -113,36 +113,21 @@ fn a_campaign_runs_on_the_local_pool_resumes_and_collects_mean_and_std() {
         err.contains("manifest.json") && err.contains("0 to 1 (2 entries), found 7"),
         "{err}"
     );
-    std::fs::write(
-        dir.path().join("bad.toml"),
+    let plan_fails = |name: &str, text: &str, out: &Path| {
+        let config = dir.path().join(name);
+        std::fs::write(&config, text).unwrap();
+        fails(&["sweep", "plan", "--config", s(&config), "--out", s(out)])
+    };
+    let err = plan_fails(
+        "bad.toml",
         "tasks = [\"juggle\"]\nseeds = [1]\n",
-    )
-    .unwrap();
-    let err = fails(&[
-        "sweep",
-        "plan",
-        "--config",
-        s(&dir.path().join("bad.toml")),
-        "--out",
-        s(&dir.path().join("x")),
-    ]);
+        &dir.path().join("x"),
+    );
     assert!(
         err.contains("bad.toml") && err.contains("found `juggle`"),
         "{err}"
     );
-    std::fs::write(
-        dir.path().join("other.toml"),
-        "tasks = [\"open\"]\nseeds = [9]\n",
-    )
-    .unwrap();
-    let err = fails(&[
-        "sweep",
-        "plan",
-        "--config",
-        s(&dir.path().join("other.toml")),
-        "--out",
-        s(&campaign),
-    ]);
+    let err = plan_fails("other.toml", "tasks = [\"open\"]\nseeds = [9]\n", &campaign);
     assert!(
         err.contains("a different campaign is planned here"),
         "{err}"

@@ -116,7 +116,10 @@ pub fn import_dataset(
     let camera_key = pick_camera(&info, opts)?;
     let camera_feature = camera_key.as_ref().map(|k| &info.features[k]);
     let goal_key = match &opts.goal_key {
-        Some(k) => Some(numeric_vector(&info, k, "--goal")?.clone()).map(|_| k.clone()),
+        Some(k) => {
+            numeric_vector(&info, k, "--goal")?;
+            Some(k.clone())
+        }
         None => info
             .features
             .contains_key(FEATURE_GOAL)
