@@ -189,6 +189,8 @@ fn s(p: &Path) -> String {
 }
 
 fn run_entry(root: &Path, index: usize, quiet: bool) -> Result<()> {
+    // Absolute, so the steps' logged commands work from any folder.
+    let root = &std::path::absolute(root)?;
     let manifest = Manifest::load(root)?;
     let e = manifest.entry(index, root)?.clone();
     let dir = e.dir(root);

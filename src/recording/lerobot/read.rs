@@ -168,21 +168,22 @@ pub fn import_dataset(
     {
         wanted.push(k);
     }
-    let mut data_files: BTreeMap<(i64, i64), Table> = BTreeMap::new();
+    let mut data_files: BTreeMap<(i64, i64), DataFile> = BTreeMap::new();
     let mut video_sizes: BTreeMap<PathBuf, (u32, u32)> = BTreeMap::new();
     let mut episodes = Vec::with_capacity(selected.len());
     let mut next_start_ns: u64 = 1_000_000_000;
     let mut unknown_success = 0;
     for row in selected {
         let path = data_path(&info, row.data_file)?;
-        let table = match data_files.entry(row.data_file) {
+        let file = match data_files.entry(row.data_file) {
             std::collections::btree_map::Entry::Occupied(t) => t.into_mut(),
             std::collections::btree_map::Entry::Vacant(slot) => {
-                slot.insert(Table::read(&path, &wanted)?)
+                slot.insert(DataFile::read(&path, &wanted)?)
             }
         };
-        let table = &*table;
-        let picked = rows_of(table, row)?;
+        let file = &*file;
+        let table = &file.table;
+        let picked = file.rows_of(row)?;
         let ep_err = |cause| LeRobotError::Episode {
             path: path.clone(),
             episode: row.index,
@@ -613,49 +614,74 @@ fn video_path(
         })
 }
 
-/// The table rows of an episode, in frame order, checked against its metadata.
-fn rows_of(table: &Table, row: &EpisodeRow) -> Result<Vec<usize>, LeRobotError> {
-    let idx = table.indices("episode_index")?;
-    let mut picked: Vec<usize> = (0..table.rows)
-        .filter(|&r| idx[r] == row.index as i64)
-        .collect();
-    if table.has("frame_index") {
-        let fi = table.indices("frame_index")?;
-        picked.sort_by_key(|&r| fi[r]);
-        if let Some((k, &r)) = picked
-            .iter()
-            .enumerate()
-            .find(|(k, r)| fi[**r] != *k as i64)
-        {
+/// A data file read once: its table and its rows grouped by episode.
+struct DataFile {
+    table: Table,
+    by_episode: BTreeMap<i64, Vec<usize>>,
+    frame_index: Option<Vec<i64>>,
+    global_index: Option<Vec<i64>>,
+}
+
+impl DataFile {
+    fn read(path: &Path, wanted: &[&str]) -> Result<Self, LeRobotError> {
+        let table = Table::read(path, wanted)?;
+        let mut by_episode: BTreeMap<i64, Vec<usize>> = BTreeMap::new();
+        for (r, e) in table.indices("episode_index")?.into_iter().enumerate() {
+            by_episode.entry(e).or_default().push(r);
+        }
+        let optional = |name: &str| table.has(name).then(|| table.indices(name)).transpose();
+        let frame_index = optional("frame_index")?;
+        let global_index = optional("index")?;
+        Ok(Self {
+            table,
+            by_episode,
+            frame_index,
+            global_index,
+        })
+    }
+
+    /// The rows of an episode, in frame order, checked against its metadata.
+    fn rows_of(&self, row: &EpisodeRow) -> Result<Vec<usize>, LeRobotError> {
+        let path = &self.table.path;
+        let mut picked = self
+            .by_episode
+            .get(&(row.index as i64))
+            .cloned()
+            .unwrap_or_default();
+        if let Some(fi) = &self.frame_index {
+            picked.sort_by_key(|&r| fi[r]);
+            if let Some((k, &r)) = picked
+                .iter()
+                .enumerate()
+                .find(|(k, r)| fi[**r] != *k as i64)
+            {
+                return Err(LeRobotError::invalid(
+                    path,
+                    format!("frame_index[row {r}]"),
+                    format!(
+                        "{k} (frames 0, 1, ... of episode {}), found {}",
+                        row.index, fi[r]
+                    ),
+                ));
+            }
+        }
+        if picked.len() != row.length {
             return Err(LeRobotError::invalid(
-                &table.path,
-                format!("frame_index[row {r}]"),
+                path,
+                "episode_index",
                 format!(
-                    "{k} (frames 0, 1, ... of episode {}), found {}",
-                    row.index, fi[r]
+                    "{} rows of episode {} as meta/episodes says (mismatched lengths), found {}",
+                    row.length,
+                    row.index,
+                    picked.len()
                 ),
             ));
         }
-    }
-    if picked.len() != row.length {
-        return Err(LeRobotError::invalid(
-            &table.path,
-            "episode_index",
-            format!(
-                "{} rows of episode {} as meta/episodes says (mismatched lengths), found {}",
-                row.length,
-                row.index,
-                picked.len()
-            ),
-        ));
-    }
-    if table.has("index")
-        && let Some(&first) = picked.first()
-    {
-        let gi = table.indices("index")?;
-        if gi[first] != row.from_index {
+        if let (Some(gi), Some(&first)) = (&self.global_index, picked.first())
+            && gi[first] != row.from_index
+        {
             return Err(LeRobotError::invalid(
-                &table.path,
+                path,
                 format!("index[row {first}]"),
                 format!(
                     "{} (dataset_from_index of episode {}), found {}",
@@ -663,8 +689,8 @@ fn rows_of(table: &Table, row: &EpisodeRow) -> Result<Vec<usize>, LeRobotError> 
                 ),
             ));
         }
+        Ok(picked)
     }
-    Ok(picked)
 }
 
 fn take_rows(width: usize, data: &[f64], rows: &[usize]) -> Series {
