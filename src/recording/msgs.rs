@@ -333,6 +333,70 @@ impl RosMessage for FeatureVector {
     }
 }
 
+/// `std_msgs/msg/Float64MultiArray`: a vector with a layout, as robots
+/// publish goals and targets. Read for a bag's goal topic; the layout is kept
+/// but only `data` is used.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Float64MultiArray {
+    /// `(label, size, stride)` of each dimension.
+    pub dim: Vec<(String, u32, u32)>,
+    pub data_offset: u32,
+    pub data: Vec<f64>,
+}
+
+const FLOAT64_MULTI_ARRAY_MSG: &str = "MultiArrayLayout layout
+float64[] data
+";
+const MULTI_ARRAY_LAYOUT_MSG: &str = "MultiArrayDimension[] dim
+uint32 data_offset
+";
+const MULTI_ARRAY_DIMENSION_MSG: &str = "string label
+uint32 size
+uint32 stride
+";
+
+impl RosMessage for Float64MultiArray {
+    const NAME: &'static str = "std_msgs/msg/Float64MultiArray";
+    fn schema_text() -> String {
+        with_deps(
+            FLOAT64_MULTI_ARRAY_MSG,
+            &[
+                ("std_msgs/MultiArrayLayout", MULTI_ARRAY_LAYOUT_MSG),
+                ("std_msgs/MultiArrayDimension", MULTI_ARRAY_DIMENSION_MSG),
+            ],
+        )
+    }
+    fn encode(&self) -> Vec<u8> {
+        let mut w = CdrWriter::with_capacity(32 + self.data.len() * 8);
+        w.len(self.dim.len());
+        for (label, size, stride) in &self.dim {
+            w.string(label);
+            w.u32(*size);
+            w.u32(*stride);
+        }
+        w.u32(self.data_offset);
+        w.f64_seq(&self.data);
+        w.finish()
+    }
+    fn decode(data: &[u8]) -> Result<Self, CdrError> {
+        let mut r = CdrReader::new(data)?;
+        // A dimension is at least a length, a size and a stride.
+        let n = r.field("layout.dim").len(12)?;
+        let mut dim = Vec::with_capacity(n);
+        for _ in 0..n {
+            let label = r.field("layout.dim.label").string()?;
+            let size = r.field("layout.dim.size").u32()?;
+            let stride = r.field("layout.dim.stride").u32()?;
+            dim.push((label, size, stride));
+        }
+        Ok(Self {
+            dim,
+            data_offset: r.field("layout.data_offset").u32()?,
+            data: r.field("data").f64_seq()?,
+        })
+    }
+}
+
 /// `kubm_msgs/msg/EpisodeEvent`: a perturbation or blackout inside an episode.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct EpisodeEventMsg {

@@ -330,6 +330,8 @@ pub(super) struct Collector<'p> {
     run: Stream<StoredRun>,
     /// Stamps of the `[segment] marker_topic` messages (any type).
     markers: Stream<()>,
+    /// A bag's goal topic (`[topics] goal`).
+    goal: Stream<Float64MultiArray>,
     summary: BTreeMap<String, TopicSummary>,
     checked: BTreeMap<u16, ()>,
 }
@@ -346,6 +348,7 @@ impl<'p> Collector<'p> {
             feat: Stream::new(&topics.features),
             run: Stream::new(RUN_TOPIC),
             markers: Stream::new(""),
+            goal: Stream::new(&topics.goal),
             summary: BTreeMap::new(),
             checked: BTreeMap::new(),
         }
@@ -408,6 +411,17 @@ impl<'p> Collector<'p> {
             take!(self.trk, TrackedPoints)
         } else if topic == self.feat.topic && self.feat.enabled() {
             take!(self.feat, FeatureVector)
+        } else if topic == self.goal.topic && self.goal.enabled() {
+            if checked.insert(ch.id, ()).is_none() {
+                check_schema(
+                    path,
+                    ch,
+                    Float64MultiArray::NAME,
+                    &Float64MultiArray::schema_text(),
+                )?;
+            }
+            let m = Float64MultiArray::decode(&msg.data).map_err(|e| bad(e.to_string()))?;
+            self.goal.items.push((msg.log_time, m));
         } else if topic == RUN_TOPIC {
             if ch.message_encoding != "json" {
                 return Err(RecordingError::Schema {
@@ -439,6 +453,7 @@ impl<'p> Collector<'p> {
         self.feat.sort();
         self.run.sort();
         self.markers.sort();
+        self.goal.sort();
     }
 
     pub(super) fn require_joints(&self) -> Result<(), RecordingError> {
@@ -468,6 +483,7 @@ impl<'p> Collector<'p> {
             feat: &self.feat,
             run: &self.run,
             markers: &self.markers,
+            goal: &self.goal,
         }
     }
 }
@@ -482,6 +498,7 @@ pub(super) struct Streams<'a> {
     feat: &'a Stream<FeatureVector>,
     run: &'a Stream<StoredRun>,
     markers: &'a Stream<()>,
+    goal: &'a Stream<Float64MultiArray>,
 }
 
 impl Streams<'_> {
@@ -821,6 +838,19 @@ impl Streams<'_> {
             .collect()
     }
 
+    /// The goal topic's value for an episode between `lo` and `hi`: the last
+    /// message at or before `lo`, else the first one inside.
+    fn goal_at(&self, lo: u64, hi: u64) -> Option<Vec<f64>> {
+        let items = &self.goal.items;
+        let before = items.partition_point(|(t, _)| *t <= lo);
+        let pick = if before > 0 {
+            items.get(before - 1)
+        } else {
+            items.first().filter(|(t, _)| *t <= hi)
+        };
+        pick.map(|(_, m)| m.data.clone())
+    }
+
     /// Inclusive stamp ranges of the bag's episodes.
     fn segments(&self, cfg: &ReadConfig, clock: &[u64]) -> Result<Vec<(u64, u64)>, RecordingError> {
         let (Some(&first), Some(&last)) = (clock.first(), clock.last()) else {
@@ -1024,6 +1054,7 @@ impl Streams<'_> {
                 camera,
                 goal: over
                     .and_then(|o| o.goal.clone())
+                    .or_else(|| self.goal_at(lo, hi))
                     .or_else(|| cfg.episode.goal.clone()),
                 split: over.and_then(|o| o.split).unwrap_or(cfg.episode.split),
                 seed: over

@@ -28,6 +28,10 @@ pub struct TopicMap {
     pub features: String,
     /// `kubm_msgs/msg/EpisodeEvent` (written for viewers; events are read from metadata).
     pub events: String,
+    /// `std_msgs/msg/Float64MultiArray`: a bag's task goal, read for each
+    /// episode from the last message at or before its first step (or its
+    /// first message); off when empty (kubm keeps goals in its metadata).
+    pub goal: String,
 }
 
 impl Default for TopicMap {
@@ -41,6 +45,7 @@ impl Default for TopicMap {
             annotations: "/kubm/camera/annotations".into(),
             features: "/kubm/features".into(),
             events: "/kubm/events".into(),
+            goal: String::new(),
         }
     }
 }

@@ -5,7 +5,9 @@ states at a higher rate than the camera, and joint names in another order.
 Usage: python3 write_bag.py OUT.mcap [--repeat-stamp K] [--episodes N]
 (--repeat-stamp K: frame K+1 carries frame K's stamp, as a camera driver that
 repeats a stamp writes it. --episodes N: N episodes one after another in the
-bag, 2 s apart, each announced by a std_msgs/String on /episode_start.)
+bag, 2 s apart, each announced by a std_msgs/String on /episode_start; episodes
+0 and 2 get a goal [ep / 10, -0.2] on /goal as std_msgs/Float64MultiArray just
+before they start, episode 1 none.)
 """
 
 import argparse
@@ -60,6 +62,16 @@ def stamp(ns):
 
 
 STRING = "string data\n"
+FLOAT64_MULTI_ARRAY = msgdef(
+    "std_msgs/MultiArrayLayout layout\nfloat64[] data\n",
+    [("std_msgs/MultiArrayLayout", "std_msgs/MultiArrayDimension[] dim\nuint32 data_offset\n"),
+     ("std_msgs/MultiArrayDimension", "string label\nuint32 size\nuint32 stride\n")],
+)
+FLOAT64_MULTI_ARRAY = msgdef(
+    "std_msgs/MultiArrayLayout layout\nfloat64[] data\n",
+    [("std_msgs/MultiArrayLayout", "std_msgs/MultiArrayDimension[] dim\nuint32 data_offset\n"),
+     ("std_msgs/MultiArrayDimension", "string label\nuint32 size\nuint32 stride\n")],
+)
 
 
 def main(out, repeat_stamp=None, episodes=1):
@@ -82,6 +94,12 @@ def write_episode(w, ep, t0, repeat_stamp, marked):
         start = w.register_msgdef("std_msgs/msg/String", STRING)
         w.write_message("/episode_start", start, {"data": f"episode {ep}"},
                         log_time=t0 - 1_000_000, publish_time=t0 - 1_000_000, sequence=ep)
+        if ep != 1:
+            goal = w.register_msgdef("std_msgs/msg/Float64MultiArray", FLOAT64_MULTI_ARRAY)
+            w.write_message("/goal", goal, {
+                "layout": {"dim": [{"label": "xy", "size": 2, "stride": 2}], "data_offset": 0},
+                "data": [ep / 10, -0.2],
+            }, log_time=t0 - 2_000_000, publish_time=t0 - 2_000_000, sequence=ep)
     for i in range(frames * 5):
         t = t0 + i * joint_dt
         q = [0.01 * i + ep, -0.02 * i, 0.5]

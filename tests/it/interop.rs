@@ -825,6 +825,22 @@ goal = [0.5, 0.5]
         assert_eq!(e2.goal.as_deref(), Some(&[0.5, 0.5][..]));
     }
 
+    // Goals from a topic (std_msgs/Float64MultiArray): the last message at or
+    // before an episode's start, over the topic map's default and under an
+    // [[episodes]] entry's own.
+    let cfg_path = map("marker_topic = \"/episode_start\"");
+    let text = std::fs::read_to_string(&cfg_path)
+        .unwrap()
+        .replace("[topics]\n", "[topics]\ngoal = \"/goal\"\n");
+    std::fs::write(&cfg_path, text).unwrap();
+    let rec = read_recording(&bag, &ReadConfig::load(&cfg_path).unwrap()).unwrap();
+    let goals: Vec<Vec<f64>> = rec
+        .episodes
+        .iter()
+        .map(|e| e.meta.goal.clone().unwrap())
+        .collect();
+    assert_eq!(goals, [vec![0.0, -0.2], vec![0.0, -0.2], vec![0.5, 0.5]]);
+
     // `kubm merge`: bags recorded at the same wall-clock times follow each
     // other in the merged recording, which reads back episode for episode.
     let cfg_path = map("gap_secs = 1.0");
