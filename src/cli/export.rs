@@ -47,9 +47,10 @@ pub struct ExportArgs {
     /// K-UBM model folder (every format but lerobot).
     #[arg(long)]
     model: Option<PathBuf>,
-    /// Recording holding the episode.
-    #[arg(long)]
-    data: PathBuf,
+    /// Recording holding the episode (--format lerobot: one or more
+    /// recordings, their episodes in order).
+    #[arg(long, required = true, num_args = 1..)]
+    data: Vec<PathBuf>,
     #[arg(long, default_value_t = 0)]
     episode: usize,
     /// Episodes of --format lerobot (a list such as 0-9,20; default: all).
@@ -85,7 +86,15 @@ pub fn export(a: ExportArgs, quiet: bool) -> Result<()> {
             a.format
         );
     };
-    let ep = read_episode(&a.data, a.episode, &read_cfg)?;
+    let [data] = a.data.as_slice() else {
+        bail!(
+            "--data: --format {:?} writes one episode of one recording; {} given (only --format lerobot takes several)",
+            a.format,
+            a.data.len()
+        );
+    };
+    let data = data.clone();
+    let ep = read_episode(&data, a.episode, &read_cfg)?;
     let model = load_view_model(model_dir).map_err(anyhow::Error::msg)?;
     let monitor = monitor_settings(
         MonitorConfig::default(),
@@ -95,12 +104,12 @@ pub fn export(a: ExportArgs, quiet: bool) -> Result<()> {
     )?;
     let pred = predict_with(&model, &monitor, &ep, a.replan)
         .map_err(anyhow::Error::msg)
-        .with_context(|| format!("{} episode {}", a.data.display(), a.episode))?;
+        .with_context(|| format!("{} episode {}", data.display(), a.episode))?;
     let rule = monitor.rule;
     let message = match a.format {
         ExportFormat::Mcap => {
             let info = BTreeMap::from([
-                ("exported_from".to_string(), a.data.display().to_string()),
+                ("exported_from".to_string(), data.display().to_string()),
                 ("exported_episode".to_string(), a.episode.to_string()),
                 ("model".to_string(), model_dir.display().to_string()),
                 ("threshold".to_string(), rule.threshold.to_string()),
@@ -148,21 +157,31 @@ pub fn export(a: ExportArgs, quiet: bool) -> Result<()> {
 
 fn export_lerobot(a: &ExportArgs, cfg: &kubm::recording::ReadConfig, quiet: bool) -> Result<()> {
     use kubm::recording::lerobot::{ExportOptions, VideoCodec, export_dataset};
-    let rec = kubm::recording::read_recording(&a.data, cfg)?;
-    let count = rec.episodes.len();
+    let mut all = Vec::new();
+    for f in &a.data {
+        all.extend(kubm::recording::read_recording(f, cfg)?.episodes);
+    }
+    let count = all.len();
+    let names = || {
+        a.data
+            .iter()
+            .map(|f| f.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
     let episodes = match &a.episodes {
-        None => rec.episodes,
+        None => all,
         Some(list) => {
             let wanted = super::import::parse_list(list).context("--episodes")?;
             if let Some(bad) = wanted.iter().find(|&&e| e >= count) {
                 bail!(
-                    "--episodes: {} has {count} episodes (0 to {}), not {bad}",
-                    a.data.display(),
+                    "--episodes: {} hold {count} episodes (0 to {}), not {bad}",
+                    names(),
                     count.saturating_sub(1)
                 );
             }
             let mut all: Vec<Option<kubm::recording::Episode>> =
-                rec.episodes.into_iter().map(Some).collect();
+                all.into_iter().map(Some).collect();
             wanted.iter().filter_map(|&e| all[e].take()).collect()
         }
     };
@@ -174,7 +193,7 @@ fn export_lerobot(a: &ExportArgs, cfg: &kubm::recording::ReadConfig, quiet: bool
         ..ExportOptions::default()
     };
     let summary = export_dataset(&episodes, &a.out, &opts)
-        .with_context(|| format!("exporting {}", a.data.display()))?;
+        .with_context(|| format!("exporting {}", names()))?;
     if !quiet {
         outln!(
             "wrote {} (LeRobot v3.0: {} episodes, {} frames at {} fps, {} video frames, features {})",

@@ -324,6 +324,61 @@ fn an_exported_recording_opens_as_lerobot_opens_it_and_imports_back() {
     );
     assert_eq!(info["splits"], serde_json::json!({"test": "0:1"}));
     assert_eq!(lerobot_py(&["read", s(&h264)])["video_frames_checked"], 100);
+    // Several recordings make one dataset; tasks of other joints are refused.
+    let twice = dir.path().join("twice");
+    let printed = ok(&[
+        "export",
+        "--format",
+        "lerobot",
+        "--data",
+        s(&sample),
+        s(&sample),
+        "--episodes",
+        "1-3",
+        "--out",
+        s(&twice),
+    ]);
+    assert!(printed.contains("3 episodes, 300 frames"), "{printed}");
+    // Two tasks of one hand make one dataset with two tasks.
+    let open = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/open_sample.mcap");
+    let mixed = dir.path().join("mixed");
+    ok(&[
+        "export",
+        "--format",
+        "lerobot",
+        "--data",
+        s(&sample),
+        s(&open),
+        "--out",
+        s(&mixed),
+    ]);
+    assert_eq!(
+        lerobot_py(&["read", s(&mixed)])["tasks"],
+        serde_json::json!(["relocate", "relocate", "open", "open"])
+    );
+    // Episodes of other joints cannot share the state and action features.
+    let mut other = original.episodes.clone();
+    other[1].meta.joints[0].name = "elbow".into();
+    let err = export_dataset(&other, &dir.path().join("other"), &ExportOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("episode 1: joints") && err.contains("the joints of episode 0"),
+        "{err}"
+    );
+    let err = fails(&[
+        "export",
+        "--format",
+        "mcap",
+        "--model",
+        "m",
+        "--data",
+        s(&sample),
+        s(&sample),
+        "--out",
+        "x.mcap",
+    ]);
+    assert!(err.contains("only --format lerobot takes several"), "{err}");
     let leftovers: Vec<_> = std::fs::read_dir(dir.path())
         .unwrap()
         .filter_map(|e| e.ok())
