@@ -161,9 +161,15 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                     let names: Vec<String> =
                         files.iter().map(|f| f.display().to_string()).collect();
                     bail!(
-                        "{}: no {} episodes",
+                        "{}: no {} episodes ({})",
                         names.join(", "),
-                        if want_event { "perturbed" } else { "nominal" }
+                        if want_event { "perturbed" } else { "nominal" },
+                        if want_event {
+                            "a perturbed episode has an object_moved or goal_moved event, as \
+                             `kubm sim generate --perturb object@40` records"
+                        } else {
+                            "a nominal episode has no object_moved or goal_moved event"
+                        }
                     );
                 }
                 Ok(out)

@@ -118,6 +118,38 @@ fn smoke(task: &str) {
         msg.contains("over 4 nominal and 4 perturbed episodes"),
         "{msg}"
     );
+    // Several files per flag; a file without perturbations says what one is.
+    let msg = ok(&[
+        "tune",
+        "--model",
+        s(&kubm_dir),
+        "--nominal",
+        s(&nominal),
+        s(&nominal),
+        "--perturbed",
+        s(&perturbed),
+        "--out",
+        s(&dir.path().join("tune2")),
+    ]);
+    assert!(
+        msg.contains("over 8 nominal and 4 perturbed episodes"),
+        "{msg}"
+    );
+    let err = fails(&[
+        "tune",
+        "--model",
+        s(&kubm_dir),
+        "--nominal",
+        s(&nominal),
+        "--perturbed",
+        s(&nominal),
+        "--out",
+        s(&dir.path().join("tune3")),
+    ]);
+    assert!(
+        err.contains("no perturbed episodes (a perturbed episode has an object_moved"),
+        "{err}"
+    );
     assert!(msg.contains("recommended: threshold"), "{msg}");
     let csv = std::fs::read_to_string(tune_dir.join("sweep.csv")).unwrap();
     assert!(csv.lines().count() > 4, "{csv}");
