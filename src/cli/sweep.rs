@@ -61,7 +61,8 @@ pub struct RunArgs {
     /// The entry to run; without it, every pending entry.
     #[arg(long)]
     index: Option<usize>,
-    /// Entries run at once on this machine (without --index).
+    /// Entries run at once on this machine (without --index); each gets the
+    /// cores / jobs tensor threads unless RAYON_NUM_THREADS is set.
     #[arg(long, default_value_t = 1)]
     jobs: usize,
 }
@@ -163,7 +164,11 @@ fn step(log: &Path, done: &Path, args: &[String]) -> Result<()> {
         .with_context(|| log.display().to_string())?;
     let err = file.try_clone()?;
     use std::io::Write as _;
-    writeln!(&file, "$ kubm {}", args.join(" "))?;
+    // The thread count goes in the logged command: it changes the timings.
+    let threads = std::env::var(THREADS_VAR)
+        .map(|n| format!("{THREADS_VAR}={n} "))
+        .unwrap_or_default();
+    writeln!(&file, "$ {threads}kubm {}", args.join(" "))?;
     let status = Command::new(&exe)
         .arg("-q")
         .args(args)
@@ -438,6 +443,22 @@ fn summarise(dir: &Path, evals: &[(String, Option<f64>)]) -> Result<BTreeMap<Str
     Ok(m)
 }
 
+/// The thread-pool size the tensor kernels read (candle's `get_num_threads`).
+const THREADS_VAR: &str = "RAYON_NUM_THREADS";
+
+/// Threads each of `jobs` parallel entries gets: the machine's cores shared
+/// out, at least one; `None` when the user already chose with
+/// `RAYON_NUM_THREADS`. Without this every entry starts a pool as wide as the
+/// machine and the pools fight: two 2-thread trainings on 2 cores took 2.5x as
+/// long as two 1-thread ones.
+fn threads_per_job(jobs: usize) -> Option<usize> {
+    if std::env::var_os(THREADS_VAR).is_some() {
+        return None;
+    }
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    Some((cores / jobs.max(1)).max(1))
+}
+
 fn run_pool(root: &Path, jobs: usize, quiet: bool) -> Result<()> {
     if jobs == 0 {
         bail!("--jobs: expected at least 1");
@@ -449,6 +470,7 @@ fn run_pool(root: &Path, jobs: usize, quiet: bool) -> Result<()> {
         .filter(|e| !e.dir(root).join(SUMMARY).is_file())
         .collect();
     let exe = std::env::current_exe().context("finding the kubm executable")?;
+    let threads = threads_per_job(jobs);
     let started = Instant::now();
     let total = pending.len();
     let mut queue = pending.into_iter();
@@ -459,10 +481,14 @@ fn run_pool(root: &Path, jobs: usize, quiet: bool) -> Result<()> {
         while running.len() < jobs
             && let Some(e) = queue.next()
         {
-            let child = Command::new(&exe)
-                .args(["-q", "sweep", "run"])
+            let mut cmd = Command::new(&exe);
+            cmd.args(["-q", "sweep", "run"])
                 .arg(root)
-                .args(["--index", &e.index.to_string()])
+                .args(["--index", &e.index.to_string()]);
+            if let Some(n) = threads {
+                cmd.env(THREADS_VAR, n.to_string());
+            }
+            let child = cmd
                 .spawn()
                 .with_context(|| format!("starting entry {}", e.index))?;
             running.push((e.index, child));
@@ -574,7 +600,7 @@ fn shell_quote(s: &str) -> String {
 /// `kubm sweep run DIR --index N`; exits non-zero when any failed.
 const RAY_DRIVER: &str = r#""""kubm sweep on Ray: one task per entry, each runs `kubm sweep run DIR --index N`.
 Written by `kubm sweep ray`; run it with the python that has `ray`."""
-import json, subprocess, sys, time
+import json, os, subprocess, sys, time
 import ray
 
 KUBM, ROOT, ADDRESS, CPUS = sys.argv[1], sys.argv[2], sys.argv[3] or None, float(sys.argv[4])
@@ -582,7 +608,9 @@ ray.init(address=ADDRESS, include_dashboard=False, log_to_driver=False)
 
 @ray.remote(num_cpus=CPUS)
 def run(index):
-    p = subprocess.run([KUBM, "-q", "sweep", "run", ROOT, "--index", str(index)], capture_output=True, text=True)
+    # One tensor thread per reserved CPU, as `kubm sweep run --jobs` does.
+    env = dict(os.environ, RAYON_NUM_THREADS=os.environ.get("RAYON_NUM_THREADS", str(max(1, int(CPUS)))))
+    p = subprocess.run([KUBM, "-q", "sweep", "run", ROOT, "--index", str(index)], capture_output=True, text=True, env=env)
     return index, p.returncode, p.stderr[-2000:]
 
 manifest = json.load(open(f"{ROOT}/manifest.json"))

@@ -58,6 +58,16 @@ fn a_campaign_runs_on_the_local_pool_resumes_and_collects_mean_and_std() {
         b["metrics"][key].as_f64().unwrap(),
     );
     assert_ne!(x, y, "two seeds, two models");
+    // Two jobs share the cores: each entry's tensor pool gets half of them.
+    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        (cores / 2).max(1).to_string()
+    });
+    let log = std::fs::read_to_string(campaign.join("runs/0000-tiny-open-s1/log.txt")).unwrap();
+    assert!(
+        log.contains(&format!("$ RAYON_NUM_THREADS={threads} kubm train ")),
+        "{log}"
+    );
     for m in [
         "tuned.perturb.kubm + replan.success",
         "t5.nominal.kubm + replan.false_triggers_per_episode",
