@@ -368,7 +368,7 @@ fn run_entry(root: &Path, index: usize, quiet: bool) -> Result<()> {
         }
         step(&log, &out.join("scores.csv"), &args)?;
     }
-    let metrics = summarise(&dir, &evals)?;
+    let metrics = summarise(&dir, &e.task, &evals)?;
     let summary = RunSummary {
         entry: Some(e.clone()),
         metrics,
@@ -391,7 +391,11 @@ fn run_entry(root: &Path, index: usize, quiet: bool) -> Result<()> {
 /// The run's figures: open-loop action and point errors, K's spectral
 /// radius, and per evaluation, scenario and policy the success rate, trigger
 /// ratio and false triggers.
-fn summarise(dir: &Path, evals: &[(String, Option<f64>)]) -> Result<BTreeMap<String, f64>> {
+fn summarise(
+    dir: &Path,
+    task: &str,
+    evals: &[(String, Option<f64>)],
+) -> Result<BTreeMap<String, f64>> {
     let mut m = BTreeMap::new();
     let report_path = dir.join("open_loop/report.json");
     let report: serde_json::Value = serde_json::from_str(
@@ -440,7 +444,79 @@ fn summarise(dir: &Path, evals: &[(String, Option<f64>)]) -> Result<BTreeMap<Str
             }
         }
     }
+    tune_prediction(dir, task, &mut m)?;
     Ok(m)
+}
+
+/// What `kubm tune` predicted for the rule it wrote (its closed-loop row with
+/// the written threshold and debounce) as `tune.predicted.*`, and what the
+/// tuned evaluation then measured minus that as `tune_gap.*`: false triggers
+/// per nominal episode and the trigger ratio on perturbed episodes, both
+/// with replanning. Nothing when tune ran no closed-loop check.
+fn tune_prediction(dir: &Path, task: &str, m: &mut BTreeMap<String, f64>) -> Result<()> {
+    let table = dir.join("tune/closed_loop.csv");
+    let Ok(text) = std::fs::read_to_string(&table) else {
+        return Ok(());
+    };
+    let config = dir.join("models").join(task).join("monitor.toml");
+    let rule: toml::Value =
+        toml::from_str(&std::fs::read_to_string(&config).with_context(|| s(&config))?)
+            .with_context(|| s(&config))?;
+    let (Some(threshold), Some(debounce)) = (
+        rule.get("rule")
+            .and_then(|r| r.get("threshold"))
+            .and_then(|v| v.as_float()),
+        rule.get("rule")
+            .and_then(|r| r.get("debounce"))
+            .and_then(|v| v.as_integer()),
+    ) else {
+        bail!(
+            "{}: expected [rule] threshold and debounce",
+            config.display()
+        );
+    };
+    let period = rule
+        .get("replan_every_steps")
+        .and_then(|v| v.as_integer())
+        .unwrap_or(0);
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let col = |n: &str| header.iter().position(|h| *h == n);
+    let num = |f: &[&str], n: &str| {
+        col(n)
+            .and_then(|c| f.get(c))
+            .and_then(|v| v.parse::<f64>().ok())
+    };
+    let row = lines.map(|l| l.split(',').collect::<Vec<_>>()).find(|f| {
+        num(f, "threshold").is_some_and(|t| (t - threshold).abs() <= 1e-9 * threshold.abs())
+            && num(f, "debounce") == Some(debounce as f64)
+            && num(f, "replan_every_steps").unwrap_or(0.0) == period as f64
+    });
+    let Some(row) = row else {
+        bail!(
+            "{}: no row for the written rule (threshold {threshold}, debounce {debounce}, replan_every_steps {period} from {})",
+            table.display(),
+            config.display()
+        );
+    };
+    for (what, measured) in [
+        (
+            "false_triggers_per_episode",
+            "tuned.nominal.kubm + replan.false_triggers_per_episode",
+        ),
+        ("trigger_ratio", "tuned.perturb.kubm + replan.trigger_ratio"),
+        ("nominal_success", "tuned.nominal.kubm + replan.success"),
+        ("perturbed_success", "tuned.perturb.kubm + replan.success"),
+    ] {
+        let Some(predicted) = num(&row, what) else {
+            continue;
+        };
+        m.insert(format!("tune.predicted.{what}"), predicted);
+        if let Some(v) = m.get(measured).copied() {
+            m.insert(format!("tune_gap.{what}"), v - predicted);
+        }
+    }
+    Ok(())
 }
 
 /// The thread-pool size the tensor kernels read (candle's `get_num_threads`).
@@ -675,6 +751,10 @@ fn ray(a: RayArgs, quiet: bool) -> Result<()> {
 
 fn collect(a: CollectArgs, quiet: bool) -> Result<()> {
     let manifest = Manifest::load(&a.dir)?;
+    let refreshed = refresh_summaries(&a.dir, &manifest)?;
+    if refreshed > 0 && !quiet {
+        outln!("added tune's predictions to {refreshed} summaries written before they were kept")?;
+    }
     let got = campaign::collect(&a.dir, &manifest)?;
     if got.finished == 0 {
         bail!(
@@ -709,6 +789,30 @@ fn collect(a: CollectArgs, quiet: bool) -> Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// Finished runs whose summary predates `tune.predicted.*` get it from the
+/// run's own files (the other figures and the wall time are kept).
+fn refresh_summaries(root: &Path, manifest: &Manifest) -> Result<usize> {
+    let mut n = 0;
+    for e in &manifest.entries {
+        let dir = e.dir(root);
+        let path = dir.join(SUMMARY);
+        let Ok(text) = std::fs::read_to_string(&path) else {
+            continue;
+        };
+        let mut summary: RunSummary = serde_json::from_str(&text).with_context(|| s(&path))?;
+        if summary.metrics.keys().any(|k| k.starts_with("tune.")) {
+            continue;
+        }
+        let before = summary.metrics.len();
+        tune_prediction(&dir, &e.task, &mut summary.metrics)?;
+        if summary.metrics.len() > before {
+            write_text(&path, &serde_json::to_string_pretty(&summary)?)?;
+            n += 1;
+        }
+    }
+    Ok(n)
 }
 
 /// Closed-loop success of K-UBM at the tuned threshold per task and

@@ -76,7 +76,7 @@ pub struct SweepConfig {
     pub val_demos: usize,
     #[serde(default)]
     pub data_seed: u64,
-    /// Closed-loop episodes per scenario.
+    /// Closed-loop episodes per scenario (scenes from seed 1000).
     #[serde(default = "default_eval_episodes")]
     pub eval_episodes: usize,
     #[serde(default = "default_scenarios")]
@@ -109,7 +109,10 @@ fn default_val_demos() -> usize {
     10
 }
 fn default_eval_episodes() -> usize {
-    20
+    // Cheap next to training (about 20 s a run here) and tight enough to
+    // compare: a 50 % success rate is +-5 points (one standard error) at 100
+    // episodes, +-11 at 20.
+    100
 }
 fn default_tune_episodes() -> usize {
     50

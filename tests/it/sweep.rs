@@ -100,8 +100,41 @@ fn a_campaign_runs_on_the_local_pool_resumes_and_collects_mean_and_std() {
         Some(y)
     );
 
+    // Tune's prediction for the rule it wrote, and eval's figure minus it.
+    let m = &a["metrics"];
+    for what in ["false_triggers_per_episode", "trigger_ratio"] {
+        let predicted = m[format!("tune.predicted.{what}")].as_f64().unwrap();
+        let gap = m[format!("tune_gap.{what}")].as_f64().unwrap();
+        let scenario = if what == "trigger_ratio" {
+            "perturb"
+        } else {
+            "nominal"
+        };
+        let measured = m[format!("tuned.{scenario}.kubm + replan.{what}")]
+            .as_f64()
+            .unwrap();
+        assert!((measured - predicted - gap).abs() < 1e-12, "{what}: {m}");
+    }
+    // A summary written without them gets them back from the run's files.
+    let path = campaign.join("runs/0000-tiny-open-s1/summary.json");
+    let mut old: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    old["metrics"]
+        .as_object_mut()
+        .unwrap()
+        .retain(|k, _| !k.starts_with("tune.") && !k.starts_with("tune_gap."));
+    std::fs::write(&path, old.to_string()).unwrap();
+
     let printed = ok(&["sweep", "collect", s(&campaign)]);
     assert!(printed.contains("2 of 2 runs finished"), "{printed}");
+    assert!(
+        printed.contains("added tune's predictions to 1 summaries"),
+        "{printed}"
+    );
+    assert_eq!(
+        summary(&campaign, "0000-tiny-open-s1")["metrics"],
+        a["metrics"]
+    );
     let mean = (x + y) / 2.0;
     let std = ((x - mean).powi(2) + (y - mean).powi(2)).sqrt(); // n - 1 = 1
     let csv = std::fs::read_to_string(campaign.join("results.csv")).unwrap();
