@@ -449,7 +449,7 @@ fn summarise(
 }
 
 /// What `kubm tune` predicted for the rule it wrote (its closed-loop row with
-/// the written threshold and debounce) as `tune.predicted.*`, and what the
+/// the written threshold, debounce, period and replan mode) as `tune.predicted.*`, and what the
 /// tuned evaluation then measured minus that as `tune_gap.*`: false triggers
 /// per nominal episode and the trigger ratio on perturbed episodes, both
 /// with replanning. Nothing when tune ran no closed-loop check.
@@ -479,6 +479,10 @@ fn tune_prediction(dir: &Path, task: &str, m: &mut BTreeMap<String, f64>) -> Res
         .get("replan_every_steps")
         .and_then(|v| v.as_integer())
         .unwrap_or(0);
+    let from_start = rule
+        .get("replan_from_start")
+        .and_then(|v| v.as_bool())
+        .unwrap_or(false);
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
     let col = |n: &str| header.iter().position(|h| *h == n);
@@ -491,10 +495,11 @@ fn tune_prediction(dir: &Path, task: &str, m: &mut BTreeMap<String, f64>) -> Res
         num(f, "threshold").is_some_and(|t| (t - threshold).abs() <= 1e-9 * threshold.abs())
             && num(f, "debounce") == Some(debounce as f64)
             && num(f, "replan_every_steps").unwrap_or(0.0) == period as f64
+            && num(f, "replan_from_start").unwrap_or(0.0) == f64::from(u8::from(from_start))
     });
     let Some(row) = row else {
         bail!(
-            "{}: no row for the written rule (threshold {threshold}, debounce {debounce}, replan_every_steps {period} from {})",
+            "{}: no row for the written rule (threshold {threshold}, debounce {debounce}, replan_every_steps {period}, replan_from_start {from_start} from {})",
             table.display(),
             config.display()
         );

@@ -65,9 +65,18 @@ pub struct TuneArgs {
     /// and neither scenario's success falls; "0" tries none.
     #[arg(long, default_value = "5,10")]
     periodic: String,
-    /// Least gain in mean success (0 to 1) for a periodic replan to be kept.
+    /// Least gain in mean success (0 to 1) for a periodic replan (or, with
+    /// --replan-from-start auto, the regrasp replan) to be kept.
     #[arg(long, default_value_t = 0.1)]
     periodic_min_gain: f64,
+    /// With --simulate and --verify: replan as a regrasp (`replan_from_start`:
+    /// re-encode from the skill's first joints and the current view, join
+    /// where that plan comes closest). auto: run the candidate rules closed
+    /// loop that way too and keep it, with its own rule, when its mean
+    /// success is at least --periodic-min-gain higher and neither scenario's
+    /// falls; on: always (its best rule); off: never.
+    #[arg(long, value_enum, default_value = "auto")]
+    replan_from_start: Choice,
     /// Folder for sweep.csv and sweep.png.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -77,6 +86,14 @@ pub struct TuneArgs {
     /// Topic map (TOML) for bags recorded with other topic names.
     #[arg(long)]
     topic_map: Option<PathBuf>,
+}
+
+/// Whether tune uses a replanning option: tried and kept when it pays, always, or never.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Choice {
+    Auto,
+    On,
+    Off,
 }
 
 /// The sweep's own settings: a grid of 2 to 10 000 thresholds and a finite
@@ -217,9 +234,9 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         ..MonitorConfig::default()
     };
     live.rule.cooldown_steps = a.cooldown;
+    let rules = sweep::candidates(&points, a.max_false, a.verify);
     let verified = match sim_task {
         Some((task, n)) if a.verify > 0 && chosen.is_some() => {
-            let rules = sweep::candidates(&points, a.max_false, a.verify);
             let bar = super::common::progress(rules.len() as u64, quiet, "closed-loop runs");
             let v = sweep::verify_closed_loop(
                 &planner,
@@ -267,6 +284,40 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     }
     let every_steps = verified_choice
         .and_then(|c| sweep::recommend_period(&c, &periodic_runs, a.periodic_min_gain));
+    // The regrasp replan, with its own rule from the same candidates, beside
+    // the best of the above.
+    let mut regrasp_runs = Vec::new();
+    let mut regrasp = None;
+    if let (Some((task, n)), Some(choice)) = (sim_task, verified_choice)
+        && a.replan_from_start != Choice::Off
+    {
+        let base = MonitorConfig {
+            replan_from_start: true,
+            replan_every_steps: every_steps.unwrap_or(0),
+            ..live.clone()
+        };
+        let bar = super::common::progress(rules.len() as u64, quiet, "closed-loop runs, regrasp");
+        regrasp_runs = sweep::verify_closed_loop(
+            &planner,
+            &base,
+            task,
+            &rules,
+            n,
+            a.seed,
+            a.at,
+            live.horizon,
+            |_| bar.inc(1),
+        )?;
+        bar.finish_and_clear();
+        let current = every_steps
+            .and_then(|e| periodic_runs.iter().find(|(p, _)| *p == e))
+            .map_or(choice, |(_, p)| *p);
+        regrasp = sweep::recommend_verified(&regrasp_runs, a.max_false).filter(|r| {
+            a.replan_from_start == Choice::On
+                || sweep::recommend_period(&current, &[(1, *r)], a.periodic_min_gain).is_some()
+        });
+    }
+    let rule = regrasp.map(|r| (r.threshold, r.debounce)).or(rule);
     if let Some(out) = &a.out {
         std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
         let mut csv = String::from(
@@ -288,15 +339,17 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         write_text(&out.join("sweep.csv"), &csv)?;
         if let Some(v) = &verified {
             let mut csv = String::from(
-                "threshold,debounce,replan_every_steps,trigger_ratio,false_triggers_per_episode,mean_delay_steps,nominal_success,perturbed_success\n",
+                "threshold,debounce,replan_every_steps,replan_from_start,trigger_ratio,false_triggers_per_episode,mean_delay_steps,nominal_success,perturbed_success\n",
             );
+            let regrasp_every = every_steps.unwrap_or(0);
             let rows = v
                 .iter()
-                .map(|p| (0, p))
-                .chain(periodic_runs.iter().map(|(e, p)| (*e, p)));
-            for (every, p) in rows {
+                .map(|p| (0, 0, p))
+                .chain(periodic_runs.iter().map(|(e, p)| (*e, 0, p)))
+                .chain(regrasp_runs.iter().map(|p| (regrasp_every, 1, p)));
+            for (every, from_start, p) in rows {
                 csv.push_str(&format!(
-                    "{},{},{every},{},{},{},{},{}\n",
+                    "{},{},{every},{from_start},{},{},{},{},{}\n",
                     p.threshold,
                     p.debounce,
                     p.trigger_ratio,
@@ -332,6 +385,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         m.rule.debounce = debounce;
         m.rule.cooldown_steps = a.cooldown;
         m.replan_every_steps = every_steps.unwrap_or(0);
+        m.replan_from_start = regrasp.is_some();
         let text = toml::to_string(&m).context("monitor config to TOML")?;
         write_text(path, &text)?;
     }
@@ -391,6 +445,32 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                         ""
                     }
                 )?;
+            }
+        }
+        if let Some(c) = verified_choice
+            && !regrasp_runs.is_empty()
+        {
+            let best = sweep::recommend_verified(&regrasp_runs, a.max_false);
+            match best {
+                Some(r) => outln!(
+                    "replanning as a regrasp (replan_from_start): threshold {:.3} {} with debounce {}: success {:.0} % nominal / {:.0} % perturbed, \
+                     trigger ratio {:.0} %, {:.2} false triggers per nominal episode (without: {:.0} % / {:.0} %){}",
+                    r.threshold,
+                    metric.unit(),
+                    r.debounce,
+                    100.0 * r.nominal_success,
+                    100.0 * r.perturbed_success,
+                    100.0 * r.trigger_ratio,
+                    r.false_triggers_per_episode,
+                    100.0 * c.nominal_success,
+                    100.0 * c.perturbed_success,
+                    if regrasp.is_some() {
+                        "; kept: `replan_from_start` and this rule in the recommendation"
+                    } else {
+                        "; not kept"
+                    }
+                )?,
+                None => outln!("replanning as a regrasp: no rule within --max-false")?,
             }
         }
     }

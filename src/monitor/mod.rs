@@ -86,6 +86,14 @@ pub struct MonitorConfig {
     /// (receding horizon; 0: only on triggers and goal changes, as in the
     /// paper). Needs `replan`.
     pub replan_every_steps: usize,
+    /// Re-encode with the joints of the monitor's first step (the skill's
+    /// start) and the current view and goal, as if the skill began now with
+    /// the object where it is, and join that plan where it comes closest to
+    /// the joints (within `splice.search_steps`): a regrasp. Off: re-encode
+    /// from the current joints (`replan_from_command`), a state mid-skill
+    /// that the demonstrations only hold with the object where the hand
+    /// expects it.
+    pub replan_from_start: bool,
 }
 
 impl Default for MonitorConfig {
@@ -101,6 +109,7 @@ impl Default for MonitorConfig {
             replan_from_command: true,
             splice_from_command: false,
             replan_every_steps: 0,
+            replan_from_start: false,
         }
     }
 }
@@ -292,6 +301,8 @@ pub struct Monitor<'a, S: PlanSource + ?Sized> {
     trace: MonitorTrace,
     /// The follower and goal before the last replan, to go back to.
     before_replan: Option<(Follower, Vec<f64>)>,
+    /// Joints at the first step (`replan_from_start`).
+    start_q: Vec<f64>,
 }
 
 impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
@@ -319,6 +330,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             before_replan: None,
             follower,
             goal: input.goal.to_vec(),
+            start_q: input.q.to_vec(),
             trace: MonitorTrace {
                 steps: Vec::new(),
                 replans: Vec::new(),
@@ -448,9 +460,14 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         error: Option<f64>,
     ) -> Result<(), MonitorError> {
         let cfg = &self.trace.config;
-        let joints = match self.follower.last_command() {
+        let current = match self.follower.last_command() {
             Some(c) if cfg.replan_from_command => c.to_vec(),
             _ => input.q.to_vec(),
+        };
+        let joints = if cfg.replan_from_start {
+            self.start_q.clone()
+        } else {
+            current.clone()
         };
         let plan = finite_plan(
             self.source,
@@ -461,11 +478,18 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             input.step,
         )?;
         let splice_to = if cfg.splice_from_command {
-            &joints[..]
+            &current[..]
         } else {
             input.q
         };
-        let splice_index = closest_index(&plan, splice_to, cfg.splice.search_steps);
+        let closest = closest_index(&plan, splice_to, cfg.splice.search_steps);
+        // A regrasp plan passes through the joints at `closest`: this step's
+        // command is the one after (mid-skill, step 0 already is).
+        let splice_index = if cfg.replan_from_start {
+            (closest + 1).min(plan.horizon.saturating_sub(1))
+        } else {
+            closest
+        };
         let new_id = self.trace.plans.len();
         let replan = Replan {
             step: input.step,

@@ -339,6 +339,8 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
         "2,5",
         "--periodic-min-gain",
         "0",
+        "--replan-from-start",
+        "on",
         "--out",
         s(&tune_out),
         "--write-config",
@@ -365,20 +367,36 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
             r[0] == cfg.rule.threshold
                 && r[1] as usize == cfg.rule.debounce
                 && r[2] as usize == cfg.replan_every_steps
+                && (r[3] == 1.0) == cfg.replan_from_start
         })
-        .expect("the written rule (and period) is one of those run closed loop");
-    // Periodic rows are the kept rule with a period: two of them.
-    let periodic = verified
-        .lines()
-        .skip(1)
-        .filter(|l| l.split(',').nth(2) != Some("0"))
-        .count();
-    assert_eq!(periodic, 2, "{verified}");
+        .expect("the written rule (period and replan mode) is one of those run closed loop");
+    let rows = |period_set: bool, from_start: &str| {
+        verified
+            .lines()
+            .skip(1)
+            .filter(|l| {
+                let f: Vec<&str> = l.split(',').collect();
+                (f[2] != "0") == period_set && f[3] == from_start
+            })
+            .count()
+    };
+    // Periodic rows are the kept rule with a period: two of them. The
+    // regrasp replan runs every candidate rule again.
+    assert_eq!(rows(true, "0"), 2, "{verified}");
+    assert_eq!(
+        rows(false, "1") + rows(true, "1"),
+        rows(false, "0"),
+        "{verified}"
+    );
     assert_eq!(
         cfg.replan_every_steps != 0,
         said.contains("; kept: `replan_every_steps`"),
         "{said}"
     );
+    // `on`: the regrasp replan and its best rule are what tune writes (and
+    // what eval must then reproduce).
+    assert!(cfg.replan_from_start, "{said}");
+    assert!(said.contains("; kept: `replan_from_start`"), "{said}");
     let eval_out = dir.path().join("eval");
     ok(&[
         "eval",
@@ -406,18 +424,18 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
         line.split(',').nth(column).unwrap().parse().unwrap()
     };
     // scores.csv: success_rate is column 4, trigger_ratio 5,
-    // false_triggers_per_episode 7; closed_loop.csv: trigger ratio 3, false
-    // triggers 4, success nominal 6 and perturbed 7.
+    // false_triggers_per_episode 7; closed_loop.csv: trigger ratio 4, false
+    // triggers 5, success nominal 7 and perturbed 8.
     assert!(
-        (field("perturb", 5) - row[3]).abs() < 1e-3,
+        (field("perturb", 5) - row[4]).abs() < 1e-3,
         "{scores}\n{verified}"
     );
     assert!(
-        (field("nominal", 7) - row[4]).abs() < 1e-3,
+        (field("nominal", 7) - row[5]).abs() < 1e-3,
         "{scores}\n{verified}"
     );
     assert!(
-        (field("nominal", 4) - row[6]).abs() < 1e-3 && (field("perturb", 4) - row[7]).abs() < 1e-3,
+        (field("nominal", 4) - row[7]).abs() < 1e-3 && (field("perturb", 4) - row[8]).abs() < 1e-3,
         "{scores}\n{verified}"
     );
 }

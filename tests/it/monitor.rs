@@ -616,3 +616,61 @@ fn periodic_replans_come_on_time_and_are_not_triggers() {
         .to_string();
     assert!(err.contains("replan_every_steps"), "{err}");
 }
+
+#[test]
+fn a_regrasp_replan_plans_from_the_first_joints_and_joins_where_it_comes_closest() {
+    static START: [[f32; 2]; 4] = [[10.0, 10.0]; 4];
+    static MOVED: [[f32; 2]; 4] = [[30.0, 10.0]; 4];
+    let run = |from_start: bool| {
+        let cfg = MonitorConfig {
+            rule: rule(5.0, 2, 5),
+            horizon: 50,
+            min_visible: 2,
+            replan_from_start: from_start,
+            ..MonitorConfig::default()
+        };
+        let mut q = vec![0.5, -0.5];
+        let mut monitor: Option<Monitor<Toy>> = None;
+        for t in 0..20 {
+            let input = MonitorInput {
+                step: t,
+                q: &q,
+                points_px: if t < 10 { &START } else { &MOVED },
+                visible: &[true; 4],
+                feature: None,
+                goal: &[],
+            };
+            let m = match monitor.as_mut() {
+                Some(m) => m,
+                None => monitor.insert(Monitor::start(&Toy, cfg.clone(), &input).unwrap()),
+            };
+            q = m.step(&input).unwrap();
+        }
+        monitor.unwrap().into_trace()
+    };
+    let mid = run(false);
+    let regrasp = run(true);
+    for tr in [&mid, &regrasp] {
+        assert_eq!(tr.replans.len(), 1);
+        assert_eq!(tr.replans[0].step, 11);
+        // Both re-encode the moved object.
+        assert_eq!(tr.plans[1].plan.feature(0), &[30.0, 10.0]);
+    }
+    // Mid-skill: from the last command (0.5 + 0.11 after 11 steps), joined at its start.
+    let p = &mid.plans[1].plan;
+    assert!((p.action(0)[0] - 0.62).abs() < 1e-5, "{:?}", p.action(0));
+    assert_eq!(mid.replans[0].splice_index, 0);
+    // Regrasp: from the joints of step 0, joined after the plan step that
+    // reaches the measured joints of step 11 (0.5 + 0.11: plan step 10).
+    let p = &regrasp.plans[1].plan;
+    assert!((p.action(0)[0] - 0.51).abs() < 1e-5, "{:?}", p.action(0));
+    assert!((p.action(0)[1] + 0.49).abs() < 1e-5, "{:?}", p.action(0));
+    assert_eq!(regrasp.replans[0].splice_index, 11);
+    // Same commands either way for this toy: the regrasp joins its own path.
+    for t in 0..20 {
+        assert!(
+            (mid.command(t)[0] - regrasp.command(t)[0]).abs() < 1e-5,
+            "step {t}"
+        );
+    }
+}
