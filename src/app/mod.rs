@@ -82,6 +82,9 @@ pub enum Command {
     SetCompareThreshold(Option<f64>),
     /// Show or hide the model-health panel.
     ToggleHealth,
+    /// Run the current rule closed loop in the simulator on these scenes
+    /// (the tuning window's check, scored as `kubm eval` scores it).
+    CheckClosedLoop(tuning::CheckSettings),
 }
 
 /// Frame view magnification limits.
@@ -177,6 +180,8 @@ pub struct ViewerApp {
     dialog: Option<browse::FileDialog>,
     live: Option<live::LiveRun>,
     live_status: Option<String>,
+    /// The tuning window's closed-loop check in progress.
+    check: Option<Receiver<Result<tuning::CheckedRule, String>>>,
     summary_compare: Option<(crate::monitor::TriggerRule, Option<Summary>)>,
     /// The model-health panel's figures.
     health: health::HealthPanel,
@@ -353,6 +358,209 @@ impl ViewerApp {
         self.live_status.as_deref()
     }
 
+    /// The monitor settings of runs made in the app: the tuning window's
+    /// `monitor.toml` when it exists (what `kubm eval` reads beside the
+    /// model), else kubm's defaults, with the current rule; and where they
+    /// came from.
+    fn run_monitor(&self) -> Result<(MonitorConfig, String), String> {
+        let path = std::path::Path::new(&self.tuning.toml_path);
+        let (cfg, from) = if !self.tuning.toml_path.is_empty() && path.is_file() {
+            let d_q = self
+                .session
+                .as_ref()
+                .and_then(|s| s.model.as_ref())
+                .map(|m| m.planner.d_q);
+            (
+                tuning::read_monitor_toml(path, d_q)?,
+                std::path::absolute(path)
+                    .unwrap_or_else(|_| path.to_path_buf())
+                    .display()
+                    .to_string(),
+            )
+        } else {
+            (MonitorConfig::default(), "kubm's defaults".to_string())
+        };
+        Ok((
+            MonitorConfig {
+                rule: self.state.rule,
+                ..cfg
+            },
+            from,
+        ))
+    }
+
+    /// Why the current rule cannot be checked closed loop (`None`: it can).
+    pub fn closed_loop_unavailable(&self) -> Option<String> {
+        if self.web {
+            return Some("not in the browser: run `kubm eval` (or the desktop viewer)".into());
+        }
+        let Some(model) = self.session.as_ref().and_then(|s| s.model.as_ref()) else {
+            return Some("needs a model: open a model folder".into());
+        };
+        crate::sim::tasks::TaskKind::from_name(&model.meta.task)
+            .is_none()
+            .then(|| {
+                format!(
+                    "the model's task `{}` has no simulator here: check the rule on the robot \
+                     or its simulator through a bridge (`kubm bridge eval`)",
+                    model.meta.task
+                )
+            })
+    }
+
+    /// The rules the tuning window ran closed loop, newest last.
+    pub fn closed_loop_checks(&self) -> &[tuning::CheckedRule] {
+        &self.tuning.checks
+    }
+
+    /// A closed-loop check is running.
+    pub fn is_checking(&self) -> bool {
+        self.check.is_some()
+    }
+
+    /// Starts the tuning window's closed-loop check of the current rule on
+    /// a worker thread (`kubm-check`).
+    fn start_check(&mut self, settings: tuning::CheckSettings, ctx: Option<&egui::Context>) {
+        if self.check.is_some() {
+            return;
+        }
+        if let Some(why) = self.closed_loop_unavailable() {
+            self.tuning.check_status = Some(why);
+            return;
+        }
+        let Some((planner, task)) = self
+            .session
+            .as_ref()
+            .and_then(|s| s.model.as_ref())
+            .and_then(|m| {
+                crate::sim::tasks::TaskKind::from_name(&m.meta.task).map(|t| (m.planner.clone(), t))
+            })
+        else {
+            return;
+        };
+        if settings.episodes == 0 || settings.episodes > tuning::MAX_CHECK_EPISODES {
+            self.tuning.check_status = Some(format!(
+                "scenes: expected 1 to {}, found {}",
+                tuning::MAX_CHECK_EPISODES,
+                settings.episodes
+            ));
+            return;
+        }
+        if settings.steps == 0 || settings.at >= settings.steps {
+            self.tuning.check_status = Some(format!(
+                "the object must move within the episode: step {} of {} steps",
+                settings.at, settings.steps
+            ));
+            return;
+        }
+        let (monitor, monitor_from) = match self.run_monitor() {
+            Ok(m) => m,
+            Err(e) => {
+                self.tuning.check_status = Some(e);
+                return;
+            }
+        };
+        let rule = self.state.rule;
+        let replay = self.summary().map(|s| s.point);
+        let ctx = ctx.cloned();
+        let (tx, rx) = std::sync::mpsc::channel();
+        let spawned = std::thread::Builder::new()
+            .name("kubm-check".into())
+            .spawn(move || {
+                let result = crate::eval::tune::verify_closed_loop(
+                    &planner,
+                    &monitor,
+                    task,
+                    &[(rule.threshold, rule.debounce)],
+                    settings.episodes,
+                    settings.seed,
+                    settings.at,
+                    settings.steps,
+                    |_| {},
+                )
+                .map_err(|e| e.to_string())
+                .and_then(|points| {
+                    points
+                        .first()
+                        .copied()
+                        .ok_or_else(|| "the check ran no rule".to_string())
+                })
+                .map(|point| tuning::CheckedRule {
+                    task: task.name().to_string(),
+                    rule,
+                    settings,
+                    monitor_from,
+                    point,
+                    replay,
+                });
+                let _ = tx.send(result);
+                if let Some(ctx) = &ctx {
+                    ctx.request_repaint();
+                }
+            });
+        match spawned {
+            Ok(_) => {
+                self.check = Some(rx);
+                self.tuning.check_status = Some(format!(
+                    "running {} nominal and {} perturbed {} scenes from seed {} ...",
+                    settings.episodes,
+                    settings.episodes,
+                    task.name(),
+                    settings.seed
+                ));
+            }
+            Err(e) => {
+                self.tuning.check_status = Some(format!("cannot start the check thread: {e}"))
+            }
+        }
+    }
+
+    /// Takes the check's result when it is there.
+    fn poll_check(&mut self) {
+        let Some(rx) = &self.check else {
+            return;
+        };
+        let result = match rx.try_recv() {
+            Ok(r) => r,
+            Err(std::sync::mpsc::TryRecvError::Empty) => return,
+            Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                Err("the check thread stopped".into())
+            }
+        };
+        self.check = None;
+        match result {
+            Ok(c) => {
+                self.tuning.check_status = Some(format!(
+                    "closed loop at {:.2} px, debounce {}: trigger ratio {:.0} %, {:.2} false \
+                     triggers per nominal episode, success {:.0} % nominal and {:.0} % perturbed",
+                    c.rule.threshold,
+                    c.rule.debounce,
+                    100.0 * c.point.trigger_ratio,
+                    c.point.false_triggers_per_episode,
+                    100.0 * c.point.nominal_success,
+                    100.0 * c.point.perturbed_success
+                ));
+                self.tuning.checks.retain(|o| {
+                    (o.task.as_str(), o.rule, o.settings, o.monitor_from.as_str())
+                        != (c.task.as_str(), c.rule, c.settings, c.monitor_from.as_str())
+                });
+                self.tuning.checks.push(c);
+            }
+            Err(e) => self.tuning.check_status = Some(format!("closed-loop check failed: {e}")),
+        }
+    }
+
+    /// Waits (at most `timeout`) for a running closed-loop check and takes
+    /// its result; false when it is still running.
+    pub fn wait_check(&mut self, timeout: std::time::Duration) -> bool {
+        let deadline = std::time::Instant::now() + timeout;
+        while self.check.is_some() && std::time::Instant::now() < deadline {
+            self.poll_check();
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        self.check.is_none()
+    }
+
     fn start_simulation(&mut self, ctx: Option<&egui::Context>) {
         if self.live.is_some() {
             return;
@@ -361,9 +569,12 @@ impl ViewerApp {
             self.live_status = Some("a run needs a model: open a model folder".into());
             return;
         };
-        let monitor = MonitorConfig {
-            rule: self.state.rule,
-            ..MonitorConfig::default()
+        let monitor = match self.run_monitor() {
+            Ok((m, _)) => m,
+            Err(e) => {
+                self.live_status = Some(e);
+                return;
+            }
         };
         match live::start(
             model.planner.clone(),
@@ -463,6 +674,7 @@ impl ViewerApp {
             dialog: None,
             live: None,
             live_status: None,
+            check: None,
             summary_compare: None,
             health: health::HealthPanel::default(),
             generation: 0,
@@ -945,6 +1157,7 @@ impl ViewerApp {
                         | Command::ExportMcap
                         | Command::ExportTo { .. }
                         | Command::RunSimulation
+                        | Command::CheckClosedLoop(_)
                 )
             });
         }
@@ -1049,6 +1262,7 @@ impl ViewerApp {
                     }
                 }
                 Command::RunSimulation => self.start_simulation(ctx),
+                Command::CheckClosedLoop(settings) => self.start_check(settings, ctx),
                 Command::StopSimulation => {
                     if let Some(run) = &self.live {
                         run.stop();
@@ -1119,6 +1333,7 @@ impl ViewerApp {
         }
         self.poll_export();
         self.poll_live();
+        self.poll_check();
         let dropped: Vec<PathBuf> = ctx.input(|i| {
             i.raw
                 .dropped_files

@@ -331,6 +331,8 @@ fn tuning_window(app: &mut ViewerApp, ui: &mut egui::Ui) {
             d_q: session.model.as_ref().map(|m| m.planner.d_q),
             selected: app.state.episode,
             files: !app.is_web(),
+            closed_loop_unavailable: app.closed_loop_unavailable(),
+            checking: app.is_checking(),
         };
         let panel = &mut app.tuning;
         egui::Window::new("Threshold tuning")

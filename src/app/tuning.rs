@@ -10,6 +10,11 @@
 //! panel says so, and closed-loop runs (whose traces hold their replans) are
 //! marked apart. Everything is cached per rule and session generation, so a
 //! threshold drag over hundreds of episodes is one pass over their traces.
+//!
+//! Replay figures say nothing certain about a live run, so the window also
+//! runs the current rule closed loop in the simulator (on a worker thread):
+//! the same scenes, policy and scoring as `kubm eval` (and `kubm tune`'s
+//! closed-loop check), shown beside the replay figures of the same rule.
 
 use std::path::{Path, PathBuf};
 
@@ -18,7 +23,9 @@ use egui_plot::{Legend, Line, Plot, PlotPoints, VLine};
 use super::Command;
 use super::data::{EpisodePrediction, Session, ViewEpisode};
 use crate::eval::closed_loop::DETECTION_WINDOW;
-use crate::eval::tune::{ErrorTrace, SweepPoint, detection, scored_until, sweep, threshold_grid};
+use crate::eval::tune::{
+    ErrorTrace, SweepPoint, VerifiedPoint, detection, scored_until, sweep, threshold_grid,
+};
 use crate::monitor::{MonitorConfig, TriggerRule, triggers};
 
 /// What the rule does on one episode's trace.
@@ -166,14 +173,60 @@ pub fn rule_toml(rule: &TriggerRule) -> String {
     toml::to_string(&OnlyRule { rule }).unwrap_or_else(|e| format!("# cannot write the rule: {e}"))
 }
 
+/// The scenes of a closed-loop check, as `kubm eval --episodes --seed --at
+/// --steps` takes them: `episodes` nominal and as many perturbed (the object
+/// moved at step `at`) scenes from `seed`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CheckSettings {
+    pub episodes: usize,
+    pub seed: u64,
+    pub at: usize,
+    pub steps: usize,
+}
+
+impl Default for CheckSettings {
+    /// `kubm eval`'s defaults.
+    fn default() -> Self {
+        Self {
+            episodes: 20,
+            seed: 1000,
+            at: 15,
+            steps: 100,
+        }
+    }
+}
+
+/// Most scenes a check may ask for (per scenario).
+pub const MAX_CHECK_EPISODES: usize = 1000;
+
+/// A rule run closed loop with replanning, beside its replay figures.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CheckedRule {
+    pub task: String,
+    pub rule: TriggerRule,
+    pub settings: CheckSettings,
+    /// Where the monitor's other settings came from (a `monitor.toml`'s
+    /// path, or "kubm's defaults").
+    pub monitor_from: String,
+    pub point: VerifiedPoint,
+    /// The replay figures of the loaded episodes at the same rule.
+    pub replay: Option<SweepPoint>,
+}
+
 /// The tuning window's own state (the path field and what the last load or
-/// save said).
+/// save said, the closed-loop checks).
 #[derive(Default)]
 pub struct TuningPanel {
     pub toml_path: String,
     pub status: Option<String>,
     /// Sort the table by delay (else by episode order).
     pub worst_first: bool,
+    /// The scenes the next closed-loop check runs.
+    pub check: CheckSettings,
+    /// Rules checked closed loop, newest last.
+    pub checks: Vec<CheckedRule>,
+    /// What the last check said (running, failed).
+    pub check_status: Option<String>,
 }
 
 /// What the tuning window needs from the app.
@@ -190,6 +243,10 @@ pub struct TuningView<'a> {
     /// `monitor.toml` can be read and written (not in the browser, which
     /// shows the rule's TOML to copy instead).
     pub files: bool,
+    /// Why the rule cannot be run closed loop here (`None`: it can).
+    pub closed_loop_unavailable: Option<String>,
+    /// A closed-loop check is running.
+    pub checking: bool,
 }
 
 /// Where the first plan is followed for good: the label of a trace's kind.
@@ -240,9 +297,11 @@ impl TuningPanel {
                 .small(),
             );
         }
-        if let Some(t) = sweep_plot(view, ui) {
+        if let Some(t) = sweep_plot(view, &self.checks, ui) {
             out.push(Command::SetThreshold(t));
         }
+        ui.separator();
+        self.closed_loop_section(view, ui, &mut out);
         ui.separator();
         if !view.files {
             // No file system in the browser: the rule as the `[rule]` table
@@ -268,6 +327,103 @@ impl TuningPanel {
             out.push(Command::SelectEpisode(pick));
         }
         out
+    }
+
+    /// The current rule run closed loop: the scenes, the run button, and the
+    /// rules checked so far beside their replay figures.
+    fn closed_loop_section(
+        &mut self,
+        view: &TuningView<'_>,
+        ui: &mut egui::Ui,
+        out: &mut Vec<Command>,
+    ) {
+        ui.label(egui::RichText::new("Closed loop: what `kubm eval` measures").strong());
+        if let Some(why) = &view.closed_loop_unavailable {
+            ui.label(egui::RichText::new(why).small());
+            return;
+        }
+        ui.horizontal(|ui| {
+            let c = &mut self.check;
+            let l = ui.label("scenes per scenario");
+            ui.add(egui::DragValue::new(&mut c.episodes).range(1..=MAX_CHECK_EPISODES))
+                .labelled_by(l.id)
+                .on_hover_text("nominal scenes, and as many perturbed (kubm eval --episodes)");
+            let l = ui.label("scene seed");
+            ui.add(egui::DragValue::new(&mut c.seed))
+                .labelled_by(l.id)
+                .on_hover_text("seed of the scenes (kubm eval --seed; 1000 by default)");
+            let l = ui.label("object moved at step");
+            ui.add(egui::DragValue::new(&mut c.at).range(0..=100_000))
+                .labelled_by(l.id);
+            let l = ui.label("steps per scene");
+            ui.add(egui::DragValue::new(&mut c.steps).range(1..=100_000))
+                .labelled_by(l.id);
+            let run = ui
+                .add_enabled(
+                    !view.checking,
+                    egui::Button::new("run this rule closed loop"),
+                )
+                .on_hover_text(
+                    "the model with replanning in the simulator under the current rule and the \
+                     monitor.toml's other settings, scored as kubm eval scores it",
+                );
+            if run.clicked() {
+                out.push(Command::CheckClosedLoop(self.check));
+            }
+            if view.checking {
+                ui.spinner();
+            }
+        });
+        if let Some(s) = &self.check_status {
+            ui.label(s);
+        }
+        if self.checks.is_empty() {
+            return;
+        }
+        let pct = |v: f64| format!("{:.0} %", 100.0 * v);
+        egui::Grid::new("closed_loop_checks")
+            .striped(true)
+            .show(ui, |ui| {
+                for h in [
+                    "threshold",
+                    "debounce",
+                    "scenes",
+                    "trigger ratio: loop / replay",
+                    "false per nominal: loop / replay",
+                    "success nominal",
+                    "success perturbed",
+                ] {
+                    ui.label(egui::RichText::new(h).small());
+                }
+                ui.end_row();
+                for c in self.checks.iter().rev() {
+                    let p = &c.point;
+                    let replay = c.replay.as_ref();
+                    ui.label(format!("{:.2} px", c.rule.threshold));
+                    ui.label(c.rule.debounce.to_string());
+                    ui.label(format!(
+                        "{} x 2, seed {}, {}",
+                        c.settings.episodes, c.settings.seed, c.task
+                    ))
+                    .on_hover_text(format!("monitor settings: {}", c.monitor_from));
+                    ui.label(format!(
+                        "{} / {}",
+                        pct(p.trigger_ratio),
+                        replay.map_or_else(|| "-".into(), |r| pct(r.trigger_ratio))
+                    ));
+                    ui.label(format!(
+                        "{:.2} / {}",
+                        p.false_triggers_per_episode,
+                        replay.map_or_else(
+                            || "-".into(),
+                            |r| format!("{:.2}", r.false_triggers_per_episode)
+                        )
+                    ));
+                    ui.label(pct(p.nominal_success));
+                    ui.label(pct(p.perturbed_success));
+                    ui.end_row();
+                }
+            });
     }
 
     /// The `monitor.toml` path field with its load and save buttons.
@@ -412,7 +568,7 @@ type Series = (
 /// Trigger ratio and false triggers per nominal episode against the
 /// threshold (two plots on one threshold axis), the current threshold
 /// marked; a click sets the threshold.
-fn sweep_plot(view: &TuningView<'_>, ui: &mut egui::Ui) -> Option<f64> {
+fn sweep_plot(view: &TuningView<'_>, checks: &[CheckedRule], ui: &mut egui::Ui) -> Option<f64> {
     let (nominal, perturbed) = split_traces(view.session, side_a);
     ui.label(format!(
         "sweep over {} nominal and {} perturbed episodes at debounce {} (click a plot to set the threshold)",
@@ -469,6 +625,29 @@ fn sweep_plot(view: &TuningView<'_>, ui: &mut egui::Ui) -> Option<f64> {
                                 .color(super::panels::PREDICTED),
                             );
                         }
+                    }
+                    let checked: Vec<[f64; 2]> = checks
+                        .iter()
+                        .filter(|c| c.rule.debounce == view.rule.debounce)
+                        .map(|c| {
+                            let as_sweep = SweepPoint {
+                                threshold: c.point.threshold,
+                                debounce: c.point.debounce,
+                                trigger_ratio: c.point.trigger_ratio,
+                                false_triggers_per_episode: c.point.false_triggers_per_episode,
+                                early_triggers_per_episode: 0.0,
+                                mean_delay_steps: c.point.mean_delay_steps,
+                            };
+                            [c.rule.threshold, value(&as_sweep)]
+                        })
+                        .collect();
+                    if !checked.is_empty() {
+                        p.points(
+                            egui_plot::Points::new("closed loop (kubm eval)", checked)
+                                .shape(egui_plot::MarkerShape::Diamond)
+                                .radius(5.0)
+                                .color(super::panels::REPLANNED),
+                        );
                     }
                     p.vline(
                         VLine::new("threshold", view.rule.threshold)

@@ -1205,3 +1205,133 @@ fn the_plot_panel_resizes_by_dragging_its_edge() {
         "{low:?}"
     );
 }
+
+/// The tuning window runs the current rule closed loop (with the
+/// `monitor.toml`'s other settings) and its figures are what `kubm eval`
+/// then measures on the same scenes; replay figures of the same rule sit
+/// beside them.
+#[test]
+fn tuning_window_runs_the_rule_closed_loop_as_kubm_eval_scores_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("models");
+    let task_dir = root.join("relocate");
+    std::fs::create_dir_all(&task_dir).unwrap();
+    let model = task_dir.join("kubm");
+    common::train_tiny(dir.path(), &model, 3);
+    let session = load_session(&[sample()], Some(&model), &MonitorConfig::default()).unwrap();
+    // A setting besides the rule that changes the run: the check uses it, as eval does.
+    let toml = task_dir.join("monitor.toml");
+    std::fs::write(&toml, "replan_every_steps = 4\n").unwrap();
+    let mut state = UiState::default();
+    state.rule.threshold = 2.0;
+    state.rule.debounce = 2;
+    let mut h = harness(ViewerApp::with_session(state, Some(session)));
+    h.run();
+    h.key_press(egui::Key::T);
+    h.run();
+    h.get_by_label_contains("Closed loop: what `kubm eval` measures");
+    h.get_by_label("monitor.toml")
+        .set_text_value_accesskit(&toml.display().to_string());
+    h.run();
+    // The rule goes into the file eval reads (its other settings kept).
+    h.get_by_label("save").click();
+    h.run();
+    for (label, value) in [
+        ("scenes per scenario", 3.0),
+        ("scene seed", 1000.0),
+        ("object moved at step", 5.0),
+        ("steps per scene", 20.0),
+    ] {
+        h.get_by_label(label).set_value_accesskit(value);
+        h.run();
+    }
+    h.get_by_label("run this rule closed loop").click();
+    h.step();
+    assert!(h.state().is_checking());
+    // A spinner repaints: step rather than run until settled.
+    h.step();
+    h.get_by_label_contains("running 3 nominal and 3 perturbed relocate scenes from seed 1000");
+    assert!(
+        h.state_mut()
+            .wait_check(std::time::Duration::from_secs(120)),
+        "the check did not finish in 120 s"
+    );
+    h.run();
+    h.get_by_label_contains("closed loop at 2.00 px, debounce 2: trigger ratio");
+    let checks = h.state().closed_loop_checks().to_vec();
+    assert_eq!(checks.len(), 1);
+    let c = &checks[0];
+    assert_eq!((c.rule.threshold, c.rule.debounce), (2.0, 2));
+    assert_eq!(c.task, "relocate");
+    assert!(
+        c.monitor_from.ends_with("monitor.toml"),
+        "{}",
+        c.monitor_from
+    );
+    // The replay figure of the same rule sits beside it.
+    let replay = h.state_mut().summary().unwrap().point;
+    assert_eq!(c.replay, Some(replay));
+
+    let eval_out = dir.path().join("eval");
+    common::ok(&[
+        "eval",
+        "--model",
+        s(&root),
+        "--tasks",
+        "relocate",
+        "--episodes",
+        "3",
+        "--seed",
+        "1000",
+        "--at",
+        "5",
+        "--steps",
+        "20",
+        "--scenario",
+        "nominal,perturb",
+        "--no-baselines",
+        "--out",
+        s(&eval_out),
+        "-q",
+    ]);
+    let scores = std::fs::read_to_string(eval_out.join("scores.csv")).unwrap();
+    let field = |scenario: &str, column: usize| -> f64 {
+        let line = scores
+            .lines()
+            .find(|l| l.starts_with(&format!("relocate,{scenario},kubm + replan,")))
+            .unwrap();
+        line.split(',').nth(column).unwrap().parse().unwrap()
+    };
+    // scores.csv: success_rate is column 4, trigger_ratio 5, false triggers 7.
+    let p = c.point;
+    assert!(
+        (field("perturb", 5) - p.trigger_ratio).abs() < 1e-9,
+        "{scores}\n{p:?}"
+    );
+    assert!(
+        (field("nominal", 7) - p.false_triggers_per_episode).abs() < 1e-9,
+        "{scores}\n{p:?}"
+    );
+    assert!(
+        (field("nominal", 4) - p.nominal_success).abs() < 1e-9,
+        "{scores}\n{p:?}"
+    );
+    assert!(
+        (field("perturb", 4) - p.perturbed_success).abs() < 1e-9,
+        "{scores}\n{p:?}"
+    );
+    // The period from monitor.toml was in the run: without it the figures
+    // may differ, but the run must have used the file's setting.
+    let run = std::fs::read_to_string(eval_out.join("run.json")).unwrap();
+    assert!(run.contains("\"replan_every_steps\": 4"), "{run}");
+
+    // Without a model of a simulated task there is nothing to run.
+    let (_d, session) = sample_session();
+    let mut no_model = session;
+    no_model.model = None;
+    let mut h = harness(ViewerApp::with_session(UiState::default(), Some(no_model)));
+    h.run();
+    h.key_press(egui::Key::T);
+    h.run();
+    h.get_by_label_contains("needs a model: open a model folder");
+}
