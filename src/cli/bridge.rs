@@ -913,7 +913,8 @@ impl LiveLog {
                 if t == 0 {
                     let names: Vec<String> =
                         episode.meta.joints.iter().map(|j| j.name.clone()).collect();
-                    rerun_log::log_layout(rec, &names)?;
+                    // Live: no error known yet (the legend goes top left).
+                    rerun_log::log_layout(rec, &names, &[], f64::NAN)?;
                 }
                 let monitor = trace
                     .filter(|_| monitored)

@@ -8,6 +8,8 @@
 
 use std::path::{Path, PathBuf};
 
+use rerun::external::re_sdk_types::blueprint::components::{ContainerKind, Corner2D};
+
 use crate::monitor::MonitorTrace;
 use crate::palette::{self, Rgb};
 use crate::plan::Planner;
@@ -115,57 +117,292 @@ fn joint_queries<'a>(names: impl IntoIterator<Item = &'a str>) -> Vec<String> {
         .collect()
 }
 
+/// A view or container of the layout (see [`log_layout`]).
+enum Node {
+    /// A view: its class (`TimeSeries`, `2D`, `TextLog`), name, origin and
+    /// contents; for a time series, where its legend goes (`None`: hidden).
+    View {
+        class: &'static str,
+        name: String,
+        origin: &'static str,
+        contents: Vec<String>,
+        legend: Option<Corner2D>,
+    },
+    Container(ContainerKind, Vec<Node>),
+}
+
+/// A time series view of `contents` under `origin`.
+fn series(
+    name: &str,
+    origin: &'static str,
+    contents: Vec<String>,
+    legend: Option<Corner2D>,
+) -> Node {
+    Node::View {
+        class: "TimeSeries",
+        name: name.to_string(),
+        origin,
+        contents,
+        legend,
+    }
+}
+
+/// The blueprint id of the `n`th node: a UUID string (the viewer reads the
+/// last part of `view/<id>` and `container/<id>` as one) and its bytes.
+fn node_id(n: u16) -> ([u8; 16], String) {
+    let mut b = *b"kubm-layout-\0\0\0\0";
+    b[14..].copy_from_slice(&n.to_be_bytes());
+    let h: String = b.iter().map(|x| format!("{x:02x}")).collect();
+    let id = format!(
+        "{}-{}-{}-{}-{}",
+        &h[0..8],
+        &h[8..12],
+        &h[12..16],
+        &h[16..20],
+        &h[20..32]
+    );
+    (b, id)
+}
+
+/// Logs `node` (children first) to the blueprint stream `bp`; returns its
+/// path and id bytes.
+fn log_node(
+    bp: &rerun::RecordingStream,
+    node: &Node,
+    next: &mut u16,
+) -> Result<(String, [u8; 16])> {
+    use rerun::external::re_sdk_types::blueprint::archetypes::{
+        ContainerBlueprint, PlotLegend, ViewBlueprint, ViewContents,
+    };
+    use rerun::external::re_sdk_types::blueprint::components::{IncludedContent, QueryExpression};
+    let (bytes, id) = node_id(*next);
+    *next += 1;
+    match node {
+        Node::View {
+            class,
+            name,
+            origin,
+            contents,
+            legend,
+        } => {
+            let path = format!("view/{id}");
+            bp.log(
+                format!("{path}/ViewContents"),
+                &ViewContents::new(contents.iter().map(|q| QueryExpression(q.as_str().into()))),
+            )?;
+            bp.log(
+                path.as_str(),
+                &ViewBlueprint::new(*class)
+                    .with_display_name(name.as_str())
+                    .with_space_origin(*origin),
+            )?;
+            if *class == "TimeSeries" {
+                let l = match legend {
+                    Some(corner) => PlotLegend::new().with_visible(true).with_corner(*corner),
+                    None => PlotLegend::new().with_visible(false),
+                };
+                bp.log(format!("{path}/PlotLegend"), &l)?;
+            }
+            Ok((path, bytes))
+        }
+        Node::Container(kind, children) => {
+            let mut paths = Vec::with_capacity(children.len());
+            for c in children {
+                paths.push(log_node(bp, c, next)?.0);
+            }
+            let path = format!("container/{id}");
+            bp.log(
+                path.as_str(),
+                &ContainerBlueprint::new(*kind)
+                    .with_contents(paths.iter().map(|p| IncludedContent(p.as_str().into()))),
+            )?;
+            Ok((path, bytes))
+        }
+    }
+}
+
+/// Sends `root` as the recording's blueprint (active and default). Written
+/// with the blueprint archetypes rather than the SDK's `Blueprint` builder,
+/// which in 0.36 cannot set a view's properties (here: the legends).
+fn send_blueprint(rec: &rerun::RecordingStream, root: &Node) -> Result<()> {
+    use rerun::external::re_log_types::BlueprintActivationCommand;
+    use rerun::external::re_sdk_types::blueprint::archetypes::{
+        PanelBlueprint, TimePanelBlueprint, ViewportBlueprint,
+    };
+    use rerun::external::re_sdk_types::blueprint::components::{PanelState, RootContainer};
+    use rerun::external::re_sdk_types::datatypes::Uuid;
+    let app_id = rec
+        .store_info()
+        .map_or_else(|| "kubm".into(), |info| info.application_id().clone());
+    let (bp, storage) = rerun::RecordingStreamBuilder::new(app_id)
+        .blueprint()
+        .memory()?;
+    bp.set_time_sequence("blueprint", 0);
+    let mut next = 0;
+    let (_, root_id) = log_node(&bp, root, &mut next)?;
+    // The side panels folded away and the time panel down to its play bar:
+    // the views get the window (the buttons top right open them again).
+    for panel in ["blueprint_panel", "selection_panel"] {
+        bp.log(
+            panel,
+            &PanelBlueprint::new().with_state(PanelState::Collapsed),
+        )?;
+    }
+    bp.log(
+        "time_panel",
+        &TimePanelBlueprint::new().with_state(PanelState::Collapsed),
+    )?;
+    bp.log(
+        "viewport",
+        &ViewportBlueprint::new()
+            .with_root_container(RootContainer(Uuid { bytes: root_id }))
+            .with_auto_views(false)
+            .with_auto_layout(false),
+    )?;
+    let msgs = storage.take();
+    let blueprint_id = msgs
+        .iter()
+        .find_map(|m| match m {
+            rerun::log::LogMsg::SetStoreInfo(info) => Some(info.info.store_id.clone()),
+            _ => None,
+        })
+        .ok_or_else(|| RerunError::Flush("the blueprint stream wrote no store info".into()))?;
+    rec.send_blueprint(
+        msgs,
+        BlueprintActivationCommand {
+            blueprint_id,
+            make_active: true,
+            make_default: true,
+        },
+    );
+    Ok(())
+}
+
+/// Share of the plot's width and height a two-entry legend takes (about
+/// 80 x 45 points of a time series view 370 x 130 points large in the
+/// 1280 x 800 layout).
+const LEGEND_SHARE: (f64, f64) = (0.25, 0.4);
+
+/// The corner of the error plot where the legend covers the fewest samples
+/// of the error and of the threshold line, on the axes Rerun fits to them
+/// (ties: top left, top right, bottom left, bottom right). With no error
+/// known yet (a live stream), top left: errors start low.
+pub fn legend_corner(errors: &[Option<f64>], threshold: f64) -> Corner2D {
+    let samples: Vec<(f64, f64)> = errors
+        .iter()
+        .enumerate()
+        .flat_map(|(t, e)| {
+            let t = t as f64;
+            e.filter(|v| v.is_finite())
+                .map(|v| (t, v))
+                .into_iter()
+                .chain(threshold.is_finite().then_some((t, threshold)))
+        })
+        .collect();
+    if errors.is_empty() || samples.is_empty() {
+        return Corner2D::LeftTop;
+    }
+    let (lo, hi) = samples
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &(_, v)| {
+            (lo.min(v), hi.max(v))
+        });
+    let span_y = (hi - lo).max(1e-9);
+    let span_t = (errors.len().saturating_sub(1) as f64).max(1.0);
+    let covered = |left: bool, top: bool| {
+        samples
+            .iter()
+            .filter(|&&(t, v)| {
+                let x = t / span_t;
+                let y = (v - lo) / span_y;
+                let in_x = if left {
+                    x <= LEGEND_SHARE.0
+                } else {
+                    x >= 1.0 - LEGEND_SHARE.0
+                };
+                let in_y = if top {
+                    y >= 1.0 - LEGEND_SHARE.1
+                } else {
+                    y <= LEGEND_SHARE.1
+                };
+                in_x && in_y
+            })
+            .count()
+    };
+    [
+        (Corner2D::LeftTop, true, true),
+        (Corner2D::RightTop, false, true),
+        (Corner2D::LeftBottom, true, false),
+        (Corner2D::RightBottom, false, false),
+    ]
+    .into_iter()
+    .min_by_key(|&(_, left, top)| covered(left, top))
+    .map_or(Corner2D::LeftTop, |(c, _, _)| c)
+}
+
 /// The layout and the series styles: the camera over the event log; the
 /// monitor error with its threshold, the visible-point count, and the joints
 /// (arm and base apart from the hand), each in its own time series view so
-/// no scale flattens another.
-pub fn log_layout(rec: &rerun::RecordingStream, joint_names: &[String]) -> Result<()> {
-    use rerun::blueprint::{
-        Blueprint, BlueprintActivation, Horizontal, Spatial2DView, TextLogView, TimeSeriesView,
-        Vertical,
-    };
+/// no scale flattens another. Legends do not cover the series: the error
+/// view's two entries sit in the corner its samples leave freest
+/// ([`legend_corner`] of `errors`, the episode's monitor error when known,
+/// and `threshold`), and the views of many series (joints: plan, executed
+/// and measured each) or of one (visible points, named by the view) have
+/// none; hovering a line names it.
+pub fn log_layout(
+    rec: &rerun::RecordingStream,
+    joint_names: &[String],
+    errors: &[Option<f64>],
+    threshold: f64,
+) -> Result<()> {
     let (arm, hand): (Vec<&str>, Vec<&str>) = joint_names
         .iter()
         .map(String::as_str)
         .partition(|n| is_arm_or_base(n));
-    let mut series = vec![
-        TimeSeriesView::new("monitor error (px) and threshold")
-            .with_origin("monitor")
-            .with_contents(["+ /monitor/error", "+ /monitor/threshold"])
-            .into(),
-        TimeSeriesView::new("visible tracked points")
-            .with_origin("monitor")
-            .with_contents(["+ /monitor/visible_points"])
-            .into(),
+    let mut views = vec![
+        series(
+            "monitor error (px) and threshold",
+            "monitor",
+            vec!["+ /monitor/error".into(), "+ /monitor/threshold".into()],
+            Some(legend_corner(errors, threshold)),
+        ),
+        series(
+            "visible tracked points",
+            "monitor",
+            vec!["+ /monitor/visible_points".into()],
+            None,
+        ),
     ];
     for (name, set) in [
         ("arm and base joints (m, rad)", arm),
         ("hand joints (rad)", hand),
     ] {
         if !set.is_empty() {
-            series.push(
-                TimeSeriesView::new(name)
-                    .with_origin("joints")
-                    .with_contents(joint_queries(set))
-                    .into(),
-            );
+            views.push(series(name, "joints", joint_queries(set), None));
         }
     }
-    let blueprint = Blueprint::new(Horizontal::new([
-        Vertical::new([
-            Spatial2DView::new("camera").with_origin("camera").into(),
-            TextLogView::new("events").with_origin("events").into(),
-        ])
-        .into(),
-        Vertical::new(series).into(),
-    ]));
-    blueprint.send(
-        rec,
-        BlueprintActivation {
-            make_active: true,
-            make_default: true,
-        },
-    )?;
+    let camera = Node::View {
+        class: "2D",
+        name: "camera".into(),
+        origin: "camera",
+        contents: vec!["$origin/**".into()],
+        legend: None,
+    };
+    let events = Node::View {
+        class: "TextLog",
+        name: "events".into(),
+        origin: "events",
+        contents: vec!["$origin/**".into()],
+        legend: None,
+    };
+    let root = Node::Container(
+        ContainerKind::Horizontal,
+        vec![
+            Node::Container(ContainerKind::Vertical, vec![camera, events]),
+            Node::Container(ContainerKind::Vertical, views),
+        ],
+    );
+    send_blueprint(rec, &root)?;
     rec.log_static(
         "monitor/threshold",
         &rerun::SeriesLines::new().with_colors([color(palette::THRESHOLD)]),
@@ -279,7 +516,7 @@ pub fn log_episode(
     trace: &MonitorTrace,
 ) -> Result<()> {
     let names: Vec<String> = ep.meta.joints.iter().map(|j| j.name.clone()).collect();
-    log_layout(rec, &names)?;
+    log_layout(rec, &names, &trace.errors(), trace.config.rule.threshold)?;
     for t in 0..ep.len() {
         log_step(
             rec,

@@ -564,6 +564,15 @@ fn rollout_rrd_verifies_with_the_rerun_cli() {
     }
     // A blueprint store travels with the recording.
     assert!(printed.contains("Blueprint"), "no blueprint");
+    // Every time series view sets its legend: shown, in a corner, only on
+    // the error view (error and threshold); the joint views' many series and
+    // the one visible-point count go without.
+    assert_eq!(
+        printed.matches("/PlotLegend - data columns").count(),
+        4,
+        "{printed}"
+    );
+    assert_eq!(printed.matches("PlotLegend:corner").count(), 1, "{printed}");
 
     // The Rerun viewer renders it headless (Mesa's software Vulkan): the
     // camera view shows the simulator's table.
@@ -937,4 +946,25 @@ goal = [0.5, 0.5]
         err.contains("arm3.urdf") && err.contains("expected lower <= upper"),
         "{err}"
     );
+}
+
+/// The error plot's legend goes where the error and threshold leave room.
+#[test]
+fn the_error_legend_takes_the_freest_corner() {
+    use kubm::viz::rerun_log::legend_corner;
+    use rerun::external::re_sdk_types::blueprint::components::Corner2D;
+    // Low at first, rising after a perturbation: top left is free.
+    let rising: Vec<Option<f64>> = (0..100)
+        .map(|t| Some(if t < 50 { 1.0 } else { 20.0 }))
+        .collect();
+    assert_eq!(legend_corner(&rising, 5.0), Corner2D::LeftTop);
+    // High at first, low after a replan: top right is free.
+    let falling: Vec<Option<f64>> = rising.iter().rev().copied().collect();
+    assert_eq!(legend_corner(&falling, 5.0), Corner2D::RightTop);
+    // Low, then rising to under a high threshold: the top is the
+    // threshold's line, the bottom left the early error; bottom right is free.
+    assert_eq!(legend_corner(&rising, 25.0), Corner2D::RightBottom);
+    // Nothing known yet (a live stream), or no finite error: top left.
+    assert_eq!(legend_corner(&[], f64::NAN), Corner2D::LeftTop);
+    assert_eq!(legend_corner(&[None, None], f64::NAN), Corner2D::LeftTop);
 }
