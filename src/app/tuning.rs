@@ -292,7 +292,7 @@ impl TuningPanel {
                     "Replays plan once at the first frame and keep that plan: after a trigger a live run would replan, \
                      so later triggers of a replay are not what a live run does. As in `kubm tune`, false triggers \
                      count up to the end of the detection window ({DETECTION_WINDOW} steps after the perturbation). \
-                     Check a rule closed loop with `kubm eval` or the Simulate panel."
+                     The closed-loop check below runs a rule as `kubm eval` does."
                 ))
                 .small(),
             );

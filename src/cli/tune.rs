@@ -235,23 +235,40 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     };
     live.rule.cooldown_steps = a.cooldown;
     let rules = sweep::candidates(&points, a.max_false, a.verify);
-    let verified = match sim_task {
-        Some((task, n)) if a.verify > 0 && chosen.is_some() => {
-            let bar = super::common::progress(rules.len() as u64, quiet, "closed-loop runs");
-            let v = sweep::verify_closed_loop(
-                &planner,
-                &live,
-                task,
-                &rules,
-                n,
-                a.seed,
-                a.at,
-                live.horizon,
-                |_| bar.inc(1),
-            )?;
-            bar.finish_and_clear();
-            Some(v)
+    // `rules` run closed loop on `base`, with a progress bar when `label` names one.
+    let run_closed_loop = |base: &MonitorConfig,
+                           (task, n): (TaskKind, usize),
+                           rules: &[(f64, usize)],
+                           label: Option<&str>|
+     -> Result<Vec<sweep::VerifiedPoint>> {
+        let bar = label.map(|l| super::common::progress(rules.len() as u64, quiet, l));
+        let v = sweep::verify_closed_loop(
+            &planner,
+            base,
+            task,
+            rules,
+            n,
+            a.seed,
+            a.at,
+            live.horizon,
+            |_| {
+                if let Some(b) = &bar {
+                    b.inc(1);
+                }
+            },
+        )?;
+        if let Some(b) = bar {
+            b.finish_and_clear();
         }
+        Ok(v)
+    };
+    let verified = match sim_task {
+        Some(sim) if a.verify > 0 && chosen.is_some() => Some(run_closed_loop(
+            &live,
+            sim,
+            &rules,
+            Some("closed-loop runs"),
+        )?),
         _ => None,
     };
     let verified_choice = verified
@@ -262,23 +279,13 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         .or(chosen.map(|c| (c.threshold, c.debounce)));
     // The rule kept, beside a periodic replan: kept when it pays on both.
     let mut periodic_runs = Vec::new();
-    if let (Some((task, n)), Some(choice)) = (sim_task, verified_choice) {
+    if let (Some(sim), Some(choice)) = (sim_task, verified_choice) {
         for &every in &periodic {
             let base = MonitorConfig {
                 replan_every_steps: every,
                 ..live.clone()
             };
-            let v = sweep::verify_closed_loop(
-                &planner,
-                &base,
-                task,
-                &[(choice.threshold, choice.debounce)],
-                n,
-                a.seed,
-                a.at,
-                live.horizon,
-                |_| {},
-            )?;
+            let v = run_closed_loop(&base, sim, &[(choice.threshold, choice.debounce)], None)?;
             periodic_runs.extend(v.into_iter().map(|p| (every, p)));
         }
     }
@@ -288,7 +295,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     // the best of the above.
     let mut regrasp_runs = Vec::new();
     let mut regrasp = None;
-    if let (Some((task, n)), Some(choice)) = (sim_task, verified_choice)
+    if let (Some(sim), Some(choice)) = (sim_task, verified_choice)
         && a.replan_from_start != Choice::Off
     {
         let base = MonitorConfig {
@@ -296,19 +303,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             replan_every_steps: every_steps.unwrap_or(0),
             ..live.clone()
         };
-        let bar = super::common::progress(rules.len() as u64, quiet, "closed-loop runs, regrasp");
-        regrasp_runs = sweep::verify_closed_loop(
-            &planner,
-            &base,
-            task,
-            &rules,
-            n,
-            a.seed,
-            a.at,
-            live.horizon,
-            |_| bar.inc(1),
-        )?;
-        bar.finish_and_clear();
+        regrasp_runs = run_closed_loop(&base, sim, &rules, Some("closed-loop runs, regrasp"))?;
         let current = every_steps
             .and_then(|e| periodic_runs.iter().find(|(p, _)| *p == e))
             .map_or(choice, |(_, p)| *p);

@@ -1295,12 +1295,8 @@ fn tuning_window_runs_the_rule_closed_loop_as_kubm_eval_scores_it() {
         "-q",
     ]);
     let scores = std::fs::read_to_string(eval_out.join("scores.csv")).unwrap();
-    let field = |scenario: &str, column: usize| -> f64 {
-        let line = scores
-            .lines()
-            .find(|l| l.starts_with(&format!("relocate,{scenario},kubm + replan,")))
-            .unwrap();
-        line.split(',').nth(column).unwrap().parse().unwrap()
+    let field = |scenario: &str, column: usize| {
+        crate::common::eval_score(&scores, "relocate", scenario, "kubm + replan", column)
     };
     // scores.csv: success_rate is column 4, trigger_ratio 5, false triggers 7.
     let p = c.point;

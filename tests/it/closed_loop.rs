@@ -416,12 +416,8 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
         "-q",
     ]);
     let scores = std::fs::read_to_string(eval_out.join("scores.csv")).unwrap();
-    let field = |scenario: &str, column: usize| -> f64 {
-        let line = scores
-            .lines()
-            .find(|l| l.starts_with(&format!("relocate,{scenario},kubm + replan,")))
-            .unwrap();
-        line.split(',').nth(column).unwrap().parse().unwrap()
+    let field = |scenario: &str, column: usize| {
+        crate::common::eval_score(&scores, "relocate", scenario, "kubm + replan", column)
     };
     // scores.csv: success_rate is column 4, trigger_ratio 5,
     // false_triggers_per_episode 7; closed_loop.csv: trigger ratio 4, false

@@ -201,3 +201,17 @@ pub fn edit_json(path: &Path, key: &str, value: serde_json::Value) -> String {
     std::fs::write(path, json.to_string()).unwrap();
     original
 }
+
+/// A figure of `kubm eval`'s `scores.csv`: column `column` (success_rate 4,
+/// trigger_ratio 5, false_triggers_per_episode 7) of the row of `task`,
+/// `scenario` and `policy`.
+pub fn eval_score(scores: &str, task: &str, scenario: &str, policy: &str, column: usize) -> f64 {
+    let row = scores
+        .lines()
+        .find(|l| l.starts_with(&format!("{task},{scenario},{policy},")))
+        .unwrap_or_else(|| panic!("no row {task},{scenario},{policy} in\n{scores}"));
+    row.split(',')
+        .nth(column)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("column {column} of `{row}` is not a number"))
+}
