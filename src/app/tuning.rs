@@ -629,17 +629,7 @@ fn sweep_plot(view: &TuningView<'_>, checks: &[CheckedRule], ui: &mut egui::Ui) 
                     let checked: Vec<[f64; 2]> = checks
                         .iter()
                         .filter(|c| c.rule.debounce == view.rule.debounce)
-                        .map(|c| {
-                            let as_sweep = SweepPoint {
-                                threshold: c.point.threshold,
-                                debounce: c.point.debounce,
-                                trigger_ratio: c.point.trigger_ratio,
-                                false_triggers_per_episode: c.point.false_triggers_per_episode,
-                                early_triggers_per_episode: 0.0,
-                                mean_delay_steps: c.point.mean_delay_steps,
-                            };
-                            [c.rule.threshold, value(&as_sweep)]
-                        })
+                        .map(|c| [c.rule.threshold, value(&c.point.as_sweep())])
                         .collect();
                     if !checked.is_empty() {
                         p.points(

@@ -350,19 +350,23 @@ pub fn verify_closed_loop<S: PlanSource + ?Sized>(
     Ok(out)
 }
 
+impl VerifiedPoint {
+    /// The trigger figures as a sweep point (closed loop counts no early triggers apart).
+    pub fn as_sweep(&self) -> SweepPoint {
+        SweepPoint {
+            threshold: self.threshold,
+            debounce: self.debounce,
+            trigger_ratio: self.trigger_ratio,
+            false_triggers_per_episode: self.false_triggers_per_episode,
+            early_triggers_per_episode: 0.0,
+            mean_delay_steps: self.mean_delay_steps,
+        }
+    }
+}
+
 /// [`recommend`]'s rule over closed-loop figures.
 pub fn recommend_verified(points: &[VerifiedPoint], max_false: f64) -> Option<VerifiedPoint> {
-    let as_sweep: Vec<SweepPoint> = points
-        .iter()
-        .map(|v| SweepPoint {
-            threshold: v.threshold,
-            debounce: v.debounce,
-            trigger_ratio: v.trigger_ratio,
-            false_triggers_per_episode: v.false_triggers_per_episode,
-            early_triggers_per_episode: 0.0,
-            mean_delay_steps: v.mean_delay_steps,
-        })
-        .collect();
+    let as_sweep: Vec<SweepPoint> = points.iter().map(VerifiedPoint::as_sweep).collect();
     let chosen = recommend(&as_sweep, max_false)?;
     points
         .iter()
