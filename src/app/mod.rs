@@ -24,8 +24,8 @@ use std::collections::{HashMap, VecDeque};
 use std::path::PathBuf;
 use std::sync::mpsc::{Receiver, channel};
 
-use crate::eval::tune::{SweepPoint, sweep};
-use crate::monitor::{MonitorConfig, triggers};
+use crate::eval::tune::{SweepPoint, sweep_shaped};
+use crate::monitor::{MonitorConfig, triggers_shaped};
 pub use data::{Session, ViewEpisode};
 pub use state::{EpisodeList, EpisodeSort, Layer, Layers, ResidualMode, SimSettings, UiState};
 
@@ -44,6 +44,10 @@ pub enum Command {
     ToggleJoint(usize),
     /// Set the whole trigger rule (e.g. read from a `monitor.toml`).
     SetRule(crate::monitor::TriggerRule),
+    /// Set how the threshold grows along the episode (a `monitor.toml`'s
+    /// `threshold_shape`; empty: one threshold throughout). Ignored unless
+    /// every value is finite and > 0.
+    SetThresholdShape(Vec<f64>),
     /// Select the episode `n` rows down (negative: up) in the episode list's order.
     StepEpisode(i64),
     /// Open the export dialog for the current episode (folder and file name
@@ -383,6 +387,7 @@ impl ViewerApp {
         Ok((
             MonitorConfig {
                 rule: self.state.rule,
+                threshold_shape: self.state.threshold_shape.clone(),
                 ..cfg
             },
             from,
@@ -787,15 +792,24 @@ impl ViewerApp {
         };
         let key = (self.state.rule, self.generation);
         if self.stats.key != Some(key) {
-            self.stats.stats = tuning::session_stats(session, &self.state.rule, tuning::side_a);
+            self.stats.stats = tuning::session_stats(
+                session,
+                &self.state.rule,
+                &self.state.threshold_shape,
+                tuning::side_a,
+            );
             self.stats.key = Some(key);
         }
         match self.compare_rule() {
             Some(rule) => {
                 let key = (rule, self.generation);
                 if self.stats_compare.key != Some(key) {
-                    self.stats_compare.stats =
-                        tuning::session_stats(session, &rule, compare_prediction);
+                    self.stats_compare.stats = tuning::session_stats(
+                        session,
+                        &rule,
+                        &self.state.threshold_shape,
+                        compare_prediction,
+                    );
                     self.stats_compare.key = Some(key);
                 }
             }
@@ -818,7 +832,7 @@ impl ViewerApp {
             let curve = self
                 .session
                 .as_ref()
-                .map(|s| tuning::sweep_curve(s, &rule))
+                .map(|s| tuning::sweep_curve(s, &rule, &self.state.threshold_shape))
                 .unwrap_or_default();
             self.curve = Some((key, curve));
         }
@@ -986,7 +1000,13 @@ impl ViewerApp {
     pub fn current_triggers(&self) -> Vec<usize> {
         self.current()
             .and_then(|e| e.prediction.as_ref())
-            .map(|p| triggers(&p.trace.errors, &self.state.rule))
+            .map(|p| {
+                triggers_shaped(
+                    &p.trace.errors,
+                    &self.state.rule,
+                    &self.state.threshold_shape,
+                )
+            })
             .unwrap_or_default()
     }
 
@@ -1002,7 +1022,7 @@ impl ViewerApp {
         let s = self
             .session
             .as_ref()
-            .and_then(|session| compute_summary(session, &rule));
+            .and_then(|session| compute_summary(session, &rule, &self.state.threshold_shape));
         self.summary = Some((rule, s));
         s
     }
@@ -1039,7 +1059,7 @@ impl ViewerApp {
         let rule = self.compare_rule()?;
         self.current()
             .and_then(|e| compare_prediction(e, self.has_compare_model()))
-            .map(|p| triggers(&p.trace.errors, &rule))
+            .map(|p| triggers_shaped(&p.trace.errors, &rule, &self.state.threshold_shape))
     }
 
     /// [`Self::summary`] at the comparison rule.
@@ -1050,10 +1070,9 @@ impl ViewerApp {
         {
             return *s;
         }
-        let s = self
-            .session
-            .as_ref()
-            .and_then(|session| compute_summary_of(session, &rule, true));
+        let s = self.session.as_ref().and_then(|session| {
+            compute_summary_of(session, &rule, &self.state.threshold_shape, true)
+        });
         self.summary_compare = Some((rule, s));
         s
     }
@@ -1200,6 +1219,14 @@ impl ViewerApp {
                             }
                             None => extra.push(j),
                         }
+                    }
+                }
+                Command::SetThresholdShape(shape) => {
+                    if shape.iter().all(|v| v.is_finite() && *v > 0.0)
+                        && shape != self.state.threshold_shape
+                    {
+                        self.state.threshold_shape = shape;
+                        self.invalidate();
                     }
                 }
                 Command::SetRule(rule) => {
@@ -1475,14 +1502,19 @@ fn list_order(
 }
 
 /// Splits the loaded episodes into nominal and perturbed traces and scores the rule.
-fn compute_summary(session: &Session, rule: &crate::monitor::TriggerRule) -> Option<Summary> {
-    compute_summary_of(session, rule, false)
+fn compute_summary(
+    session: &Session,
+    rule: &crate::monitor::TriggerRule,
+    shape: &[f64],
+) -> Option<Summary> {
+    compute_summary_of(session, rule, shape, false)
 }
 
 /// As [`compute_summary`], on side B's traces when `b`.
 fn compute_summary_of(
     session: &Session,
     rule: &crate::monitor::TriggerRule,
+    shape: &[f64],
     b: bool,
 ) -> Option<Summary> {
     let pick: tuning::Pick = if b {
@@ -1494,12 +1526,13 @@ fn compute_summary_of(
     if nominal.is_empty() && perturbed.is_empty() {
         return None;
     }
-    let point = sweep(
+    let point = sweep_shaped(
         &nominal,
         &perturbed,
         &[rule.threshold],
         &[rule.debounce],
         rule.cooldown_steps,
+        shape,
     )
     .into_iter()
     .next()?;

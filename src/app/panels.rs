@@ -325,6 +325,7 @@ fn tuning_window(app: &mut ViewerApp, ui: &mut egui::Ui) {
         let view = super::tuning::TuningView {
             session,
             rule: app.state.rule,
+            shape: &app.state.threshold_shape,
             stats: &app.stats.stats,
             curve: &curve,
             current,
@@ -774,11 +775,34 @@ fn step_readout(
     }
 }
 
+/// The threshold over the episode: a horizontal line, or with a shape the
+/// threshold in force at each step (`threshold * shape[min(step, len - 1)]`).
+fn threshold_mark(
+    p: &mut egui_plot::PlotUi<'_>,
+    name: &str,
+    threshold: f64,
+    shape: &[f64],
+    steps: usize,
+    color: egui::Color32,
+) {
+    match shape.len().checked_sub(1) {
+        None => p.hline(HLine::new(name, threshold).color(color)),
+        Some(last) => {
+            let pts: Vec<[f64; 2]> = (0..steps.max(1))
+                .map(|k| [k as f64, threshold * shape[k.min(last)]])
+                .collect();
+            p.line(Line::new(name, PlotPoints::from(pts)).color(color));
+        }
+    }
+}
+
 /// Monitor error with the threshold (drag in the plot to move it); the
 /// threshold dragged to, if any.
 fn error_plot(app: &ViewerApp, ep: &super::ViewEpisode, ui: &mut egui::Ui) -> Option<f64> {
     let frame = app.state.frame as f64;
     let threshold = app.state.rule.threshold;
+    let shape = app.state.threshold_shape.as_slice();
+    let steps = ep.episode.len();
     let trig = app.current_triggers();
     let compare = app.compare_rule().map(|r| r.threshold);
     let trig_b = app.compare_triggers().unwrap_or_default();
@@ -812,7 +836,7 @@ fn error_plot(app: &ViewerApp, ep: &super::ViewEpisode, ui: &mut egui::Ui) -> Op
             if let Some(ev) = event_step(ep) {
                 p.vline(VLine::new("perturbation", ev as f64).color(EVENT));
             }
-            p.hline(HLine::new("threshold", threshold).color(PREDICTED));
+            threshold_mark(p, "threshold", threshold, shape, steps, PREDICTED);
             if let Some(b) = &ep.compare {
                 p.line(Line::new("error B", error_points(&b.trace.errors)).color(COMPARE));
             }
@@ -822,7 +846,7 @@ fn error_plot(app: &ViewerApp, ep: &super::ViewEpisode, ui: &mut egui::Ui) -> Op
                 ep.prediction.as_ref()
             };
             if let (Some(b), Some(pred)) = (compare, b_pred) {
-                p.hline(HLine::new("threshold B", b).color(COMPARE));
+                threshold_mark(p, "threshold B", b, shape, steps, COMPARE);
                 p.points(
                     Points::new("triggers B", trigger_marks(&pred.trace.errors, &trig_b))
                         .radius(3.0)
@@ -831,7 +855,12 @@ fn error_plot(app: &ViewerApp, ep: &super::ViewEpisode, ui: &mut egui::Ui) -> Op
             }
             p.vline(VLine::new("", frame).color(HIDDEN));
             if p.response().dragged() {
-                p.pointer_coordinate().map(|c| c.y)
+                // With a shape the line is dragged where it is: at that step.
+                p.pointer_coordinate()
+                    .map(|c| match shape.len().checked_sub(1) {
+                        None => c.y,
+                        Some(last) => c.y / shape[(c.x.max(0.0) as usize).min(last)],
+                    })
             } else {
                 None
             }

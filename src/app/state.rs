@@ -170,6 +170,9 @@ pub struct EpisodeList {
 #[serde(default)]
 pub struct UiState {
     pub rule: TriggerRule,
+    /// How the threshold grows along an episode (`monitor.toml`'s
+    /// `threshold_shape`; empty: `rule.threshold` at every step).
+    pub threshold_shape: Vec<f64>,
     pub layers: Layers,
     /// Index into the session's episodes.
     pub episode: usize,
@@ -205,6 +208,7 @@ impl Default for UiState {
     fn default() -> Self {
         Self {
             rule: TriggerRule::default(),
+            threshold_shape: Vec::new(),
             layers: Layers::default(),
             episode: 0,
             frame: 0,

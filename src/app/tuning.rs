@@ -24,9 +24,10 @@ use super::Command;
 use super::data::{EpisodePrediction, Session, ViewEpisode};
 use crate::eval::closed_loop::DETECTION_WINDOW;
 use crate::eval::tune::{
-    ErrorTrace, SweepPoint, VerifiedPoint, detection, scored_until, sweep, threshold_grid,
+    ErrorTrace, SweepPoint, VerifiedPoint, detection, scored_until, sweep_shaped,
+    threshold_grid_shaped,
 };
-use crate::monitor::{MonitorConfig, TriggerRule, triggers};
+use crate::monitor::{MonitorConfig, TriggerRule, triggers_shaped};
 
 /// What the rule does on one episode's trace.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -56,8 +57,13 @@ pub fn side_a(e: &ViewEpisode, _compare_model: bool) -> Option<&EpisodePredictio
 }
 
 /// The rule's figures on one prediction; nominal traces are scored up to `until`.
-pub fn episode_stats(p: &EpisodePrediction, rule: &TriggerRule, until: usize) -> EpisodeStats {
-    let trig = triggers(&p.trace.errors, rule);
+pub fn episode_stats(
+    p: &EpisodePrediction,
+    rule: &TriggerRule,
+    shape: &[f64],
+    until: usize,
+) -> EpisodeStats {
+    let trig = triggers_shaped(&p.trace.errors, rule, shape);
     let event = p.trace.event_step;
     let detected = event.and_then(|e| detection(&trig, e));
     let false_triggers = match event {
@@ -84,6 +90,7 @@ pub fn episode_stats(p: &EpisodePrediction, rule: &TriggerRule, until: usize) ->
 pub fn session_stats(
     session: &Session,
     rule: &TriggerRule,
+    shape: &[f64],
     pick: Pick,
 ) -> Vec<Option<EpisodeStats>> {
     let b = session.compare_model.is_some();
@@ -96,7 +103,7 @@ pub fn session_stats(
     session
         .episodes
         .iter()
-        .map(|e| pick(e, b).map(|p| episode_stats(p, rule, until)))
+        .map(|e| pick(e, b).map(|p| episode_stats(p, rule, shape, until)))
         .collect()
 }
 
@@ -119,16 +126,17 @@ pub const CURVE_POINTS: usize = 60;
 
 /// The sweep curve at the rule's debounce and cooldown: trigger ratio and
 /// false triggers over thresholds spread over the loaded errors.
-pub fn sweep_curve(session: &Session, rule: &TriggerRule) -> Vec<SweepPoint> {
+pub fn sweep_curve(session: &Session, rule: &TriggerRule, shape: &[f64]) -> Vec<SweepPoint> {
     let (nominal, perturbed) = split_traces(session, side_a);
     let all: Vec<&ErrorTrace> = nominal.iter().chain(&perturbed).copied().collect();
-    let grid = threshold_grid(&all, CURVE_POINTS);
-    sweep(
+    let grid = threshold_grid_shaped(&all, CURVE_POINTS, shape);
+    sweep_shaped(
         &nominal,
         &perturbed,
         &grid,
         &[rule.debounce],
         rule.cooldown_steps,
+        shape,
     )
 }
 
@@ -146,11 +154,13 @@ pub fn read_monitor_toml(path: &Path, d_q: Option<usize>) -> Result<MonitorConfi
     Ok(cfg)
 }
 
-/// Writes `rule` into the `monitor.toml` at `path`, keeping its other
-/// settings when the file exists (the defaults otherwise); atomic.
+/// Writes `rule` and its threshold `shape` into the `monitor.toml` at
+/// `path`, keeping its other settings when the file exists (the defaults
+/// otherwise); atomic.
 pub fn write_monitor_toml(
     path: &Path,
     rule: &TriggerRule,
+    shape: &[f64],
     d_q: Option<usize>,
 ) -> Result<(), String> {
     let mut cfg = if path.exists() {
@@ -159,6 +169,7 @@ pub fn write_monitor_toml(
         MonitorConfig::default()
     };
     cfg.rule = *rule;
+    cfg.threshold_shape = shape.to_vec();
     let text = toml::to_string(&cfg).map_err(|e| format!("monitor config to TOML: {e}"))?;
     crate::files::write_atomic(path, text.as_bytes())
         .map_err(|e| format!("cannot write {}: {e}", path.display()))
@@ -233,6 +244,8 @@ pub struct TuningPanel {
 pub struct TuningView<'a> {
     pub session: &'a Session,
     pub rule: TriggerRule,
+    /// The rule's threshold shape (empty: one threshold throughout).
+    pub shape: &'a [f64],
     pub stats: &'a [Option<EpisodeStats>],
     pub curve: &'a [SweepPoint],
     /// The current rule's point (the all-episode summary).
@@ -252,6 +265,19 @@ pub struct TuningView<'a> {
 /// Where the first plan is followed for good: the label of a trace's kind.
 fn kind(s: &EpisodeStats) -> &'static str {
     if s.closed_loop { "run" } else { "replay" }
+}
+
+/// How a loaded shape reads in a status line.
+fn shape_text(shape: &[f64]) -> String {
+    if shape.is_empty() {
+        String::new()
+    } else {
+        format!(
+            " at the end, growing from {:.2}x of it over {} steps (threshold_shape)",
+            shape[0],
+            shape.len()
+        )
+    }
 }
 
 fn opt(v: Option<usize>) -> String {
@@ -440,13 +466,15 @@ impl TuningPanel {
                 match read_monitor_toml(Path::new(&self.toml_path), view.d_q) {
                     Ok(cfg) => {
                         self.status = Some(format!(
-                            "loaded {}: threshold {:.2}, debounce {}, cooldown {}",
+                            "loaded {}: threshold {:.2}{}, debounce {}, cooldown {}",
                             absolute(&self.toml_path).display(),
                             cfg.rule.threshold,
+                            shape_text(&cfg.threshold_shape),
                             cfg.rule.debounce,
                             cfg.rule.cooldown_steps
                         ));
                         out.push(Command::SetRule(cfg.rule));
+                        out.push(Command::SetThresholdShape(cfg.threshold_shape));
                     }
                     Err(e) => self.status = Some(e),
                 }
@@ -459,10 +487,12 @@ impl TuningPanel {
                 .clicked()
             {
                 let path = PathBuf::from(&self.toml_path);
-                self.status = Some(match write_monitor_toml(&path, &view.rule, view.d_q) {
-                    Ok(()) => format!("wrote {}", absolute(&self.toml_path).display()),
-                    Err(e) => e,
-                });
+                self.status = Some(
+                    match write_monitor_toml(&path, &view.rule, view.shape, view.d_q) {
+                        Ok(()) => format!("wrote {}", absolute(&self.toml_path).display()),
+                        Err(e) => e,
+                    },
+                );
             }
         });
         if let Some(s) = &self.status {

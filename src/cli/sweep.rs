@@ -483,6 +483,11 @@ fn tune_prediction(dir: &Path, task: &str, m: &mut BTreeMap<String, f64>) -> Res
         .get("replan_from_start")
         .and_then(|v| v.as_bool())
         .unwrap_or(false);
+    let replans = rule.get("replan").and_then(|v| v.as_bool()).unwrap_or(true);
+    let shaped = rule
+        .get("threshold_shape")
+        .and_then(|v| v.as_array())
+        .is_some_and(|v| !v.is_empty());
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
     let col = |n: &str| header.iter().position(|h| *h == n);
@@ -496,6 +501,8 @@ fn tune_prediction(dir: &Path, task: &str, m: &mut BTreeMap<String, f64>) -> Res
             && num(f, "debounce") == Some(debounce as f64)
             && num(f, "replan_every_steps").unwrap_or(0.0) == period as f64
             && num(f, "replan_from_start").unwrap_or(0.0) == f64::from(u8::from(from_start))
+            && num(f, "shaped").unwrap_or(0.0) == f64::from(u8::from(shaped))
+            && num(f, "replan").unwrap_or(1.0) == f64::from(u8::from(replans))
     });
     let Some(row) = row else {
         bail!(

@@ -11,7 +11,7 @@ use clap::Args;
 use kubm::eval::closed_loop::{MonitoredRunner, run_episodes};
 use kubm::eval::{plot, tune as sweep};
 use kubm::model::load_model;
-use kubm::monitor::{ErrorMetric, MonitorConfig};
+use kubm::monitor::{ErrorMetric, MonitorConfig, threshold_shape};
 use kubm::plan::Planner;
 use kubm::recording;
 use kubm::sim::Scenario;
@@ -77,6 +77,22 @@ pub struct TuneArgs {
     /// falls; on: always (its best rule); off: never.
     #[arg(long, value_enum, default_value = "auto")]
     replan_from_start: Choice,
+    /// Let the threshold grow along the episode as the nominal runs' error
+    /// does (`threshold_shape`: per step the 90 % quantile of the nominal
+    /// errors, non-decreasing, divided by its end value, at least 0.25).
+    /// auto: sweep and run the rules closed loop both ways and keep the one
+    /// the recommendation rule picks; on: only shaped; off: one threshold
+    /// throughout, as in the paper.
+    #[arg(long, value_enum, default_value = "auto")]
+    threshold_shape: Choice,
+    /// With --simulate and --verify: whether the recommendation replans on
+    /// triggers. auto: run the kept rule once more without replanning (the
+    /// plan alone, its triggers only recorded) and keep replanning when its
+    /// mean of nominal and perturbed success is at least the plan alone's;
+    /// otherwise write `replan = false` (monitor only); on: always replan;
+    /// off: monitor only.
+    #[arg(long, value_enum, default_value = "auto")]
+    replan: Choice,
     /// Folder for sweep.csv and sweep.png.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -86,6 +102,15 @@ pub struct TuneArgs {
     /// Topic map (TOML) for bags recorded with other topic names.
     #[arg(long)]
     topic_map: Option<PathBuf>,
+}
+
+/// The rules swept with one threshold shape (empty: one threshold throughout).
+struct Family {
+    shape: Vec<f64>,
+    grid_len: usize,
+    points: Vec<sweep::SweepPoint>,
+    /// Candidates to run closed loop.
+    rules: Vec<(f64, usize)>,
 }
 
 /// Whether tune uses a replanning option: tried and kept when it pays, always, or never.
@@ -223,18 +248,51 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         _ => bail!("give --nominal and --perturbed recordings, or --simulate N"),
     };
     let all: Vec<sweep::ErrorTrace> = nominal.iter().chain(&perturbed).cloned().collect();
-    let grid = sweep::threshold_grid(&all, a.thresholds);
+    // One threshold throughout, and/or one that grows as the nominal error does.
+    let shape = match a.threshold_shape {
+        Choice::Off => Vec::new(),
+        _ => threshold_shape(nominal.iter().map(|t| t.errors.as_slice())),
+    };
+    let shapes: Vec<Vec<f64>> = match a.threshold_shape {
+        Choice::On if !shape.is_empty() => vec![shape],
+        Choice::Auto if !shape.is_empty() => vec![Vec::new(), shape],
+        _ => vec![Vec::new()],
+    };
     let t0 = std::time::Instant::now();
-    let points = sweep::sweep(&nominal, &perturbed, &grid, &debounces, a.cooldown);
+    let families: Vec<Family> = shapes
+        .into_iter()
+        .map(|shape| {
+            let grid = sweep::threshold_grid_shaped(&all, a.thresholds, &shape);
+            let points =
+                sweep::sweep_shaped(&nominal, &perturbed, &grid, &debounces, a.cooldown, &shape);
+            let rules = sweep::candidates(&points, a.max_false, a.verify);
+            Family {
+                shape,
+                grid_len: grid.len(),
+                points,
+                rules,
+            }
+        })
+        .collect();
     let sweep_secs = t0.elapsed().as_secs_f64();
-    let chosen = sweep::recommend(&points, a.max_false);
+    // The plan-once choice over both families.
+    let all_points: Vec<sweep::SweepPoint> = families
+        .iter()
+        .flat_map(|f| f.points.iter().copied())
+        .collect();
+    let chosen: Option<(&Family, sweep::SweepPoint)> = sweep::recommend(&all_points, a.max_false)
+        .and_then(|c| {
+            families
+                .iter()
+                .find(|f| f.points.contains(&c))
+                .map(|f| (f, c))
+        });
     // Plan-once figures propose; closed-loop runs with replanning decide.
     let mut live = MonitorConfig {
         metric,
         ..MonitorConfig::default()
     };
     live.rule.cooldown_steps = a.cooldown;
-    let rules = sweep::candidates(&points, a.max_false, a.verify);
     // `rules` run closed loop on `base`, with a progress bar when `label` names one.
     let run_closed_loop = |base: &MonitorConfig,
                            (task, n): (TaskKind, usize),
@@ -262,21 +320,41 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         }
         Ok(v)
     };
-    let verified = match sim_task {
-        Some(sim) if a.verify > 0 && chosen.is_some() => Some(run_closed_loop(
-            &live,
-            sim,
-            &rules,
-            Some("closed-loop runs"),
-        )?),
-        _ => None,
+    let shaped = |shape: &[f64]| MonitorConfig {
+        threshold_shape: shape.to_vec(),
+        ..live.clone()
     };
-    let verified_choice = verified
-        .as_deref()
-        .and_then(|v| sweep::recommend_verified(v, a.max_false));
+    // Every family's candidates closed loop: (family, figures).
+    let mut verified: Option<Vec<(usize, sweep::VerifiedPoint)>> = None;
+    if let Some(sim) = sim_task.filter(|_| a.verify > 0 && chosen.is_some()) {
+        let mut v = Vec::new();
+        for (i, f) in families.iter().enumerate() {
+            let label = if f.shape.is_empty() {
+                "closed-loop runs"
+            } else {
+                "closed-loop runs, shaped threshold"
+            };
+            let runs = run_closed_loop(&shaped(&f.shape), sim, &f.rules, Some(label))?;
+            v.extend(runs.into_iter().map(|p| (i, p)));
+        }
+        verified = Some(v);
+    }
+    let verified_choice: Option<(usize, sweep::VerifiedPoint)> =
+        verified.as_deref().and_then(|v| {
+            let points: Vec<sweep::VerifiedPoint> = v.iter().map(|(_, p)| *p).collect();
+            let c = sweep::recommend_verified(&points, a.max_false)?;
+            v.iter().find(|(_, p)| *p == c).copied()
+        });
+    // The family the rule comes from, and its shape.
+    let family = verified_choice
+        .map(|(i, _)| &families[i])
+        .or(chosen.map(|(f, _)| f))
+        .unwrap_or(&families[0]);
+    let live = shaped(&family.shape);
+    let verified_choice = verified_choice.map(|(_, p)| p);
     let rule = verified_choice
         .map(|v| (v.threshold, v.debounce))
-        .or(chosen.map(|c| (c.threshold, c.debounce)));
+        .or(chosen.map(|(_, c)| (c.threshold, c.debounce)));
     // The rule kept, beside a periodic replan: kept when it pays on both.
     let mut periodic_runs = Vec::new();
     if let (Some(sim), Some(choice)) = (sim_task, verified_choice) {
@@ -303,7 +381,8 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             replan_every_steps: every_steps.unwrap_or(0),
             ..live.clone()
         };
-        regrasp_runs = run_closed_loop(&base, sim, &rules, Some("closed-loop runs, regrasp"))?;
+        regrasp_runs =
+            run_closed_loop(&base, sim, &family.rules, Some("closed-loop runs, regrasp"))?;
         let current = every_steps
             .and_then(|e| periodic_runs.iter().find(|(p, _)| *p == e))
             .map_or(choice, |(_, p)| *p);
@@ -313,15 +392,47 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         });
     }
     let rule = regrasp.map(|r| (r.threshold, r.debounce)).or(rule);
+    // The figures of what is kept, and of the plan alone under the same rule:
+    // replanning is kept only where it does not lose against not replanning.
+    let kept = regrasp
+        .or_else(|| {
+            every_steps.and_then(|e| periodic_runs.iter().find(|(p, _)| *p == e).map(|(_, p)| *p))
+        })
+        .or(verified_choice);
+    let mut plan_alone = None;
+    if let (Some(sim), Some(k)) = (sim_task, kept)
+        && a.replan == Choice::Auto
+    {
+        let base = MonitorConfig {
+            replan: false,
+            ..live.clone()
+        };
+        plan_alone = run_closed_loop(&base, sim, &[(k.threshold, k.debounce)], None)?
+            .into_iter()
+            .next();
+    }
+    let mean = |p: &sweep::VerifiedPoint| 0.5 * (p.nominal_success + p.perturbed_success);
+    let replan = match a.replan {
+        Choice::On => true,
+        Choice::Off => false,
+        Choice::Auto => match (kept, plan_alone) {
+            (Some(k), Some(alone)) => mean(&k) >= mean(&alone) - 1e-9,
+            _ => true,
+        },
+    };
     if let Some(out) = &a.out {
         std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
         let mut csv = String::from(
-            "threshold,debounce,trigger_ratio,false_triggers_per_episode,early_triggers_per_episode,mean_delay_steps\n",
+            "threshold,debounce,shaped,trigger_ratio,false_triggers_per_episode,early_triggers_per_episode,mean_delay_steps\n",
         );
-        for p in &points {
+        for (f, p) in families
+            .iter()
+            .flat_map(|f| f.points.iter().map(move |p| (f, p)))
+        {
             csv.push_str(&format!(
-                "{},{},{},{},{},{}\n",
+                "{},{},{},{},{},{},{}\n",
                 p.threshold,
+                u8::from(!f.shape.is_empty()),
                 p.debounce,
                 p.trigger_ratio,
                 p.false_triggers_per_episode,
@@ -332,19 +443,46 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             ));
         }
         write_text(&out.join("sweep.csv"), &csv)?;
+        // The plan-once traces the sweep scored, one row per step.
+        let mut csv = String::from("scenario,episode,event_step,step,error\n");
+        for (scenario, traces) in [("nominal", &nominal), ("perturbed", &perturbed)] {
+            for (i, tr) in traces.iter().enumerate() {
+                let event = tr.event_step.map(|s| s.to_string()).unwrap_or_default();
+                for (t, e) in tr.errors.iter().enumerate() {
+                    let e = e.map(|e| e.to_string()).unwrap_or_default();
+                    csv.push_str(&format!("{scenario},{i},{event},{t},{e}\n"));
+                }
+            }
+        }
+        write_text(&out.join("traces.csv"), &csv)?;
         if let Some(v) = &verified {
             let mut csv = String::from(
-                "threshold,debounce,replan_every_steps,replan_from_start,trigger_ratio,false_triggers_per_episode,mean_delay_steps,nominal_success,perturbed_success\n",
+                "threshold,debounce,shaped,replan,replan_every_steps,replan_from_start,trigger_ratio,false_triggers_per_episode,mean_delay_steps,nominal_success,perturbed_success\n",
             );
             let regrasp_every = every_steps.unwrap_or(0);
+            let shaped = u8::from(!family.shape.is_empty());
+            let (alone_every, alone_start) = if regrasp.is_some() {
+                (regrasp_every, 1)
+            } else {
+                (every_steps.unwrap_or(0), 0)
+            };
             let rows = v
                 .iter()
-                .map(|p| (0, 0, p))
-                .chain(periodic_runs.iter().map(|(e, p)| (*e, 0, p)))
-                .chain(regrasp_runs.iter().map(|p| (regrasp_every, 1, p)));
-            for (every, from_start, p) in rows {
+                .map(|(i, p)| (u8::from(!families[*i].shape.is_empty()), 1, 0, 0, p))
+                .chain(periodic_runs.iter().map(|(e, p)| (shaped, 1, *e, 0, p)))
+                .chain(
+                    regrasp_runs
+                        .iter()
+                        .map(|p| (shaped, 1, regrasp_every, 1, p)),
+                )
+                .chain(
+                    plan_alone
+                        .iter()
+                        .map(|p| (shaped, 0, alone_every, alone_start, p)),
+                );
+            for (shaped, replan, every, from_start, p) in rows {
                 csv.push_str(&format!(
-                    "{},{},{every},{from_start},{},{},{},{},{}\n",
+                    "{},{},{shaped},{replan},{every},{from_start},{},{},{},{},{}\n",
                     p.threshold,
                     p.debounce,
                     p.trigger_ratio,
@@ -359,14 +497,22 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             write_text(&out.join("closed_loop.csv"), &csv)?;
         }
         plot::sweep_png(
-            &points,
-            chosen.as_ref(),
+            &family.points,
+            chosen
+                .filter(|(f, _)| std::ptr::eq(*f, family))
+                .map(|(_, c)| c)
+                .as_ref(),
             metric.unit(),
             &format!(
-                "{}: {} nominal, {} perturbed episodes",
+                "{}: {} nominal, {} perturbed episodes{}",
                 model.meta.task,
                 nominal.len(),
-                perturbed.len()
+                perturbed.len(),
+                if family.shape.is_empty() {
+                    ""
+                } else {
+                    ", shaped threshold (its end value)"
+                }
             ),
             &out.join("sweep.png"),
         )?;
@@ -381,24 +527,34 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         m.rule.cooldown_steps = a.cooldown;
         m.replan_every_steps = every_steps.unwrap_or(0);
         m.replan_from_start = regrasp.is_some();
+        m.threshold_shape = family.shape.clone();
+        m.replan = replan;
         let text = toml::to_string(&m).context("monitor config to TOML")?;
         write_text(path, &text)?;
     }
     if !quiet {
         outln!(
             "swept {} thresholds x {} debounce values over {} nominal and {} perturbed episodes in {:.3} ms",
-            grid.len(),
+            families.iter().map(|f| f.grid_len).sum::<usize>(),
             debounces.len(),
             nominal.len(),
             perturbed.len(),
             sweep_secs * 1e3
         )?;
+        let shaped_text = |shape: &[f64]| {
+            if shape.is_empty() {
+                ""
+            } else {
+                " (shaped: at the end of the episode; it grows to there as the nominal error does)"
+            }
+        };
         match &chosen {
-            Some(c) => outln!(
-                "recommended: threshold {:.3} {} with debounce {}: trigger ratio {:.0} %, {:.2} false triggers per nominal episode, mean delay {} steps \
+            Some((f, c)) => outln!(
+                "recommended: threshold {:.3} {}{} with debounce {}: trigger ratio {:.0} %, {:.2} false triggers per nominal episode, mean delay {} steps \
                  (rule: highest trigger ratio with at most {} false triggers per nominal episode, then shortest delay)",
                 c.threshold,
                 metric.unit(),
+                shaped_text(&f.shape),
                 c.debounce,
                 100.0 * c.trigger_ratio,
                 c.false_triggers_per_episode,
@@ -410,12 +566,13 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         if let (Some(v), Some(n)) = (&verified, sim_task.map(|(_, n)| n)) {
             match &verified_choice {
                 Some(c) => outln!(
-                    "closed loop with replanning ({} rules x {n} nominal and {n} perturbed episodes): threshold {:.3} {} with debounce {}: \
+                    "closed loop with replanning ({} rules x {n} nominal and {n} perturbed episodes): threshold {:.3} {}{} with debounce {}: \
                      trigger ratio {:.0} %, {:.2} false triggers per nominal episode, mean delay {} steps, success {:.0} % nominal / {:.0} % perturbed; \
                      this rule is the recommendation",
                     v.len(),
                     c.threshold,
                     metric.unit(),
+                    shaped_text(&family.shape),
                     c.debounce,
                     100.0 * c.trigger_ratio,
                     c.false_triggers_per_episode,
@@ -467,6 +624,21 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 )?,
                 None => outln!("replanning as a regrasp: no rule within --max-false")?,
             }
+        }
+        if let (Some(k), Some(alone)) = (kept, plan_alone) {
+            outln!(
+                "the same rule without replanning (the plan alone, triggers recorded): success {:.0} % nominal / {:.0} % perturbed \
+                 (replanning: {:.0} % / {:.0} %); {}",
+                100.0 * alone.nominal_success,
+                100.0 * alone.perturbed_success,
+                100.0 * k.nominal_success,
+                100.0 * k.perturbed_success,
+                if replan {
+                    "replanning kept"
+                } else {
+                    "replanning loses here: the recommendation monitors only (`replan = false`)"
+                }
+            )?;
         }
     }
     Ok(())

@@ -19,7 +19,7 @@ use std::borrow::Borrow;
 use serde::Serialize;
 
 use crate::monitor::{
-    Monitor, MonitorConfig, MonitorInput, MonitorTrace, PlanSource, TriggerRule, triggers,
+    Monitor, MonitorConfig, MonitorInput, MonitorTrace, PlanSource, TriggerRule, triggers_shaped,
 };
 use crate::recording::{Episode, EventKind};
 
@@ -128,9 +128,27 @@ pub fn recorded_trace<S: PlanSource + ?Sized>(
 /// `n` thresholds at evenly spaced quantiles (5 % to 99.5 %) of every error
 /// value in the traces, so the grid is dense where the errors are.
 pub fn threshold_grid<T: Borrow<ErrorTrace>>(traces: &[T], n: usize) -> Vec<f64> {
+    threshold_grid_shaped(traces, n, &[])
+}
+
+/// [`threshold_grid`] for a rule with a threshold shape: quantiles of each
+/// error divided by the shape's value at its step, so the grid holds the
+/// values of `rule.threshold` at which some step's error crosses.
+pub fn threshold_grid_shaped<T: Borrow<ErrorTrace>>(
+    traces: &[T],
+    n: usize,
+    shape: &[f64],
+) -> Vec<f64> {
+    let scale = |k: usize| shape.get(k.min(shape.len().saturating_sub(1))).copied();
     let mut all: Vec<f64> = traces
         .iter()
-        .flat_map(|t| t.borrow().errors.iter().flatten().copied())
+        .flat_map(|t| {
+            t.borrow()
+                .errors
+                .iter()
+                .enumerate()
+                .filter_map(move |(k, e)| e.map(|e| e / scale(k).unwrap_or(1.0)))
+        })
         .filter(|v| v.is_finite())
         .collect();
     if all.is_empty() || n == 0 {
@@ -172,6 +190,27 @@ pub fn sweep<T: Borrow<ErrorTrace>>(
     debounces: &[usize],
     cooldown_steps: usize,
 ) -> Vec<SweepPoint> {
+    sweep_shaped(
+        nominal,
+        perturbed,
+        thresholds,
+        debounces,
+        cooldown_steps,
+        &[],
+    )
+}
+
+/// [`sweep`] for a rule whose threshold is scaled per step by `shape`
+/// (`MonitorConfig::threshold_shape`; the sweep's thresholds are values of
+/// `rule.threshold`).
+pub fn sweep_shaped<T: Borrow<ErrorTrace>>(
+    nominal: &[T],
+    perturbed: &[T],
+    thresholds: &[f64],
+    debounces: &[usize],
+    cooldown_steps: usize,
+    shape: &[f64],
+) -> Vec<SweepPoint> {
     let scored_until = scored_until(perturbed.iter().filter_map(|t| t.borrow().event_step));
     let mut out = Vec::with_capacity(thresholds.len() * debounces.len());
     for &debounce in debounces {
@@ -184,7 +223,7 @@ pub fn sweep<T: Borrow<ErrorTrace>>(
             let false_count: usize = nominal
                 .iter()
                 .map(|t| {
-                    triggers(&t.borrow().errors, &rule)
+                    triggers_shaped(&t.borrow().errors, &rule, shape)
                         .iter()
                         .filter(|&&s| s < scored_until)
                         .count()
@@ -194,7 +233,7 @@ pub fn sweep<T: Borrow<ErrorTrace>>(
             for t in perturbed {
                 let t = t.borrow();
                 let p = t.event_step.unwrap_or(0);
-                let trig = triggers(&t.errors, &rule);
+                let trig = triggers_shaped(&t.errors, &rule, shape);
                 early += trig.iter().filter(|&&s| s < p).count();
                 if let Some(s) = detection(&trig, p) {
                     detected += 1;

@@ -12,7 +12,10 @@ use serde::{Deserialize, Serialize};
 
 pub use metric::{ErrorMetric, PointErrors, StepError, cosine_error, point_errors};
 pub use splice::{BlendShape, Follower, SpliceConfig, closest_index};
-pub use trigger::{StepStatus, TriggerRule, TriggerState, triggers};
+pub use trigger::{
+    SHAPE_FLOOR, SHAPE_QUANTILE, StepStatus, TriggerRule, TriggerState, threshold_shape, triggers,
+    triggers_shaped,
+};
 
 use crate::plan::{Plan, Planner};
 
@@ -94,6 +97,15 @@ pub struct MonitorConfig {
     /// that the demonstrations only hold with the object where the hand
     /// expects it.
     pub replan_from_start: bool,
+    /// How the threshold grows along the episode: at the `k`-th step since
+    /// the monitor's first, the rule fires above `rule.threshold *
+    /// threshold_shape[min(k, len - 1)]`. Empty: the same threshold at every
+    /// step, as in the paper. A plan's own error grows with its age, so one
+    /// threshold is either too low late (false triggers on the drift) or too
+    /// high early (moves missed); `kubm tune` writes a shape from the nominal
+    /// runs' error (see [`threshold_shape()`]).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub threshold_shape: Vec<f64>,
 }
 
 impl Default for MonitorConfig {
@@ -110,6 +122,7 @@ impl Default for MonitorConfig {
             splice_from_command: false,
             replan_every_steps: 0,
             replan_from_start: false,
+            threshold_shape: Vec::new(),
         }
     }
 }
@@ -119,6 +132,14 @@ impl Default for MonitorConfig {
 pub const MAX_HORIZON: usize = 100_000;
 
 impl MonitorConfig {
+    /// The threshold in force `k` steps after the monitor's first step.
+    pub fn threshold_at(&self, k: usize) -> f64 {
+        match self.threshold_shape.len() {
+            0 => self.rule.threshold,
+            n => self.rule.threshold * self.threshold_shape[k.min(n - 1)],
+        }
+    }
+
     /// Every value usable, for a robot of `d_q` joints: a threshold that is a
     /// number at least 0, a debounce of at least 1, a horizon from 1 to
     /// [`MAX_HORIZON`], and a rate limit of one finite positive value or one
@@ -156,6 +177,24 @@ impl MonitorConfig {
                 "replan_every_steps",
                 self.replan_every_steps.to_string(),
                 &format!("0 (off) to {MAX_HORIZON} steps"),
+            );
+        }
+        if self.threshold_shape.len() > MAX_HORIZON {
+            return bad(
+                "threshold_shape",
+                format!("{} values", self.threshold_shape.len()),
+                &format!("at most {MAX_HORIZON} values"),
+            );
+        }
+        if let Some(v) = self
+            .threshold_shape
+            .iter()
+            .find(|v| !(v.is_finite() && **v > 0.0))
+        {
+            return bad(
+                "threshold_shape",
+                format!("[.., {v}, ..]"),
+                "finite numbers > 0 (or an empty list: one threshold throughout)",
             );
         }
         let deltas = &self.splice.max_step_delta;
@@ -241,6 +280,10 @@ pub struct TraceStep {
     pub visible: usize,
     pub excluded: usize,
     pub status: StepStatus,
+    /// The threshold in force at this step (`rule.threshold`, times the
+    /// shape's value with a `threshold_shape`).
+    #[serde(default)]
+    pub threshold: f64,
     /// The plan followed and its index at this step (before any replan made now).
     pub plan_id: usize,
     pub plan_index: usize,
@@ -303,6 +346,8 @@ pub struct Monitor<'a, S: PlanSource + ?Sized> {
     before_replan: Option<(Follower, Vec<f64>)>,
     /// Joints at the first step (`replan_from_start`).
     start_q: Vec<f64>,
+    /// The first step's number (`threshold_shape` counts from it).
+    start_step: usize,
 }
 
 impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
@@ -331,6 +376,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             follower,
             goal: input.goal.to_vec(),
             start_q: input.q.to_vec(),
+            start_step: input.step,
             trace: MonitorTrace {
                 steps: Vec::new(),
                 replans: Vec::new(),
@@ -407,7 +453,8 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             ErrorMetric::MeanPoint => pts.and_then(|p| p.mean_point_px),
             ErrorMetric::Cosine => cos,
         };
-        let rule = cfg.rule;
+        let mut rule = cfg.rule;
+        rule.threshold = cfg.threshold_at(input.step.saturating_sub(self.start_step));
         let status = self.trigger.update(&rule, error);
         let goal_changed = cfg.replan_on_goal_change && input.goal != self.goal.as_slice();
         let (visible, excluded) = pts.map_or((0, 0), |p| (p.visible, p.excluded));
@@ -420,6 +467,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             visible,
             excluded,
             status,
+            threshold: rule.threshold,
             plan_id: self.follower.plan_id(),
             plan_index: index,
         });
@@ -434,7 +482,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             None
         };
         if let (Some(reason), Some(feature)) = (reason, observed) {
-            self.replan(input, &feature, reason, error)?;
+            self.replan(input, &feature, reason, error, rule.threshold)?;
         }
         let cmd = self.follower.command(input.step);
         self.trace.commands.extend_from_slice(&cmd);
@@ -458,6 +506,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         feature: &[f32],
         reason: ReplanReason,
         error: Option<f64>,
+        threshold: f64,
     ) -> Result<(), MonitorError> {
         let cfg = &self.trace.config;
         let current = match self.follower.last_command() {
@@ -495,7 +544,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             step: input.step,
             reason,
             error,
-            threshold: cfg.rule.threshold,
+            threshold,
             old_plan: self.follower.plan_id(),
             new_plan: new_id,
             splice_index,

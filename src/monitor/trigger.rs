@@ -90,11 +90,61 @@ impl TriggerState {
 /// The steps at which `rule` triggers over a stored error trace (the plan is
 /// not changed by the triggers).
 pub fn triggers(errors: &[Option<f64>], rule: &TriggerRule) -> Vec<usize> {
+    triggers_shaped(errors, rule, &[])
+}
+
+/// [`triggers`] with the threshold scaled per step by `shape` as the live
+/// monitor scales it (`MonitorConfig::threshold_shape`; step `k` of the trace
+/// is the `k`-th since the monitor's first).
+pub fn triggers_shaped(errors: &[Option<f64>], rule: &TriggerRule, shape: &[f64]) -> Vec<usize> {
     let mut state = TriggerState::default();
+    let mut at = *rule;
     errors
         .iter()
         .enumerate()
-        .filter(|(_, e)| state.update(rule, **e) == StepStatus::Trigger)
+        .filter(|(t, e)| {
+            if let Some(last) = shape.len().checked_sub(1) {
+                at.threshold = rule.threshold * shape[(*t).min(last)];
+            }
+            state.update(&at, **e) == StepStatus::Trigger
+        })
         .map(|(t, _)| t)
         .collect()
+}
+
+/// Quantile of the nominal error that a threshold shape follows.
+pub const SHAPE_QUANTILE: f64 = 0.9;
+/// Least value of a threshold shape: early on a trigger still needs a quarter
+/// of the end threshold (the plan's error there is mostly tracker noise).
+pub const SHAPE_FLOOR: f64 = 0.25;
+
+/// A threshold shape from nominal error traces (step `k` of each trace the
+/// `k`-th since the monitor's first): per step the [`SHAPE_QUANTILE`] of the
+/// errors seen there, made non-decreasing (a plan's drift does not undo
+/// itself), divided by its largest value and raised to at least
+/// [`SHAPE_FLOOR`]. The shape ends at 1, so `rule.threshold` is the threshold
+/// at the end of the episode. Empty when no trace has an error.
+pub fn threshold_shape<'a>(traces: impl IntoIterator<Item = &'a [Option<f64>]>) -> Vec<f64> {
+    let traces: Vec<&[Option<f64>]> = traces.into_iter().collect();
+    let len = traces.iter().map(|t| t.len()).max().unwrap_or(0);
+    let mut level = 0.0f64;
+    let mut shape = Vec::with_capacity(len);
+    for k in 0..len {
+        let mut at: Vec<f64> = traces
+            .iter()
+            .filter_map(|t| t.get(k).copied().flatten())
+            .filter(|e| e.is_finite())
+            .collect();
+        if !at.is_empty() {
+            at.sort_by(f64::total_cmp);
+            let i = ((at.len() - 1) as f64 * SHAPE_QUANTILE).round() as usize;
+            level = level.max(at[i]);
+        }
+        shape.push(level);
+    }
+    let top = shape.last().copied().unwrap_or(0.0);
+    if !(top > 0.0 && top.is_finite()) {
+        return Vec::new();
+    }
+    shape.iter().map(|v| (v / top).max(SHAPE_FLOOR)).collect()
 }

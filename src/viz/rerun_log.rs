@@ -479,10 +479,14 @@ pub fn log_step(
         if let Some(e) = ts.error {
             rec.log("monitor/error", &rerun::Scalars::single(e))?;
         }
-        rec.log(
-            "monitor/threshold",
-            &rerun::Scalars::single(trace.config.rule.threshold),
-        )?;
+        // The threshold in force at the step (it grows with a threshold shape;
+        // traces stored before steps held it have 0 there).
+        let threshold = if ts.threshold > 0.0 {
+            ts.threshold
+        } else {
+            trace.config.rule.threshold
+        };
+        rec.log("monitor/threshold", &rerun::Scalars::single(threshold))?;
         rec.log(
             "monitor/visible_points",
             &rerun::Scalars::single(ts.visible as f64),

@@ -10,7 +10,7 @@ use egui_kittest::Harness;
 use egui_kittest::kittest::Queryable;
 use kubm::app::data::load_session;
 use kubm::app::{Command, Layer, UiState, ViewerApp};
-use kubm::monitor::{MonitorConfig, triggers};
+use kubm::monitor::{MonitorConfig, triggers, triggers_shaped};
 
 use crate::common::s;
 
@@ -929,13 +929,64 @@ fn tuning_window_table_sweep_and_monitor_toml() {
     let cfg = MonitorConfig::from_toml(&std::fs::read_to_string(&toml).unwrap(), 9).unwrap();
     assert_eq!(cfg.replan_every_steps, 7);
 
+    // A threshold that grows along the episode: loaded with the rule, the
+    // table and summary score it as the live monitor applies it, and saving
+    // keeps it.
+    let shape: Vec<f64> = (0..40).map(|k| (0.25 + k as f64 / 40.0).min(1.0)).collect();
+    let mut with_shape = cfg.clone();
+    with_shape.threshold_shape = shape.clone();
+    // A threshold at which the shape changes some trigger on these traces.
+    let mut values: Vec<f64> = errors.iter().flatten().flatten().copied().collect();
+    values.sort_by(f64::total_cmp);
+    with_shape.rule.threshold = values
+        .iter()
+        .map(|v| v * 2.0)
+        .find(|&t| {
+            let r = kubm::monitor::TriggerRule {
+                threshold: t,
+                ..with_shape.rule
+            };
+            errors
+                .iter()
+                .any(|e| triggers_shaped(e, &r, &shape) != triggers(e, &r))
+        })
+        .unwrap();
+    std::fs::write(&toml, toml::to_string(&with_shape).unwrap()).unwrap();
+    h.get_by_label("load").click();
+    h.run();
+    assert_eq!(h.state().state.threshold_shape, shape);
+    h.get_by_label_contains("(threshold_shape)");
+    let rule = h.state().state.rule;
+    let stats = h.state_mut().episode_stats().to_vec();
+    let mut differs = false;
+    for (i, e) in errors.iter().enumerate() {
+        let trig = triggers_shaped(e, &rule, &shape);
+        differs |= trig != triggers(e, &rule);
+        assert_eq!(stats[i].unwrap().triggers, trig.len());
+        assert_eq!(stats[i].unwrap().first_trigger, trig.first().copied());
+    }
+    assert!(differs, "the shape changes no trigger on these traces");
+    assert_eq!(
+        h.state().current_triggers(),
+        triggers_shaped(&errors[h.state().state.episode], &rule, &shape)
+    );
+    h.get_by_label("save").click();
+    h.run();
+    let cfg = MonitorConfig::from_toml(&std::fs::read_to_string(&toml).unwrap(), 9).unwrap();
+    assert_eq!(cfg.threshold_shape, shape);
+    // A shape with a value that is not finite and > 0 is not taken.
+    h.state_mut()
+        .push(Command::SetThresholdShape(vec![0.5, f64::NAN]));
+    h.state_mut().apply_commands();
+    assert_eq!(h.state().state.threshold_shape, shape);
+
     // A bad file: the error names it and the key; the rule stays.
     std::fs::write(&toml, "[rule]\nthreshold = -1.0\n").unwrap();
     h.get_by_label("load").click();
     h.run();
     h.get_by_label_contains("rule.threshold = -1");
     h.get_by_label_contains(&toml.display().to_string());
-    assert_eq!(h.state().state.rule.threshold, 12.5);
+    assert_eq!(h.state().state.rule.threshold, with_shape.rule.threshold);
 }
 
 #[test]

@@ -355,7 +355,9 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
         kubm::monitor::MonitorConfig::from_toml(&std::fs::read_to_string(&monitor).unwrap(), 9)
             .unwrap();
     let verified = std::fs::read_to_string(tune_out.join("closed_loop.csv")).unwrap();
-    let row: Vec<f64> = verified
+    let header: Vec<&str> = verified.lines().next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let table: Vec<Vec<f64>> = verified
         .lines()
         .skip(1)
         .map(|l| {
@@ -363,30 +365,65 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
                 .map(|v| v.parse().unwrap_or(f64::NAN))
                 .collect::<Vec<f64>>()
         })
+        .collect();
+    let flag = |b: bool| f64::from(u8::from(b));
+    let shaped = flag(!cfg.threshold_shape.is_empty());
+    let row = table
+        .iter()
         .find(|r| {
-            r[0] == cfg.rule.threshold
-                && r[1] as usize == cfg.rule.debounce
-                && r[2] as usize == cfg.replan_every_steps
-                && (r[3] == 1.0) == cfg.replan_from_start
+            r[col("threshold")] == cfg.rule.threshold
+                && r[col("debounce")] as usize == cfg.rule.debounce
+                && r[col("replan_every_steps")] as usize == cfg.replan_every_steps
+                && r[col("replan_from_start")] == flag(cfg.replan_from_start)
+                && r[col("shaped")] == shaped
+                && r[col("replan")] == flag(cfg.replan)
         })
-        .expect("the written rule (period and replan mode) is one of those run closed loop");
-    let rows = |period_set: bool, from_start: &str| {
-        verified
-            .lines()
-            .skip(1)
-            .filter(|l| {
-                let f: Vec<&str> = l.split(',').collect();
-                (f[2] != "0") == period_set && f[3] == from_start
+        .expect("the written rule (shape, period and replan mode) is one of those run closed loop");
+    let rows = |period_set: bool, from_start: f64, of_shape: Option<f64>| {
+        table
+            .iter()
+            .filter(|r| {
+                (r[col("replan_every_steps")] != 0.0) == period_set
+                    && r[col("replan_from_start")] == from_start
+                    && r[col("replan")] == 1.0
+                    && of_shape.is_none_or(|s| r[col("shaped")] == s)
             })
             .count()
     };
     // Periodic rows are the kept rule with a period: two of them. The
-    // regrasp replan runs every candidate rule again.
-    assert_eq!(rows(true, "0"), 2, "{verified}");
+    // regrasp replan runs every candidate rule of the kept shape again;
+    // the candidates ran with and without a shape.
+    assert_eq!(rows(true, 0.0, None), 2, "{verified}");
     assert_eq!(
-        rows(false, "1") + rows(true, "1"),
-        rows(false, "0"),
+        rows(false, 1.0, None) + rows(true, 1.0, None),
+        rows(false, 0.0, Some(shaped)),
         "{verified}"
+    );
+    assert!(rows(false, 0.0, Some(1.0 - shaped)) > 0, "{verified}");
+    // Replanning is kept only when it does not lose against the plan alone
+    // (the same rule, triggers recorded, no replan).
+    let alone = table
+        .iter()
+        .find(|r| r[col("replan")] == 0.0)
+        .expect("the plan alone ran");
+    let replanning = table
+        .iter()
+        .find(|r| {
+            r[col("replan")] == 1.0
+                && (0..col("replan")).all(|c| r[c] == row[c])
+                && (col("replan") + 1..=col("replan_from_start")).all(|c| r[c] == row[c])
+        })
+        .unwrap();
+    let mean = |r: &Vec<f64>| r[col("nominal_success")] + r[col("perturbed_success")];
+    assert_eq!(
+        cfg.replan,
+        mean(replanning) >= mean(alone) - 1e-9,
+        "{verified}"
+    );
+    assert_eq!(
+        !cfg.replan,
+        said.contains("the recommendation monitors only"),
+        "{said}"
     );
     assert_eq!(
         cfg.replan_every_steps != 0,
@@ -420,18 +457,13 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
         crate::common::eval_score(&scores, "relocate", scenario, "kubm + replan", column)
     };
     // scores.csv: success_rate is column 4, trigger_ratio 5,
-    // false_triggers_per_episode 7; closed_loop.csv: trigger ratio 4, false
-    // triggers 5, success nominal 7 and perturbed 8.
+    // false_triggers_per_episode 7.
+    let close = |a: f64, b: f64| (a - b).abs() < 1e-3;
     assert!(
-        (field("perturb", 5) - row[4]).abs() < 1e-3,
-        "{scores}\n{verified}"
-    );
-    assert!(
-        (field("nominal", 7) - row[5]).abs() < 1e-3,
-        "{scores}\n{verified}"
-    );
-    assert!(
-        (field("nominal", 4) - row[7]).abs() < 1e-3 && (field("perturb", 4) - row[8]).abs() < 1e-3,
+        close(field("perturb", 5), row[col("trigger_ratio")])
+            && close(field("nominal", 7), row[col("false_triggers_per_episode")])
+            && close(field("nominal", 4), row[col("nominal_success")])
+            && close(field("perturb", 4), row[col("perturbed_success")]),
         "{scores}\n{verified}"
     );
 }

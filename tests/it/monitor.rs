@@ -1,11 +1,14 @@
 //! The runtime monitor: error metrics, trigger rule, plan splicing, replanning,
 //! and the threshold sweep over stored traces.
 
-use kubm::eval::tune::{ErrorTrace, SweepPoint, candidates, recommend, sweep, threshold_grid};
+use kubm::eval::tune::{
+    ErrorTrace, SweepPoint, candidates, recommend, sweep, sweep_shaped, threshold_grid,
+    threshold_grid_shaped,
+};
 use kubm::monitor::{
     BlendShape, ErrorMetric, Follower, Monitor, MonitorConfig, MonitorInput, PlanSource,
-    ReplanReason, SpliceConfig, StepStatus, TriggerRule, TriggerState, closest_index, cosine_error,
-    point_errors, triggers,
+    ReplanReason, SHAPE_FLOOR, SpliceConfig, StepStatus, TriggerRule, TriggerState, closest_index,
+    cosine_error, point_errors, threshold_shape, triggers, triggers_shaped,
 };
 use kubm::plan::Plan;
 
@@ -278,6 +281,150 @@ impl PlanSource for Toy {
     fn predicted_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>> {
         Some(vec![[feature[0], feature[1]]; 4])
     }
+}
+
+#[test]
+fn a_threshold_shape_follows_the_nominal_error_quantile_and_scales_the_rule() {
+    // Ten nominal traces whose error grows by 1 per step, trace i by (1 + i/10).
+    let traces: Vec<Vec<Option<f64>>> = (0..10)
+        .map(|i| {
+            (0..20)
+                .map(|t| {
+                    let v = t as f64 * (1.0 + i as f64 / 10.0);
+                    (t != 3).then_some(v)
+                })
+                .collect()
+        })
+        .collect();
+    let shape = threshold_shape(traces.iter().map(|t| t.as_slice()));
+    assert_eq!(shape.len(), 20);
+    // The 90 % quantile (rounded index 8 of 10) is trace 8: t * 1.8, so the
+    // shape is t / 19 raised to the floor; step 3 has no value and keeps step 2's.
+    for (t, v) in shape.iter().enumerate() {
+        let level = if t == 3 { 2.0 } else { t as f64 } / 19.0;
+        assert!((v - level.max(SHAPE_FLOOR)).abs() < 1e-12, "step {t}: {v}");
+    }
+    assert_eq!(*shape.last().unwrap(), 1.0);
+    assert!(shape.windows(2).all(|w| w[1] >= w[0]));
+    assert!(threshold_shape(std::iter::empty()).is_empty());
+    assert!(threshold_shape([&[None, Some(0.0)][..]]).is_empty());
+
+    // The rule at step k fires above threshold * shape[k], past the end at
+    // the last value; the live monitor uses the same thresholds.
+    let e = trace(&[3.0, 3.0, 3.0, 7.0, 7.0, 11.0, 11.0]);
+    let sh = [0.25, 0.25, 0.5, 0.5, 1.0];
+    assert_eq!(
+        triggers_shaped(&e, &rule(10.0, 1, 0), &sh),
+        vec![0, 1, 3, 5, 6]
+    );
+    assert_eq!(triggers_shaped(&e, &rule(10.0, 1, 0), &[]), vec![5, 6]);
+    let cfg = MonitorConfig {
+        rule: rule(10.0, 1, 0),
+        threshold_shape: sh.to_vec(),
+        ..MonitorConfig::default()
+    };
+    assert_eq!(
+        (0..7).map(|k| cfg.threshold_at(k)).collect::<Vec<_>>(),
+        vec![2.5, 2.5, 5.0, 5.0, 10.0, 10.0, 10.0]
+    );
+    // Sweeping `rule.threshold` with a shape: the grid is over error / shape.
+    let tr = ErrorTrace {
+        errors: e.clone(),
+        event_step: None,
+    };
+    let grid = threshold_grid_shaped(&[&tr], 200, &sh);
+    assert!(grid.iter().all(|g| {
+        [6.0, 7.0, 11.0, 12.0, 14.0]
+            .iter()
+            .any(|v| (g - v).abs() < 1e-12)
+    }));
+    let per = ErrorTrace {
+        errors: e,
+        event_step: Some(3),
+    };
+    let pts = sweep_shaped(&[&tr], &[&per], &[10.0], &[1], 0, &sh);
+    assert_eq!(pts[0].trigger_ratio, 1.0);
+    assert_eq!(pts[0].early_triggers_per_episode, 2.0);
+
+    // A shape that is not finite and positive is refused, naming the key.
+    for bad in [vec![0.5, 0.0], vec![f64::NAN], vec![-1.0]] {
+        let c = MonitorConfig {
+            threshold_shape: bad,
+            ..MonitorConfig::default()
+        };
+        let err = c.validate(2).unwrap_err().to_string();
+        assert!(err.contains("threshold_shape"), "{err}");
+    }
+    let text = toml::to_string(&cfg).unwrap();
+    assert_eq!(MonitorConfig::from_toml(&text, 2).unwrap(), cfg);
+    assert!(
+        !toml::to_string(&MonitorConfig::default())
+            .unwrap()
+            .contains("threshold_shape")
+    );
+}
+
+#[test]
+fn a_shaped_threshold_runs_live_as_the_stored_trace_rule_says() {
+    // The object drifts 0.25 px per step and jumps 3 px at step 17: one
+    // threshold of 8 px sees the jump only at step 26, when drift and jump
+    // add up; a shape that follows the drift (counted in steps since the
+    // monitor's first, step 5) sees the jump at once.
+    let sh: Vec<f64> = (0..30)
+        .map(|k| ((k as f64 + 2.0) / 31.0).min(1.0))
+        .collect();
+    let run = |shape: Vec<f64>| {
+        let cfg = MonitorConfig {
+            rule: rule(8.0, 1, 100),
+            horizon: 40,
+            min_visible: 2,
+            replan: false,
+            threshold_shape: shape,
+            ..MonitorConfig::default()
+        };
+        let mut m: Option<Monitor<Toy>> = None;
+        for t in 5..35 {
+            let x = 10.0 + (t - 5) as f32 * 0.25 + if t >= 17 { 3.0 } else { 0.0 };
+            let pts = [[x, 10.0]; 4];
+            let input = MonitorInput {
+                step: t,
+                q: &[0.0, 0.0],
+                points_px: &pts,
+                visible: &[true; 4],
+                feature: None,
+                goal: &[],
+            };
+            let mon = match m.as_mut() {
+                Some(mon) => mon,
+                None => m.insert(Monitor::start(&Toy, cfg.clone(), &input).unwrap()),
+            };
+            mon.step(&input).unwrap();
+        }
+        m.unwrap().into_trace()
+    };
+    let flat = run(Vec::new());
+    let shaped = run(sh.clone());
+    let errors = shaped.errors();
+    // Live and stored-trace rules agree (trace step k is the k-th since the first).
+    assert_eq!(
+        shaped
+            .steps
+            .iter()
+            .filter(|s| s.status == StepStatus::Trigger)
+            .count(),
+        triggers_shaped(&errors, &rule(8.0, 1, 100), &sh).len()
+    );
+    let at: Vec<usize> = triggers_shaped(&errors, &rule(8.0, 1, 100), &sh)
+        .into_iter()
+        .map(|k| k + 5)
+        .collect();
+    assert_eq!(shaped.trigger_steps(), at);
+    for (k, s) in shaped.steps.iter().enumerate() {
+        assert!((s.threshold - 8.0 * sh[k]).abs() < 1e-12);
+    }
+    assert!(flat.steps.iter().all(|s| s.threshold == 8.0));
+    assert_eq!(shaped.trigger_steps(), vec![17]);
+    assert_eq!(flat.trigger_steps(), vec![26]);
 }
 
 #[test]
