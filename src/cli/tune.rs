@@ -93,6 +93,15 @@ pub struct TuneArgs {
     /// off: monitor only.
     #[arg(long, value_enum, default_value = "auto")]
     replan: Choice,
+    /// What the recommendation maximises among the rules run closed loop
+    /// within --max-false: detection (the highest trigger ratio, then the
+    /// shortest delay; a replan period or the regrasp replan kept when it adds
+    /// --periodic-min-gain of success), or success (the highest mean of
+    /// nominal and perturbed success over every rule, period and replan mode
+    /// run; then the trigger ratio). Either way --replan auto then checks it
+    /// against the plan alone.
+    #[arg(long, value_enum, default_value = "detection")]
+    objective: Objective,
     /// Folder for sweep.csv and sweep.png.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -111,6 +120,13 @@ struct Family {
     points: Vec<sweep::SweepPoint>,
     /// Candidates to run closed loop.
     rules: Vec<(f64, usize)>,
+}
+
+/// What tune's recommendation maximises.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Objective {
+    Detection,
+    Success,
 }
 
 /// Whether tune uses a replanning option: tried and kept when it pays, always, or never.
@@ -346,11 +362,11 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             v.iter().find(|(_, p)| *p == c).copied()
         });
     // The family the rule comes from, and its shape.
-    let family = verified_choice
-        .map(|(i, _)| &families[i])
-        .or(chosen.map(|(f, _)| f))
-        .unwrap_or(&families[0]);
-    let live = shaped(&family.shape);
+    let mut family_at = verified_choice
+        .map(|(i, _)| i)
+        .or(chosen.and_then(|(f, _)| families.iter().position(|g| std::ptr::eq(g, f))))
+        .unwrap_or(0);
+    let live = shaped(&families[family_at].shape);
     let verified_choice = verified_choice.map(|(_, p)| p);
     let rule = verified_choice
         .map(|v| (v.threshold, v.debounce))
@@ -371,34 +387,90 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         .and_then(|c| sweep::recommend_period(&c, &periodic_runs, a.periodic_min_gain));
     // The regrasp replan, with its own rule from the same candidates, beside
     // the best of the above.
-    let mut regrasp_runs = Vec::new();
+    // (family, figures); with the success objective every family's candidates.
+    let mut regrasp_runs: Vec<(usize, sweep::VerifiedPoint)> = Vec::new();
     let mut regrasp = None;
+    // The family and period the periodic and regrasp rows ran with.
+    let (periodic_family, regrasp_every) = (family_at, every_steps.unwrap_or(0));
     if let (Some(sim), Some(choice)) = (sim_task, verified_choice)
         && a.replan_from_start != Choice::Off
     {
-        let base = MonitorConfig {
-            replan_from_start: true,
-            replan_every_steps: every_steps.unwrap_or(0),
-            ..live.clone()
-        };
-        regrasp_runs =
-            run_closed_loop(&base, sim, &family.rules, Some("closed-loop runs, regrasp"))?;
+        for (i, f) in families.iter().enumerate() {
+            if a.objective == Objective::Detection && i != family_at {
+                continue;
+            }
+            let base = MonitorConfig {
+                replan_from_start: true,
+                replan_every_steps: regrasp_every,
+                ..shaped(&f.shape)
+            };
+            let runs = run_closed_loop(&base, sim, &f.rules, Some("closed-loop runs, regrasp"))?;
+            regrasp_runs.extend(runs.into_iter().map(|p| (i, p)));
+        }
         let current = every_steps
             .and_then(|e| periodic_runs.iter().find(|(p, _)| *p == e))
             .map_or(choice, |(_, p)| *p);
-        regrasp = sweep::recommend_verified(&regrasp_runs, a.max_false).filter(|r| {
+        let own: Vec<sweep::VerifiedPoint> = regrasp_runs
+            .iter()
+            .filter(|(i, _)| *i == family_at)
+            .map(|(_, p)| *p)
+            .collect();
+        regrasp = sweep::recommend_verified(&own, a.max_false).filter(|r| {
             a.replan_from_start == Choice::On
                 || sweep::recommend_period(&current, &[(1, *r)], a.periodic_min_gain).is_some()
         });
     }
-    let rule = regrasp.map(|r| (r.threshold, r.debounce)).or(rule);
+    let mut rule = regrasp.map(|r| (r.threshold, r.debounce)).or(rule);
     // The figures of what is kept, and of the plan alone under the same rule:
     // replanning is kept only where it does not lose against not replanning.
-    let kept = regrasp
+    let mut kept = regrasp
         .or_else(|| {
             every_steps.and_then(|e| periodic_runs.iter().find(|(p, _)| *p == e).map(|(_, p)| *p))
         })
         .or(verified_choice);
+    let mut every_steps = every_steps;
+    // The success objective: of every closed-loop row with replanning within
+    // the false-trigger budget, the highest mean of nominal and perturbed
+    // success (then the higher trigger ratio, then fewer false triggers).
+    if a.objective == Objective::Success {
+        let pool: Vec<(usize, usize, bool, sweep::VerifiedPoint)> = verified
+            .iter()
+            .flatten()
+            .map(|(i, p)| (*i, 0, false, *p))
+            .chain(
+                periodic_runs
+                    .iter()
+                    .map(|(e, p)| (periodic_family, *e, false, *p)),
+            )
+            .chain(
+                regrasp_runs
+                    .iter()
+                    .map(|(i, p)| (*i, regrasp_every, true, *p)),
+            )
+            .collect();
+        let score = |p: &sweep::VerifiedPoint| p.nominal_success + p.perturbed_success;
+        let best = pool
+            .iter()
+            .filter(|(.., p)| p.false_triggers_per_episode <= a.max_false + 1e-12)
+            .max_by(|x, y| {
+                score(&x.3)
+                    .total_cmp(&score(&y.3))
+                    .then(x.3.trigger_ratio.total_cmp(&y.3.trigger_ratio))
+                    .then(
+                        y.3.false_triggers_per_episode
+                            .total_cmp(&x.3.false_triggers_per_episode),
+                    )
+            });
+        if let Some(&(i, every, from_start, p)) = best {
+            family_at = i;
+            every_steps = (every > 0).then_some(every);
+            regrasp = from_start.then_some(p);
+            rule = Some((p.threshold, p.debounce));
+            kept = Some(p);
+        }
+    }
+    let family = &families[family_at];
+    let live = shaped(&family.shape);
     let mut plan_alone = None;
     if let (Some(sim), Some(k)) = (sim_task, kept)
         && a.replan == Choice::Auto
@@ -432,8 +504,8 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             csv.push_str(&format!(
                 "{},{},{},{},{},{},{}\n",
                 p.threshold,
-                u8::from(!f.shape.is_empty()),
                 p.debounce,
+                u8::from(!f.shape.is_empty()),
                 p.trigger_ratio,
                 p.false_triggers_per_episode,
                 p.early_triggers_per_episode,
@@ -459,22 +531,30 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             let mut csv = String::from(
                 "threshold,debounce,shaped,replan,replan_every_steps,replan_from_start,trigger_ratio,false_triggers_per_episode,mean_delay_steps,nominal_success,perturbed_success\n",
             );
-            let regrasp_every = every_steps.unwrap_or(0);
             let shaped = u8::from(!family.shape.is_empty());
+            let periodic_shaped = u8::from(!families[periodic_family].shape.is_empty());
             let (alone_every, alone_start) = if regrasp.is_some() {
-                (regrasp_every, 1)
+                (every_steps.unwrap_or(0), 1)
             } else {
                 (every_steps.unwrap_or(0), 0)
             };
             let rows = v
                 .iter()
                 .map(|(i, p)| (u8::from(!families[*i].shape.is_empty()), 1, 0, 0, p))
-                .chain(periodic_runs.iter().map(|(e, p)| (shaped, 1, *e, 0, p)))
                 .chain(
-                    regrasp_runs
+                    periodic_runs
                         .iter()
-                        .map(|p| (shaped, 1, regrasp_every, 1, p)),
+                        .map(|(e, p)| (periodic_shaped, 1, *e, 0, p)),
                 )
+                .chain(regrasp_runs.iter().map(|(i, p)| {
+                    (
+                        u8::from(!families[*i].shape.is_empty()),
+                        1,
+                        regrasp_every,
+                        1,
+                        p,
+                    )
+                }))
                 .chain(
                     plan_alone
                         .iter()
@@ -602,7 +682,12 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         if let Some(c) = verified_choice
             && !regrasp_runs.is_empty()
         {
-            let best = sweep::recommend_verified(&regrasp_runs, a.max_false);
+            let own: Vec<sweep::VerifiedPoint> = regrasp_runs
+                .iter()
+                .filter(|(i, _)| *i == periodic_family)
+                .map(|(_, p)| *p)
+                .collect();
+            let best = sweep::recommend_verified(&own, a.max_false);
             match best {
                 Some(r) => outln!(
                     "replanning as a regrasp (replan_from_start): threshold {:.3} {} with debounce {}: success {:.0} % nominal / {:.0} % perturbed, \
@@ -624,6 +709,29 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 )?,
                 None => outln!("replanning as a regrasp: no rule within --max-false")?,
             }
+        }
+        if let (Objective::Success, Some(k)) = (a.objective, kept) {
+            outln!(
+                "objective success: threshold {:.3} {}{} with debounce {}{}{}: success {:.0} % nominal / {:.0} % perturbed, \
+                 trigger ratio {:.0} %, {:.2} false triggers per nominal episode (the highest mean success within {} false triggers per nominal episode)",
+                k.threshold,
+                metric.unit(),
+                shaped_text(&family.shape),
+                k.debounce,
+                if regrasp.is_some() {
+                    ", replanning as a regrasp"
+                } else {
+                    ""
+                },
+                every_steps
+                    .map(|e| format!(", a replan every {e} steps"))
+                    .unwrap_or_default(),
+                100.0 * k.nominal_success,
+                100.0 * k.perturbed_success,
+                100.0 * k.trigger_ratio,
+                k.false_triggers_per_episode,
+                a.max_false
+            )?;
         }
         if let (Some(k), Some(alone)) = (kept, plan_alone) {
             outln!(

@@ -89,13 +89,14 @@ pub struct MonitorConfig {
     /// (receding horizon; 0: only on triggers and goal changes, as in the
     /// paper). Needs `replan`.
     pub replan_every_steps: usize,
-    /// Re-encode with the joints of the monitor's first step (the skill's
-    /// start) and the current view and goal, as if the skill began now with
-    /// the object where it is, and join that plan where it comes closest to
-    /// the joints (within `splice.search_steps`): a regrasp. Off: re-encode
-    /// from the current joints (`replan_from_command`), a state mid-skill
-    /// that the demonstrations only hold with the object where the hand
-    /// expects it.
+    /// On a trigger, re-encode with the joints of the monitor's first step
+    /// (the skill's start) and the current view and goal, as if the skill
+    /// began now with the object where it is, and join that plan where it
+    /// comes closest to the joints (within `splice.search_steps`): a regrasp.
+    /// Off: re-encode from the current joints (`replan_from_command`), a
+    /// state mid-skill that the demonstrations only hold with the object
+    /// where the hand expects it. Periodic and goal replans always re-encode
+    /// from the current joints.
     pub replan_from_start: bool,
     /// How the threshold grows along the episode: at the `k`-th step since
     /// the monitor's first, the rule fires above `rule.threshold *
@@ -513,7 +514,10 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             Some(c) if cfg.replan_from_command => c.to_vec(),
             _ => input.q.to_vec(),
         };
-        let joints = if cfg.replan_from_start {
+        // Only a trigger replan regrasps: a periodic or goal replan restarting
+        // the skill each time would never let it finish.
+        let regrasp = cfg.replan_from_start && reason == ReplanReason::Monitor;
+        let joints = if regrasp {
             self.start_q.clone()
         } else {
             current.clone()
@@ -534,7 +538,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         let closest = closest_index(&plan, splice_to, cfg.splice.search_steps);
         // A regrasp plan passes through the joints at `closest`: this step's
         // command is the one after (mid-skill, step 0 already is).
-        let splice_index = if cfg.replan_from_start {
+        let splice_index = if regrasp {
             (closest + 1).min(plan.horizon.saturating_sub(1))
         } else {
             closest

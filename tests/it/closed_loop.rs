@@ -312,6 +312,88 @@ fn bad_eval_and_tune_input_is_a_clear_error() {
     assert!(err.contains("model.json"), "{err}");
 }
 
+/// `kubm tune --objective success` writes the closed-loop row with the highest
+/// mean success within the false-trigger budget (over both threshold
+/// families, the periods and the regrasp replan), unless the plan alone does
+/// better, and the written settings are what that row ran.
+#[test]
+fn the_success_objective_keeps_the_best_closed_loop_row() {
+    let dir = tempfile::tempdir().unwrap();
+    let kubm_dir = dir.path().join("kubm");
+    crate::common::train_tiny(dir.path(), &kubm_dir, 3);
+    let out = dir.path().join("tune");
+    let monitor = dir.path().join("monitor.toml");
+    let said = ok(&[
+        "tune",
+        "--model",
+        s(&kubm_dir),
+        "--simulate",
+        "4",
+        "--seed",
+        "2000",
+        "--debounce",
+        "1,2",
+        "--verify",
+        "2",
+        "--periodic",
+        "3",
+        "--objective",
+        "success",
+        "--max-false",
+        "2",
+        "--out",
+        s(&out),
+        "--write-config",
+        s(&monitor),
+    ]);
+    assert!(said.contains("objective success: threshold"), "{said}");
+    let cfg =
+        kubm::monitor::MonitorConfig::from_toml(&std::fs::read_to_string(&monitor).unwrap(), 9)
+            .unwrap();
+    let text = std::fs::read_to_string(out.join("closed_loop.csv")).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let table: Vec<Vec<f64>> = text
+        .lines()
+        .skip(1)
+        .map(|l| {
+            l.split(',')
+                .map(|v| v.parse().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect();
+    let score = |r: &Vec<f64>| r[col("nominal_success")] + r[col("perturbed_success")];
+    let within = |r: &&Vec<f64>| r[col("false_triggers_per_episode")] <= 2.0 + 1e-12;
+    let best = table
+        .iter()
+        .filter(|r| r[col("replan")] == 1.0)
+        .filter(within)
+        .map(score)
+        .fold(f64::NEG_INFINITY, f64::max);
+    // Regrasp rows ran for both families (with and without a shape).
+    let regrasp_shapes: std::collections::BTreeSet<u8> = table
+        .iter()
+        .filter(|r| r[col("replan_from_start")] == 1.0 && r[col("replan")] == 1.0)
+        .map(|r| r[col("shaped")] as u8)
+        .collect();
+    assert_eq!(regrasp_shapes.len(), 2, "{text}");
+    let flag = |b: bool| f64::from(u8::from(b));
+    let written = |replan: bool| {
+        table.iter().find(|r| {
+            r[col("threshold")] == cfg.rule.threshold
+                && r[col("debounce")] as usize == cfg.rule.debounce
+                && r[col("replan_every_steps")] as usize == cfg.replan_every_steps
+                && r[col("replan_from_start")] == flag(cfg.replan_from_start)
+                && r[col("shaped")] == flag(!cfg.threshold_shape.is_empty())
+                && r[col("replan")] == flag(replan)
+        })
+    };
+    let kept = written(true).expect("the written settings ran closed loop with replanning");
+    assert!((score(kept) - best).abs() < 1e-12, "{text}\n{cfg:?}");
+    let alone = table.iter().find(|r| r[col("replan")] == 0.0).unwrap();
+    assert_eq!(cfg.replan, score(kept) >= score(alone) - 1e-9, "{text}");
+}
+
 /// `kubm tune --simulate` recommends from closed-loop runs with replanning,
 /// so on the same scenes `kubm eval` measures exactly the figures tune gave.
 #[test]
