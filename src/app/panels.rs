@@ -12,6 +12,8 @@
 use egui::{Color32, Pos2, Stroke, Vec2};
 use egui_plot::{HLine, Line, Plot, PlotPoints, Points, VLine};
 
+use crate::monitor::shape_at;
+
 use super::{Command, Layer, ViewerApp};
 
 const fn color(c: crate::palette::Rgb) -> Color32 {
@@ -785,14 +787,13 @@ fn threshold_mark(
     steps: usize,
     color: egui::Color32,
 ) {
-    match shape.len().checked_sub(1) {
-        None => p.hline(HLine::new(name, threshold).color(color)),
-        Some(last) => {
-            let pts: Vec<[f64; 2]> = (0..steps.max(1))
-                .map(|k| [k as f64, threshold * shape[k.min(last)]])
-                .collect();
-            p.line(Line::new(name, PlotPoints::from(pts)).color(color));
-        }
+    if shape.is_empty() {
+        p.hline(HLine::new(name, threshold).color(color));
+    } else {
+        let pts: Vec<[f64; 2]> = (0..steps.max(1))
+            .map(|k| [k as f64, threshold * shape_at(shape, k)])
+            .collect();
+        p.line(Line::new(name, PlotPoints::from(pts)).color(color));
     }
 }
 
@@ -857,10 +858,7 @@ fn error_plot(app: &ViewerApp, ep: &super::ViewEpisode, ui: &mut egui::Ui) -> Op
             if p.response().dragged() {
                 // With a shape the line is dragged where it is: at that step.
                 p.pointer_coordinate()
-                    .map(|c| match shape.len().checked_sub(1) {
-                        None => c.y,
-                        Some(last) => c.y / shape[(c.x.max(0.0) as usize).min(last)],
-                    })
+                    .map(|c| c.y / shape_at(shape, c.x.max(0.0) as usize))
             } else {
                 None
             }

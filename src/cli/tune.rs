@@ -122,6 +122,13 @@ struct Family {
     rules: Vec<(f64, usize)>,
 }
 
+impl Family {
+    /// 1 with a threshold shape, 0 without (the `shaped` column of the CSVs).
+    fn shaped(&self) -> u8 {
+        u8::from(!self.shape.is_empty())
+    }
+}
+
 /// What tune's recommendation maximises.
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Objective {
@@ -448,13 +455,12 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                     .map(|(i, p)| (*i, regrasp_every, true, *p)),
             )
             .collect();
-        let score = |p: &sweep::VerifiedPoint| p.nominal_success + p.perturbed_success;
         let best = pool
             .iter()
             .filter(|(.., p)| p.false_triggers_per_episode <= a.max_false + 1e-12)
             .max_by(|x, y| {
-                score(&x.3)
-                    .total_cmp(&score(&y.3))
+                x.3.mean_success()
+                    .total_cmp(&y.3.mean_success())
                     .then(x.3.trigger_ratio.total_cmp(&y.3.trigger_ratio))
                     .then(
                         y.3.false_triggers_per_episode
@@ -483,12 +489,11 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             .into_iter()
             .next();
     }
-    let mean = |p: &sweep::VerifiedPoint| 0.5 * (p.nominal_success + p.perturbed_success);
     let replan = match a.replan {
         Choice::On => true,
         Choice::Off => false,
         Choice::Auto => match (kept, plan_alone) {
-            (Some(k), Some(alone)) => mean(&k) >= mean(&alone) - 1e-9,
+            (Some(k), Some(alone)) => k.mean_success() >= alone.mean_success() - 1e-9,
             _ => true,
         },
     };
@@ -505,7 +510,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 "{},{},{},{},{},{},{}\n",
                 p.threshold,
                 p.debounce,
-                u8::from(!f.shape.is_empty()),
+                f.shaped(),
                 p.trigger_ratio,
                 p.false_triggers_per_episode,
                 p.early_triggers_per_episode,
@@ -531,34 +536,25 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             let mut csv = String::from(
                 "threshold,debounce,shaped,replan,replan_every_steps,replan_from_start,trigger_ratio,false_triggers_per_episode,mean_delay_steps,nominal_success,perturbed_success\n",
             );
-            let shaped = u8::from(!family.shape.is_empty());
-            let periodic_shaped = u8::from(!families[periodic_family].shape.is_empty());
-            let (alone_every, alone_start) = if regrasp.is_some() {
-                (every_steps.unwrap_or(0), 1)
-            } else {
-                (every_steps.unwrap_or(0), 0)
-            };
+            let (alone_every, alone_start) =
+                (every_steps.unwrap_or(0), u8::from(regrasp.is_some()));
             let rows = v
                 .iter()
-                .map(|(i, p)| (u8::from(!families[*i].shape.is_empty()), 1, 0, 0, p))
+                .map(|(i, p)| (families[*i].shaped(), 1, 0, 0, p))
                 .chain(
                     periodic_runs
                         .iter()
-                        .map(|(e, p)| (periodic_shaped, 1, *e, 0, p)),
+                        .map(|(e, p)| (families[periodic_family].shaped(), 1, *e, 0, p)),
                 )
-                .chain(regrasp_runs.iter().map(|(i, p)| {
-                    (
-                        u8::from(!families[*i].shape.is_empty()),
-                        1,
-                        regrasp_every,
-                        1,
-                        p,
-                    )
-                }))
+                .chain(
+                    regrasp_runs
+                        .iter()
+                        .map(|(i, p)| (families[*i].shaped(), 1, regrasp_every, 1, p)),
+                )
                 .chain(
                     plan_alone
                         .iter()
-                        .map(|p| (shaped, 0, alone_every, alone_start, p)),
+                        .map(|p| (family.shaped(), 0, alone_every, alone_start, p)),
                 );
             for (shaped, replan, every, from_start, p) in rows {
                 csv.push_str(&format!(

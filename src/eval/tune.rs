@@ -19,7 +19,8 @@ use std::borrow::Borrow;
 use serde::Serialize;
 
 use crate::monitor::{
-    Monitor, MonitorConfig, MonitorInput, MonitorTrace, PlanSource, TriggerRule, triggers_shaped,
+    Monitor, MonitorConfig, MonitorInput, MonitorTrace, PlanSource, TriggerRule, shape_at,
+    triggers_shaped,
 };
 use crate::recording::{Episode, EventKind};
 
@@ -139,7 +140,6 @@ pub fn threshold_grid_shaped<T: Borrow<ErrorTrace>>(
     n: usize,
     shape: &[f64],
 ) -> Vec<f64> {
-    let scale = |k: usize| shape.get(k.min(shape.len().saturating_sub(1))).copied();
     let mut all: Vec<f64> = traces
         .iter()
         .flat_map(|t| {
@@ -147,7 +147,7 @@ pub fn threshold_grid_shaped<T: Borrow<ErrorTrace>>(
                 .errors
                 .iter()
                 .enumerate()
-                .filter_map(move |(k, e)| e.map(|e| e / scale(k).unwrap_or(1.0)))
+                .filter_map(move |(k, e)| e.map(|e| e / shape_at(shape, k)))
         })
         .filter(|v| v.is_finite())
         .collect();
@@ -390,6 +390,11 @@ pub fn verify_closed_loop<S: PlanSource + ?Sized>(
 }
 
 impl VerifiedPoint {
+    /// The mean of nominal and perturbed success.
+    pub fn mean_success(&self) -> f64 {
+        0.5 * (self.nominal_success + self.perturbed_success)
+    }
+
     /// The trigger figures as a sweep point (closed loop counts no early triggers apart).
     pub fn as_sweep(&self) -> SweepPoint {
         SweepPoint {
@@ -422,13 +427,12 @@ pub fn recommend_period(
     runs: &[(usize, VerifiedPoint)],
     min_gain: f64,
 ) -> Option<usize> {
-    let mean = |p: &VerifiedPoint| 0.5 * (p.nominal_success + p.perturbed_success);
     runs.iter()
         .filter(|(_, p)| {
             p.nominal_success >= rule.nominal_success
                 && p.perturbed_success >= rule.perturbed_success
-                && mean(p) >= mean(rule) + min_gain - 1e-9
+                && p.mean_success() >= rule.mean_success() + min_gain - 1e-9
         })
-        .max_by(|x, y| mean(&x.1).total_cmp(&mean(&y.1)))
+        .max_by(|x, y| x.1.mean_success().total_cmp(&y.1.mean_success()))
         .map(|(every, _)| *every)
 }

@@ -13,8 +13,8 @@ use serde::{Deserialize, Serialize};
 pub use metric::{ErrorMetric, PointErrors, StepError, cosine_error, point_errors};
 pub use splice::{BlendShape, Follower, SpliceConfig, closest_index};
 pub use trigger::{
-    SHAPE_FLOOR, SHAPE_QUANTILE, StepStatus, TriggerRule, TriggerState, threshold_shape, triggers,
-    triggers_shaped,
+    SHAPE_FLOOR, SHAPE_QUANTILE, StepStatus, TriggerRule, TriggerState, shape_at, threshold_shape,
+    triggers, triggers_shaped,
 };
 
 use crate::plan::{Plan, Planner};
@@ -135,10 +135,7 @@ pub const MAX_HORIZON: usize = 100_000;
 impl MonitorConfig {
     /// The threshold in force `k` steps after the monitor's first step.
     pub fn threshold_at(&self, k: usize) -> f64 {
-        match self.threshold_shape.len() {
-            0 => self.rule.threshold,
-            n => self.rule.threshold * self.threshold_shape[k.min(n - 1)],
-        }
+        self.rule.threshold * shape_at(&self.threshold_shape, k)
     }
 
     /// Every value usable, for a robot of `d_q` joints: a threshold that is a

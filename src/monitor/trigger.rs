@@ -93,6 +93,15 @@ pub fn triggers(errors: &[Option<f64>], rule: &TriggerRule) -> Vec<usize> {
     triggers_shaped(errors, rule, &[])
 }
 
+/// The share of `rule.threshold` in force `k` steps after the monitor's first
+/// step under a threshold `shape`: `shape[min(k, len - 1)]`, 1 without one.
+pub fn shape_at(shape: &[f64], k: usize) -> f64 {
+    shape
+        .get(k.min(shape.len().saturating_sub(1)))
+        .copied()
+        .unwrap_or(1.0)
+}
+
 /// [`triggers`] with the threshold scaled per step by `shape` as the live
 /// monitor scales it (`MonitorConfig::threshold_shape`; step `k` of the trace
 /// is the `k`-th since the monitor's first).
@@ -103,9 +112,7 @@ pub fn triggers_shaped(errors: &[Option<f64>], rule: &TriggerRule, shape: &[f64]
         .iter()
         .enumerate()
         .filter(|(t, e)| {
-            if let Some(last) = shape.len().checked_sub(1) {
-                at.threshold = rule.threshold * shape[(*t).min(last)];
-            }
+            at.threshold = rule.threshold * shape_at(shape, *t);
             state.update(&at, **e) == StepStatus::Trigger
         })
         .map(|(t, _)| t)
