@@ -70,6 +70,7 @@ pub fn episode_run(
         policy_secs,
         jerk_arm: rms_jerk(&commands, d, &arm, episode.meta.dt_secs),
         jerk_hand: rms_jerk(&commands, d, &hand, episode.meta.dt_secs),
+        end_goal_error: None,
     }
 }
 
@@ -118,6 +119,7 @@ pub async fn run_episodes(
                     policy_secs: 0.0,
                     jerk_arm: 0.0,
                     jerk_hand: 0.0,
+                    end_goal_error: None,
                 },
                 report: None,
                 refused: Some(e.to_string()),

@@ -123,7 +123,7 @@ pub struct ClosedLoopArgs {
     /// Only K-UBM (and the expert), no baselines.
     #[arg(long)]
     no_baselines: bool,
-    /// Folder for report.md, scores.csv, run.json and the plots.
+    /// Folder for report.md, scores.csv, episodes.csv, run.json and the plots.
     #[arg(long)]
     out: PathBuf,
 }
@@ -148,6 +148,7 @@ pub fn eval_closed_loop(a: ClosedLoopArgs, quiet: bool) -> Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("{}", a.out.display()))?;
     let started = std::time::Instant::now();
     let mut scores: Vec<PolicyScore> = Vec::new();
+    let mut episodes_csv = String::from(report::EPISODES_CSV_HEADER);
     let mut configs = serde_json::Map::new();
     for &task in &tasks {
         let models = task_models(&a.model, task)?;
@@ -247,6 +248,13 @@ pub fn eval_closed_loop(a: ClosedLoopArgs, quiet: bool) -> Result<()> {
                         &png,
                     )?;
                 }
+                episodes_csv.push_str(&report::episodes_csv_rows(
+                    task.name(),
+                    sc.name(),
+                    &name,
+                    kubm::sim::tasks::goal_error_unit(task),
+                    &runs,
+                ));
                 scores.push(score(&name, task, sc, &runs));
             }
         }
@@ -263,6 +271,7 @@ pub fn eval_closed_loop(a: ClosedLoopArgs, quiet: bool) -> Result<()> {
     );
     write_text(&a.out.join("report.md"), &md)?;
     write_text(&a.out.join("scores.csv"), &report::scores_csv(&scores))?;
+    write_text(&a.out.join("episodes.csv"), &episodes_csv)?;
     let run = serde_json::json!({
         "kubm_version": env!("CARGO_PKG_VERSION"),
         "command": command_line(),
@@ -283,7 +292,7 @@ pub fn eval_closed_loop(a: ClosedLoopArgs, quiet: bool) -> Result<()> {
     if !quiet {
         outln!("{md}")?;
         outln!(
-            "wrote report.md, scores.csv, run.json and plots to {} in {:.1} s",
+            "wrote report.md, scores.csv, episodes.csv, run.json and plots to {} in {:.1} s",
             a.out.display(),
             started.elapsed().as_secs_f64()
         )?;

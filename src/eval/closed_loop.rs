@@ -247,6 +247,10 @@ pub struct EpisodeRun {
     pub policy_secs: f64,
     pub jerk_arm: f64,
     pub jerk_hand: f64,
+    /// How far the object ended from the success condition, in the task's
+    /// unit ([`crate::sim::tasks::goal_error`]); `None` where it is not known
+    /// (runs through a bridge).
+    pub end_goal_error: Option<f64>,
 }
 
 /// Runs `policy` on episodes `0..episodes` of the scenario.
@@ -288,6 +292,7 @@ pub fn run_episodes(
             policy_secs,
             jerk_arm: rms_jerk(&as_f32, D_Q, &arm, crate::sim::DT_SECS),
             jerk_hand: rms_jerk(&as_f32, D_Q, &hand, crate::sim::DT_SECS),
+            end_goal_error: env.goal_error(),
             commands,
         });
         progress(index + 1);

@@ -1,8 +1,9 @@
 //! Closed-loop results as a Markdown report (one table per scenario, like the
-//! paper's reactivity table) and a CSV with every policy variant. Reactive
-//! variants collapse into their best row plus the spread over all of them.
+//! paper's reactivity table), a CSV with every policy variant and one with
+//! every episode. Reactive variants collapse into their best row plus the
+//! spread over all of them.
 
-use super::closed_loop::PolicyScore;
+use super::closed_loop::{EpisodeRun, PolicyScore};
 
 fn opt(v: Option<f64>, digits: usize) -> String {
     v.map_or_else(|| "-".into(), |x| format!("{x:.digits$}"))
@@ -30,6 +31,48 @@ pub fn scores_csv(scores: &[PolicyScore]) -> String {
             s.jerk_arm,
             s.jerk_hand,
             s.us_per_step
+        ));
+    }
+    out
+}
+
+/// The header of `episodes.csv`: one row per closed-loop episode, to find
+/// the scenes a policy fails in and how (`end_goal_error`: how far the object
+/// ended from the success condition, in `goal_error_unit`; `triggers` and
+/// `first_trigger_step` count every trigger of the monitor, before or after
+/// an event).
+pub const EPISODES_CSV_HEADER: &str = "task,scenario,policy,episode,success,end_goal_error,\
+goal_error_unit,event_step,triggers,first_trigger_step,replans,jerk_arm,jerk_hand\n";
+
+/// `episodes.csv` rows of one policy's runs of a task and scenario.
+pub fn episodes_csv_rows(
+    task: &str,
+    scenario: &str,
+    policy: &str,
+    goal_error_unit: &str,
+    runs: &[EpisodeRun],
+) -> String {
+    let mut out = String::new();
+    for r in runs {
+        let triggers = r.trace.as_ref().map(|t| t.trigger_steps());
+        out.push_str(&format!(
+            "{task},{scenario},{policy},{},{},{},{goal_error_unit},{},{},{},{},{},{}\n",
+            r.index,
+            u8::from(r.success),
+            opt(r.end_goal_error, 5),
+            r.event_step.map_or("-".into(), |s| s.to_string()),
+            triggers
+                .as_ref()
+                .map_or("-".into(), |t| t.len().to_string()),
+            triggers
+                .as_ref()
+                .and_then(|t| t.first())
+                .map_or("-".into(), |s| s.to_string()),
+            r.trace
+                .as_ref()
+                .map_or("-".into(), |t| t.replans.len().to_string()),
+            r.jerk_arm,
+            r.jerk_hand,
         ));
     }
     out

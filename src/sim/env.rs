@@ -109,6 +109,12 @@ impl Env {
         self.success_steps >= SUCCESS_STEPS
     }
 
+    /// How far the object is from the success condition now
+    /// ([`super::tasks::goal_error`]).
+    pub fn goal_error(&self) -> Option<f64> {
+        super::tasks::goal_error(self.task, &self.world, self.goal.as_deref())
+    }
+
     fn blackout_now(&self) -> bool {
         self.perturbations.iter().any(|p| match *p {
             Perturbation::Blackout { step, until } => {

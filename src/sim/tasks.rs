@@ -165,6 +165,31 @@ pub fn success_now(kind: TaskKind, world: &World, goal: Option<&[f64]>) -> bool 
     }
 }
 
+/// How far the object is from the task's success condition, in the task's
+/// own unit ([`goal_error_unit`]): relocate, the puck's distance to the goal
+/// (m); reorient, the bar's axis angle off the goal (rad, at most pi / 2);
+/// open, the opening angle still missing to the success angle (rad, 0 once
+/// open enough). `None` for a goal-conditioned task without a goal.
+pub fn goal_error(kind: TaskKind, world: &World, goal: Option<&[f64]>) -> Option<f64> {
+    let p = world.object_pose();
+    match (kind, goal) {
+        (TaskKind::Relocate, Some(g)) => {
+            Some(((p.x_m - g[0]).powi(2) + (p.y_m - g[1]).powi(2)).sqrt())
+        }
+        (TaskKind::Reorient, Some(g)) => Some(axis_angle_diff(p.theta_rad, g[0]).abs()),
+        (TaskKind::Open, _) => Some((OPEN_ANGLE_RAD - door_angle(world)).max(0.0)),
+        _ => None,
+    }
+}
+
+/// The unit of [`goal_error`] for a task.
+pub fn goal_error_unit(kind: TaskKind) -> &'static str {
+    match kind {
+        TaskKind::Relocate => "m",
+        TaskKind::Reorient | TaskKind::Open => "rad",
+    }
+}
+
 /// Opening angle of the door (0 when closed).
 pub fn door_angle(world: &World) -> f64 {
     let hinge = world.hinge_pose().map_or(0.0, |h| h.theta_rad);

@@ -218,6 +218,38 @@ fn smoke(task: &str) {
     for r in rows.iter().filter(|r| r.contains(",blackout,kubm")) {
         assert_eq!(r.split(',').nth(8), Some("0"), "a dark step triggered: {r}");
     }
+    // episodes.csv: one row per episode, whose successes make scores.csv's rates.
+    let episodes = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
+    let mut lines = episodes.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let ep_rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(ep_rows.len(), 3 * 6 * 2, "{episodes}");
+    let unit = if task == "relocate" { "m" } else { "rad" };
+    for r in &ep_rows {
+        assert_eq!(r.len(), header.len(), "{r:?}");
+        assert_eq!(r[col("goal_error_unit")], unit, "{r:?}");
+        let err: f64 = r[col("end_goal_error")].parse().unwrap();
+        assert!(err.is_finite() && err >= 0.0, "{r:?}");
+        let monitored =
+            r[col("policy")].starts_with("kubm") || r[col("policy")] == "kodex open loop";
+        assert_eq!(r[col("triggers")] != "-", monitored, "{r:?}");
+        if r[col("scenario")] == "nominal" {
+            assert_eq!(r[col("event_step")], "-", "{r:?}");
+        } else {
+            assert_eq!(r[col("event_step")], "10", "{r:?}");
+        }
+    }
+    for row in &rows {
+        let f: Vec<&str> = row.split(',').collect();
+        let mine: Vec<&Vec<&str>> = ep_rows
+            .iter()
+            .filter(|r| r[col("scenario")] == f[1] && r[col("policy")] == f[2])
+            .collect();
+        assert_eq!(mine.len(), 2, "{row}");
+        let rate = mine.iter().filter(|r| r[col("success")] == "1").count() as f64 / 2.0;
+        assert_eq!(rate, f[4].parse::<f64>().unwrap(), "{row}");
+    }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("| kubm + replan |"), "{md}");
     let run_json: serde_json::Value =
@@ -266,6 +298,47 @@ fn expert_succeeds_closed_loop_and_scores_are_sane() {
     assert!(s.jerk_arm > 0.0 && s.jerk_hand > 0.0);
     assert_eq!(runs[0].commands.len(), 100 * 9);
     assert_eq!(runs[0].event_step, Some(15));
+    for r in &runs {
+        assert_eq!(r.end_goal_error, Some(0.0), "the door ends open: {r:?}");
+    }
+}
+
+#[test]
+fn the_goal_error_measures_the_distance_to_the_success_condition() {
+    use kubm::sim::Env;
+    use kubm::sim::tasks::{OPEN_ANGLE_RAD, RELOCATE_TOL_M, REORIENT_TOL_RAD};
+    for task in TaskKind::ALL {
+        let cfg = Scenario::Nominal.sim_config(task, 3, 11, 100);
+        for i in 0..3 {
+            // Before anything moves: the door is shut, the bar is 30-65 degrees off
+            // its goal, the puck 6-12 cm from it.
+            let env = Env::new(&cfg, i);
+            let start = env.goal_error().unwrap();
+            match task {
+                TaskKind::Open => assert!((start - OPEN_ANGLE_RAD).abs() < 1e-9, "{start}"),
+                TaskKind::Reorient => assert!(
+                    (30f64.to_radians() - 1e-9..=65f64.to_radians() + 1e-9).contains(&start),
+                    "{start}"
+                ),
+                TaskKind::Relocate => {
+                    assert!((0.06 - 1e-9..=0.12 + 1e-9).contains(&start), "{start}")
+                }
+            }
+        }
+        // The expert ends every successful episode inside the tolerance.
+        let mut expert = ExpertRunner::new(task);
+        let runs = run_episodes(&mut expert, task, Scenario::Nominal, 3, 11, 100, |_| {}).unwrap();
+        let tol = match task {
+            TaskKind::Relocate => RELOCATE_TOL_M,
+            TaskKind::Reorient => REORIENT_TOL_RAD,
+            TaskKind::Open => 1e-9,
+        };
+        for r in runs.iter().filter(|r| r.success) {
+            let e = r.end_goal_error.unwrap();
+            assert!(e < tol, "{task:?}: ends {e} from the goal after succeeding");
+        }
+        assert!(runs.iter().any(|r| r.success), "{task:?}");
+    }
 }
 
 #[test]
