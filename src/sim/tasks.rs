@@ -152,16 +152,10 @@ pub fn axis_angle_diff(a: f64, b: f64) -> f64 {
 
 /// True if the success condition holds at this moment.
 pub fn success_now(kind: TaskKind, world: &World, goal: Option<&[f64]>) -> bool {
-    let p = world.object_pose();
-    match (kind, goal) {
-        (TaskKind::Relocate, Some(g)) => {
-            ((p.x_m - g[0]).powi(2) + (p.y_m - g[1]).powi(2)).sqrt() < RELOCATE_TOL_M
-        }
-        (TaskKind::Reorient, Some(g)) => {
-            axis_angle_diff(p.theta_rad, g[0]).abs() < REORIENT_TOL_RAD
-        }
-        (TaskKind::Open, _) => door_angle(world) > OPEN_ANGLE_RAD,
-        _ => false,
+    match kind {
+        TaskKind::Relocate => goal_error(kind, world, goal).is_some_and(|e| e < RELOCATE_TOL_M),
+        TaskKind::Reorient => goal_error(kind, world, goal).is_some_and(|e| e < REORIENT_TOL_RAD),
+        TaskKind::Open => door_angle(world) > OPEN_ANGLE_RAD,
     }
 }
 
