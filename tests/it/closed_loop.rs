@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use crate::common::{fails, ok, s};
+use crate::common::{fails, numeric_csv, ok, s};
 use kubm::eval::closed_loop::{ExpertRunner, Scenario, run_episodes, score};
 use kubm::sim::tasks::TaskKind;
 
@@ -424,17 +424,8 @@ fn the_success_objective_keeps_the_best_closed_loop_row() {
         kubm::monitor::MonitorConfig::from_toml(&std::fs::read_to_string(&monitor).unwrap(), 9)
             .unwrap();
     let text = std::fs::read_to_string(out.join("closed_loop.csv")).unwrap();
-    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
-    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
-    let table: Vec<Vec<f64>> = text
-        .lines()
-        .skip(1)
-        .map(|l| {
-            l.split(',')
-                .map(|v| v.parse().unwrap_or(f64::NAN))
-                .collect()
-        })
-        .collect();
+    let (header, table) = numeric_csv(&text);
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
     let score = |r: &Vec<f64>| r[col("nominal_success")] + r[col("perturbed_success")];
     let within = |r: &&Vec<f64>| r[col("false_triggers_per_episode")] <= 2.0 + 1e-12;
     let best = table
@@ -510,17 +501,8 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
         kubm::monitor::MonitorConfig::from_toml(&std::fs::read_to_string(&monitor).unwrap(), 9)
             .unwrap();
     let verified = std::fs::read_to_string(tune_out.join("closed_loop.csv")).unwrap();
-    let header: Vec<&str> = verified.lines().next().unwrap().split(',').collect();
-    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
-    let table: Vec<Vec<f64>> = verified
-        .lines()
-        .skip(1)
-        .map(|l| {
-            l.split(',')
-                .map(|v| v.parse().unwrap_or(f64::NAN))
-                .collect::<Vec<f64>>()
-        })
-        .collect();
+    let (header, table) = numeric_csv(&verified);
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
     let flag = |b: bool| f64::from(u8::from(b));
     let shaped = flag(!cfg.threshold_shape.is_empty());
     let row = table

@@ -202,6 +202,26 @@ pub fn edit_json(path: &Path, key: &str, value: serde_json::Value) -> String {
     original
 }
 
+/// A numeric CSV such as tune's `closed_loop.csv`: its header and rows, a
+/// cell that is not a number read as NaN.
+pub fn numeric_csv(text: &str) -> (Vec<String>, Vec<Vec<f64>>) {
+    let mut lines = text.lines();
+    let header = lines
+        .next()
+        .unwrap_or_default()
+        .split(',')
+        .map(String::from)
+        .collect();
+    let rows = lines
+        .map(|l| {
+            l.split(',')
+                .map(|v| v.parse().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect();
+    (header, rows)
+}
+
 /// A figure of `kubm eval`'s `scores.csv`: column `column` (success_rate 4,
 /// trigger_ratio 5, false_triggers_per_episode 7) of the row of `task`,
 /// `scenario` and `policy`.
