@@ -145,11 +145,13 @@ pub fn eval_closed_loop(a: ClosedLoopArgs, quiet: bool) -> Result<()> {
         TaskKind::ALL.to_vec()
     };
     let scenarios: Vec<Scenario> = a.scenario.iter().map(|s| s.at(a.at)).collect();
-    std::fs::create_dir_all(&a.out).with_context(|| format!("{}", a.out.display()))?;
     let started = std::time::Instant::now();
     let mut scores: Vec<PolicyScore> = Vec::new();
     let mut episodes_csv = String::from(report::EPISODES_CSV_HEADER);
     let mut configs = serde_json::Map::new();
+    // Every task's models and settings first: a bad file is refused before
+    // anything is written.
+    let mut setups = Vec::with_capacity(tasks.len());
     for &task in &tasks {
         let models = task_models(&a.model, task)?;
         let kubm_model = load_model(&models.kubm)?;
@@ -179,6 +181,11 @@ pub fn eval_closed_loop(a: ClosedLoopArgs, quiet: bool) -> Result<()> {
                 .map(|d| ReactivePolicy::load(d).map_err(anyhow::Error::from))
                 .collect::<Result<_>>()?
         };
+        setups.push((task, models, planner, monitor, open_cfg, kodex, reactive));
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("{}", a.out.display()))?;
+    for (task, models, planner, monitor, open_cfg, kodex, reactive) in &setups {
+        let task = *task;
         configs.insert(
             task.name().into(),
             serde_json::json!({
@@ -192,25 +199,25 @@ pub fn eval_closed_loop(a: ClosedLoopArgs, quiet: bool) -> Result<()> {
             Box::new(ExpertRunner::new(task)),
             Box::new(MonitoredRunner::new(
                 "kubm open loop",
-                &planner,
+                planner,
                 open_cfg.clone(),
             )),
             Box::new(MonitoredRunner::new(
                 "kubm + replan",
-                &planner,
+                planner,
                 monitor.clone(),
             )),
         ];
-        if let Some(k) = &kodex {
+        if let Some(k) = kodex {
             policies.push(Box::new(MonitoredRunner::new(
                 "kodex open loop",
                 k,
                 open_cfg.clone(),
             )));
         }
-        for r in &reactive {
+        for r in reactive {
             for ensemble in [false, true] {
-                policies.push(Box::new(ReactiveRunner::new(r, &planner, ensemble)));
+                policies.push(Box::new(ReactiveRunner::new(r, planner, ensemble)));
             }
         }
         for &sc in &scenarios {

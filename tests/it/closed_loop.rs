@@ -265,6 +265,38 @@ fn smoke(task: &str) {
         let p = out.join(format!("trace_{task}_{sc}.png"));
         assert_eq!(png_size(&p), (900, 380));
     }
+    // A bad monitor.toml is refused before anything is written.
+    let cfg = m.join("monitor.toml");
+    let good = std::fs::read_to_string(&cfg).unwrap();
+    let bad: Vec<&str> = good
+        .lines()
+        .map(|l| {
+            if l.starts_with("debounce = ") {
+                "debounce = 0"
+            } else {
+                l
+            }
+        })
+        .collect();
+    std::fs::write(&cfg, bad.join("\n")).unwrap();
+    let refused = dir.path().join("eval-refused");
+    let err = fails(&[
+        "eval",
+        "--model",
+        s(&root),
+        "--tasks",
+        task,
+        "--episodes",
+        "1",
+        "--out",
+        s(&refused),
+    ]);
+    assert!(
+        err.contains("monitor.toml") && err.contains("debounce = 0"),
+        "{err}"
+    );
+    assert!(!refused.exists(), "an output folder was written");
+    std::fs::write(&cfg, good).unwrap();
 }
 
 #[test]
