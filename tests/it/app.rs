@@ -663,7 +663,12 @@ fn rendered_snapshot_of_the_viewer() {
 }
 
 /// The viewer at 1280 x 800 rendered by wgpu and compared with
-/// `tests/snapshots/NAME.png`.
+/// `tests/snapshots/NAME.png`. Up to 32 of its 1 024 000 pixels may differ by
+/// more than the default colour threshold: Mesa's software rasterisers of
+/// different machines round a few anti-aliased edges differently (between
+/// two machines here 41 pixels differed, by at most 2 of 255 levels, and one
+/// of them by more than the threshold), while a moved, missing or resized
+/// widget changes thousands.
 fn rendered_snapshot(state: UiState, session: kubm::app::Session, name: &str) {
     let mut h = Harness::builder()
         .with_size(egui::Vec2::new(1280.0, 800.0))
@@ -673,7 +678,10 @@ fn rendered_snapshot(state: UiState, session: kubm::app::Session, name: &str) {
             ViewerApp::with_session(state, Some(session)),
         );
     h.run();
-    h.snapshot(name);
+    h.snapshot_options(
+        name,
+        &egui_kittest::SnapshotOptions::new().max_failed_pixels(32),
+    );
 }
 
 #[test]
