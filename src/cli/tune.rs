@@ -90,7 +90,10 @@ pub struct TuneArgs {
     /// plan alone, its triggers only recorded) and keep replanning when its
     /// mean of nominal and perturbed success is at least the plan alone's;
     /// otherwise write `replan = false` (monitor only); on: always replan;
-    /// off: monitor only.
+    /// off: monitor only. A monitor-only recommendation takes its rule from
+    /// every candidate run again the way it will run (the plan alone,
+    /// triggers recorded), by the same rule: the highest trigger ratio within
+    /// --max-false.
     #[arg(long, value_enum, default_value = "auto")]
     replan: Choice,
     /// What the recommendation maximises among the rules run closed loop
@@ -489,6 +492,13 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             .into_iter()
             .next();
     }
+    // How the plan alone's row is labelled: the shape, period and regrasp it
+    // was compared with.
+    let (plan_alone_shaped, alone_every, alone_start) = (
+        family.shaped(),
+        every_steps.unwrap_or(0),
+        u8::from(regrasp.is_some()),
+    );
     let replan = match a.replan {
         Choice::On => true,
         Choice::Off => false,
@@ -497,6 +507,34 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             _ => true,
         },
     };
+    // Monitor only: the rule is chosen again on the rows it will run as (every
+    // family's candidates, the plan alone with its triggers recorded), so that
+    // its false triggers are held to the budget too; no period or regrasp is
+    // written, since nothing replans.
+    let mut monitor_only_runs: Vec<(usize, sweep::VerifiedPoint)> = Vec::new();
+    let mut monitor_only = None;
+    if let Some(sim) = sim_task.filter(|_| !replan && verified.is_some()) {
+        for (i, f) in families.iter().enumerate() {
+            let base = MonitorConfig {
+                replan: false,
+                ..shaped(&f.shape)
+            };
+            let runs =
+                run_closed_loop(&base, sim, &f.rules, Some("closed-loop runs, monitor only"))?;
+            monitor_only_runs.extend(runs.into_iter().map(|p| (i, p)));
+        }
+        let points: Vec<sweep::VerifiedPoint> = monitor_only_runs.iter().map(|(_, p)| *p).collect();
+        if let Some(c) = sweep::recommend_verified(&points, a.max_false)
+            && let Some(&(i, p)) = monitor_only_runs.iter().find(|(_, p)| *p == c)
+        {
+            family_at = i;
+            rule = Some((p.threshold, p.debounce));
+            every_steps = None;
+            regrasp = None;
+            monitor_only = Some(p);
+        }
+    }
+    let family = &families[family_at];
     if let Some(out) = &a.out {
         std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
         let mut csv = String::from(
@@ -536,8 +574,6 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             let mut csv = String::from(
                 "threshold,debounce,shaped,replan,replan_every_steps,replan_from_start,trigger_ratio,false_triggers_per_episode,mean_delay_steps,nominal_success,perturbed_success\n",
             );
-            let (alone_every, alone_start) =
-                (every_steps.unwrap_or(0), u8::from(regrasp.is_some()));
             let rows = v
                 .iter()
                 .map(|(i, p)| (families[*i].shaped(), 1, 0, 0, p))
@@ -554,7 +590,12 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 .chain(
                     plan_alone
                         .iter()
-                        .map(|p| (family.shaped(), 0, alone_every, alone_start, p)),
+                        .map(|p| (plan_alone_shaped, 0, alone_every, alone_start, p)),
+                )
+                .chain(
+                    monitor_only_runs
+                        .iter()
+                        .map(|(i, p)| (families[*i].shaped(), 0, 0, 0, p)),
                 );
             for (shaped, replan, every, from_start, p) in rows {
                 csv.push_str(&format!(
@@ -644,7 +685,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 Some(c) => outln!(
                     "closed loop with replanning ({} rules x {n} nominal and {n} perturbed episodes): threshold {:.3} {}{} with debounce {}: \
                      trigger ratio {:.0} %, {:.2} false triggers per nominal episode, mean delay {} steps, success {:.0} % nominal / {:.0} % perturbed; \
-                     this rule is the recommendation",
+                     the best of these rows",
                     v.len(),
                     c.threshold,
                     metric.unit(),
@@ -742,6 +783,20 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 } else {
                     "replanning loses here: the recommendation monitors only (`replan = false`)"
                 }
+            )?;
+        }
+        if let Some(m) = monitor_only {
+            outln!(
+                "monitor only, the rule chosen again on the plan alone's rows ({} rules): threshold {:.3} {}{} with debounce {}: \
+                 trigger ratio {:.0} %, {:.2} false triggers per nominal episode, mean delay {} steps; this rule is the recommendation",
+                monitor_only_runs.len(),
+                m.threshold,
+                metric.unit(),
+                shaped_text(&family.shape),
+                m.debounce,
+                100.0 * m.trigger_ratio,
+                m.false_triggers_per_episode,
+                delay_text(m.mean_delay_steps),
             )?;
         }
     }

@@ -637,6 +637,125 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
     );
 }
 
+/// A monitor-only recommendation (`--replan off`, or auto when replanning
+/// loses) picks its rule from every candidate run the way it will run, the
+/// plan alone with triggers recorded: the highest trigger ratio within the
+/// false-trigger budget, and `kubm eval` then measures those figures.
+#[test]
+fn a_monitor_only_rule_is_chosen_on_monitor_only_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("models");
+    let task_dir = root.join("relocate");
+    std::fs::create_dir_all(&task_dir).unwrap();
+    crate::common::train_tiny(dir.path(), &task_dir.join("kubm"), 3);
+    let tune_out = dir.path().join("tune");
+    let monitor = task_dir.join("monitor.toml");
+    let max_false = 0.5;
+    let said = ok(&[
+        "tune",
+        "--model",
+        s(&task_dir.join("kubm")),
+        "--simulate",
+        "4",
+        "--seed",
+        "2000",
+        "--debounce",
+        "1,3",
+        "--verify",
+        "3",
+        "--periodic",
+        "4",
+        "--replan",
+        "off",
+        "--max-false",
+        &max_false.to_string(),
+        "--out",
+        s(&tune_out),
+        "--write-config",
+        s(&monitor),
+    ]);
+    assert!(
+        said.contains("monitor only, the rule chosen again"),
+        "{said}"
+    );
+    let cfg =
+        kubm::monitor::MonitorConfig::from_toml(&std::fs::read_to_string(&monitor).unwrap(), 9)
+            .unwrap();
+    assert!(!cfg.replan && cfg.replan_every_steps == 0 && !cfg.replan_from_start);
+    let text = std::fs::read_to_string(tune_out.join("closed_loop.csv")).unwrap();
+    let (header, table) = numeric_csv(&text);
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
+    let alone: Vec<&Vec<f64>> = table.iter().filter(|r| r[col("replan")] == 0.0).collect();
+    // Every candidate of both families ran without replanning.
+    let with_replan = table
+        .iter()
+        .filter(|r| {
+            r[col("replan")] == 1.0
+                && r[col("replan_every_steps")] == 0.0
+                && r[col("replan_from_start")] == 0.0
+        })
+        .count();
+    assert_eq!(alone.len(), with_replan, "{text}");
+    let shaped = f64::from(u8::from(!cfg.threshold_shape.is_empty()));
+    let row = alone
+        .iter()
+        .find(|r| {
+            r[col("threshold")] == cfg.rule.threshold
+                && r[col("debounce")] as usize == cfg.rule.debounce
+                && r[col("shaped")] == shaped
+        })
+        .expect("the written rule ran monitor only");
+    let false_of = |r: &&Vec<f64>| r[col("false_triggers_per_episode")];
+    let within: Vec<&&Vec<f64>> = alone.iter().filter(|r| false_of(r) <= max_false).collect();
+    if within.is_empty() {
+        let fewest = alone.iter().map(false_of).fold(f64::INFINITY, f64::min);
+        assert_eq!(false_of(row), fewest, "{text}");
+    } else {
+        let best = within
+            .iter()
+            .map(|r| r[col("trigger_ratio")])
+            .fold(f64::NEG_INFINITY, f64::max);
+        assert!(false_of(row) <= max_false, "{text}\n{cfg:?}");
+        assert_eq!(row[col("trigger_ratio")], best, "{text}\n{cfg:?}");
+    }
+    // Success does not depend on a rule that only watches.
+    let first = alone[0];
+    assert!(alone.iter().all(|r| {
+        r[col("nominal_success")] == first[col("nominal_success")]
+            && r[col("perturbed_success")] == first[col("perturbed_success")]
+    }));
+    let eval_out = dir.path().join("eval");
+    ok(&[
+        "eval",
+        "--model",
+        s(&root),
+        "--tasks",
+        "relocate",
+        "--episodes",
+        "4",
+        "--seed",
+        "2000",
+        "--scenario",
+        "nominal,perturb",
+        "--no-baselines",
+        "--out",
+        s(&eval_out),
+        "-q",
+    ]);
+    let scores = std::fs::read_to_string(eval_out.join("scores.csv")).unwrap();
+    let field = |scenario: &str, column: usize| {
+        crate::common::eval_score(&scores, "relocate", scenario, "kubm + replan", column)
+    };
+    let close = |a: f64, b: f64| (a - b).abs() < 1e-3;
+    assert!(
+        close(field("perturb", 5), row[col("trigger_ratio")])
+            && close(field("nominal", 7), row[col("false_triggers_per_episode")])
+            && close(field("nominal", 4), row[col("nominal_success")])
+            && close(field("perturb", 4), row[col("perturbed_success")]),
+        "{scores}\n{text}"
+    );
+}
+
 /// What `kubm eval` runs as "kubm open loop" is exactly the plan
 /// `eval-open-loop` scores: the commands executed in the simulator are the
 /// plan from the recorded first observation of the same scene.
