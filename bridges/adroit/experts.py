@@ -233,10 +233,13 @@ class DoorExpert(Expert):
     arm's rotations reach while holding it: the pull gives the door speed, the
     fingers start opening at 0.3 rad (the weak finger servos take a while, and
     fingers still around the bar brake the door), and the hand lets go at
-    0.55 rad, moving on along the door's path and down out of the way. The door arm's servos are slow (gain 500 against 200 of
-    stiffness and 20 of damping): the arm's targets lead the measured joints
-    by twice their lag, and phases end on the measured hand, not the targets.
-    Chosen on seeds 0-99."""
+    0.55 rad, moving on along the door's path and sliding along the lever
+    toward its hub, out of the bar's way (fingers left around the bar brake
+    the door to a stop short of open). The door arm's servos are slow (gain
+    500 against 200 of stiffness and 20 of damping): the arm's targets lead
+    the measured joints by twice their lag, and phases end on the measured
+    hand, not the targets. Chosen on seeds 0-99 (the release on seeds 0-49,
+    with the bridge's speed limit)."""
 
     ARM = ["ARTz", "ARRx", "ARRy", "ARRz", "WRJ1", "WRJ0"]
     # The arm's targets lead the measured joints by this many times their lag.
@@ -254,8 +257,9 @@ class DoorExpert(Expert):
     PULL_M, RELEASE_RAD = 0.25, 0.55
     # The fingers open from this angle on, this share of their range per tick.
     LOOSEN_RAD, LOOSEN_RATE = 0.3, 0.3
-    # After letting go: along the door's path and down, per tick.
-    FOLLOW_M, DROP_M = 0.15, 0.03
+    # After letting go: along the door's path, and along the lever toward
+    # its hub, per tick.
+    FOLLOW_M, SLIDE_M = 0.15, 0.2
 
     def __init__(self, kin, model):
         super().__init__(kin, model, "S_grasp")
@@ -320,7 +324,14 @@ class DoorExpert(Expert):
             r = h[:2] - data.xanchor[self.hinge_joint][:2]
             r /= np.linalg.norm(r)
             along = np.array([-r[1], r[0], 0.0])
-            want = planned + self.FOLLOW_M * along - [0.0, 0.0, self.DROP_M]
+            # The lever's direction in the door's plane, from its hub to the
+            # handle: the hand slides along it toward the hub, out of the
+            # bar's way (fingers left around the bar brake the door to a stop
+            # short of open).
+            lever = h - pivot
+            lever -= along * (lever @ along)
+            lever /= np.linalg.norm(lever)
+            want = planned + self.FOLLOW_M * along - self.SLIDE_M * lever
             self.move_site(data, want, self.ARM, w_rot=0.0, max_dq=0.08)
             self.blend_fingers(OPEN, rate=0.15)
 

@@ -253,6 +253,17 @@ def check_plan(limits, positions, dt, measured, max_step, valid_until_ns, now_ns
 # ---- The bridge.
 
 
+def last_line(target, last_cmd, limits, dt):
+    """The command the robot gets for `target`: at most one tick of each
+    joint's speed limit from the last command, inside its position limits."""
+    cmd = []
+    for t, prev, lim in zip(target, last_cmd, limits):
+        step = lim["velocity_max"] * dt
+        v = min(max(t, prev - step), prev + step)
+        cmd.append(min(max(v, lim["position_min"]), lim["position_max"]))
+    return cmd
+
+
 class Bridge:
     def __init__(self, pb, robot: RobotDriver, token: str, watchdog_secs: float, max_step: float | None):
         self.pb, self.robot, self.token = pb, robot, token
@@ -585,11 +596,7 @@ class Bridge:
                         hold(pb.MODE_HOLDING, pb.HOLD_CAUSE_PLAN_FINISHED, f"plan {plan_id} finished; holding", rows[-1])
             # The last line: inside the limits and the speed limit from the
             # last command, whatever happened above.
-            cmd = []
-            for t, prev, lim in zip(target, last_cmd, self.limits):
-                step = lim["velocity_max"] * dt
-                v = min(max(t, prev - step), prev + step)
-                cmd.append(min(max(v, lim["position_min"]), lim["position_max"]))
+            cmd = last_line(target, last_cmd, self.limits, dt)
             self.robot.command(cmd)
             last_cmd = cmd
             q, qd, stamp_ns = self.robot.read_state()

@@ -293,6 +293,52 @@ fn the_door_expert_opens_the_door_through_the_bridge() {
     }
 }
 
+/// `check_expert.py` steps an expert through the bridge's own last line
+/// (speed and position limits), as fast as MuJoCo runs: the door expert
+/// opens the door on the first two seeds, and bad seeds or perturbations are
+/// refused with the flag named.
+#[test]
+fn the_expert_check_steps_an_expert_through_the_bridges_limits() {
+    if !available() {
+        return;
+    }
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/bridges/adroit/check_expert.py"
+    );
+    let run = |args: &[&str]| {
+        Command::new("python3")
+            .arg(script)
+            .args(args)
+            .env("MUJOCO_GL", "egl")
+            .output()
+            .unwrap()
+    };
+    let out = run(&["--task", "door", "--seeds", "0-1", "--perturb", "object@30"]);
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{said}");
+    assert!(
+        said.contains("door expert: 2/2 episodes succeed (seeds 0-1, object@30;"),
+        "{said}"
+    );
+    for (args, expect) in [
+        (vec!["--seeds", "3-1"], "--seeds 3-1: expected 0 <= A <= B"),
+        (
+            vec!["--perturb", "door@x"],
+            "--perturb door@x: expected object@T or goal@T",
+        ),
+        (
+            vec!["--task", "pen"],
+            "--task pen: expected one with a scripted expert",
+        ),
+    ] {
+        let out = run(&args);
+        assert!(!out.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(expect), "{args:?}: {err}");
+    }
+}
+
 #[test]
 fn a_bridge_that_cannot_record_and_bad_perturbations_are_clear_errors() {
     // The reference bridge takes no watch-only client and cannot reset.
