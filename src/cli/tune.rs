@@ -590,7 +590,15 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 .chain(
                     plan_alone
                         .iter()
-                        .map(|p| (plan_alone_shaped, 0, alone_every, alone_start, p)),
+                        .map(|p| (plan_alone_shaped, 0, alone_every, alone_start, p))
+                        // Once, when a monitor-only candidate is the same run.
+                        .filter(|&(shaped, _, every, start, p)| {
+                            !(every == 0
+                                && start == 0
+                                && monitor_only_runs
+                                    .iter()
+                                    .any(|(i, q)| families[*i].shaped() == shaped && q == p))
+                        }),
                 )
                 .chain(
                     monitor_only_runs
