@@ -603,38 +603,7 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
     // what eval must then reproduce).
     assert!(cfg.replan_from_start, "{said}");
     assert!(said.contains("; kept: `replan_from_start`"), "{said}");
-    let eval_out = dir.path().join("eval");
-    ok(&[
-        "eval",
-        "--model",
-        s(&root),
-        "--tasks",
-        "relocate",
-        "--episodes",
-        "4",
-        "--seed",
-        "2000",
-        "--scenario",
-        "nominal,perturb",
-        "--no-baselines",
-        "--out",
-        s(&eval_out),
-        "-q",
-    ]);
-    let scores = std::fs::read_to_string(eval_out.join("scores.csv")).unwrap();
-    let field = |scenario: &str, column: usize| {
-        crate::common::eval_score(&scores, "relocate", scenario, "kubm + replan", column)
-    };
-    // scores.csv: success_rate is column 4, trigger_ratio 5,
-    // false_triggers_per_episode 7.
-    let close = |a: f64, b: f64| (a - b).abs() < 1e-3;
-    assert!(
-        close(field("perturb", 5), row[col("trigger_ratio")])
-            && close(field("nominal", 7), row[col("false_triggers_per_episode")])
-            && close(field("nominal", 4), row[col("nominal_success")])
-            && close(field("perturb", 4), row[col("perturbed_success")]),
-        "{scores}\n{verified}"
-    );
+    eval_measures_the_row(&root, &dir.path().join("eval"), &header, row, &verified);
 }
 
 /// A monitor-only recommendation (`--replan off`, or auto when replanning
@@ -724,11 +693,17 @@ fn a_monitor_only_rule_is_chosen_on_monitor_only_runs() {
         r[col("nominal_success")] == first[col("nominal_success")]
             && r[col("perturbed_success")] == first[col("perturbed_success")]
     }));
-    let eval_out = dir.path().join("eval");
+    eval_measures_the_row(&root, &dir.path().join("eval"), &header, row, &text);
+}
+
+/// `kubm eval` of the models under `root` on tune's scenes (4 per scenario
+/// from seed 2000) measures the figures of `row` of tune's `closed_loop.csv`
+/// (its `header`) for the written settings.
+fn eval_measures_the_row(root: &Path, out: &Path, header: &[String], row: &[f64], table: &str) {
     ok(&[
         "eval",
         "--model",
-        s(&root),
+        s(root),
         "--tasks",
         "relocate",
         "--episodes",
@@ -739,20 +714,23 @@ fn a_monitor_only_rule_is_chosen_on_monitor_only_runs() {
         "nominal,perturb",
         "--no-baselines",
         "--out",
-        s(&eval_out),
+        s(out),
         "-q",
     ]);
-    let scores = std::fs::read_to_string(eval_out.join("scores.csv")).unwrap();
+    let scores = std::fs::read_to_string(out.join("scores.csv")).unwrap();
     let field = |scenario: &str, column: usize| {
         crate::common::eval_score(&scores, "relocate", scenario, "kubm + replan", column)
     };
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
+    // scores.csv: success_rate is column 4, trigger_ratio 5,
+    // false_triggers_per_episode 7.
     let close = |a: f64, b: f64| (a - b).abs() < 1e-3;
     assert!(
         close(field("perturb", 5), row[col("trigger_ratio")])
             && close(field("nominal", 7), row[col("false_triggers_per_episode")])
             && close(field("nominal", 4), row[col("nominal_success")])
             && close(field("perturb", 4), row[col("perturbed_success")]),
-        "{scores}\n{text}"
+        "{scores}\n{table}"
     );
 }
 
