@@ -321,8 +321,18 @@ fn the_expert_check_steps_an_expert_through_the_bridges_limits() {
         said.contains("door expert: 2/2 episodes succeed (seeds 0-1, object@30;"),
         "{said}"
     );
+    // The mean of the expert's commands on two seeds, sent open loop.
+    let out = run(&["--task", "door", "--mean-of", "0-1", "--seeds", "2"]);
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{said}");
+    assert!(
+        said.contains("mean of the door expert's commands on seeds 0-1: ")
+            && said.contains("/1 episodes succeed (seeds 2-2;"),
+        "{said}"
+    );
     for (args, expect) in [
         (vec!["--seeds", "3-1"], "--seeds 3-1: expected 0 <= A <= B"),
+        (vec!["--mean-of", "a-b"], "--mean-of a-b: expected A-B"),
         (
             vec!["--perturb", "door@x"],
             "--perturb door@x: expected object@T or goal@T",
