@@ -32,7 +32,7 @@ sys.path.insert(0, os.path.join(HERE, "..", "python"))
 sys.path.insert(0, HERE)
 
 import kubm_bridge  # noqa: E402
-from adroit_bridge import TASKS, AdroitRobot  # noqa: E402
+from adroit_bridge import AdroitRobot  # noqa: E402
 from experts import EXPERTS  # noqa: E402
 
 
@@ -66,7 +66,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-limit", action="store_true", help="send the expert's targets as they are")
     ap.add_argument("--mean-of", help="step the per-step mean of the expert's commands on these seeds (A-B) instead")
     args = ap.parse_args(argv)
-    if args.task not in TASKS or args.task not in EXPERTS:
+    if args.task not in EXPERTS:
         raise SystemExit(f"--task {args.task}: expected one with a scripted expert: {', '.join(EXPERTS)}")
     seeds, perturb = seed_range(args.seeds), perturbation(args.perturb)
     mean_seeds = seed_range(args.mean_of, "--mean-of") if args.mean_of else None

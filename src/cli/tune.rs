@@ -492,10 +492,10 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             .into_iter()
             .next();
     }
-    // How the plan alone's row is labelled: the shape, period and regrasp it
+    // How the plan alone's row is labelled: the family, period and regrasp it
     // was compared with.
-    let (plan_alone_shaped, alone_every, alone_start) = (
-        family.shaped(),
+    let (plan_alone_family, alone_every, alone_start) = (
+        family_at,
         every_steps.unwrap_or(0),
         u8::from(regrasp.is_some()),
     );
@@ -508,19 +508,30 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         },
     };
     // Monitor only: the rule is chosen again on the rows it will run as (every
-    // family's candidates, the plan alone with its triggers recorded), so that
-    // its false triggers are held to the budget too; no period or regrasp is
-    // written, since nothing replans.
+    // family's candidates, the plan alone with its triggers recorded, which
+    // the plan alone's run already is for its own rule), so that its false
+    // triggers are held to the budget too; no period or regrasp is written,
+    // since nothing replans.
     let mut monitor_only_runs: Vec<(usize, sweep::VerifiedPoint)> = Vec::new();
     let mut monitor_only = None;
     if let Some(sim) = sim_task.filter(|_| !replan && verified.is_some()) {
+        let ran = |i: usize, rule: &(f64, usize)| {
+            plan_alone.filter(|p| i == plan_alone_family && (p.threshold, p.debounce) == *rule)
+        };
         for (i, f) in families.iter().enumerate() {
             let base = MonitorConfig {
                 replan: false,
                 ..shaped(&f.shape)
             };
+            let to_run: Vec<(f64, usize)> = f
+                .rules
+                .iter()
+                .filter(|r| ran(i, r).is_none())
+                .copied()
+                .collect();
             let runs =
-                run_closed_loop(&base, sim, &f.rules, Some("closed-loop runs, monitor only"))?;
+                run_closed_loop(&base, sim, &to_run, Some("closed-loop runs, monitor only"))?;
+            monitor_only_runs.extend(f.rules.iter().filter_map(|r| ran(i, r)).map(|p| (i, p)));
             monitor_only_runs.extend(runs.into_iter().map(|p| (i, p)));
         }
         let points: Vec<sweep::VerifiedPoint> = monitor_only_runs.iter().map(|(_, p)| *p).collect();
@@ -588,16 +599,13 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                         .map(|(i, p)| (families[*i].shaped(), 1, regrasp_every, 1, p)),
                 )
                 .chain(
+                    // Among the monitor-only rows when there are those.
                     plan_alone
                         .iter()
-                        .map(|p| (plan_alone_shaped, 0, alone_every, alone_start, p))
-                        // Once, when a monitor-only candidate is the same run.
-                        .filter(|&(shaped, _, every, start, p)| {
-                            !(every == 0
-                                && start == 0
-                                && monitor_only_runs
-                                    .iter()
-                                    .any(|(i, q)| families[*i].shaped() == shaped && q == p))
+                        .filter(|_| monitor_only_runs.is_empty())
+                        .map(|p| {
+                            let shaped = families[plan_alone_family].shaped();
+                            (shaped, 0, alone_every, alone_start, p)
                         }),
                 )
                 .chain(
