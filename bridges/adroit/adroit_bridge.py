@@ -15,7 +15,7 @@ plans to. The protocol, its safety rules, the watchdog and the stop come from
 - the tracker: `--points` points (256) sampled once (fixed seed) on the
   surfaces of the object's geoms, carried with the object, projected into the
   camera, hidden when a ray from the camera meets another geom first or the
-  point leaves the image, and listed in the flow grid's order (docs/formats.md);
+  point leaves the image, and listed in the flow grid's order (docs/guide/recordings.md, "Point tracks");
 - the task: `info["success"]` of gymnasium-robotics every tick, the episode's
   length and the paper's per-episode criterion (more than N successful ticks);
 - reset by seed (the environment's own randomisation), perturbations at a

@@ -488,7 +488,6 @@ fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
             (kind, names.join("+"))
         }
     };
-    std::fs::create_dir_all(&a.out).with_context(|| format!("--out {}", a.out.display()))?;
     let started = std::time::Instant::now();
     let rt = runtime()?;
     let mut scores = Vec::new();
@@ -504,25 +503,6 @@ fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
             );
         }
     };
-    if a.expert {
-        let rec = kubm::bridge::record::RecordConfig {
-            endpoint: a.endpoint.clone(),
-            token: a.token.clone(),
-            tls: None,
-            episodes: a.episodes as usize,
-            seed: a.seed,
-            test_fraction: 0.0,
-            perturbations: a.perturb.clone(),
-            task: None,
-            heartbeat_secs: 0.1,
-            silence_secs: 5.0,
-            max_ticks: a.max_ticks,
-        };
-        let runs = rt
-            .block_on(expert_runs(&rec, |i, r| say("expert", i, r.success, 0)))
-            .with_context(|| format!("the bridge's expert at {}", a.endpoint))?;
-        scores.push(score_runs("expert", &task, &scenario, kind, &runs));
-    }
     let mut policies: Vec<(&str, &dyn kubm::monitor::PlanSource, MonitorConfig)> = vec![
         ("kubm open loop", &planner, open_cfg.clone()),
         ("kubm + replan", &planner, monitor.clone()),
@@ -593,6 +573,27 @@ fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
     for (source, name) in reactive_sources.iter().zip(&reactive_names) {
         policies.push((name, source, source.monitor_config(&monitor)));
         unmonitored.push(name.as_str());
+    }
+    // Every input is loaded: the folder now, removed again if nothing is written.
+    let _out = super::common::OutputDir::create(&a.out, "--out")?;
+    if a.expert {
+        let rec = kubm::bridge::record::RecordConfig {
+            endpoint: a.endpoint.clone(),
+            token: a.token.clone(),
+            tls: None,
+            episodes: a.episodes as usize,
+            seed: a.seed,
+            test_fraction: 0.0,
+            perturbations: a.perturb.clone(),
+            task: None,
+            heartbeat_secs: 0.1,
+            silence_secs: 5.0,
+            max_ticks: a.max_ticks,
+        };
+        let runs = rt
+            .block_on(expert_runs(&rec, |i, r| say("expert", i, r.success, 0)))
+            .with_context(|| format!("the bridge's expert at {}", a.endpoint))?;
+        scores.push(score_runs("expert", &task, &scenario, kind, &runs));
     }
     let mut refusals = serde_json::Map::new();
     let mut notes = String::new();

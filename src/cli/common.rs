@@ -237,6 +237,39 @@ pub fn check_steps(steps: usize) -> Result<()> {
     Ok(())
 }
 
+/// An output folder made for a long run: created (with its parents) at once,
+/// so an unusable `--out` fails before the run, and removed again when the
+/// run ends without writing anything into it (a bridge that cannot be
+/// reached, a run that fails half-way), so a failure leaves no empty folder.
+pub struct OutputDir {
+    /// The folders this made, innermost first.
+    made: Vec<PathBuf>,
+}
+
+impl OutputDir {
+    pub fn create(dir: &Path, flag: &str) -> Result<Self> {
+        let made = dir
+            .ancestors()
+            .take_while(|d| !d.as_os_str().is_empty() && !d.exists())
+            .map(Path::to_path_buf)
+            .collect();
+        std::fs::create_dir_all(dir).with_context(|| format!("{flag} {}", dir.display()))?;
+        Ok(Self { made })
+    }
+}
+
+impl Drop for OutputDir {
+    fn drop(&mut self) {
+        // Only an empty folder goes (`remove_dir` refuses any other), and
+        // its parent only once it is gone.
+        for dir in &self.made {
+            if std::fs::remove_dir(dir).is_err() {
+                break;
+            }
+        }
+    }
+}
+
 /// Fails before any training when `dir` cannot take the model's files.
 pub fn ensure_writable(dir: &Path) -> Result<()> {
     std::fs::create_dir_all(dir)

@@ -1303,6 +1303,32 @@ fn a_wrong_token_or_a_dead_bridge_is_a_clear_error() {
     // Nothing listening at all.
     let err = common::fails(&stream_args(&model, &endpoint, "secret"));
     assert!(err.contains("cannot reach the bridge at"), "{err}");
+    // An evaluation against no bridge fails the same way and leaves no
+    // output folder behind; a folder that was there stays.
+    let out_dir = tempfile::tempdir().unwrap();
+    for (out, existed) in [
+        (out_dir.path().join("eval/new"), false),
+        (out_dir.path().to_path_buf(), true),
+    ] {
+        let err = common::fails(&[
+            "bridge",
+            "eval",
+            "--model",
+            common::s(&model),
+            "--endpoint",
+            &endpoint,
+            "--token",
+            "secret",
+            "--episodes",
+            "1",
+            "--expert",
+            "--out",
+            common::s(&out),
+        ]);
+        assert!(err.contains("cannot reach the bridge at"), "{err}");
+        assert_eq!(out.exists(), existed, "{}", out.display());
+        assert!(!out_dir.path().join("eval").exists());
+    }
 }
 
 on_every_bridge!(a_plan_delivered_after_its_valid_until_is_refused_as_expired);
