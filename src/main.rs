@@ -18,6 +18,8 @@ struct Cli {
 }
 
 fn main() -> ExitCode {
+    // SAFETY: the first statement of main; no other thread exists yet.
+    unsafe { cli::threads::pin() };
     let args = Cli::parse();
     match cli::run(args.command, args.quiet) {
         Ok(()) => ExitCode::SUCCESS,

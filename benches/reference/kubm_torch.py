@@ -5,7 +5,8 @@ that kubm's candle implementation is checked and timed against.
     python3 kubm_torch.py checkpoint OUT_DIR         # a small model trained here, in kubm's model-folder layout,
                                                      # with the plan it gives (plan.safetensors)
     python3 kubm_torch.py bench --windows W.safetensors --epochs N --batch-size B --threads T [--loss FORM]
-                                                     # training time on the same windows, as JSON
+                                                     # training time on the same windows, as JSON, with
+                                                     # every epoch's time
 
 Tensor names and layouts are kubm's (PyTorch's): lift.0/2/4 are nn.Linear layers
 of an nn.Sequential with ReLUs between them; koopman.weight is K with
@@ -75,7 +76,8 @@ class Kubm(torch.nn.Module):
         return ((pred - z[:, 1:]) ** 2).sum() / b
 
 
-LOSSES = {"loop": Kubm.loss, "stacked": Kubm.loss_stacked, "powers": Kubm.loss_powers}
+LOSSES = {"loop": Kubm.loss, "stacked": Kubm.loss_stacked, "powers": Kubm.loss_powers,
+          "compiled": Kubm.loss_stacked}
 
 
 def adam(params, lr):
@@ -102,16 +104,21 @@ def fixture(out):
 
 
 def train(model, windows, epochs, batch_size, lr_lift=5e-4, lr_koopman=5e-5, clip=1.0, seed=0, eig=True,
-          loss_form="loop", fast_optim=False):
+          loss_form="loop", fast_optim=False, epoch_secs=None):
     lift_params = list(model.lift.parameters())
     make_adam = adam if fast_optim else (lambda p, lr: torch.optim.Adam(p, lr=lr))
     opt_lift = make_adam(lift_params, lr_lift)
     opt_k = make_adam(list(model.koopman.parameters()), lr_koopman)
     loss_fn = LOSSES[loss_form]
+    if loss_form == "compiled":
+        # Inductor compiles the stacked loss and its backward on the first
+        # batches (of each shape), inside the first epoch.
+        loss_fn = torch.compile(loss_fn)
     gen = torch.Generator().manual_seed(seed)
     n = windows.shape[0]
     loss_value = float("nan")
     for _ in range(epochs):
+        start_epoch = time.perf_counter()
         order = torch.randperm(n, generator=gen)
         total = 0.0
         for start in range(0, n, batch_size):
@@ -128,6 +135,8 @@ def train(model, windows, epochs, batch_size, lr_lift=5e-4, lr_koopman=5e-5, cli
         loss_value = total / n
         if eig:
             torch.linalg.eigvals(model.koopman.weight.detach().double()).abs().max().item()
+        if epoch_secs is not None:
+            epoch_secs.append(time.perf_counter() - start_epoch)
     return loss_value
 
 
@@ -180,12 +189,14 @@ def bench(args):
     meta = json.loads(open(args.windows + ".json").read())
     model = Kubm(windows.shape[2], meta["hidden"], meta["lift_dim"])
     fast = args.loss != "loop"
+    epoch_secs = []
     start = time.perf_counter()
     loss = train(model, windows, args.epochs, args.batch_size, seed=args.seed, loss_form=args.loss,
-                 fast_optim=fast)
+                 fast_optim=fast, epoch_secs=epoch_secs)
     secs = time.perf_counter() - start
-    print(json.dumps({"secs": secs, "final_loss": loss, "threads": torch.get_num_threads(),
-                      "torch": torch.__version__, "windows": list(windows.shape), "loss": args.loss}))
+    print(json.dumps({"secs": secs, "epoch_secs": epoch_secs, "final_loss": loss,
+                      "threads": torch.get_num_threads(), "torch": torch.__version__,
+                      "windows": list(windows.shape), "loss": args.loss}))
 
 
 def main():
@@ -201,7 +212,7 @@ def main():
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--loss", choices=sorted(LOSSES), default="stacked",
                    help="loop: the loss as written, per-step sums, default Adam; stacked / powers: "
-                        "the same loss batched, with fused Adam")
+                        "the same loss batched, with fused Adam; compiled: stacked under torch.compile")
     a = p.parse_args()
     {"fixture": lambda: fixture(a.out), "checkpoint": lambda: checkpoint(a.out_dir), "bench": lambda: bench(a)}[a.cmd]()
 

@@ -32,6 +32,7 @@ pub mod rollout;
 pub mod serve;
 pub mod sim;
 pub mod sweep;
+pub mod threads;
 pub mod train;
 pub mod tune;
 pub mod view;

@@ -18,6 +18,7 @@ use clap::{Args, Subcommand};
 use kubm::eval::campaign::{self, Entry, MANIFEST, Manifest, RunSummary, SUMMARY, SweepConfig};
 
 use super::common::write_text;
+use super::threads::THREADS_VAR;
 
 #[derive(Subcommand)]
 pub enum SweepCommand {
@@ -531,16 +532,13 @@ fn tune_prediction(dir: &Path, task: &str, m: &mut BTreeMap<String, f64>) -> Res
     Ok(())
 }
 
-/// The thread-pool size the tensor kernels read (candle's `get_num_threads`).
-const THREADS_VAR: &str = "RAYON_NUM_THREADS";
-
 /// Threads each of `jobs` parallel entries gets: the machine's cores shared
 /// out, at least one; `None` when the user already chose with
 /// `RAYON_NUM_THREADS`. Without this every entry starts a pool as wide as the
 /// machine and the pools fight: two 2-thread trainings on 2 cores took 2.5x as
 /// long as two 1-thread ones.
 fn threads_per_job(jobs: usize) -> Option<usize> {
-    if std::env::var_os(THREADS_VAR).is_some() {
+    if super::threads::user_chose() {
         return None;
     }
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());

@@ -10,6 +10,7 @@ pub mod manifest;
 pub mod reactive;
 pub mod refit;
 pub mod stable;
+pub mod step;
 pub mod train;
 
 pub use checkpoint::{

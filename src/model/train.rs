@@ -7,13 +7,14 @@ use std::collections::HashMap;
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::{Optimizer, VarBuilder, VarMap};
+use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
 use super::ModelError;
 use super::dataset::{DemoSet, FeatureSource, batches};
 use super::kubm::{KOOPMAN_NAME, Kubm, KubmConfig, RefitMode};
 use super::refit::KoopmanSelection;
+use super::step::Trainer;
 use crate::features::flow::{
     FlowAeConfig, FlowAeEpoch, FlowAutoencoder, GRID_LEN, mean_grid_mse, train_flow_ae,
 };
@@ -539,39 +540,26 @@ pub fn fit_kubm(
         d_xi,
         kcfg,
         VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu),
-    )?
-    .with_action_weights(&action_weights(windows, d_xi, d_q, kcfg))?;
-    let (lift_vars, k_vars) = {
-        let data = map
-            .data()
-            .lock()
-            .map_err(|_| ModelError::Config("variable map lock poisoned".into()))?;
-        let mut lift = Vec::new();
-        let mut k = Vec::new();
-        let mut names: Vec<&String> = data.keys().collect();
-        names.sort();
-        for n in names {
-            if n == KOOPMAN_NAME {
-                k.push(data[n].clone())
-            } else {
-                lift.push(data[n].clone())
-            }
-        }
-        (lift, k)
-    };
-    let all_vars: Vec<Var> = lift_vars.iter().chain(&k_vars).cloned().collect();
-    let adam = |lr: f64| candle_nn::ParamsAdamW {
-        lr,
-        weight_decay: 0.0,
-        ..Default::default()
-    };
-    let k_lr = if kcfg.separate_koopman_lr {
-        kcfg.lr_koopman
-    } else {
-        kcfg.lr_lift
-    };
-    let mut opt_lift = candle_nn::AdamW::new(lift_vars, adam(kcfg.lr_lift))?;
-    let mut opt_k = candle_nn::AdamW::new(k_vars.clone(), adam(k_lr))?;
+    )?;
+    let weights = action_weights(windows, d_xi, d_q, kcfg);
+    let model = model.with_action_weights(&weights)?;
+    let k_vars: Vec<Var> = map
+        .data()
+        .lock()
+        .map_err(|_| ModelError::Config("variable map lock poisoned".into()))?
+        .get(KOOPMAN_NAME)
+        .cloned()
+        .into_iter()
+        .collect();
+    // The steps run on the trainer's own buffers; `map` gets the weights at
+    // the end of every epoch, for validation, the eigenvalues and snapshots.
+    let mut trainer = Trainer::new(
+        &map,
+        d_xi,
+        kcfg,
+        &weights,
+        candle_core::utils::get_num_threads(),
+    )?;
 
     let mut rng = Rng::derive(seed, 0x7472_6169);
     let mut log = Vec::with_capacity(kcfg.epochs);
@@ -584,19 +572,17 @@ pub fn fit_kubm(
         let start = Instant::now();
         let mut sum = 0.0;
         let mut bad = None;
-        for b in batches(windows, count, len, d_xi, kcfg.batch_size, &mut rng)? {
-            let loss = model.loss(&b, kcfg.stop_gradient_targets)?;
-            let value = f64::from(loss.to_scalar::<f32>()?);
+        let mut order: Vec<u32> = (0..count as u32).collect();
+        crate::features::flow::shuffle(&mut order, &mut rng);
+        for chunk in order.chunks(kcfg.batch_size.max(1)) {
+            let value = trainer.step(windows, chunk)?;
             if !value.is_finite() {
                 bad = Some(value);
                 break;
             }
-            let mut grads = loss.backward()?;
-            clip_grad_norm(&mut grads, &all_vars, kcfg.clip_grad_norm)?;
-            opt_lift.step(&grads)?;
-            opt_k.step(&grads)?;
-            sum += value * b.dim(0)? as f64;
+            sum += value * chunk.len() as f64;
         }
+        trainer.write_to(&map)?;
         let train_loss = bad.unwrap_or(sum / count as f64);
         let limit = first_loss.map_or(f64::INFINITY, |f| 1e6 * f.max(1e-12));
         if bad.is_some() || !train_loss.is_finite() || train_loss > limit {
@@ -615,6 +601,7 @@ pub fn fit_kubm(
             radius = project_koopman(&k_vars, kcfg.koopman_max_radius).map_err(|e| {
                 ModelError::Config(format!("epoch {}: koopman_max_radius: {e}", epoch + 1))
             })?;
+            trainer.read_koopman(&map)?;
         }
         let e = KubmEpoch {
             epoch,

@@ -285,6 +285,145 @@ fn fused_loss_and_layers_match_plain_autodiff() {
     }
 }
 
+/// The largest difference between two equally long slices, over the largest
+/// magnitude in `want` (at least 1e-3).
+fn relative_gap(got: &[f32], want: &[f32]) -> f32 {
+    assert_eq!(got.len(), want.len());
+    let scale = want.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
+    got.iter()
+        .zip(want)
+        .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()))
+        / scale
+}
+
+fn var_values(map: &candle_nn::VarMap, name: &str) -> Vec<f32> {
+    map.data().lock().unwrap()[name]
+        .as_tensor()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+}
+
+#[test]
+fn training_steps_match_autodiff_clipping_and_adam() {
+    use candle_nn::Optimizer;
+    use kubm::model::step::Trainer;
+    let d_xi = 4;
+    let (count, len) = (7, 5);
+    let windows: Vec<f32> = (0..count * len * d_xi)
+        .map(|i| ((i * 29) % 13) as f32 * 0.12 - 0.7)
+        .collect();
+    let all = Tensor::from_slice(&windows, (count, len, d_xi), &Device::Cpu).unwrap();
+    let batches: [&[u32]; 3] = [&[6, 0, 3, 2], &[5, 1, 4], &[2, 2, 6, 1]];
+    // No hidden layer and two; the targets trained through and detached;
+    // plain and weighted actions; clipping that bites (0.05) and none (0).
+    for (hidden, stop, action_weight, clip, threads) in [
+        (vec![6, 5], false, 1.0, 0.05, 1),
+        (vec![6, 5], true, 7.5, 0.0, 2),
+        (vec![], false, 7.5, 0.05, 2),
+        (vec![3], true, 1.0, 1.0, 1),
+    ] {
+        let cfg = KubmConfig {
+            hidden: hidden.clone(),
+            lift_dim: 3,
+            horizon: len - 1,
+            batch_size: 4,
+            identity_init: false,
+            stop_gradient_targets: stop,
+            clip_grad_norm: clip,
+            lr_lift: 1e-2,
+            lr_koopman: 3e-3,
+            ..KubmConfig::default()
+        };
+        let case = format!("hidden {hidden:?}, stop {stop}, weight {action_weight}, clip {clip}");
+        let weights = vec![action_weight; 2];
+        let map = Kubm::init(d_xi, &cfg, 5).unwrap();
+        let reference = Kubm::init(d_xi, &cfg, 5).unwrap();
+        let model = Kubm::new(
+            d_xi,
+            &cfg,
+            VarBuilder::from_varmap(&reference, DType::F32, &Device::Cpu),
+        )
+        .unwrap()
+        .with_action_weights(&weights)
+        .unwrap();
+        let (mut lift_vars, mut k_vars) = (Vec::new(), Vec::new());
+        for (name, var) in reference.data().lock().unwrap().iter() {
+            if name == KOOPMAN_NAME {
+                k_vars.push(var.clone());
+            } else {
+                lift_vars.push(var.clone());
+            }
+        }
+        let all_vars: Vec<_> = lift_vars.iter().chain(&k_vars).cloned().collect();
+        let adam = |lr| candle_nn::ParamsAdamW {
+            lr,
+            weight_decay: 0.0,
+            ..Default::default()
+        };
+        let mut opt_lift = candle_nn::AdamW::new(lift_vars, adam(cfg.lr_lift)).unwrap();
+        let mut opt_k = candle_nn::AdamW::new(k_vars, adam(cfg.lr_koopman)).unwrap();
+        let mut trainer = Trainer::new(&map, d_xi, &cfg, &weights, threads).unwrap();
+        for (step, idx) in batches.iter().enumerate() {
+            let batch = all
+                .index_select(&Tensor::new(*idx, &Device::Cpu).unwrap(), 0)
+                .unwrap();
+            let loss = model.loss(&batch, stop).unwrap();
+            let want = f64::from(loss.to_scalar::<f32>().unwrap());
+            let (got, grads) = trainer.gradients(&windows, idx).unwrap();
+            assert!(
+                (got - want).abs() <= 1e-5 * want.abs().max(1.0),
+                "{case}, step {step}: loss {got} vs {want}"
+            );
+            let mut reference_grads = loss.backward().unwrap();
+            for (name, g) in &grads {
+                let var = reference.data().lock().unwrap()[name].clone();
+                let e = reference_grads
+                    .get(&var)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap();
+                let gap = relative_gap(g, &e);
+                assert!(
+                    gap <= 1e-4,
+                    "{case}, step {step}: gradient of {name} off by {gap}"
+                );
+            }
+            clip_grad_norm(&mut reference_grads, &all_vars, clip).unwrap();
+            opt_lift.step(&reference_grads).unwrap();
+            opt_k.step(&reference_grads).unwrap();
+            assert_eq!(trainer.step(&windows, idx).unwrap(), got);
+            trainer.write_to(&map).unwrap();
+            let names: Vec<String> = reference.data().lock().unwrap().keys().cloned().collect();
+            for name in &names {
+                let gap = relative_gap(&var_values(&map, name), &var_values(&reference, name));
+                assert!(
+                    gap <= 1e-5,
+                    "{case}, after step {step}: {name} off by {gap}"
+                );
+            }
+        }
+        // A batch larger than the trainer was sized for, or a window that is
+        // not there, is an error that says so; nothing is updated.
+        let before = var_values(&map, KOOPMAN_NAME);
+        let e = trainer
+            .step(&windows, &[0, 1, 2, 3, 4])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("batch of 5 windows") && e.contains("1 to 4"),
+            "{e}"
+        );
+        let e = trainer.step(&windows, &[0, 7]).unwrap_err().to_string();
+        assert!(e.contains("window 7 of 7"), "{e}");
+        trainer.write_to(&map).unwrap();
+        assert_eq!(var_values(&map, KOOPMAN_NAME), before);
+    }
+}
+
 #[test]
 fn koopman_starts_at_identity_unless_told_otherwise() {
     let cfg = KubmConfig::default();

@@ -7,6 +7,7 @@ use std::path::Path;
 
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
+use kubm::model::step::Trainer;
 use kubm::model::{Kubm, KubmConfig, load_model};
 use kubm::plan::Planner;
 
@@ -78,6 +79,39 @@ fn loss_and_gradients_match_pytorch() {
         assert_eq!(g.len(), w.len(), "{n}");
         for (i, (a, b)) in g.iter().zip(&w).enumerate() {
             assert!(close(*a, *b), "grad of {n}[{i}]: {a} vs PyTorch {b}");
+        }
+    }
+    // The training step's own buffers and products give the same loss and
+    // gradients, on one thread and on two.
+    let windows = t["windows"]
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let (b, _, _) = t["windows"].dims3().unwrap();
+    let indices: Vec<u32> = (0..b as u32).collect();
+    let step_cfg = KubmConfig {
+        horizon: t["windows"].dim(1).unwrap() - 1,
+        batch_size: b,
+        ..cfg
+    };
+    for threads in [1, 2] {
+        let mut trainer = Trainer::new(&map, 6, &step_cfg, &[], threads).unwrap();
+        let (loss, grads) = trainer.gradients(&windows, &indices).unwrap();
+        assert!(
+            close(loss as f32, want),
+            "step loss {loss} vs PyTorch {want}"
+        );
+        for (n, g) in grads {
+            let w = t[&format!("grad.{n}")]
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            assert_eq!(g.len(), w.len(), "{n}");
+            for (i, (a, b)) in g.iter().zip(&w).enumerate() {
+                assert!(close(*a, *b), "step grad of {n}[{i}]: {a} vs PyTorch {b}");
+            }
         }
     }
 }
