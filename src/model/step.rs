@@ -192,15 +192,8 @@ impl Trainer {
         } else {
             kcfg.lr_lift
         };
-        let data = map
-            .data()
-            .lock()
-            .map_err(|_| ModelError::Config("variable map lock poisoned".into()))?;
         let values = |name: &str, len: usize| -> Result<Vec<f32>, ModelError> {
-            let v = data
-                .get(name)
-                .ok_or_else(|| ModelError::Config(format!("no variable {name}")))?;
-            let v = v
+            let v = variable(map, name)?
                 .as_tensor()
                 .to_dtype(DType::F32)?
                 .flatten_all()?
@@ -225,7 +218,6 @@ impl Trainer {
             values(KOOPMAN_NAME, d_z * d_z)?,
             k_lr,
         ));
-        drop(data);
         let weights = (0..d_z)
             .map(|j| loss_weights.get(j).map_or(1.0, |&w| w as f32))
             .collect();
@@ -522,14 +514,8 @@ impl Trainer {
 
     /// Writes the parameters into `map`'s variables.
     pub fn write_to(&self, map: &VarMap) -> Result<(), ModelError> {
-        let data = map
-            .data()
-            .lock()
-            .map_err(|_| ModelError::Config("variable map lock poisoned".into()))?;
         for p in &self.params {
-            let var = data
-                .get(&p.name)
-                .ok_or_else(|| ModelError::Config(format!("no variable {}", p.name)))?;
+            let var = variable(map, &p.name)?;
             let t = Tensor::from_slice(&p.value, var.shape(), var.device())?;
             var.set(&t)?;
         }
@@ -539,14 +525,10 @@ impl Trainer {
     /// Reads K back from `map` (after it was changed there, as by the
     /// eigenvalue projection).
     pub fn read_koopman(&mut self, map: &VarMap) -> Result<(), ModelError> {
-        let data = map
-            .data()
-            .lock()
-            .map_err(|_| ModelError::Config("variable map lock poisoned".into()))?;
-        let var = data
-            .get(KOOPMAN_NAME)
-            .ok_or_else(|| ModelError::Config(format!("no variable {KOOPMAN_NAME}")))?;
-        let v = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+        let v = variable(map, KOOPMAN_NAME)?
+            .as_tensor()
+            .flatten_all()?
+            .to_vec1::<f32>()?;
         if let Some(k) = self.params.last_mut()
             && k.value.len() == v.len()
         {
@@ -571,6 +553,16 @@ impl Trainer {
                 .collect(),
         ))
     }
+}
+
+/// The variable `name` of `map`.
+pub(super) fn variable(map: &VarMap, name: &str) -> Result<candle_core::Var, ModelError> {
+    map.data()
+        .lock()
+        .map_err(|_| ModelError::Config("variable map lock poisoned".into()))?
+        .get(name)
+        .cloned()
+        .ok_or_else(|| ModelError::Config(format!("no variable {name}")))
 }
 
 /// Sets every row of `out` (row stride `rs`) to `bias`.

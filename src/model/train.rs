@@ -14,7 +14,7 @@ use super::ModelError;
 use super::dataset::{DemoSet, FeatureSource, batches};
 use super::kubm::{KOOPMAN_NAME, Kubm, KubmConfig, RefitMode};
 use super::refit::KoopmanSelection;
-use super::step::Trainer;
+use super::step::{Trainer, variable};
 use crate::features::flow::{
     FlowAeConfig, FlowAeEpoch, FlowAutoencoder, GRID_LEN, mean_grid_mse, train_flow_ae,
 };
@@ -431,13 +431,7 @@ fn choose_koopman(
     let Some((k, pairs)) = refit else {
         return Ok((selection, None));
     };
-    let data = map
-        .data()
-        .lock()
-        .map_err(|_| ModelError::Config("variable map lock poisoned".into()))?;
-    let var = data
-        .get(KOOPMAN_NAME)
-        .ok_or_else(|| ModelError::Config("no Koopman matrix among the variables".into()))?;
+    let var = variable(map, KOOPMAN_NAME)?;
     var.set(&Tensor::from_vec(
         k.transpose().as_slice().to_vec(),
         (d_z, d_z),
@@ -446,7 +440,7 @@ fn choose_koopman(
     // The least-squares K keeps to the radius training kept to.
     if kcfg.koopman_max_radius > 0.0 && spectral_radius(var.as_tensor())? > kcfg.koopman_max_radius
     {
-        project_koopman(std::slice::from_ref(var), kcfg.koopman_max_radius)
+        project_koopman(&var, kcfg.koopman_max_radius)
             .map_err(|e| ModelError::Config(format!("koopman_max_radius after the refit: {e}")))?;
     }
     Ok((selection, Some(pairs)))
@@ -543,14 +537,7 @@ pub fn fit_kubm(
     )?;
     let weights = action_weights(windows, d_xi, d_q, kcfg);
     let model = model.with_action_weights(&weights)?;
-    let k_vars: Vec<Var> = map
-        .data()
-        .lock()
-        .map_err(|_| ModelError::Config("variable map lock poisoned".into()))?
-        .get(KOOPMAN_NAME)
-        .cloned()
-        .into_iter()
-        .collect();
+    let k_var = variable(&map, KOOPMAN_NAME)?;
     // The steps run on the trainer's own buffers; `map` gets the weights at
     // the end of every epoch, for validation, the eigenvalues and snapshots.
     let mut trainer = Trainer::new(
@@ -598,7 +585,7 @@ pub fn fit_kubm(
         };
         let mut radius = spectral_radius(model.koopman())?;
         if kcfg.koopman_max_radius > 0.0 && radius > kcfg.koopman_max_radius {
-            radius = project_koopman(&k_vars, kcfg.koopman_max_radius).map_err(|e| {
+            radius = project_koopman(&k_var, kcfg.koopman_max_radius).map_err(|e| {
                 ModelError::Config(format!("epoch {}: koopman_max_radius: {e}", epoch + 1))
             })?;
             trainer.read_koopman(&map)?;
@@ -637,10 +624,7 @@ pub fn fit_kubm(
 
 /// Moves K's eigenvalues outside `max_radius` onto that circle
 /// ([`super::stable::project_radius`]); returns the new spectral radius.
-fn project_koopman(k_vars: &[Var], max_radius: f64) -> Result<f64, ModelError> {
-    let k = k_vars
-        .first()
-        .ok_or_else(|| ModelError::Config("no Koopman matrix among the variables".into()))?;
+fn project_koopman(k: &Var, max_radius: f64) -> Result<f64, ModelError> {
     let t = k.as_tensor();
     let (n, _) = t.dims2()?;
     let data = t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;

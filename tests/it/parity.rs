@@ -25,6 +25,28 @@ fn close_rollout(a: f32, b: f32) -> bool {
     (a - b).abs() <= 1e-4 * b.abs().max(0.1)
 }
 
+/// `got` is the fixture's gradient of `name` to 1e-4 relative; `by` says
+/// which computation gave it.
+fn assert_pytorch_gradient(
+    t: &std::collections::HashMap<String, candle_core::Tensor>,
+    name: &str,
+    got: &[f32],
+    by: &str,
+) {
+    let want = t[&format!("grad.{name}")]
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert_eq!(got.len(), want.len(), "{name}");
+    for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+        assert!(
+            close(*a, *b),
+            "{by}: grad of {name}[{i}]: {a} vs PyTorch {b}"
+        );
+    }
+}
+
 #[test]
 fn loss_and_gradients_match_pytorch() {
     let t = candle_core::safetensors::load(
@@ -71,15 +93,7 @@ fn loss_and_gradients_match_pytorch() {
             .unwrap()
             .to_vec1::<f32>()
             .unwrap();
-        let w = t[&format!("grad.{n}")]
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        assert_eq!(g.len(), w.len(), "{n}");
-        for (i, (a, b)) in g.iter().zip(&w).enumerate() {
-            assert!(close(*a, *b), "grad of {n}[{i}]: {a} vs PyTorch {b}");
-        }
+        assert_pytorch_gradient(&t, n, &g, "autodiff");
     }
     // The training step's own buffers and products give the same loss and
     // gradients, on one thread and on two.
@@ -103,15 +117,7 @@ fn loss_and_gradients_match_pytorch() {
             "step loss {loss} vs PyTorch {want}"
         );
         for (n, g) in grads {
-            let w = t[&format!("grad.{n}")]
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
-            assert_eq!(g.len(), w.len(), "{n}");
-            for (i, (a, b)) in g.iter().zip(&w).enumerate() {
-                assert!(close(*a, *b), "step grad of {n}[{i}]: {a} vs PyTorch {b}");
-            }
+            assert_pytorch_gradient(&t, &n, &g, "the training step");
         }
     }
 }
