@@ -540,10 +540,16 @@ pub fn fit_kubm(
     let k_var = variable(&map, KOOPMAN_NAME)?;
     // The steps run on the trainer's own buffers; `map` gets the weights at
     // the end of every epoch, for validation, the eigenvalues and snapshots.
+    // Buffers for the largest batch there is: a batch size above the window
+    // count would size them for windows that do not exist.
+    let sized = KubmConfig {
+        batch_size: kcfg.batch_size.clamp(1, count),
+        ..kcfg.clone()
+    };
     let mut trainer = Trainer::new(
         &map,
         d_xi,
-        kcfg,
+        &sized,
         &weights,
         candle_core::utils::get_num_threads(),
     )?;

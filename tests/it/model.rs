@@ -425,6 +425,41 @@ fn training_steps_match_autodiff_clipping_and_adam() {
 }
 
 #[test]
+fn a_batch_size_above_the_window_count_trains_on_one_batch() {
+    use kubm::model::train::{Windows, fit_kubm};
+    let d_xi = 4;
+    let (count, len) = (7, 5);
+    let values: Vec<f32> = (0..count * len * d_xi)
+        .map(|i| ((i * 29) % 13) as f32 * 0.12 - 0.7)
+        .collect();
+    let cfg = KubmConfig {
+        hidden: vec![6],
+        lift_dim: 3,
+        horizon: len - 1,
+        // Buffers this size would not fit in memory; there are 7 windows.
+        batch_size: 1 << 40,
+        epochs: 3,
+        lr_lift: 1e-2,
+        lr_koopman: 3e-3,
+        ..KubmConfig::default()
+    };
+    let windows = Windows {
+        values: &values,
+        count,
+        d_xi,
+        d_q: 2,
+    };
+    let fit = fit_kubm(windows, &[], &cfg, 0, |_| {}).unwrap();
+    assert_eq!(fit.log.len(), 3);
+    assert!(fit.log.iter().all(|e| e.train_loss.is_finite()));
+    assert!(
+        fit.log[2].train_loss < fit.log[0].train_loss,
+        "{:?}",
+        fit.log
+    );
+}
+
+#[test]
 fn koopman_starts_at_identity_unless_told_otherwise() {
     let cfg = KubmConfig::default();
     let map = Kubm::init(10, &cfg, 0).unwrap();
