@@ -305,15 +305,19 @@ fn var_values(map: &candle_nn::VarMap, name: &str) -> Vec<f32> {
         .unwrap()
 }
 
+/// `count` windows of `len` states of `d_xi` values in [-0.7, 0.74].
+fn toy_windows(count: usize, len: usize, d_xi: usize) -> Vec<f32> {
+    (0..count * len * d_xi)
+        .map(|i| ((i * 29) % 13) as f32 * 0.12 - 0.7)
+        .collect()
+}
+
 #[test]
 fn training_steps_match_autodiff_clipping_and_adam() {
     use candle_nn::Optimizer;
     use kubm::model::step::Trainer;
-    let d_xi = 4;
-    let (count, len) = (7, 5);
-    let windows: Vec<f32> = (0..count * len * d_xi)
-        .map(|i| ((i * 29) % 13) as f32 * 0.12 - 0.7)
-        .collect();
+    let (count, len, d_xi) = (7, 5, 4);
+    let windows = toy_windows(count, len, d_xi);
     let all = Tensor::from_slice(&windows, (count, len, d_xi), &Device::Cpu).unwrap();
     let batches: [&[u32]; 3] = [&[6, 0, 3, 2], &[5, 1, 4], &[2, 2, 6, 1]];
     // No hidden layer and two; the targets trained through and detached;
@@ -427,11 +431,8 @@ fn training_steps_match_autodiff_clipping_and_adam() {
 #[test]
 fn a_batch_size_above_the_window_count_trains_on_one_batch() {
     use kubm::model::train::{Windows, fit_kubm};
-    let d_xi = 4;
-    let (count, len) = (7, 5);
-    let values: Vec<f32> = (0..count * len * d_xi)
-        .map(|i| ((i * 29) % 13) as f32 * 0.12 - 0.7)
-        .collect();
+    let (count, len, d_xi) = (7, 5, 4);
+    let values = toy_windows(count, len, d_xi);
     let cfg = KubmConfig {
         hidden: vec![6],
         lift_dim: 3,
