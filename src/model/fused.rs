@@ -1,10 +1,11 @@
-//! Training's two hot operations with hand-derived backward passes: a linear
-//! layer with optional ReLU, and the multi-step coherence loss
-//! `sum_{l=1..H} ||z_0 K^l^T - z_l||^2 / B`. Autodiff through their elementary
-//! ops spends more time allocating, zeroing and accumulating gradient buffers
-//! (and summing bias gradients column by column) than multiplying; the fused
-//! forms do the same matrix products and little else. Gradients are checked
-//! against PyTorch (tests/parity.rs) and against plain autodiff (tests/model.rs).
+//! The K-UBM loss's two operations as candle ops with hand-derived backward
+//! passes: a linear layer with optional ReLU, and the multi-step coherence loss
+//! `sum_{l=1..H} ||z_0 K^l^T - z_l||^2 / B`. [`super::Kubm::loss`] uses them
+//! (the validation loss, and the reference the training step of
+//! [`super::step`] is checked against); autodiff through their elementary ops
+//! spends more time allocating, zeroing and accumulating gradient buffers than
+//! multiplying. Gradients are checked against PyTorch (tests/parity.rs) and
+//! against plain autodiff (tests/model.rs).
 //!
 //! Multi-step loss: with `pred_l = pred_{l-1} K^T` (`pred_0 = z_0`), `e_l = pred_l - z_l` and
 //! `c = 2 / B` (times the coordinate's weight, when weighted): `G_H = c e_H`, `G_l = c e_l + G_{l+1} K`; then
