@@ -1272,11 +1272,9 @@ fn the_plot_panel_resizes_by_dragging_its_edge() {
 #[test]
 fn tuning_window_runs_the_rule_closed_loop_as_kubm_eval_scores_it() {
     let dir = tempfile::tempdir().unwrap();
+    let task_dir = common::tiny_relocate_task(dir.path());
     let root = dir.path().join("models");
-    let task_dir = root.join("relocate");
-    std::fs::create_dir_all(&task_dir).unwrap();
     let model = task_dir.join("kubm");
-    common::train_tiny(dir.path(), &model, 3);
     let session = load_session(&[sample()], Some(&model), &MonitorConfig::default()).unwrap();
     // A setting besides the rule that changes the run: the check uses it, as eval does.
     let toml = task_dir.join("monitor.toml");

@@ -495,10 +495,8 @@ fn the_success_objective_keeps_the_best_closed_loop_row() {
 #[test]
 fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
     let dir = tempfile::tempdir().unwrap();
+    let task_dir = crate::common::tiny_relocate_task(dir.path());
     let root = dir.path().join("models");
-    let task_dir = root.join("relocate");
-    std::fs::create_dir_all(&task_dir).unwrap();
-    crate::common::train_tiny(dir.path(), &task_dir.join("kubm"), 3);
     let tune_out = dir.path().join("tune");
     let monitor = task_dir.join("monitor.toml");
     let said = ok(&[
@@ -613,10 +611,8 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
 #[test]
 fn a_monitor_only_rule_is_chosen_on_monitor_only_runs() {
     let dir = tempfile::tempdir().unwrap();
+    let task_dir = crate::common::tiny_relocate_task(dir.path());
     let root = dir.path().join("models");
-    let task_dir = root.join("relocate");
-    std::fs::create_dir_all(&task_dir).unwrap();
-    crate::common::train_tiny(dir.path(), &task_dir.join("kubm"), 3);
     let tune_out = dir.path().join("tune");
     let monitor = task_dir.join("monitor.toml");
     let max_false = 0.5;

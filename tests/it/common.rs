@@ -133,6 +133,15 @@ pub fn tiny_model(dir: &Path) -> std::path::PathBuf {
     out
 }
 
+/// A models folder as `kubm eval --model` reads it, `dir/models/relocate/kubm`
+/// holding a tiny K-UBM (3 epochs); returns `dir/models/relocate`.
+pub fn tiny_relocate_task(dir: &Path) -> std::path::PathBuf {
+    let task_dir = dir.join("models").join("relocate");
+    std::fs::create_dir_all(&task_dir).unwrap();
+    train_tiny(dir, &task_dir.join("kubm"), 3);
+    task_dir
+}
+
 /// Trains a tiny K-UBM (`epochs` K-UBM epochs) on the relocate sample into
 /// `out`, with its config in `dir`.
 pub fn train_tiny(dir: &Path, out: &Path, epochs: usize) {
