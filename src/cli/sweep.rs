@@ -485,6 +485,14 @@ fn tune_prediction(dir: &Path, task: &str, m: &mut BTreeMap<String, f64>) -> Res
         .and_then(|v| v.as_bool())
         .unwrap_or(false);
     let replans = rule.get("replan").and_then(|v| v.as_bool()).unwrap_or(true);
+    let blend = rule
+        .get("splice")
+        .and_then(|s| s.get("blend_steps"))
+        .and_then(|v| v.as_integer())
+        .map_or(
+            kubm::monitor::SpliceConfig::default().blend_steps as f64,
+            |b| b as f64,
+        );
     let shaped = rule
         .get("threshold_shape")
         .and_then(|v| v.as_array())
@@ -504,10 +512,11 @@ fn tune_prediction(dir: &Path, task: &str, m: &mut BTreeMap<String, f64>) -> Res
             && num(f, "replan_from_start").unwrap_or(0.0) == f64::from(u8::from(from_start))
             && num(f, "shaped").unwrap_or(0.0) == f64::from(u8::from(shaped))
             && num(f, "replan").unwrap_or(1.0) == f64::from(u8::from(replans))
+            && num(f, "blend_steps").is_none_or(|b| b == blend)
     });
     let Some(row) = row else {
         bail!(
-            "{}: no row for the written rule (threshold {threshold}, debounce {debounce}, replan_every_steps {period}, replan_from_start {from_start} from {})",
+            "{}: no row for the written rule (threshold {threshold}, debounce {debounce}, replan_every_steps {period}, replan_from_start {from_start}, splice blend_steps {blend} from {})",
             table.display(),
             config.display()
         );

@@ -105,6 +105,14 @@ pub struct TuneArgs {
     /// against the plan alone.
     #[arg(long, value_enum, default_value = "detection")]
     objective: Objective,
+    /// With --simulate and --verify: run the kept settings closed loop once
+    /// per splice blend length (steps over which the commands move onto each
+    /// new plan; comma-separated, 0 to 1000) and keep the one with the highest
+    /// mean of nominal and perturbed success, of those that tie the longest,
+    /// whose commands are the smoothest. The rows before this step blend over
+    /// the default's 10 steps.
+    #[arg(long, default_value = "10,20,40")]
+    blend_steps: String,
     /// Folder for sweep.csv and sweep.png.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -147,8 +155,6 @@ pub enum Choice {
     Off,
 }
 
-/// The sweep's own settings: a grid of 2 to 10 000 thresholds and a finite
-/// false-trigger limit.
 /// `--periodic`: replan periods of 1 to 100 000 steps; `0` alone for none.
 fn periods(text: &str) -> Result<Vec<usize>> {
     let mut out = Vec::new();
@@ -163,6 +169,25 @@ fn periods(text: &str) -> Result<Vec<usize>> {
     Ok(out)
 }
 
+/// `--blend-steps`: one or more blend lengths of 0 to 1000 steps.
+fn blend_lengths(text: &str) -> Result<Vec<usize>> {
+    let mut out = Vec::new();
+    for b in text.split(',').map(str::trim).filter(|b| !b.is_empty()) {
+        let v: usize = b.parse().ok().filter(|&v| v <= 1000).with_context(|| {
+            format!("--blend-steps: `{b}`; expected whole numbers from 0 to 1000")
+        })?;
+        if !out.contains(&v) {
+            out.push(v);
+        }
+    }
+    if out.is_empty() {
+        bail!("--blend-steps: expected at least one blend length, e.g. 10,20,40");
+    }
+    Ok(out)
+}
+
+/// The sweep's own settings: a grid of 2 to 10 000 thresholds and a finite
+/// false-trigger limit.
 fn check_sweep(a: &TuneArgs) -> Result<()> {
     if !(2..=10_000).contains(&a.thresholds) {
         bail!(
@@ -182,6 +207,7 @@ fn check_sweep(a: &TuneArgs) -> Result<()> {
 pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     check_sweep(&a)?;
     let periodic = periods(&a.periodic)?;
+    let blends = blend_lengths(&a.blend_steps)?;
     if !(a.periodic_min_gain.is_finite() && (0.0..=1.0).contains(&a.periodic_min_gain)) {
         bail!(
             "--periodic-min-gain {}: expected a number from 0 to 1",
@@ -478,6 +504,40 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             kept = Some(p);
         }
     }
+    // The splice's blend length, on the kept settings; the rows above blend
+    // over the default's.
+    let default_blend = live.splice.blend_steps;
+    let mut blend_steps = default_blend;
+    let mut blend_runs: Vec<(usize, sweep::VerifiedPoint)> = Vec::new();
+    if let (Some(sim), Some(k)) = (sim_task, kept)
+        && a.replan != Choice::Off
+    {
+        let kept_base = MonitorConfig {
+            replan_every_steps: every_steps.unwrap_or(0),
+            replan_from_start: regrasp.is_some(),
+            ..shaped(&families[family_at].shape)
+        };
+        for &b in &blends {
+            if b == default_blend {
+                blend_runs.push((b, k));
+                continue;
+            }
+            let mut base = kept_base.clone();
+            base.splice.blend_steps = b;
+            let runs = run_closed_loop(&base, sim, &[(k.threshold, k.debounce)], None)?;
+            blend_runs.extend(runs.into_iter().map(|p| (b, p)));
+        }
+        if let Some(b) = sweep::recommend_blend(&blend_runs, a.max_false) {
+            blend_steps = b;
+            kept = blend_runs.iter().find(|(s, _)| *s == b).map(|(_, p)| *p);
+        }
+    }
+    // How the blend rows are labelled: the family, period and regrasp they ran with.
+    let blend_label = (
+        families[family_at].shaped(),
+        every_steps.unwrap_or(0),
+        u8::from(regrasp.is_some()),
+    );
     let family = &families[family_at];
     let live = shaped(&family.shape);
     let mut plan_alone = None;
@@ -583,20 +643,32 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         write_text(&out.join("traces.csv"), &csv)?;
         if let Some(v) = &verified {
             let mut csv = String::from(
-                "threshold,debounce,shaped,replan,replan_every_steps,replan_from_start,trigger_ratio,false_triggers_per_episode,mean_delay_steps,nominal_success,perturbed_success\n",
+                "threshold,debounce,shaped,replan,replan_every_steps,replan_from_start,blend_steps,trigger_ratio,false_triggers_per_episode,mean_delay_steps,nominal_success,perturbed_success,nominal_jerk_arm\n",
             );
+            // Rows that do not replan have no blend.
+            let b0 = Some(default_blend);
             let rows = v
                 .iter()
-                .map(|(i, p)| (families[*i].shaped(), 1, 0, 0, p))
+                .map(|(i, p)| (families[*i].shaped(), 1, 0, 0, b0, p))
                 .chain(
                     periodic_runs
                         .iter()
-                        .map(|(e, p)| (families[periodic_family].shaped(), 1, *e, 0, p)),
+                        .map(|(e, p)| (families[periodic_family].shaped(), 1, *e, 0, b0, p)),
                 )
                 .chain(
                     regrasp_runs
                         .iter()
-                        .map(|(i, p)| (families[*i].shaped(), 1, regrasp_every, 1, p)),
+                        .map(|(i, p)| (families[*i].shaped(), 1, regrasp_every, 1, b0, p)),
+                )
+                .chain(
+                    // The default's row is among those above.
+                    blend_runs
+                        .iter()
+                        .filter(|(b, _)| Some(*b) != b0)
+                        .map(|(b, p)| {
+                            let (shaped, every, from_start) = blend_label;
+                            (shaped, 1, every, from_start, Some(*b), p)
+                        }),
                 )
                 .chain(
                     // Among the monitor-only rows when there are those.
@@ -605,17 +677,18 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                         .filter(|_| monitor_only_runs.is_empty())
                         .map(|p| {
                             let shaped = families[plan_alone_family].shaped();
-                            (shaped, 0, alone_every, alone_start, p)
+                            (shaped, 0, alone_every, alone_start, None, p)
                         }),
                 )
                 .chain(
                     monitor_only_runs
                         .iter()
-                        .map(|(i, p)| (families[*i].shaped(), 0, 0, 0, p)),
+                        .map(|(i, p)| (families[*i].shaped(), 0, 0, 0, None, p)),
                 );
-            for (shaped, replan, every, from_start, p) in rows {
+            for (shaped, replan, every, from_start, blend, p) in rows {
+                let blend = blend.map(|b| b.to_string()).unwrap_or_default();
                 csv.push_str(&format!(
-                    "{},{},{shaped},{replan},{every},{from_start},{},{},{},{},{}\n",
+                    "{},{},{shaped},{replan},{every},{from_start},{blend},{},{},{},{},{},{}\n",
                     p.threshold,
                     p.debounce,
                     p.trigger_ratio,
@@ -624,7 +697,8 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                         .map(|d| d.to_string())
                         .unwrap_or_default(),
                     p.nominal_success,
-                    p.perturbed_success
+                    p.perturbed_success,
+                    p.nominal_jerk_arm
                 ));
             }
             write_text(&out.join("closed_loop.csv"), &csv)?;
@@ -662,6 +736,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         m.replan_from_start = regrasp.is_some();
         m.threshold_shape = family.shape.clone();
         m.replan = replan;
+        m.splice.blend_steps = blend_steps;
         let text = toml::to_string(&m).context("monitor config to TOML")?;
         write_text(path, &text)?;
     }
@@ -761,6 +836,22 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                     }
                 )?,
                 None => outln!("replanning as a regrasp: no rule within --max-false")?,
+            }
+        }
+        if blend_runs.len() > 1 {
+            for (b, p) in &blend_runs {
+                outln!(
+                    "the kept settings with the splice blending over {b} steps: success {:.0} % nominal / {:.0} % perturbed, \
+                     RMS arm jerk {:.1} nominal{}",
+                    100.0 * p.nominal_success,
+                    100.0 * p.perturbed_success,
+                    p.nominal_jerk_arm,
+                    if *b == blend_steps {
+                        "; kept: `splice.blend_steps` in the recommendation"
+                    } else {
+                        ""
+                    }
+                )?;
             }
         }
         if let (Objective::Success, Some(k)) = (a.objective, kept) {

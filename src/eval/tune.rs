@@ -341,6 +341,9 @@ pub struct VerifiedPoint {
     pub mean_delay_steps: Option<f64>,
     pub nominal_success: f64,
     pub perturbed_success: f64,
+    /// RMS jerk of the arm's commands over the nominal runs (m/s^3 or
+    /// rad/s^3, the mean over episodes as `kubm eval` reports it).
+    pub nominal_jerk_arm: f64,
 }
 
 /// Runs each `(threshold, debounce)` rule on `episodes` nominal and perturbed
@@ -383,6 +386,7 @@ pub fn verify_closed_loop<S: PlanSource + ?Sized>(
             mean_delay_steps: perturbed.detection_delay_steps,
             nominal_success: nominal.success_rate,
             perturbed_success: perturbed.success_rate,
+            nominal_jerk_arm: nominal.jerk_arm,
         });
         progress(i + 1);
     }
@@ -435,4 +439,25 @@ pub fn recommend_period(
         })
         .max_by(|x, y| x.1.mean_success().total_cmp(&y.1.mean_success()))
         .map(|(every, _)| *every)
+}
+
+/// The splice's blend length to keep, from the kept settings run closed loop
+/// with each length (`(blend_steps, figures)`): of the runs within `max_false`
+/// false triggers per nominal episode, the highest mean of nominal and
+/// perturbed success, and of those the longest blend, whose commands are the
+/// smoothest; `None` when no run is within the budget.
+pub fn recommend_blend(runs: &[(usize, VerifiedPoint)], max_false: f64) -> Option<usize> {
+    let mut best: Option<(usize, f64)> = None;
+    for &(steps, p) in runs {
+        if p.false_triggers_per_episode > max_false + 1e-12 {
+            continue;
+        }
+        let m = p.mean_success();
+        // Successes are counts over episodes: equal within rounding is a tie.
+        let better = best.is_none_or(|(b, bm)| m > bm + 1e-9 || (m >= bm - 1e-9 && steps > b));
+        if better {
+            best = Some((steps, m));
+        }
+    }
+    best.map(|(steps, _)| steps)
 }

@@ -474,6 +474,9 @@ fn the_success_objective_keeps_the_best_closed_loop_row() {
         .collect();
     assert_eq!(regrasp_shapes.len(), 2, "{text}");
     let flag = |b: bool| f64::from(u8::from(b));
+    let blend_of = |r: &Vec<f64>, cfg: &kubm::monitor::MonitorConfig| {
+        blend_matches(r[col("blend_steps")], cfg)
+    };
     let written = |replan: bool| {
         table.iter().find(|r| {
             r[col("threshold")] == cfg.rule.threshold
@@ -482,6 +485,7 @@ fn the_success_objective_keeps_the_best_closed_loop_row() {
                 && r[col("replan_from_start")] == flag(cfg.replan_from_start)
                 && r[col("shaped")] == flag(!cfg.threshold_shape.is_empty())
                 && r[col("replan")] == flag(replan)
+                && blend_of(r, &cfg)
         })
     };
     let kept = written(true).expect("the written settings ran closed loop with replanning");
@@ -527,6 +531,13 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
         said.contains("with a replan every 2 steps as well") && said.contains("every 5 steps"),
         "{said}"
     );
+    // The kept settings ran with each blend length of the default list.
+    for b in [10, 20, 40] {
+        assert!(
+            said.contains(&format!("with the splice blending over {b} steps")),
+            "{said}"
+        );
+    }
     let cfg =
         kubm::monitor::MonitorConfig::from_toml(&std::fs::read_to_string(&monitor).unwrap(), 9)
             .unwrap();
@@ -544,8 +555,10 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
                 && r[col("replan_from_start")] == flag(cfg.replan_from_start)
                 && r[col("shaped")] == shaped
                 && r[col("replan")] == flag(cfg.replan)
+                && blend_matches(r[col("blend_steps")], &cfg)
         })
-        .expect("the written rule (shape, period and replan mode) is one of those run closed loop");
+        .expect("the written rule (shape, period, replan mode and blend) is one of those run closed loop");
+    let default_blend = kubm::monitor::SpliceConfig::default().blend_steps as f64;
     let rows = |period_set: bool, from_start: f64, of_shape: Option<f64>| {
         table
             .iter()
@@ -553,6 +566,7 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
                 (r[col("replan_every_steps")] != 0.0) == period_set
                     && r[col("replan_from_start")] == from_start
                     && r[col("replan")] == 1.0
+                    && r[col("blend_steps")] == default_blend
                     && of_shape.is_none_or(|s| r[col("shaped")] == s)
             })
             .count()
@@ -573,20 +587,41 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
         .iter()
         .find(|r| r[col("replan")] == 0.0)
         .expect("the plan alone ran");
+    // The kept settings ran with every blend length; the best is what was
+    // compared with the plan alone.
+    let mean = |r: &Vec<f64>| r[col("nominal_success")] + r[col("perturbed_success")];
     let replanning = table
         .iter()
-        .find(|r| {
+        .filter(|r| {
             r[col("replan")] == 1.0
                 && (0..col("replan")).all(|c| r[c] == row[c])
                 && (col("replan") + 1..=col("replan_from_start")).all(|c| r[c] == row[c])
         })
-        .unwrap();
-    let mean = |r: &Vec<f64>| r[col("nominal_success")] + r[col("perturbed_success")];
-    assert_eq!(
-        cfg.replan,
-        mean(replanning) >= mean(alone) - 1e-9,
-        "{verified}"
-    );
+        .map(mean)
+        .fold(f64::NEG_INFINITY, f64::max);
+    assert!(replanning.is_finite(), "{verified}");
+    if cfg.replan {
+        // The written rule's rows, one per blend length: the written blend
+        // has the best mean success (ties: the longest).
+        let same = |r: &&Vec<f64>| {
+            r[col("replan")] == 1.0
+                && (0..col("replan")).all(|c| r[c] == row[c])
+                && (col("replan") + 1..=col("replan_from_start")).all(|c| r[c] == row[c])
+        };
+        let blends: Vec<(f64, f64)> = table
+            .iter()
+            .filter(same)
+            .map(|r| (r[col("blend_steps")], mean(r)))
+            .collect();
+        assert_eq!(blends.len(), 3, "{verified}");
+        let longest_best = blends
+            .iter()
+            .filter(|(_, m)| *m >= replanning - 1e-9)
+            .map(|(b, _)| *b)
+            .fold(f64::NEG_INFINITY, f64::max);
+        assert_eq!(cfg.splice.blend_steps as f64, longest_best, "{verified}");
+    }
+    assert_eq!(cfg.replan, replanning >= mean(alone) - 1e-9, "{verified}");
     assert_eq!(
         !cfg.replan,
         said.contains("the recommendation monitors only"),
@@ -692,6 +727,12 @@ fn a_monitor_only_rule_is_chosen_on_monitor_only_runs() {
     eval_measures_the_row(&root, &dir.path().join("eval"), &header, row, &text);
 }
 
+/// Whether a `blend_steps` cell of tune's `closed_loop.csv` is the written
+/// splice's (empty, NaN here, on rows that do not replan: any blend).
+fn blend_matches(cell: f64, cfg: &kubm::monitor::MonitorConfig) -> bool {
+    cell.is_nan() || cell == cfg.splice.blend_steps as f64
+}
+
 /// `kubm eval` of the models under `root` on tune's scenes (4 per scenario
 /// from seed 2000) measures the figures of `row` of tune's `closed_loop.csv`
 /// (its `header`) for the written settings.
@@ -793,6 +834,7 @@ fn a_replan_period_is_kept_only_when_it_raises_success_on_both_scenarios() {
         mean_delay_steps: None,
         nominal_success: nominal,
         perturbed_success: perturbed,
+        nominal_jerk_arm: 0.0,
     };
     let rule = point(0.2, 0.1);
     // Reorient-like: both periods pay, every 10 pays most.
@@ -806,6 +848,39 @@ fn a_replan_period_is_kept_only_when_it_raises_success_on_both_scenarios() {
     assert_eq!(recommend_period(&rule, &runs, 0.1), None);
     assert_eq!(recommend_period(&rule, &runs, 0.05), Some(5));
     assert_eq!(recommend_period(&rule, &[], 0.0), None);
+}
+
+/// Of the kept settings run with each splice blend length, tune keeps the
+/// highest mean success within the false-trigger budget, the longest blend of
+/// a tie (its commands are the smoothest).
+#[test]
+fn the_longest_blend_of_the_best_success_within_the_budget_is_kept() {
+    use kubm::eval::tune::{VerifiedPoint, recommend_blend};
+    let point = |nominal: f64, perturbed: f64, false_triggers: f64| VerifiedPoint {
+        threshold: 50.0,
+        debounce: 1,
+        trigger_ratio: 0.0,
+        false_triggers_per_episode: false_triggers,
+        mean_delay_steps: None,
+        nominal_success: nominal,
+        perturbed_success: perturbed,
+        nominal_jerk_arm: 0.0,
+    };
+    // 10 and 20 tie on the mean (0.58 + 0.40 against 0.60 + 0.38): the longer.
+    let runs = [
+        (10, point(0.58, 0.40, 0.0)),
+        (20, point(0.60, 0.38, 0.1)),
+        (40, point(0.48, 0.40, 0.0)),
+    ];
+    assert_eq!(recommend_blend(&runs, 0.1), Some(20));
+    // Over the budget, a better blend is not kept.
+    let mut more = runs.to_vec();
+    more.push((60, point(0.70, 0.70, 0.5)));
+    assert_eq!(recommend_blend(&more, 0.2), Some(20));
+    assert_eq!(recommend_blend(&more, 0.5), Some(60));
+    assert_eq!(recommend_blend(&runs, 0.05), Some(10));
+    assert_eq!(recommend_blend(&runs[1..2], 0.0), None);
+    assert_eq!(recommend_blend(&[], 1.0), None);
 }
 
 /// The reactive baseline as a plan source (how it runs through a bridge):
