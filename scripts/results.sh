@@ -2,7 +2,8 @@
 # Reproduces the closed-loop results table in README: for each built-in task,
 # generate 50 demonstrations (40 train, 10 test) and 10 validation demonstrations
 # (seed 7000), train K-UBM with kubm's defaults (validated on those 10: the
-# validation loss and the choice of K), fit KODex (V2) and the reactive baseline
+# validation loss and the choice of K; on reorient with the whole skill horizon
+# in the loss, scripts/train_switches.sh), fit KODex (V2) and the reactive baseline
 # (chunk sizes 1, 5, 10, 20), score K-UBM and KODex open loop on the 10 test
 # demos, tune the replan threshold on freshly simulated episodes, then run
 # `kubm eval` on every task and scenario. Steps whose outputs exist are skipped,
@@ -19,6 +20,8 @@ if [ -z "${KUBM:-}" ]; then
   cargo build --release --locked
 fi
 kubm="${KUBM:-$CARGO_TARGET_DIR/release/kubm}"
+# shellcheck source=scripts/train_switches.sh
+. scripts/train_switches.sh
 mkdir -p "$out/data" "$out/models"
 for task in relocate reorient open; do
   data="$out/data/$task.mcap"
@@ -26,7 +29,8 @@ for task in relocate reorient open; do
   [ -f "$data" ] || "$kubm" sim generate --task "$task" --episodes 50 --seed 0 --test-fraction 0.2 --out "$data"
   val="$out/data/${task}_val.mcap"
   [ -f "$val" ] || "$kubm" sim generate --task "$task" --episodes 10 --seed 7000 --out "$val"
-  [ -f "$m/kubm/model.json" ] || "$kubm" train --data "$data" --val-data "$val" --out "$m/kubm"
+  # shellcheck disable=SC2046
+  [ -f "$m/kubm/model.json" ] || "$kubm" train --data "$data" --val-data "$val" $(train_switches "$task") --out "$m/kubm"
   [ -f "$m/kodex/kodex.json" ] || "$kubm" train-kodex --data "$data" --flow-model "$m/kubm" --lift v2 --out "$m/kodex"
   for model in kubm kodex; do
     [ -f "$out/open_loop/$task/$model/report.json" ] ||

@@ -17,6 +17,8 @@ if [ -z "${KUBM:-}" ]; then
   cargo build --release --locked
 fi
 kubm="${KUBM:-$CARGO_TARGET_DIR/release/kubm}"
+# shellcheck source=scripts/train_switches.sh
+. scripts/train_switches.sh
 for seed in $seeds; do
   for task in relocate reorient open; do
     data="$results/data/$task.mcap"
@@ -24,7 +26,8 @@ for seed in $seeds; do
     mkdir -p "$m"
     val=()
     [ -f "$results/data/${task}_val.mcap" ] && val=(--val-data "$results/data/${task}_val.mcap")
-    [ -f "$m/kubm/model.json" ] || "$kubm" train -q --data "$data" "${val[@]}" --seed "$seed" --out "$m/kubm"
+    # shellcheck disable=SC2046
+    [ -f "$m/kubm/model.json" ] || "$kubm" train -q --data "$data" "${val[@]}" --seed "$seed" $(train_switches "$task") --out "$m/kubm"
     [ -f "$out/s$seed/open_loop/$task/report.json" ] ||
       "$kubm" eval-open-loop -q --model "$m/kubm" --data "$data" --out "$out/s$seed/open_loop/$task"
     [ -f "$m/kodex/kodex.json" ] ||

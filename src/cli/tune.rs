@@ -407,16 +407,41 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     let rule = verified_choice
         .map(|v| (v.threshold, v.debounce))
         .or(chosen.map(|(_, c)| (c.threshold, c.debounce)));
-    // The rule kept, beside a periodic replan: kept when it pays on both.
+    // The rule kept, beside a periodic replan with each blend length: a
+    // period is kept when, at its best blend, it pays on both.
+    let default_blend = live.splice.blend_steps;
+    // (period, blend, figures) of every run; (period, figures) and (period,
+    // blend) at each period's best blend.
+    let mut periodic_all: Vec<(usize, usize, sweep::VerifiedPoint)> = Vec::new();
     let mut periodic_runs = Vec::new();
+    let mut periodic_blend: Vec<(usize, usize)> = Vec::new();
     if let (Some(sim), Some(choice)) = (sim_task, verified_choice) {
         for &every in &periodic {
-            let base = MonitorConfig {
-                replan_every_steps: every,
-                ..live.clone()
-            };
-            let v = run_closed_loop(&base, sim, &[(choice.threshold, choice.debounce)], None)?;
-            periodic_runs.extend(v.into_iter().map(|p| (every, p)));
+            let mut at_blends = Vec::new();
+            for &b in &blends {
+                let mut base = MonitorConfig {
+                    replan_every_steps: every,
+                    ..live.clone()
+                };
+                base.splice.blend_steps = b;
+                let v = run_closed_loop(&base, sim, &[(choice.threshold, choice.debounce)], None)?;
+                at_blends.extend(v.into_iter().map(|p| (b, p)));
+            }
+            // Over the budget at every blend: the default's, else the first.
+            let best = sweep::recommend_blend(&at_blends, a.max_false)
+                .or_else(|| {
+                    at_blends
+                        .iter()
+                        .find(|(b, _)| *b == default_blend)
+                        .or(at_blends.first())
+                        .map(|(b, _)| *b)
+                })
+                .and_then(|b| at_blends.iter().find(|(s, _)| *s == b).copied());
+            if let Some((b, p)) = best {
+                periodic_runs.push((every, p));
+                periodic_blend.push((every, b));
+            }
+            periodic_all.extend(at_blends.into_iter().map(|(b, p)| (every, b, p)));
         }
     }
     let every_steps = verified_choice
@@ -504,12 +529,24 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             kept = Some(p);
         }
     }
-    // The splice's blend length, on the kept settings; the rows above blend
-    // over the default's.
-    let default_blend = live.splice.blend_steps;
+    // The splice's blend length: a kept period's own (chosen above), or
+    // the kept settings run once per length; the other rows above blend over
+    // the default's.
     let mut blend_steps = default_blend;
+    // (blend, figures) of the kept settings, and of those the rows run here.
     let mut blend_runs: Vec<(usize, sweep::VerifiedPoint)> = Vec::new();
-    if let (Some(sim), Some(k)) = (sim_task, kept)
+    let mut blend_new: Vec<(usize, sweep::VerifiedPoint)> = Vec::new();
+    let kept_period = every_steps.filter(|_| regrasp.is_none());
+    if let Some(e) = kept_period {
+        if let Some(&(_, b)) = periodic_blend.iter().find(|(p, _)| *p == e) {
+            blend_steps = b;
+        }
+        blend_runs = periodic_all
+            .iter()
+            .filter(|(p, ..)| *p == e)
+            .map(|(_, b, p)| (*b, *p))
+            .collect();
+    } else if let (Some(sim), Some(k)) = (sim_task, kept)
         && a.replan != Choice::Off
     {
         let kept_base = MonitorConfig {
@@ -525,6 +562,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             let mut base = kept_base.clone();
             base.splice.blend_steps = b;
             let runs = run_closed_loop(&base, sim, &[(k.threshold, k.debounce)], None)?;
+            blend_new.extend(runs.iter().map(|p| (b, *p)));
             blend_runs.extend(runs.into_iter().map(|p| (b, p)));
         }
         if let Some(b) = sweep::recommend_blend(&blend_runs, a.max_false) {
@@ -647,44 +685,39 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             );
             // Rows that do not replan have no blend.
             let b0 = Some(default_blend);
-            let rows = v
-                .iter()
-                .map(|(i, p)| (families[*i].shaped(), 1, 0, 0, b0, p))
-                .chain(
-                    periodic_runs
-                        .iter()
-                        .map(|(e, p)| (families[periodic_family].shaped(), 1, *e, 0, b0, p)),
-                )
-                .chain(
-                    regrasp_runs
-                        .iter()
-                        .map(|(i, p)| (families[*i].shaped(), 1, regrasp_every, 1, b0, p)),
-                )
-                .chain(
-                    // The default's row is among those above.
-                    blend_runs
-                        .iter()
-                        .filter(|(b, _)| Some(*b) != b0)
-                        .map(|(b, p)| {
+            let rows =
+                v.iter()
+                    .map(|(i, p)| (families[*i].shaped(), 1, 0, 0, b0, p))
+                    .chain(periodic_all.iter().map(|(e, b, p)| {
+                        (families[periodic_family].shaped(), 1, *e, 0, Some(*b), p)
+                    }))
+                    .chain(
+                        regrasp_runs
+                            .iter()
+                            .map(|(i, p)| (families[*i].shaped(), 1, regrasp_every, 1, b0, p)),
+                    )
+                    .chain(
+                        // The default's row is among those above.
+                        blend_new.iter().map(|(b, p)| {
                             let (shaped, every, from_start) = blend_label;
                             (shaped, 1, every, from_start, Some(*b), p)
                         }),
-                )
-                .chain(
-                    // Among the monitor-only rows when there are those.
-                    plan_alone
-                        .iter()
-                        .filter(|_| monitor_only_runs.is_empty())
-                        .map(|p| {
-                            let shaped = families[plan_alone_family].shaped();
-                            (shaped, 0, alone_every, alone_start, None, p)
-                        }),
-                )
-                .chain(
-                    monitor_only_runs
-                        .iter()
-                        .map(|(i, p)| (families[*i].shaped(), 0, 0, 0, None, p)),
-                );
+                    )
+                    .chain(
+                        // Among the monitor-only rows when there are those.
+                        plan_alone
+                            .iter()
+                            .filter(|_| monitor_only_runs.is_empty())
+                            .map(|p| {
+                                let shaped = families[plan_alone_family].shaped();
+                                (shaped, 0, alone_every, alone_start, None, p)
+                            }),
+                    )
+                    .chain(
+                        monitor_only_runs
+                            .iter()
+                            .map(|(i, p)| (families[*i].shaped(), 0, 0, 0, None, p)),
+                    );
             for (shaped, replan, every, from_start, blend, p) in rows {
                 let blend = blend.map(|b| b.to_string()).unwrap_or_default();
                 csv.push_str(&format!(
@@ -792,17 +825,20 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             }
         }
         if let Some(c) = verified_choice {
-            for (every, p) in &periodic_runs {
+            for (every, b, p) in &periodic_all {
+                let best = periodic_blend.contains(&(*every, *b));
                 outln!(
-                    "with a replan every {every} steps as well: success {:.0} % nominal / {:.0} % perturbed (the rule alone: {:.0} % / {:.0} %){}",
+                    "with a replan every {every} steps as well and the splice blending over {b} steps: success {:.0} % nominal / {:.0} % perturbed, \
+                     RMS arm jerk {:.1} nominal (the rule alone: {:.0} % / {:.0} %){}",
                     100.0 * p.nominal_success,
                     100.0 * p.perturbed_success,
+                    p.nominal_jerk_arm,
                     100.0 * c.nominal_success,
                     100.0 * c.perturbed_success,
-                    if every_steps == Some(*every) {
-                        "; kept: `replan_every_steps` in the recommendation"
-                    } else {
-                        ""
+                    match (best, every_steps == Some(*every)) {
+                        (true, true) => "; kept: `replan_every_steps` in the recommendation",
+                        (true, false) => "; this period's best blend",
+                        _ => "",
                     }
                 )?;
             }
@@ -838,7 +874,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 None => outln!("replanning as a regrasp: no rule within --max-false")?,
             }
         }
-        if blend_runs.len() > 1 {
+        if blend_runs.len() > 1 && kept_period.is_none() {
             for (b, p) in &blend_runs {
                 outln!(
                     "the kept settings with the splice blending over {b} steps: success {:.0} % nominal / {:.0} % perturbed, \

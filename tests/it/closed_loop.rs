@@ -534,7 +534,7 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
     // The kept settings ran with each blend length of the default list.
     for b in [10, 20, 40] {
         assert!(
-            said.contains(&format!("with the splice blending over {b} steps")),
+            said.contains(&format!("the splice blending over {b} steps")),
             "{said}"
         );
     }
