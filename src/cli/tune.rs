@@ -105,12 +105,13 @@ pub struct TuneArgs {
     /// against the plan alone.
     #[arg(long, value_enum, default_value = "detection")]
     objective: Objective,
-    /// With --simulate and --verify: run the kept settings closed loop once
-    /// per splice blend length (steps over which the commands move onto each
-    /// new plan; comma-separated, 0 to 1000) and keep the one with the highest
-    /// mean of nominal and perturbed success, of those that tie the longest,
-    /// whose commands are the smoothest. The rows before this step blend over
-    /// the default's 10 steps.
+    /// With --simulate and --verify: splice blend lengths to try (steps over
+    /// which the commands move onto each new plan; comma-separated, 0 to
+    /// 1000). Each replan period runs with each and is judged at its best;
+    /// when no period is kept, the kept settings run once per length. The
+    /// best is the highest mean of nominal and perturbed success within
+    /// --max-false, of those that tie the longest, whose commands are the
+    /// smoothest. The candidate rules blend over the default's 10 steps.
     #[arg(long, default_value = "10,20,40")]
     blend_steps: String,
     /// Folder for sweep.csv and sweep.png.
