@@ -1,10 +1,13 @@
 # The training switches `scripts/results.sh` and `scripts/seeds.sh` give a task
 # beyond kubm's defaults (the paper's recipe), sourced by both so every seed
 # trains the same way. Reorient scores each demo's whole plan (horizon 99: the
-# two 100-state windows of every demo, 3000 epochs of 10 batches of 8), which
-# its validation demos prefer (docs/results.md, "The whole skill horizon in the
-# loss"); relocate and open keep the paper's 15-step loss. Set
-# KUBM_DEFAULTS_ONLY=1 to train every task with the defaults.
+# two 100-state windows of every demo, 3000 epochs of 10 batches of 8). The
+# choice is per task and was made on closed-loop results (docs/results.md, "The
+# whole skill horizon in the loss"): the validation demos prefer the whole-horizon
+# model on all three tasks, but only on reorient does it succeed more often; on
+# relocate and open it does not, at several times the training time, so they
+# keep the paper's 15-step loss. KUBM_DEFAULTS_ONLY=1 trains every task with the
+# defaults.
 train_switches() {
   if [ -n "${KUBM_DEFAULTS_ONLY:-}" ]; then
     return
