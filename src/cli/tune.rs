@@ -156,31 +156,32 @@ pub enum Choice {
     Off,
 }
 
-/// `--periodic`: replan periods of 1 to 100 000 steps; `0` alone for none.
-fn periods(text: &str) -> Result<Vec<usize>> {
+/// A comma-separated list of whole numbers from 0 to `max` given as `flag`,
+/// each once, in order.
+fn whole_numbers(text: &str, flag: &str, max: usize) -> Result<Vec<usize>> {
     let mut out = Vec::new();
-    for p in text.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-        let v: usize = p.parse().ok().filter(|&v| v <= 100_000).with_context(|| {
-            format!("--periodic: `{p}`; expected whole numbers from 0 to 100000")
-        })?;
-        if v > 0 {
-            out.push(v);
+    for v in text.split(',').map(str::trim).filter(|v| !v.is_empty()) {
+        let n: usize =
+            v.parse().ok().filter(|&n| n <= max).with_context(|| {
+                format!("{flag}: `{v}`; expected whole numbers from 0 to {max}")
+            })?;
+        if !out.contains(&n) {
+            out.push(n);
         }
     }
     Ok(out)
 }
 
+/// `--periodic`: replan periods of 1 to 100 000 steps; `0` alone for none.
+fn periods(text: &str) -> Result<Vec<usize>> {
+    let mut out = whole_numbers(text, "--periodic", 100_000)?;
+    out.retain(|&p| p > 0);
+    Ok(out)
+}
+
 /// `--blend-steps`: one or more blend lengths of 0 to 1000 steps.
 fn blend_lengths(text: &str) -> Result<Vec<usize>> {
-    let mut out = Vec::new();
-    for b in text.split(',').map(str::trim).filter(|b| !b.is_empty()) {
-        let v: usize = b.parse().ok().filter(|&v| v <= 1000).with_context(|| {
-            format!("--blend-steps: `{b}`; expected whole numbers from 0 to 1000")
-        })?;
-        if !out.contains(&v) {
-            out.push(v);
-        }
-    }
+    let out = whole_numbers(text, "--blend-steps", 1000)?;
     if out.is_empty() {
         bail!("--blend-steps: expected at least one blend length, e.g. 10,20,40");
     }

@@ -194,6 +194,12 @@ fn thresholds_debounce_and_steps_are_refused_on_every_command() {
         ("--periodic=5,x", "--periodic: `x`"),
         ("--periodic=100001", "--periodic: `100001`"),
         ("--periodic-min-gain=1.5", "--periodic-min-gain 1.5"),
+        ("--blend-steps=1001", "--blend-steps: `1001`"),
+        ("--blend-steps=-5", "--blend-steps: `-5`"),
+        (
+            "--blend-steps=,",
+            "--blend-steps: expected at least one blend length",
+        ),
     ] {
         let err = fails(&["tune", "--model", s(&model), "--simulate", "2", flag]);
         assert!(err.contains(shown), "{flag}: {err}");
