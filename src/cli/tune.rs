@@ -535,9 +535,8 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     // the kept settings run once per length; the other rows above blend over
     // the default's.
     let mut blend_steps = default_blend;
-    // (blend, figures) of the kept settings, and of those the rows run here.
+    // (blend, figures) of the kept settings.
     let mut blend_runs: Vec<(usize, sweep::VerifiedPoint)> = Vec::new();
-    let mut blend_new: Vec<(usize, sweep::VerifiedPoint)> = Vec::new();
     let kept_period = every_steps.filter(|_| regrasp.is_none());
     if let Some(e) = kept_period {
         if let Some(&(_, b)) = periodic_blend.iter().find(|(p, _)| *p == e) {
@@ -564,7 +563,6 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             let mut base = kept_base.clone();
             base.splice.blend_steps = b;
             let runs = run_closed_loop(&base, sim, &[(k.threshold, k.debounce)], None)?;
-            blend_new.extend(runs.iter().map(|p| (b, *p)));
             blend_runs.extend(runs.into_iter().map(|p| (b, p)));
         }
         if let Some(b) = sweep::recommend_blend(&blend_runs, a.max_false) {
@@ -699,11 +697,16 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                             .map(|(i, p)| (families[*i].shaped(), 1, regrasp_every, 1, b0, p)),
                     )
                     .chain(
-                        // The default's row is among those above.
-                        blend_new.iter().map(|(b, p)| {
-                            let (shaped, every, from_start) = blend_label;
-                            (shaped, 1, every, from_start, Some(*b), p)
-                        }),
+                        // Run here when no period is kept (a kept period's
+                        // rows are the periodic ones); the default's row is
+                        // among those above.
+                        blend_runs
+                            .iter()
+                            .filter(|(b, _)| kept_period.is_none() && *b != default_blend)
+                            .map(|(b, p)| {
+                                let (shaped, every, from_start) = blend_label;
+                                (shaped, 1, every, from_start, Some(*b), p)
+                            }),
                     )
                     .chain(
                         // Among the monitor-only rows when there are those.
