@@ -58,6 +58,11 @@ pub struct GenerateArgs {
     /// Perturbation applied in every episode: object@STEP, goal@STEP, blackout@STEP[..END]. Repeatable.
     #[arg(long)]
     perturb: Vec<String>,
+    /// Record each episode from its first perturbation on (recovery
+    /// demonstrations: the expert's answer to the moved object or goal,
+    /// without the jump itself); needs --perturb.
+    #[arg(long, requires = "perturb")]
+    from_perturbation: bool,
     /// Record no camera frames (joints and tracks only; much faster).
     #[arg(long)]
     no_frames: bool,
@@ -112,8 +117,11 @@ fn generate(a: GenerateArgs, quiet: bool) -> Result<()> {
         .collect::<Result<_, _>>()?;
     cfg.validate()?;
     let pb = progress(cfg.episodes as u64, quiet, &format!("sim {}", task.name()));
-    let episodes = sim::generate(&cfg, |i| pb.set_position(i as u64))?;
+    let mut episodes = sim::generate(&cfg, |i| pb.set_position(i as u64))?;
     pb.finish_and_clear();
+    if a.from_perturbation {
+        episodes = recovery_parts(episodes)?;
+    }
     let mut info = BTreeMap::new();
     info.insert(
         "generator".to_string(),
@@ -134,7 +142,7 @@ fn generate(a: GenerateArgs, quiet: bool) -> Result<()> {
             } else {
                 String::new()
             },
-        ),
+        ) + if a.from_perturbation { " --from-perturbation" } else { "" },
     );
     recording::write_recording(&a.out, &episodes, &recording::TopicMap::default(), &info)?;
     if !quiet {
@@ -151,6 +159,27 @@ fn generate(a: GenerateArgs, quiet: bool) -> Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// Each episode from its first event on; an episode whose perturbation left
+/// fewer than two steps cannot teach anything and is refused by name.
+fn recovery_parts(episodes: Vec<recording::Episode>) -> Result<Vec<recording::Episode>> {
+    episodes
+        .into_iter()
+        .enumerate()
+        .map(|(i, ep)| {
+            let start = ep.meta.events.iter().map(|e| e.step).min().ok_or_else(|| {
+                anyhow::anyhow!("episode {i}: no perturbation fired, nothing to record from")
+            })?;
+            match ep.from_step(start) {
+                Some(part) if part.len() >= 2 => Ok(part),
+                _ => anyhow::bail!(
+                    "episode {i}: the perturbation at step {start} leaves fewer than 2 of its {} steps",
+                    ep.len()
+                ),
+            }
+        })
+        .collect()
 }
 
 fn expert_stats(episodes: usize, seed: u64, expert_smoothing: f64, quiet: bool) -> Result<()> {

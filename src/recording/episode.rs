@@ -299,6 +299,52 @@ impl Episode {
         }
     }
 
+    /// The episode from step `start` on: every stream without its first `start`
+    /// steps, events re-indexed to the new first step (those before it dropped).
+    /// A recovery demonstration is the part of a perturbed episode from the
+    /// perturbation on: the expert's answer to the new scene, without the jump
+    /// that no model can predict. `None` when `start` leaves no step.
+    pub fn from_step(&self, start: usize) -> Option<Episode> {
+        if start >= self.len() {
+            return None;
+        }
+        let rows = |s: &Series| Series {
+            dim: s.dim,
+            data: s.data[(start * s.dim).min(s.data.len())..].to_vec(),
+        };
+        let mut meta = self.meta.clone();
+        meta.events = self
+            .meta
+            .events
+            .iter()
+            .filter(|e| e.step >= start)
+            .map(|e| EpisodeEvent {
+                step: e.step - start,
+                kind: e.kind.clone(),
+            })
+            .collect();
+        Some(Episode {
+            meta,
+            stamps_ns: self.stamps_ns[start..].to_vec(),
+            q: rows(&self.q),
+            a: rows(&self.a),
+            frames: self
+                .frames
+                .get(start..)
+                .map(<[Frame]>::to_vec)
+                .unwrap_or_default(),
+            tracks: self.tracks.as_ref().map(|t| {
+                let from = (start * t.n_points).min(t.points_px.len());
+                Tracks {
+                    n_points: t.n_points,
+                    points_px: t.points_px[from..].to_vec(),
+                    visible: t.visible[from.min(t.visible.len())..].to_vec(),
+                }
+            }),
+            features: self.features.as_ref().map(rows),
+        })
+    }
+
     /// Checks lengths, dimensions, finiteness and time order.
     pub fn validate(&self) -> Result<(), InvalidEpisode> {
         let t = self.len();

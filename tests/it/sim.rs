@@ -244,3 +244,69 @@ fn a_smoothed_expert_switches_phases_gradually_and_still_succeeds() {
         assert!(e.contains("expert smoothing"), "{e}");
     }
 }
+
+/// `--from-perturbation` records each perturbed episode from the perturbation
+/// on: the same streams as the whole episode without its first steps, the
+/// event at the new step 0, and the file says how it was made. Without
+/// `--perturb` the flag is refused.
+#[test]
+fn recovery_demonstrations_start_at_the_perturbation() {
+    use crate::common::{fails, ok, s};
+    let dir = tempfile::tempdir().unwrap();
+    let (whole, part) = (dir.path().join("whole.mcap"), dir.path().join("part.mcap"));
+    let args = |out: &std::path::Path| {
+        vec![
+            "sim".to_string(),
+            "generate".into(),
+            "--task".into(),
+            "relocate".into(),
+            "--episodes".into(),
+            "2".into(),
+            "--steps".into(),
+            "30".into(),
+            "--perturb".into(),
+            "object@12".into(),
+            "--out".into(),
+            s(out).into(),
+        ]
+    };
+    let run = |mut a: Vec<String>, extra: Option<&str>| {
+        a.extend(extra.map(String::from));
+        ok(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    };
+    run(args(&whole), None);
+    run(args(&part), Some("--from-perturbation"));
+    let read =
+        |p: &std::path::Path| kubm::recording::read_recording(p, &Default::default()).unwrap();
+    let (w, p) = (read(&whole), read(&part));
+    assert!(
+        p.info
+            .get("generator")
+            .is_some_and(|g| g.contains("--from-perturbation"))
+    );
+    assert_eq!(w.episodes.len(), 2);
+    for (a, b) in w.episodes.iter().zip(&p.episodes) {
+        assert_eq!(b.len(), 18);
+        assert_eq!(b.stamps_ns, a.stamps_ns[12..]);
+        assert_eq!(b.q.data, a.q.data[12 * a.q.dim..]);
+        assert_eq!(b.a.data, a.a.data[12 * a.a.dim..]);
+        assert_eq!(b.frames, a.frames[12..]);
+        let (ta, tb) = (a.tracks.as_ref().unwrap(), b.tracks.as_ref().unwrap());
+        assert_eq!(tb.points_at(0), ta.points_at(12));
+        assert_eq!(tb.visible_at(17), ta.visible_at(29));
+        assert_eq!(b.meta.events.len(), 1);
+        assert_eq!(b.meta.events[0].step, 0);
+        assert_eq!(b.meta.events[0].kind, a.meta.events[0].kind);
+        assert_eq!(b.meta.goal, a.meta.goal);
+    }
+    let err = fails(&[
+        "sim",
+        "generate",
+        "--task",
+        "relocate",
+        "--from-perturbation",
+        "--out",
+        s(&part),
+    ]);
+    assert!(err.contains("--perturb"), "{err}");
+}
