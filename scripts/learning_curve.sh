@@ -2,9 +2,10 @@
 # The learning curve of docs/results.md: K-UBM (the paper's defaults) and KODex V2
 # trained on N relocate demonstrations (N = 10, 25, 50, 100, 200; scenes from seed
 # 5000, 10 more as the validation split), each evaluated open loop on the 10 test
-# demos of `scripts/results.sh` (RESULTS/data/relocate.mcap) and closed loop with
-# `kubm eval` (seed-1000 scenes, nominal and perturbed). Steps whose outputs exist
-# are skipped.
+# demos of `scripts/results.sh` (RESULTS/data/relocate.mcap), its replanning tuned
+# closed loop as in `scripts/results.sh` (`kubm tune`, seed-2000 scenes), and run
+# closed loop with `kubm eval` (seed-1000 scenes, nominal and perturbed). Steps
+# whose outputs exist are skipped.
 #
 #   scripts/learning_curve.sh RESULTS [OUT]     (default OUT: learning_curve)
 #   TASK=reorient COUNTS="10 25" CONFIG=train.toml scripts/learning_curve.sh RESULTS OUT
@@ -35,6 +36,8 @@ for n in ${COUNTS:-10 25 50 100 200}; do
   [ -f "$d/open_loop/report.json" ] || "$kubm" eval-open-loop -q --model "$m/kubm" --data "$test_data" --out "$d/open_loop"
   [ -f "$m/kodex/kodex.json" ] || "$kubm" train-kodex -q --data "$d/data.mcap" --flow-model "$m/kubm" --lift v2 --out "$m/kodex"
   [ -f "$d/open_loop_kodex/report.json" ] || "$kubm" eval-open-loop -q --model "$m/kodex" --data "$test_data" --out "$d/open_loop_kodex"
+  [ -f "$m/monitor.toml" ] || "$kubm" tune -q --model "$m/kubm" --simulate 50 --seed 2000 \
+    --out "$d/tune" --write-config "$m/monitor.toml"
   [ -f "$d/eval/scores.csv" ] || "$kubm" eval -q --model "$d/models" --tasks "$task" --episodes "$episodes" \
     --scenario nominal,perturb --out "$d/eval"
 done
