@@ -133,6 +133,10 @@ pub enum MetricArg {
     MeanPoint,
     /// 1 - cosine similarity of the features.
     Cosine,
+    /// Mean distance of each visible point's motion over the last
+    /// `motion_steps` steps to its predicted motion (px): blind to the plan's
+    /// slow drift, not to a sudden move.
+    Motion,
 }
 
 impl From<MetricArg> for ErrorMetric {
@@ -141,6 +145,7 @@ impl From<MetricArg> for ErrorMetric {
             MetricArg::Centroid => ErrorMetric::Centroid,
             MetricArg::MeanPoint => ErrorMetric::MeanPoint,
             MetricArg::Cosine => ErrorMetric::Cosine,
+            MetricArg::Motion => ErrorMetric::Motion,
         }
     }
 }

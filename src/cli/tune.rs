@@ -42,6 +42,9 @@ pub struct TuneArgs {
     /// Error metric.
     #[arg(long, value_enum, default_value = "centroid")]
     metric: MetricArg,
+    /// Window of the motion metric, steps (`motion_steps`, 1 to 1000).
+    #[arg(long, default_value_t = 1)]
+    motion_steps: usize,
     /// Comma-separated debounce values to sweep.
     #[arg(long, default_value = "1,2,3,5")]
     debounce: String,
@@ -88,7 +91,7 @@ pub struct TuneArgs {
     /// With --simulate and --verify: whether the recommendation replans on
     /// triggers. auto: run the kept rule once more without replanning (the
     /// plan alone, its triggers only recorded) and keep replanning when its
-    /// mean of nominal and perturbed success is at least the plan alone's;
+    /// mean of nominal and perturbed success is above the plan alone's;
     /// otherwise write `replan = false` (monitor only); on: always replan;
     /// off: monitor only. A monitor-only recommendation takes its rule from
     /// every candidate run again the way it will run (the plan alone,
@@ -232,10 +235,13 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         .collect::<Result<_>>()?;
     let cfg = MonitorConfig {
         metric,
+        motion_steps: a.motion_steps,
         replan: false,
         replan_on_goal_change: false,
         ..MonitorConfig::default()
     };
+    cfg.validate(planner.d_q)
+        .map_err(|e| anyhow::anyhow!("--motion-steps {}: {e}", a.motion_steps))?;
     let mut sim_task = None;
     let from_files = !a.nominal.is_empty() && !a.perturbed.is_empty();
     let (nominal, perturbed) = match (from_files, a.simulate) {
@@ -344,6 +350,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     // Plan-once figures propose; closed-loop runs with replanning decide.
     let mut live = MonitorConfig {
         metric,
+        motion_steps: a.motion_steps,
         ..MonitorConfig::default()
     };
     live.rule.cooldown_steps = a.cooldown;
@@ -485,7 +492,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     }
     let mut rule = regrasp.map(|r| (r.threshold, r.debounce)).or(rule);
     // The figures of what is kept, and of the plan alone under the same rule:
-    // replanning is kept only where it does not lose against not replanning.
+    // replanning is kept only where it wins against not replanning.
     let mut kept = regrasp
         .or_else(|| {
             every_steps.and_then(|e| periodic_runs.iter().find(|(p, _)| *p == e).map(|(_, p)| *p))
@@ -601,7 +608,8 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         Choice::On => true,
         Choice::Off => false,
         Choice::Auto => match (kept, plan_alone) {
-            (Some(k), Some(alone)) => k.mean_success() >= alone.mean_success() - 1e-9,
+            // A tie monitors only: replans that add no success add jerk.
+            (Some(k), Some(alone)) => k.mean_success() > alone.mean_success() + 1e-9,
             _ => true,
         },
     };
@@ -929,7 +937,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 if replan {
                     "replanning kept"
                 } else {
-                    "replanning loses here: the recommendation monitors only (`replan = false`)"
+                    "replanning does not win here: the recommendation monitors only (`replan = false`)"
                 }
             )?;
         }

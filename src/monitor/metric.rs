@@ -15,16 +15,23 @@ pub enum ErrorMetric {
     MeanPoint,
     /// `1 - cos(predicted feature, observed feature)`, for any feature.
     Cosine,
+    /// Mean distance (pixels) between each visible point's motion over the
+    /// last `motion_steps` steps and the motion the plan predicted for it
+    /// over the same steps ([`motion_error`]). A plan's slow drift away from
+    /// the scene cancels out of a difference of positions; an object moved
+    /// by hand does not, for `motion_steps` steps, whatever the drift.
+    Motion,
 }
 
 impl ErrorMetric {
-    pub const ALL: [ErrorMetric; 3] = [Self::Centroid, Self::MeanPoint, Self::Cosine];
+    pub const ALL: [ErrorMetric; 4] = [Self::Centroid, Self::MeanPoint, Self::Cosine, Self::Motion];
 
     pub fn name(self) -> &'static str {
         match self {
             Self::Centroid => "centroid",
             Self::MeanPoint => "mean-point",
             Self::Cosine => "cosine",
+            Self::Motion => "motion",
         }
     }
 
@@ -35,7 +42,7 @@ impl ErrorMetric {
     /// The unit of the metric's values, for axis labels and tables.
     pub fn unit(self) -> &'static str {
         match self {
-            Self::Centroid | Self::MeanPoint => "px",
+            Self::Centroid | Self::MeanPoint | Self::Motion => "px",
             Self::Cosine => "1 - cos",
         }
     }
@@ -106,6 +113,41 @@ pub fn point_errors(
         visible: count,
         excluded,
     }
+}
+
+/// Where the points were, and where the plan said they would be, at one step.
+#[derive(Debug, Clone, Copy)]
+pub struct PointsAt<'a> {
+    pub predicted_px: &'a [[f32; 2]],
+    pub observed_px: &'a [[f32; 2]],
+    pub visible: &'a [bool],
+}
+
+/// Mean distance (pixels) between each point's observed motion from `then`
+/// to `now` and its predicted motion over the same steps, over the points
+/// visible at both; `None` below `min_visible` (at least 1) such points.
+pub fn motion_error(now: PointsAt, then: PointsAt, min_visible: usize) -> Option<f64> {
+    let n = [
+        now.predicted_px.len(),
+        now.observed_px.len(),
+        now.visible.len(),
+        then.predicted_px.len(),
+        then.observed_px.len(),
+        then.visible.len(),
+    ]
+    .into_iter()
+    .min()
+    .unwrap_or(0);
+    let (mut sum, mut count) = (0.0f64, 0usize);
+    for k in (0..n).filter(|&k| now.visible[k] && then.visible[k]) {
+        let axis = |i: usize| {
+            f64::from(now.observed_px[k][i] - then.observed_px[k][i])
+                - f64::from(now.predicted_px[k][i] - then.predicted_px[k][i])
+        };
+        sum += axis(0).hypot(axis(1));
+        count += 1;
+    }
+    (count >= min_visible.max(1)).then(|| sum / count as f64)
 }
 
 /// `1 - cos(a, b)`; 1 when either vector is zero.

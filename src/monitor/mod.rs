@@ -8,9 +8,13 @@ pub mod metric;
 pub mod splice;
 pub mod trigger;
 
+use std::collections::VecDeque;
+
 use serde::{Deserialize, Serialize};
 
-pub use metric::{ErrorMetric, PointErrors, StepError, cosine_error, point_errors};
+pub use metric::{
+    ErrorMetric, PointErrors, PointsAt, StepError, cosine_error, motion_error, point_errors,
+};
 pub use splice::{BlendShape, Follower, SpliceConfig, closest_index};
 pub use trigger::{
     SHAPE_FLOOR, SHAPE_QUANTILE, StepStatus, TriggerRule, TriggerState, shape_at, threshold_shape,
@@ -75,6 +79,11 @@ pub struct MonitorConfig {
     pub horizon: usize,
     /// Fewest visible points that give an error value.
     pub min_visible: usize,
+    /// Steps over which the `motion` metric compares observed and predicted
+    /// motion (from 1 to [`MAX_MOTION_STEPS`]): a move shows for this many
+    /// steps, drift accumulates over them. Never further back than the step
+    /// the plan followed was entered.
+    pub motion_steps: usize,
     /// Re-encode with the last command as the joint part of the state (as in
     /// the training data, where the state holds the previous command); off:
     /// the measured joint state.
@@ -119,6 +128,7 @@ impl Default for MonitorConfig {
             replan_on_goal_change: true,
             horizon: 100,
             min_visible: 8,
+            motion_steps: 1,
             replan_from_command: true,
             splice_from_command: false,
             replan_every_steps: 0,
@@ -131,6 +141,8 @@ impl Default for MonitorConfig {
 /// The longest plan the monitor makes, steps (a plan of `d_z` f32 per step;
 /// 100 000 steps at the paper's size is 165 MB).
 pub const MAX_HORIZON: usize = 100_000;
+/// The longest window of the `motion` metric, steps.
+pub const MAX_MOTION_STEPS: usize = 1000;
 
 impl MonitorConfig {
     /// The threshold in force `k` steps after the monitor's first step.
@@ -168,6 +180,13 @@ impl MonitorConfig {
                 "horizon",
                 self.horizon.to_string(),
                 &format!("1 to {MAX_HORIZON} steps"),
+            );
+        }
+        if !(1..=MAX_MOTION_STEPS).contains(&self.motion_steps) {
+            return bad(
+                "motion_steps",
+                self.motion_steps.to_string(),
+                &format!("1 to {MAX_MOTION_STEPS} steps"),
             );
         }
         if self.replan_every_steps > MAX_HORIZON {
@@ -275,6 +294,9 @@ pub struct TraceStep {
     pub centroid_px: Option<f64>,
     pub mean_point_px: Option<f64>,
     pub cosine_error: Option<f64>,
+    /// The `motion` metric's value (only computed when it is the metric).
+    #[serde(default)]
+    pub motion_px: Option<f64>,
     pub visible: usize,
     pub excluded: usize,
     pub status: StepStatus,
@@ -346,6 +368,21 @@ pub struct Monitor<'a, S: PlanSource + ?Sized> {
     start_q: Vec<f64>,
     /// The first step's number (`threshold_shape` counts from it).
     start_step: usize,
+    /// The last `motion_steps` steps' points, oldest first (`motion` metric).
+    seen: VecDeque<Seen>,
+}
+
+/// One step's observed and predicted points, kept for the `motion` metric.
+#[derive(Debug, Clone, Default)]
+struct Seen {
+    step: usize,
+    /// The plan followed at that step (before any replan made then).
+    plan_id: usize,
+    predicted_px: Vec<[f32; 2]>,
+    observed_px: Vec<[f32; 2]>,
+    visible: Vec<bool>,
+    /// At least `min_visible` points were visible.
+    lit: bool,
 }
 
 impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
@@ -375,6 +412,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             goal: input.goal.to_vec(),
             start_q: input.q.to_vec(),
             start_step: input.step,
+            seen: VecDeque::new(),
             trace: MonitorTrace {
                 steps: Vec::new(),
                 replans: Vec::new(),
@@ -432,15 +470,19 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         if let Some(f) = &observed {
             self.source.observe(false, input.q, f);
         }
-        let pts = match self.source.predicted_points(&predicted_feature) {
-            Some(pred) if !input.points_px.is_empty() => Some(point_errors(
-                &pred,
-                input.points_px,
-                input.visible,
-                cfg.min_visible,
-            )),
+        let predicted_px = if input.points_px.is_empty() {
+            None
+        } else {
+            self.source.predicted_points(&predicted_feature)
+        };
+        let pts = predicted_px
+            .as_ref()
+            .map(|pred| point_errors(pred, input.points_px, input.visible, cfg.min_visible));
+        let motion = match predicted_px {
+            Some(pred) if cfg.metric == ErrorMetric::Motion => self.motion_px(input, pred),
             _ => None,
         };
+        let cfg = &self.trace.config;
         let tracks_ok = pts.is_none_or(|p| p.centroid_px.is_some());
         let cos = observed
             .as_ref()
@@ -450,6 +492,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             ErrorMetric::Centroid => pts.and_then(|p| p.centroid_px),
             ErrorMetric::MeanPoint => pts.and_then(|p| p.mean_point_px),
             ErrorMetric::Cosine => cos,
+            ErrorMetric::Motion => motion,
         };
         let mut rule = cfg.rule;
         rule.threshold = cfg.threshold_at(input.step.saturating_sub(self.start_step));
@@ -462,6 +505,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             centroid_px: pts.and_then(|p| p.centroid_px),
             mean_point_px: pts.and_then(|p| p.mean_point_px),
             cosine_error: cos,
+            motion_px: motion,
             visible,
             excluded,
             status,
@@ -485,6 +529,83 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         let cmd = self.follower.command(input.step);
         self.trace.commands.extend_from_slice(&cmd);
         Ok(cmd)
+    }
+
+    /// The `motion` metric at this step, against the oldest step the tracker
+    /// saw (at least `min_visible` points) that is at most `motion_steps`
+    /// back and not before the plan followed was entered; when the camera was
+    /// dark all that time, against the last step it saw, so an object moved
+    /// in the dark shows once it is seen again. The plan's prediction at
+    /// that step is decoded again when it was compared with the plan before.
+    /// Keeps this step for later ones.
+    fn motion_px(&mut self, input: &MonitorInput, predicted_px: Vec<[f32; 2]>) -> Option<f64> {
+        let cfg = &self.trace.config;
+        let (window, min_visible) = (cfg.motion_steps, cfg.min_visible.max(1));
+        let plan_id = self.follower.plan_id();
+        let entered = self
+            .trace
+            .plans
+            .get(plan_id)
+            .map_or(self.start_step, |p| p.step);
+        let from = input.step.saturating_sub(window).max(entered);
+        // Steps older than the window go, except the last one the tracker saw.
+        let mut spare = None;
+        while let Some(front) = self.seen.front() {
+            let old = front.step + window < input.step;
+            let seen_later = self.seen.iter().skip(1).any(|s| s.lit);
+            if old && (seen_later || !front.lit) {
+                spare = self.seen.pop_front();
+            } else {
+                break;
+            }
+        }
+        let now = |predicted_px| PointsAt {
+            predicted_px,
+            observed_px: input.points_px,
+            visible: input.visible,
+        };
+        let mut lit = self
+            .seen
+            .iter()
+            .filter(|s| s.lit && s.step >= entered && s.step < input.step);
+        let then = lit.clone().find(|s| s.step >= from).or_else(|| lit.next_back());
+        let value = match then {
+            Some(then) => {
+                let decoded;
+                let then_predicted = if then.plan_id == plan_id {
+                    &then.predicted_px
+                } else {
+                    let plan = self.follower.plan();
+                    let index = self.follower.index_at(then.step);
+                    decoded = (plan.horizon > 0)
+                        .then(|| self.source.predicted_points(plan.feature(index)))
+                        .flatten()?;
+                    &decoded
+                };
+                let then = PointsAt {
+                    predicted_px: then_predicted,
+                    observed_px: &then.observed_px,
+                    visible: &then.visible,
+                };
+                motion_error(now(&predicted_px), then, min_visible)
+            }
+            // The plan's first step: it was made from this view, no motion yet.
+            None if input.step == entered => {
+                motion_error(now(&predicted_px), now(&predicted_px), min_visible)
+            }
+            None => None,
+        };
+        let mut keep = spare.unwrap_or_default();
+        keep.step = input.step;
+        keep.plan_id = plan_id;
+        keep.predicted_px = predicted_px;
+        keep.observed_px.clear();
+        keep.observed_px.extend_from_slice(input.points_px);
+        keep.visible.clear();
+        keep.visible.extend_from_slice(input.visible);
+        keep.lit = keep.visible.iter().filter(|&&v| v).count() >= min_visible;
+        self.seen.push_back(keep);
+        value
     }
 
     /// Whether the plan followed is `replan_every_steps` old.

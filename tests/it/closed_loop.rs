@@ -581,8 +581,8 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
         "{verified}"
     );
     assert!(rows(false, 0.0, Some(1.0 - shaped)) > 0, "{verified}");
-    // Replanning is kept only when it does not lose against the plan alone
-    // (the same rule, triggers recorded, no replan).
+    // Replanning is kept only when it wins against the plan alone (the same
+    // rule, triggers recorded, no replan); a tie monitors only.
     let alone = table
         .iter()
         .find(|r| r[col("replan")] == 0.0)
@@ -621,7 +621,7 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
             .fold(f64::NEG_INFINITY, f64::max);
         assert_eq!(cfg.splice.blend_steps as f64, longest_best, "{verified}");
     }
-    assert_eq!(cfg.replan, replanning >= mean(alone) - 1e-9, "{verified}");
+    assert_eq!(cfg.replan, replanning > mean(alone) + 1e-9, "{verified}");
     assert_eq!(
         !cfg.replan,
         said.contains("the recommendation monitors only"),

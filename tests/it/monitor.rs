@@ -6,9 +6,9 @@ use kubm::eval::tune::{
     threshold_grid_shaped,
 };
 use kubm::monitor::{
-    BlendShape, ErrorMetric, Follower, Monitor, MonitorConfig, MonitorInput, PlanSource,
+    BlendShape, ErrorMetric, Follower, Monitor, MonitorConfig, MonitorInput, PlanSource, PointsAt,
     ReplanReason, SHAPE_FLOOR, SpliceConfig, StepStatus, TriggerRule, TriggerState, closest_index,
-    cosine_error, point_errors, threshold_shape, triggers, triggers_shaped,
+    cosine_error, motion_error, point_errors, threshold_shape, triggers, triggers_shaped,
 };
 use kubm::plan::Plan;
 
@@ -504,6 +504,142 @@ fn monitor_replans_when_the_object_moves_and_not_in_the_dark() {
     let tr = m.into_trace();
     assert!(tr.replans.is_empty());
     assert_eq!(tr.trigger_steps(), vec![11, 18]);
+}
+
+#[test]
+fn motion_error_compares_motions_of_points_visible_at_both_steps() {
+    let at = |predicted_px, observed_px, visible| PointsAt {
+        predicted_px,
+        observed_px,
+        visible,
+    };
+    // Point 0 moved 3 px right as predicted plus 4 px down unpredicted: 4.
+    // Point 1 moved 5 px more than predicted along x: 5. Point 2 is hidden
+    // then, point 3 now: neither counts, whatever they did.
+    let then_pred = [[0.0, 0.0], [10.0, 0.0], [0.0, 0.0], [0.0, 0.0]];
+    let then_obs = [[1.0, 1.0], [10.0, 0.0], [50.0, 50.0], [0.0, 0.0]];
+    let now_pred = [[3.0, 0.0], [10.0, 0.0], [0.0, 0.0], [0.0, 0.0]];
+    let now_obs = [[4.0, 5.0], [15.0, 0.0], [0.0, 0.0], [90.0, 90.0]];
+    let then = at(&then_pred, &then_obs, &[true, true, false, true]);
+    let now = at(&now_pred, &now_obs, &[true, true, true, false]);
+    let e = motion_error(now, then, 2).unwrap();
+    assert!((e - 4.5).abs() < 1e-9, "{e}");
+    assert_eq!(
+        motion_error(now, then, 3),
+        None,
+        "two points count, three needed"
+    );
+    // A constant offset between plan and scene is no motion at all.
+    let off = [[7.0, -2.0], [17.0, -2.0], [7.0, -2.0], [7.0, -2.0]];
+    let same = at(&then_pred, &off, &[true; 4]);
+    assert_eq!(motion_error(same, same, 1), Some(0.0));
+    assert_eq!(ErrorMetric::parse("motion"), Some(ErrorMetric::Motion));
+    assert_eq!(ErrorMetric::Motion.unit(), "px");
+}
+
+/// The `motion` metric against the plan's slow drift and a sudden move: the
+/// Toy plan predicts a still object while the scene creeps 0.4 px a step, so
+/// the centroid error passes 10 px at step 26 while the motion error stays at
+/// 5 x 0.4 = 2 px; the 15 px move at step 30 shows for five steps. After the
+/// replan the window starts at the new plan, so the move is not seen again.
+#[test]
+fn the_motion_metric_ignores_drift_and_sees_a_move() {
+    let run = |metric: ErrorMetric, replan: bool| {
+        let cfg = MonitorConfig {
+            metric,
+            replan,
+            rule: rule(10.0, 1, 0),
+            horizon: 60,
+            min_visible: 2,
+            motion_steps: 5,
+            ..MonitorConfig::default()
+        };
+        let mut q = vec![0.0, 0.0];
+        let mut monitor: Option<Monitor<Toy>> = None;
+        for t in 0..45 {
+            let x = 10.0 + 0.4 * t as f32 + if t >= 30 { 15.0 } else { 0.0 };
+            let pts = [[x - 1.0, 10.0], [x + 1.0, 10.0], [x, 9.0], [x, 11.0]];
+            let dark = (38..40).contains(&t);
+            let input = MonitorInput {
+                step: t,
+                q: &q,
+                points_px: &pts,
+                visible: &[!dark; 4],
+                feature: None,
+                goal: &[],
+            };
+            let m = match monitor.as_mut() {
+                Some(m) => m,
+                None => monitor.insert(Monitor::start(&Toy, cfg.clone(), &input).unwrap()),
+            };
+            q = m.step(&input).unwrap();
+        }
+        monitor.unwrap().into_trace()
+    };
+    let centroid = run(ErrorMetric::Centroid, false);
+    assert_eq!(centroid.trigger_steps().first(), Some(&26));
+    assert!(centroid.steps.iter().all(|s| s.motion_px.is_none()));
+
+    let only = run(ErrorMetric::Motion, false);
+    assert_eq!(only.trigger_steps(), vec![30, 31, 32, 33, 34]);
+    let e = only.errors();
+    assert_eq!(e[0], Some(0.0), "no motion at the first step");
+    assert!((e[3].unwrap() - 1.2).abs() < 1e-4, "{:?}", e[3]);
+    assert!((e[20].unwrap() - 2.0).abs() < 1e-4, "{:?}", e[20]);
+    assert!((e[30].unwrap() - 17.0).abs() < 1e-4, "{:?}", e[30]);
+    assert!((e[36].unwrap() - 2.0).abs() < 1e-4, "{:?}", e[36]);
+    assert_eq!(
+        &e[38..40],
+        &[None, None],
+        "nothing visible, nothing compared"
+    );
+    assert_eq!(only.steps[30].motion_px, e[30]);
+
+    // A move in the dark shows on the first step seen again, against the
+    // last step seen before: one step's motion, 2 + 6 x 0.4 px.
+    let dark = {
+        let cfg = MonitorConfig {
+            metric: ErrorMetric::Motion,
+            replan: false,
+            rule: rule(10.0, 1, 0),
+            horizon: 60,
+            min_visible: 2,
+            ..MonitorConfig::default()
+        };
+        assert_eq!(cfg.motion_steps, 1);
+        let mut m: Option<Monitor<Toy>> = None;
+        for t in 0..30 {
+            let x = 10.0 + 0.4 * t as f32 + if t >= 22 { 15.0 } else { 0.0 };
+            let pts = [[x - 1.0, 10.0], [x + 1.0, 10.0], [x, 9.0], [x, 11.0]];
+            let input = MonitorInput {
+                step: t,
+                q: &[0.0, 0.0],
+                points_px: &pts,
+                visible: &[!(20..25).contains(&t); 4],
+                feature: None,
+                goal: &[],
+            };
+            let m = match m.as_mut() {
+                Some(m) => m,
+                None => m.insert(Monitor::start(&Toy, cfg.clone(), &input).unwrap()),
+            };
+            m.step(&input).unwrap();
+        }
+        m.unwrap().into_trace()
+    };
+    assert_eq!(dark.trigger_steps(), vec![25]);
+    let e = dark.errors();
+    assert!((e[10].unwrap() - 0.4).abs() < 1e-4, "{:?}", e[10]);
+    assert!((e[25].unwrap() - 17.4).abs() < 1e-4, "{:?}", e[25]);
+    assert!((e[26].unwrap() - 0.4).abs() < 1e-4, "{:?}", e[26]);
+
+    let live = run(ErrorMetric::Motion, true);
+    assert_eq!(live.trigger_steps(), vec![30]);
+    assert_eq!(live.replans.len(), 1);
+    let e = live.errors();
+    // One step under the new plan: the creep since the replan, 0.4 px.
+    assert!((e[31].unwrap() - 0.4).abs() < 1e-4, "{:?}", e[31]);
+    assert!((e[34].unwrap() - 1.6).abs() < 1e-4, "{:?}", e[34]);
 }
 
 #[test]

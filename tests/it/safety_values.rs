@@ -4,7 +4,7 @@
 //! every command, monitor settings files, step counts, robot limits.
 
 use kubm::bridge::safety::{JointLimits, check_limits};
-use kubm::monitor::{MAX_HORIZON, MonitorConfig};
+use kubm::monitor::{MAX_HORIZON, MAX_MOTION_STEPS, MonitorConfig};
 
 use crate::common::{fails, s};
 
@@ -22,6 +22,11 @@ fn monitor_settings_are_checked_key_by_key() {
         (Box::new(|c| c.rule.debounce = 0), "rule.debounce"),
         (Box::new(|c| c.horizon = 0), "horizon"),
         (Box::new(|c| c.horizon = MAX_HORIZON + 1), "horizon"),
+        (Box::new(|c| c.motion_steps = 0), "motion_steps"),
+        (
+            Box::new(|c| c.motion_steps = MAX_MOTION_STEPS + 1),
+            "motion_steps",
+        ),
         (
             Box::new(|c| c.splice.max_step_delta = vec![f64::NAN]),
             "splice.max_step_delta",
@@ -195,6 +200,11 @@ fn thresholds_debounce_and_steps_are_refused_on_every_command() {
         ("--periodic=100001", "--periodic: `100001`"),
         ("--periodic-min-gain=1.5", "--periodic-min-gain 1.5"),
         ("--blend-steps=1001", "--blend-steps: `1001`"),
+        (
+            "--motion-steps=0",
+            "motion_steps = 0: expected 1 to 1000 steps",
+        ),
+        ("--motion-steps=1001", "--motion-steps 1001"),
         ("--blend-steps=-5", "--blend-steps: `-5`"),
         (
             "--blend-steps=,",
@@ -212,6 +222,7 @@ fn thresholds_debounce_and_steps_are_refused_on_every_command() {
     for (toml, key) in [
         ("[rule]\nthreshold = nan\n", "rule.threshold"),
         ("[rule]\ndebounce = 0\n", "rule.debounce"),
+        ("metric = \"motion\"\nmotion_steps = 0\n", "motion_steps"),
         (
             "[splice]\nmax_step_delta = [0.01, 0.01]\n",
             "splice.max_step_delta",
