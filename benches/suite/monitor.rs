@@ -161,6 +161,24 @@ fn bench_monitor_step(c: &mut Criterion) {
             ..MonitorConfig::default()
         };
         let sources: [(&str, &dyn PlanSource); 2] = [("fast", &planner), ("direct", &direct)];
+        // The motion metric keeps a window of past steps and decodes a
+        // replanned plan's prediction once more: side by side with the
+        // centroid on the fast path.
+        let motion = MonitorConfig {
+            metric: ErrorMetric::Motion,
+            ..cfg.clone()
+        };
+        c.bench_function(&format!("monitor_100_steps_{name}_fast_motion"), |b| {
+            b.iter_batched_ref(
+                || Monitor::start(&planner, motion.clone(), &input(0)).unwrap(),
+                |m| {
+                    for t in 1..=100 {
+                        m.step(&input(t)).unwrap();
+                    }
+                },
+                BatchSize::SmallInput,
+            )
+        });
         for (path, source) in sources {
             // 100 monitored steps after the first plan (made outside the timing).
             c.bench_function(&format!("monitor_100_steps_{name}_{path}"), |b| {

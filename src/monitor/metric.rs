@@ -104,7 +104,7 @@ pub fn point_errors(
             pc[k] += f64::from(p[k]);
             oc[k] += f64::from(o[k]);
         }
-        dist_sum += f64::from(p[0] - o[0]).hypot(f64::from(p[1] - o[1]));
+        dist_sum += norm2(f64::from(p[0] - o[0]), f64::from(p[1] - o[1]));
     }
     let c = count as f64;
     PointErrors {
@@ -144,10 +144,17 @@ pub fn motion_error(now: PointsAt, then: PointsAt, min_visible: usize) -> Option
             f64::from(now.observed_px[k][i] - then.observed_px[k][i])
                 - f64::from(now.predicted_px[k][i] - then.predicted_px[k][i])
         };
-        sum += axis(0).hypot(axis(1));
+        sum += norm2(axis(0), axis(1));
         count += 1;
     }
     (count >= min_visible.max(1)).then(|| sum / count as f64)
+}
+
+/// The length of `(x, y)`. Pixel offsets are far from overflow, so the plain
+/// square root serves, at a fraction of `f64::hypot`'s cost on 256 points a
+/// step.
+fn norm2(x: f64, y: f64) -> f64 {
+    (x * x + y * y).sqrt()
 }
 
 /// `1 - cos(a, b)`; 1 when either vector is zero.

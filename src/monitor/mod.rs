@@ -568,7 +568,10 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             .seen
             .iter()
             .filter(|s| s.lit && s.step >= entered && s.step < input.step);
-        let then = lit.clone().find(|s| s.step >= from).or_else(|| lit.next_back());
+        let then = lit
+            .clone()
+            .find(|s| s.step >= from)
+            .or_else(|| lit.next_back());
         let value = match then {
             Some(then) => {
                 let decoded;
