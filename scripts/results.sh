@@ -5,7 +5,8 @@
 # validation loss and the choice of K; on reorient with the whole skill horizon
 # in the loss, scripts/train_switches.sh), fit KODex (V2) and the reactive baseline
 # (chunk sizes 1, 5, 10, 20), score K-UBM and KODex open loop on the 10 test
-# demos, tune the replan threshold on freshly simulated episodes, then run
+# demos, tune the replan threshold on freshly simulated episodes (the monitor
+# comparing motions, `--metric motion`, scripts/train_switches.sh), then run
 # `kubm eval` on every task and scenario. Steps whose outputs exist are skipped,
 # so an interrupted run continues where it stopped.
 #
@@ -41,6 +42,7 @@ for task in relocate reorient open; do
       "$kubm" train-reactive --data "$data" --flow-model "$m/kubm" --chunk "$c" --out "$m/reactive-c$c"
   done
   [ -f "$m/monitor.toml" ] ||
-    "$kubm" tune --model "$m/kubm" --simulate 50 --seed 2000 --out "$out/tune/$task" --write-config "$m/monitor.toml"
+    # shellcheck disable=SC2046
+    "$kubm" tune --model "$m/kubm" $(tune_switches) --simulate 50 --seed 2000 --out "$out/tune/$task" --write-config "$m/monitor.toml"
 done
 "$kubm" eval --model "$out/models" --episodes "$episodes" --scenario nominal,perturb,blackout --out "$out/eval"

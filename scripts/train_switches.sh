@@ -16,3 +16,17 @@ train_switches() {
     reorient) echo "--horizon 99 --epochs 3000 --batch-size 8" ;;
   esac
 }
+
+# The tuning switch both scripts give `kubm tune` on every task: the monitor
+# compares each point's motion since the last step with the plan's predicted
+# motion (`--metric motion`) instead of the paper's centroid distance. The plan's
+# slow drift cancels out of a one-step motion, a moved object does not; over three
+# seeds it detects the moves on every task with fewer false triggers
+# (docs/results.md, "The motion metric"). KUBM_DEFAULTS_ONLY=1 tunes with the
+# defaults too.
+tune_switches() {
+  if [ -n "${KUBM_DEFAULTS_ONLY:-}" ]; then
+    return
+  fi
+  echo "--metric motion"
+}
