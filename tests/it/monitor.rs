@@ -435,30 +435,14 @@ fn monitor_replans_when_the_object_moves_and_not_in_the_dark() {
         min_visible: 2,
         ..MonitorConfig::default()
     };
-    let mut q = vec![0.0, 0.0];
-    let mut monitor: Option<Monitor<Toy>> = None;
-    for t in 0..40 {
-        // The object sits at (10, 10), jumps to (30, 10) at step 10; the camera
-        // is dark at steps 25..30.
-        let x = if t < 10 { 10.0 } else { 30.0 };
-        let pts = [[x, 10.0]; 4];
-        let dark = (25..30).contains(&t);
-        let vis = [!dark; 4];
-        let input = MonitorInput {
-            step: t,
-            q: &q,
-            points_px: &pts,
-            visible: &vis,
-            feature: None,
-            goal: &[],
-        };
-        let m = match monitor.as_mut() {
-            Some(m) => m,
-            None => monitor.insert(Monitor::start(&Toy, cfg.clone(), &input).unwrap()),
-        };
-        q = m.step(&input).unwrap();
-    }
-    let trace = monitor.unwrap().into_trace();
+    // The object sits at (10, 10), jumps to (30, 10) at step 10; the camera
+    // is dark at steps 25..30.
+    let trace = run_toy(&cfg, [0.0; 2], 40, |t| {
+        (
+            [[if t < 10 { 10.0 } else { 30.0 }, 10.0]; 4],
+            !(25..30).contains(&t),
+        )
+    });
     assert_eq!(trace.steps.len(), 40);
     assert_eq!(trace.replans.len(), 1, "{:?}", trace.replans);
     let r = &trace.replans[0];
@@ -537,6 +521,42 @@ fn motion_error_compares_motions_of_points_visible_at_both_steps() {
     assert_eq!(ErrorMetric::Motion.unit(), "px");
 }
 
+/// Runs the Toy model under `cfg` over steps `0..steps` from joints `q0`,
+/// following its own commands; `scene(t)` gives step t's four points and
+/// whether they are seen.
+fn run_toy(
+    cfg: &MonitorConfig,
+    q0: [f64; 2],
+    steps: usize,
+    scene: impl Fn(usize) -> ([[f32; 2]; 4], bool),
+) -> kubm::monitor::MonitorTrace {
+    let mut q = q0.to_vec();
+    let mut monitor: Option<Monitor<Toy>> = None;
+    for t in 0..steps {
+        let (pts, seen) = scene(t);
+        let input = MonitorInput {
+            step: t,
+            q: &q,
+            points_px: &pts,
+            visible: &[seen; 4],
+            feature: None,
+            goal: &[],
+        };
+        let m = match monitor.as_mut() {
+            Some(m) => m,
+            None => monitor.insert(Monitor::start(&Toy, cfg.clone(), &input).unwrap()),
+        };
+        q = m.step(&input).unwrap();
+    }
+    monitor.unwrap().into_trace()
+}
+
+/// Four points around `x`, creeping 0.4 px a step and jumping 15 px at `jump`.
+fn creeping(t: usize, jump: usize) -> [[f32; 2]; 4] {
+    let x = 10.0 + 0.4 * t as f32 + if t >= jump { 15.0 } else { 0.0 };
+    [[x - 1.0, 10.0], [x + 1.0, 10.0], [x, 9.0], [x, 11.0]]
+}
+
 /// The `motion` metric against the plan's slow drift and a sudden move: the
 /// Toy plan predicts a still object while the scene creeps 0.4 px a step, so
 /// the centroid error passes 10 px at step 26 while the motion error stays at
@@ -544,37 +564,19 @@ fn motion_error_compares_motions_of_points_visible_at_both_steps() {
 /// replan the window starts at the new plan, so the move is not seen again.
 #[test]
 fn the_motion_metric_ignores_drift_and_sees_a_move() {
-    let run = |metric: ErrorMetric, replan: bool| {
-        let cfg = MonitorConfig {
-            metric,
-            replan,
-            rule: rule(10.0, 1, 0),
-            horizon: 60,
-            min_visible: 2,
-            motion_steps: 5,
-            ..MonitorConfig::default()
-        };
-        let mut q = vec![0.0, 0.0];
-        let mut monitor: Option<Monitor<Toy>> = None;
-        for t in 0..45 {
-            let x = 10.0 + 0.4 * t as f32 + if t >= 30 { 15.0 } else { 0.0 };
-            let pts = [[x - 1.0, 10.0], [x + 1.0, 10.0], [x, 9.0], [x, 11.0]];
-            let dark = (38..40).contains(&t);
-            let input = MonitorInput {
-                step: t,
-                q: &q,
-                points_px: &pts,
-                visible: &[!dark; 4],
-                feature: None,
-                goal: &[],
-            };
-            let m = match monitor.as_mut() {
-                Some(m) => m,
-                None => monitor.insert(Monitor::start(&Toy, cfg.clone(), &input).unwrap()),
-            };
-            q = m.step(&input).unwrap();
-        }
-        monitor.unwrap().into_trace()
+    let cfg = |metric, replan, motion_steps| MonitorConfig {
+        metric,
+        replan,
+        rule: rule(10.0, 1, 0),
+        horizon: 60,
+        min_visible: 2,
+        motion_steps,
+        ..MonitorConfig::default()
+    };
+    let run = |metric, replan| {
+        run_toy(&cfg(metric, replan, 5), [0.0; 2], 45, |t| {
+            (creeping(t, 30), !(38..40).contains(&t))
+        })
     };
     let centroid = run(ErrorMetric::Centroid, false);
     assert_eq!(centroid.trigger_steps().first(), Some(&26));
@@ -596,37 +598,11 @@ fn the_motion_metric_ignores_drift_and_sees_a_move() {
     assert_eq!(only.steps[30].motion_px, e[30]);
 
     // A move in the dark shows on the first step seen again, against the
-    // last step seen before: one step's motion, 2 + 6 x 0.4 px.
-    let dark = {
-        let cfg = MonitorConfig {
-            metric: ErrorMetric::Motion,
-            replan: false,
-            rule: rule(10.0, 1, 0),
-            horizon: 60,
-            min_visible: 2,
-            ..MonitorConfig::default()
-        };
-        assert_eq!(cfg.motion_steps, 1);
-        let mut m: Option<Monitor<Toy>> = None;
-        for t in 0..30 {
-            let x = 10.0 + 0.4 * t as f32 + if t >= 22 { 15.0 } else { 0.0 };
-            let pts = [[x - 1.0, 10.0], [x + 1.0, 10.0], [x, 9.0], [x, 11.0]];
-            let input = MonitorInput {
-                step: t,
-                q: &[0.0, 0.0],
-                points_px: &pts,
-                visible: &[!(20..25).contains(&t); 4],
-                feature: None,
-                goal: &[],
-            };
-            let m = match m.as_mut() {
-                Some(m) => m,
-                None => m.insert(Monitor::start(&Toy, cfg.clone(), &input).unwrap()),
-            };
-            m.step(&input).unwrap();
-        }
-        m.unwrap().into_trace()
-    };
+    // last step seen before: 15 px plus six steps of creep, 2.4 px.
+    assert_eq!(MonitorConfig::default().motion_steps, 1);
+    let dark = run_toy(&cfg(ErrorMetric::Motion, false, 1), [0.0; 2], 30, |t| {
+        (creeping(t, 22), !(20..25).contains(&t))
+    });
     assert_eq!(dark.trigger_steps(), vec![25]);
     let e = dark.errors();
     assert!((e[10].unwrap() - 0.4).abs() < 1e-4, "{:?}", e[10]);
@@ -902,8 +878,6 @@ fn periodic_replans_come_on_time_and_are_not_triggers() {
 
 #[test]
 fn a_regrasp_replan_plans_from_the_first_joints_and_joins_where_it_comes_closest() {
-    static START: [[f32; 2]; 4] = [[10.0, 10.0]; 4];
-    static MOVED: [[f32; 2]; 4] = [[30.0, 10.0]; 4];
     let run = |from_start: bool| {
         let cfg = MonitorConfig {
             rule: rule(5.0, 2, 5),
@@ -912,24 +886,9 @@ fn a_regrasp_replan_plans_from_the_first_joints_and_joins_where_it_comes_closest
             replan_from_start: from_start,
             ..MonitorConfig::default()
         };
-        let mut q = vec![0.5, -0.5];
-        let mut monitor: Option<Monitor<Toy>> = None;
-        for t in 0..20 {
-            let input = MonitorInput {
-                step: t,
-                q: &q,
-                points_px: if t < 10 { &START } else { &MOVED },
-                visible: &[true; 4],
-                feature: None,
-                goal: &[],
-            };
-            let m = match monitor.as_mut() {
-                Some(m) => m,
-                None => monitor.insert(Monitor::start(&Toy, cfg.clone(), &input).unwrap()),
-            };
-            q = m.step(&input).unwrap();
-        }
-        monitor.unwrap().into_trace()
+        run_toy(&cfg, [0.5, -0.5], 20, |t| {
+            ([[if t < 10 { 10.0 } else { 30.0 }, 10.0]; 4], true)
+        })
     };
     let mid = run(false);
     let regrasp = run(true);
