@@ -373,7 +373,7 @@ pub struct Monitor<'a, S: PlanSource + ?Sized> {
 }
 
 /// One step's observed and predicted points, kept for the `motion` metric.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Default)]
 struct Seen {
     step: usize,
     /// The plan followed at that step (before any replan made then).
@@ -542,11 +542,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         let cfg = &self.trace.config;
         let (window, min_visible) = (cfg.motion_steps, cfg.min_visible.max(1));
         let plan_id = self.follower.plan_id();
-        let entered = self
-            .trace
-            .plans
-            .get(plan_id)
-            .map_or(self.start_step, |p| p.step);
+        let entered = self.plan_made_at();
         let from = input.step.saturating_sub(window).max(entered);
         // Steps older than the window go, except the last one the tracker saw.
         let mut spare = None;
@@ -611,15 +607,20 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         value
     }
 
+    /// The step the plan followed was made at (and entered).
+    fn plan_made_at(&self) -> usize {
+        self.trace
+            .plans
+            .get(self.follower.plan_id())
+            .map_or(self.start_step, |p| p.step)
+    }
+
     /// Whether the plan followed is `replan_every_steps` old.
     fn plan_is_due(&self, step: usize) -> bool {
         let cfg = &self.trace.config;
-        let made_at = self
-            .trace
-            .plans
-            .get(self.follower.plan_id())
-            .map_or(0, |p| p.step);
-        cfg.replan && cfg.replan_every_steps > 0 && step >= made_at + cfg.replan_every_steps
+        cfg.replan
+            && cfg.replan_every_steps > 0
+            && step >= self.plan_made_at() + cfg.replan_every_steps
     }
 
     fn replan(
