@@ -171,11 +171,11 @@ fn recovery_parts(episodes: Vec<recording::Episode>) -> Result<Vec<recording::Ep
             let start = ep.meta.events.iter().map(|e| e.step).min().ok_or_else(|| {
                 anyhow::anyhow!("episode {i}: no perturbation fired, nothing to record from")
             })?;
+            let steps = ep.len();
             match ep.from_step(start) {
                 Some(part) if part.len() >= 2 => Ok(part),
                 _ => anyhow::bail!(
-                    "episode {i}: the perturbation at step {start} leaves fewer than 2 of its {} steps",
-                    ep.len()
+                    "episode {i}: the perturbation at step {start} leaves fewer than 2 of its {steps} steps"
                 ),
             }
         })

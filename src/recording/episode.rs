@@ -304,45 +304,31 @@ impl Episode {
     /// A recovery demonstration is the part of a perturbed episode from the
     /// perturbation on: the expert's answer to the new scene, without the jump
     /// that no model can predict. `None` when `start` leaves no step.
-    pub fn from_step(&self, start: usize) -> Option<Episode> {
+    pub fn from_step(mut self, start: usize) -> Option<Episode> {
         if start >= self.len() {
             return None;
         }
-        let rows = |s: &Series| Series {
-            dim: s.dim,
-            data: s.data[(start * s.dim).min(s.data.len())..].to_vec(),
+        let drop_rows = |s: &mut Series| {
+            let n = (start * s.dim).min(s.data.len());
+            s.data.drain(..n);
         };
-        let mut meta = self.meta.clone();
-        meta.events = self
-            .meta
-            .events
-            .iter()
-            .filter(|e| e.step >= start)
-            .map(|e| EpisodeEvent {
-                step: e.step - start,
-                kind: e.kind.clone(),
-            })
-            .collect();
-        Some(Episode {
-            meta,
-            stamps_ns: self.stamps_ns[start..].to_vec(),
-            q: rows(&self.q),
-            a: rows(&self.a),
-            frames: self
-                .frames
-                .get(start..)
-                .map(<[Frame]>::to_vec)
-                .unwrap_or_default(),
-            tracks: self.tracks.as_ref().map(|t| {
-                let from = (start * t.n_points).min(t.points_px.len());
-                Tracks {
-                    n_points: t.n_points,
-                    points_px: t.points_px[from..].to_vec(),
-                    visible: t.visible[from.min(t.visible.len())..].to_vec(),
-                }
-            }),
-            features: self.features.as_ref().map(rows),
-        })
+        self.meta.events.retain(|e| e.step >= start);
+        for e in &mut self.meta.events {
+            e.step -= start;
+        }
+        self.stamps_ns.drain(..start);
+        drop_rows(&mut self.q);
+        drop_rows(&mut self.a);
+        if let Some(f) = &mut self.features {
+            drop_rows(f);
+        }
+        self.frames.drain(..start.min(self.frames.len()));
+        if let Some(t) = &mut self.tracks {
+            t.points_px
+                .drain(..(start * t.n_points).min(t.points_px.len()));
+            t.visible.drain(..(start * t.n_points).min(t.visible.len()));
+        }
+        Some(self)
     }
 
     /// Checks lengths, dimensions, finiteness and time order.
