@@ -428,7 +428,7 @@ fn record_cmd(a: RecordArgs, quiet: bool) -> Result<()> {
 
 fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
     use kubm::bridge::eval::{expert_runs, run_episodes};
-    use kubm::eval::closed_loop::{ScenarioKind, score_runs};
+    use kubm::eval::closed_loop::score_runs;
     use kubm::monitor::PlanSource as _;
     if a.endpoint.starts_with("https://") {
         bail!(
@@ -459,35 +459,17 @@ fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
         .as_deref()
         .map(kubm::eval::open_loop::KodexModel::load)
         .transpose()?;
-    let template = |monitor: MonitorConfig| StreamConfig {
-        endpoint: a.endpoint.clone(),
-        token: a.token.clone(),
-        joint_names: loaded.meta.joint_names.clone(),
-        task: loaded.meta.task.clone(),
-        monitor,
-        safety: safety_for(a.clamp),
-        heartbeat_secs: 0.1,
-        silence_secs: 5.0,
-        max_ticks: a.max_ticks,
-        tls: None,
-        clear_stop: false,
-        max_first_step: None,
-        max_plan_steps: None,
-        reset: None,
+    let template = |monitor: MonitorConfig| {
+        stream_template(
+            &a.endpoint,
+            &a.token,
+            &loaded.meta,
+            monitor,
+            a.clamp,
+            a.max_ticks,
+        )
     };
-    let (kind, scenario) = match a.perturb.first() {
-        None => (ScenarioKind::Nominal, "nominal".to_string()),
-        Some(p) => {
-            let blackout = p.kind == kubm::bridge::proto::perturbation::Kind::Blackout as i32;
-            let names: Vec<String> = a.perturb.iter().map(perturbation_name).collect();
-            let kind = if blackout {
-                ScenarioKind::Blackout
-            } else {
-                ScenarioKind::Perturb
-            };
-            (kind, names.join("+"))
-        }
-    };
+    let (kind, scenario) = scenario_of(&a.perturb);
     let started = std::time::Instant::now();
     let rt = runtime()?;
     let mut scores = Vec::new();
@@ -678,6 +660,162 @@ fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// How `kubm bridge eval` and `kubm tune --bridge` stream a model to a
+/// bridge that resets: the model's joints and task, the monitor, the safety
+/// rules (clamped or refused), a heartbeat every 0.1 s.
+fn stream_template(
+    endpoint: &str,
+    token: &str,
+    meta: &kubm::model::ModelMeta,
+    monitor: MonitorConfig,
+    clamp: bool,
+    max_ticks: u64,
+) -> StreamConfig {
+    StreamConfig {
+        endpoint: endpoint.to_string(),
+        token: token.to_string(),
+        joint_names: meta.joint_names.clone(),
+        task: meta.task.clone(),
+        monitor,
+        safety: safety_for(clamp),
+        heartbeat_secs: 0.1,
+        silence_secs: 5.0,
+        max_ticks,
+        tls: None,
+        clear_stop: false,
+        max_first_step: None,
+        max_plan_steps: None,
+        reset: None,
+    }
+}
+
+/// The scenario a list of perturbations makes, as scored and named.
+fn scenario_of(
+    perturb: &[kubm::bridge::proto::Perturbation],
+) -> (kubm::eval::closed_loop::ScenarioKind, String) {
+    use kubm::eval::closed_loop::ScenarioKind;
+    match perturb.first() {
+        None => (ScenarioKind::Nominal, "nominal".to_string()),
+        Some(p) => {
+            let blackout = p.kind == kubm::bridge::proto::perturbation::Kind::Blackout as i32;
+            let names: Vec<String> = perturb.iter().map(perturbation_name).collect();
+            let kind = if blackout {
+                ScenarioKind::Blackout
+            } else {
+                ScenarioKind::Perturb
+            };
+            (kind, names.join("+"))
+        }
+    }
+}
+
+/// `kubm tune`'s closed-loop episodes through a bridge that resets (a
+/// simulator behind the protocol): the same client, scenes and scoring as
+/// `kubm bridge eval`, so a rule tuned here is measured the way eval will
+/// measure it.
+pub(super) struct BridgeEpisodes {
+    rt: tokio::runtime::Runtime,
+    template: StreamConfig,
+    endpoint: String,
+    episodes: usize,
+    seed: u64,
+    perturb: Vec<kubm::bridge::proto::Perturbation>,
+}
+
+impl BridgeEpisodes {
+    /// Episodes `seed..seed + episodes` of the bridge at `endpoint`, the
+    /// perturbed ones with `perturb`.
+    pub(super) fn new(
+        endpoint: &str,
+        token: &str,
+        meta: &kubm::model::ModelMeta,
+        clamp: bool,
+        episodes: usize,
+        seed: u64,
+        perturb: Vec<kubm::bridge::proto::Perturbation>,
+    ) -> Result<Self> {
+        if endpoint.starts_with("https://") {
+            bail!(
+                "--bridge {endpoint}: tuning speaks plain gRPC on a trusted link (loopback), as `kubm bridge eval` does"
+            );
+        }
+        if perturb.is_empty() {
+            bail!("--perturb: the perturbed episodes need a perturbation (object@30, goal@60)");
+        }
+        Ok(Self {
+            rt: runtime()?,
+            template: stream_template(
+                endpoint,
+                token,
+                meta,
+                MonitorConfig::default(),
+                clamp,
+                10_000,
+            ),
+            endpoint: endpoint.to_string(),
+            episodes,
+            seed,
+            perturb,
+        })
+    }
+
+    /// The perturbation's name (`object@30`).
+    pub(super) fn perturbation(&self) -> String {
+        scenario_of(&self.perturb).1
+    }
+
+    /// The episodes of one scenario run under `monitor` (plans as long as the
+    /// bridge's episode); an episode whose first plan the bridge refuses is
+    /// a failure with no steps, as in `kubm bridge eval`.
+    pub(super) fn run(
+        &self,
+        source: &dyn kubm::monitor::PlanSource,
+        monitor: &MonitorConfig,
+        perturbed: bool,
+        mut progress: impl FnMut(usize),
+    ) -> Result<Vec<kubm::eval::closed_loop::EpisodeRun>> {
+        let template = StreamConfig {
+            monitor: MonitorConfig {
+                horizon: 10_000,
+                ..monitor.clone()
+            },
+            ..self.template.clone()
+        };
+        let perturb: &[_] = if perturbed { &self.perturb } else { &[] };
+        let runs = self
+            .rt
+            .block_on(kubm::bridge::eval::run_episodes(
+                source,
+                &template,
+                self.episodes,
+                self.seed,
+                perturb,
+                |i, _| progress(i + 1),
+            ))
+            .with_context(|| format!("tuning through {}", self.endpoint))?;
+        Ok(runs.into_iter().map(|r| r.run).collect())
+    }
+
+    /// [`Self::run`] scored as `kubm bridge eval` scores it.
+    pub(super) fn score(
+        &self,
+        source: &dyn kubm::monitor::PlanSource,
+        monitor: &MonitorConfig,
+        perturbed: bool,
+    ) -> Result<kubm::eval::closed_loop::PolicyScore> {
+        let runs = self.run(source, monitor, perturbed, |_| {})?;
+        let perturb: &[_] = if perturbed { &self.perturb } else { &[] };
+        let (kind, scenario) = scenario_of(perturb);
+        Ok(kubm::eval::closed_loop::score_runs(
+            "kubm + replan",
+            &self.template.task,
+            &scenario,
+            kind,
+            &runs,
+        ))
+    }
 }
 
 /// `object@60`, `blackout@30+10`.
@@ -970,7 +1108,7 @@ fn parse_fraction(s: &str) -> Result<f64, String> {
 }
 
 /// KIND@TICK or blackout@TICK+TICKS.
-fn parse_perturbation(s: &str) -> Result<kubm::bridge::proto::Perturbation, String> {
+pub(super) fn parse_perturbation(s: &str) -> Result<kubm::bridge::proto::Perturbation, String> {
     use kubm::bridge::proto::perturbation::Kind;
     let err = || format!("{s}: expected KIND@TICK (object@40, goal@60) or blackout@TICK+TICKS");
     let (kind, at) = s.split_once('@').ok_or_else(err)?;

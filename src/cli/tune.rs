@@ -37,6 +37,25 @@ pub struct TuneArgs {
     /// Perturbation step of simulated episodes.
     #[arg(long, default_value_t = 15)]
     at: usize,
+    /// With --simulate: run the episodes through the bridge at this endpoint
+    /// instead of the built-in simulator (a bridge that resets to a seed's
+    /// scene, as `kubm bridge eval` needs; plain gRPC on loopback): the same
+    /// client, scenes and scoring as `kubm bridge eval`, so give it the
+    /// same --seed and --perturb.
+    #[arg(long, requires = "simulate")]
+    bridge: Option<String>,
+    /// Shared secret of the bridge (or KUBM_BRIDGE_TOKEN).
+    #[arg(long, env = "KUBM_BRIDGE_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// With --bridge: what the bridge does to each perturbed scene, as
+    /// KIND@TICK (object@30, goal@60; repeatable); default object@AT with AT
+    /// the --at value.
+    #[arg(long, requires = "bridge", value_parser = super::bridge::parse_perturbation)]
+    perturb: Vec<kubm::bridge::proto::Perturbation>,
+    /// With --bridge: clamp a plan that leaves a limit into it before
+    /// sending instead of refusing it (as `kubm bridge eval --clamp`).
+    #[arg(long, requires = "bridge")]
+    clamp: bool,
     #[arg(long, default_value_t = 1000)]
     seed: u64,
     /// Error metric.
@@ -126,6 +145,103 @@ pub struct TuneArgs {
     /// Topic map (TOML) for bags recorded with other topic names.
     #[arg(long)]
     topic_map: Option<PathBuf>,
+}
+
+/// Where tune's closed-loop episodes run.
+enum Episodes {
+    /// The built-in simulator: the model's task, this many scenes per scenario.
+    Sim { task: TaskKind, episodes: usize },
+    /// A bridge that resets.
+    Bridge(Box<super::bridge::BridgeEpisodes>, usize),
+}
+
+impl Episodes {
+    /// Scenes per scenario.
+    fn count(&self) -> usize {
+        match self {
+            Self::Sim { episodes, .. } | Self::Bridge(_, episodes) => *episodes,
+        }
+    }
+
+    /// Where the episodes ran, for the report.
+    fn place(&self) -> String {
+        match self {
+            Self::Sim { .. } => String::new(),
+            Self::Bridge(b, _) => format!(" through the bridge ({})", b.perturbation()),
+        }
+    }
+
+    /// The plan-once error traces of the nominal or perturbed scenes.
+    fn traces(
+        &self,
+        planner: &Planner,
+        cfg: &MonitorConfig,
+        a: &TuneArgs,
+        perturbed: bool,
+        quiet: bool,
+    ) -> Result<Vec<sweep::ErrorTrace>> {
+        let label = if perturbed {
+            "plan-once runs, perturbed"
+        } else {
+            "plan-once runs, nominal"
+        };
+        let bar = super::common::progress(self.count() as u64, quiet, label);
+        let runs = match self {
+            Self::Sim { task, episodes } => {
+                let scenario = if perturbed {
+                    Scenario::Perturb {
+                        step: a.at,
+                        goal: false,
+                    }
+                } else {
+                    Scenario::Nominal
+                };
+                let mut runner = MonitoredRunner::new("kubm", planner, cfg.clone());
+                run_episodes(&mut runner, *task, scenario, *episodes, a.seed, 100, |_| {
+                    bar.inc(1)
+                })?
+            }
+            Self::Bridge(b, _) => b.run(planner, cfg, perturbed, |_| bar.inc(1))?,
+        };
+        bar.finish_and_clear();
+        Ok(runs
+            .into_iter()
+            .map(|r| sweep::ErrorTrace {
+                errors: r.trace.map(|t| t.errors()).unwrap_or_default(),
+                event_step: r.event_step,
+            })
+            .collect())
+    }
+
+    /// Each rule run closed loop on `base`, nominal and perturbed.
+    fn verify(
+        &self,
+        planner: &Planner,
+        base: &MonitorConfig,
+        a: &TuneArgs,
+        rules: &[(f64, usize)],
+        progress: impl FnMut(usize),
+    ) -> Result<Vec<sweep::VerifiedPoint>> {
+        Ok(match self {
+            Self::Sim { task, episodes } => sweep::verify_closed_loop(
+                planner,
+                base,
+                *task,
+                rules,
+                *episodes,
+                a.seed,
+                a.at,
+                base.horizon,
+                progress,
+            )?,
+            Self::Bridge(b, _) => sweep::verify_rules(
+                base,
+                rules,
+                |cfg, perturbed| b.score(planner, cfg, perturbed),
+                progress,
+            )?,
+        })
+    }
 }
 
 /// The rules swept with one threshold shape (empty: one threshold throughout).
@@ -242,7 +358,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     };
     cfg.validate(planner.d_q)
         .map_err(|e| anyhow::anyhow!("--motion-steps {}: {e}", a.motion_steps))?;
-    let mut sim_task = None;
+    let mut episodes: Option<Episodes> = None;
     let from_files = !a.nominal.is_empty() && !a.perturbed.is_empty();
     let (nominal, perturbed) = match (from_files, a.simulate) {
         (true, None) => {
@@ -279,34 +395,50 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             (traces(&a.nominal, false)?, traces(&a.perturbed, true)?)
         }
         (false, Some(n)) => {
-            let task = TaskKind::from_name(&model.meta.task).with_context(|| {
-                format!(
-                    "--simulate: the model's task `{}` is not a built-in task",
-                    model.meta.task
-                )
-            })?;
-            sim_task = Some((task, n));
-            let sim = |sc: Scenario| -> Result<Vec<sweep::ErrorTrace>> {
-                let mut runner = MonitoredRunner::new("kubm", &planner, cfg.clone());
-                let runs = run_episodes(&mut runner, task, sc, n, a.seed, 100, |_| {})?;
-                Ok(runs
-                    .into_iter()
-                    .map(|r| sweep::ErrorTrace {
-                        errors: r.trace.map(|t| t.errors()).unwrap_or_default(),
-                        event_step: r.event_step,
-                    })
-                    .collect())
+            let env = match &a.bridge {
+                Some(endpoint) => {
+                    let token = a.token.as_deref().with_context(|| {
+                        format!("--bridge {endpoint}: give --token (or KUBM_BRIDGE_TOKEN)")
+                    })?;
+                    let perturb = if a.perturb.is_empty() {
+                        vec![super::bridge::parse_perturbation(&format!("object@{}", a.at))
+                            .map_err(|e| anyhow::anyhow!("--at {}: {e}", a.at))?]
+                    } else {
+                        a.perturb.clone()
+                    };
+                    Episodes::Bridge(
+                        Box::new(super::bridge::BridgeEpisodes::new(
+                            endpoint,
+                            token,
+                            &model.meta,
+                            a.clamp,
+                            n,
+                            a.seed,
+                            perturb,
+                        )?),
+                        n,
+                    )
+                }
+                None => Episodes::Sim {
+                    task: TaskKind::from_name(&model.meta.task).with_context(|| {
+                        format!(
+                            "--simulate: the model's task `{}` is not a built-in task (--bridge runs the episodes through a bridge)",
+                            model.meta.task
+                        )
+                    })?,
+                    episodes: n,
+                },
             };
-            (
-                sim(Scenario::Nominal)?,
-                sim(Scenario::Perturb {
-                    step: a.at,
-                    goal: false,
-                })?,
-            )
+            let traces = (
+                env.traces(&planner, &cfg, &a, false, quiet)?,
+                env.traces(&planner, &cfg, &a, true, quiet)?,
+            );
+            episodes = Some(env);
+            traces
         }
         _ => bail!("give --nominal and --perturbed recordings, or --simulate N"),
     };
+    let sim_task = episodes.as_ref();
     let all: Vec<sweep::ErrorTrace> = nominal.iter().chain(&perturbed).cloned().collect();
     // One threshold throughout, and/or one that grows as the nominal error does.
     let shape = match a.threshold_shape {
@@ -356,26 +488,16 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     live.rule.cooldown_steps = a.cooldown;
     // `rules` run closed loop on `base`, with a progress bar when `label` names one.
     let run_closed_loop = |base: &MonitorConfig,
-                           (task, n): (TaskKind, usize),
+                           env: &Episodes,
                            rules: &[(f64, usize)],
                            label: Option<&str>|
      -> Result<Vec<sweep::VerifiedPoint>> {
         let bar = label.map(|l| super::common::progress(rules.len() as u64, quiet, l));
-        let v = sweep::verify_closed_loop(
-            &planner,
-            base,
-            task,
-            rules,
-            n,
-            a.seed,
-            a.at,
-            live.horizon,
-            |_| {
-                if let Some(b) = &bar {
-                    b.inc(1);
-                }
-            },
-        )?;
+        let v = env.verify(&planner, base, &a, rules, |_| {
+            if let Some(b) = &bar {
+                b.inc(1);
+            }
+        })?;
         if let Some(b) = bar {
             b.finish_and_clear();
         }
@@ -817,13 +939,15 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             )?,
             None => outln!("no errors to sweep (no visible points in any episode)")?,
         }
-        if let (Some(v), Some(n)) = (&verified, sim_task.map(|(_, n)| n)) {
+        if let (Some(v), Some(env)) = (&verified, sim_task) {
+            let n = env.count();
             match &verified_choice {
                 Some(c) => outln!(
-                    "closed loop with replanning ({} rules x {n} nominal and {n} perturbed episodes): threshold {:.3} {}{} with debounce {}: \
+                    "closed loop with replanning ({} rules x {n} nominal and {n} perturbed episodes{}): threshold {:.3} {}{} with debounce {}: \
                      trigger ratio {:.0} %, {:.2} false triggers per nominal episode, mean delay {} steps, success {:.0} % nominal / {:.0} % perturbed; \
                      the best of these rows",
                     v.len(),
+                    env.place(),
                     c.threshold,
                     metric.unit(),
                     shaped_text(&family.shape),

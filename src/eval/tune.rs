@@ -12,7 +12,8 @@
 //! That is why the sweep only proposes: [`verify_closed_loop`] then runs the
 //! candidate rules in the simulator with replanning, as `kubm eval` does, and
 //! scores them with the same [`score`], so the recommendation's figures are
-//! what a live run gives.
+//! what a live run gives; [`verify_rules`] does the same through any runner
+//! (a bridge).
 
 use std::borrow::Borrow;
 
@@ -24,7 +25,9 @@ use crate::monitor::{
 };
 use crate::recording::{Episode, EventKind};
 
-use super::closed_loop::{ClosedLoopError, DETECTION_WINDOW, MonitoredRunner, run_episodes, score};
+use super::closed_loop::{
+    ClosedLoopError, DETECTION_WINDOW, MonitoredRunner, PolicyScore, run_episodes, score,
+};
 use crate::sim::Scenario;
 use crate::sim::tasks::TaskKind;
 
@@ -359,26 +362,67 @@ pub fn verify_closed_loop<S: PlanSource + ?Sized>(
     seed: u64,
     at: usize,
     steps: usize,
-    mut progress: impl FnMut(usize),
+    progress: impl FnMut(usize),
 ) -> Result<Vec<VerifiedPoint>, ClosedLoopError> {
-    let mut out = Vec::with_capacity(rules.len());
     let perturb = Scenario::Perturb {
         step: at,
         goal: false,
     };
+    let base = MonitorConfig {
+        horizon: steps,
+        ..base.clone()
+    };
+    verify_rules(
+        &base,
+        rules,
+        |cfg, perturbed| {
+            let scenario = if perturbed {
+                perturb
+            } else {
+                Scenario::Nominal
+            };
+            let mut runner = MonitoredRunner::new("kubm + replan", source, cfg.clone());
+            let runs = run_episodes(&mut runner, task, scenario, episodes, seed, steps, |_| {})?;
+            Ok(score("kubm + replan", task, scenario, &runs))
+        },
+        progress,
+    )
+}
+
+/// Runs each `(threshold, debounce)` rule on `base` through `run`, which
+/// runs one scenario (perturbed or nominal) closed loop under a monitor
+/// config and scores it as `kubm eval` does: the built-in simulator
+/// ([`verify_closed_loop`]) or a bridge. `progress` gets the rules done.
+pub fn verify_rules<E>(
+    base: &MonitorConfig,
+    rules: &[(f64, usize)],
+    mut run: impl FnMut(&MonitorConfig, bool) -> Result<PolicyScore, E>,
+    mut progress: impl FnMut(usize),
+) -> Result<Vec<VerifiedPoint>, E> {
+    let mut out = Vec::with_capacity(rules.len());
     for (i, &(threshold, debounce)) in rules.iter().enumerate() {
         let mut cfg = base.clone();
         cfg.rule.threshold = threshold;
         cfg.rule.debounce = debounce;
-        cfg.horizon = steps;
-        let run = |scenario: Scenario| -> Result<_, ClosedLoopError> {
-            let mut runner = MonitoredRunner::new("kubm + replan", source, cfg.clone());
-            let runs = run_episodes(&mut runner, task, scenario, episodes, seed, steps, |_| {})?;
-            Ok(score("kubm + replan", task, scenario, &runs))
-        };
-        let nominal = run(Scenario::Nominal)?;
-        let perturbed = run(perturb)?;
-        out.push(VerifiedPoint {
+        let nominal = run(&cfg, false)?;
+        let perturbed = run(&cfg, true)?;
+        out.push(VerifiedPoint::from_scores(
+            threshold, debounce, &nominal, &perturbed,
+        ));
+        progress(i + 1);
+    }
+    Ok(out)
+}
+
+impl VerifiedPoint {
+    /// A rule's figures from its nominal and perturbed scores.
+    pub fn from_scores(
+        threshold: f64,
+        debounce: usize,
+        nominal: &PolicyScore,
+        perturbed: &PolicyScore,
+    ) -> Self {
+        Self {
             threshold,
             debounce,
             trigger_ratio: perturbed.trigger_ratio.unwrap_or(0.0),
@@ -387,13 +431,9 @@ pub fn verify_closed_loop<S: PlanSource + ?Sized>(
             nominal_success: nominal.success_rate,
             perturbed_success: perturbed.success_rate,
             nominal_jerk_arm: nominal.jerk_arm,
-        });
-        progress(i + 1);
+        }
     }
-    Ok(out)
-}
 
-impl VerifiedPoint {
     /// The mean of nominal and perturbed success.
     pub fn mean_success(&self) -> f64 {
         0.5 * (self.nominal_success + self.perturbed_success)

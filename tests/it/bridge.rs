@@ -1277,6 +1277,145 @@ fn the_reference_bridge_resets_records_its_expert_and_evaluates() {
     );
 }
 
+/// `kubm tune --bridge` runs its episodes through a bridge that resets, and
+/// the row it recommends is what `kubm bridge eval` then measures on the same
+/// scenes; a missing token or bridge is a clear error.
+#[test]
+fn tune_through_a_bridge_predicts_what_bridge_eval_measures() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::tiny_model(dir.path());
+    let config = model.parent().unwrap().join("monitor.toml");
+    let tune_out = dir.path().join("tune");
+    let b = serve(&["--sim", "relocate", "--steps", "40"]);
+    let tune = |endpoint: &str, token: &[&str]| {
+        let mut args = vec![
+            "tune",
+            "--model",
+            common::s(&model),
+            "--simulate",
+            "2",
+            "--bridge",
+            endpoint,
+            "--perturb",
+            "object@10",
+            "--seed",
+            "1000",
+            "--verify",
+            "2",
+            "--periodic",
+            "0",
+            "--replan-from-start",
+            "off",
+            "--threshold-shape",
+            "off",
+            "--blend-steps",
+            "10",
+            "--debounce",
+            "1",
+            "--thresholds",
+            "20",
+            "--max-false",
+            "1",
+            "--clamp",
+            "--out",
+            common::s(&tune_out),
+            "--write-config",
+            common::s(&config),
+        ];
+        args.extend_from_slice(token);
+        common::kubm(&args)
+    };
+    let err = |out: std::process::Output| {
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let e = err(tune(&b.endpoint, &[]));
+    assert!(e.contains("give --token"), "{e}");
+    assert!(!config.exists());
+    let out = tune(&b.endpoint, &["--token", "secret"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = String::from_utf8(out.stdout).unwrap();
+    assert!(out.contains("through the bridge (object@10)"), "{out}");
+    let cfg: kubm::monitor::MonitorConfig =
+        toml::from_str(&std::fs::read_to_string(&config).unwrap()).unwrap();
+    let text = std::fs::read_to_string(tune_out.join("closed_loop.csv")).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| {
+            l.split(',')
+                .map(|v| v.parse().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect();
+    let row = rows
+        .iter()
+        .rev()
+        .find(|r| {
+            r[col("threshold")] == cfg.rule.threshold
+                && r[col("debounce")] as usize == cfg.rule.debounce
+                && r[col("replan")] == f64::from(u8::from(cfg.replan))
+        })
+        .unwrap_or_else(|| panic!("no row of the written rule {cfg:?}\n{text}"));
+    // The same scenes through the same bridge, scored by bridge eval.
+    let measure = |scenario: &[&str], name: &str| {
+        let out = dir.path().join(name);
+        let mut args = vec![
+            "bridge",
+            "eval",
+            "--model",
+            common::s(&model),
+            "--endpoint",
+            &b.endpoint,
+            "--token",
+            "secret",
+            "--episodes",
+            "2",
+            "--seed",
+            "1000",
+            "--clamp",
+            "-q",
+            "--out",
+            common::s(&out),
+        ];
+        args.extend_from_slice(scenario);
+        common::ok(&args);
+        std::fs::read_to_string(out.join("scores.csv")).unwrap()
+    };
+    let nominal = measure(&[], "eval-nominal");
+    let perturbed = measure(&["--perturb", "object@10"], "eval-perturbed");
+    let field = |scores: &str, scenario: &str, column: usize| {
+        common::eval_score(scores, "relocate", scenario, "kubm + replan", column)
+    };
+    // scores.csv: success_rate is column 4, trigger_ratio 5,
+    // false_triggers_per_episode 7.
+    let close = |a: f64, b: f64| (a - b).abs() < 1e-3;
+    assert!(
+        close(field(&perturbed, "object@10", 5), row[col("trigger_ratio")])
+            && close(
+                field(&nominal, "nominal", 7),
+                row[col("false_triggers_per_episode")]
+            )
+            && close(field(&nominal, "nominal", 4), row[col("nominal_success")])
+            && close(
+                field(&perturbed, "object@10", 4),
+                row[col("perturbed_success")]
+            ),
+        "{nominal}\n{perturbed}\n{text}\n{cfg:?}"
+    );
+    // No bridge: a clear error, and the settings written before stay.
+    let before = std::fs::read_to_string(&config).unwrap();
+    drop(b);
+    let e = err(tune("http://127.0.0.1:1", &["--token", "secret"]));
+    assert!(e.contains("cannot reach the bridge at"), "{e}");
+    assert_eq!(std::fs::read_to_string(&config).unwrap(), before);
+}
+
 #[test]
 fn a_wrong_token_or_a_dead_bridge_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap();
