@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Reproduces the closed-loop results table in README: for each built-in task,
 # generate 50 demonstrations (40 train, 10 test) and 10 validation demonstrations
-# (seed 7000), train K-UBM with kubm's defaults (validated on those 10: the
-# validation loss and the choice of K; on reorient with the whole skill horizon
-# in the loss, scripts/train_switches.sh), fit KODex (V2) and the reactive baseline
+# (seed 7000; on relocate from the smoothed expert, scripts/train_switches.sh),
+# train K-UBM with kubm's defaults (validated on those 10: the validation loss
+# and the choice of K; on reorient with the whole skill horizon in the loss,
+# scripts/train_switches.sh), fit KODex (V2) and the reactive baseline
 # (chunk sizes 1, 5, 10, 20), score K-UBM and KODex open loop on the 10 test
 # demos, tune the replan threshold on freshly simulated episodes (the monitor
 # comparing motions, `--metric motion`, scripts/train_switches.sh), then run
@@ -27,9 +28,11 @@ mkdir -p "$out/data" "$out/models"
 for task in relocate reorient open; do
   data="$out/data/$task.mcap"
   m="$out/models/$task"
-  [ -f "$data" ] || "$kubm" sim generate --task "$task" --episodes 50 --seed 0 --test-fraction 0.2 --out "$data"
+  # shellcheck disable=SC2046
+  [ -f "$data" ] || "$kubm" sim generate --task "$task" --episodes 50 --seed 0 --test-fraction 0.2 $(demo_switches "$task") --out "$data"
   val="$out/data/${task}_val.mcap"
-  [ -f "$val" ] || "$kubm" sim generate --task "$task" --episodes 10 --seed 7000 --out "$val"
+  # shellcheck disable=SC2046
+  [ -f "$val" ] || "$kubm" sim generate --task "$task" --episodes 10 --seed 7000 $(demo_switches "$task") --out "$val"
   # shellcheck disable=SC2046
   [ -f "$m/kubm/model.json" ] || "$kubm" train --data "$data" --val-data "$val" $(train_switches "$task") --out "$m/kubm"
   [ -f "$m/kodex/kodex.json" ] || "$kubm" train-kodex --data "$data" --flow-model "$m/kubm" --lift v2 --out "$m/kodex"

@@ -1,4 +1,4 @@
-# The training switches `scripts/results.sh` and `scripts/seeds.sh` give a task
+# The switches `scripts/results.sh` and `scripts/seeds.sh` give a task
 # beyond kubm's defaults (the paper's recipe), sourced by both so every seed
 # trains the same way. Reorient scores each demo's whole plan (horizon 99: the
 # two 100-state windows of every demo, 3000 epochs of 10 batches of 8). The
@@ -29,4 +29,22 @@ tune_switches() {
     return
   fi
   echo "--metric motion"
+}
+
+# The demonstrations' switch: on relocate the scripted expert low-passes its
+# commands (`kubm sim generate --expert-smoothing 0.7`: a_t = 0.7 a_(t-1) + 0.3
+# raw_t; 100 of 100 scenes still succeed), so its phases (reach, close the
+# fingers, carry) blend instead of switching in one step. Over three seeds the
+# K-UBM then succeeds in 95 % of nominal episodes (89 % on the raw expert's
+# demos) and 47 % after a move (33 %); on reorient (0.5) it predicts the test
+# demos better and succeeds less often, so reorient and open keep the raw
+# expert (docs/results.md, "A smoother expert"). KUBM_DEFAULTS_ONLY=1 records
+# every task with the raw expert.
+demo_switches() {
+  if [ -n "${KUBM_DEFAULTS_ONLY:-}" ]; then
+    return
+  fi
+  case "$1" in
+    relocate) echo "--expert-smoothing 0.7" ;;
+  esac
 }

@@ -210,28 +210,20 @@ fn record_demonstrations_train_and_stream_back_with_a_perturbation() {
     // open loop and with replanning, and the mean of the training commands,
     // on the same two perturbed scenes.
     let results = dir.path().join("eval");
-    let out = common::ok(&[
-        "bridge",
-        "eval",
-        "--model",
-        common::s(&model),
-        "--endpoint",
+    let out = common::bridge_eval(
+        &model,
         &b.endpoint,
-        "--token",
-        "secret",
-        "--episodes",
         "2",
-        "--seed",
         "20",
-        "--perturb",
-        "object@30",
-        "--expert",
-        "--clamp",
-        "--mean-of",
-        common::s(&demos),
-        "--out",
-        common::s(&results),
-    ]);
+        &[
+            "--perturb",
+            "object@30",
+            "--expert",
+            "--mean-of",
+            common::s(&demos),
+        ],
+        &results,
+    );
     assert!(out.contains("wrote report.md"), "{out}");
     let run: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(results.join("run.json")).unwrap()).unwrap();

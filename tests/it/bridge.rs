@@ -1215,28 +1215,20 @@ fn the_reference_bridge_resets_records_its_expert_and_evaluates() {
         common::s(&reactive),
     ]);
     let results = dir.path().join("eval");
-    common::ok(&[
-        "bridge",
-        "eval",
-        "--reactive",
-        common::s(&reactive),
-        "--model",
-        common::s(&model),
-        "--endpoint",
+    common::bridge_eval(
+        &model,
         &b.endpoint,
-        "--token",
-        "secret",
-        "--episodes",
         "2",
-        "--seed",
         "1000",
-        "--perturb",
-        "object@20",
-        "--expert",
-        "--clamp",
-        "--out",
-        common::s(&results),
-    ]);
+        &[
+            "--reactive",
+            common::s(&reactive),
+            "--perturb",
+            "object@20",
+            "--expert",
+        ],
+        &results,
+    );
     let run: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(results.join("run.json")).unwrap()).unwrap();
     let scores = run["scores"].as_array().unwrap();
@@ -1365,26 +1357,7 @@ fn tune_through_a_bridge_predicts_what_bridge_eval_measures() {
     // The same scenes through the same bridge, scored by bridge eval.
     let measure = |scenario: &[&str], name: &str| {
         let out = dir.path().join(name);
-        let mut args = vec![
-            "bridge",
-            "eval",
-            "--model",
-            common::s(&model),
-            "--endpoint",
-            &b.endpoint,
-            "--token",
-            "secret",
-            "--episodes",
-            "2",
-            "--seed",
-            "1000",
-            "--clamp",
-            "-q",
-            "--out",
-            common::s(&out),
-        ];
-        args.extend_from_slice(scenario);
-        common::ok(&args);
+        common::bridge_eval(&model, &b.endpoint, "2", "1000", scenario, &out);
         std::fs::read_to_string(out.join("scores.csv")).unwrap()
     };
     let nominal = measure(&[], "eval-nominal");

@@ -244,3 +244,35 @@ pub fn eval_score(scores: &str, task: &str, scenario: &str, policy: &str, column
         .and_then(|v| v.parse().ok())
         .unwrap_or_else(|| panic!("column {column} of `{row}` is not a number"))
 }
+
+/// `kubm bridge eval --clamp` of `model` through the bridge at `endpoint`
+/// (token `secret`), `episodes` scenes from `seed`, with `extra` flags, into
+/// `out`; returns what it printed.
+pub fn bridge_eval(
+    model: &Path,
+    endpoint: &str,
+    episodes: &str,
+    seed: &str,
+    extra: &[&str],
+    out: &Path,
+) -> String {
+    let mut args = vec![
+        "bridge",
+        "eval",
+        "--model",
+        s(model),
+        "--endpoint",
+        endpoint,
+        "--token",
+        "secret",
+        "--episodes",
+        episodes,
+        "--seed",
+        seed,
+        "--clamp",
+        "--out",
+        s(out),
+    ];
+    args.extend_from_slice(extra);
+    ok(&args)
+}
