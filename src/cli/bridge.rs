@@ -133,7 +133,7 @@ pub struct RecordArgs {
     #[arg(long)]
     task: Option<String>,
     /// Give up on an episode that runs past this many ticks.
-    #[arg(long, default_value_t = 10_000)]
+    #[arg(long, default_value_t = MAX_EPISODE_TICKS.into())]
     max_ticks: u64,
     /// Connect over TLS, trusting this CA for the bridge's certificate (PEM).
     #[arg(long)]
@@ -182,7 +182,7 @@ pub struct EvalArgs {
     #[arg(long)]
     expert: bool,
     /// Give up on an episode that runs past this many ticks.
-    #[arg(long, default_value_t = 10_000)]
+    #[arg(long, default_value_t = MAX_EPISODE_TICKS.into())]
     max_ticks: u64,
     /// Clamp a plan that leaves a limit into it (and rate-limit it) before
     /// sending, instead of refusing it; jerk, non-finite values and too large
@@ -190,7 +190,7 @@ pub struct EvalArgs {
     #[arg(long)]
     clamp: bool,
     /// Steps per plan, cut to the bridge's episode (default: all of it).
-    #[arg(long, default_value_t = 10_000, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    #[arg(long, default_value_t = MAX_EPISODE_TICKS, value_parser = clap::value_parser!(u32).range(1..=100_000))]
     horizon: u32,
     /// Folder for report.md, scores.csv and run.json.
     #[arg(long)]
@@ -266,6 +266,10 @@ pub struct StreamArgs {
     #[arg(long)]
     rerun: bool,
 }
+
+/// The longest episode `kubm bridge eval` and `kubm tune --bridge` follow by
+/// default, in ticks: plans as long as that are cut to the bridge's episode.
+const MAX_EPISODE_TICKS: u32 = 10_000;
 
 /// The shortest token `kubm bridge serve` accepts.
 const MIN_TOKEN_CHARS: usize = 6;
@@ -741,9 +745,6 @@ impl BridgeEpisodes {
                 "--bridge {endpoint}: tuning speaks plain gRPC on a trusted link (loopback), as `kubm bridge eval` does"
             );
         }
-        if perturb.is_empty() {
-            bail!("--perturb: the perturbed episodes need a perturbation (object@30, goal@60)");
-        }
         Ok(Self {
             rt: runtime()?,
             template: stream_template(
@@ -752,7 +753,7 @@ impl BridgeEpisodes {
                 meta,
                 MonitorConfig::default(),
                 clamp,
-                10_000,
+                MAX_EPISODE_TICKS.into(),
             ),
             endpoint: endpoint.to_string(),
             episodes,
@@ -778,7 +779,7 @@ impl BridgeEpisodes {
     ) -> Result<Vec<kubm::eval::closed_loop::EpisodeRun>> {
         let template = StreamConfig {
             monitor: MonitorConfig {
-                horizon: 10_000,
+                horizon: MAX_EPISODE_TICKS as usize,
                 ..monitor.clone()
             },
             ..self.template.clone()
@@ -795,6 +796,20 @@ impl BridgeEpisodes {
                 |i, _| progress(i + 1),
             ))
             .with_context(|| format!("tuning through {}", self.endpoint))?;
+        // Some refused episodes are failures, as in eval; all of them leave
+        // nothing to tune on.
+        let all_refused = runs.iter().all(|r| r.refused.is_some());
+        if let Some(why) = runs
+            .first()
+            .and_then(|r| r.refused.as_deref())
+            .filter(|_| all_refused)
+        {
+            bail!(
+                "tuning through {}: the first plan of every episode was refused ({why}); \
+                 --clamp clamps plans into the limits before sending",
+                self.endpoint
+            );
+        }
         Ok(runs.into_iter().map(|r| r.run).collect())
     }
 
