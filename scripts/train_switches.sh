@@ -37,7 +37,7 @@ tune_switches() {
 # fingers, carry) blend instead of switching in one step. Over three seeds the
 # K-UBM then succeeds in 95 % of nominal episodes (89 % on the raw expert's
 # demos) and 47 % after a move (33 %); on reorient (0.5) it predicts the test
-# demos better and succeeds less often, so reorient and open keep the raw
+# demos better and succeeds as often at best, so reorient and open keep the raw
 # expert (docs/results.md, "A smoother expert"). KUBM_DEFAULTS_ONLY=1 records
 # every task with the raw expert.
 demo_switches() {
