@@ -811,7 +811,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         write_text(&out.join("traces.csv"), &csv)?;
         if let Some(v) = &verified {
             let mut csv = String::from(
-                "threshold,debounce,shaped,replan,replan_every_steps,replan_from_start,blend_steps,trigger_ratio,false_triggers_per_episode,mean_delay_steps,nominal_success,perturbed_success,nominal_jerk_arm\n",
+                "threshold,debounce,shaped,replan,replan_every_steps,replan_from_start,blend_steps,trigger_ratio,false_triggers_per_episode,mean_delay_steps,nominal_success,perturbed_success,nominal_jerk_arm,perturbed_jerk_arm\n",
             );
             // Rows that do not replan have no blend.
             let b0 = Some(default_blend);
@@ -856,7 +856,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             for (shaped, replan, every, from_start, blend, p) in rows {
                 let blend = blend.map(|b| b.to_string()).unwrap_or_default();
                 csv.push_str(&format!(
-                    "{},{},{shaped},{replan},{every},{from_start},{blend},{},{},{},{},{},{}\n",
+                    "{},{},{shaped},{replan},{every},{from_start},{blend},{},{},{},{},{},{},{}\n",
                     p.threshold,
                     p.debounce,
                     p.trigger_ratio,
@@ -866,7 +866,8 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                         .unwrap_or_default(),
                     p.nominal_success,
                     p.perturbed_success,
-                    p.nominal_jerk_arm
+                    p.nominal_jerk_arm,
+                    p.perturbed_jerk_arm
                 ));
             }
             write_text(&out.join("closed_loop.csv"), &csv)?;
@@ -966,10 +967,11 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 let best = periodic_blend.contains(&(*every, *b));
                 outln!(
                     "with a replan every {every} steps as well and the splice blending over {b} steps: success {:.0} % nominal / {:.0} % perturbed, \
-                     RMS arm jerk {:.1} nominal (the rule alone: {:.0} % / {:.0} %){}",
+                     RMS arm jerk {:.1} nominal / {:.1} perturbed (the rule alone: {:.0} % / {:.0} %){}",
                     100.0 * p.nominal_success,
                     100.0 * p.perturbed_success,
                     p.nominal_jerk_arm,
+                    p.perturbed_jerk_arm,
                     100.0 * c.nominal_success,
                     100.0 * c.perturbed_success,
                     match (best, every_steps == Some(*every)) {
@@ -1015,10 +1017,11 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             for (b, p) in &blend_runs {
                 outln!(
                     "the kept settings with the splice blending over {b} steps: success {:.0} % nominal / {:.0} % perturbed, \
-                     RMS arm jerk {:.1} nominal{}",
+                     RMS arm jerk {:.1} nominal / {:.1} perturbed{}",
                     100.0 * p.nominal_success,
                     100.0 * p.perturbed_success,
                     p.nominal_jerk_arm,
+                    p.perturbed_jerk_arm,
                     if *b == blend_steps {
                         "; kept: `splice.blend_steps` in the recommendation"
                     } else {

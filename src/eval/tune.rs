@@ -347,6 +347,8 @@ pub struct VerifiedPoint {
     /// RMS jerk of the arm's commands over the nominal runs (m/s^3 or
     /// rad/s^3, the mean over episodes as `kubm eval` reports it).
     pub nominal_jerk_arm: f64,
+    /// The same over the perturbed runs, where the replans after a move are.
+    pub perturbed_jerk_arm: f64,
 }
 
 /// Runs each `(threshold, debounce)` rule on `episodes` nominal and perturbed
@@ -431,6 +433,7 @@ impl VerifiedPoint {
             nominal_success: nominal.success_rate,
             perturbed_success: perturbed.success_rate,
             nominal_jerk_arm: nominal.jerk_arm,
+            perturbed_jerk_arm: perturbed.jerk_arm,
         }
     }
 

@@ -760,13 +760,16 @@ fn eval_measures_the_row(root: &Path, out: &Path, header: &[String], row: &[f64]
     };
     let col = |name: &str| header.iter().position(|h| h == name).unwrap();
     // scores.csv: success_rate is column 4, trigger_ratio 5,
-    // false_triggers_per_episode 7.
+    // false_triggers_per_episode 7, jerk_arm 10.
     let close = |a: f64, b: f64| (a - b).abs() < 1e-3;
+    let close_rel = |a: f64, b: f64| (a - b).abs() <= 1e-6 * a.abs().max(1.0);
     assert!(
         close(field("perturb", 5), row[col("trigger_ratio")])
             && close(field("nominal", 7), row[col("false_triggers_per_episode")])
             && close(field("nominal", 4), row[col("nominal_success")])
-            && close(field("perturb", 4), row[col("perturbed_success")]),
+            && close(field("perturb", 4), row[col("perturbed_success")])
+            && close_rel(field("nominal", 10), row[col("nominal_jerk_arm")])
+            && close_rel(field("perturb", 10), row[col("perturbed_jerk_arm")]),
         "{scores}\n{table}"
     );
 }
@@ -835,6 +838,7 @@ fn a_replan_period_is_kept_only_when_it_raises_success_on_both_scenarios() {
         nominal_success: nominal,
         perturbed_success: perturbed,
         nominal_jerk_arm: 0.0,
+        perturbed_jerk_arm: 0.0,
     };
     let rule = point(0.2, 0.1);
     // Reorient-like: both periods pay, every 10 pays most.
@@ -865,6 +869,7 @@ fn the_longest_blend_of_the_best_success_within_the_budget_is_kept() {
         nominal_success: nominal,
         perturbed_success: perturbed,
         nominal_jerk_arm: 0.0,
+        perturbed_jerk_arm: 0.0,
     };
     // 10 and 20 tie on the mean (0.58 + 0.40 against 0.60 + 0.38): the longer.
     let runs = [
