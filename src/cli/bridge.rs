@@ -762,6 +762,16 @@ impl BridgeEpisodes {
         })
     }
 
+    /// Scenes per scenario.
+    pub(super) fn episodes(&self) -> usize {
+        self.episodes
+    }
+
+    /// What the bridge does to the perturbed (or nominal) scenes.
+    fn perturbations(&self, perturbed: bool) -> &[kubm::bridge::proto::Perturbation] {
+        if perturbed { &self.perturb } else { &[] }
+    }
+
     /// The perturbation's name (`object@30`).
     pub(super) fn perturbation(&self) -> String {
         scenario_of(&self.perturb).1
@@ -784,7 +794,6 @@ impl BridgeEpisodes {
             },
             ..self.template.clone()
         };
-        let perturb: &[_] = if perturbed { &self.perturb } else { &[] };
         let runs = self
             .rt
             .block_on(kubm::bridge::eval::run_episodes(
@@ -792,7 +801,7 @@ impl BridgeEpisodes {
                 &template,
                 self.episodes,
                 self.seed,
-                perturb,
+                self.perturbations(perturbed),
                 |i, _| progress(i + 1),
             ))
             .with_context(|| format!("tuning through {}", self.endpoint))?;
@@ -821,8 +830,7 @@ impl BridgeEpisodes {
         perturbed: bool,
     ) -> Result<kubm::eval::closed_loop::PolicyScore> {
         let runs = self.run(source, monitor, perturbed, |_| {})?;
-        let perturb: &[_] = if perturbed { &self.perturb } else { &[] };
-        let (kind, scenario) = scenario_of(perturb);
+        let (kind, scenario) = scenario_of(self.perturbations(perturbed));
         Ok(kubm::eval::closed_loop::score_runs(
             "kubm + replan",
             &self.template.task,

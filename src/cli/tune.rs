@@ -152,14 +152,15 @@ enum Episodes {
     /// The built-in simulator: the model's task, this many scenes per scenario.
     Sim { task: TaskKind, episodes: usize },
     /// A bridge that resets.
-    Bridge(Box<super::bridge::BridgeEpisodes>, usize),
+    Bridge(Box<super::bridge::BridgeEpisodes>),
 }
 
 impl Episodes {
     /// Scenes per scenario.
     fn count(&self) -> usize {
         match self {
-            Self::Sim { episodes, .. } | Self::Bridge(_, episodes) => *episodes,
+            Self::Sim { episodes, .. } => *episodes,
+            Self::Bridge(b) => b.episodes(),
         }
     }
 
@@ -167,7 +168,7 @@ impl Episodes {
     fn place(&self) -> String {
         match self {
             Self::Sim { .. } => String::new(),
-            Self::Bridge(b, _) => format!(" through the bridge ({})", b.perturbation()),
+            Self::Bridge(b) => format!(" through the bridge ({})", b.perturbation()),
         }
     }
 
@@ -201,7 +202,7 @@ impl Episodes {
                     bar.inc(1)
                 })?
             }
-            Self::Bridge(b, _) => b.run(planner, cfg, perturbed, |_| bar.inc(1))?,
+            Self::Bridge(b) => b.run(planner, cfg, perturbed, |_| bar.inc(1))?,
         };
         bar.finish_and_clear();
         Ok(runs
@@ -234,7 +235,7 @@ impl Episodes {
                 base.horizon,
                 progress,
             )?,
-            Self::Bridge(b, _) => sweep::verify_rules(
+            Self::Bridge(b) => sweep::verify_rules(
                 base,
                 rules,
                 |cfg, perturbed| b.score(planner, cfg, perturbed),
@@ -406,8 +407,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                     } else {
                         a.perturb.clone()
                     };
-                    Episodes::Bridge(
-                        Box::new(super::bridge::BridgeEpisodes::new(
+                    Episodes::Bridge(Box::new(super::bridge::BridgeEpisodes::new(
                             endpoint,
                             token,
                             &model.meta,
@@ -415,9 +415,8 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                             n,
                             a.seed,
                             perturb,
-                        )?),
-                        n,
-                    )
+                        )?,
+                    ))
                 }
                 None => Episodes::Sim {
                     task: TaskKind::from_name(&model.meta.task).with_context(|| {
@@ -438,7 +437,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         }
         _ => bail!("give --nominal and --perturbed recordings, or --simulate N"),
     };
-    let sim_task = episodes.as_ref();
+    let env = episodes.as_ref();
     let all: Vec<sweep::ErrorTrace> = nominal.iter().chain(&perturbed).cloned().collect();
     // One threshold throughout, and/or one that grows as the nominal error does.
     let shape = match a.threshold_shape {
@@ -488,12 +487,12 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     live.rule.cooldown_steps = a.cooldown;
     // `rules` run closed loop on `base`, with a progress bar when `label` names one.
     let run_closed_loop = |base: &MonitorConfig,
-                           env: &Episodes,
+                           on: &Episodes,
                            rules: &[(f64, usize)],
                            label: Option<&str>|
      -> Result<Vec<sweep::VerifiedPoint>> {
         let bar = label.map(|l| super::common::progress(rules.len() as u64, quiet, l));
-        let v = env.verify(&planner, base, &a, rules, |_| {
+        let v = on.verify(&planner, base, &a, rules, |_| {
             if let Some(b) = &bar {
                 b.inc(1);
             }
@@ -509,7 +508,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     };
     // Every family's candidates closed loop: (family, figures).
     let mut verified: Option<Vec<(usize, sweep::VerifiedPoint)>> = None;
-    if let Some(sim) = sim_task.filter(|_| a.verify > 0 && chosen.is_some()) {
+    if let Some(on) = env.filter(|_| a.verify > 0 && chosen.is_some()) {
         let mut v = Vec::new();
         for (i, f) in families.iter().enumerate() {
             let label = if f.shape.is_empty() {
@@ -517,7 +516,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             } else {
                 "closed-loop runs, shaped threshold"
             };
-            let runs = run_closed_loop(&shaped(&f.shape), sim, &f.rules, Some(label))?;
+            let runs = run_closed_loop(&shaped(&f.shape), on, &f.rules, Some(label))?;
             v.extend(runs.into_iter().map(|p| (i, p)));
         }
         verified = Some(v);
@@ -546,7 +545,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     let mut periodic_all: Vec<(usize, usize, sweep::VerifiedPoint)> = Vec::new();
     let mut periodic_runs = Vec::new();
     let mut periodic_blend: Vec<(usize, usize)> = Vec::new();
-    if let (Some(sim), Some(choice)) = (sim_task, verified_choice) {
+    if let (Some(on), Some(choice)) = (env, verified_choice) {
         for &every in &periodic {
             let mut at_blends = Vec::new();
             for &b in &blends {
@@ -555,7 +554,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                     ..live.clone()
                 };
                 base.splice.blend_steps = b;
-                let v = run_closed_loop(&base, sim, &[(choice.threshold, choice.debounce)], None)?;
+                let v = run_closed_loop(&base, on, &[(choice.threshold, choice.debounce)], None)?;
                 at_blends.extend(v.into_iter().map(|p| (b, p)));
             }
             // Over the budget at every blend: the default's, else the first.
@@ -584,7 +583,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     let mut regrasp = None;
     // The family and period the periodic and regrasp rows ran with.
     let (periodic_family, regrasp_every) = (family_at, every_steps.unwrap_or(0));
-    if let (Some(sim), Some(choice)) = (sim_task, verified_choice)
+    if let (Some(on), Some(choice)) = (env, verified_choice)
         && a.replan_from_start != Choice::Off
     {
         for (i, f) in families.iter().enumerate() {
@@ -596,7 +595,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 replan_every_steps: regrasp_every,
                 ..shaped(&f.shape)
             };
-            let runs = run_closed_loop(&base, sim, &f.rules, Some("closed-loop runs, regrasp"))?;
+            let runs = run_closed_loop(&base, on, &f.rules, Some("closed-loop runs, regrasp"))?;
             regrasp_runs.extend(runs.into_iter().map(|p| (i, p)));
         }
         let current = every_steps
@@ -676,7 +675,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             .filter(|(p, ..)| *p == e)
             .map(|(_, b, p)| (*b, *p))
             .collect();
-    } else if let (Some(sim), Some(k)) = (sim_task, kept)
+    } else if let (Some(on), Some(k)) = (env, kept)
         && a.replan != Choice::Off
     {
         let kept_base = MonitorConfig {
@@ -691,7 +690,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             }
             let mut base = kept_base.clone();
             base.splice.blend_steps = b;
-            let runs = run_closed_loop(&base, sim, &[(k.threshold, k.debounce)], None)?;
+            let runs = run_closed_loop(&base, on, &[(k.threshold, k.debounce)], None)?;
             blend_runs.extend(runs.into_iter().map(|p| (b, p)));
         }
         if let Some(b) = sweep::recommend_blend(&blend_runs, a.max_false) {
@@ -708,14 +707,14 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     let family = &families[family_at];
     let live = shaped(&family.shape);
     let mut plan_alone = None;
-    if let (Some(sim), Some(k)) = (sim_task, kept)
+    if let (Some(on), Some(k)) = (env, kept)
         && a.replan == Choice::Auto
     {
         let base = MonitorConfig {
             replan: false,
             ..live.clone()
         };
-        plan_alone = run_closed_loop(&base, sim, &[(k.threshold, k.debounce)], None)?
+        plan_alone = run_closed_loop(&base, on, &[(k.threshold, k.debounce)], None)?
             .into_iter()
             .next();
     }
@@ -742,7 +741,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     // since nothing replans.
     let mut monitor_only_runs: Vec<(usize, sweep::VerifiedPoint)> = Vec::new();
     let mut monitor_only = None;
-    if let Some(sim) = sim_task.filter(|_| !replan && verified.is_some()) {
+    if let Some(on) = env.filter(|_| !replan && verified.is_some()) {
         let ran = |i: usize, rule: &(f64, usize)| {
             plan_alone.filter(|p| i == plan_alone_family && (p.threshold, p.debounce) == *rule)
         };
@@ -757,8 +756,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 .filter(|r| ran(i, r).is_none())
                 .copied()
                 .collect();
-            let runs =
-                run_closed_loop(&base, sim, &to_run, Some("closed-loop runs, monitor only"))?;
+            let runs = run_closed_loop(&base, on, &to_run, Some("closed-loop runs, monitor only"))?;
             monitor_only_runs.extend(f.rules.iter().filter_map(|r| ran(i, r)).map(|p| (i, p)));
             monitor_only_runs.extend(runs.into_iter().map(|p| (i, p)));
         }
@@ -940,15 +938,15 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             )?,
             None => outln!("no errors to sweep (no visible points in any episode)")?,
         }
-        if let (Some(v), Some(env)) = (&verified, sim_task) {
-            let n = env.count();
+        if let (Some(v), Some(on)) = (&verified, env) {
+            let n = on.count();
             match &verified_choice {
                 Some(c) => outln!(
                     "closed loop with replanning ({} rules x {n} nominal and {n} perturbed episodes{}): threshold {:.3} {}{} with debounce {}: \
                      trigger ratio {:.0} %, {:.2} false triggers per nominal episode, mean delay {} steps, success {:.0} % nominal / {:.0} % perturbed; \
                      the best of these rows",
                     v.len(),
-                    env.place(),
+                    on.place(),
                     c.threshold,
                     metric.unit(),
                     shaped_text(&family.shape),
