@@ -136,6 +136,15 @@ pub struct TuneArgs {
     /// smoothest. The candidate rules blend over the default's 10 steps.
     #[arg(long, default_value = "10,20,40")]
     blend_steps: String,
+    /// With --simulate and --verify: the most RMS arm jerk the settings kept
+    /// to replan with may have, as a ratio of the plan alone's on the same
+    /// scenes: R for nominal and perturbed runs, or R_NOMINAL,R_PERTURBED
+    /// (each finite and at least 1). Periods and blends above it are not
+    /// chosen; when the kept settings stay above it at every blend, the
+    /// recommendation monitors only (with --replan on, tune stops instead).
+    /// Unset: no limit.
+    #[arg(long, requires = "simulate", value_parser = parse_jerk_ratio)]
+    max_jerk_ratio: Option<(f64, f64)>,
     /// Folder for sweep.csv and sweep.png.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -172,7 +181,8 @@ impl Episodes {
         }
     }
 
-    /// The plan-once error traces of the nominal or perturbed scenes.
+    /// The plan-once error traces of the nominal or perturbed scenes, and the
+    /// plan alone's RMS arm jerk over them (the mean over episodes).
     fn traces(
         &self,
         planner: &Planner,
@@ -180,7 +190,7 @@ impl Episodes {
         a: &TuneArgs,
         perturbed: bool,
         quiet: bool,
-    ) -> Result<Vec<sweep::ErrorTrace>> {
+    ) -> Result<(Vec<sweep::ErrorTrace>, f64)> {
         let label = if perturbed {
             "plan-once runs, perturbed"
         } else {
@@ -205,13 +215,15 @@ impl Episodes {
             Self::Bridge(b) => b.run(planner, cfg, perturbed, |_| bar.inc(1))?,
         };
         bar.finish_and_clear();
-        Ok(runs
+        let jerk_arm = runs.iter().map(|r| r.jerk_arm).sum::<f64>() / runs.len().max(1) as f64;
+        let traces = runs
             .into_iter()
             .map(|r| sweep::ErrorTrace {
                 errors: r.trace.map(|t| t.errors()).unwrap_or_default(),
                 event_step: r.event_step,
             })
-            .collect())
+            .collect();
+        Ok((traces, jerk_arm))
     }
 
     /// Each rule run closed loop on `base`, nominal and perturbed.
@@ -308,6 +320,26 @@ fn blend_lengths(text: &str) -> Result<Vec<usize>> {
     Ok(out)
 }
 
+/// `--max-jerk-ratio`: R, or R_NOMINAL,R_PERTURBED, each finite and >= 1.
+fn parse_jerk_ratio(text: &str) -> Result<(f64, f64), String> {
+    let ratio = |v: &str| {
+        v.trim()
+            .parse::<f64>()
+            .ok()
+            .filter(|r| r.is_finite() && *r >= 1.0)
+            .ok_or_else(|| {
+                format!(
+                    "`{v}`: expected a finite ratio >= 1 of the plan alone's RMS arm jerk \
+                     (R, or R_NOMINAL,R_PERTURBED)"
+                )
+            })
+    };
+    match text.split_once(',') {
+        Some((n, p)) => Ok((ratio(n)?, ratio(p)?)),
+        None => ratio(text).map(|r| (r, r)),
+    }
+}
+
 /// The sweep's own settings: a grid of 2 to 10 000 thresholds and a finite
 /// false-trigger limit.
 fn check_sweep(a: &TuneArgs) -> Result<()> {
@@ -360,6 +392,8 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     cfg.validate(planner.d_q)
         .map_err(|e| anyhow::anyhow!("--motion-steps {}: {e}", a.motion_steps))?;
     let mut episodes: Option<Episodes> = None;
+    // The plan alone's RMS arm jerk, nominal and perturbed (simulated runs).
+    let mut plan_alone_jerk: Option<(f64, f64)> = None;
     let from_files = !a.nominal.is_empty() && !a.perturbed.is_empty();
     let (nominal, perturbed) = match (from_files, a.simulate) {
         (true, None) => {
@@ -428,16 +462,23 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                     episodes: n,
                 },
             };
-            let traces = (
-                env.traces(&planner, &cfg, &a, false, quiet)?,
-                env.traces(&planner, &cfg, &a, true, quiet)?,
-            );
+            let (nominal, nominal_jerk) = env.traces(&planner, &cfg, &a, false, quiet)?;
+            let (perturbed, perturbed_jerk) = env.traces(&planner, &cfg, &a, true, quiet)?;
+            plan_alone_jerk = Some((nominal_jerk, perturbed_jerk));
             episodes = Some(env);
-            traces
+            (nominal, perturbed)
         }
         _ => bail!("give --nominal and --perturbed recordings, or --simulate N"),
     };
     let env = episodes.as_ref();
+    let jerk_budget = a
+        .max_jerk_ratio
+        .zip(plan_alone_jerk)
+        .map(|((rn, rp), (n, p))| sweep::JerkBudget {
+            nominal: rn * n,
+            perturbed: rp * p,
+        });
+    let jerk_ok = |p: &sweep::VerifiedPoint| jerk_budget.is_none_or(|b| b.admits(p));
     let all: Vec<sweep::ErrorTrace> = nominal.iter().chain(&perturbed).cloned().collect();
     // One threshold throughout, and/or one that grows as the nominal error does.
     let shape = match a.threshold_shape {
@@ -558,7 +599,12 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 at_blends.extend(v.into_iter().map(|p| (b, p)));
             }
             // Over the budget at every blend: the default's, else the first.
-            let best = sweep::recommend_blend(&at_blends, a.max_false)
+            let admitted: Vec<(usize, sweep::VerifiedPoint)> = at_blends
+                .iter()
+                .filter(|(_, p)| jerk_ok(p))
+                .copied()
+                .collect();
+            let best = sweep::recommend_blend(&admitted, a.max_false)
                 .or_else(|| {
                     at_blends
                         .iter()
@@ -574,8 +620,13 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             periodic_all.extend(at_blends.into_iter().map(|(b, p)| (every, b, p)));
         }
     }
+    let admitted_periods: Vec<(usize, sweep::VerifiedPoint)> = periodic_runs
+        .iter()
+        .filter(|(_, p)| jerk_ok(p))
+        .copied()
+        .collect();
     let every_steps = verified_choice
-        .and_then(|c| sweep::recommend_period(&c, &periodic_runs, a.periodic_min_gain));
+        .and_then(|c| sweep::recommend_period(&c, &admitted_periods, a.periodic_min_gain));
     // The regrasp replan, with its own rule from the same candidates, beside
     // the best of the above.
     // (family, figures); with the success objective every family's candidates.
@@ -693,7 +744,12 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             let runs = run_closed_loop(&base, on, &[(k.threshold, k.debounce)], None)?;
             blend_runs.extend(runs.into_iter().map(|p| (b, p)));
         }
-        if let Some(b) = sweep::recommend_blend(&blend_runs, a.max_false) {
+        let admitted: Vec<(usize, sweep::VerifiedPoint)> = blend_runs
+            .iter()
+            .filter(|(_, p)| jerk_ok(p))
+            .copied()
+            .collect();
+        if let Some(b) = sweep::recommend_blend(&admitted, a.max_false) {
             blend_steps = b;
             kept = blend_runs.iter().find(|(s, _)| *s == b).map(|(_, p)| *p);
         }
@@ -725,9 +781,23 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         every_steps.unwrap_or(0),
         u8::from(regrasp.is_some()),
     );
+    // The settings kept to replan with (their blend chosen) are above the
+    // jerk budget, or closed-loop rows ran and none was kept.
+    let over_jerk =
+        jerk_budget.is_some() && verified.is_some() && kept.is_none_or(|k| !jerk_ok(&k));
+    if over_jerk && a.replan == Choice::On {
+        bail!(
+            "--replan on: no closed-loop setting that replans is within --max-jerk-ratio {}              (of the plan alone's RMS arm jerk {:.2} nominal / {:.2} perturbed);              raise the ratio, try longer --blend-steps, or let --replan auto monitor only",
+            a.max_jerk_ratio
+                .map_or_else(String::new, |(n, p)| format!("{n},{p}")),
+            plan_alone_jerk.map_or(f64::NAN, |j| j.0),
+            plan_alone_jerk.map_or(f64::NAN, |j| j.1),
+        );
+    }
     let replan = match a.replan {
         Choice::On => true,
         Choice::Off => false,
+        Choice::Auto if over_jerk => false,
         Choice::Auto => match (kept, plan_alone) {
             // A tie monitors only: replans that add no success add jerk.
             (Some(k), Some(alone)) => k.mean_success() > alone.mean_success() + 1e-9,
@@ -960,6 +1030,34 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 None => outln!("closed loop: no rule to recommend")?,
             }
         }
+        if let (Some(b), Some((rn, rp)), Some((n, p))) =
+            (jerk_budget, a.max_jerk_ratio, plan_alone_jerk)
+        {
+            let rows: Vec<&sweep::VerifiedPoint> = verified
+                .iter()
+                .flatten()
+                .map(|(_, p)| p)
+                .chain(periodic_all.iter().map(|(.., p)| p))
+                .chain(regrasp_runs.iter().map(|(_, p)| p))
+                .collect();
+            outln!(
+                "jerk budget: {rn} / {rp} x the plan alone's RMS arm jerk ({n:.2} nominal / {p:.2} perturbed), so at most {:.2} / {:.2}: \
+                 {} of {} closed-loop rows that replan are within it{}",
+                b.nominal,
+                b.perturbed,
+                rows.iter().filter(|p| b.admits(p)).count(),
+                rows.len(),
+                match kept.filter(|_| over_jerk) {
+                    Some(k) => format!(
+                        "; the kept settings are not ({:.2} / {:.2} with their blend), so the recommendation monitors only",
+                        k.nominal_jerk_arm, k.perturbed_jerk_arm
+                    ),
+                    None if over_jerk =>
+                        "; none is kept, so the recommendation monitors only".into(),
+                    None => String::new(),
+                }
+            )?;
+        }
         if let Some(c) = verified_choice {
             for (every, b, p) in &periodic_all {
                 let best = periodic_blend.contains(&(*every, *b));
@@ -1020,7 +1118,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                     100.0 * p.perturbed_success,
                     p.nominal_jerk_arm,
                     p.perturbed_jerk_arm,
-                    if *b == blend_steps {
+                    if *b == blend_steps && replan {
                         "; kept: `splice.blend_steps` in the recommendation"
                     } else {
                         ""
@@ -1061,6 +1159,8 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 100.0 * k.perturbed_success,
                 if replan {
                     "replanning kept"
+                } else if over_jerk {
+                    "replanning is above the jerk budget: the recommendation monitors only (`replan = false`)"
                 } else {
                     "replanning does not win here: the recommendation monitors only (`replan = false`)"
                 }

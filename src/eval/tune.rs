@@ -455,6 +455,27 @@ impl VerifiedPoint {
     }
 }
 
+/// The most arm jerk a closed-loop row that replans may have: a ratio of the
+/// plan alone's RMS arm jerk (the same scenes followed open loop, whose
+/// commands no rule changes), per scenario. A replan moves the arm onto a
+/// new plan within a blend's few steps; this bounds what that may cost.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct JerkBudget {
+    /// Largest RMS arm jerk over the nominal runs (m/s^3 or rad/s^3, the
+    /// mean over episodes as `kubm eval` reports it).
+    pub nominal: f64,
+    /// Largest RMS arm jerk over the perturbed runs.
+    pub perturbed: f64,
+}
+
+impl JerkBudget {
+    /// Whether `p`'s jerk is within the budget in both scenarios.
+    pub fn admits(&self, p: &VerifiedPoint) -> bool {
+        let within = |jerk: f64, limit: f64| jerk <= limit * (1.0 + 1e-9);
+        within(p.nominal_jerk_arm, self.nominal) && within(p.perturbed_jerk_arm, self.perturbed)
+    }
+}
+
 /// [`recommend`]'s rule over closed-loop figures.
 pub fn recommend_verified(points: &[VerifiedPoint], max_false: f64) -> Option<VerifiedPoint> {
     let as_sweep: Vec<SweepPoint> = points.iter().map(VerifiedPoint::as_sweep).collect();

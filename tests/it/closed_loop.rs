@@ -494,6 +494,116 @@ fn the_success_objective_keeps_the_best_closed_loop_row() {
     assert_eq!(cfg.replan, score(kept) >= score(alone) - 1e-9, "{text}");
 }
 
+/// `kubm tune --max-jerk-ratio R` never writes settings that replan with
+/// more than R times the plan alone's RMS arm jerk, nominal or perturbed:
+/// with the budget set below the jerk of what tune keeps without one, it
+/// writes a smoother blend or period, or monitors only and says why.
+#[test]
+fn a_jerk_budget_passes_over_rows_that_replan_too_roughly() {
+    let dir = tempfile::tempdir().unwrap();
+    let kubm_dir = dir.path().join("kubm");
+    crate::common::train_tiny(dir.path(), &kubm_dir, 3);
+    let tune = |name: &str, extra: &[String]| {
+        let out = dir.path().join(name);
+        let monitor = dir.path().join(format!("{name}.toml"));
+        let mut args: Vec<String> = [
+            "tune",
+            "--model",
+            s(&kubm_dir),
+            "--simulate",
+            "4",
+            "--seed",
+            "2000",
+            "--debounce",
+            "1,2",
+            "--verify",
+            "2",
+            "--periodic",
+            "0",
+            "--threshold-shape",
+            "off",
+            "--replan-from-start",
+            "on",
+            // Switching at once is the roughest splice.
+            "--blend-steps",
+            "0,10",
+            "--objective",
+            "success",
+            "--max-false",
+            "2",
+            "--out",
+            s(&out),
+            "--write-config",
+            s(&monitor),
+        ]
+        .map(String::from)
+        .to_vec();
+        args.extend_from_slice(extra);
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let said = ok(&args);
+        let cfg =
+            kubm::monitor::MonitorConfig::from_toml(&std::fs::read_to_string(&monitor).unwrap(), 9)
+                .unwrap();
+        let text = std::fs::read_to_string(out.join("closed_loop.csv")).unwrap();
+        (said, cfg, text)
+    };
+    // The plan alone's jerk: its rows (replan = 0) from a run that may monitor only.
+    let (_, _, probe) = tune("probe", &[]);
+    let (header, table) = numeric_csv(&probe);
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
+    let alone = table.iter().find(|r| r[col("replan")] == 0.0).unwrap();
+    let (alone_nominal, alone_perturbed) = (
+        alone[col("nominal_jerk_arm")],
+        alone[col("perturbed_jerk_arm")],
+    );
+    assert!(alone_nominal > 0.0 && alone_perturbed > 0.0, "{probe}");
+    let ratio = |r: &Vec<f64>| {
+        (r[col("nominal_jerk_arm")] / alone_nominal)
+            .max(r[col("perturbed_jerk_arm")] / alone_perturbed)
+    };
+    let flag = |b: bool| f64::from(u8::from(b));
+    let written = |table: &[Vec<f64>], cfg: &kubm::monitor::MonitorConfig| {
+        table
+            .iter()
+            .find(|r| {
+                r[col("threshold")] == cfg.rule.threshold
+                    && r[col("debounce")] as usize == cfg.rule.debounce
+                    && r[col("replan_every_steps")] as usize == cfg.replan_every_steps
+                    && r[col("replan_from_start")] == flag(cfg.replan_from_start)
+                    && r[col("replan")] == 1.0
+                    && blend_matches(r[col("blend_steps")], cfg)
+            })
+            .cloned()
+    };
+    // Without a budget, replanning as the success objective chooses, well
+    // above the plan alone's jerk.
+    let (_, free_cfg, free_text) = tune("free", &["--replan".into(), "on".into()]);
+    let table = numeric_csv(&free_text).1;
+    assert!(free_cfg.replan, "{free_text}");
+    let free_kept = written(&table, &free_cfg).expect("the free run's written row");
+    assert!(ratio(&free_kept) > 1.2, "{free_text}\n{free_cfg:?}");
+    // A budget between the plan alone and what the free run kept.
+    let budget = (1.0 + ratio(&free_kept)) / 2.0;
+    let (said, cfg, text) = tune("budget", &["--max-jerk-ratio".into(), budget.to_string()]);
+    assert!(said.contains("jerk budget: "), "{said}");
+    let (header2, table) = numeric_csv(&text);
+    assert_eq!(header2, header);
+    if cfg.replan {
+        let kept = written(&table, &cfg).expect("the written settings ran with replanning");
+        assert!(ratio(&kept) <= budget * (1.0 + 1e-9), "{text}\n{cfg:?}");
+    } else {
+        assert!(
+            said.contains("above the jerk budget") || said.contains("does not win"),
+            "{said}"
+        );
+    }
+    // The free run's choice is not written again.
+    assert!(
+        !cfg.replan || written(&table, &cfg).is_some_and(|r| r != free_kept),
+        "{text}\n{cfg:?}"
+    );
+}
+
 /// `kubm tune --simulate` recommends from closed-loop runs with replanning,
 /// so on the same scenes `kubm eval` measures exactly the figures tune gave.
 #[test]

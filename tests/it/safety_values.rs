@@ -207,6 +207,18 @@ fn thresholds_debounce_and_steps_are_refused_on_every_command() {
         ("--motion-steps=1001", "--motion-steps 1001"),
         ("--blend-steps=-5", "--blend-steps: `-5`"),
         (
+            "--max-jerk-ratio=nan",
+            "`nan`: expected a finite ratio >= 1",
+        ),
+        (
+            "--max-jerk-ratio=0.5",
+            "`0.5`: expected a finite ratio >= 1",
+        ),
+        (
+            "--max-jerk-ratio=2,inf",
+            "`inf`: expected a finite ratio >= 1",
+        ),
+        (
             "--blend-steps=,",
             "--blend-steps: expected at least one blend length",
         ),
