@@ -7,7 +7,7 @@
 # scripts/train_switches.sh), fit KODex (V2) and the reactive baseline
 # (chunk sizes 1, 5, 10, 20), score K-UBM and KODex open loop on the 10 test
 # demos, tune the replan threshold on freshly simulated episodes (the monitor
-# comparing motions, `--metric motion`, scripts/train_switches.sh), then run
+# comparing motions, `--metric motion`, within a jerk budget; scripts/train_switches.sh), then run
 # `kubm eval` on every task and scenario. Steps whose outputs exist are skipped,
 # so an interrupted run continues where it stopped.
 #
@@ -46,6 +46,6 @@ for task in relocate reorient open; do
   done
   [ -f "$m/monitor.toml" ] ||
     # shellcheck disable=SC2046
-    "$kubm" tune --model "$m/kubm" $(tune_switches) --simulate 50 --seed 2000 --out "$out/tune/$task" --write-config "$m/monitor.toml"
+    "$kubm" tune --model "$m/kubm" $(tune_switches "$task") --simulate 50 --seed 2000 --out "$out/tune/$task" --write-config "$m/monitor.toml"
 done
 "$kubm" eval --model "$out/models" --episodes "$episodes" --scenario nominal,perturb,blackout --out "$out/eval"

@@ -40,7 +40,7 @@ for seed in $seeds; do
       "$kubm" eval-open-loop -q --model "$m/kodex" --data "$data" --out "$out/s$seed/open_loop_kodex/$task"
     [ -f "$m/monitor.toml" ] ||
       # shellcheck disable=SC2046
-      "$kubm" tune -q --model "$m/kubm" $(tune_switches) --simulate 50 --seed 2000 --out "$out/s$seed/tune/$task" --write-config "$m/monitor.toml"
+      "$kubm" tune -q --model "$m/kubm" $(tune_switches "$task") --simulate 50 --seed 2000 --out "$out/s$seed/tune/$task" --write-config "$m/monitor.toml"
   done
   [ -f "$out/s$seed/eval/scores.csv" ] ||
     "$kubm" eval -q --model "$out/s$seed/models" --episodes "$episodes" --scenario nominal,perturb,blackout --out "$out/s$seed/eval"

@@ -17,18 +17,27 @@ train_switches() {
   esac
 }
 
-# The tuning switch both scripts give `kubm tune` on every task: the monitor
+# The tuning switches both scripts give `kubm tune`. On every task the monitor
 # compares each point's motion since the last step with the plan's predicted
-# motion (`--metric motion`) instead of the paper's centroid distance. The plan's
-# slow drift cancels out of a one-step motion, a moved object does not; over three
-# seeds it detects the moves on every task with fewer false triggers
-# (docs/results.md, "The motion metric"). KUBM_DEFAULTS_ONLY=1 tunes with the
-# defaults too.
+# motion (`--metric motion`) instead of the paper's centroid distance: the
+# plan's slow drift cancels out of a one-step motion, a moved object does not;
+# over three seeds it detects the moves on every task with fewer false triggers
+# (docs/results.md, "The motion metric"). On every task the settings kept to
+# replan with may cost at most twice the plan alone's RMS arm jerk
+# (`--max-jerk-ratio 2`), with a 30-step blend among those tried. On relocate
+# the splice leaves the last commands' motion for the new plan's along a
+# least-jerk quintic (`--blend-shape min-jerk`): its regrasp after a move then
+# recovers as often within the budget as the default splice did at 8.6x the
+# jerk (docs/results.md, "A jerk budget and a least-jerk splice").
+# KUBM_DEFAULTS_ONLY=1 tunes with the defaults too.
 tune_switches() {
   if [ -n "${KUBM_DEFAULTS_ONLY:-}" ]; then
     return
   fi
-  echo "--metric motion"
+  echo "--metric motion --max-jerk-ratio 2 --blend-steps 10,20,30,40"
+  case "$1" in
+    relocate) echo "--blend-shape min-jerk" ;;
+  esac
 }
 
 # The demonstrations' switch: on relocate the scripted expert low-passes its

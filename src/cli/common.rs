@@ -9,7 +9,7 @@ use clap::ValueEnum;
 
 use kubm::model::FeatureSource;
 use kubm::model::kodex::LiftVariant;
-use kubm::monitor::ErrorMetric;
+use kubm::monitor::{BlendShape, ErrorMetric};
 use kubm::recording::{self, Episode, ReadConfig, Split};
 use kubm::sim::Scenario;
 use kubm::sim::tasks::TaskKind;
@@ -146,6 +146,28 @@ impl From<MetricArg> for ErrorMetric {
             MetricArg::MeanPoint => ErrorMetric::MeanPoint,
             MetricArg::Cosine => ErrorMetric::Cosine,
             MetricArg::Motion => ErrorMetric::Motion,
+        }
+    }
+}
+
+/// How a splice blends onto a new plan (`splice.blend`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum BlendArg {
+    /// From the outgoing plan, still advancing, with a quintic smoothstep weight.
+    Smooth,
+    /// From the last command held still, with weight rising linearly.
+    Linear,
+    /// From the last commands' motion to the new plan's at the blend's end
+    /// along a quintic (the least jerk between the two).
+    MinJerk,
+}
+
+impl From<BlendArg> for BlendShape {
+    fn from(b: BlendArg) -> Self {
+        match b {
+            BlendArg::Smooth => BlendShape::Smooth,
+            BlendArg::Linear => BlendShape::Linear,
+            BlendArg::MinJerk => BlendShape::MinJerk,
         }
     }
 }

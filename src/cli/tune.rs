@@ -17,7 +17,7 @@ use kubm::recording;
 use kubm::sim::Scenario;
 use kubm::sim::tasks::TaskKind;
 
-use super::common::{MetricArg, read_config, write_text};
+use super::common::{BlendArg, MetricArg, read_config, write_text};
 
 #[derive(Args)]
 pub struct TuneArgs {
@@ -136,6 +136,11 @@ pub struct TuneArgs {
     /// smoothest. The candidate rules blend over the default's 10 steps.
     #[arg(long, default_value = "10,20,40")]
     blend_steps: String,
+    /// How every closed-loop run's splices blend onto a new plan, written as
+    /// `splice.blend` (smooth: from the old plan's course; min-jerk: from the
+    /// last commands' motion straight to the new plan's).
+    #[arg(long, value_enum, default_value = "smooth")]
+    blend_shape: BlendArg,
     /// With --simulate and --verify: the most RMS arm jerk the settings kept
     /// to replan with may have, as a ratio of the plan alone's on the same
     /// scenes: R for nominal and perturbed runs, or R_NOMINAL,R_PERTURBED
@@ -526,6 +531,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         ..MonitorConfig::default()
     };
     live.rule.cooldown_steps = a.cooldown;
+    live.splice.blend = a.blend_shape.into();
     // `rules` run closed loop on `base`, with a progress bar when `label` names one.
     let run_closed_loop = |base: &MonitorConfig,
                            on: &Episodes,
@@ -974,6 +980,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         m.threshold_shape = family.shape.clone();
         m.replan = replan;
         m.splice.blend_steps = blend_steps;
+        m.splice.blend = a.blend_shape.into();
         let text = toml::to_string(&m).context("monitor config to TOML")?;
         write_text(path, &text)?;
     }

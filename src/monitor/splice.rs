@@ -9,7 +9,13 @@
 //! the last command held still, with a linear weight, stops the motion for a
 //! step and then restarts it: a jerk spike of the size of the motion's
 //! velocity divided by the step time squared at every replan
-//! ([`BlendShape::Linear`], kept for comparison).
+//! ([`BlendShape::Linear`], kept for comparison). Both keep the command
+//! moving the old plan's way during the blend, the first on the old plan's
+//! course and the second from where the command stopped; a replan after a
+//! perturbation needs the opposite. [`BlendShape::MinJerk`] leaves the last
+//! commands' motion (position, velocity, acceleration) for the new plan's at
+//! the blend's end along a quintic, the path with the least jerk between the
+//! two.
 
 use serde::{Deserialize, Serialize};
 
@@ -43,6 +49,11 @@ pub enum BlendShape {
     Smooth,
     /// From the last command held still, with weight rising linearly.
     Linear,
+    /// From the last commands' position, velocity and acceleration to the new
+    /// plan's at the blend's last step along a quintic (the least-jerk path
+    /// between the two motions): nothing of the old plan's course is kept
+    /// and nothing of the new plan is delayed.
+    MinJerk,
 }
 
 impl Default for SpliceConfig {
@@ -111,7 +122,75 @@ pub struct Follower {
     blend_steps: usize,
     blend: BlendShape,
     last_command: Option<Vec<f64>>,
+    /// The two commands before the last (oldest first): the motion a
+    /// [`BlendShape::MinJerk`] blend leaves from.
+    earlier: Vec<Vec<f64>>,
+    transit: Option<Transit>,
     max_step_delta: Vec<f64>,
+}
+
+/// A [`BlendShape::MinJerk`] blend: per joint the position, velocity and
+/// acceleration (per step, per step squared) it leaves and the ones it
+/// reaches `steps` steps later.
+#[derive(Debug, Clone)]
+struct Transit {
+    /// Episode step of the blend's first command.
+    start_step: usize,
+    steps: usize,
+    from: [Vec<f64>; 3],
+    to: [Vec<f64>; 3],
+}
+
+impl Transit {
+    /// The command `k` steps after the last one before the blend (1 to
+    /// `steps`; at `steps` it is the plan's): quintic Hermite interpolation.
+    fn command(&self, k: usize) -> Vec<f64> {
+        let t = self.steps as f64;
+        let s = (k as f64 / t).clamp(0.0, 1.0);
+        let (s2, s3) = (s * s, s * s * s);
+        let (s4, s5) = (s3 * s, s3 * s2);
+        let h = [
+            1.0 - 10.0 * s3 + 15.0 * s4 - 6.0 * s5,
+            (s - 6.0 * s3 + 8.0 * s4 - 3.0 * s5) * t,
+            (0.5 * s2 - 1.5 * s3 + 1.5 * s4 - 0.5 * s5) * t * t,
+            10.0 * s3 - 15.0 * s4 + 6.0 * s5,
+            (-4.0 * s3 + 7.0 * s4 - 3.0 * s5) * t,
+            (0.5 * s3 - s4 + 0.5 * s5) * t * t,
+        ];
+        let [p0, v0, a0] = &self.from;
+        let [p1, v1, a1] = &self.to;
+        (0..p0.len())
+            .map(|j| {
+                h[0] * p0[j]
+                    + h[1] * v0[j]
+                    + h[2] * a0[j]
+                    + h[3] * p1[j]
+                    + h[4] * v1[j]
+                    + h[5] * a1[j]
+            })
+            .collect()
+    }
+}
+
+/// Position, velocity and acceleration at `p` from the point one step before
+/// it (`q`) and two (`r`), by backward differences; what is missing counts
+/// as standing still.
+fn motion_at(p: &[f64], q: Option<&[f64]>, r: Option<&[f64]>) -> [Vec<f64>; 3] {
+    let still = vec![0.0; p.len()];
+    let v = q.map_or_else(
+        || still.clone(),
+        |q| p.iter().zip(q).map(|(a, b)| a - b).collect(),
+    );
+    let a = match (q, r) {
+        (Some(q), Some(r)) => p
+            .iter()
+            .zip(q)
+            .zip(r)
+            .map(|((a, b), c)| a - 2.0 * b + c)
+            .collect(),
+        _ => still,
+    };
+    [p.to_vec(), v, a]
 }
 
 impl Follower {
@@ -127,6 +206,8 @@ impl Follower {
             blend_steps: 0,
             blend: cfg.blend,
             last_command: None,
+            earlier: Vec::new(),
+            transit: None,
             max_step_delta: cfg.max_step_delta.clone(),
         }
     }
@@ -161,10 +242,45 @@ impl Follower {
         self.blend = cfg.blend;
         self.blend_steps = cfg.blend_steps;
         self.max_step_delta.clone_from(&cfg.max_step_delta);
+        self.transit = None;
         match cfg.blend {
             BlendShape::Linear => {
                 self.blend_from = self.last_command.clone();
                 self.outgoing = None;
+            }
+            BlendShape::MinJerk => {
+                self.blend_from = None;
+                self.outgoing = None;
+                let steps = cfg.blend_steps;
+                if let Some(last) = self.last_command.as_deref().filter(|_| steps > 0) {
+                    let before = |k: usize| {
+                        let n = self.earlier.len();
+                        n.checked_sub(k)
+                            .and_then(|i| self.earlier.get(i))
+                            .map(Vec::as_slice)
+                    };
+                    let from = motion_at(last, before(1), before(2));
+                    // The plan's motion where the blend ends (its index for
+                    // the blend's last step), by the same differences.
+                    let end = (splice_index + steps - 1).min(plan.horizon.saturating_sub(1));
+                    let action = |k: Option<usize>| -> Option<Vec<f64>> {
+                        k.filter(|&k| k < plan.horizon)
+                            .map(|k| plan.action(k).iter().map(|&v| f64::from(v)).collect())
+                    };
+                    let to = match action(Some(end)) {
+                        Some(p) => {
+                            let (q, r) = (action(end.checked_sub(1)), action(end.checked_sub(2)));
+                            motion_at(&p, q.as_deref(), r.as_deref())
+                        }
+                        None => from.clone(),
+                    };
+                    self.transit = Some(Transit {
+                        start_step: step,
+                        steps,
+                        from,
+                        to,
+                    });
+                }
             }
             // Without a command yet there is nothing to blend from.
             BlendShape::Smooth => {
@@ -200,6 +316,13 @@ impl Follower {
                 .map(|&v| f64::from(v))
                 .collect()
         };
+        if let Some(t) = &self.transit {
+            match step.checked_sub(t.start_step) {
+                Some(into) if into < t.steps => cmd = t.command(into + 1),
+                Some(_) => self.transit = None,
+                None => {}
+            }
+        }
         let into = step.saturating_sub(self.start_step);
         if let Some(from) = &self.blend_from {
             if into < self.blend_steps {
@@ -235,7 +358,12 @@ impl Follower {
                 }
             }
         }
-        self.last_command = Some(cmd.clone());
+        if let Some(last) = self.last_command.replace(cmd.clone()) {
+            if self.earlier.len() == 2 {
+                self.earlier.remove(0);
+            }
+            self.earlier.push(last);
+        }
         cmd
     }
 }

@@ -177,6 +177,64 @@ fn max_jerk(cmds: &[Vec<f64>]) -> f64 {
         .fold(0.0, f64::max)
 }
 
+/// Sum of squared third differences of a command sequence (joint 0).
+fn jerk_energy(cmds: &[Vec<f64>]) -> f64 {
+    cmds.windows(4)
+        .map(|w| (w[3][0] - 3.0 * w[2][0] + 3.0 * w[1][0] - w[0][0]).powi(2))
+        .sum()
+}
+
+#[test]
+fn min_jerk_splice_turns_the_motion_without_keeping_the_old_course() {
+    // The robot moves at +0.02 per step; after a perturbation the new plan
+    // starts 0.1 behind and moves the other way. A replan at step 30.
+    let blend_steps = 8;
+    let run = |blend: BlendShape| {
+        let cfg = SpliceConfig {
+            blend_steps,
+            search_steps: 1,
+            max_step_delta: Vec::new(),
+            blend,
+        };
+        let mut f = Follower::new(ramp_plan(100, 1, 0.0, 0.02), 0, 0, &cfg);
+        let mut cmds: Vec<Vec<f64>> = (0..30).map(|t| f.command(t)).collect();
+        f.switch(ramp_plan(100, 1, 0.5, -0.02), 1, 30, 0, &cfg);
+        cmds.extend((30..60).map(|t| f.command(t)));
+        cmds
+    };
+    let (mj, smooth) = (run(BlendShape::MinJerk), run(BlendShape::Smooth));
+    assert_eq!(mj[..30], smooth[..30]);
+    let new_plan = |t: usize| 0.5 - 0.02 * (t - 30) as f64;
+    // From the blend's last step on, exactly the new plan.
+    for (t, c) in mj.iter().enumerate().skip(30 + blend_steps - 1) {
+        assert!((c[0] - new_plan(t)).abs() < 1e-6, "step {t}: {c:?}");
+    }
+    // It leaves with the motion the commands had: no stop, no kick.
+    let v = |c: &[Vec<f64>], t: usize| c[t][0] - c[t - 1][0];
+    assert!((v(&mj, 30) - 0.02).abs() < 0.01, "{}", v(&mj, 30));
+    // The old plan's course is not kept: the smooth blend goes on past where
+    // the commands were and the least-jerk path turns back sooner.
+    let peak = |c: &[Vec<f64>]| c[30..].iter().map(|x| x[0]).fold(f64::MIN, f64::max);
+    assert!(
+        peak(&mj) < peak(&smooth),
+        "{} vs {}",
+        peak(&mj),
+        peak(&smooth)
+    );
+    // Less jerk over the splice than the crossfade between the two courses.
+    let window = |c: &[Vec<f64>]| c[26..30 + blend_steps + 3].to_vec();
+    let (em, es) = (jerk_energy(&window(&mj)), jerk_energy(&window(&smooth)));
+    assert!(em < es, "min-jerk {em:.3e} vs smooth {es:.3e}");
+    // Without a command yet there is nothing to leave from: the plan at once.
+    let cfg = SpliceConfig {
+        blend: BlendShape::MinJerk,
+        ..SpliceConfig::default()
+    };
+    let mut f = Follower::new(ramp_plan(10, 1, 0.0, 0.1), 0, 0, &cfg);
+    f.switch(ramp_plan(10, 1, 3.0, 0.1), 1, 0, 0, &cfg);
+    assert!((f.command(0)[0] - 3.0).abs() < 1e-6);
+}
+
 #[test]
 fn smooth_splice_keeps_the_motion_going() {
     // The robot moves at 0.02 per step; the new plan moves the same way but
