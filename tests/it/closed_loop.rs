@@ -473,22 +473,8 @@ fn the_success_objective_keeps_the_best_closed_loop_row() {
         .map(|r| r[col("shaped")] as u8)
         .collect();
     assert_eq!(regrasp_shapes.len(), 2, "{text}");
-    let flag = |b: bool| f64::from(u8::from(b));
-    let blend_of = |r: &Vec<f64>, cfg: &kubm::monitor::MonitorConfig| {
-        blend_matches(r[col("blend_steps")], cfg)
-    };
-    let written = |replan: bool| {
-        table.iter().find(|r| {
-            r[col("threshold")] == cfg.rule.threshold
-                && r[col("debounce")] as usize == cfg.rule.debounce
-                && r[col("replan_every_steps")] as usize == cfg.replan_every_steps
-                && r[col("replan_from_start")] == flag(cfg.replan_from_start)
-                && r[col("shaped")] == flag(!cfg.threshold_shape.is_empty())
-                && r[col("replan")] == flag(replan)
-                && blend_of(r, &cfg)
-        })
-    };
-    let kept = written(true).expect("the written settings ran closed loop with replanning");
+    let kept = written_row(&header, &table, &cfg, true)
+        .expect("the written settings ran closed loop with replanning");
     assert!((score(kept) - best).abs() < 1e-12, "{text}\n{cfg:?}");
     let alone = table.iter().find(|r| r[col("replan")] == 0.0).unwrap();
     assert_eq!(cfg.replan, score(kept) >= score(alone) - 1e-9, "{text}");
@@ -561,20 +547,7 @@ fn a_jerk_budget_passes_over_rows_that_replan_too_roughly() {
         (r[col("nominal_jerk_arm")] / alone_nominal)
             .max(r[col("perturbed_jerk_arm")] / alone_perturbed)
     };
-    let flag = |b: bool| f64::from(u8::from(b));
-    let written = |table: &[Vec<f64>], cfg: &kubm::monitor::MonitorConfig| {
-        table
-            .iter()
-            .find(|r| {
-                r[col("threshold")] == cfg.rule.threshold
-                    && r[col("debounce")] as usize == cfg.rule.debounce
-                    && r[col("replan_every_steps")] as usize == cfg.replan_every_steps
-                    && r[col("replan_from_start")] == flag(cfg.replan_from_start)
-                    && r[col("replan")] == 1.0
-                    && blend_matches(r[col("blend_steps")], cfg)
-            })
-            .cloned()
-    };
+    let written = |table: &[Vec<f64>], cfg| written_row(&header, table, cfg, true).cloned();
     // Without a budget, replanning as the success objective chooses, well
     // above the plan alone's jerk.
     let (_, free_cfg, free_text) = tune("free", &["--replan".into(), "on".into()]);
@@ -654,20 +627,10 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
     let verified = std::fs::read_to_string(tune_out.join("closed_loop.csv")).unwrap();
     let (header, table) = numeric_csv(&verified);
     let col = |name: &str| header.iter().position(|h| h == name).unwrap();
-    let flag = |b: bool| f64::from(u8::from(b));
-    let shaped = flag(!cfg.threshold_shape.is_empty());
-    let row = table
-        .iter()
-        .find(|r| {
-            r[col("threshold")] == cfg.rule.threshold
-                && r[col("debounce")] as usize == cfg.rule.debounce
-                && r[col("replan_every_steps")] as usize == cfg.replan_every_steps
-                && r[col("replan_from_start")] == flag(cfg.replan_from_start)
-                && r[col("shaped")] == shaped
-                && r[col("replan")] == flag(cfg.replan)
-                && blend_matches(r[col("blend_steps")], &cfg)
-        })
-        .expect("the written rule (shape, period, replan mode and blend) is one of those run closed loop");
+    let shaped = f64::from(u8::from(!cfg.threshold_shape.is_empty()));
+    let row = written_row(&header, &table, &cfg, cfg.replan).expect(
+        "the written rule (shape, period, replan mode and blend) is one of those run closed loop",
+    );
     let default_blend = kubm::monitor::SpliceConfig::default().blend_steps as f64;
     let rows = |period_set: bool, from_start: f64, of_shape: Option<f64>| {
         table
@@ -835,6 +798,28 @@ fn a_monitor_only_rule_is_chosen_on_monitor_only_runs() {
             && r[col("perturbed_success")] == first[col("perturbed_success")]
     }));
     eval_measures_the_row(&root, &dir.path().join("eval"), &header, row, &text);
+}
+
+/// The row of tune's `closed_loop.csv` (`header`, `table`) that ran the
+/// written settings `cfg` (rule, threshold shape, period, regrasp, blend),
+/// with replanning or monitoring only.
+fn written_row<'a>(
+    header: &[String],
+    table: &'a [Vec<f64>],
+    cfg: &kubm::monitor::MonitorConfig,
+    replan: bool,
+) -> Option<&'a Vec<f64>> {
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
+    let flag = |b: bool| f64::from(u8::from(b));
+    table.iter().find(|r| {
+        r[col("threshold")] == cfg.rule.threshold
+            && r[col("debounce")] as usize == cfg.rule.debounce
+            && r[col("replan_every_steps")] as usize == cfg.replan_every_steps
+            && r[col("replan_from_start")] == flag(cfg.replan_from_start)
+            && r[col("shaped")] == flag(!cfg.threshold_shape.is_empty())
+            && r[col("replan")] == flag(replan)
+            && blend_matches(r[col("blend_steps")], cfg)
+    })
 }
 
 /// Whether a `blend_steps` cell of tune's `closed_loop.csv` is the written
