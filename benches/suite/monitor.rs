@@ -2,14 +2,17 @@
 //! episodes x 100 steps, 60 thresholds x 4 debounce values), which the GUI runs
 //! on every slider move, and one live monitor step on the sim tasks' model
 //! size (9 joints, 256 tracked points, 128-d flow feature, lift 256; centroid
-//! metric; replanning on every trigger), next to the path the monitor took
-//! before: the flow network written loop by loop and plans by rollout.
+//! and motion metrics; replanning on every trigger, with each splice shape),
+//! next to the path the monitor took before: the flow network written loop by
+//! loop and plans by rollout.
 
 use criterion::{BatchSize, Criterion, criterion_group};
 use kubm::eval::tune::{ErrorTrace, sweep, threshold_grid};
 use kubm::features::flow::{GRID_LEN, grid_from_points, points_from_grid};
 use kubm::monitor::PlanSource;
-use kubm::monitor::{ErrorMetric, Monitor, MonitorConfig, MonitorInput, TriggerRule};
+use kubm::monitor::{
+    BlendShape, ErrorMetric, Monitor, MonitorConfig, MonitorInput, SpliceConfig, TriggerRule,
+};
 use kubm::plan::flow_net::FlowNet;
 use kubm::plan::{Plan, Planner};
 use kubm::rng::Rng;
@@ -179,6 +182,38 @@ fn bench_monitor_step(c: &mut Criterion) {
                 BatchSize::SmallInput,
             )
         });
+        if name == "replan_every_10" {
+            // The splice shapes on the motion metric's replans, beside the
+            // default (smooth, 10 steps) above: the least-jerk quintic, and
+            // both over the 30 steps the scripts keep.
+            for (shape, blend, blend_steps) in [
+                ("min_jerk", BlendShape::MinJerk, 10),
+                ("smooth", BlendShape::Smooth, 30),
+                ("min_jerk", BlendShape::MinJerk, 30),
+            ] {
+                let spliced = MonitorConfig {
+                    splice: SpliceConfig {
+                        blend_steps,
+                        blend,
+                        ..SpliceConfig::default()
+                    },
+                    ..motion.clone()
+                };
+                let id =
+                    format!("monitor_100_steps_{name}_fast_motion_{shape}_blend_{blend_steps}");
+                c.bench_function(&id, |b| {
+                    b.iter_batched_ref(
+                        || Monitor::start(&planner, spliced.clone(), &input(0)).unwrap(),
+                        |m| {
+                            for t in 1..=100 {
+                                m.step(&input(t)).unwrap();
+                            }
+                        },
+                        BatchSize::SmallInput,
+                    )
+                });
+            }
+        }
         for (path, source) in sources {
             // 100 monitored steps after the first plan (made outside the timing).
             c.bench_function(&format!("monitor_100_steps_{name}_{path}"), |b| {
