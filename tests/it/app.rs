@@ -653,13 +653,12 @@ fn zoom_pan_and_compare_thresholds() {
 /// `tests/snapshots/viewer_relocate_sample.png`; `UPDATE_SNAPSHOTS=1` writes it anew.
 #[test]
 fn rendered_snapshot_of_the_viewer() {
-    let (_dir, session) = sample_session();
     let state = UiState {
         episode: 1,
         frame: 40,
         ..UiState::default()
     };
-    rendered_snapshot(state, session, "viewer_relocate_sample");
+    rendered_snapshot(state, fixture_session(), "viewer_relocate_sample");
 }
 
 /// The viewer at 1280 x 800 rendered by wgpu and compared with
@@ -825,14 +824,29 @@ fn model_health_shows_losses_modes_and_the_worst_episodes() {
 
 /// The sample session with episode 1 marked perturbed at step 10.
 fn perturbed_sample() -> (tempfile::TempDir, kubm::app::Session) {
-    let (dir, mut session) = sample_session();
+    let (dir, session) = sample_session();
+    (dir, perturbed(session))
+}
+
+/// The sample's second episode marked as moved at step 10.
+fn perturbed(mut session: kubm::app::Session) -> kubm::app::Session {
     session.episodes[1]
         .prediction
         .as_mut()
         .unwrap()
         .trace
         .event_step = Some(10);
-    (dir, session)
+    session
+}
+
+/// The relocate sample with the committed tiny model
+/// ([`common::fixture_model`]) for the rendered snapshots: a model trained in
+/// the test comes out differently on CPUs whose products take other SIMD paths
+/// (AVX2 against AVX-512), enough to move the tuning window's curves by a
+/// pixel (350 pixels between two machines here).
+fn fixture_session() -> kubm::app::Session {
+    let model = common::fixture_model();
+    load_session(&[sample()], Some(&model), &MonitorConfig::default()).unwrap()
 }
 
 #[test]
@@ -1129,7 +1143,6 @@ fn hovering_a_point_reads_it_out_and_layers_that_cannot_apply_are_greyed() {
 /// rendered for the docs (`tests/snapshots/viewer_tuning.png`).
 #[test]
 fn rendered_snapshot_of_the_tuning_window() {
-    let (_dir, session) = perturbed_sample();
     let state = UiState {
         episode: 1,
         frame: 40,
@@ -1137,7 +1150,7 @@ fn rendered_snapshot_of_the_tuning_window() {
         residual_mode: kubm::app::ResidualMode::ErrorColour,
         ..UiState::default()
     };
-    rendered_snapshot(state, session, "viewer_tuning");
+    rendered_snapshot(state, perturbed(fixture_session()), "viewer_tuning");
 }
 
 #[test]

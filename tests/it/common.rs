@@ -126,6 +126,15 @@ pub fn sample_recording() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/relocate_sample.mcap")
 }
 
+/// A tiny K-UBM trained as [`train_tiny`] trains it (3 epochs), committed in
+/// `tests/fixtures/tiny_relocate_model` for tests whose figures must not
+/// depend on the CPU that trains. Made anew by `kubm train` with
+/// `train_tiny`'s config and arguments, then `UPDATE_SNAPSHOTS=1` for the
+/// rendered snapshots that read it.
+pub fn fixture_model() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_relocate_model")
+}
+
 /// A tiny K-UBM trained in a few seconds on the relocate sample, in `dir/model`.
 pub fn tiny_model(dir: &Path) -> std::path::PathBuf {
     let out = dir.join("model");
