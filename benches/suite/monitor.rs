@@ -152,6 +152,20 @@ fn bench_monitor_step(c: &mut Criterion) {
         goal: &[],
     };
     let direct = Direct(&planner, &flow_net);
+    // 100 monitored steps after the first plan (made outside the timing).
+    let mut steps = |id: &str, source: &dyn PlanSource, cfg: &MonitorConfig| {
+        c.bench_function(id, |b| {
+            b.iter_batched_ref(
+                || Monitor::start(source, cfg.clone(), &input(0)).unwrap(),
+                |m| {
+                    for t in 1..=100 {
+                        m.step(&input(t)).unwrap();
+                    }
+                },
+                BatchSize::SmallInput,
+            )
+        });
+    };
     for (name, threshold) in [("no_replan", 1e9), ("replan_every_10", 0.0)] {
         let cfg = MonitorConfig {
             metric: ErrorMetric::Centroid,
@@ -163,7 +177,6 @@ fn bench_monitor_step(c: &mut Criterion) {
             horizon: 100,
             ..MonitorConfig::default()
         };
-        let sources: [(&str, &dyn PlanSource); 2] = [("fast", &planner), ("direct", &direct)];
         // The motion metric keeps a window of past steps and decodes a
         // replanned plan's prediction once more: side by side with the
         // centroid on the fast path.
@@ -171,17 +184,11 @@ fn bench_monitor_step(c: &mut Criterion) {
             metric: ErrorMetric::Motion,
             ..cfg.clone()
         };
-        c.bench_function(&format!("monitor_100_steps_{name}_fast_motion"), |b| {
-            b.iter_batched_ref(
-                || Monitor::start(&planner, motion.clone(), &input(0)).unwrap(),
-                |m| {
-                    for t in 1..=100 {
-                        m.step(&input(t)).unwrap();
-                    }
-                },
-                BatchSize::SmallInput,
-            )
-        });
+        steps(
+            &format!("monitor_100_steps_{name}_fast_motion"),
+            &planner,
+            &motion,
+        );
         if name == "replan_every_10" {
             // The splice shapes on the motion metric's replans, beside the
             // default (smooth, 10 steps) above: the least-jerk quintic, and
@@ -201,32 +208,12 @@ fn bench_monitor_step(c: &mut Criterion) {
                 };
                 let id =
                     format!("monitor_100_steps_{name}_fast_motion_{shape}_blend_{blend_steps}");
-                c.bench_function(&id, |b| {
-                    b.iter_batched_ref(
-                        || Monitor::start(&planner, spliced.clone(), &input(0)).unwrap(),
-                        |m| {
-                            for t in 1..=100 {
-                                m.step(&input(t)).unwrap();
-                            }
-                        },
-                        BatchSize::SmallInput,
-                    )
-                });
+                steps(&id, &planner, &spliced);
             }
         }
+        let sources: [(&str, &dyn PlanSource); 2] = [("fast", &planner), ("direct", &direct)];
         for (path, source) in sources {
-            // 100 monitored steps after the first plan (made outside the timing).
-            c.bench_function(&format!("monitor_100_steps_{name}_{path}"), |b| {
-                b.iter_batched_ref(
-                    || Monitor::start(source, cfg.clone(), &input(0)).unwrap(),
-                    |m| {
-                        for t in 1..=100 {
-                            m.step(&input(t)).unwrap();
-                        }
-                    },
-                    BatchSize::SmallInput,
-                )
-            });
+            steps(&format!("monitor_100_steps_{name}_{path}"), source, &cfg);
         }
     }
     // The parts of one step and of one replan, fast next to direct.
