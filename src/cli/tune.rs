@@ -484,6 +484,10 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             perturbed: rp * p,
         });
     let jerk_ok = |p: &sweep::VerifiedPoint| jerk_budget.is_none_or(|b| b.admits(p));
+    // The runs (period or blend, figures) within the jerk budget.
+    let admitted = |runs: &[(usize, sweep::VerifiedPoint)]| -> Vec<(usize, sweep::VerifiedPoint)> {
+        runs.iter().filter(|(_, p)| jerk_ok(p)).copied().collect()
+    };
     let all: Vec<sweep::ErrorTrace> = nominal.iter().chain(&perturbed).cloned().collect();
     // One threshold throughout, and/or one that grows as the nominal error does.
     let shape = match a.threshold_shape {
@@ -605,12 +609,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 at_blends.extend(v.into_iter().map(|p| (b, p)));
             }
             // Over the budget at every blend: the default's, else the first.
-            let admitted: Vec<(usize, sweep::VerifiedPoint)> = at_blends
-                .iter()
-                .filter(|(_, p)| jerk_ok(p))
-                .copied()
-                .collect();
-            let best = sweep::recommend_blend(&admitted, a.max_false)
+            let best = sweep::recommend_blend(&admitted(&at_blends), a.max_false)
                 .or_else(|| {
                     at_blends
                         .iter()
@@ -626,13 +625,8 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             periodic_all.extend(at_blends.into_iter().map(|(b, p)| (every, b, p)));
         }
     }
-    let admitted_periods: Vec<(usize, sweep::VerifiedPoint)> = periodic_runs
-        .iter()
-        .filter(|(_, p)| jerk_ok(p))
-        .copied()
-        .collect();
     let every_steps = verified_choice
-        .and_then(|c| sweep::recommend_period(&c, &admitted_periods, a.periodic_min_gain));
+        .and_then(|c| sweep::recommend_period(&c, &admitted(&periodic_runs), a.periodic_min_gain));
     // The regrasp replan, with its own rule from the same candidates, beside
     // the best of the above.
     // (family, figures); with the success objective every family's candidates.
@@ -750,12 +744,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             let runs = run_closed_loop(&base, on, &[(k.threshold, k.debounce)], None)?;
             blend_runs.extend(runs.into_iter().map(|p| (b, p)));
         }
-        let admitted: Vec<(usize, sweep::VerifiedPoint)> = blend_runs
-            .iter()
-            .filter(|(_, p)| jerk_ok(p))
-            .copied()
-            .collect();
-        if let Some(b) = sweep::recommend_blend(&admitted, a.max_false) {
+        if let Some(b) = sweep::recommend_blend(&admitted(&blend_runs), a.max_false) {
             blend_steps = b;
             kept = blend_runs.iter().find(|(s, _)| *s == b).map(|(_, p)| *p);
         }
@@ -793,7 +782,9 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         jerk_budget.is_some() && verified.is_some() && kept.is_none_or(|k| !jerk_ok(&k));
     if over_jerk && a.replan == Choice::On {
         bail!(
-            "--replan on: no closed-loop setting that replans is within --max-jerk-ratio {}              (of the plan alone's RMS arm jerk {:.2} nominal / {:.2} perturbed);              raise the ratio, try longer --blend-steps, or let --replan auto monitor only",
+            "--replan on: no closed-loop setting that replans is within --max-jerk-ratio {} \
+             (of the plan alone's RMS arm jerk {:.2} nominal / {:.2} perturbed); \
+             raise the ratio, try longer --blend-steps, or let --replan auto monitor only",
             a.max_jerk_ratio
                 .map_or_else(String::new, |(n, p)| format!("{n},{p}")),
             plan_alone_jerk.map_or(f64::NAN, |j| j.0),
