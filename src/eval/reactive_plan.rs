@@ -68,6 +68,9 @@ impl PlanSource for ReactivePlans<'_> {
         }
         h.current = Some((q.to_vec(), feature.to_vec()));
     }
+    fn observes_every_step(&self) -> bool {
+        true
+    }
     /// The next chunk from the previous and current observations (the
     /// current one twice at the first step, as in training), the last
     /// command held to `horizon`. `q` and `feature` stand in for the current

@@ -41,6 +41,12 @@ pub trait PlanSource {
     /// plan of that step is made, `first` at a monitor's first step (a policy
     /// that reads a history keeps it, and starts it again on `first`).
     fn observe(&self, _first: bool, _q: &[f64], _feature: &[f32]) {}
+    /// Whether [`Self::observe`] reads every step's observed feature. The
+    /// monitor then encodes the tracked points on every step; otherwise only
+    /// when the step needs them (the cosine metric, a replan).
+    fn observes_every_step(&self) -> bool {
+        false
+    }
 }
 
 impl PlanSource for Planner {
@@ -293,6 +299,8 @@ pub struct TraceStep {
     pub error: Option<f64>,
     pub centroid_px: Option<f64>,
     pub mean_point_px: Option<f64>,
+    /// The `cosine` metric's value (only computed when it is the metric:
+    /// other steps do not encode the tracked points unless they replan).
     pub cosine_error: Option<f64>,
     /// The `motion` metric's value (only computed when it is the metric).
     #[serde(default)]
@@ -466,7 +474,11 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         } else {
             Vec::new()
         };
-        let observed = observed_feature(self.source, input).ok();
+        // The tracked points' feature, encoded only when this step reads it
+        // (a replan below encodes it when this did not).
+        let observed = (self.source.observes_every_step() || cfg.metric == ErrorMetric::Cosine)
+            .then(|| observed_feature(self.source, input).ok())
+            .flatten();
         if let Some(f) = &observed {
             self.source.observe(false, input.q, f);
         }
@@ -486,6 +498,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         let tracks_ok = pts.is_none_or(|p| p.centroid_px.is_some());
         let cos = observed
             .as_ref()
+            .filter(|_| cfg.metric == ErrorMetric::Cosine)
             .filter(|_| tracks_ok && !predicted_feature.is_empty())
             .map(|o| cosine_error(&predicted_feature, o));
         let error = match cfg.metric {
@@ -523,8 +536,11 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         } else {
             None
         };
-        if let (Some(reason), Some(feature)) = (reason, observed) {
-            self.replan(input, &feature, reason, error, rule.threshold)?;
+        if let Some(reason) = reason {
+            let feature = observed.or_else(|| observed_feature(self.source, input).ok());
+            if let Some(feature) = feature {
+                self.replan(input, &feature, reason, error, rule.threshold)?;
+            }
         }
         let cmd = self.follower.command(input.step);
         self.trace.commands.extend_from_slice(&cmd);

@@ -6,9 +6,11 @@
 //!
 //! The monitor encodes the tracked points and decodes the predicted ones on
 //! every control step, so [`FlowNet::encode`] and [`FlowNet::decode`] are
-//! written as small dense products over contiguous rows (the 4x4 windows
-//! gathered once, the transposed conv's taps scattered once) that the compiler
-//! vectorises. [`FlowNet::encode_direct`] and [`FlowNet::decode_direct`] are
+//! written as products over rows of 8 contiguous values, a few output
+//! channels at a time so that the sums stay in registers and each row read
+//! serves them all: the encoder reads its stride-2 windows from a padded grid
+//! split into even and odd columns, the decoder gathers each output row from
+//! the taps that reach it. [`FlowNet::encode_direct`] and [`FlowNet::decode_direct`] are
 //! the convolutions spelled out loop by loop: the readable definition the fast
 //! forms are tested and benchmarked against.
 
@@ -21,6 +23,18 @@ const S: usize = GRID_SIDE; // 16
 const L: usize = GRID_SIDE / 2; // 8
 /// Entries of one 2-channel 4x4 kernel.
 const TAPS: usize = 2 * 4 * 4;
+/// Output channels (encoder) or taps (decoder) computed together.
+const BLOCK: usize = 4;
+/// Rows of the padded grid, and values in each half of a split padded row.
+const SPLIT_ROWS: usize = S + 2;
+const SPLIT_W: usize = L + 1;
+
+/// Where the even (`parity` 0) or odd half of padded row `row` of channel
+/// `c` starts in the encoder's split grid.
+#[inline(always)]
+fn split_at(c: usize, row: usize, parity: usize) -> usize {
+    ((c * SPLIT_ROWS + row) * 2 + parity) * SPLIT_W
+}
 
 #[derive(Debug, Clone)]
 pub struct FlowNet {
@@ -55,40 +69,33 @@ impl FlowNet {
         })
     }
 
-    /// Grid `[2, 16, 16]` to feature `[2, 8, 8]` (flattened, 128 values).
+    /// Grid `[2, 16, 16]` to feature `[2, 8, 8]` (flattened, 128 values),
+    /// one output row (8 values) at a time, [`BLOCK`] output channels
+    /// together so that each input row read serves all of them.
     pub fn encode(&self, grid: &[f32]) -> Vec<f32> {
         let h = self.h;
-        // The grid with its one-pixel zero border, so every window is in bounds.
-        const P: usize = S + 2;
-        let mut padded = [0.0f32; 2 * P * P];
+        // The grid with its one-pixel zero border, each padded row split into
+        // its even and odd columns: the stride-2 window's row at tap kx is
+        // then 8 contiguous values, `split[split_at(c, row, kx % 2) + kx / 2..][..8]`.
+        let mut split = [0.0f32; 2 * SPLIT_ROWS * 2 * SPLIT_W];
         for c in 0..2 {
             for iy in 0..S {
-                padded[(c * P + iy + 1) * P + 1..][..S]
-                    .copy_from_slice(&grid[(c * S + iy) * S..][..S]);
-            }
-        }
-        // windows[k][p]: entry k (the weight's (c, ky, kx) order) of the 2x4x4
-        // window of output pixel p.
-        let mut windows = [0.0f32; TAPS * L * L];
-        for (k, row) in windows.chunks_exact_mut(L * L).enumerate() {
-            let (c, ky, kx) = (k / 16, (k / 4) % 4, k % 4);
-            for (p, v) in row.iter_mut().enumerate() {
-                let (y, x) = (p / L, p % L);
-                *v = padded[(c * P + 2 * y + ky) * P + 2 * x + kx];
+                let src = &grid[(c * S + iy) * S..][..S];
+                for (ix, &v) in src.iter().enumerate() {
+                    let pc = ix + 1;
+                    split[split_at(c, iy + 1, pc % 2) + pc / 2] = v;
+                }
             }
         }
         let mut hid = vec![0.0f32; h * L * L];
-        for (o, out) in hid.chunks_exact_mut(L * L).enumerate() {
-            out.fill(self.e0_b[o]);
-            for (&w, row) in self.e0_w[o * TAPS..][..TAPS]
-                .iter()
-                .zip(windows.chunks_exact(L * L))
-            {
-                for (v, &x) in out.iter_mut().zip(row) {
-                    *v += w * x;
-                }
-            }
-            out.iter_mut().for_each(|v| *v = v.max(0.0));
+        let mut o = 0;
+        while o + BLOCK <= h {
+            self.encode_block::<BLOCK>(o, &split, &mut hid);
+            o += BLOCK;
+        }
+        while o < h {
+            self.encode_block::<1>(o, &split, &mut hid);
+            o += 1;
         }
         let mut out = vec![0.0f32; FLOW_FEATURE_DIM];
         for (o, dst) in out.chunks_exact_mut(L * L).enumerate() {
@@ -103,50 +110,112 @@ impl FlowNet {
         out
     }
 
-    /// Feature (128 values) to grid `[2, 16, 16]`.
-    pub fn decode(&self, feature: &[f32]) -> Vec<f32> {
-        let h = self.h;
-        let (f0, f1) = feature[..2 * L * L].split_at(L * L);
-        // taps[j][p] = sum_c w[c][j] hid[c][p]: what input pixel p adds through
-        // kernel entry j = (o, ky, kx).
-        let mut taps = [0.0f32; TAPS * L * L];
-        let mut hid = [0.0f32; L * L];
-        for c in 0..h {
-            let (a0, a1, b) = (self.d0_w[c], self.d0_w[h + c], self.d0_b[c]);
-            for ((v, &x0), &x1) in hid.iter_mut().zip(f0).zip(f1) {
-                *v = (b + a0 * x0 + a1 * x1).max(0.0);
+    /// Hidden channels `o0..o0 + B` of the encoder's first convolution, after its ReLU.
+    #[inline(always)]
+    fn encode_block<const B: usize>(&self, o0: usize, split: &[f32], hid: &mut [f32]) {
+        for y in 0..L {
+            let mut acc = [[0.0f32; L]; B];
+            for (b, a) in acc.iter_mut().enumerate() {
+                *a = [self.e0_b[o0 + b]; L];
             }
-            let wc = &self.d2_w[c * TAPS..][..TAPS];
-            for (row, &w) in taps.chunks_exact_mut(L * L).zip(wc) {
-                for (t, &v) in row.iter_mut().zip(&hid) {
-                    *t += w * v;
-                }
-            }
-        }
-        let mut grid = vec![0.0f32; GRID_LEN];
-        for o in 0..2 {
-            grid[o * S * S..(o + 1) * S * S].fill(self.d2_b[o]);
-        }
-        // Each input pixel (y, x) lands at (2y + ky - 1, 2x + kx - 1).
-        for o in 0..2 {
-            let plane = &mut grid[o * S * S..][..S * S];
-            for ky in 0..4 {
-                for kx in 0..4 {
-                    let row = &taps[((o * 4 + ky) * 4 + kx) * L * L..][..L * L];
-                    for y in 0..L {
-                        let Some(oy) = (2 * y + ky).checked_sub(1).filter(|&v| v < S) else {
-                            continue;
-                        };
-                        for x in 0..L {
-                            if let Some(ox) = (2 * x + kx).checked_sub(1).filter(|&v| v < S) {
-                                plane[oy * S + ox] += row[y * L + x];
+            for c in 0..2 {
+                for ky in 0..4 {
+                    for kx in 0..4 {
+                        let row = &split[split_at(c, 2 * y + ky, kx % 2) + kx / 2..][..L];
+                        let tap = (c * 4 + ky) * 4 + kx;
+                        for (b, a) in acc.iter_mut().enumerate() {
+                            let w = self.e0_w[(o0 + b) * TAPS + tap];
+                            for (v, &x) in a.iter_mut().zip(row) {
+                                *v += w * x;
                             }
                         }
                     }
                 }
             }
+            for (b, a) in acc.iter().enumerate() {
+                for (dst, &v) in hid[((o0 + b) * L + y) * L..][..L].iter_mut().zip(a) {
+                    *dst = v.max(0.0);
+                }
+            }
         }
-        grid.iter_mut().for_each(|g| *g = g.max(0.0));
+    }
+
+    /// Feature (128 values) to grid `[2, 16, 16]`: the transposed
+    /// convolution's 32 taps per input pixel as products over rows of 8
+    /// ([`BLOCK`] taps together), then each output row gathered from the two
+    /// input rows, and the two taps per column, that reach it.
+    pub fn decode(&self, feature: &[f32]) -> Vec<f32> {
+        let h = self.h;
+        let (f0, f1) = feature[..2 * L * L].split_at(L * L);
+        let mut hid = vec![0.0f32; h * L * L];
+        for (c, dst) in hid.chunks_exact_mut(L * L).enumerate() {
+            let (a0, a1, b) = (self.d0_w[c], self.d0_w[h + c], self.d0_b[c]);
+            for ((v, &x0), &x1) in dst.iter_mut().zip(f0).zip(f1) {
+                *v = (b + a0 * x0 + a1 * x1).max(0.0);
+            }
+        }
+        // taps[j][y][x] = sum_c w[c][j] hid[c][y][x]: what input pixel (y, x)
+        // adds through kernel entry j = (o, ky, kx).
+        let mut taps = [0.0f32; TAPS * L * L];
+        for j0 in (0..TAPS).step_by(BLOCK) {
+            for y in 0..L {
+                let mut acc = [[0.0f32; L]; BLOCK];
+                for c in 0..h {
+                    let row = &hid[(c * L + y) * L..][..L];
+                    let w = &self.d2_w[c * TAPS + j0..][..BLOCK];
+                    for (a, &wj) in acc.iter_mut().zip(w) {
+                        for (v, &x) in a.iter_mut().zip(row) {
+                            *v += wj * x;
+                        }
+                    }
+                }
+                for (b, a) in acc.iter().enumerate() {
+                    taps[((j0 + b) * L + y) * L..][..L].copy_from_slice(a);
+                }
+            }
+        }
+        let tap_row = |o: usize, ky: usize, kx: usize, y: usize| -> &[f32] {
+            &taps[(((o * 4 + ky) * 4 + kx) * L + y) * L..][..L]
+        };
+        let mut grid = vec![0.0f32; GRID_LEN];
+        for o in 0..2 {
+            for oy in 0..S {
+                // Input pixel (y, x) lands at (2y + ky - 1, 2x + kx - 1): row
+                // oy = 2m takes (y, ky) = (m, 1) and (m - 1, 3); oy = 2m + 1
+                // takes (m + 1, 0) and (m, 2). Columns likewise.
+                let m = oy / 2;
+                let rows: [Option<(usize, usize)>; 2] = if oy % 2 == 0 {
+                    [Some((m, 1)), m.checked_sub(1).map(|y| (y, 3))]
+                } else {
+                    [(m + 1 < L).then_some((m + 1, 0)), Some((m, 2))]
+                };
+                let mut even = [self.d2_b[o]; L];
+                let mut odd = [self.d2_b[o]; L];
+                for (y, ky) in rows.into_iter().flatten() {
+                    let (t0, t1, t2, t3) = (
+                        tap_row(o, ky, 0, y),
+                        tap_row(o, ky, 1, y),
+                        tap_row(o, ky, 2, y),
+                        tap_row(o, ky, 3, y),
+                    );
+                    for n in 0..L {
+                        // Column 2n takes (x, kx) = (n, 1) and (n - 1, 3);
+                        // column 2n + 1 takes (n + 1, 0) and (n, 2).
+                        even[n] += t1[n];
+                        odd[n] += t2[n];
+                    }
+                    for n in 1..L {
+                        even[n] += t3[n - 1];
+                        odd[n - 1] += t0[n];
+                    }
+                }
+                let dst = &mut grid[(o * S + oy) * S..][..S];
+                for n in 0..L {
+                    dst[2 * n] = even[n].max(0.0);
+                    dst[2 * n + 1] = odd[n].max(0.0);
+                }
+            }
+        }
         grid
     }
 

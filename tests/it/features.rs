@@ -28,7 +28,17 @@ fn grid_order_is_row_major_and_normalised() {
 
 #[test]
 fn autoencoder_shapes_and_plain_rust_twin_agree() {
-    let cfg = FlowAeConfig::default();
+    // The default width, and widths that leave the fast forms' blocks of 4
+    // channels a remainder.
+    for hidden_channels in [8, 3, 13] {
+        twin_agrees(FlowAeConfig {
+            hidden_channels,
+            ..FlowAeConfig::default()
+        });
+    }
+}
+
+fn twin_agrees(cfg: FlowAeConfig) {
     let map = FlowAutoencoder::init(&cfg, 7).unwrap();
     let ae = FlowAutoencoder::new(
         &cfg,
@@ -63,13 +73,21 @@ fn autoencoder_shapes_and_plain_rust_twin_agree() {
         for zr in [net.encode(grid), net.encode_direct(grid)] {
             assert_eq!(zr.len(), z_all[b].len());
             for (p, q) in zr.iter().zip(&z_all[b]) {
-                assert!((p - q).abs() < 1e-5, "encode: {p} vs {q}");
+                assert!(
+                    (p - q).abs() < 1e-5,
+                    "encode, {} channels: {p} vs {q}",
+                    cfg.hidden_channels
+                );
             }
         }
         for yr in [net.decode(&z_all[b]), net.decode_direct(&z_all[b])] {
             assert_eq!(yr.len(), y_all[b].len());
             for (p, q) in yr.iter().zip(&y_all[b]) {
-                assert!((p - q).abs() < 1e-5, "decode: {p} vs {q}");
+                assert!(
+                    (p - q).abs() < 1e-5,
+                    "decode, {} channels: {p} vs {q}",
+                    cfg.hidden_channels
+                );
             }
         }
     }
