@@ -345,6 +345,16 @@ fn parse_jerk_ratio(text: &str) -> Result<(f64, f64), String> {
     }
 }
 
+/// An RMS arm jerk to three significant figures: the arm's jerk scale
+/// differs by task and model, from thousandths on a tiny model to tens.
+fn jerk(value: f64) -> String {
+    if !value.is_finite() || value == 0.0 {
+        return format!("{value}");
+    }
+    let digits = (2 - value.abs().log10().floor() as i32).clamp(0, 12) as usize;
+    format!("{value:.digits$}")
+}
+
 /// The sweep's own settings: a grid of 2 to 10 000 thresholds and a finite
 /// false-trigger limit.
 fn check_sweep(a: &TuneArgs) -> Result<()> {
@@ -783,12 +793,12 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     if over_jerk && a.replan == Choice::On {
         bail!(
             "--replan on: no closed-loop setting that replans is within --max-jerk-ratio {} \
-             (of the plan alone's RMS arm jerk {:.2} nominal / {:.2} perturbed); \
+             (of the plan alone's RMS arm jerk {} nominal / {} perturbed); \
              raise the ratio, try longer --blend-steps, or let --replan auto monitor only",
             a.max_jerk_ratio
                 .map_or_else(String::new, |(n, p)| format!("{n},{p}")),
-            plan_alone_jerk.map_or(f64::NAN, |j| j.0),
-            plan_alone_jerk.map_or(f64::NAN, |j| j.1),
+            jerk(plan_alone_jerk.map_or(f64::NAN, |j| j.0)),
+            jerk(plan_alone_jerk.map_or(f64::NAN, |j| j.1)),
         );
     }
     let replan = match a.replan {
@@ -1039,16 +1049,19 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 .chain(regrasp_runs.iter().map(|(_, p)| p))
                 .collect();
             outln!(
-                "jerk budget: {rn} / {rp} x the plan alone's RMS arm jerk ({n:.2} nominal / {p:.2} perturbed), so at most {:.2} / {:.2}: \
+                "jerk budget: {rn} / {rp} x the plan alone's RMS arm jerk ({} nominal / {} perturbed), so at most {} / {}: \
                  {} of {} closed-loop rows that replan are within it{}",
-                b.nominal,
-                b.perturbed,
+                jerk(n),
+                jerk(p),
+                jerk(b.nominal),
+                jerk(b.perturbed),
                 rows.iter().filter(|p| b.admits(p)).count(),
                 rows.len(),
                 match kept.filter(|_| over_jerk) {
                     Some(k) => format!(
-                        "; the kept settings are not ({:.2} / {:.2} with their blend), so the recommendation monitors only",
-                        k.nominal_jerk_arm, k.perturbed_jerk_arm
+                        "; the kept settings are not ({} / {} with their blend), so the recommendation monitors only",
+                        jerk(k.nominal_jerk_arm),
+                        jerk(k.perturbed_jerk_arm)
                     ),
                     None if over_jerk =>
                         "; none is kept, so the recommendation monitors only".into(),
@@ -1061,11 +1074,11 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
                 let best = periodic_blend.contains(&(*every, *b));
                 outln!(
                     "with a replan every {every} steps as well and the splice blending over {b} steps: success {:.0} % nominal / {:.0} % perturbed, \
-                     RMS arm jerk {:.1} nominal / {:.1} perturbed (the rule alone: {:.0} % / {:.0} %){}",
+                     RMS arm jerk {} nominal / {} perturbed (the rule alone: {:.0} % / {:.0} %){}",
                     100.0 * p.nominal_success,
                     100.0 * p.perturbed_success,
-                    p.nominal_jerk_arm,
-                    p.perturbed_jerk_arm,
+                    jerk(p.nominal_jerk_arm),
+                    jerk(p.perturbed_jerk_arm),
                     100.0 * c.nominal_success,
                     100.0 * c.perturbed_success,
                     match (best, every_steps == Some(*every)) {
@@ -1111,11 +1124,11 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
             for (b, p) in &blend_runs {
                 outln!(
                     "the kept settings with the splice blending over {b} steps: success {:.0} % nominal / {:.0} % perturbed, \
-                     RMS arm jerk {:.1} nominal / {:.1} perturbed{}",
+                     RMS arm jerk {} nominal / {} perturbed{}",
                     100.0 * p.nominal_success,
                     100.0 * p.perturbed_success,
-                    p.nominal_jerk_arm,
-                    p.perturbed_jerk_arm,
+                    jerk(p.nominal_jerk_arm),
+                    jerk(p.perturbed_jerk_arm),
                     if *b == blend_steps && replan {
                         "; kept: `splice.blend_steps` in the recommendation"
                     } else {

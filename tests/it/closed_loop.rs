@@ -559,6 +559,18 @@ fn a_jerk_budget_passes_over_rows_that_replan_too_roughly() {
     let budget = (1.0 + ratio(&free_kept)) / 2.0;
     let (said, cfg, text) = tune("budget", &["--max-jerk-ratio".into(), budget.to_string()]);
     assert!(said.contains("jerk budget: "), "{said}");
+    // It states the plan alone's jerk as the table has it, to three
+    // significant figures whatever the jerk's scale.
+    let stated: f64 = said
+        .split("RMS arm jerk (")
+        .nth(1)
+        .and_then(|rest| rest.split(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no plan-alone jerk in {said}"));
+    assert!(
+        (stated - alone_nominal).abs() <= 5e-3 * alone_nominal,
+        "{stated} against {alone_nominal}: {said}"
+    );
     let (header2, table) = numeric_csv(&text);
     assert_eq!(header2, header);
     if cfg.replan {
