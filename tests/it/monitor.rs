@@ -548,6 +548,83 @@ fn monitor_replans_when_the_object_moves_and_not_in_the_dark() {
     assert_eq!(tr.trigger_steps(), vec![11, 18]);
 }
 
+/// [`Toy`], counting how often the tracked points are encoded.
+struct Counting {
+    encodes: std::cell::Cell<usize>,
+    every_step: bool,
+}
+
+impl PlanSource for Counting {
+    fn d_q(&self) -> usize {
+        Toy.d_q()
+    }
+    fn observe_feature(&self, points_px: &[[f32; 2]]) -> Option<Vec<f32>> {
+        self.encodes.set(self.encodes.get() + 1);
+        Toy.observe_feature(points_px)
+    }
+    fn plan_from(&self, q: &[f64], feature: &[f32], goal: &[f64], horizon: usize) -> Plan {
+        Toy.plan_from(q, feature, goal, horizon)
+    }
+    fn predicted_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>> {
+        Toy.predicted_points(feature)
+    }
+    fn observes_every_step(&self) -> bool {
+        self.every_step
+    }
+}
+
+#[test]
+fn a_step_encodes_the_tracked_points_only_when_it_reads_them() {
+    static START: [[f32; 2]; 4] = [[10.0, 10.0]; 4];
+    static MOVED: [[f32; 2]; 4] = [[30.0, 10.0]; 4];
+    let input = |t: usize| MonitorInput {
+        step: t,
+        q: &[0.0, 0.0],
+        points_px: if t < 10 { &START } else { &MOVED },
+        visible: &[true; 4],
+        feature: None,
+        goal: &[],
+    };
+    // (metric, threshold, source observes every step) -> encodings in 20
+    // steps after the first plan's, and the replans made.
+    let run = |metric, threshold, every_step| {
+        let source = Counting {
+            encodes: std::cell::Cell::new(0),
+            every_step,
+        };
+        let cfg = MonitorConfig {
+            metric,
+            rule: rule(threshold, 1, 100),
+            min_visible: 1,
+            ..MonitorConfig::default()
+        };
+        let mut m = Monitor::start(&source, cfg, &input(0)).unwrap();
+        let at_start = source.encodes.get();
+        for t in 1..=20 {
+            m.step(&input(t)).unwrap();
+        }
+        let trace = m.into_trace();
+        assert!(
+            trace
+                .steps
+                .iter()
+                .all(|s| s.cosine_error.is_some() == (metric == ErrorMetric::Cosine))
+        );
+        (
+            at_start,
+            source.encodes.get() - at_start,
+            trace.replans.len(),
+        )
+    };
+    // The first plan is made from an encoding; then the centroid reads none
+    // until the move at step 10 triggers the one replan.
+    assert_eq!(run(ErrorMetric::Centroid, 5.0, false), (1, 1, 1));
+    assert_eq!(run(ErrorMetric::Centroid, 1e9, false), (1, 0, 0));
+    // The cosine metric and a source that observes every step encode every step.
+    assert_eq!(run(ErrorMetric::Cosine, 1e9, false), (1, 20, 0));
+    assert_eq!(run(ErrorMetric::Centroid, 5.0, true), (1, 20, 1));
+}
+
 #[test]
 fn motion_error_compares_motions_of_points_visible_at_both_steps() {
     let at = |predicted_px, observed_px, visible| PointsAt {
