@@ -309,6 +309,21 @@ fn a_replan_during_a_blend_continues_from_the_blended_commands() {
     );
 }
 
+/// Step `t` of four points at (10, 10) that are moved 20 px along x from
+/// step `at` on, seen by a 2-joint robot standing at 0.
+fn moved_at(at: usize, t: usize) -> MonitorInput<'static> {
+    static START: [[f32; 2]; 4] = [[10.0, 10.0]; 4];
+    static MOVED: [[f32; 2]; 4] = [[30.0, 10.0]; 4];
+    MonitorInput {
+        step: t,
+        q: &[0.0, 0.0],
+        points_px: if t < at { &START } else { &MOVED },
+        visible: &[true; 4],
+        feature: None,
+        goal: &[],
+    }
+}
+
 /// A toy model: the feature is the centroid (x, y) of the points, the plan
 /// keeps it constant and moves every joint by +0.01 per step from `q`; a
 /// predicted feature stands for 4 points at that centroid.
@@ -529,16 +544,7 @@ fn monitor_replans_when_the_object_moves_and_not_in_the_dark() {
         replan: false,
         ..cfg
     };
-    static START: [[f32; 2]; 4] = [[10.0, 10.0]; 4];
-    static MOVED: [[f32; 2]; 4] = [[30.0, 10.0]; 4];
-    let input = |t: usize| MonitorInput {
-        step: t,
-        q: &[0.0, 0.0],
-        points_px: if t < 10 { &START } else { &MOVED },
-        visible: &[true; 4],
-        feature: None,
-        goal: &[],
-    };
+    let input = |t: usize| moved_at(10, t);
     let mut m = Monitor::start(&Toy, only, &input(0)).unwrap();
     for t in 0..20 {
         m.step(&input(t)).unwrap();
@@ -575,16 +581,7 @@ impl PlanSource for Counting {
 
 #[test]
 fn a_step_encodes_the_tracked_points_only_when_it_reads_them() {
-    static START: [[f32; 2]; 4] = [[10.0, 10.0]; 4];
-    static MOVED: [[f32; 2]; 4] = [[30.0, 10.0]; 4];
-    let input = |t: usize| MonitorInput {
-        step: t,
-        q: &[0.0, 0.0],
-        points_px: if t < 10 { &START } else { &MOVED },
-        visible: &[true; 4],
-        feature: None,
-        goal: &[],
-    };
+    let input = |t: usize| moved_at(10, t);
     // (metric, threshold, source observes every step) -> encodings in 20
     // steps after the first plan's, and the replans made.
     let run = |metric, threshold, every_step| {
@@ -761,16 +758,7 @@ fn a_rejected_replan_goes_back_to_the_plan_that_runs() {
         min_visible: 2,
         ..MonitorConfig::default()
     };
-    static START: [[f32; 2]; 4] = [[10.0, 10.0]; 4];
-    static MOVED: [[f32; 2]; 4] = [[30.0, 10.0]; 4];
-    let input = |t: usize| MonitorInput {
-        step: t,
-        q: &[0.0, 0.0],
-        points_px: if t < 5 { &START } else { &MOVED },
-        visible: &[true; 4],
-        feature: None,
-        goal: &[],
-    };
+    let input = |t: usize| moved_at(5, t);
     let mut m = Monitor::start(&Toy, cfg, &input(0)).unwrap();
     assert!(!m.reject_last_replan(), "nothing to undo yet");
     for t in 0..5 {
@@ -944,16 +932,7 @@ fn closed_loop_candidates_start_at_the_plan_once_budget_and_reach_the_top() {
 /// counted from the last plan of any reason, with no trigger counted for it.
 #[test]
 fn periodic_replans_come_on_time_and_are_not_triggers() {
-    static START: [[f32; 2]; 4] = [[10.0, 10.0]; 4];
-    static MOVED: [[f32; 2]; 4] = [[30.0, 10.0]; 4];
-    let input = |t: usize| MonitorInput {
-        step: t,
-        q: &[0.0, 0.0],
-        points_px: if t < 12 { &START } else { &MOVED },
-        visible: &[true; 4],
-        feature: None,
-        goal: &[],
-    };
+    let input = |t: usize| moved_at(12, t);
     let cfg = MonitorConfig {
         rule: rule(5.0, 1, 5),
         horizon: 50,
