@@ -417,6 +417,36 @@ fn bad_eval_and_tune_input_is_a_clear_error() {
     assert!(err.contains("model.json"), "{err}");
 }
 
+/// `kubm tune` of the model in `model` on 4 simulated scene pairs from seed
+/// 2000, with the debounce values `debounce`, `verify` closed-loop candidates
+/// and then `rest`, writing its tables to `out` and its recommendation to
+/// `config`; its standard output.
+fn tune_simulated(
+    model: &Path,
+    out: &Path,
+    config: &Path,
+    debounce: &str,
+    verify: &str,
+    rest: &[&str],
+) -> String {
+    let mut args = vec![
+        "tune",
+        "--model",
+        s(model),
+        "--simulate",
+        "4",
+        "--seed",
+        "2000",
+        "--debounce",
+        debounce,
+        "--verify",
+        verify,
+    ];
+    args.extend_from_slice(rest);
+    args.extend(["--out", s(out), "--write-config", s(config)]);
+    ok(&args)
+}
+
 /// `kubm tune --objective success` writes the closed-loop row with the highest
 /// mean success within the false-trigger budget (over both threshold
 /// families, the periods and the regrasp replan), unless the plan alone does
@@ -428,29 +458,21 @@ fn the_success_objective_keeps_the_best_closed_loop_row() {
     crate::common::train_tiny(dir.path(), &kubm_dir, 3);
     let out = dir.path().join("tune");
     let monitor = dir.path().join("monitor.toml");
-    let said = ok(&[
-        "tune",
-        "--model",
-        s(&kubm_dir),
-        "--simulate",
-        "4",
-        "--seed",
-        "2000",
-        "--debounce",
+    let said = tune_simulated(
+        &kubm_dir,
+        &out,
+        &monitor,
         "1,2",
-        "--verify",
         "2",
-        "--periodic",
-        "3",
-        "--objective",
-        "success",
-        "--max-false",
-        "2",
-        "--out",
-        s(&out),
-        "--write-config",
-        s(&monitor),
-    ]);
+        &[
+            "--periodic",
+            "3",
+            "--objective",
+            "success",
+            "--max-false",
+            "2",
+        ],
+    );
     assert!(said.contains("objective success: threshold"), "{said}");
     let cfg =
         kubm::monitor::MonitorConfig::from_toml(&std::fs::read_to_string(&monitor).unwrap(), 9)
@@ -492,18 +514,7 @@ fn a_jerk_budget_passes_over_rows_that_replan_too_roughly() {
     let tune = |name: &str, extra: &[String]| {
         let out = dir.path().join(name);
         let monitor = dir.path().join(format!("{name}.toml"));
-        let mut args: Vec<String> = [
-            "tune",
-            "--model",
-            s(&kubm_dir),
-            "--simulate",
-            "4",
-            "--seed",
-            "2000",
-            "--debounce",
-            "1,2",
-            "--verify",
-            "2",
+        let mut rest = vec![
             "--periodic",
             "0",
             "--threshold-shape",
@@ -517,16 +528,9 @@ fn a_jerk_budget_passes_over_rows_that_replan_too_roughly() {
             "success",
             "--max-false",
             "2",
-            "--out",
-            s(&out),
-            "--write-config",
-            s(&monitor),
-        ]
-        .map(String::from)
-        .to_vec();
-        args.extend_from_slice(extra);
-        let args: Vec<&str> = args.iter().map(String::as_str).collect();
-        let said = ok(&args);
+        ];
+        rest.extend(extra.iter().map(String::as_str));
+        let said = tune_simulated(&kubm_dir, &out, &monitor, "1,2", "2", &rest);
         let cfg =
             kubm::monitor::MonitorConfig::from_toml(&std::fs::read_to_string(&monitor).unwrap(), 9)
                 .unwrap();
@@ -598,29 +602,21 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
     let root = dir.path().join("models");
     let tune_out = dir.path().join("tune");
     let monitor = task_dir.join("monitor.toml");
-    let said = ok(&[
-        "tune",
-        "--model",
-        s(&task_dir.join("kubm")),
-        "--simulate",
-        "4",
-        "--seed",
-        "2000",
-        "--debounce",
+    let said = tune_simulated(
+        &task_dir.join("kubm"),
+        &tune_out,
+        &monitor,
         "1,3",
-        "--verify",
         "2",
-        "--periodic",
-        "2,5",
-        "--periodic-min-gain",
-        "0",
-        "--replan-from-start",
-        "on",
-        "--out",
-        s(&tune_out),
-        "--write-config",
-        s(&monitor),
-    ]);
+        &[
+            "--periodic",
+            "2,5",
+            "--periodic-min-gain",
+            "0",
+            "--replan-from-start",
+            "on",
+        ],
+    );
     assert!(said.contains("closed loop with replanning"), "{said}");
     assert!(
         said.contains("with a replan every 2 steps as well") && said.contains("every 5 steps"),
@@ -736,29 +732,21 @@ fn a_monitor_only_rule_is_chosen_on_monitor_only_runs() {
     let tune_out = dir.path().join("tune");
     let monitor = task_dir.join("monitor.toml");
     let max_false = 0.5;
-    let said = ok(&[
-        "tune",
-        "--model",
-        s(&task_dir.join("kubm")),
-        "--simulate",
-        "4",
-        "--seed",
-        "2000",
-        "--debounce",
+    let said = tune_simulated(
+        &task_dir.join("kubm"),
+        &tune_out,
+        &monitor,
         "1,3",
-        "--verify",
         "3",
-        "--periodic",
-        "4",
-        "--replan",
-        "off",
-        "--max-false",
-        &max_false.to_string(),
-        "--out",
-        s(&tune_out),
-        "--write-config",
-        s(&monitor),
-    ]);
+        &[
+            "--periodic",
+            "4",
+            "--replan",
+            "off",
+            "--max-false",
+            &max_false.to_string(),
+        ],
+    );
     assert!(
         said.contains("monitor only, the rule chosen again"),
         "{said}"
