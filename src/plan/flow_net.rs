@@ -25,6 +25,8 @@ const L: usize = GRID_SIDE / 2; // 8
 const TAPS: usize = 2 * 4 * 4;
 /// Output channels (encoder) or taps (decoder) computed together.
 const BLOCK: usize = 4;
+// The decoder takes the 32 taps in whole blocks.
+const _: () = assert!(TAPS.is_multiple_of(BLOCK));
 /// Rows of the padded grid, and values in each half of a split padded row.
 const SPLIT_ROWS: usize = S + 2;
 const SPLIT_W: usize = L + 1;
