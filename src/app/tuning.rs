@@ -285,9 +285,13 @@ fn opt(v: Option<usize>) -> String {
 }
 
 impl TuningPanel {
-    /// The default `monitor.toml` beside a model folder (where `kubm eval`
-    /// and `kubm bridge eval` look for it).
+    /// The `monitor.toml` of a model folder: the one the command line runs
+    /// it with ([`crate::monitor::monitor_toml_of`]), else the place beside
+    /// the folder where it would look first.
     pub fn default_path(model_dir: Option<&Path>) -> PathBuf {
+        if let Some(Ok(Some(found))) = model_dir.map(crate::monitor::monitor_toml_of) {
+            return found;
+        }
         model_dir
             .and_then(Path::parent)
             .map_or_else(|| PathBuf::from("monitor.toml"), |p| p.join("monitor.toml"))

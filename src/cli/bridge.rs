@@ -145,7 +145,8 @@ pub struct RecordArgs {
 
 #[derive(Args)]
 pub struct EvalArgs {
-    /// K-UBM model folder (a `monitor.toml` beside it sets the monitor).
+    /// K-UBM model folder (a `monitor.toml` beside or inside it sets the
+    /// monitor).
     #[arg(long)]
     model: PathBuf,
     /// A KODex model folder to evaluate open loop as well.
@@ -208,7 +209,8 @@ pub struct DescribeArgs {
 
 #[derive(Args)]
 pub struct StreamArgs {
-    /// K-UBM model folder.
+    /// K-UBM model folder (a `monitor.toml` beside or inside it sets the
+    /// monitor).
     #[arg(long)]
     model: PathBuf,
     #[arg(long, default_value = "http://127.0.0.1:50051")]
@@ -220,7 +222,7 @@ pub struct StreamArgs {
     /// clamps and holds in the metadata) as a recording `kubm view` opens.
     #[arg(long)]
     record: Option<PathBuf>,
-    /// Replan threshold (px).
+    /// Replan threshold (the monitor metric's unit; default: monitor.toml's or 8 px).
     #[arg(long)]
     threshold: Option<f64>,
     /// Stop after this many control ticks at most.
@@ -442,12 +444,11 @@ fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
     }
     let loaded = kubm::model::load_model(&a.model)?;
     let planner = Planner::from_model(&loaded)?;
-    let monitor_toml = a.model.parent().map(|p| p.join("monitor.toml"));
-    let base = match monitor_toml.as_ref().filter(|p| p.is_file()) {
-        Some(p) => super::closed_loop::read_monitor_config(p, loaded.meta.d_q)?,
-        None => MonitorConfig::default(),
-    };
+    let (base, monitor_toml) = super::common::model_monitor(&a.model, loaded.meta.d_q)?;
     let monitor = super::common::monitor_settings(base, a.threshold, None, loaded.meta.d_q)?;
+    if !quiet {
+        eprintln!("{}", super::common::monitor_origin(monitor_toml.as_deref()));
+    }
     // Plans as long as the bridge's episode (the stream cuts them to it).
     let monitor = MonitorConfig {
         horizon: a.horizon as usize,
@@ -647,6 +648,7 @@ fn eval_cmd(a: EvalArgs, quiet: bool) -> Result<()> {
         "episodes": a.episodes,
         "scenario": scenario,
         "monitor": monitor,
+        "monitor_toml": monitor_toml.as_ref().map(|p| p.display().to_string()),
         "refusals": refusals,
         "scores": scores,
         "secs": started.elapsed().as_secs_f64(),
@@ -859,12 +861,11 @@ fn perturbation_name(p: &kubm::bridge::proto::Perturbation) -> String {
 fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
     let loaded = kubm::model::load_model(&a.model)?;
     let planner = Planner::from_model(&loaded)?;
-    let monitor = super::common::monitor_settings(
-        MonitorConfig::default(),
-        a.threshold,
-        None,
-        loaded.meta.d_q,
-    )?;
+    let (base, monitor_toml) = super::common::model_monitor(&a.model, loaded.meta.d_q)?;
+    let monitor = super::common::monitor_settings(base, a.threshold, None, loaded.meta.d_q)?;
+    if !quiet {
+        eprintln!("{}", super::common::monitor_origin(monitor_toml.as_deref()));
+    }
     let tls = client_tls(&a.endpoint, a.tls_ca.as_deref(), a.tls_domain.as_ref())?;
     let cfg = StreamConfig {
         tls,
@@ -913,7 +914,7 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
         // The bridge went away: keep what was recorded, then fail.
         Err(BridgeError::Lost { error, partial }) => {
             if let Some(path) = a.record.as_ref().filter(|_| !partial.episode.is_empty()) {
-                write_record(path, &a, &partial)?;
+                write_record(path, &a, &cfg, monitor_toml.as_deref(), &partial)?;
                 bail!(
                     "{error}; the {} steps recorded until then are in {}",
                     partial.episode.len(),
@@ -942,7 +943,7 @@ fn stream_cmd(a: StreamArgs, quiet: bool) -> Result<()> {
         .map(|&(_, s)| s)
         .collect();
     if let Some(path) = &a.record {
-        write_record(path, &a, &report)?;
+        write_record(path, &a, &cfg, monitor_toml.as_deref(), &report)?;
     }
     if !quiet {
         for r in &report.refusals {
@@ -999,10 +1000,18 @@ fn is_stopped(e: &BridgeError) -> bool {
 /// Writes what a session did as a recording `kubm view` opens: the episode,
 /// and the bridge log (plans, latencies, replans, refusals, clamps, holds, how
 /// it ended) in its metadata.
-fn write_record(path: &std::path::Path, a: &StreamArgs, report: &StreamReport) -> Result<()> {
+fn write_record(
+    path: &std::path::Path,
+    a: &StreamArgs,
+    cfg: &StreamConfig,
+    monitor_toml: Option<&std::path::Path>,
+    report: &StreamReport,
+) -> Result<()> {
     let log = serde_json::json!({
         "endpoint": a.endpoint,
         "model": a.model.display().to_string(),
+        "monitor": cfg.monitor,
+        "monitor_toml": monitor_toml.map(|p| p.display().to_string()),
         "end": report.end.to_string(),
         "plans_sent": report.plans_sent,
         "plan_latency_secs": report.plan_latency_secs,

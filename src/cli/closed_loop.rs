@@ -20,12 +20,15 @@ use kubm::plan::reactive::ReactivePolicy;
 use kubm::sim::Scenario;
 use kubm::sim::tasks::TaskKind;
 
-use super::common::{ScenarioArg, TaskArg, command_line, progress, write_text};
+use super::common::{
+    ScenarioArg, TaskArg, command_line, progress, read_monitor_config, write_text,
+};
 
 /// The model folders of one task under an evaluation root:
 /// `ROOT/<task>/kubm`, `ROOT/<task>/kodex`, `ROOT/<task>/reactive*`, and the
-/// monitor settings `ROOT/<task>/monitor.toml`. A K-UBM folder given directly
-/// serves its own task.
+/// K-UBM's monitor settings (`ROOT/<task>/monitor.toml`, see
+/// [`kubm::monitor::monitor_toml_of`]). A K-UBM folder given directly serves
+/// its own task, with the `monitor.toml` beside or inside it.
 struct TaskModels {
     kubm: PathBuf,
     kodex: Option<PathBuf>,
@@ -48,12 +51,12 @@ fn task_models(root: &Path, task: TaskKind) -> Result<TaskModels> {
             .collect();
         reactive.sort();
         let kodex = dir.join("kodex");
-        let monitor = dir.join("monitor.toml");
+        let kubm = dir.join("kubm");
         return Ok(TaskModels {
-            kubm: dir.join("kubm"),
+            monitor: kubm::monitor::monitor_toml_of(&kubm)?,
+            kubm,
             kodex: (ModelKind::detect(&kodex) == Some(ModelKind::Kodex)).then_some(kodex),
             reactive,
-            monitor: monitor.is_file().then_some(monitor),
         });
     }
     if ModelKind::detect(root) == Some(ModelKind::Kubm) {
@@ -63,7 +66,7 @@ fn task_models(root: &Path, task: TaskKind) -> Result<TaskModels> {
                 kubm: root.to_path_buf(),
                 kodex: None,
                 reactive: Vec::new(),
-                monitor: None,
+                monitor: kubm::monitor::monitor_toml_of(root)?,
             });
         }
         bail!(
@@ -79,12 +82,6 @@ fn task_models(root: &Path, task: TaskKind) -> Result<TaskModels> {
         task.name(),
         dir.display()
     )
-}
-
-/// Monitor settings from a `monitor.toml`, checked for a robot of `d_q` joints.
-pub fn read_monitor_config(path: &Path, d_q: usize) -> Result<MonitorConfig> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
-    MonitorConfig::from_toml(&text, d_q).with_context(|| format!("{}", path.display()))
 }
 
 #[derive(Args)]
@@ -186,6 +183,13 @@ pub fn eval_closed_loop(a: ClosedLoopArgs, quiet: bool) -> Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("{}", a.out.display()))?;
     for (task, models, planner, monitor, open_cfg, kodex, reactive) in &setups {
         let task = *task;
+        if !quiet {
+            eprintln!(
+                "{}: {}",
+                task.name(),
+                super::common::monitor_origin(models.monitor.as_deref())
+            );
+        }
         configs.insert(
             task.name().into(),
             serde_json::json!({
@@ -193,6 +197,7 @@ pub fn eval_closed_loop(a: ClosedLoopArgs, quiet: bool) -> Result<()> {
                 "kodex": models.kodex.as_ref().map(|p| p.display().to_string()),
                 "reactive": models.reactive.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
                 "monitor": monitor,
+                "monitor_toml": models.monitor.as_ref().map(|p| p.display().to_string()),
             }),
         );
         let mut policies: Vec<Box<dyn Policy + '_>> = vec![

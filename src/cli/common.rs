@@ -230,6 +230,34 @@ pub fn command_line() -> String {
     std::env::args().collect::<Vec<_>>().join(" ")
 }
 
+/// Monitor settings from a `monitor.toml`, checked for a robot of `d_q` joints.
+pub fn read_monitor_config(path: &Path, d_q: usize) -> Result<kubm::monitor::MonitorConfig> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
+    kubm::monitor::MonitorConfig::from_toml(&text, d_q)
+        .with_context(|| format!("{}", path.display()))
+}
+
+/// The monitor settings of a K-UBM folder for a robot of `d_q` joints: its
+/// `monitor.toml` ([`kubm::monitor::monitor_toml_of`]) or kubm's defaults, and the file
+/// they came from.
+pub fn model_monitor(
+    model: &Path,
+    d_q: usize,
+) -> Result<(kubm::monitor::MonitorConfig, Option<PathBuf>)> {
+    match kubm::monitor::monitor_toml_of(model)? {
+        Some(path) => Ok((read_monitor_config(&path, d_q)?, Some(path))),
+        None => Ok((kubm::monitor::MonitorConfig::default(), None)),
+    }
+}
+
+/// Where a command's monitor settings came from, for its output.
+pub fn monitor_origin(path: Option<&Path>) -> String {
+    path.map_or_else(
+        || "monitor settings: kubm's defaults".to_string(),
+        |p| format!("monitor settings: {}", p.display()),
+    )
+}
+
 /// A command's monitor settings: `base` (the defaults or a `monitor.toml`)
 /// with the `--threshold` and `--debounce` flags over it, checked for a robot
 /// of `d_q` joints; an unusable value is refused naming its flag or key.

@@ -11,7 +11,6 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 
 use kubm::eval::prediction::{load_view_model, predict_with};
-use kubm::monitor::MonitorConfig;
 use kubm::viz::export::{FrameFormat, write_frames, write_mcap};
 
 use super::common::{monitor_settings, read_config, read_episode};
@@ -44,7 +43,8 @@ pub struct ExportArgs {
     /// dataset folder with tracked points as a per-frame feature; no model).
     #[arg(long, value_enum, default_value = "mcap")]
     format: ExportFormat,
-    /// K-UBM model folder (every format but lerobot).
+    /// K-UBM model folder (every format but lerobot; a `monitor.toml` beside
+    /// or inside it sets the monitor).
     #[arg(long)]
     model: Option<PathBuf>,
     /// Recording holding the episode (--format lerobot: one or more
@@ -59,7 +59,8 @@ pub struct ExportArgs {
     /// Video encoder of --format lerobot: av1 (SVT-AV1, LeRobot's default) or h264.
     #[arg(long, value_enum, default_value = "av1")]
     codec: CodecArg,
-    /// Replan threshold of the monitor (its metric's unit).
+    /// Replan threshold of the monitor (its metric's unit; default:
+    /// monitor.toml's or 8 px).
     #[arg(long)]
     threshold: Option<f64>,
     #[arg(long)]
@@ -96,12 +97,11 @@ pub fn export(a: ExportArgs, quiet: bool) -> Result<()> {
     let data = data.clone();
     let ep = read_episode(&data, a.episode, &read_cfg)?;
     let model = load_view_model(model_dir).map_err(anyhow::Error::msg)?;
-    let monitor = monitor_settings(
-        MonitorConfig::default(),
-        a.threshold,
-        a.debounce,
-        model.meta.d_q,
-    )?;
+    let (base, monitor_toml) = super::common::model_monitor(model_dir, model.meta.d_q)?;
+    let monitor = monitor_settings(base, a.threshold, a.debounce, model.meta.d_q)?;
+    if !quiet {
+        eprintln!("{}", super::common::monitor_origin(monitor_toml.as_deref()));
+    }
     let pred = predict_with(&model, &monitor, &ep, a.replan)
         .map_err(anyhow::Error::msg)
         .with_context(|| format!("{} episode {}", data.display(), a.episode))?;
@@ -114,6 +114,12 @@ pub fn export(a: ExportArgs, quiet: bool) -> Result<()> {
                 ("model".to_string(), model_dir.display().to_string()),
                 ("threshold".to_string(), rule.threshold.to_string()),
                 ("debounce".to_string(), rule.debounce.to_string()),
+                (
+                    "monitor_toml".to_string(),
+                    monitor_toml
+                        .as_ref()
+                        .map_or_else(String::new, |p| p.display().to_string()),
+                ),
             ]);
             let fired = write_mcap(&a.out, &ep, &pred, &rule, &info)?;
             format!(

@@ -39,7 +39,8 @@ impl RunArgs {
 
 #[derive(Args)]
 pub struct RolloutArgs {
-    /// K-UBM model folder.
+    /// K-UBM model folder (a `monitor.toml` beside or inside it sets the
+    /// monitor).
     #[arg(long)]
     model: PathBuf,
     /// Built-in task (default: the model's task).
@@ -49,7 +50,7 @@ pub struct RolloutArgs {
     run: RunArgs,
     #[arg(long, default_value_t = 100)]
     steps: usize,
-    /// Replan threshold (px).
+    /// Replan threshold (the monitor metric's unit; default: monitor.toml's or 8 px).
     #[arg(long)]
     threshold: Option<f64>,
     /// Replay this recording instead of simulating: the monitor (with
@@ -71,12 +72,16 @@ pub struct RolloutArgs {
 pub fn rollout(a: RolloutArgs, quiet: bool) -> Result<()> {
     let loaded = kubm::model::load_model(&a.model)?;
     let planner = Planner::from_model(&loaded)?;
+    check_steps(a.steps)?;
+    let (base, monitor_toml) = super::common::model_monitor(&a.model, loaded.meta.d_q)?;
     let base = MonitorConfig {
         horizon: a.steps,
-        ..MonitorConfig::default()
+        ..base
     };
-    check_steps(a.steps)?;
     let monitor = monitor_settings(base, a.threshold, None, loaded.meta.d_q)?;
+    if !quiet {
+        eprintln!("{}", super::common::monitor_origin(monitor_toml.as_deref()));
+    }
     let sink = match (&a.save_rrd, a.rerun) {
         (Some(path), _) => Sink::File(path),
         (None, true) => Sink::Viewer,

@@ -9,6 +9,7 @@ pub mod splice;
 pub mod trigger;
 
 use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
@@ -22,6 +23,34 @@ pub use trigger::{
 };
 
 use crate::plan::{Plan, Planner};
+
+/// The `monitor.toml` a model folder runs with, if it has one: beside the
+/// folder (`models/relocate/monitor.toml` for `models/relocate/kubm`, where
+/// `kubm tune --write-config` and the viewer put it) or inside it. One in
+/// each place is refused: which should win is not obvious, and a rule tuned
+/// for a robot must not give way to another without a word. The path is
+/// absolute.
+pub fn monitor_toml_of(model_dir: &Path) -> Result<Option<PathBuf>, MonitorError> {
+    let dir = std::fs::canonicalize(model_dir).map_err(|e| {
+        MonitorError::Config(format!(
+            "{}: cannot open the model folder: {e}",
+            model_dir.display()
+        ))
+    })?;
+    let inside = dir.join("monitor.toml");
+    let beside = dir.parent().map(|p| p.join("monitor.toml"));
+    match (beside.filter(|p| p.is_file()), inside.is_file()) {
+        (Some(beside), true) => Err(MonitorError::Config(format!(
+            "{} and {}: two for the model {}; keep one",
+            beside.display(),
+            inside.display(),
+            model_dir.display()
+        ))),
+        (Some(beside), false) => Ok(Some(beside)),
+        (None, true) => Ok(Some(inside)),
+        (None, false) => Ok(None),
+    }
+}
 
 /// A model the monitor can plan with: K-UBM, KODex, or anything with a
 /// predicted feature per step.
@@ -156,10 +185,6 @@ impl MonitorConfig {
         self.rule.threshold * shape_at(&self.threshold_shape, k)
     }
 
-    /// Every value usable, for a robot of `d_q` joints: a threshold that is a
-    /// number at least 0, a debounce of at least 1, a horizon from 1 to
-    /// [`MAX_HORIZON`], and a rate limit of one finite positive value or one
-    /// per joint. The error names the key as `monitor.toml` spells it.
     /// Parses a `monitor.toml` and checks it for a robot of `d_q` joints.
     pub fn from_toml(text: &str, d_q: usize) -> Result<Self, MonitorError> {
         let cfg: Self = toml::from_str(text)
@@ -168,6 +193,10 @@ impl MonitorConfig {
         Ok(cfg)
     }
 
+    /// Every value usable, for a robot of `d_q` joints: a threshold that is a
+    /// number at least 0, a debounce of at least 1, a horizon from 1 to
+    /// [`MAX_HORIZON`], and a rate limit of one finite positive value or one
+    /// per joint. The error names the key as `monitor.toml` spells it.
     pub fn validate(&self, d_q: usize) -> Result<(), MonitorError> {
         let bad = |key: &str, value: String, expected: &str| {
             Err(MonitorError::Config(format!(

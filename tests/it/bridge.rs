@@ -1042,6 +1042,47 @@ fn stream_a_model_to_the_python_bridge_in_its_dry_run() {
     );
 }
 
+/// `kubm bridge stream` runs with the `monitor.toml` beside the model
+/// folder, as `kubm eval` and `kubm bridge eval` do, and records which; a bad
+/// one is refused before anything connects.
+#[test]
+fn stream_runs_with_the_monitor_toml_beside_the_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::fixture_model_in(dir.path());
+    let toml = model.parent().unwrap().join("monitor.toml");
+    std::fs::write(
+        &toml,
+        "[rule]\nthreshold = 123.5\n[splice]\nmax_step_delta = [0.05]\n",
+    )
+    .unwrap();
+    let mut bridge = serve(&["--sim", "relocate", "--steps", "40"]);
+    let rec = dir.path().join("bridge.mcap");
+    let mut args = stream_args(&model, &bridge.endpoint, "secret");
+    args.extend(["--max-ticks", "20", "--record", common::s(&rec)]);
+    let out = common::kubm(&args);
+    bridge.kill();
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{said}");
+    let shown = std::fs::canonicalize(&toml).unwrap();
+    assert!(
+        said.contains(&format!("monitor settings: {}", shown.display())),
+        "{said}"
+    );
+    let r = kubm::recording::read_recording(&rec, &Default::default()).unwrap();
+    let log: serde_json::Value = serde_json::from_str(&r.info["bridge_log"]).unwrap();
+    assert_eq!(log["monitor"]["rule"]["threshold"], 123.5, "{log}");
+    assert_eq!(log["monitor"]["splice"]["max_step_delta"][0], 0.05, "{log}");
+    assert_eq!(log["monitor_toml"], shown.display().to_string(), "{log}");
+    // A splice limit for 2 joints on a 9-joint robot: refused, naming the
+    // file and the key, with no bridge to reach.
+    std::fs::write(&toml, "[splice]\nmax_step_delta = [0.1, 0.2]\n").unwrap();
+    let err = common::fails(&stream_args(&model, "http://127.0.0.1:9", "secret"));
+    assert!(
+        err.contains(&shown.display().to_string()) && err.contains("splice.max_step_delta"),
+        "{err}"
+    );
+}
+
 fn tls_fixture(name: &str) -> String {
     format!("{}/tests/fixtures/tls/{name}", env!("CARGO_MANIFEST_DIR"))
 }

@@ -299,6 +299,108 @@ fn smoke(task: &str) {
     std::fs::write(&cfg, good).unwrap();
 }
 
+/// A K-UBM folder given to `kubm eval` directly runs with the
+/// `monitor.toml` beside it (where `kubm tune --write-config` puts it) or
+/// inside it, says which, and refuses one in each place before writing
+/// anything.
+#[test]
+fn eval_of_one_model_folder_runs_with_its_monitor_toml() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = crate::common::fixture_model_in(dir.path());
+    let beside = model.parent().unwrap().join("monitor.toml");
+    let inside = model.join("monitor.toml");
+    let toml = "[rule]\nthreshold = 123.5\ndebounce = 2\n\n[splice]\nmax_step_delta = [0.05]\n";
+    let eval = |out: &Path| {
+        let out = crate::common::kubm(&[
+            "eval",
+            "--model",
+            s(&model),
+            "--episodes",
+            "1",
+            "--scenario",
+            "nominal",
+            "--steps",
+            "20",
+            "--no-baselines",
+            "--out",
+            s(out),
+        ]);
+        let err = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(out.status.success(), "{err}");
+        err
+    };
+    let ran_with = |out: &Path| -> serde_json::Value {
+        let run: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+        run["tasks"]["relocate"].clone()
+    };
+    // None: kubm's defaults, and the run says so.
+    let out = dir.path().join("eval-defaults");
+    let said = eval(&out);
+    assert!(
+        said.contains("relocate: monitor settings: kubm's defaults"),
+        "{said}"
+    );
+    let run = ran_with(&out);
+    assert_eq!(run["monitor"]["rule"]["threshold"], 8.0, "{run}");
+    assert!(run["monitor_toml"].is_null(), "{run}");
+    // Beside the folder, then inside it: its settings, and the file named.
+    for file in [&beside, &inside] {
+        std::fs::write(file, toml).unwrap();
+        let out = dir.path().join(format!(
+            "eval-{}",
+            file.parent()
+                .unwrap()
+                .file_name()
+                .unwrap()
+                .to_str()
+                .unwrap()
+        ));
+        let said = eval(&out);
+        let shown = std::fs::canonicalize(file).unwrap();
+        assert!(
+            said.contains(&format!("relocate: monitor settings: {}", shown.display())),
+            "{said}"
+        );
+        let run = ran_with(&out);
+        assert_eq!(run["monitor"]["rule"]["threshold"], 123.5, "{run}");
+        assert_eq!(run["monitor"]["rule"]["debounce"], 2, "{run}");
+        assert_eq!(run["monitor"]["splice"]["max_step_delta"][0], 0.05, "{run}");
+        assert_eq!(run["monitor_toml"], shown.display().to_string(), "{run}");
+        std::fs::remove_file(file).unwrap();
+    }
+    // One in each place: refused, both named, nothing written.
+    std::fs::write(&beside, toml).unwrap();
+    std::fs::write(&inside, toml).unwrap();
+    let refused = dir.path().join("eval-refused");
+    let err = fails(&[
+        "eval",
+        "--model",
+        s(&model),
+        "--episodes",
+        "1",
+        "--out",
+        s(&refused),
+    ]);
+    assert!(
+        err.contains("two for the model")
+            && err.contains(
+                &std::fs::canonicalize(&beside)
+                    .unwrap()
+                    .display()
+                    .to_string()
+            )
+            && err.contains(
+                &std::fs::canonicalize(&inside)
+                    .unwrap()
+                    .display()
+                    .to_string()
+            ),
+        "{err}"
+    );
+    assert!(!refused.exists(), "an output folder was written");
+}
+
 #[test]
 fn relocate_runs_closed_loop() {
     smoke("relocate");

@@ -135,6 +135,18 @@ pub fn fixture_model() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_relocate_model")
 }
 
+/// A copy of [`fixture_model`] at `dir/relocate/kubm`, the layout `kubm
+/// eval --model dir` reads (settings beside it go in `dir/relocate`).
+pub fn fixture_model_in(dir: &Path) -> std::path::PathBuf {
+    let model = dir.join("relocate").join("kubm");
+    std::fs::create_dir_all(&model).unwrap();
+    for f in std::fs::read_dir(fixture_model()).unwrap() {
+        let f = f.unwrap().path();
+        std::fs::copy(&f, model.join(f.file_name().unwrap())).unwrap();
+    }
+    model
+}
+
 /// A tiny K-UBM trained in a few seconds on the relocate sample, in `dir/model`.
 pub fn tiny_model(dir: &Path) -> std::path::PathBuf {
     let out = dir.join("model");
