@@ -363,12 +363,18 @@ impl ViewerApp {
     }
 
     /// The monitor settings of runs made in the app: the tuning window's
-    /// `monitor.toml` when it exists (what `kubm eval` reads beside the
-    /// model), else kubm's defaults, with the current rule; and where they
-    /// came from.
+    /// `monitor.toml` when it exists (before the window names one, the
+    /// model's, which the command line reads), else kubm's defaults, with the
+    /// current rule; and where they came from.
     fn run_monitor(&self) -> Result<(MonitorConfig, String), String> {
-        let path = std::path::Path::new(&self.tuning.toml_path);
-        let (cfg, from) = if !self.tuning.toml_path.is_empty() && path.is_file() {
+        let path = if self.tuning.toml_path.is_empty() {
+            self.model_dir
+                .as_deref()
+                .map(|d| tuning::TuningPanel::default_path(Some(d)))
+        } else {
+            Some(std::path::PathBuf::from(&self.tuning.toml_path))
+        };
+        let (cfg, from) = if let Some(path) = path.as_deref().filter(|p| p.is_file()) {
             let d_q = self
                 .session
                 .as_ref()

@@ -153,7 +153,9 @@ pub struct TuneArgs {
     /// Folder for sweep.csv and sweep.png.
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Write the recommended monitor settings here (TOML, read by `kubm eval`).
+    /// Write the recommended monitor settings here (TOML, read by `kubm eval`;
+    /// the settings tune does not choose are those of the model's
+    /// `monitor.toml`, beside or inside its folder, which its runs use too).
     #[arg(long)]
     write_config: Option<PathBuf>,
     /// Topic map (TOML) for bags recorded with other topic names.
@@ -373,6 +375,30 @@ fn check_sweep(a: &TuneArgs) -> Result<()> {
     Ok(())
 }
 
+/// The settings tune's runs start from: the model's own `monitor.toml`
+/// (its rate limit, splice search, visibility floor and replan state, which
+/// are the robot's and not tune's to choose), with every setting tune does
+/// choose at kubm's default and the 100 steps of `kubm eval`'s episodes.
+fn tune_base(file: &MonitorConfig) -> MonitorConfig {
+    let d = MonitorConfig::default();
+    MonitorConfig {
+        metric: d.metric,
+        motion_steps: d.motion_steps,
+        rule: d.rule,
+        threshold_shape: d.threshold_shape,
+        replan: d.replan,
+        replan_every_steps: d.replan_every_steps,
+        replan_from_start: d.replan_from_start,
+        horizon: d.horizon,
+        splice: kubm::monitor::SpliceConfig {
+            blend_steps: d.splice.blend_steps,
+            blend: d.splice.blend,
+            ..file.splice.clone()
+        },
+        ..file.clone()
+    }
+}
+
 pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     check_sweep(&a)?;
     let periodic = periods(&a.periodic)?;
@@ -385,6 +411,14 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     }
     let model = load_model(&a.model)?;
     let planner = Planner::from_model(&model)?;
+    let (file, file_path) = super::common::model_monitor(&a.model, planner.d_q)?;
+    let base = tune_base(&file);
+    if !quiet {
+        eprintln!(
+            "{} (tune chooses the rule, metric, period, regrasp, shape and blend; the rest as there)",
+            super::common::monitor_origin(file_path.as_deref())
+        );
+    }
     let metric = ErrorMetric::from(a.metric);
     let debounces: Vec<usize> = a
         .debounce
@@ -402,7 +436,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         motion_steps: a.motion_steps,
         replan: false,
         replan_on_goal_change: false,
-        ..MonitorConfig::default()
+        ..base.clone()
     };
     cfg.validate(planner.d_q)
         .map_err(|e| anyhow::anyhow!("--motion-steps {}: {e}", a.motion_steps))?;
@@ -542,7 +576,7 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
     let mut live = MonitorConfig {
         metric,
         motion_steps: a.motion_steps,
-        ..MonitorConfig::default()
+        ..base.clone()
     };
     live.rule.cooldown_steps = a.cooldown;
     live.splice.blend = a.blend_shape.into();
@@ -969,9 +1003,13 @@ pub fn tune(a: TuneArgs, quiet: bool) -> Result<()> {
         )?;
     }
     if let (Some(path), Some((threshold, debounce))) = (&a.write_config, rule) {
+        // What tune chose on the model's own settings, which it keeps (the
+        // file's horizon too: the plan length of `kubm bridge stream`).
         let mut m = MonitorConfig {
             metric,
-            ..MonitorConfig::default()
+            motion_steps: a.motion_steps,
+            horizon: file.horizon,
+            ..base.clone()
         };
         m.rule.threshold = threshold;
         m.rule.debounce = debounce;

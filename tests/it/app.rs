@@ -147,6 +147,39 @@ fn loads_in_the_background_and_reports_errors() {
     h.get_by_label_contains("error: ");
 }
 
+/// The tuning window's `monitor.toml` is the one the command line runs the
+/// opened model with: inside its folder when it is there, else beside it.
+#[test]
+fn the_tuning_window_names_the_models_own_monitor_toml() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::fixture_model_in(dir.path());
+    let inside = model.join("monitor.toml");
+    std::fs::write(&inside, "replan_every_steps = 4\n").unwrap();
+    let beside = model.parent().unwrap().join("monitor.toml");
+    for (file, want) in [(Some(&inside), &inside), (None, &beside)] {
+        if file.is_none() {
+            std::fs::remove_file(&inside).unwrap();
+        }
+        let ctx = egui::Context::default();
+        let app = ViewerApp::new(
+            &ctx,
+            UiState::default(),
+            vec![sample()],
+            Some(model.clone()),
+        );
+        let mut h = harness(app);
+        wait_loaded(&mut h);
+        h.key_press(egui::Key::T);
+        h.run();
+        let shown = h.get_by_label("monitor.toml").value().unwrap_or_default();
+        let want = match file {
+            Some(f) => std::fs::canonicalize(f).unwrap(),
+            None => want.clone(),
+        };
+        assert_eq!(shown, want.display().to_string());
+    }
+}
+
 #[test]
 fn without_a_display_view_says_so() {
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_kubm"))

@@ -549,6 +549,73 @@ fn tune_simulated(
     ok(&args)
 }
 
+/// `kubm tune` starts from the model's own `monitor.toml`: its runs use the
+/// robot's settings there (rate limit, splice search, visibility floor,
+/// replan state), the file it rewrites keeps them beside what tune chose
+/// (the metric's window too), and `kubm eval` then measures its row (the
+/// rate limit of 0.001 per step binds: at kubm's default of 0.2 the arm's
+/// jerk is 4-8x higher on these scenes). The settings tune chooses (rule,
+/// period) are not taken from the file.
+#[test]
+fn tune_keeps_the_models_own_settings_and_runs_with_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = crate::common::fixture_model_in(dir.path());
+    let monitor = dir.path().join("relocate").join("monitor.toml");
+    std::fs::write(
+        &monitor,
+        "min_visible = 5\nreplan_from_command = false\nhorizon = 60\nreplan_every_steps = 3\n\
+         [rule]\nthreshold = 999.0\n[splice]\nmax_step_delta = [0.001]\nsearch_steps = 7\n",
+    )
+    .unwrap();
+    let tune_out = dir.path().join("tune");
+    let said = tune_simulated(
+        &model,
+        &tune_out,
+        &monitor,
+        "1",
+        "2",
+        &[
+            "--metric",
+            "motion",
+            "--motion-steps",
+            "3",
+            "--periodic",
+            "0",
+            "--replan",
+            "on",
+            "--replan-from-start",
+            "off",
+            "--threshold-shape",
+            "off",
+            "--blend-steps",
+            "10",
+        ],
+    );
+    assert!(said.contains("closed loop with replanning"), "{said}");
+    let cfg =
+        kubm::monitor::MonitorConfig::from_toml(&std::fs::read_to_string(&monitor).unwrap(), 9)
+            .unwrap();
+    assert_eq!(cfg.splice.max_step_delta, vec![0.001]);
+    assert_eq!(cfg.splice.search_steps, 7);
+    assert_eq!(cfg.min_visible, 5);
+    assert!(!cfg.replan_from_command);
+    assert_eq!(cfg.horizon, 60);
+    assert_eq!(cfg.metric, kubm::monitor::ErrorMetric::Motion);
+    assert_eq!(cfg.motion_steps, 3);
+    assert_eq!(cfg.replan_every_steps, 0, "a period tune did not choose");
+    assert!(cfg.rule.threshold < 999.0, "{cfg:?}");
+    let verified = std::fs::read_to_string(tune_out.join("closed_loop.csv")).unwrap();
+    let (header, table) = numeric_csv(&verified);
+    let row = written_row(&header, &table, &cfg, cfg.replan).expect("the written rule ran");
+    eval_measures_the_row(
+        dir.path(),
+        &dir.path().join("eval"),
+        &header,
+        row,
+        &verified,
+    );
+}
+
 /// `kubm tune --objective success` writes the closed-loop row with the highest
 /// mean success within the false-trigger budget (over both threshold
 /// families, the periods and the regrasp replan), unless the plan alone does
