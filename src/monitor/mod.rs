@@ -28,10 +28,12 @@ use crate::plan::{Plan, Planner};
 /// folder (`models/relocate/monitor.toml` for `models/relocate/kubm`, where
 /// `kubm tune --write-config` and the viewer put it) or inside it. One in
 /// each place is refused: which should win is not obvious, and a rule tuned
-/// for a robot must not give way to another without a word. The path is
+/// for a robot must not give way to another without a word. "Beside" is
+/// beside the path as given, not where a symbolic link leads, so that
+/// `models/relocate/kubm` may link to a training run elsewhere. The path is
 /// absolute.
 pub fn monitor_toml_of(model_dir: &Path) -> Result<Option<PathBuf>, MonitorError> {
-    let dir = std::fs::canonicalize(model_dir).map_err(|e| {
+    let dir = lexical_absolute(model_dir).map_err(|e| {
         MonitorError::Config(format!(
             "{}: cannot open the model folder: {e}",
             model_dir.display()
@@ -50,6 +52,23 @@ pub fn monitor_toml_of(model_dir: &Path) -> Result<Option<PathBuf>, MonitorError
         (None, true) => Ok(Some(inside)),
         (None, false) => Ok(None),
     }
+}
+
+/// `path` made absolute with `.` and `..` taken away by their names, links
+/// left as they are (`models/relocate/kubm/..` is `models/relocate`).
+fn lexical_absolute(path: &Path) -> std::io::Result<PathBuf> {
+    use std::path::Component;
+    let mut out = PathBuf::new();
+    for c in std::path::absolute(path)?.components() {
+        match c {
+            Component::CurDir => {}
+            Component::ParentDir => {
+                out.pop();
+            }
+            c => out.push(c),
+        }
+    }
+    Ok(out)
 }
 
 /// A model the monitor can plan with: K-UBM, KODex, or anything with a

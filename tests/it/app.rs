@@ -156,8 +156,8 @@ fn the_tuning_window_names_the_models_own_monitor_toml() {
     let inside = model.join("monitor.toml");
     std::fs::write(&inside, "replan_every_steps = 4\n").unwrap();
     let beside = model.parent().unwrap().join("monitor.toml");
-    for (file, want) in [(Some(&inside), &inside), (None, &beside)] {
-        if file.is_none() {
+    for want in [&inside, &beside] {
+        if want == &beside {
             std::fs::remove_file(&inside).unwrap();
         }
         let ctx = egui::Context::default();
@@ -172,10 +172,6 @@ fn the_tuning_window_names_the_models_own_monitor_toml() {
         h.key_press(egui::Key::T);
         h.run();
         let shown = h.get_by_label("monitor.toml").value().unwrap_or_default();
-        let want = match file {
-            Some(f) => std::fs::canonicalize(f).unwrap(),
-            None => want.clone(),
-        };
         assert_eq!(shown, want.display().to_string());
     }
 }

@@ -1063,7 +1063,7 @@ fn stream_runs_with_the_monitor_toml_beside_the_model() {
     bridge.kill();
     let said = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{said}");
-    let shown = std::fs::canonicalize(&toml).unwrap();
+    let shown = toml.clone();
     assert!(
         said.contains(&format!("monitor settings: {}", shown.display())),
         "{said}"

@@ -357,7 +357,7 @@ fn eval_of_one_model_folder_runs_with_its_monitor_toml() {
                 .unwrap()
         ));
         let said = eval(&out);
-        let shown = std::fs::canonicalize(file).unwrap();
+        let shown = file.to_path_buf();
         assert!(
             said.contains(&format!("relocate: monitor settings: {}", shown.display())),
             "{said}"
@@ -384,21 +384,37 @@ fn eval_of_one_model_folder_runs_with_its_monitor_toml() {
     ]);
     assert!(
         err.contains("two for the model")
-            && err.contains(
-                &std::fs::canonicalize(&beside)
-                    .unwrap()
-                    .display()
-                    .to_string()
-            )
-            && err.contains(
-                &std::fs::canonicalize(&inside)
-                    .unwrap()
-                    .display()
-                    .to_string()
-            ),
+            && err.contains(&beside.display().to_string())
+            && err.contains(&inside.display().to_string()),
         "{err}"
     );
     assert!(!refused.exists(), "an output folder was written");
+    // Through a symbolic link: the file beside the link, not beside where
+    // it leads.
+    std::fs::remove_file(&inside).unwrap();
+    let links = dir.path().join("links");
+    std::fs::create_dir(&links).unwrap();
+    std::os::unix::fs::symlink(&model, links.join("kubm")).unwrap();
+    std::fs::write(links.join("monitor.toml"), "[rule]\nthreshold = 55.0\n").unwrap();
+    let out = dir.path().join("eval-link");
+    let link = links.join("kubm");
+    ok(&[
+        "eval",
+        "--model",
+        s(&link),
+        "--episodes",
+        "1",
+        "--scenario",
+        "nominal",
+        "--steps",
+        "20",
+        "--no-baselines",
+        "--out",
+        s(&out),
+        "-q",
+    ]);
+    let run = ran_with(&out);
+    assert_eq!(run["monitor"]["rule"]["threshold"], 55.0, "{run}");
 }
 
 #[test]
