@@ -960,7 +960,7 @@ fn tuning_window_table_sweep_and_monitor_toml() {
     h.get_by_label("save").click();
     h.run();
     h.get_by_label_contains(&format!("wrote {}", toml.display()));
-    let cfg = MonitorConfig::from_toml(&std::fs::read_to_string(&toml).unwrap(), 9).unwrap();
+    let cfg = crate::common::read_monitor_toml(&toml);
     assert_eq!(cfg.rule.threshold, 12.5);
     h.state_mut().push(Command::SetThreshold(3.0));
     h.state_mut().apply_commands();
@@ -977,7 +977,7 @@ fn tuning_window_table_sweep_and_monitor_toml() {
     std::fs::write(&toml, text).unwrap();
     h.get_by_label("save").click();
     h.run();
-    let cfg = MonitorConfig::from_toml(&std::fs::read_to_string(&toml).unwrap(), 9).unwrap();
+    let cfg = crate::common::read_monitor_toml(&toml);
     assert_eq!(cfg.replan_every_steps, 7);
 
     // A threshold that grows along the episode: loaded with the rule, the
@@ -1023,7 +1023,7 @@ fn tuning_window_table_sweep_and_monitor_toml() {
     );
     h.get_by_label("save").click();
     h.run();
-    let cfg = MonitorConfig::from_toml(&std::fs::read_to_string(&toml).unwrap(), 9).unwrap();
+    let cfg = crate::common::read_monitor_toml(&toml);
     assert_eq!(cfg.threshold_shape, shape);
     // A shape with a value that is not finite and > 0 is not taken.
     h.state_mut()

@@ -608,9 +608,7 @@ fn tune_keeps_the_models_own_settings_and_runs_with_them() {
         ],
     );
     assert!(said.contains("closed loop with replanning"), "{said}");
-    let cfg =
-        kubm::monitor::MonitorConfig::from_toml(&std::fs::read_to_string(&monitor).unwrap(), 9)
-            .unwrap();
+    let cfg = crate::common::read_monitor_toml(&monitor);
     assert_eq!(cfg.splice.max_step_delta, vec![0.001]);
     assert_eq!(cfg.splice.search_steps, 7);
     assert_eq!(cfg.min_visible, 5);
@@ -659,9 +657,7 @@ fn the_success_objective_keeps_the_best_closed_loop_row() {
         ],
     );
     assert!(said.contains("objective success: threshold"), "{said}");
-    let cfg =
-        kubm::monitor::MonitorConfig::from_toml(&std::fs::read_to_string(&monitor).unwrap(), 9)
-            .unwrap();
+    let cfg = crate::common::read_monitor_toml(&monitor);
     let text = std::fs::read_to_string(out.join("closed_loop.csv")).unwrap();
     let (header, table) = numeric_csv(&text);
     let col = |name: &str| header.iter().position(|h| h == name).unwrap();
@@ -716,9 +712,7 @@ fn a_jerk_budget_passes_over_rows_that_replan_too_roughly() {
         ];
         rest.extend(extra.iter().map(String::as_str));
         let said = tune_simulated(&kubm_dir, &out, &monitor, "1,2", "2", &rest);
-        let cfg =
-            kubm::monitor::MonitorConfig::from_toml(&std::fs::read_to_string(&monitor).unwrap(), 9)
-                .unwrap();
+        let cfg = crate::common::read_monitor_toml(&monitor);
         let text = std::fs::read_to_string(out.join("closed_loop.csv")).unwrap();
         (said, cfg, text)
     };
@@ -814,9 +808,7 @@ fn tune_figures_are_what_eval_measures_on_the_same_scenes() {
             "{said}"
         );
     }
-    let cfg =
-        kubm::monitor::MonitorConfig::from_toml(&std::fs::read_to_string(&monitor).unwrap(), 9)
-            .unwrap();
+    let cfg = crate::common::read_monitor_toml(&monitor);
     let verified = std::fs::read_to_string(tune_out.join("closed_loop.csv")).unwrap();
     let (header, table) = numeric_csv(&verified);
     let col = |name: &str| header.iter().position(|h| h == name).unwrap();
@@ -936,9 +928,7 @@ fn a_monitor_only_rule_is_chosen_on_monitor_only_runs() {
         said.contains("monitor only, the rule chosen again"),
         "{said}"
     );
-    let cfg =
-        kubm::monitor::MonitorConfig::from_toml(&std::fs::read_to_string(&monitor).unwrap(), 9)
-            .unwrap();
+    let cfg = crate::common::read_monitor_toml(&monitor);
     assert!(!cfg.replan && cfg.replan_every_steps == 0 && !cfg.replan_from_start);
     let text = std::fs::read_to_string(tune_out.join("closed_loop.csv")).unwrap();
     let (header, table) = numeric_csv(&text);

@@ -135,6 +135,13 @@ pub fn fixture_model() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny_relocate_model")
 }
 
+/// The `monitor.toml` at `path`, read and checked for the sim tasks' 9 joints.
+pub fn read_monitor_toml(path: &Path) -> kubm::monitor::MonitorConfig {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    kubm::monitor::MonitorConfig::from_toml(&text, 9)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
 /// A copy of [`fixture_model`] at `dir/relocate/kubm`, the layout `kubm
 /// eval --model dir` reads (settings beside it go in `dir/relocate`).
 pub fn fixture_model_in(dir: &Path) -> std::path::PathBuf {
