@@ -310,11 +310,12 @@ fn eval_of_one_model_folder_runs_with_its_monitor_toml() {
     let beside = model.parent().unwrap().join("monitor.toml");
     let inside = model.join("monitor.toml");
     let toml = "[rule]\nthreshold = 123.5\ndebounce = 2\n\n[splice]\nmax_step_delta = [0.05]\n";
-    let eval = |out: &Path| {
+    // `kubm eval` of one short nominal episode of `model`; its stderr.
+    let eval = |model: &Path, out: &Path| {
         let out = crate::common::kubm(&[
             "eval",
             "--model",
-            s(&model),
+            s(model),
             "--episodes",
             "1",
             "--scenario",
@@ -336,7 +337,7 @@ fn eval_of_one_model_folder_runs_with_its_monitor_toml() {
     };
     // None: kubm's defaults, and the run says so.
     let out = dir.path().join("eval-defaults");
-    let said = eval(&out);
+    let said = eval(&model, &out);
     assert!(
         said.contains("relocate: monitor settings: kubm's defaults"),
         "{said}"
@@ -356,7 +357,7 @@ fn eval_of_one_model_folder_runs_with_its_monitor_toml() {
                 .to_str()
                 .unwrap()
         ));
-        let said = eval(&out);
+        let said = eval(&model, &out);
         let shown = file.to_path_buf();
         assert!(
             said.contains(&format!("relocate: monitor settings: {}", shown.display())),
@@ -397,22 +398,7 @@ fn eval_of_one_model_folder_runs_with_its_monitor_toml() {
     std::os::unix::fs::symlink(&model, links.join("kubm")).unwrap();
     std::fs::write(links.join("monitor.toml"), "[rule]\nthreshold = 55.0\n").unwrap();
     let out = dir.path().join("eval-link");
-    let link = links.join("kubm");
-    ok(&[
-        "eval",
-        "--model",
-        s(&link),
-        "--episodes",
-        "1",
-        "--scenario",
-        "nominal",
-        "--steps",
-        "20",
-        "--no-baselines",
-        "--out",
-        s(&out),
-        "-q",
-    ]);
+    eval(&links.join("kubm"), &out);
     let run = ran_with(&out);
     assert_eq!(run["monitor"]["rule"]["threshold"], 55.0, "{run}");
 }
