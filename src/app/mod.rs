@@ -368,9 +368,13 @@ impl ViewerApp {
     /// current rule; and where they came from.
     fn run_monitor(&self) -> Result<(MonitorConfig, String), String> {
         let path = if self.tuning.toml_path.is_empty() {
-            self.model_dir
-                .as_deref()
-                .map(|d| tuning::TuningPanel::default_path(Some(d)))
+            // The browser has no files to look for.
+            match self.model_dir.as_deref() {
+                Some(d) if !self.web => {
+                    crate::monitor::monitor_toml_of(d).map_err(|e| e.to_string())?
+                }
+                _ => None,
+            }
         } else {
             Some(std::path::PathBuf::from(&self.tuning.toml_path))
         };

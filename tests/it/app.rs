@@ -174,6 +174,31 @@ fn the_tuning_window_names_the_models_own_monitor_toml() {
         let shown = h.get_by_label("monitor.toml").value().unwrap_or_default();
         assert_eq!(shown, want.display().to_string());
     }
+    // One in each place: a run in the app is refused as the command line
+    // refuses it, naming both.
+    std::fs::write(&inside, "replan_every_steps = 4\n").unwrap();
+    std::fs::write(&beside, "replan_every_steps = 4\n").unwrap();
+    let ctx = egui::Context::default();
+    let app = ViewerApp::new(
+        &ctx,
+        UiState::default(),
+        vec![sample()],
+        Some(model.clone()),
+    );
+    let mut h = harness(app);
+    wait_loaded(&mut h);
+    h.state_mut().push(Command::RunSimulation);
+    h.run();
+    assert!(!h.state().is_simulating());
+    let status = h
+        .state()
+        .simulation_status()
+        .unwrap_or_default()
+        .to_string();
+    assert!(
+        status.contains("two for the model") && status.contains(&beside.display().to_string()),
+        "{status}"
+    );
 }
 
 #[test]
