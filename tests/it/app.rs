@@ -156,10 +156,8 @@ fn the_tuning_window_names_the_models_own_monitor_toml() {
     let inside = model.join("monitor.toml");
     std::fs::write(&inside, "replan_every_steps = 4\n").unwrap();
     let beside = model.parent().unwrap().join("monitor.toml");
-    for want in [&inside, &beside] {
-        if want == &beside {
-            std::fs::remove_file(&inside).unwrap();
-        }
+    // The viewer with the sample recording and the model, loaded.
+    let opened = || {
         let ctx = egui::Context::default();
         let app = ViewerApp::new(
             &ctx,
@@ -169,6 +167,13 @@ fn the_tuning_window_names_the_models_own_monitor_toml() {
         );
         let mut h = harness(app);
         wait_loaded(&mut h);
+        h
+    };
+    for want in [&inside, &beside] {
+        if want == &beside {
+            std::fs::remove_file(&inside).unwrap();
+        }
+        let mut h = opened();
         h.key_press(egui::Key::T);
         h.run();
         let shown = h.get_by_label("monitor.toml").value().unwrap_or_default();
@@ -178,15 +183,7 @@ fn the_tuning_window_names_the_models_own_monitor_toml() {
     // refuses it, naming both.
     std::fs::write(&inside, "replan_every_steps = 4\n").unwrap();
     std::fs::write(&beside, "replan_every_steps = 4\n").unwrap();
-    let ctx = egui::Context::default();
-    let app = ViewerApp::new(
-        &ctx,
-        UiState::default(),
-        vec![sample()],
-        Some(model.clone()),
-    );
-    let mut h = harness(app);
-    wait_loaded(&mut h);
+    let mut h = opened();
     h.state_mut().push(Command::RunSimulation);
     h.run();
     assert!(!h.state().is_simulating());
