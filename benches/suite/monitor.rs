@@ -95,6 +95,26 @@ fn flow_planner(hidden: usize, rng: &mut Rng) -> (Planner, FlowNet) {
     (planner, flow)
 }
 
+/// The fast forms with every plan made whole when it is made (actions and
+/// all feature rows), as the monitor planned before it left the feature rows
+/// to the steps that read them.
+struct Whole<'a>(&'a Planner);
+
+impl PlanSource for Whole<'_> {
+    fn d_q(&self) -> usize {
+        self.0.d_q
+    }
+    fn observe_feature(&self, points_px: &[[f32; 2]]) -> Option<Vec<f32>> {
+        self.0.observe_feature(points_px)
+    }
+    fn plan_from(&self, q: &[f64], feature: &[f32], goal: &[f64], horizon: usize) -> Plan {
+        self.0.plan_from(q, feature, goal, horizon)
+    }
+    fn predicted_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>> {
+        self.0.predicted_points(feature)
+    }
+}
+
 /// The monitor's path before the fast forms: flow network written loop by
 /// loop, plans by the plain rollout `z <- K z`.
 struct Direct<'a>(&'a Planner, &'a FlowNet);
@@ -189,6 +209,11 @@ fn bench_monitor_step(c: &mut Criterion) {
             &planner,
             &motion,
         );
+        steps(
+            &format!("monitor_100_steps_{name}_fast_motion_whole_plans"),
+            &Whole(&planner),
+            &motion,
+        );
         if name == "replan_every_10" {
             // The splice shapes on the motion metric's replans, beside the
             // default (smooth, 10 steps) above: the least-jerk quintic, and
@@ -211,7 +236,12 @@ fn bench_monitor_step(c: &mut Criterion) {
                 steps(&id, &planner, &spliced);
             }
         }
-        let sources: [(&str, &dyn PlanSource); 2] = [("fast", &planner), ("direct", &direct)];
+        let whole = Whole(&planner);
+        let sources: [(&str, &dyn PlanSource); 3] = [
+            ("fast", &planner),
+            ("fast_whole_plans", &whole),
+            ("direct", &direct),
+        ];
         for (path, source) in sources {
             steps(&format!("monitor_100_steps_{name}_{path}"), source, &cfg);
         }
@@ -234,6 +264,23 @@ fn bench_monitor_step(c: &mut Criterion) {
     });
     c.bench_function("replan_100_steps_rollout", |b| {
         b.iter(|| planner.plan(&xi, 100))
+    });
+    // What a replan in the monitor computes now: the latent, the actions and
+    // the bound; then one block of feature rows, as a step reads them.
+    c.bench_function("replan_100_steps_spectral_actions", |b| {
+        b.iter(|| planner.plan_actions(&xi, 100))
+    });
+    c.bench_function("replan_latent", |b| b.iter(|| planner.latent(&xi)));
+    c.bench_function("replan_feature_block", |b| {
+        b.iter_batched_ref(
+            || planner.plan_actions(&xi, 100),
+            |(plan, pending)| {
+                if let Some(p) = pending {
+                    p.fill(plan, 10);
+                }
+            },
+            BatchSize::SmallInput,
+        )
     });
 }
 criterion_group!(benches, bench_sweep, bench_monitor_step);

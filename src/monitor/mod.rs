@@ -22,6 +22,7 @@ pub use trigger::{
     triggers, triggers_shaped,
 };
 
+use crate::plan::spectral::PendingFeatures;
 use crate::plan::{Plan, Planner};
 
 /// The `monitor.toml` a model folder runs with, if it has one: beside the
@@ -81,6 +82,18 @@ pub trait PlanSource {
     /// A plan of `horizon` steps from joint state `q`, observed feature and goal;
     /// step 0 is the command for the current step.
     fn plan_from(&self, q: &[f64], feature: &[f32], goal: &[f64], horizon: usize) -> Plan;
+    /// [`Self::plan_from`] with the feature rows left to compute when the
+    /// monitor reads them: the actions whole, the features NaN until the
+    /// [`PendingFeatures`] fills them. By default the plan is whole.
+    fn plan_actions_from(
+        &self,
+        q: &[f64],
+        feature: &[f32],
+        goal: &[f64],
+        horizon: usize,
+    ) -> (Plan, Option<PendingFeatures>) {
+        (self.plan_from(q, feature, goal, horizon), None)
+    }
     /// The points (pixels) a predicted feature stands for.
     fn predicted_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>>;
     /// One-time work before a control loop (so that no step pays for it).
@@ -108,6 +121,17 @@ impl PlanSource for Planner {
         let q: Vec<f32> = q.iter().map(|&v| v as f32).collect();
         let goal: Vec<f32> = goal.iter().map(|&v| v as f32).collect();
         self.plan_fast(&self.behavioral_state(&q, feature, &goal), horizon)
+    }
+    fn plan_actions_from(
+        &self,
+        q: &[f64],
+        feature: &[f32],
+        goal: &[f64],
+        horizon: usize,
+    ) -> (Plan, Option<PendingFeatures>) {
+        let q: Vec<f32> = q.iter().map(|&v| v as f32).collect();
+        let goal: Vec<f32> = goal.iter().map(|&v| v as f32).collect();
+        self.plan_actions(&self.behavioral_state(&q, feature, &goal), horizon)
     }
     fn predicted_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>> {
         self.decode_points(feature)
@@ -415,9 +439,13 @@ pub enum MonitorError {
 pub struct Monitor<'a, S: PlanSource + ?Sized> {
     source: &'a S,
     trigger: TriggerState,
+    /// Follows the plan's actions (it holds no features).
     follower: Follower,
     goal: Vec<f64>,
     trace: MonitorTrace,
+    /// Per plan of the trace, its feature rows not computed yet: a replan
+    /// computes only the actions, and each step the row it reads.
+    pending: Vec<Option<PendingFeatures>>,
     /// The follower and goal before the last replan, to go back to.
     before_replan: Option<(Follower, Vec<f64>)>,
     /// Joints at the first step (`replan_from_start`).
@@ -451,7 +479,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         config.validate(source.d_q())?;
         let feature = observed_feature(source, input)?;
         source.observe(true, input.q, &feature);
-        let plan = finite_plan(
+        let (mut plan, pending) = finite_plan(
             source,
             input.q,
             &feature,
@@ -459,10 +487,15 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             config.horizon,
             input.step,
         )?;
-        let follower = Follower::new(plan.clone(), 0, input.step, &config.splice);
+        // The first plan is made before the control loop: whole at once.
+        if let Some(mut p) = pending {
+            p.complete(&mut plan);
+        }
+        let follower = Follower::new(plan.actions_only(), 0, input.step, &config.splice);
         Ok(Self {
             source,
             trigger: TriggerState::default(),
+            pending: vec![None],
             before_replan: None,
             follower,
             goal: input.goal.to_vec(),
@@ -485,14 +518,38 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         })
     }
 
+    /// The trace so far. Its plans' actions are whole, and so is the first
+    /// plan; a later plan's features are computed where the monitor has
+    /// read them, which includes the row of every trace step (its `plan_id`
+    /// and `plan_index`), and are NaN elsewhere until [`Self::into_trace`].
     pub fn trace(&self) -> &MonitorTrace {
         &self.trace
     }
-    pub fn into_trace(self) -> MonitorTrace {
+    /// The whole trace, every plan's features computed.
+    pub fn into_trace(mut self) -> MonitorTrace {
+        for (record, pending) in self.trace.plans.iter_mut().zip(&mut self.pending) {
+            if let Some(p) = pending {
+                p.complete(&mut record.plan);
+            }
+        }
         self.trace
     }
+    /// The plan followed, as in [`Self::trace`].
     pub fn current_plan(&self) -> &Plan {
-        self.follower.plan()
+        self.trace
+            .plans
+            .get(self.follower.plan_id())
+            .map_or_else(|| self.follower.plan(), |r| &r.plan)
+    }
+
+    /// Computes feature row `index` of plan `id` if it is pending.
+    fn fill_row(&mut self, id: usize, index: usize) {
+        if let (Some(Some(p)), Some(r)) = (self.pending.get_mut(id), self.trace.plans.get_mut(id)) {
+            p.fill(&mut r.plan, index);
+            if p.is_complete() {
+                self.pending[id] = None;
+            }
+        }
     }
 
     /// Goes back to the plan followed before the last replan, when the new
@@ -514,14 +571,18 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
     /// One control step: compare, maybe replan, and return the joint command.
     pub fn step(&mut self, input: &MonitorInput) -> Result<Vec<f64>, MonitorError> {
         self.before_replan = None;
-        let cfg = &self.trace.config;
         let index = self.follower.index_at(input.step);
-        let plan = self.follower.plan();
-        let predicted_feature = if plan.horizon > 0 {
-            plan.feature(index).to_vec()
-        } else {
-            Vec::new()
-        };
+        let plan_id = self.follower.plan_id();
+        if self.trace.config.metric == ErrorMetric::Motion {
+            // The motion metric reads the row of the step the plan was entered
+            // at too: one product from there covers both.
+            self.fill_row(plan_id, self.follower.index_at(self.plan_made_at()));
+        }
+        self.fill_row(plan_id, index);
+        let cfg = &self.trace.config;
+        let predicted_feature = feature_row(&self.trace.plans, plan_id, index)
+            .map(<[f32]>::to_vec)
+            .unwrap_or_default();
         // The tracked points' feature, encoded only when this step reads it
         // (a replan below encodes it when this did not).
         let observed = (self.source.observes_every_step() || cfg.metric == ErrorMetric::Cosine)
@@ -624,26 +685,30 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
             observed_px: input.points_px,
             visible: input.visible,
         };
-        let mut lit = self
+        let lit = |s: &Seen| s.lit && s.step >= entered && s.step < input.step;
+        let then = self
             .seen
             .iter()
-            .filter(|s| s.lit && s.step >= entered && s.step < input.step);
-        let then = lit
-            .clone()
-            .find(|s| s.step >= from)
-            .or_else(|| lit.next_back());
-        let value = match then {
+            .position(|s| lit(s) && s.step >= from)
+            .or_else(|| self.seen.iter().rposition(lit));
+        // The plan followed predicted that step too when it was made before.
+        let then_index = then
+            .map(|k| &self.seen[k])
+            .filter(|s| s.plan_id != plan_id)
+            .map(|s| self.follower.index_at(s.step));
+        if let Some(index) = then_index {
+            self.fill_row(plan_id, index);
+        }
+        let value = match then.map(|k| &self.seen[k]) {
             Some(then) => {
                 let decoded;
-                let then_predicted = if then.plan_id == plan_id {
-                    &then.predicted_px
-                } else {
-                    let plan = self.follower.plan();
-                    let index = self.follower.index_at(then.step);
-                    decoded = (plan.horizon > 0)
-                        .then(|| self.source.predicted_points(plan.feature(index)))
-                        .flatten()?;
-                    &decoded
+                let then_predicted = match then_index {
+                    None => &then.predicted_px,
+                    Some(index) => {
+                        let feature = feature_row(&self.trace.plans, plan_id, index)?;
+                        decoded = self.source.predicted_points(feature)?;
+                        &decoded
+                    }
                 };
                 let then = PointsAt {
                     predicted_px: then_predicted,
@@ -708,7 +773,7 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         } else {
             current.clone()
         };
-        let plan = finite_plan(
+        let (plan, pending) = finite_plan(
             self.source,
             &joints,
             feature,
@@ -746,14 +811,20 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
         }
         self.before_replan = Some((self.follower.clone(), self.goal.clone()));
         self.goal = input.goal.to_vec();
-        self.follower
-            .switch(plan.clone(), new_id, input.step, splice_index, &splice);
+        self.follower.switch(
+            plan.actions_only(),
+            new_id,
+            input.step,
+            splice_index,
+            &splice,
+        );
         self.trace.plans.push(PlanRecord {
             id: new_id,
             step: input.step,
             splice_index,
             plan,
         });
+        self.pending.push(pending);
         self.trace.replans.push(replan);
         Ok(())
     }
@@ -761,6 +832,8 @@ impl<'a, S: PlanSource + ?Sized> Monitor<'a, S> {
 
 /// A plan made at `step`, refused when it holds a value that is not finite:
 /// every plan the monitor follows, first or replanned, comes through here.
+/// Pending feature rows count as finite only when the eigenvalues' bound
+/// vouches for all of them; otherwise they are computed here and looked at.
 fn finite_plan<S: PlanSource + ?Sized>(
     source: &S,
     q: &[f64],
@@ -768,11 +841,23 @@ fn finite_plan<S: PlanSource + ?Sized>(
     goal: &[f64],
     horizon: usize,
     step: usize,
-) -> Result<Plan, MonitorError> {
-    let plan = source.plan_from(q, feature, goal, horizon);
-    plan.check_finite()
-        .map_err(|plan| MonitorError::NonFinitePlan { step, plan })?;
-    Ok(plan)
+) -> Result<(Plan, Option<PendingFeatures>), MonitorError> {
+    let (mut plan, mut pending) = source.plan_actions_from(q, feature, goal, horizon);
+    if let Some(mut p) = pending.take_if(|p| !p.bounded()) {
+        p.complete(&mut plan);
+    }
+    let checked = match pending {
+        Some(_) => plan.check_actions_finite(),
+        None => plan.check_finite(),
+    };
+    checked.map_err(|plan| MonitorError::NonFinitePlan { step, plan })?;
+    Ok((plan, pending))
+}
+
+/// Feature row `index` of plan `id` (`None` past its horizon).
+fn feature_row(plans: &[PlanRecord], id: usize, index: usize) -> Option<&[f32]> {
+    let plan = &plans.get(id)?.plan;
+    (index < plan.horizon).then(|| plan.feature(index))
 }
 
 fn observed_feature<S: PlanSource + ?Sized>(

@@ -212,6 +212,7 @@ impl Follower {
         }
     }
 
+    /// The plan followed, as given (the monitor gives it the actions only).
     pub fn plan(&self) -> &Plan {
         &self.plan
     }

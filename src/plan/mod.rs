@@ -58,22 +58,25 @@ pub struct NonFinitePlan {
 impl Plan {
     /// The first value that is not finite, as an error.
     pub fn check_finite(&self) -> Result<(), NonFinitePlan> {
-        let find = |values: &[f32], width: usize, what| {
-            values
-                .iter()
-                .position(|v| !v.is_finite())
-                .map(|i| NonFinitePlan {
-                    step: i / width.max(1) + 1,
-                    what,
-                    index: i % width.max(1),
-                    value: values[i],
-                })
-        };
-        match find(&self.actions, self.d_q, "action")
-            .or_else(|| find(&self.features, self.d_feat, "feature"))
-        {
-            Some(e) => Err(e),
-            None => Ok(()),
+        self.check_actions_finite()?;
+        find_non_finite(&self.features, self.d_feat, "feature").map_or(Ok(()), Err)
+    }
+
+    /// The first action that is not finite, as an error (the features are
+    /// not looked at).
+    pub fn check_actions_finite(&self) -> Result<(), NonFinitePlan> {
+        find_non_finite(&self.actions, self.d_q, "action").map_or(Ok(()), Err)
+    }
+
+    /// The plan with its actions and no features (`features` empty; `d_feat`
+    /// kept): what a follower of its actions holds.
+    pub fn actions_only(&self) -> Self {
+        Self {
+            horizon: self.horizon,
+            d_q: self.d_q,
+            d_feat: self.d_feat,
+            actions: self.actions.clone(),
+            features: Vec::new(),
         }
     }
 
@@ -83,6 +86,19 @@ impl Plan {
     pub fn feature(&self, t: usize) -> &[f32] {
         &self.features[t * self.d_feat..(t + 1) * self.d_feat]
     }
+}
+
+/// The first value of `values` (rows of `width`) that is not finite.
+fn find_non_finite(values: &[f32], width: usize, what: &'static str) -> Option<NonFinitePlan> {
+    values
+        .iter()
+        .position(|v| !v.is_finite())
+        .map(|i| NonFinitePlan {
+            step: i / width.max(1) + 1,
+            what,
+            index: i % width.max(1),
+            value: values[i],
+        })
 }
 
 /// The runtime form of a trained model.
@@ -333,6 +349,25 @@ impl Planner {
         match self.spectral() {
             Some(s) => s.plan(&self.latent(xi0), horizon),
             None => self.plan(xi0, horizon),
+        }
+    }
+
+    /// [`Self::plan_fast`] with the feature rows left to compute when read:
+    /// through the spectral form the actions are whole and the returned
+    /// [`spectral::PendingFeatures`] fills the features (NaN until then);
+    /// by the rollout the plan is whole and there is nothing pending.
+    pub fn plan_actions(
+        &self,
+        xi0: &[f32],
+        horizon: usize,
+    ) -> (Plan, Option<spectral::PendingFeatures>) {
+        match &self.spectral_state().0 {
+            Some(s) => {
+                let mut plan = Plan::default();
+                let pending = s.plan_actions_into(&self.latent(xi0), horizon, &mut plan);
+                (plan, Some(pending))
+            }
+            None => (self.plan(xi0, horizon), None),
         }
     }
 

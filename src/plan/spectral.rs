@@ -10,6 +10,16 @@
 //! `d_z` columns in all, so the coefficients are one real `d_z x d_z` product
 //! with `z_0`, the powers advance as straight vector loops, and the plan is one
 //! `T x d_z` by `d_z x d_out` product.
+//!
+//! Most of that product is the feature rows (128 of the 137 read-out rows at
+//! the sim tasks' size), which a monitor reads one step at a time, and after a
+//! replan only until the next one. [`SpectralPlanner::plan_actions_into`]
+//! makes the actions whole and leaves the feature rows to a
+//! [`PendingFeatures`], which computes a few at a time when they are read,
+//! and the rest when the plan is complete; a bound from the eigenvalues says
+//! at once whether any of them could fail to be finite.
+
+use std::sync::Arc;
 
 use faer::c64;
 use nalgebra::{DMatrix, DVector};
@@ -42,6 +52,40 @@ fn matmul<R, C, S1, S2, S3, K>(
     S2: nalgebra::Storage<f32, R, K>,
     S3: nalgebra::Storage<f32, K, C>,
 {
+    product(out, a, b, false);
+}
+
+/// [`matmul`] for an `a` of few rows: gemm is handed the transposed product
+/// `out^T = b^T a^T`, whose kernels tile the long side by 16 and the short by
+/// 6 (AVX2), where 9 action rows would fill 9 of 16.
+fn matmul_short<R, C, S1, S2, S3, K>(
+    out: &mut nalgebra::Matrix<f32, R, C, S1>,
+    a: &nalgebra::Matrix<f32, R, K, S2>,
+    b: &nalgebra::Matrix<f32, K, C, S3>,
+) where
+    R: nalgebra::Dim,
+    C: nalgebra::Dim,
+    K: nalgebra::Dim,
+    S1: nalgebra::StorageMut<f32, R, C>,
+    S2: nalgebra::Storage<f32, R, K>,
+    S3: nalgebra::Storage<f32, K, C>,
+{
+    product(out, a, b, true);
+}
+
+fn product<R, C, S1, S2, S3, K>(
+    out: &mut nalgebra::Matrix<f32, R, C, S1>,
+    a: &nalgebra::Matrix<f32, R, K, S2>,
+    b: &nalgebra::Matrix<f32, K, C, S3>,
+    transposed: bool,
+) where
+    R: nalgebra::Dim,
+    C: nalgebra::Dim,
+    K: nalgebra::Dim,
+    S1: nalgebra::StorageMut<f32, R, C>,
+    S2: nalgebra::Storage<f32, R, K>,
+    S3: nalgebra::Storage<f32, K, C>,
+{
     let (m, n, k) = (a.nrows(), b.ncols(), a.ncols());
     assert!(
         out.nrows() == m && out.ncols() == n && b.nrows() == k,
@@ -53,25 +97,46 @@ fn matmul<R, C, S1, S2, S3, K>(
     let (out_rs, out_cs) = out.strides();
     let (a_rs, a_cs) = a.strides();
     let (b_rs, b_cs) = b.strides();
+    // (rows, columns, column stride, row stride) of the destination and the
+    // two operands as gemm sees them: the transpose of a matrix is the same
+    // buffer with its strides swapped.
+    let (rows, cols, dst, lhs, rhs) = if transposed {
+        (
+            n,
+            m,
+            (out_rs, out_cs),
+            (b.as_ptr(), b_rs, b_cs),
+            (a.as_ptr(), a_rs, a_cs),
+        )
+    } else {
+        (
+            m,
+            n,
+            (out_cs, out_rs),
+            (a.as_ptr(), a_cs, a_rs),
+            (b.as_ptr(), b_cs, b_rs),
+        )
+    };
     // SAFETY: the shapes were checked above and the strides are the matrices'
-    // own, so every index gemm forms is inside the three buffers; `out` is
+    // own (swapped for a transpose, which describes the transpose over the same
+    // buffer), so every index gemm forms is inside the three buffers; `out` is
     // borrowed mutably, so it aliases neither input. With `read_dst` false,
     // `out` is only written.
     unsafe {
         gemm::gemm(
-            m,
-            n,
+            rows,
+            cols,
             k,
             out.as_mut_ptr(),
-            out_cs as isize,
-            out_rs as isize,
+            dst.0 as isize,
+            dst.1 as isize,
             false,
-            a.as_ptr(),
-            a_cs as isize,
-            a_rs as isize,
-            b.as_ptr(),
-            b_cs as isize,
-            b_rs as isize,
+            lhs.0,
+            lhs.1 as isize,
+            lhs.2 as isize,
+            rhs.0,
+            rhs.1 as isize,
+            rhs.2 as isize,
             0.0,
             1.0,
             false,
@@ -108,16 +173,45 @@ pub struct SpectralPlanner {
     coef: DMatrix<f32>,
     /// Real basis: `d_out` read-out coordinates by `d_z` columns.
     basis: DMatrix<f32>,
+    /// Per column, the sum of the absolute values of its feature rows (f64).
+    feature_abs: Vec<f64>,
+    /// Per column, its eigenvalue's modulus (f64).
+    modulus: Vec<f64>,
 }
 
-/// Reusable buffers for [`SpectralPlanner::plan_into`].
+/// Largest value a column or a feature may reach for
+/// [`PendingFeatures::bounded`] to vouch that the plan's features are finite
+/// (far below `f32::MAX`, 3.4e38, so rounding cannot cross it).
+const FEATURE_BOUND: f64 = 1e30;
+
+/// Feature rows a [`PendingFeatures`] computes at once when one is read: one
+/// product of `d_feat x d_z` by `d_z x FEATURE_BLOCK`. Six is the width of
+/// `gemm`'s AVX2 kernel, so the product wastes none of it; rows computed
+/// ahead and not read before the next replan are wasted, so more costs more.
+pub const FEATURE_BLOCK: usize = 6;
+
+/// The feature rows of a plan made by [`SpectralPlanner::plan_actions_into`]
+/// that have not been computed yet. Until [`Self::complete`], the plan's
+/// unfilled feature values are NaN, so a row read without [`Self::fill`] can
+/// never pass for a prediction.
 #[derive(Debug, Clone)]
-pub struct SpectralScratch {
-    state: DVector<f32>,
+pub struct PendingFeatures {
+    planner: Arc<SpectralPlanner>,
+    columns: Columns,
+    filled: Vec<bool>,
+    remaining: usize,
+    /// Whether every feature is finite by [`SpectralPlanner::features_bounded`].
+    bounded: bool,
+}
+
+/// The column values of one plan at every step, which its actions were
+/// computed from and its feature rows are.
+#[derive(Debug, Clone)]
+struct Columns {
+    /// Before the first step (`coef z_0`).
+    coefficients: Vec<f32>,
     /// `d_z x T`: column t holds the column values at plan step t + 1.
     powers: DMatrix<f32>,
-    /// `d_out x T`: column t is plan step t + 1.
-    out: DMatrix<f32>,
 }
 
 impl SpectralPlanner {
@@ -189,8 +283,21 @@ impl SpectralPlanner {
         }
         let coef = DMatrix::from_fn(n, n, |r, j| cols[r].0[j] as f32);
         let basis = DMatrix::from_fn(d_out, n, |o, c| cols[c].1[o] as f32);
-        let pair_re = pair.iter().map(|l| l.re as f32).collect();
-        let pair_im = pair.iter().map(|l| l.im as f32).collect();
+        let feature_abs = (0..n)
+            .map(|c| (d_q..d_out).map(|o| f64::from(basis[(o, c)]).abs()).sum())
+            .collect();
+        let pair_re: Vec<f32> = pair.iter().map(|l| l.re as f32).collect();
+        let pair_im: Vec<f32> = pair.iter().map(|l| l.im as f32).collect();
+        let pair_modulus = pair_re
+            .iter()
+            .zip(&pair_im)
+            .map(|(&re, &im)| f64::from(re).hypot(f64::from(im)));
+        let modulus = real
+            .iter()
+            .map(|&l: &f32| f64::from(l).abs())
+            .chain(pair_modulus.clone())
+            .chain(pair_modulus)
+            .collect();
         Ok(Self {
             d_q,
             d_feat,
@@ -202,6 +309,8 @@ impl SpectralPlanner {
             pair_im,
             coef,
             basis,
+            feature_abs,
+            modulus,
         })
     }
 
@@ -211,14 +320,6 @@ impl SpectralPlanner {
 
     pub fn eigenvalues(&self) -> &[c64] {
         &self.eigenvalues
-    }
-
-    pub fn scratch(&self, horizon: usize) -> SpectralScratch {
-        SpectralScratch {
-            state: DVector::zeros(self.d_z),
-            powers: DMatrix::zeros(self.d_z, horizon),
-            out: DMatrix::zeros(self.d_q + self.d_feat, horizon),
-        }
     }
 
     /// Column coefficients for `z0`.
@@ -284,41 +385,117 @@ impl SpectralPlanner {
         }
     }
 
-    /// A whole plan of `horizon` steps from `z0` into `plan`, reusing `s` (sized by
-    /// [`Self::scratch`] for this horizon).
-    pub fn plan_into(
-        &self,
+    /// A whole plan of `horizon` steps from `z0` into `plan`: the actions,
+    /// then every feature row.
+    pub fn plan_into(&self, z0: &DVector<f32>, horizon: usize, plan: &mut Plan) {
+        let columns = self.actions_into(z0, horizon, plan);
+        self.features_into(&columns, plan, 0, horizon);
+    }
+
+    /// A plan of `horizon` steps from `z0` with its actions whole and its
+    /// feature rows left to the returned [`PendingFeatures`] (NaN until
+    /// filled). The actions, and the features once filled, are those of
+    /// [`Self::plan_into`], to the bit.
+    pub fn plan_actions_into(
+        self: &Arc<Self>,
         z0: &DVector<f32>,
         horizon: usize,
         plan: &mut Plan,
-        s: &mut SpectralScratch,
-    ) {
-        if s.powers.ncols() != horizon || s.powers.nrows() != self.d_z {
-            *s = self.scratch(horizon);
+    ) -> PendingFeatures {
+        let columns = self.actions_into(z0, horizon, plan);
+        let bounded = self.features_bounded(&columns.coefficients, horizon);
+        PendingFeatures {
+            planner: Arc::clone(self),
+            columns,
+            filled: vec![false; horizon],
+            remaining: horizon,
+            bounded,
         }
-        matmul(&mut s.state, &self.coef, z0);
-        for t in 0..horizon {
-            self.advance(s.state.as_mut_slice());
-            s.powers.column_mut(t).copy_from(&s.state);
+    }
+
+    /// The column values of every step from `z0` and the plan's actions;
+    /// the features NaN.
+    fn actions_into(&self, z0: &DVector<f32>, horizon: usize, plan: &mut Plan) -> Columns {
+        let mut state = DVector::zeros(self.d_z);
+        matmul(&mut state, &self.coef, z0);
+        let coefficients = state.as_slice().to_vec();
+        // Filled as it is computed (no zeroing first): column after column.
+        let mut values = Vec::with_capacity(self.d_z * horizon);
+        for _ in 0..horizon {
+            self.advance(state.as_mut_slice());
+            values.extend_from_slice(state.as_slice());
         }
-        matmul(&mut s.out, &self.basis, &s.powers);
+        let powers = DMatrix::from_vec(self.d_z, horizon, values);
         plan.horizon = horizon;
         plan.d_q = self.d_q;
         plan.d_feat = self.d_feat;
         plan.actions.resize(horizon * self.d_q, 0.0);
-        plan.features.resize(horizon * self.d_feat, 0.0);
+        plan.features.clear();
+        plan.features.resize(horizon * self.d_feat, f32::NAN);
+        // The plan's actions, `d_q x T` column-major.
+        let mut out = nalgebra::DMatrixViewMut::from_slice(&mut plan.actions, self.d_q, horizon);
+        matmul_short(&mut out, &self.basis.rows(0, self.d_q), &powers);
+        Columns {
+            coefficients,
+            powers,
+        }
+    }
+
+    /// Feature rows `t0..t1` of `plan` from its columns.
+    fn features_into(&self, c: &Columns, plan: &mut Plan, t0: usize, t1: usize) {
+        let (d_q, d_feat) = (self.d_q, self.d_feat);
+        let n = t1.saturating_sub(t0);
+        if n == 0 || t1 > c.powers.ncols() || plan.features.len() < t1 * d_feat {
+            return;
+        }
+        // Rows t0..t1 of the plan's features, `d_feat x n` column-major.
+        let rows = &mut plan.features[t0 * d_feat..t1 * d_feat];
+        let mut out = nalgebra::DMatrixViewMut::from_slice(rows, d_feat, n);
+        matmul(
+            &mut out,
+            &self.basis.rows(d_q, d_feat),
+            &c.powers.columns(t0, n),
+        );
         let inv = 1.0 / self.scale;
-        for t in 0..horizon {
-            let col = s.out.column(t);
-            plan.actions[t * self.d_q..(t + 1) * self.d_q]
-                .copy_from_slice(&col.as_slice()[..self.d_q]);
-            for (f, &v) in plan.features[t * self.d_feat..(t + 1) * self.d_feat]
-                .iter_mut()
-                .zip(&col.as_slice()[self.d_q..])
-            {
-                *f = v * inv;
+        for f in &mut plan.features[t0 * d_feat..t1 * d_feat] {
+            *f *= inv;
+        }
+    }
+
+    /// Whether every feature of a `horizon`-step plan from these column
+    /// values is sure to be finite: each column's value `|c| |lambda|^t`,
+    /// and the sum over the columns of that times the column's feature
+    /// weights, stay below [`FEATURE_BOUND`] for `t` up to `horizon`.
+    /// False when it cannot say (a value that is not finite, or one that
+    /// grows past the bound): the caller then computes the rows and looks.
+    pub fn features_bounded(&self, coefficients: &[f32], horizon: usize) -> bool {
+        let nr = self.real.len();
+        let np = self.pair_re.len();
+        let t = i32::try_from(horizon.max(1)).unwrap_or(i32::MAX);
+        // The largest power of each column's modulus over the plan.
+        let largest = |m: f64| if m >= 1.0 { m.powi(t) } else { m };
+        let mut total = 0.0f64;
+        let mut column = |size: f64, col: usize| {
+            total += size * self.feature_abs[col];
+            // `<=` is false for NaN.
+            size <= FEATURE_BOUND
+        };
+        for (k, (&c, &m)) in coefficients[..nr].iter().zip(&self.modulus).enumerate() {
+            if !column(f64::from(c).abs() * largest(m), k) {
+                return false;
             }
         }
+        for k in 0..np {
+            let (re, im) = (
+                f64::from(coefficients[nr + k]),
+                f64::from(coefficients[nr + np + k]),
+            );
+            let size = (re * re + im * im).sqrt() * largest(self.modulus[nr + k]);
+            if !(column(size, nr + k) && column(size, nr + np + k)) {
+                return false;
+            }
+        }
+        total / f64::from(self.scale).abs() <= FEATURE_BOUND
     }
 
     /// How large each mode (a real eigenvalue, or a conjugate pair) is in
@@ -370,7 +547,58 @@ impl SpectralPlanner {
     /// A whole plan of `horizon` steps from `z0`.
     pub fn plan(&self, z0: &DVector<f32>, horizon: usize) -> Plan {
         let mut plan = Plan::default();
-        self.plan_into(z0, horizon, &mut plan, &mut self.scratch(horizon));
+        self.plan_into(z0, horizon, &mut plan);
         plan
+    }
+}
+
+impl PendingFeatures {
+    /// Whether every feature row has been computed.
+    pub fn is_complete(&self) -> bool {
+        self.remaining == 0
+    }
+
+    /// Whether every feature is sure to be finite before any is computed
+    /// ([`SpectralPlanner::features_bounded`]).
+    pub fn bounded(&self) -> bool {
+        self.bounded
+    }
+
+    /// Computes feature row `t` of `plan` (the plan this was made with), with
+    /// the unfilled rows after it up to [`FEATURE_BLOCK`] in the same
+    /// product, if it is not there yet.
+    pub fn fill(&mut self, plan: &mut Plan, t: usize) {
+        if self.filled.get(t) != Some(&false) {
+            return;
+        }
+        let end = (t..self.filled.len().min(t + FEATURE_BLOCK))
+            .find(|&k| self.filled[k])
+            .unwrap_or_else(|| self.filled.len().min(t + FEATURE_BLOCK));
+        self.fill_range(plan, t, end);
+    }
+
+    /// Computes every feature row not computed yet.
+    pub fn complete(&mut self, plan: &mut Plan) {
+        let mut t = 0;
+        while t < self.filled.len() {
+            if self.filled[t] {
+                t += 1;
+                continue;
+            }
+            let end = (t..self.filled.len())
+                .find(|&k| self.filled[k])
+                .unwrap_or(self.filled.len());
+            self.fill_range(plan, t, end);
+            t = end;
+        }
+    }
+
+    /// Rows `t0..t1`, none computed yet.
+    fn fill_range(&mut self, plan: &mut Plan, t0: usize, t1: usize) {
+        self.planner.features_into(&self.columns, plan, t0, t1);
+        for f in &mut self.filled[t0..t1] {
+            *f = true;
+        }
+        self.remaining -= t1 - t0;
     }
 }

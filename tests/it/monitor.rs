@@ -1030,3 +1030,114 @@ fn a_regrasp_replan_plans_from_the_first_joints_and_joins_where_it_comes_closest
         );
     }
 }
+
+/// A planner that plans through the eigenbasis, every plan whole at once:
+/// the monitor's path before it computed feature rows when read.
+struct Whole<'a>(&'a kubm::plan::Planner);
+
+impl PlanSource for Whole<'_> {
+    fn d_q(&self) -> usize {
+        self.0.d_q()
+    }
+    fn observe_feature(&self, points_px: &[[f32; 2]]) -> Option<Vec<f32>> {
+        self.0.observe_feature(points_px)
+    }
+    fn plan_from(&self, q: &[f64], feature: &[f32], goal: &[f64], horizon: usize) -> Plan {
+        self.0.plan_from(q, feature, goal, horizon)
+    }
+    fn predicted_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>> {
+        self.0.predicted_points(feature)
+    }
+}
+
+/// Replays recorded episode 1 of the sample through a monitor over
+/// `source`; `during(t, monitor)` looks at it after each step.
+fn replay_sample<S: PlanSource + ?Sized>(
+    source: &S,
+    cfg: &MonitorConfig,
+    mut during: impl FnMut(usize, &Monitor<S>),
+) -> kubm::monitor::MonitorTrace {
+    let rec =
+        kubm::recording::read_recording(&crate::common::sample_recording(), &Default::default())
+            .unwrap();
+    let ep = &rec.episodes[1];
+    let tracks = ep.tracks.as_ref().unwrap();
+    let goal = ep.meta.goal.clone().unwrap_or_default();
+    let input = |t: usize| MonitorInput {
+        step: t,
+        q: ep.q.row(t),
+        points_px: tracks.points_at(t),
+        visible: tracks.visible_at(t),
+        feature: None,
+        goal: &goal,
+    };
+    let mut m = Monitor::start(source, cfg.clone(), &input(0)).unwrap();
+    for t in 0..ep.len() {
+        m.step(&input(t)).unwrap();
+        during(t, &m);
+    }
+    m.into_trace()
+}
+
+/// A replan computes its plan's actions and leaves the feature rows for
+/// the steps that read them: the trace so far holds the row of every step
+/// and NaN where no step has read yet, and the finished trace is the one
+/// the monitor gives with every plan made whole at once, to the bit.
+#[test]
+fn replans_compute_the_feature_rows_they_read_and_the_trace_comes_whole() {
+    let m = kubm::model::load_model(&crate::common::fixture_model()).unwrap();
+    let planner = kubm::plan::Planner::from_model(&m).unwrap();
+    assert!(
+        planner.spectral().is_some(),
+        "the fixture plans in its eigenbasis"
+    );
+    for metric in [
+        ErrorMetric::Motion,
+        ErrorMetric::Centroid,
+        ErrorMetric::Cosine,
+    ] {
+        let cfg = MonitorConfig {
+            metric,
+            rule: rule(0.0, 1, 4),
+            replan_every_steps: 7,
+            motion_steps: 3,
+            horizon: 60,
+            ..MonitorConfig::default()
+        };
+        let mut pending_seen = false;
+        let lazy = replay_sample(&planner, &cfg, |t, m| {
+            let tr = m.trace();
+            for s in &tr.steps {
+                let plan = &tr.plans[s.plan_id].plan;
+                let row = plan.feature(s.plan_index.min(plan.horizon - 1));
+                assert!(
+                    row.iter().all(|v| v.is_finite()),
+                    "step {t}: row of step {}",
+                    s.step
+                );
+            }
+            assert!(
+                tr.plans[0].plan.check_finite().is_ok(),
+                "the first plan is whole"
+            );
+            let last = &tr.plans.last().unwrap().plan;
+            assert!(last.check_actions_finite().is_ok());
+            pending_seen |= last.features.iter().any(|v| v.is_nan());
+        });
+        assert!(pending_seen, "{metric:?}: some rows wait to be read");
+        assert!(
+            lazy.replans.len() >= 5,
+            "{metric:?}: {} replans",
+            lazy.replans.len()
+        );
+        for r in &lazy.plans {
+            assert!(
+                r.plan.check_finite().is_ok(),
+                "{metric:?}: plan {} whole",
+                r.id
+            );
+        }
+        let whole = replay_sample(&Whole(&planner), &cfg, |_, _| {});
+        assert_eq!(lazy, whole, "{metric:?}");
+    }
+}

@@ -316,3 +316,60 @@ fn mode_sizes_follow_each_eigenvalue() {
         }
     }
 }
+
+/// A plan made with its actions only: the actions are the spectral plan's,
+/// the features NaN until filled, each fill computes the row read and the
+/// unfilled ones after it up to a block, and the completed plan is the
+/// spectral plan to the bit. The eigenvalues' bound vouches for a stable K
+/// and not for one that overflows.
+#[test]
+fn feature_rows_are_computed_when_read() {
+    use kubm::plan::spectral::FEATURE_BLOCK;
+    let (dir, eps) = trained_model_dir(FeatureSource::External);
+    let m = load_model(dir.path()).unwrap();
+    let planner = Planner::from_model(&m).unwrap();
+    let xi0 = kubm::plan::initial_state(&m.meta, &planner, &eps[1]).unwrap();
+    let whole = planner.plan_fast(&xi0, 50);
+    let (mut plan, pending) = planner.plan_actions(&xi0, 50);
+    let mut pending = pending.expect("the model plans in its eigenbasis");
+    assert_eq!(plan.actions, whole.actions);
+    assert!(plan.features.iter().all(|v| v.is_nan()));
+    assert!(pending.bounded());
+    let d = plan.d_feat;
+    let filled = |p: &kubm::plan::Plan| -> Vec<usize> {
+        (0..p.horizon)
+            .filter(|&t| p.feature(t).iter().all(|v| v.is_finite()))
+            .collect()
+    };
+    pending.fill(&mut plan, 5);
+    assert_eq!(filled(&plan), (5..5 + FEATURE_BLOCK).collect::<Vec<_>>());
+    pending.fill(&mut plan, 3);
+    let mut want: Vec<usize> = (3..5 + FEATURE_BLOCK).collect();
+    assert_eq!(filled(&plan), want, "a fill stops at the next filled row");
+    pending.fill(&mut plan, 49);
+    want.push(49);
+    assert_eq!(filled(&plan), want, "and at the plan's end");
+    assert_eq!(plan.feature(6), &whole.features[6 * d..7 * d]);
+    assert!(!pending.is_complete());
+    pending.complete(&mut plan);
+    assert!(pending.is_complete());
+    assert_eq!(plan, whole);
+
+    // Eigenvalue 1.5 over 300 steps: 1.5^300 is 1e52, past f32.
+    let k = nalgebra::DMatrix::<f32>::from_diagonal(&nalgebra::DVector::from_vec(vec![
+        1.5, 0.5, 0.9, 0.2,
+    ]));
+    let layers = vec![(
+        nalgebra::DMatrix::from_element(1, 3, 0.1),
+        nalgebra::DVector::from_element(1, 0.2),
+    )];
+    let growing = Planner::from_parts(2, 1, 0, 1.0, layers, k);
+    let xi = [0.3, -0.2, 0.5];
+    let (_, short) = growing.plan_actions(&xi, 50);
+    assert!(short.unwrap().bounded(), "1.5^50 is 6e8");
+    let (mut plan, long) = growing.plan_actions(&xi, 300);
+    let mut long = long.unwrap();
+    assert!(!long.bounded());
+    long.complete(&mut plan);
+    assert!(plan.check_finite().is_err());
+}
