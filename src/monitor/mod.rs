@@ -118,9 +118,7 @@ impl PlanSource for Planner {
         self.flow_feature(points_px)
     }
     fn plan_from(&self, q: &[f64], feature: &[f32], goal: &[f64], horizon: usize) -> Plan {
-        let q: Vec<f32> = q.iter().map(|&v| v as f32).collect();
-        let goal: Vec<f32> = goal.iter().map(|&v| v as f32).collect();
-        self.plan_fast(&self.behavioral_state(&q, feature, &goal), horizon)
+        self.plan_fast(&state_of(self, q, feature, goal), horizon)
     }
     fn plan_actions_from(
         &self,
@@ -129,9 +127,7 @@ impl PlanSource for Planner {
         goal: &[f64],
         horizon: usize,
     ) -> (Plan, Option<PendingFeatures>) {
-        let q: Vec<f32> = q.iter().map(|&v| v as f32).collect();
-        let goal: Vec<f32> = goal.iter().map(|&v| v as f32).collect();
-        self.plan_actions(&self.behavioral_state(&q, feature, &goal), horizon)
+        self.plan_actions(&state_of(self, q, feature, goal), horizon)
     }
     fn predicted_points(&self, feature: &[f32]) -> Option<Vec<[f32; 2]>> {
         self.decode_points(feature)
@@ -140,6 +136,13 @@ impl PlanSource for Planner {
     fn prepare(&self) {
         self.spectral();
     }
+}
+
+/// The behavioral state of measured joints, a feature and a goal.
+fn state_of(planner: &Planner, q: &[f64], feature: &[f32], goal: &[f64]) -> Vec<f32> {
+    let q: Vec<f32> = q.iter().map(|&v| v as f32).collect();
+    let goal: Vec<f32> = goal.iter().map(|&v| v as f32).collect();
+    planner.behavioral_state(&q, feature, &goal)
 }
 
 /// Monitor settings.

@@ -36,6 +36,17 @@ pub fn eigenvalues(n: usize, at: impl Fn(usize, usize) -> f64) -> Vec<(f64, f64)
         .unwrap_or_default()
 }
 
+/// How [`matmul`] hands its product to `gemm`.
+#[derive(Clone, Copy, PartialEq)]
+enum Operands {
+    /// As it is.
+    AsGiven,
+    /// For an `a` of few rows: as the transposed product `out^T = b^T a^T`,
+    /// whose kernels tile the long side by 16 and the short by 6 (AVX2),
+    /// where 9 action rows would fill 9 of 16.
+    Transposed,
+}
+
 /// `out = a b` for column-major f32 matrices, with the `gemm` crate's
 /// kernels (AVX-512 where the CPU has it, chosen at run time; nalgebra's own
 /// product uses AVX2 at most), single-threaded: a plan is made inside a
@@ -44,40 +55,7 @@ fn matmul<R, C, S1, S2, S3, K>(
     out: &mut nalgebra::Matrix<f32, R, C, S1>,
     a: &nalgebra::Matrix<f32, R, K, S2>,
     b: &nalgebra::Matrix<f32, K, C, S3>,
-) where
-    R: nalgebra::Dim,
-    C: nalgebra::Dim,
-    K: nalgebra::Dim,
-    S1: nalgebra::StorageMut<f32, R, C>,
-    S2: nalgebra::Storage<f32, R, K>,
-    S3: nalgebra::Storage<f32, K, C>,
-{
-    product(out, a, b, false);
-}
-
-/// [`matmul`] for an `a` of few rows: gemm is handed the transposed product
-/// `out^T = b^T a^T`, whose kernels tile the long side by 16 and the short by
-/// 6 (AVX2), where 9 action rows would fill 9 of 16.
-fn matmul_short<R, C, S1, S2, S3, K>(
-    out: &mut nalgebra::Matrix<f32, R, C, S1>,
-    a: &nalgebra::Matrix<f32, R, K, S2>,
-    b: &nalgebra::Matrix<f32, K, C, S3>,
-) where
-    R: nalgebra::Dim,
-    C: nalgebra::Dim,
-    K: nalgebra::Dim,
-    S1: nalgebra::StorageMut<f32, R, C>,
-    S2: nalgebra::Storage<f32, R, K>,
-    S3: nalgebra::Storage<f32, K, C>,
-{
-    product(out, a, b, true);
-}
-
-fn product<R, C, S1, S2, S3, K>(
-    out: &mut nalgebra::Matrix<f32, R, C, S1>,
-    a: &nalgebra::Matrix<f32, R, K, S2>,
-    b: &nalgebra::Matrix<f32, K, C, S3>,
-    transposed: bool,
+    operands: Operands,
 ) where
     R: nalgebra::Dim,
     C: nalgebra::Dim,
@@ -100,7 +78,7 @@ fn product<R, C, S1, S2, S3, K>(
     // (rows, columns, column stride, row stride) of the destination and the
     // two operands as gemm sees them: the transpose of a matrix is the same
     // buffer with its strides swapped.
-    let (rows, cols, dst, lhs, rhs) = if transposed {
+    let (rows, cols, dst, lhs, rhs) = if operands == Operands::Transposed {
         (
             n,
             m,
@@ -417,7 +395,7 @@ impl SpectralPlanner {
     /// the features NaN.
     fn actions_into(&self, z0: &DVector<f32>, horizon: usize, plan: &mut Plan) -> Columns {
         let mut state = DVector::zeros(self.d_z);
-        matmul(&mut state, &self.coef, z0);
+        matmul(&mut state, &self.coef, z0, Operands::AsGiven);
         let coefficients = state.as_slice().to_vec();
         // Filled as it is computed (no zeroing first): column after column.
         let mut values = Vec::with_capacity(self.d_z * horizon);
@@ -434,7 +412,12 @@ impl SpectralPlanner {
         plan.features.resize(horizon * self.d_feat, f32::NAN);
         // The plan's actions, `d_q x T` column-major.
         let mut out = nalgebra::DMatrixViewMut::from_slice(&mut plan.actions, self.d_q, horizon);
-        matmul_short(&mut out, &self.basis.rows(0, self.d_q), &powers);
+        matmul(
+            &mut out,
+            &self.basis.rows(0, self.d_q),
+            &powers,
+            Operands::Transposed,
+        );
         Columns {
             coefficients,
             powers,
@@ -455,6 +438,7 @@ impl SpectralPlanner {
             &mut out,
             &self.basis.rows(d_q, d_feat),
             &c.powers.columns(t0, n),
+            Operands::AsGiven,
         );
         let inv = 1.0 / self.scale;
         for f in &mut plan.features[t0 * d_feat..t1 * d_feat] {
