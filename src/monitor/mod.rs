@@ -307,7 +307,7 @@ impl MonitorConfig {
             return bad(
                 "splice.max_step_delta",
                 format!("{} values", deltas.len()),
-                &format!("one value for every joint, or one per joint ({d_q})"),
+                &format!("one value shared by all joints, or exactly one per joint ({d_q})"),
             );
         }
         Ok(())

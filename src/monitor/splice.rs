@@ -32,7 +32,7 @@ pub struct SpliceConfig {
     /// closest to the current joint state.
     pub search_steps: usize,
     /// Largest change of a commanded joint between consecutive steps (joint
-    /// units, rad or m): one value for every joint, or one per joint; empty
+    /// units, rad or m): one value shared by all joints, or exactly one per joint; empty
     /// turns the limit off.
     pub max_step_delta: Vec<f64>,
     /// What the blend starts from and how its weight rises.

@@ -46,6 +46,14 @@ fn monitor_settings_are_checked_key_by_key() {
         let err = cfg.validate(9).unwrap_err().to_string();
         assert!(err.contains(key), "{cfg:?}: {err}");
     }
+    // A list of the wrong length says how long it must be.
+    let mut cfg = MonitorConfig::default();
+    cfg.splice.max_step_delta = vec![0.01, 0.01];
+    let err = cfg.validate(9).unwrap_err().to_string();
+    assert!(
+        err.contains("2 values") && err.contains("exactly one per joint (9)"),
+        "{err}"
+    );
     // One value per joint is fine; so is no limit at all.
     let mut cfg = MonitorConfig::default();
     cfg.splice.max_step_delta = vec![0.1; 9];
