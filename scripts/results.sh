@@ -4,9 +4,9 @@
 # (seed 7000; on relocate and reorient from the smoothed expert,
 # scripts/train_switches.sh), train K-UBM with kubm's defaults (validated on those
 # 10: the validation loss and the choice of K; on reorient with the whole skill
-# horizon in the loss and the trained K, scripts/train_switches.sh), fit KODex (V2) and the reactive baseline
-# (chunk sizes 1, 5, 10, 20), score K-UBM and KODex open loop on the 10 test
-# demos, tune the replan threshold on freshly simulated episodes (the monitor
+# horizon in the loss and the trained K, scripts/train_switches.sh), fit KODex
+# (V2) and the reactive baseline (chunk sizes 1, 5, 10, 20), score K-UBM and
+# KODex open loop on the 10 test demos, tune the replan threshold on freshly simulated episodes (the monitor
 # comparing motions, `--metric motion`, within a jerk budget; scripts/train_switches.sh), then run
 # `kubm eval` on every task and scenario. Steps whose outputs exist are skipped,
 # so an interrupted run continues where it stopped.

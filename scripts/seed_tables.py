@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """The three-seed tables of docs/results.md from what scripts/results.sh and
 scripts/seeds.sh wrote: one row per task and seed, then the mean (min-max)
-over the seeds.
+over the seeds, then tune's closed-loop row for the settings it wrote against
+what `kubm eval` measured with them.
 
     scripts/seed_tables.py RESULTS SEEDS [SEED...]   (default SEEDS: 1 2)
     TASKS=relocate,reorient scripts/seed_tables.py ...  (some tasks only)
@@ -45,12 +46,8 @@ def number(row, field):
     return None if v in ("", "-") else float(v)
 
 
-def rule_kept(path):
-    """The monitor.toml tune wrote, in the words of the tables."""
-    try:
-        cfg = tomllib.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        fail(f"{path}: {e}")
+def rule_kept(cfg):
+    """The settings of a monitor.toml, in the words of the tables."""
     rule = cfg.get("rule", {})
     parts = [f"{rule.get('threshold', float('nan')):.1f} px", f"debounce {rule.get('debounce', 1)}"]
     if cfg.get("threshold_shape"):
@@ -71,14 +68,37 @@ def rule_kept(path):
     return ", ".join(parts)
 
 
+def tune_row(path, cfg):
+    """The row of tune's closed_loop.csv for the settings it wrote to monitor.toml."""
+    try:
+        with path.open() as f:
+            rows = list(csv.DictReader(f))
+    except OSError as e:
+        fail(f"{path}: {e}")
+    rule, splice = cfg.get("rule", {}), cfg.get("splice", {})
+    replan = bool(cfg.get("replan", True))
+    for r in rows:
+        if (abs(float(r["threshold"]) - rule.get("threshold", float("nan"))) < 1e-9
+                and int(r["debounce"]) == rule.get("debounce", 1)
+                and bool(int(r["shaped"])) == bool(cfg.get("threshold_shape"))
+                and bool(int(r["replan"])) == replan
+                and int(r["replan_every_steps"]) == cfg.get("replan_every_steps", 0)
+                and bool(int(r["replan_from_start"])) == bool(cfg.get("replan_from_start", False))
+                and (not replan or r["blend_steps"] == str(splice.get("blend_steps", "")))):
+            return r
+    fail(f"{path}: no row for the settings in monitor.toml")
+
+
 def seed_rows(seed, results, seeds_dir):
     if seed == 0:
         base, models = results, results / "models"
+        tune = results / "tune"
         ol = lambda task: results / "open_loop" / task / "kubm"
         ol_kodex = lambda task: results / "open_loop" / task / "kodex"
     else:
         base = seeds_dir / f"s{seed}"
         models = base / "models"
+        tune = base / "tune"
         ol = lambda task: base / "open_loop" / task
         ol_kodex = lambda task: base / "open_loop_kodex" / task
     scores = read_scores(base / "eval" / "scores.csv")
@@ -103,6 +123,11 @@ def seed_rows(seed, results, seeds_dir):
                      if t == task and s == scenario and p.startswith("reactive")]
             return max(cands)[0] if cands else None
 
+        try:
+            cfg = tomllib.loads((models / task / "monitor.toml").read_text())
+        except (OSError, ValueError) as e:
+            fail(f"{models / task / 'monitor.toml'}: {e}")
+        tuned = tune_row(tune / task / "closed_loop.csv", cfg)
         rows.append({
             "task": task,
             "seed": seed,
@@ -118,7 +143,7 @@ def seed_rows(seed, results, seeds_dir):
             "nom_replan": score("nominal", "kubm + replan"),
             "pert_open": score("perturb", "kubm open loop"),
             "pert_replan": score("perturb", "kubm + replan"),
-            "rule": rule_kept(models / task / "monitor.toml"),
+            "rule": rule_kept(cfg),
             "trigger_ratio": score("perturb", "kubm + replan", "trigger_ratio"),
             "false": score("nominal", "kubm + replan", "false_triggers_per_episode"),
             "jerk_nom": score("nominal", "kubm + replan", "jerk_arm"),
@@ -129,6 +154,10 @@ def seed_rows(seed, results, seeds_dir):
             "kodex_pert": score("perturb", "kodex open loop"),
             "react_nom": best_reactive("nominal"),
             "react_pert": best_reactive("perturb"),
+            "tune_ratio": float(tuned["trigger_ratio"]),
+            "tune_false": float(tuned["false_triggers_per_episode"]),
+            "tune_nom": float(tuned["nominal_success"]),
+            "tune_pert": float(tuned["perturbed_success"]),
         })
     return rows
 
@@ -180,6 +209,16 @@ def main():
               f"{mean_range(ratio('jerk_pert', 'jerk_open_pert'), '{:.1f}')}x "
               f"| {mean_range(col('kodex_nom'), '{:.0f}', 100)} / {mean_range(col('kodex_pert'), '{:.0f}', 100)} % "
               f"| {mean_range(col('react_nom'), '{:.0f}', 100)} / {mean_range(col('react_pert'), '{:.0f}', 100)} % |")
+
+    print()
+    print("| task | seed | rule kept | tune: trigger ratio / false triggers / success nominal, perturbed "
+          "| eval | false triggers, difference | trigger ratio, difference (points) |")
+    print("|" + "---|" * 7)
+    for r in sorted(rows, key=lambda r: (TASKS.index(r["task"]), r["seed"])):
+        print(f"| {r['task']} | {r['seed']} | {r['rule']} "
+              f"| {pct(r['tune_ratio'])} / {r['tune_false']:.2f} / {pct(r['tune_nom'])}, {pct(r['tune_pert'])} "
+              f"| {pct(r['trigger_ratio'])} / {r['false']:.2f} / {pct(r['nom_replan'])}, {pct(r['pert_replan'])} "
+              f"| {r['false'] - r['tune_false']:+.2f} | {100 * (r['trigger_ratio'] - r['tune_ratio']):+.0f} |")
 
 
 if __name__ == "__main__":
